@@ -1,0 +1,13 @@
+//! surgmoe-server: the axum application behind the `surgmoe` binary.
+//!
+//! [`app::router`] builds the HTTP application (console assets, REST API); [`serve::Server`]
+//! checks the console is built, binds the address and runs it until shutdown.
+
+pub mod app;
+pub mod serve;
+
+pub use app::{AppState, router};
+pub use serve::{ServeError, ServeOptions, Server};
+
+/// Version of the `surgmoe` binary, reported by `/api/health`.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");

@@ -1,0 +1,88 @@
+//! `surgmoe`: the command line of the surgmoe system.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use clap::{Parser, Subcommand};
+use surgmoe_server::{ServeOptions, Server};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "surgmoe",
+    version,
+    about = "Autonomous bowel grasping and retraction with MoE-ACT"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Serve the OR console and the REST API.
+    Serve {
+        /// Address to listen on; port 0 picks a free port (the URL is printed).
+        #[arg(long, default_value = "127.0.0.1:8080")]
+        bind: SocketAddr,
+        /// Directory with index.html and the built console (static/pkg).
+        #[arg(long, default_value = "static", env = "SURGMOE_STATIC_DIR")]
+        static_dir: PathBuf,
+    },
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
+    match cli.command {
+        Command::Serve { bind, static_dir } => {
+            runtime.block_on(serve(ServeOptions { bind, static_dir }))
+        }
+    }
+}
+
+async fn serve(options: ServeOptions) -> anyhow::Result<()> {
+    let server = Server::bind(&options).await?;
+    let addr = server.local_addr()?;
+    // One line on stdout that scripts and tests read to find the console.
+    println!("surgmoe console: http://{addr}/");
+    tracing::info!(%addr, static_dir = %options.static_dir.display(), "serving");
+    server.run(shutdown_signal()).await?;
+    tracing::info!("stopped");
+    Ok(())
+}
+
+/// Resolves on Ctrl-C or SIGTERM.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        if let Err(error) = tokio::signal::ctrl_c().await {
+            tracing::error!(%error, "cannot listen for Ctrl-C");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut signal) => {
+                signal.recv().await;
+            }
+            Err(error) => {
+                tracing::error!(%error, "cannot listen for SIGTERM");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {}
+        () = terminate => {}
+    }
+}

@@ -1,0 +1,149 @@
+//! Starting the server: checks before binding, binding, running until shutdown.
+
+use std::future::Future;
+use std::io;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use tokio::net::TcpListener;
+
+use crate::app::{AppState, router};
+
+/// The files `scripts/build-frontend` produces; without them the console cannot load.
+pub const FRONTEND_FILES: [&str; 3] = [
+    "index.html",
+    "pkg/surgmoe_frontend.js",
+    "pkg/surgmoe_frontend_bg.wasm",
+];
+
+/// Why the server could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error(
+        "the console is not built: {missing} is missing; run scripts/build-frontend (or scripts/demo)"
+    )]
+    FrontendNotBuilt { missing: PathBuf },
+    #[error(
+        "address {addr} is already in use; stop the other server or choose another with --bind"
+    )]
+    AddressInUse { addr: SocketAddr },
+    #[error("cannot bind {addr}")]
+    Bind {
+        addr: SocketAddr,
+        #[source]
+        source: io::Error,
+    },
+    #[error("the server failed")]
+    Run(#[source] io::Error),
+}
+
+/// What `surgmoe serve` was asked to do.
+#[derive(Debug, Clone)]
+pub struct ServeOptions {
+    pub bind: SocketAddr,
+    /// Directory holding `index.html` and the built console under `pkg/`.
+    pub static_dir: PathBuf,
+}
+
+/// A server that has checked its inputs and bound its socket, ready to run.
+#[derive(Debug)]
+pub struct Server {
+    listener: TcpListener,
+    state: std::sync::Arc<AppState>,
+}
+
+impl Server {
+    /// Checks that the console is built, then binds the address (port 0 picks a free port).
+    pub async fn bind(options: &ServeOptions) -> Result<Server, ServeError> {
+        check_frontend_built(&options.static_dir)?;
+        let listener =
+            TcpListener::bind(options.bind)
+                .await
+                .map_err(|source| match source.kind() {
+                    io::ErrorKind::AddrInUse => ServeError::AddressInUse { addr: options.bind },
+                    _ => ServeError::Bind {
+                        addr: options.bind,
+                        source,
+                    },
+                })?;
+        Ok(Server {
+            listener,
+            state: AppState::new(&options.static_dir),
+        })
+    }
+
+    /// The address actually bound.
+    pub fn local_addr(&self) -> Result<SocketAddr, ServeError> {
+        self.listener.local_addr().map_err(ServeError::Run)
+    }
+
+    /// Serves until `shutdown` resolves, then finishes the requests in flight.
+    pub async fn run(
+        self,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> Result<(), ServeError> {
+        axum::serve(self.listener, router(self.state))
+            .with_graceful_shutdown(shutdown)
+            .await
+            .map_err(ServeError::Run)
+    }
+}
+
+/// The console's files must exist before the server answers anyone: a page that loads without its
+/// code would look alive to the OR staff while doing nothing.
+pub fn check_frontend_built(static_dir: &Path) -> Result<(), ServeError> {
+    match FRONTEND_FILES
+        .iter()
+        .map(|file| static_dir.join(file))
+        .find(|path| !path.is_file())
+    {
+        Some(missing) => Err(ServeError::FrontendNotBuilt { missing }),
+        None => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn built_static_dir() -> tempfile::TempDir {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir(dir.path().join("pkg")).unwrap();
+        for file in FRONTEND_FILES {
+            std::fs::write(dir.path().join(file), b"x").unwrap();
+        }
+        dir
+    }
+
+    #[test]
+    fn a_missing_frontend_file_is_named() {
+        let dir = built_static_dir();
+        assert!(check_frontend_built(dir.path()).is_ok());
+        std::fs::remove_file(dir.path().join("pkg/surgmoe_frontend_bg.wasm")).unwrap();
+        let error = check_frontend_built(dir.path()).unwrap_err();
+        assert!(
+            matches!(&error, ServeError::FrontendNotBuilt { missing } if missing.ends_with("pkg/surgmoe_frontend_bg.wasm"))
+        );
+        assert!(error.to_string().contains("scripts/build-frontend"));
+    }
+
+    #[tokio::test]
+    async fn a_taken_port_is_a_clear_error() {
+        let dir = built_static_dir();
+        let first = Server::bind(&ServeOptions {
+            bind: "127.0.0.1:0".parse().unwrap(),
+            static_dir: dir.path().to_owned(),
+        })
+        .await
+        .unwrap();
+        let taken = first.local_addr().unwrap();
+        let error = Server::bind(&ServeOptions {
+            bind: taken,
+            static_dir: dir.path().to_owned(),
+        })
+        .await
+        .unwrap_err();
+        assert!(matches!(error, ServeError::AddressInUse { addr } if addr == taken));
+        assert!(error.to_string().contains("already in use"));
+    }
+}

@@ -1,0 +1,12 @@
+//! The surgmoe OR console. Browser-only: see `scripts/build-frontend`.
+
+#[cfg(target_arch = "wasm32")]
+mod app;
+
+/// Entry point called by the wasm-bindgen glue when `static/index.html` loads the module.
+#[cfg(target_arch = "wasm32")]
+#[wasm_bindgen::prelude::wasm_bindgen(start)]
+pub fn start() {
+    console_error_panic_hook::set_once();
+    leptos::mount::mount_to_body(app::App);
+}

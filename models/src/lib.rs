@@ -1,0 +1,26 @@
+//! surgmoe-models: the MoE-ACT policy, its ACT baseline and the PhaseNet gating model.
+//!
+//! The network, training and dataset IO arrive with the model issue; the phase vocabulary they are
+//! trained on is fixed here already, so the number of experts can never drift from the protocol.
+
+use surgmoe_shared::{NUM_PHASES, Phase};
+
+/// Number of experts in the phase-aware MoE block: one per task phase (H in the paper).
+pub const NUM_EXPERTS: usize = NUM_PHASES;
+
+/// The phase each expert is supervised towards, in gate-output order.
+pub fn expert_phases() -> [Phase; NUM_EXPERTS] {
+    Phase::ALL
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn one_expert_per_phase_in_id_order() {
+        for (index, phase) in expert_phases().iter().enumerate() {
+            assert_eq!(usize::from(phase.id()), index);
+        }
+    }
+}

@@ -1,0 +1,13 @@
+# Sourced by the scripts: the shared environment of builds and tests.
+# A persistent target directory keeps repeated runs on one machine incremental.
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/surgmoe/target}"
+# The wasm32 build uses Debian's toolchain (a different rustc), so it gets a directory of its own.
+export SURGMOE_WASM_TARGET_DIR="${SURGMOE_WASM_TARGET_DIR:-$CARGO_TARGET_DIR/wasm32-web}"
+export PATH="$HOME/.cargo/bin:$PATH"
+
+# Runs Debian's cargo/rustc-web for wasm32 with the standard library built from rust-web-src.
+wasm_cargo() {
+    RUSTC_BOOTSTRAP=1 RUSTC=/usr/bin/rustc RUSTDOC=/usr/bin/rustdoc \
+        CARGO_TARGET_DIR="$SURGMOE_WASM_TARGET_DIR" \
+        /usr/bin/cargo "$@"
+}

@@ -1,0 +1,246 @@
+//! Request and response bodies of the REST API under `/api`.
+
+use serde::{Deserialize, Serialize};
+
+use crate::message::ErrorCode;
+
+/// `GET /api/health`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HealthResponse {
+    /// Always `"ok"` when the server answers.
+    pub status: String,
+    /// Version of the `surgmoe` binary.
+    pub version: String,
+    /// Version of the WebSocket protocol the server speaks.
+    pub protocol_version: u32,
+    /// Seconds since the server started.
+    pub uptime_s: f64,
+}
+
+/// The states of a roll-out (DESIGN.md §7).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RolloutState {
+    /// Created, nothing has happened yet.
+    Idle,
+    /// Waiting for the operator's approval; the robot does not move.
+    AwaitingApproval,
+    /// Approved, deadman held: the policy drives the robot.
+    Running,
+    /// Approved but the deadman is released or heartbeats are stale: the robot holds still.
+    Held,
+    /// Ended normally (stopped or finished).
+    Completed,
+    /// Ended by an operator's or supervisor's abort.
+    Aborted,
+    /// Ended by a fault; a new roll-out and a fresh approval are needed.
+    Faulted,
+}
+
+impl RolloutState {
+    /// The roll-out has ended and never moves again.
+    pub const fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            RolloutState::Completed | RolloutState::Aborted | RolloutState::Faulted
+        )
+    }
+}
+
+/// Where the stereo frames of a roll-out come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StereoSourceKind {
+    /// The simulated phantom.
+    Sim,
+    /// A recorded episode played back.
+    Replay,
+    /// A live endoscope capture.
+    Capture,
+}
+
+/// `POST /api/rollouts`: create a roll-out; it waits for approval before anything moves.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StartRolloutRequest {
+    pub source: StereoSourceKind,
+    /// Checkpoint name; the server's default policy when absent.
+    #[serde(default)]
+    pub policy: Option<String>,
+    /// The roll-out completes by itself after this long.
+    #[serde(default)]
+    pub max_duration_s: Option<f64>,
+    /// Free text for the audit log.
+    #[serde(default)]
+    pub note: Option<String>,
+}
+
+/// `POST /api/rollouts/{id}/stop` and `/abort`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EndRolloutRequest {
+    pub reason: String,
+}
+
+/// A roll-out as the API reports it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RolloutStatus {
+    pub id: String,
+    pub state: RolloutState,
+    pub source: StereoSourceKind,
+    pub policy: String,
+    /// Unix time in milliseconds.
+    pub created_at_ms: u64,
+    pub approved_at_ms: Option<u64>,
+    pub ended_at_ms: Option<u64>,
+    /// Why it ended: stop reason, abort reason or fault.
+    pub end_reason: Option<String>,
+    /// Index of the episode it is recorded as.
+    pub episode_index: Option<u64>,
+    /// Stereo frames processed so far.
+    pub frames: u64,
+}
+
+/// `GET /api/rollouts`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RolloutList {
+    pub rollouts: Vec<RolloutStatus>,
+}
+
+/// How a recorded episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EpisodeOutcome {
+    Success,
+    Failure,
+    Aborted,
+    /// Not judged yet.
+    Unknown,
+}
+
+/// A recorded episode (one roll-out or one demonstration).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeSummary {
+    pub index: u64,
+    pub rollout_id: Option<String>,
+    pub frames: u64,
+    pub fps: f64,
+    pub duration_s: f64,
+    pub started_at_ms: u64,
+    pub outcome: EpisodeOutcome,
+}
+
+/// `GET /api/episodes`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeList {
+    pub episodes: Vec<EpisodeSummary>,
+}
+
+/// The body of every non-2xx response under `/api`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ApiError {
+    pub code: ErrorCode,
+    pub message: String,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde::de::DeserializeOwned;
+    #[cfg(target_arch = "wasm32")]
+    use wasm_bindgen_test::wasm_bindgen_test as test;
+
+    fn round_trip<T: Serialize + DeserializeOwned + PartialEq + std::fmt::Debug>(value: &T) {
+        let text = serde_json::to_string(value).unwrap();
+        assert_eq!(&serde_json::from_str::<T>(&text).unwrap(), value, "{text}");
+    }
+
+    fn status(state: RolloutState) -> RolloutStatus {
+        RolloutStatus {
+            id: "r-000002".to_owned(),
+            state,
+            source: StereoSourceKind::Replay,
+            policy: "act-small".to_owned(),
+            created_at_ms: 1,
+            approved_at_ms: None,
+            ended_at_ms: Some(3),
+            end_reason: Some("operator stop".to_owned()),
+            episode_index: None,
+            frames: 0,
+        }
+    }
+
+    #[test]
+    fn every_dto_round_trips() {
+        round_trip(&HealthResponse {
+            status: "ok".to_owned(),
+            version: "0.1.0".to_owned(),
+            protocol_version: 1,
+            uptime_s: 3.25,
+        });
+        round_trip(&StartRolloutRequest {
+            source: StereoSourceKind::Sim,
+            policy: Some("moe-act-small".to_owned()),
+            max_duration_s: Some(60.0),
+            note: None,
+        });
+        round_trip(&EndRolloutRequest {
+            reason: "done".to_owned(),
+        });
+        for state in [
+            RolloutState::Idle,
+            RolloutState::AwaitingApproval,
+            RolloutState::Running,
+            RolloutState::Held,
+            RolloutState::Completed,
+            RolloutState::Aborted,
+            RolloutState::Faulted,
+        ] {
+            round_trip(&status(state));
+        }
+        round_trip(&RolloutList {
+            rollouts: vec![status(RolloutState::Held)],
+        });
+        for outcome in [
+            EpisodeOutcome::Success,
+            EpisodeOutcome::Failure,
+            EpisodeOutcome::Aborted,
+            EpisodeOutcome::Unknown,
+        ] {
+            round_trip(&EpisodeList {
+                episodes: vec![EpisodeSummary {
+                    index: 4,
+                    rollout_id: Some("r-000002".to_owned()),
+                    frames: 900,
+                    fps: 30.0,
+                    duration_s: 30.0,
+                    started_at_ms: 10,
+                    outcome,
+                }],
+            });
+        }
+        round_trip(&ApiError {
+            code: ErrorCode::NotFound,
+            message: "no roll-out r-9".to_owned(),
+        });
+    }
+
+    #[test]
+    fn start_request_defaults_and_strictness() {
+        let request: StartRolloutRequest = serde_json::from_str(r#"{"source":"sim"}"#).unwrap();
+        assert_eq!(request.policy, None);
+        assert!(serde_json::from_str::<StartRolloutRequest>(r#"{"source":"webcam"}"#).is_err());
+        assert!(
+            serde_json::from_str::<StartRolloutRequest>(r#"{"source":"sim","speed":2}"#).is_err()
+        );
+    }
+
+    #[test]
+    fn terminal_states() {
+        assert!(RolloutState::Aborted.is_terminal());
+        assert!(RolloutState::Faulted.is_terminal());
+        assert!(RolloutState::Completed.is_terminal());
+        assert!(!RolloutState::Held.is_terminal());
+        assert!(!RolloutState::AwaitingApproval.is_terminal());
+    }
+}

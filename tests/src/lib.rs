@@ -1,0 +1,182 @@
+//! Harness of the end-to-end tests: the real `surgmoe` binary and a real headless Chromium.
+
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::Duration;
+
+use anyhow::{Context as _, bail, ensure};
+use fantoccini::{Client, ClientBuilder};
+use serde_json::json;
+use tokio::io::{AsyncBufReadExt as _, BufReader};
+use tokio::process::{Child, Command};
+
+/// Chromium flags for this machine: no sandbox as root, no GPU, and nothing that phones home
+/// (the network is closed, and background connections slow every start).
+pub const CHROMIUM_FLAGS: &[&str] = &[
+    "--headless=new",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-dev-shm-usage",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-quic",
+    "--no-first-run",
+    "--window-size=1280,800",
+];
+
+/// How long a process gets to come up before the test fails.
+const STARTUP_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// The repository root (this crate lives in `tests/`).
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .map_or_else(|| PathBuf::from(".."), Path::to_path_buf)
+}
+
+/// The `surgmoe` binary of this build: `$SURGMOE_BIN`, or the one next to the test executable's
+/// directory (`target/<profile>/surgmoe`), which `cargo test --workspace` builds.
+pub fn surgmoe_binary() -> anyhow::Result<PathBuf> {
+    if let Some(path) = std::env::var_os("SURGMOE_BIN") {
+        return Ok(PathBuf::from(path));
+    }
+    let exe = std::env::current_exe().context("cannot locate the test executable")?;
+    let profile_dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .context("test executable has no target/<profile> directory")?;
+    let binary = profile_dir.join(format!("surgmoe{}", std::env::consts::EXE_SUFFIX));
+    ensure!(
+        binary.is_file(),
+        "{} does not exist: build it with `cargo build -p surgmoe-server` (`cargo test --workspace` does)",
+        binary.display()
+    );
+    Ok(binary)
+}
+
+/// A free loopback port (released before it is returned, so another process can bind it).
+pub fn free_port() -> anyhow::Result<u16> {
+    let listener = TcpListener::bind("127.0.0.1:0").context("cannot bind a loopback port")?;
+    Ok(listener.local_addr()?.port())
+}
+
+/// A running `surgmoe serve`, killed on drop.
+#[derive(Debug)]
+pub struct SurgmoeServer {
+    child: Child,
+    /// `http://127.0.0.1:PORT/`, as the server printed it.
+    pub url: String,
+}
+
+impl SurgmoeServer {
+    /// Starts `surgmoe serve --bind 127.0.0.1:0` on the repository's `static/` directory.
+    pub async fn start() -> anyhow::Result<SurgmoeServer> {
+        let static_dir = repo_root().join("static");
+        ensure!(
+            static_dir.join("pkg/surgmoe_frontend_bg.wasm").is_file(),
+            "the console is not built: run scripts/build-frontend first"
+        );
+        Self::start_with(&["--static-dir", &static_dir.to_string_lossy()]).await
+    }
+
+    /// Starts `surgmoe serve --bind 127.0.0.1:0` with extra arguments, and waits for its URL.
+    pub async fn start_with(args: &[&str]) -> anyhow::Result<SurgmoeServer> {
+        let mut child = Command::new(surgmoe_binary()?)
+            .args(["serve", "--bind", "127.0.0.1:0"])
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .kill_on_drop(true)
+            .spawn()
+            .context("cannot start surgmoe")?;
+        let stdout = child.stdout.take().context("surgmoe has no stdout")?;
+        let mut lines = BufReader::new(stdout).lines();
+        let url = tokio::time::timeout(STARTUP_TIMEOUT, async {
+            while let Some(line) = lines.next_line().await? {
+                if let Some(url) = line.strip_prefix("surgmoe console: ") {
+                    return Ok(url.trim().to_owned());
+                }
+            }
+            bail!("surgmoe exited before printing its URL")
+        })
+        .await
+        .context("surgmoe did not print its URL in time")??;
+        // Keep draining stdout so the server never blocks on a full pipe.
+        tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
+        Ok(SurgmoeServer { child, url })
+    }
+
+    /// `url` joined with a path such as `api/health`.
+    pub fn at(&self, path: &str) -> String {
+        format!("{}{}", self.url, path.trim_start_matches('/'))
+    }
+
+    /// Kills the server and waits for it to exit.
+    pub async fn kill(mut self) -> anyhow::Result<()> {
+        self.child.kill().await.context("cannot kill surgmoe")
+    }
+}
+
+/// A running chromedriver, killed on drop.
+#[derive(Debug)]
+pub struct ChromeDriver {
+    _child: Child,
+    pub url: String,
+}
+
+impl ChromeDriver {
+    /// Starts Debian's chromedriver (`$CHROMEDRIVER` or `/usr/bin/chromedriver`) on a free port.
+    pub async fn start() -> anyhow::Result<ChromeDriver> {
+        let program =
+            std::env::var("CHROMEDRIVER").unwrap_or_else(|_| "/usr/bin/chromedriver".to_owned());
+        let port = free_port()?;
+        let child = Command::new(&program)
+            .arg(format!("--port={port}"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .kill_on_drop(true)
+            .spawn()
+            .with_context(|| {
+                format!("cannot start {program} (scripts/setup installs chromium-driver)")
+            })?;
+        let url = format!("http://127.0.0.1:{port}");
+        let http = reqwest::Client::new();
+        let ready = tokio::time::timeout(STARTUP_TIMEOUT, async {
+            loop {
+                if let Ok(response) = http.get(format!("{url}/status")).send().await
+                    && response.status().is_success()
+                {
+                    return;
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        })
+        .await;
+        ensure!(ready.is_ok(), "chromedriver did not come up on port {port}");
+        Ok(ChromeDriver { _child: child, url })
+    }
+
+    /// Opens a headless Chromium session with [`CHROMIUM_FLAGS`] and a fresh profile.
+    pub async fn browser(&self, profile: &Path) -> anyhow::Result<Client> {
+        let binary = std::env::var("CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".to_owned());
+        let mut args: Vec<String> = CHROMIUM_FLAGS
+            .iter()
+            .map(|flag| (*flag).to_owned())
+            .collect();
+        args.push(format!("--user-data-dir={}", profile.display()));
+        let capabilities = json!({
+            "browserName": "chrome",
+            "goog:chromeOptions": { "binary": binary, "args": args },
+        });
+        let serde_json::Value::Object(capabilities) = capabilities else {
+            bail!("capabilities must be a JSON object");
+        };
+        ClientBuilder::new(hyper_util::client::legacy::connect::HttpConnector::new())
+            .capabilities(capabilities)
+            .connect(&self.url)
+            .await
+            .context("cannot open a Chromium session")
+    }
+}
