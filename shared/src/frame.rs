@@ -42,7 +42,7 @@ pub enum FrameError {
     #[error("stereo frame header length {header_len} is shorter than the {min}-byte header")]
     BadHeaderLength { header_len: usize, min: usize },
     #[error("stereo frame is {actual} bytes but its header declares {declared}")]
-    LengthMismatch { declared: usize, actual: usize },
+    LengthMismatch { declared: u64, actual: usize },
     #[error("the {eye} image of the stereo frame is not a JPEG")]
     NotJpeg { eye: &'static str },
     #[error("the {eye} image is {len} bytes, more than a frame can carry")]
@@ -111,16 +111,18 @@ impl<'a> StereoFrame<'a> {
                 min: HEADER_LEN,
             });
         }
-        let left_len = u32::from_le_bytes(reader.array(28)) as usize;
-        let right_len = u32::from_le_bytes(reader.array(32)) as usize;
-        let declared = header_len + left_len + right_len;
-        if declared != bytes.len() {
+        let left_len = u64::from(u32::from_le_bytes(reader.array(28)));
+        let right_len = u64::from(u32::from_le_bytes(reader.array(32)));
+        // In u64: two u32 lengths plus a u16 cannot overflow it, while on wasm32 usize they can.
+        let declared = header_len as u64 + left_len + right_len;
+        if declared != bytes.len() as u64 {
             return Err(FrameError::LengthMismatch {
                 declared,
                 actual: bytes.len(),
             });
         }
-        let (left_jpeg, right_jpeg) = bytes[header_len..].split_at(left_len);
+        // The sum equals the buffer length, so each part fits in usize and inside the buffer.
+        let (left_jpeg, right_jpeg) = bytes[header_len..].split_at(left_len as usize);
         let frame = StereoFrame {
             frame_index: u64::from_le_bytes(reader.array(8)),
             timestamp_us: u64::from_le_bytes(reader.array(16)),
@@ -214,7 +216,7 @@ mod tests {
                 }
             } else {
                 FrameError::LengthMismatch {
-                    declared: bytes.len(),
+                    declared: bytes.len() as u64,
                     actual: len,
                 }
             };
@@ -255,10 +257,14 @@ mod tests {
         // Lengths that overflow the buffer never index out of bounds.
         let mut huge = bytes.clone();
         huge[28..32].copy_from_slice(&u32::MAX.to_le_bytes());
-        assert!(matches!(
+        huge[32..36].copy_from_slice(&u32::MAX.to_le_bytes());
+        assert_eq!(
             StereoFrame::decode(&huge),
-            Err(FrameError::LengthMismatch { .. })
-        ));
+            Err(FrameError::LengthMismatch {
+                declared: 40 + 2 * u64::from(u32::MAX),
+                actual: bytes.len()
+            })
+        );
     }
 
     #[test]

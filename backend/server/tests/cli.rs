@@ -1,5 +1,8 @@
 //! The `surgmoe` command line refuses to start with a clear message when it cannot work.
-#![allow(clippy::unwrap_used, reason = "test helpers fail the test on setup errors")]
+#![allow(
+    clippy::unwrap_used,
+    reason = "test helpers fail the test on setup errors"
+)]
 
 use std::net::TcpListener;
 use std::process::{Command, Output};
