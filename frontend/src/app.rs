@@ -1,5 +1,7 @@
 //! The console's root component: header with connection indicator and server version.
 
+use std::cell::Cell;
+use std::rc::Rc;
 use std::time::Duration;
 
 use gloo_net::http::Request;
@@ -10,6 +12,10 @@ use surgmoe_shared::rest::HealthResponse;
 
 /// How often the console asks the server whether it is alive.
 const HEALTH_POLL: Duration = Duration::from_secs(2);
+
+/// A health request unanswered for this long means the connection is lost, even if the socket
+/// is still open: a hung server must not look alive.
+const HEALTH_TIMEOUT_MS: f64 = 5_000.0;
 
 /// What the console knows of its server.
 #[derive(Debug, Clone, PartialEq)]
@@ -52,9 +58,26 @@ pub fn App() -> impl IntoView {
     // The version stays on screen while the server is away, so staff can tell what they ran.
     let (server_version, set_server_version) = signal(None::<String>);
 
+    // Start time (ms) of the health request in flight: one at a time, so a slow server is not
+    // buried under requests.
+    let in_flight_since = Rc::new(Cell::new(None::<f64>));
     let poll = move || {
+        let now = js_sys::Date::now();
+        if let Some(started) = in_flight_since.get() {
+            if now - started > HEALTH_TIMEOUT_MS {
+                set_connection.set(Connection::Disconnected(format!(
+                    "no answer from the server for {:.0} s",
+                    (now - started) / 1000.0
+                )));
+            }
+            return;
+        }
+        in_flight_since.set(Some(now));
+        let in_flight_since = Rc::clone(&in_flight_since);
         spawn_local(async move {
-            match fetch_health().await {
+            let result = fetch_health().await;
+            in_flight_since.set(None);
+            match result {
                 Ok(health) => {
                     set_server_version.set(Some(health.version.clone()));
                     set_connection.set(Connection::Connected(health));

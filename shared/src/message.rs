@@ -87,6 +87,8 @@ pub struct RobotState {
     pub joints_rad: [f64; 6],
     /// Instrument tip position in the endoscope camera frame, metres.
     pub tip_position_m: [f64; 3],
+    /// Instrument (tool frame) orientation in the camera frame, unit quaternion `[x, y, z, w]`.
+    pub tip_orientation_xyzw: [f64; 4],
     /// Gripper jaws closed (measured).
     pub gripper_closed: bool,
     /// Distance of the shaft from the trocar point (RCM error), millimetres.
@@ -219,7 +221,7 @@ pub struct ErrorNotice {
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum ServerMessage {
     Hello(Hello),
-    Telemetry(Telemetry),
+    Telemetry(Box<Telemetry>),
     Prediction(Prediction),
     RolloutUpdate(RolloutUpdate),
     Ack(Ack),
@@ -437,10 +439,31 @@ impl Telemetry {
         const T: &str = "telemetry";
         check_finite(T, "robot.joints_rad", self.robot.joints_rad)?;
         check_finite(T, "robot.tip_position_m", self.robot.tip_position_m)?;
+        check_finite(
+            T,
+            "robot.tip_orientation_xyzw",
+            self.robot.tip_orientation_xyzw,
+        )?;
+        let norm = self
+            .robot
+            .tip_orientation_xyzw
+            .iter()
+            .map(|q| q * q)
+            .sum::<f64>()
+            .sqrt();
+        if (norm - 1.0).abs() > QUATERNION_NORM_TOLERANCE {
+            return Err(invalid(
+                T,
+                format!("robot.tip_orientation_xyzw has norm {norm}, not 1"),
+            ));
+        }
         check_finite(T, "robot.rcm_error_mm", [self.robot.rcm_error_mm])?;
         check_finite(T, "time_s", [self.time_s])
     }
 }
+
+/// Largest deviation of an orientation quaternion's norm from 1 that is accepted.
+const QUATERNION_NORM_TOLERANCE: f64 = 1e-6;
 
 /// Largest deviation of a phase distribution's sum from 1 that is accepted (f32 rounding).
 const PHASE_SUM_TOLERANCE: f32 = 1e-3;
@@ -527,6 +550,7 @@ mod tests {
             robot: RobotState {
                 joints_rad: [0.0, -1.57, 1.2, -1.2, -1.57, 0.3],
                 tip_position_m: [0.01, -0.02, 0.11],
+                tip_orientation_xyzw: [0.0, 0.0, 0.0, 1.0],
                 gripper_closed: false,
                 rcm_error_mm: 0.04,
                 mode: RobotMode::Moving,
@@ -567,7 +591,7 @@ mod tests {
                 role: Role::Supervisor,
                 session: "s-1".to_owned(),
             }),
-            ServerMessage::Telemetry(telemetry()),
+            ServerMessage::Telemetry(Box::new(telemetry())),
             ServerMessage::Prediction(prediction()),
             ServerMessage::RolloutUpdate(RolloutUpdate {
                 rollout: rollout(),
@@ -774,11 +798,21 @@ mod tests {
     }
 
     #[test]
+    fn a_non_unit_orientation_is_refused() {
+        let mut t = telemetry();
+        t.robot.tip_orientation_xyzw = [0.0, 0.0, 0.0, 0.5];
+        let error = ServerMessage::Telemetry(Box::new(t))
+            .validate()
+            .unwrap_err();
+        assert!(error.to_string().contains("norm 0.5"), "{error}");
+    }
+
+    #[test]
     fn non_finite_telemetry_is_refused() {
         let mut t = telemetry();
         t.robot.joints_rad[4] = f64::NAN;
         assert_eq!(
-            ServerMessage::Telemetry(t).validate(),
+            ServerMessage::Telemetry(Box::new(t)).validate(),
             Err(ProtocolError::InvalidValue {
                 type_name: "telemetry",
                 detail: "robot.joints_rad[4] is not a finite number".to_owned()
