@@ -11,6 +11,8 @@ fn surgmoe(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_surgmoe"))
         .args(args)
         .env("RUST_LOG", "warn")
+        // Operator-facing errors stay one clear line even where backtraces are switched on.
+        .env("RUST_BACKTRACE", "1")
         .output()
         .expect("the surgmoe binary runs")
 }
@@ -36,8 +38,16 @@ fn refuses_to_serve_an_unbuilt_console() {
     ]);
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(stderr.contains("the console is not built"), "{stderr}");
+    assert!(
+        stderr.starts_with("surgmoe: error: the console is not built"),
+        "{stderr}"
+    );
     assert!(stderr.contains("scripts/build-frontend"), "{stderr}");
+    assert_eq!(
+        stderr.trim().lines().count(),
+        1,
+        "one line, no backtrace: {stderr}"
+    );
     assert!(
         output.stdout.is_empty(),
         "no URL is printed for a server that is not running"
