@@ -100,19 +100,7 @@ mod tests {
     use tower::ServiceExt as _;
 
     fn static_dir() -> tempfile::TempDir {
-        let dir = tempfile::tempdir().unwrap();
-        std::fs::create_dir(dir.path().join("pkg")).unwrap();
-        for (name, content) in [
-            ("index.html", "<!doctype html><title>console</title>"),
-            (
-                "pkg/surgmoe_frontend.js",
-                "export default function init() {}",
-            ),
-            ("pkg/surgmoe_frontend_bg.wasm", "\0asm"),
-        ] {
-            std::fs::write(dir.path().join(name), content).unwrap();
-        }
-        dir
+        crate::serve::fake_built_console()
     }
 
     async fn get(app: &Router, uri: &str) -> (StatusCode, String, Vec<u8>) {

@@ -102,22 +102,28 @@ pub fn check_frontend_built(static_dir: &Path) -> Result<(), ServeError> {
     }
 }
 
+/// A static directory that passes [`check_frontend_built`], for the unit tests of this crate.
+#[cfg(test)]
+pub(crate) fn fake_built_console() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().expect("temporary directory");
+    std::fs::create_dir(dir.path().join("pkg")).expect("pkg directory");
+    for (file, content) in FRONTEND_FILES.iter().zip([
+        "<!doctype html><title>console</title>",
+        "export default function init() {}",
+        "\0asm",
+    ]) {
+        std::fs::write(dir.path().join(file), content).expect("console file");
+    }
+    dir
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn built_static_dir() -> tempfile::TempDir {
-        let dir = tempfile::tempdir().unwrap();
-        std::fs::create_dir(dir.path().join("pkg")).unwrap();
-        for file in FRONTEND_FILES {
-            std::fs::write(dir.path().join(file), b"x").unwrap();
-        }
-        dir
-    }
-
     #[test]
     fn a_missing_frontend_file_is_named() {
-        let dir = built_static_dir();
+        let dir = fake_built_console();
         assert!(check_frontend_built(dir.path()).is_ok());
         std::fs::remove_file(dir.path().join("pkg/surgmoe_frontend_bg.wasm")).unwrap();
         let error = check_frontend_built(dir.path()).unwrap_err();
@@ -129,7 +135,7 @@ mod tests {
 
     #[tokio::test]
     async fn a_taken_port_is_a_clear_error() {
-        let dir = built_static_dir();
+        let dir = fake_built_console();
         let first = Server::bind(&ServeOptions {
             bind: "127.0.0.1:0".parse().unwrap(),
             static_dir: dir.path().to_owned(),
