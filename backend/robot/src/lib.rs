@@ -4,6 +4,8 @@
 //! robot issue. The RTDE port and the input-register window that the driver and the emulator agree
 //! on are fixed here so both sides are written against one definition.
 
+pub mod kinematics;
+
 /// TCP port of the UR controller's RTDE interface.
 pub const RTDE_PORT: u16 = 30004;
 
