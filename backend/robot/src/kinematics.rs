@@ -116,9 +116,9 @@ impl DhParameters {
         let frames = self.frames(q);
         let point = frames[6] * flange_point;
         let mut jacobian = Matrix6::zeros();
-        for i in 0..6 {
-            let axis = frames[i].rotation * Vector3::z();
-            let origin = frames[i].translation.vector;
+        for (i, frame) in frames.iter().take(6).enumerate() {
+            let axis = frame.rotation * Vector3::z();
+            let origin = frame.translation.vector;
             let linear = axis.cross(&(point.coords - origin));
             jacobian.fixed_view_mut::<3, 1>(0, i).copy_from(&linear);
             jacobian.fixed_view_mut::<3, 1>(3, i).copy_from(&axis);
