@@ -5,6 +5,7 @@
 //! on are fixed here so both sides are written against one definition.
 
 pub mod kinematics;
+pub mod rcm;
 
 /// TCP port of the UR controller's RTDE interface.
 pub const RTDE_PORT: u16 = 30004;

@@ -1,0 +1,720 @@
+//! Remote-center-of-motion control of a straight laparoscopic grasper on the UR5e.
+//!
+//! The shaft must always pass through the trocar point c. Given a tip target p (and a roll about
+//! the shaft), the shaft axis is u = (p − c)/|p − c|; the tool frame at the tip has z = u and is
+//! carried from the previous tool frame by the minimal rotation u_prev → u (no twist drift, no
+//! singular reference vector), then rolled about u. Flange pose = tool frame · (flange → tip)⁻¹,
+//! then the closed-form IK on the branch locked for the roll-out.
+//!
+//! Every limit is checked before anything is committed; a refused target returns its own
+//! [`RcmError`] and leaves the controller exactly as it was, so the arm is never commanded.
+
+use nalgebra::{Isometry3, Point3, Translation3, Unit, UnitQuaternion, Vector3};
+
+use crate::kinematics::{Branch, DhParameters, IkSolution, Joints, unwrap_within_limits};
+
+/// A straight grasper mounted on the flange. The tool frame sits at the jaw tip with z along the
+/// shaft, pointing from the flange towards the tip.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GrasperTool {
+    /// Flange → tool frame at the jaw tip.
+    pub flange_to_tip: Isometry3<f64>,
+}
+
+impl GrasperTool {
+    /// A shaft of `length_m` along the flange's z axis.
+    pub fn straight(length_m: f64) -> GrasperTool {
+        GrasperTool {
+            flange_to_tip: Isometry3::translation(0.0, 0.0, length_m),
+        }
+    }
+
+    pub fn tip_pose(&self, flange: &Isometry3<f64>) -> Isometry3<f64> {
+        flange * self.flange_to_tip
+    }
+
+    pub fn flange_pose(&self, tip: &Isometry3<f64>) -> Isometry3<f64> {
+        tip * self.flange_to_tip.inverse()
+    }
+}
+
+/// The endoscope camera's pose in the robot base frame (from hand-eye calibration).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CameraFrame {
+    pub base_from_camera: Isometry3<f64>,
+}
+
+impl CameraFrame {
+    /// A camera-frame displacement (the policy's action) expressed in the base frame.
+    pub fn delta_to_base(&self, delta_camera: &Vector3<f64>) -> Vector3<f64> {
+        self.base_from_camera.rotation * delta_camera
+    }
+
+    pub fn point_to_camera(&self, point_base: &Point3<f64>) -> Point3<f64> {
+        self.base_from_camera.inverse_transform_point(point_base)
+    }
+}
+
+/// An axis-aligned box.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Aabb {
+    pub min: Vector3<f64>,
+    pub max: Vector3<f64>,
+}
+
+impl Aabb {
+    pub fn contains(&self, point: &Point3<f64>) -> bool {
+        (0..3).all(|i| point[i] >= self.min[i] && point[i] <= self.max[i])
+    }
+}
+
+/// Which singularity a margin check refers to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Singularity {
+    Wrist,
+    Shoulder,
+    Elbow,
+}
+
+/// The limits the RCM controller enforces on every target.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RcmLimits {
+    /// Insertion depth (trocar to tip) range, metres.
+    pub depth_min_m: f64,
+    pub depth_max_m: f64,
+    /// Axis of the port, pointing into the patient (unit, base frame).
+    pub port_axis: Unit<Vector3<f64>>,
+    /// Largest angle between the shaft and the port axis, radians.
+    pub max_shaft_angle_rad: f64,
+    /// Largest tip speed, m/s.
+    pub max_tip_speed_m_s: f64,
+    /// Largest joint speed, rad/s (the hardware allows π; we stay well below).
+    pub max_joint_speed_rad_s: f64,
+    /// Largest joint change in one cycle, radians, whatever the cycle time.
+    pub max_joint_step_rad: f64,
+    /// Where the tip may go, in the camera frame.
+    pub workspace_camera: Aabb,
+    /// Smallest |sin θ5|.
+    pub wrist_margin: f64,
+    /// Smallest distance of the wrist centre from the shoulder singularity cylinder, metres.
+    pub shoulder_margin_m: f64,
+    /// Smallest 1 − |cos θ3|.
+    pub elbow_margin: f64,
+    /// Largest RCM error (distance of the trocar from the measured shaft line), metres.
+    pub max_rcm_error_m: f64,
+}
+
+impl RcmLimits {
+    /// Conservative defaults around a downward port; the workspace box must come from the setup.
+    pub fn new(port_axis: Unit<Vector3<f64>>, workspace_camera: Aabb) -> RcmLimits {
+        RcmLimits {
+            depth_min_m: 0.03,
+            depth_max_m: 0.25,
+            port_axis,
+            max_shaft_angle_rad: 50f64.to_radians(),
+            max_tip_speed_m_s: 0.05,
+            max_joint_speed_rad_s: 45f64.to_radians(),
+            max_joint_step_rad: 0.02,
+            workspace_camera,
+            wrist_margin: 0.15,
+            shoulder_margin_m: 0.05,
+            elbow_margin: 0.02,
+            max_rcm_error_m: 0.002,
+        }
+    }
+}
+
+/// Why a target was refused. Nothing was commanded.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RcmError {
+    #[error("{what} is not finite")]
+    NonFinite { what: &'static str },
+    #[error("cycle time {dt_s} s is not positive and finite")]
+    InvalidTimeStep { dt_s: f64 },
+    #[error("insertion depth {depth_m:.4} m is below the minimum {min_m:.4} m")]
+    InsertionTooShallow { depth_m: f64, min_m: f64 },
+    #[error("insertion depth {depth_m:.4} m exceeds the maximum {max_m:.4} m")]
+    InsertionTooDeep { depth_m: f64, max_m: f64 },
+    #[error("shaft angle {angle_rad:.3} rad from the port axis exceeds {max_rad:.3} rad")]
+    ShaftAngle { angle_rad: f64, max_rad: f64 },
+    #[error("tip target {point_camera:?} (camera frame, m) is outside the workspace")]
+    OutsideWorkspace { point_camera: [f64; 3] },
+    #[error("tip speed {speed_m_s:.4} m/s exceeds {max_m_s:.4} m/s")]
+    TipSpeed { speed_m_s: f64, max_m_s: f64 },
+    #[error("the flange pose for this target is out of the arm's reach")]
+    Unreachable,
+    #[error("the locked IK branch {locked:?} has no solution for this target")]
+    BranchUnavailable { locked: Branch },
+    #[error("joint {joint} would leave its position limits")]
+    JointLimit { joint: usize },
+    #[error("{kind:?} singularity margin {margin:.4} is below {min:.4}")]
+    NearSingularity {
+        kind: Singularity,
+        margin: f64,
+        min: f64,
+    },
+    #[error("joint {joint} speed {speed_rad_s:.3} rad/s exceeds {max_rad_s:.3} rad/s")]
+    JointSpeed {
+        joint: usize,
+        speed_rad_s: f64,
+        max_rad_s: f64,
+    },
+    #[error("joint {joint} step {step_rad:.4} rad exceeds {max_rad:.4} rad per cycle")]
+    JointStep {
+        joint: usize,
+        step_rad: f64,
+        max_rad: f64,
+    },
+    #[error("RCM error {error_m:.5} m exceeds {max_m:.5} m: the shaft is not through the trocar")]
+    RcmViolation { error_m: f64, max_m: f64 },
+}
+
+/// Fixed geometry of one set-up.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RcmSetup {
+    pub arm: DhParameters,
+    pub tool: GrasperTool,
+    /// Trocar (fulcrum) point in the base frame.
+    pub trocar_base: Point3<f64>,
+    pub camera: CameraFrame,
+    pub limits: RcmLimits,
+}
+
+impl RcmSetup {
+    /// Distance of the trocar from the shaft line at joints `q` (the RCM error), metres:
+    /// e = |(I − u uᵀ)(c − p_tip)|.
+    pub fn rcm_error_m(&self, q: &Joints) -> f64 {
+        let tip = self.tool.tip_pose(&self.arm.forward(q));
+        let u = tip.rotation * Vector3::z();
+        let offset = self.trocar_base - Point3::from(tip.translation.vector);
+        (offset - u * u.dot(&offset)).norm()
+    }
+
+    /// Tip position in the base frame at joints `q`.
+    pub fn tip_base(&self, q: &Joints) -> Point3<f64> {
+        Point3::from(self.tool.tip_pose(&self.arm.forward(q)).translation.vector)
+    }
+}
+
+/// What the controller commands for one cycle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RcmCommand {
+    pub joints: Joints,
+    pub tip_base: Point3<f64>,
+    pub depth_m: f64,
+    pub shaft_angle_rad: f64,
+}
+
+/// The per-roll-out RCM controller: branch locked at creation, tool frame carried across cycles.
+#[derive(Debug, Clone)]
+pub struct RcmController {
+    setup: RcmSetup,
+    branch: Branch,
+    /// Orientation of the last commanded tool frame.
+    tool_rotation: UnitQuaternion<f64>,
+}
+
+impl RcmController {
+    /// Starts from the measured joints: they must already put the shaft through the trocar, and
+    /// their IK branch is locked for the roll-out.
+    pub fn new(setup: RcmSetup, current: &Joints) -> Result<RcmController, RcmError> {
+        if current.iter().any(|q| !q.is_finite()) {
+            return Err(RcmError::NonFinite {
+                what: "measured joints",
+            });
+        }
+        let error_m = setup.rcm_error_m(current);
+        if error_m > setup.limits.max_rcm_error_m {
+            return Err(RcmError::RcmViolation {
+                error_m,
+                max_m: setup.limits.max_rcm_error_m,
+            });
+        }
+        let tool_rotation = setup.tool.tip_pose(&setup.arm.forward(current)).rotation;
+        Ok(RcmController {
+            branch: setup.arm.branch_of(current),
+            setup,
+            tool_rotation,
+        })
+    }
+
+    pub fn setup(&self) -> &RcmSetup {
+        &self.setup
+    }
+
+    pub fn branch(&self) -> Branch {
+        self.branch
+    }
+
+    /// One cycle driven by a camera-frame tip delta (the policy's action) from the measured tip.
+    pub fn step_camera_delta(
+        &mut self,
+        delta_camera: &Vector3<f64>,
+        roll_rad: f64,
+        current: &Joints,
+        dt_s: f64,
+    ) -> Result<RcmCommand, RcmError> {
+        if delta_camera.iter().any(|v| !v.is_finite()) {
+            return Err(RcmError::NonFinite { what: "tip delta" });
+        }
+        let target = self.setup.tip_base(current) + self.setup.camera.delta_to_base(delta_camera);
+        self.step(&target, roll_rad, current, dt_s)
+    }
+
+    /// One cycle towards a base-frame tip target with a roll increment about the shaft.
+    /// On error nothing changes.
+    pub fn step(
+        &mut self,
+        target_base: &Point3<f64>,
+        roll_rad: f64,
+        current: &Joints,
+        dt_s: f64,
+    ) -> Result<RcmCommand, RcmError> {
+        let (command, tool_rotation) = self.solve(target_base, roll_rad, current, dt_s)?;
+        self.tool_rotation = tool_rotation;
+        Ok(command)
+    }
+
+    fn solve(
+        &self,
+        target: &Point3<f64>,
+        roll_rad: f64,
+        current: &Joints,
+        dt_s: f64,
+    ) -> Result<(RcmCommand, UnitQuaternion<f64>), RcmError> {
+        let RcmSetup {
+            arm,
+            tool,
+            trocar_base,
+            camera,
+            limits,
+        } = &self.setup;
+        if !(dt_s.is_finite() && dt_s > 0.0) {
+            return Err(RcmError::InvalidTimeStep { dt_s });
+        }
+        if target.iter().any(|v| !v.is_finite()) {
+            return Err(RcmError::NonFinite { what: "tip target" });
+        }
+        if !roll_rad.is_finite() {
+            return Err(RcmError::NonFinite { what: "roll" });
+        }
+        if current.iter().any(|q| !q.is_finite()) {
+            return Err(RcmError::NonFinite {
+                what: "measured joints",
+            });
+        }
+
+        let point_camera = camera.point_to_camera(target);
+        if !limits.workspace_camera.contains(&point_camera) {
+            return Err(RcmError::OutsideWorkspace {
+                point_camera: point_camera.coords.into(),
+            });
+        }
+        let shaft = target - trocar_base;
+        let depth_m = shaft.norm();
+        if depth_m < limits.depth_min_m {
+            return Err(RcmError::InsertionTooShallow {
+                depth_m,
+                min_m: limits.depth_min_m,
+            });
+        }
+        if depth_m > limits.depth_max_m {
+            return Err(RcmError::InsertionTooDeep {
+                depth_m,
+                max_m: limits.depth_max_m,
+            });
+        }
+        let u = Unit::new_normalize(shaft);
+        let shaft_angle_rad = u.dot(&limits.port_axis).clamp(-1.0, 1.0).acos();
+        if shaft_angle_rad > limits.max_shaft_angle_rad {
+            return Err(RcmError::ShaftAngle {
+                angle_rad: shaft_angle_rad,
+                max_rad: limits.max_shaft_angle_rad,
+            });
+        }
+        let speed_m_s = (target - self.setup.tip_base(current)).norm() / dt_s;
+        if speed_m_s > limits.max_tip_speed_m_s {
+            return Err(RcmError::TipSpeed {
+                speed_m_s,
+                max_m_s: limits.max_tip_speed_m_s,
+            });
+        }
+
+        // Carry the last tool frame by the minimal rotation onto the new shaft axis, then roll.
+        let previous_axis = self.tool_rotation * Vector3::z();
+        let carry =
+            UnitQuaternion::rotation_between(&previous_axis, &u).ok_or(RcmError::Unreachable)?;
+        let tool_rotation =
+            UnitQuaternion::from_axis_angle(&u, roll_rad) * carry * self.tool_rotation;
+        let tip = Isometry3::from_parts(Translation3::from(target.coords), tool_rotation);
+        let flange = tool.flange_pose(&tip);
+
+        let solutions = arm.inverse(&flange, current[5]);
+        let joints = select_on_branch(&solutions, self.branch, current)?;
+
+        let margins = arm.margins(&joints);
+        for (kind, margin, min) in [
+            (Singularity::Wrist, margins.wrist, limits.wrist_margin),
+            (
+                Singularity::Shoulder,
+                margins.shoulder_m,
+                limits.shoulder_margin_m,
+            ),
+            (Singularity::Elbow, margins.elbow, limits.elbow_margin),
+        ] {
+            if margin < min {
+                return Err(RcmError::NearSingularity { kind, margin, min });
+            }
+        }
+        for joint in 0..6 {
+            let step_rad = (joints[joint] - current[joint]).abs();
+            if step_rad > limits.max_joint_step_rad {
+                return Err(RcmError::JointStep {
+                    joint,
+                    step_rad,
+                    max_rad: limits.max_joint_step_rad,
+                });
+            }
+            let speed_rad_s = step_rad / dt_s;
+            if speed_rad_s > limits.max_joint_speed_rad_s {
+                return Err(RcmError::JointSpeed {
+                    joint,
+                    speed_rad_s,
+                    max_rad_s: limits.max_joint_speed_rad_s,
+                });
+            }
+        }
+        Ok((
+            RcmCommand {
+                joints,
+                tip_base: *target,
+                depth_m,
+                shaft_angle_rad,
+            },
+            tool_rotation,
+        ))
+    }
+}
+
+/// The solution on `branch`, unwrapped to the representatives nearest `current`.
+pub fn select_on_branch(
+    solutions: &[IkSolution],
+    branch: Branch,
+    current: &Joints,
+) -> Result<Joints, RcmError> {
+    if solutions.is_empty() {
+        return Err(RcmError::Unreachable);
+    }
+    let solution = solutions
+        .iter()
+        .find(|s| s.branch == branch)
+        .ok_or(RcmError::BranchUnavailable { locked: branch })?;
+    unwrap_within_limits(&solution.joints, current).ok_or_else(|| {
+        let joint = (0..6)
+            .find(|&i| {
+                let mut one = *current;
+                one[i] = solution.joints[i];
+                unwrap_within_limits(&one, current).is_none()
+            })
+            .unwrap_or(0);
+        RcmError::JointLimit { joint }
+    })
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::kinematics::UR5E;
+    use crate::kinematics::tests::Rng;
+    use nalgebra::Rotation3;
+    use std::f64::consts::PI;
+
+    /// A trocar 45 cm in front of the base, port pointing down, a 35 cm grasper, and an endoscope
+    /// looking down at the tip region from above the port.
+    pub(crate) fn setup() -> RcmSetup {
+        let port_axis = -Vector3::z_axis();
+        let camera = CameraFrame {
+            base_from_camera: Isometry3::from_parts(
+                Translation3::new(0.5, 0.05, 0.2),
+                UnitQuaternion::from_axis_angle(&Vector3::x_axis(), PI),
+            ),
+        };
+        RcmSetup {
+            arm: UR5E,
+            tool: GrasperTool::straight(0.35),
+            trocar_base: Point3::new(0.45, 0.0, 0.15),
+            camera,
+            limits: RcmLimits::new(
+                port_axis,
+                Aabb {
+                    min: Vector3::new(-0.12, -0.12, 0.03),
+                    max: Vector3::new(0.12, 0.12, 0.30),
+                },
+            ),
+        }
+    }
+
+    /// Joints with the tip 8 cm through the trocar, shaft along the port axis, on a well
+    /// conditioned branch (elbow up, within limits).
+    pub(crate) fn start_joints(setup: &RcmSetup) -> Joints {
+        let tip_position = setup.trocar_base + 0.08 * setup.limits.port_axis.into_inner();
+        // Antiparallel vectors have no unique minimal rotation: a half turn about x then.
+        let rotation = UnitQuaternion::rotation_between(&Vector3::z(), &setup.limits.port_axis)
+            .unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::x_axis(), PI));
+        let tip = Isometry3::from_parts(Translation3::from(tip_position.coords), rotation);
+        let flange = setup.tool.flange_pose(&tip);
+        setup
+            .arm
+            .inverse(&flange, 0.0)
+            .into_iter()
+            .find(|s| {
+                let m = setup.arm.margins(&s.joints);
+                s.joints[1] < 0.0 && m.wrist > 0.5 && m.elbow > 0.1 && m.shoulder_m > 0.1
+            })
+            .expect("a well-conditioned start")
+            .joints
+    }
+
+    fn controller() -> (RcmController, Joints) {
+        let setup = setup();
+        let q = start_joints(&setup);
+        (RcmController::new(setup, &q).unwrap(), q)
+    }
+
+    const DT: f64 = 0.008;
+
+    #[test]
+    fn the_start_puts_the_shaft_through_the_trocar() {
+        let setup = setup();
+        let q = start_joints(&setup);
+        assert!(setup.rcm_error_m(&q) < 1e-9);
+    }
+
+    #[test]
+    fn random_trajectories_keep_the_shaft_through_the_trocar() {
+        let (mut controller, mut q) = controller();
+        let setup = *controller.setup();
+        let mut rng = Rng::new(3);
+        let mut worst_rcm = 0.0f64;
+        let mut worst_tip = 0.0f64;
+        let mut velocity = Vector3::zeros();
+        let mut path_m = 0.0;
+        for _ in 0..5_000 {
+            // A smooth random walk at up to 3 cm/s, kept inside the workspace by steering back.
+            let tip = setup.tip_base(&q);
+            let home = setup.trocar_base + 0.09 * setup.limits.port_axis.into_inner();
+            let pull = (home - tip) * 2.0;
+            velocity = velocity * 0.95
+                + Vector3::new(
+                    rng.uniform(-1.0, 1.0),
+                    rng.uniform(-1.0, 1.0),
+                    rng.uniform(-1.0, 1.0),
+                ) * 0.004
+                + pull * 0.05;
+            if velocity.norm() > 0.03 {
+                velocity = velocity.normalize() * 0.03;
+            }
+            let target = tip + velocity * DT;
+            let command = controller
+                .step(&target, rng.uniform(-0.002, 0.002), &q, DT)
+                .unwrap();
+            path_m += (command.tip_base - tip).norm();
+            q = command.joints;
+            worst_rcm = worst_rcm.max(setup.rcm_error_m(&q));
+            worst_tip = worst_tip.max((setup.tip_base(&q) - target).norm());
+        }
+        assert!(path_m > 0.3, "the tip travelled only {path_m} m");
+        assert!(worst_rcm < 1e-9, "RCM error {worst_rcm} m");
+        assert!(worst_tip < 1e-9, "tip error {worst_tip} m");
+        assert_eq!(
+            setup.arm.branch_of(&q),
+            controller.branch(),
+            "the branch never flips"
+        );
+    }
+
+    #[test]
+    fn camera_deltas_move_the_tip_in_the_camera_frame() {
+        let (mut controller, q) = controller();
+        let setup = *controller.setup();
+        let before = setup.camera.point_to_camera(&setup.tip_base(&q));
+        let delta = Vector3::new(0.0002, -0.0001, 0.0001);
+        let command = controller.step_camera_delta(&delta, 0.0, &q, DT).unwrap();
+        let after = setup
+            .camera
+            .point_to_camera(&setup.tip_base(&command.joints));
+        assert!(((after - before) - delta).norm() < 1e-12);
+    }
+
+    /// Asserts that `target` is refused with `expected` and that the controller is unchanged.
+    fn assert_refused(
+        controller: &mut RcmController,
+        q: &Joints,
+        target: Point3<f64>,
+        dt: f64,
+        expected: impl Fn(&RcmError) -> bool,
+    ) {
+        let before = controller.clone();
+        let error = controller.step(&target, 0.0, q, dt).unwrap_err();
+        assert!(expected(&error), "unexpected error: {error}");
+        assert_eq!(
+            controller.tool_rotation, before.tool_rotation,
+            "state changed on refusal"
+        );
+    }
+
+    /// A refusal leaves the controller usable: a small valid move still works.
+    fn assert_still_moves(controller: &RcmController, q: &Joints) {
+        let mut controller = controller.clone();
+        let tip = controller.setup().tip_base(q);
+        controller
+            .step(&(tip + Vector3::new(0.0001, 0.0, 0.0)), 0.0, q, DT)
+            .unwrap();
+    }
+
+    #[test]
+    fn every_limit_refuses_with_its_typed_error() {
+        let (mut c, q) = controller();
+        let setup = *c.setup();
+        let tip = setup.tip_base(&q);
+        let trocar = setup.trocar_base;
+        let down = setup.limits.port_axis.into_inner();
+
+        assert_refused(&mut c, &q, Point3::new(f64::NAN, 0.0, 0.0), DT, |e| {
+            matches!(e, RcmError::NonFinite { what: "tip target" })
+        });
+        assert_refused(&mut c, &q, tip, 0.0, |e| {
+            matches!(e, RcmError::InvalidTimeStep { .. })
+        });
+        assert_refused(&mut c, &q, tip, f64::NAN, |e| {
+            matches!(e, RcmError::InvalidTimeStep { .. })
+        });
+        assert_refused(&mut c, &q, tip + Vector3::new(0.5, 0.0, 0.0), DT, |e| {
+            matches!(e, RcmError::OutsideWorkspace { .. })
+        });
+        assert_still_moves(&c, &q);
+
+        // From here on the speed limits are out of the way so that each geometric limit fires.
+        let mut loose = setup;
+        loose.limits.max_tip_speed_m_s = 1e6;
+        loose.limits.max_joint_speed_rad_s = 1e6;
+        loose.limits.max_joint_step_rad = 1e6;
+        loose.limits.workspace_camera = Aabb {
+            min: Vector3::repeat(-10.0),
+            max: Vector3::repeat(10.0),
+        };
+        let mut c = RcmController::new(loose, &q).unwrap();
+        assert_refused(&mut c, &q, trocar + 0.01 * down, DT, |e| {
+            matches!(e, RcmError::InsertionTooShallow { .. })
+        });
+        assert_refused(&mut c, &q, trocar + 0.3 * down, DT, |e| {
+            matches!(e, RcmError::InsertionTooDeep { .. })
+        });
+        let sideways = Rotation3::from_axis_angle(&Vector3::y_axis(), 70f64.to_radians()) * down;
+        assert_refused(&mut c, &q, trocar + 0.08 * sideways, DT, |e| {
+            matches!(e, RcmError::ShaftAngle { .. })
+        });
+        assert_still_moves(&c, &q);
+        let mut singular = loose;
+        singular.limits.shoulder_margin_m = 5.0;
+        let mut c = RcmController::new(singular, &q).unwrap();
+        assert_refused(&mut c, &q, tip + Vector3::new(0.0001, 0.0, 0.0), DT, |e| {
+            matches!(
+                e,
+                RcmError::NearSingularity {
+                    kind: Singularity::Shoulder,
+                    ..
+                }
+            )
+        });
+        // A set-up whose trocar is not on the measured shaft is refused before any motion.
+        let mut moved = loose;
+        moved.trocar_base = Point3::new(0.6, 0.0, 0.15);
+        assert!(matches!(
+            RcmController::new(moved, &q),
+            Err(RcmError::RcmViolation { .. })
+        ));
+
+        // Speeds, with the default limits.
+        let (mut c, q) = controller();
+        assert_refused(&mut c, &q, tip + Vector3::new(0.01, 0.0, 0.0), DT, |e| {
+            matches!(e, RcmError::TipSpeed { .. })
+        });
+        let mut fast_tip = setup;
+        fast_tip.limits.max_tip_speed_m_s = 10.0;
+        let mut c = RcmController::new(fast_tip, &q).unwrap();
+        assert_refused(&mut c, &q, tip + Vector3::new(0.01, 0.0, 0.0), DT, |e| {
+            matches!(e, RcmError::JointStep { .. })
+        });
+        let mut big_steps = fast_tip;
+        big_steps.limits.max_joint_step_rad = 1.0;
+        let mut c = RcmController::new(big_steps, &q).unwrap();
+        assert_refused(&mut c, &q, tip + Vector3::new(0.01, 0.0, 0.0), DT, |e| {
+            matches!(e, RcmError::JointSpeed { .. })
+        });
+        assert_still_moves(&c, &q);
+    }
+
+    #[test]
+    fn a_start_off_the_trocar_or_with_nan_joints_is_refused() {
+        let setup = setup();
+        let mut q = start_joints(&setup);
+        q[0] += 0.02; // swings the shaft about 1 cm off the trocar
+        assert!(matches!(
+            RcmController::new(setup, &q),
+            Err(RcmError::RcmViolation { .. })
+        ));
+        q[0] = f64::NAN;
+        assert!(matches!(
+            RcmController::new(setup, &q),
+            Err(RcmError::NonFinite { .. })
+        ));
+    }
+
+    #[test]
+    fn the_rcm_monitor_measures_the_shaft_offset() {
+        let mut shifted = setup();
+        let q = start_joints(&shifted);
+        // Move the trocar 3 mm sideways (perpendicular to the vertical shaft).
+        shifted.trocar_base += Vector3::new(0.003, 0.0, 0.0);
+        assert!((shifted.rcm_error_m(&q) - 0.003).abs() < 1e-9);
+        // Moving it along the shaft changes nothing.
+        let mut along = setup();
+        along.trocar_base += Vector3::new(0.0, 0.0, 0.01);
+        assert!(along.rcm_error_m(&q) < 1e-9);
+    }
+
+    #[test]
+    fn branch_selection_refuses_missing_branches_and_joint_limits() {
+        let setup = setup();
+        let q = start_joints(&setup);
+        let solutions = setup.arm.inverse(&setup.arm.forward(&q), q[5]);
+        let branch = setup.arm.branch_of(&q);
+        assert_eq!(
+            select_on_branch(&[], branch, &q),
+            Err(RcmError::Unreachable)
+        );
+        let others: Vec<_> = solutions
+            .iter()
+            .copied()
+            .filter(|s| s.branch != branch)
+            .collect();
+        assert_eq!(
+            select_on_branch(&others, branch, &q),
+            Err(RcmError::BranchUnavailable { locked: branch })
+        );
+        // Measured wrist 1 just below +2π: the solution's nearest representative is beyond it.
+        let mut wound = q;
+        wound[3] = 2.0 * PI - 1e-3;
+        let mut beyond = wound;
+        beyond[3] = 0.5; // ≡ 2π + 0.5 near the measured angle
+        let fake = IkSolution {
+            joints: beyond,
+            branch,
+        };
+        assert_eq!(
+            select_on_branch(&[fake], branch, &wound),
+            Err(RcmError::JointLimit { joint: 3 })
+        );
+    }
+}
