@@ -1,10 +1,16 @@
 //! Remote-center-of-motion control of a straight laparoscopic grasper on the UR5e.
 //!
 //! The shaft must always pass through the trocar point c. Given a tip target p (and a roll about
-//! the shaft), the shaft axis is u = (p − c)/|p − c|; the tool frame at the tip has z = u and is
-//! carried from the previous tool frame by the minimal rotation u_prev → u (no twist drift, no
-//! singular reference vector), then rolled about u. Flange pose = tool frame · (flange → tip)⁻¹,
-//! then the closed-form IK on the branch locked for the roll-out.
+//! the shaft), the shaft axis is u = (p − c)/|p − c|; the tool frame at the tip has z = u. It is
+//! carried by the minimal rotation port axis → u from a reference frame fixed at the start of the
+//! roll-out (the start tool frame swung onto the port axis), after rolling that reference by the
+//! accumulated roll about the port axis. Carrying from a fixed reference rather than from the
+//! previous cycle's frame makes the roll path-independent: frame-to-frame transport twists the
+//! tool by the solid angle every closed loop of the shaft encloses, which winds wrist 3 into its
+//! limit over a long roll-out (the benchmark's circling tip did exactly that). The carry is
+//! singular only for a shaft opposite to the port axis, which the shaft-angle limit excludes.
+//! Flange pose = tool frame · (flange → tip)⁻¹, then the closed-form IK on the branch locked for
+//! the roll-out.
 //!
 //! Every limit is checked before anything is committed; a refused target returns its own
 //! [`RcmError`] and leaves the controller exactly as it was, so the arm is never commanded.
@@ -190,6 +196,53 @@ impl RcmSetup {
         (offset - u * u.dot(&offset)).norm()
     }
 
+    /// The reference set-up of the simulated phantom: a trocar 45 cm in front of the base with
+    /// the port pointing down, a 35 cm straight grasper, and the endoscope 5 cm above the port
+    /// level looking down at the tip region.
+    pub fn reference() -> RcmSetup {
+        let camera = CameraFrame {
+            base_from_camera: Isometry3::from_parts(
+                Translation3::new(0.5, 0.05, 0.2),
+                UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
+            ),
+        };
+        RcmSetup {
+            arm: crate::kinematics::UR5E,
+            tool: GrasperTool::straight(0.35),
+            trocar_base: Point3::new(0.45, 0.0, 0.15),
+            camera,
+            limits: RcmLimits::new(
+                -Vector3::z_axis(),
+                Aabb {
+                    min: Vector3::new(-0.12, -0.12, 0.03),
+                    max: Vector3::new(0.12, 0.12, 0.30),
+                },
+            ),
+        }
+    }
+
+    /// Joints that put the tip `depth_m` through the trocar along the port axis, on a
+    /// well-conditioned branch (shoulder lifted, wide singularity margins); `None` if the
+    /// set-up offers none.
+    pub fn joints_at_depth(&self, depth_m: f64) -> Option<Joints> {
+        let axis = self.limits.port_axis;
+        let tip_position = self.trocar_base + depth_m * axis.into_inner();
+        // Antiparallel vectors have no unique minimal rotation: a half turn about x then.
+        let rotation =
+            UnitQuaternion::rotation_between(&Vector3::z(), &axis).unwrap_or_else(|| {
+                UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
+            });
+        let tip = Isometry3::from_parts(Translation3::from(tip_position.coords), rotation);
+        self.arm
+            .inverse(&self.tool.flange_pose(&tip), 0.0)
+            .into_iter()
+            .find(|s| {
+                let m = self.arm.margins(&s.joints);
+                s.joints[1] < 0.0 && m.wrist > 0.5 && m.elbow > 0.1 && m.shoulder_m > 0.1
+            })
+            .map(|s| s.joints)
+    }
+
     /// Tip position in the base frame at joints `q`.
     pub fn tip_base(&self, q: &Joints) -> Point3<f64> {
         Point3::from(self.tool.tip_pose(&self.arm.forward(q)).translation.vector)
@@ -205,13 +258,15 @@ pub struct RcmCommand {
     pub shaft_angle_rad: f64,
 }
 
-/// The per-roll-out RCM controller: branch locked at creation, tool frame carried across cycles.
+/// The per-roll-out RCM controller: branch locked at creation, roll accumulated across cycles.
 #[derive(Debug, Clone)]
 pub struct RcmController {
     setup: RcmSetup,
     branch: Branch,
-    /// Orientation of the last commanded tool frame.
-    tool_rotation: UnitQuaternion<f64>,
+    /// The start tool frame swung by the minimal rotation onto the port axis.
+    port_reference: UnitQuaternion<f64>,
+    /// Roll about the shaft commanded since the start, radians.
+    roll_rad: f64,
 }
 
 impl RcmController {
@@ -231,10 +286,18 @@ impl RcmController {
             });
         }
         let tool_rotation = setup.tool.tip_pose(&setup.arm.forward(current)).rotation;
+        let shaft = tool_rotation * Vector3::z();
+        let onto_port = UnitQuaternion::rotation_between(&shaft, &setup.limits.port_axis).ok_or(
+            RcmError::ShaftAngle {
+                angle_rad: std::f64::consts::PI,
+                max_rad: setup.limits.max_shaft_angle_rad,
+            },
+        )?;
         Ok(RcmController {
             branch: setup.arm.branch_of(current),
+            port_reference: onto_port * tool_rotation,
+            roll_rad: 0.0,
             setup,
-            tool_rotation,
         })
     }
 
@@ -270,8 +333,8 @@ impl RcmController {
         current: &Joints,
         dt_s: f64,
     ) -> Result<RcmCommand, RcmError> {
-        let (command, tool_rotation) = self.solve(target_base, roll_rad, current, dt_s)?;
-        self.tool_rotation = tool_rotation;
+        let (command, roll_total) = self.solve(target_base, roll_rad, current, dt_s)?;
+        self.roll_rad = roll_total;
         Ok(command)
     }
 
@@ -281,7 +344,7 @@ impl RcmController {
         roll_rad: f64,
         current: &Joints,
         dt_s: f64,
-    ) -> Result<(RcmCommand, UnitQuaternion<f64>), RcmError> {
+    ) -> Result<(RcmCommand, f64), RcmError> {
         let RcmSetup {
             arm,
             tool,
@@ -340,12 +403,17 @@ impl RcmController {
             });
         }
 
-        // Carry the last tool frame by the minimal rotation onto the new shaft axis, then roll.
-        let previous_axis = self.tool_rotation * Vector3::z();
-        let carry =
-            UnitQuaternion::rotation_between(&previous_axis, &u).ok_or(RcmError::Unreachable)?;
-        let tool_rotation =
-            UnitQuaternion::from_axis_angle(&u, roll_rad) * carry * self.tool_rotation;
+        // Roll the port reference about the port axis, then carry it onto the shaft.
+        let roll_total = self.roll_rad + roll_rad;
+        let carry = UnitQuaternion::rotation_between(&limits.port_axis, &u).ok_or(
+            RcmError::ShaftAngle {
+                angle_rad: shaft_angle_rad,
+                max_rad: limits.max_shaft_angle_rad,
+            },
+        )?;
+        let tool_rotation = carry
+            * UnitQuaternion::from_axis_angle(&limits.port_axis, roll_total)
+            * self.port_reference;
         let tip = Isometry3::from_parts(Translation3::from(target.coords), tool_rotation);
         let flange = tool.flange_pose(&tip);
 
@@ -391,7 +459,7 @@ impl RcmController {
                 depth_m,
                 shaft_angle_rad,
             },
-            tool_rotation,
+            roll_total,
         ))
     }
 }
@@ -424,55 +492,18 @@ pub fn select_on_branch(
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::kinematics::UR5E;
     use crate::kinematics::tests::Rng;
     use nalgebra::Rotation3;
     use std::f64::consts::PI;
 
-    /// A trocar 45 cm in front of the base, port pointing down, a 35 cm grasper, and an endoscope
-    /// looking down at the tip region from above the port.
     pub(crate) fn setup() -> RcmSetup {
-        let port_axis = -Vector3::z_axis();
-        let camera = CameraFrame {
-            base_from_camera: Isometry3::from_parts(
-                Translation3::new(0.5, 0.05, 0.2),
-                UnitQuaternion::from_axis_angle(&Vector3::x_axis(), PI),
-            ),
-        };
-        RcmSetup {
-            arm: UR5E,
-            tool: GrasperTool::straight(0.35),
-            trocar_base: Point3::new(0.45, 0.0, 0.15),
-            camera,
-            limits: RcmLimits::new(
-                port_axis,
-                Aabb {
-                    min: Vector3::new(-0.12, -0.12, 0.03),
-                    max: Vector3::new(0.12, 0.12, 0.30),
-                },
-            ),
-        }
+        RcmSetup::reference()
     }
 
-    /// Joints with the tip 8 cm through the trocar, shaft along the port axis, on a well
-    /// conditioned branch (elbow up, within limits).
     pub(crate) fn start_joints(setup: &RcmSetup) -> Joints {
-        let tip_position = setup.trocar_base + 0.08 * setup.limits.port_axis.into_inner();
-        // Antiparallel vectors have no unique minimal rotation: a half turn about x then.
-        let rotation = UnitQuaternion::rotation_between(&Vector3::z(), &setup.limits.port_axis)
-            .unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::x_axis(), PI));
-        let tip = Isometry3::from_parts(Translation3::from(tip_position.coords), rotation);
-        let flange = setup.tool.flange_pose(&tip);
         setup
-            .arm
-            .inverse(&flange, 0.0)
-            .into_iter()
-            .find(|s| {
-                let m = setup.arm.margins(&s.joints);
-                s.joints[1] < 0.0 && m.wrist > 0.5 && m.elbow > 0.1 && m.shoulder_m > 0.1
-            })
+            .joints_at_depth(0.08)
             .expect("a well-conditioned start")
-            .joints
     }
 
     fn controller() -> (RcmController, Joints) {
@@ -534,6 +565,45 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn the_roll_does_not_drift_around_closed_loops() {
+        let (mut controller, start) = controller();
+        let setup = *controller.setup();
+        let centre = setup.tip_base(&start);
+        let mut q = start;
+        // 20 laps of a 1 cm circle at 2 cm/s: frame-to-frame transport would twist the tool by
+        // about 0.05 rad per lap here.
+        let steps_per_lap = (2.0 * PI / (2.0 * DT)).round() as usize;
+        for step in 1..=20 * steps_per_lap {
+            let angle = 2.0 * PI * step as f64 / steps_per_lap as f64;
+            let target = centre + Vector3::new(0.01 * angle.cos() - 0.01, 0.01 * angle.sin(), 0.0);
+            q = controller.step(&target, 0.0, &q, DT).unwrap().joints;
+        }
+        let (position, rotation) =
+            crate::kinematics::pose_error(&setup.arm.forward(&q), &setup.arm.forward(&start));
+        assert!(position < 1e-9, "back at the start: {position} m");
+        assert!(rotation < 1e-9, "no twist after 20 laps: {rotation} rad");
+        assert!((q[5] - start[5]).abs() < 1e-9, "wrist 3 did not wind up");
+    }
+
+    #[test]
+    fn roll_turns_the_tool_about_the_shaft() {
+        let (mut controller, q) = controller();
+        let setup = *controller.setup();
+        let tip = setup.tip_base(&q);
+        let command = controller.step(&tip, 0.005, &q, DT).unwrap();
+        let before = setup.tool.tip_pose(&setup.arm.forward(&q));
+        let after = setup.tool.tip_pose(&setup.arm.forward(&command.joints));
+        let turn = before.rotation.inverse() * after.rotation;
+        assert!((turn.angle() - 0.005).abs() < 1e-9);
+        let axis = turn.axis().unwrap().into_inner();
+        assert!(
+            (axis - Vector3::z()).norm() < 1e-6,
+            "about the shaft: {axis}"
+        );
+        assert!(setup.rcm_error_m(&command.joints) < 1e-9);
+    }
+
+    #[test]
     fn camera_deltas_move_the_tip_in_the_camera_frame() {
         let (mut controller, q) = controller();
         let setup = *controller.setup();
@@ -555,12 +625,13 @@ pub(crate) mod tests {
         expected: impl Fn(&RcmError) -> bool,
     ) {
         let before = controller.clone();
-        let error = controller.step(&target, 0.0, q, dt).unwrap_err();
+        let error = controller.step(&target, 0.1, q, dt).unwrap_err();
         assert!(expected(&error), "unexpected error: {error}");
         assert_eq!(
-            controller.tool_rotation, before.tool_rotation,
+            controller.roll_rad, before.roll_rad,
             "state changed on refusal"
         );
+        assert_eq!(controller.port_reference, before.port_reference);
     }
 
     /// A refusal leaves the controller usable: a small valid move still works.
