@@ -108,6 +108,9 @@ pub struct RcmLimits {
     pub elbow_margin: f64,
     /// Largest RCM error (distance of the trocar from the measured shaft line), metres.
     pub max_rcm_error_m: f64,
+    /// Largest difference between measured and last commanded joint, radians: beyond it the arm
+    /// is not following and streaming on would only pile up error.
+    pub max_tracking_error_rad: f64,
 }
 
 impl RcmLimits {
@@ -126,6 +129,7 @@ impl RcmLimits {
             shoulder_margin_m: 0.05,
             elbow_margin: 0.02,
             max_rcm_error_m: 0.002,
+            max_tracking_error_rad: 0.05,
         }
     }
 }
@@ -173,6 +177,14 @@ pub enum RcmError {
     },
     #[error("RCM error {error_m:.5} m exceeds {max_m:.5} m: the shaft is not through the trocar")]
     RcmViolation { error_m: f64, max_m: f64 },
+    #[error(
+        "joint {joint} is {error_rad:.4} rad from its last command (max {max_rad:.4}): the arm is not following"
+    )]
+    TrackingError {
+        joint: usize,
+        error_rad: f64,
+        max_rad: f64,
+    },
 }
 
 /// Fixed geometry of one set-up.
@@ -267,6 +279,10 @@ pub struct RcmController {
     port_reference: UnitQuaternion<f64>,
     /// Roll about the shaft commanded since the start, radians.
     roll_rad: f64,
+    /// The last commanded joints and tip: steps and speeds are limited between commands, so
+    /// the arm's tracking lag never reads as a fast move.
+    last_joints: Joints,
+    last_tip: Point3<f64>,
 }
 
 impl RcmController {
@@ -297,6 +313,8 @@ impl RcmController {
             branch: setup.arm.branch_of(current),
             port_reference: onto_port * tool_rotation,
             roll_rad: 0.0,
+            last_joints: *current,
+            last_tip: setup.tip_base(current),
             setup,
         })
     }
@@ -309,7 +327,13 @@ impl RcmController {
         self.branch
     }
 
-    /// One cycle driven by a camera-frame tip delta (the policy's action) from the measured tip.
+    /// The last commanded joints (the measured joints at creation).
+    pub fn last_joints(&self) -> &Joints {
+        &self.last_joints
+    }
+
+    /// One cycle driven by a camera-frame tip delta (the policy's action) from the last
+    /// commanded tip.
     pub fn step_camera_delta(
         &mut self,
         delta_camera: &Vector3<f64>,
@@ -320,12 +344,12 @@ impl RcmController {
         if delta_camera.iter().any(|v| !v.is_finite()) {
             return Err(RcmError::NonFinite { what: "tip delta" });
         }
-        let target = self.setup.tip_base(current) + self.setup.camera.delta_to_base(delta_camera);
+        let target = self.last_tip + self.setup.camera.delta_to_base(delta_camera);
         self.step(&target, roll_rad, current, dt_s)
     }
 
-    /// One cycle towards a base-frame tip target with a roll increment about the shaft.
-    /// On error nothing changes.
+    /// One cycle towards a base-frame tip target with a roll increment about the shaft;
+    /// `current` are the measured joints. On error nothing changes.
     pub fn step(
         &mut self,
         target_base: &Point3<f64>,
@@ -335,6 +359,8 @@ impl RcmController {
     ) -> Result<RcmCommand, RcmError> {
         let (command, roll_total) = self.solve(target_base, roll_rad, current, dt_s)?;
         self.roll_rad = roll_total;
+        self.last_joints = command.joints;
+        self.last_tip = command.tip_base;
         Ok(command)
     }
 
@@ -366,6 +392,16 @@ impl RcmController {
                 what: "measured joints",
             });
         }
+        for joint in 0..6 {
+            let error_rad = (current[joint] - self.last_joints[joint]).abs();
+            if error_rad > limits.max_tracking_error_rad {
+                return Err(RcmError::TrackingError {
+                    joint,
+                    error_rad,
+                    max_rad: limits.max_tracking_error_rad,
+                });
+            }
+        }
 
         let point_camera = camera.point_to_camera(target);
         if !limits.workspace_camera.contains(&point_camera) {
@@ -395,7 +431,7 @@ impl RcmController {
                 max_rad: limits.max_shaft_angle_rad,
             });
         }
-        let speed_m_s = (target - self.setup.tip_base(current)).norm() / dt_s;
+        let speed_m_s = (target - self.last_tip).norm() / dt_s;
         if speed_m_s > limits.max_tip_speed_m_s {
             return Err(RcmError::TipSpeed {
                 speed_m_s,
@@ -417,8 +453,8 @@ impl RcmController {
         let tip = Isometry3::from_parts(Translation3::from(target.coords), tool_rotation);
         let flange = tool.flange_pose(&tip);
 
-        let solutions = arm.inverse(&flange, current[5]);
-        let joints = select_on_branch(&solutions, self.branch, current)?;
+        let solutions = arm.inverse(&flange, self.last_joints[5]);
+        let joints = select_on_branch(&solutions, self.branch, &self.last_joints)?;
 
         let margins = arm.margins(&joints);
         for (kind, margin, min) in [
@@ -435,7 +471,7 @@ impl RcmController {
             }
         }
         for joint in 0..6 {
-            let step_rad = (joints[joint] - current[joint]).abs();
+            let step_rad = (joints[joint] - self.last_joints[joint]).abs();
             if step_rad > limits.max_joint_step_rad {
                 return Err(RcmError::JointStep {
                     joint,
@@ -632,6 +668,8 @@ pub(crate) mod tests {
             "state changed on refusal"
         );
         assert_eq!(controller.port_reference, before.port_reference);
+        assert_eq!(controller.last_joints, before.last_joints);
+        assert_eq!(controller.last_tip, before.last_tip);
     }
 
     /// A refusal leaves the controller usable: a small valid move still works.
@@ -722,6 +760,18 @@ pub(crate) mod tests {
         let mut c = RcmController::new(big_steps, &q).unwrap();
         assert_refused(&mut c, &q, tip + Vector3::new(0.01, 0.0, 0.0), DT, |e| {
             matches!(e, RcmError::JointSpeed { .. })
+        });
+        assert_still_moves(&c, &q);
+    }
+
+    #[test]
+    fn an_arm_that_does_not_follow_is_refused() {
+        let (mut c, q) = controller();
+        let tip = c.setup().tip_base(&q);
+        let mut stuck = q;
+        stuck[1] += 0.06;
+        assert_refused(&mut c, &stuck, tip, DT, |e| {
+            matches!(e, RcmError::TrackingError { joint: 1, .. })
         });
         assert_still_moves(&c, &q);
     }
