@@ -392,8 +392,8 @@ impl RcmController {
                 what: "measured joints",
             });
         }
-        for joint in 0..6 {
-            let error_rad = (current[joint] - self.last_joints[joint]).abs();
+        for (joint, (measured, commanded)) in current.iter().zip(&self.last_joints).enumerate() {
+            let error_rad = (measured - commanded).abs();
             if error_rad > limits.max_tracking_error_rad {
                 return Err(RcmError::TrackingError {
                     joint,
