@@ -470,8 +470,8 @@ impl RcmController {
                 return Err(RcmError::NearSingularity { kind, margin, min });
             }
         }
-        for joint in 0..6 {
-            let step_rad = (joints[joint] - self.last_joints[joint]).abs();
+        for (joint, (next, last)) in joints.iter().zip(&self.last_joints).enumerate() {
+            let step_rad = (next - last).abs();
             if step_rad > limits.max_joint_step_rad {
                 return Err(RcmError::JointStep {
                     joint,
