@@ -4,6 +4,7 @@
 //! robot issue. The RTDE port and the input-register window that the driver and the emulator agree
 //! on are fixed here so both sides are written against one definition.
 
+pub mod calibration;
 pub mod driver;
 pub mod kinematics;
 pub mod rcm;

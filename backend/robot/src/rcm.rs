@@ -234,10 +234,14 @@ impl RcmSetup {
     }
 
     /// Joints that put the tip `depth_m` through the trocar along the port axis, on a
-    /// well-conditioned branch (shoulder lifted, wide singularity margins); `None` if the
-    /// set-up offers none.
+    /// well-conditioned branch; `None` if the set-up offers none.
     pub fn joints_at_depth(&self, depth_m: f64) -> Option<Joints> {
-        let axis = self.limits.port_axis;
+        self.joints_on_shaft(self.limits.port_axis, depth_m)
+    }
+
+    /// Joints that put the tip `depth_m` through the trocar along `axis` (into the patient), on
+    /// a well-conditioned branch (shoulder lifted, wide singularity margins).
+    pub fn joints_on_shaft(&self, axis: Unit<Vector3<f64>>, depth_m: f64) -> Option<Joints> {
         let tip_position = self.trocar_base + depth_m * axis.into_inner();
         // Antiparallel vectors have no unique minimal rotation: a half turn about x then.
         let rotation =

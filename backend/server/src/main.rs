@@ -6,6 +6,7 @@ use std::process::ExitCode;
 
 use anyhow::Context as _;
 use clap::{Parser, Subcommand};
+use surgmoe_robot::calibration::{HandEyeInput, TrocarInput};
 use surgmoe_server::{ServeOptions, Server};
 
 #[derive(Debug, Parser)]
@@ -29,6 +30,27 @@ enum Command {
         /// Directory with index.html and the built console (static/pkg).
         #[arg(long, default_value = "static", env = "SURGMOE_STATIC_DIR")]
         static_dir: PathBuf,
+    },
+    /// Calibrate the set-up from recordings (JSON in, JSON report on stdout).
+    Calibrate {
+        #[command(subcommand)]
+        target: CalibrationTarget,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum CalibrationTarget {
+    /// Trocar point from joint configurations recorded while pivoting the instrument in the port:
+    /// {"tool_length_m": 0.35, "joints": [[q1..q6], ...]}.
+    Trocar {
+        #[arg(long)]
+        input: PathBuf,
+    },
+    /// Camera pose in the base frame from the tool tip triangulated by the endoscope:
+    /// {"tool_length_m": 0.35, "pairs": [{"camera": [x, y, z], "joints": [q1..q6]}, ...]}.
+    HandEye {
+        #[arg(long)]
+        input: PathBuf,
     },
 }
 
@@ -57,7 +79,31 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve { bind, static_dir } => {
             runtime.block_on(serve(ServeOptions { bind, static_dir }))
         }
+        Command::Calibrate { target } => calibrate(&target),
     }
+}
+
+fn calibrate(target: &CalibrationTarget) -> anyhow::Result<()> {
+    let arm = surgmoe_robot::kinematics::UR5E;
+    let report = match target {
+        CalibrationTarget::Trocar { input } => {
+            let recording: TrocarInput = read_json(input)?;
+            serde_json::to_value(recording.solve(&arm)?)?
+        }
+        CalibrationTarget::HandEye { input } => {
+            let recording: HandEyeInput = read_json(input)?;
+            serde_json::to_value(recording.solve(&arm)?)?
+        }
+    };
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &std::path::Path) -> anyhow::Result<T> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a valid recording", path.display()))
 }
 
 async fn serve(options: ServeOptions) -> anyhow::Result<()> {

@@ -89,3 +89,113 @@ fn help_names_the_serve_command() {
     assert!(output.status.success());
     assert!(String::from_utf8_lossy(&output.stdout).contains("serve"));
 }
+
+/// Joint recordings of the reference set-up pivoting about its trocar, as a robot would log them.
+fn pivot_recording() -> (surgmoe_robot::rcm::RcmSetup, Vec<[f64; 6]>) {
+    use nalgebra::{Unit, Vector3};
+    let setup = surgmoe_robot::rcm::RcmSetup::reference();
+    let joints = (0..8)
+        .map(|k| {
+            let azimuth = f64::from(k) * std::f64::consts::FRAC_PI_4;
+            let tilt = 12f64.to_radians();
+            let axis = Unit::new_normalize(Vector3::new(
+                tilt.sin() * azimuth.cos(),
+                tilt.sin() * azimuth.sin(),
+                -tilt.cos(),
+            ));
+            setup.joints_on_shaft(axis, 0.07).unwrap()
+        })
+        .collect();
+    (setup, joints)
+}
+
+#[test]
+fn calibrates_the_trocar_from_a_recording() {
+    let (setup, joints) = pivot_recording();
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("pivot.json");
+    let recording = serde_json::json!({ "tool_length_m": 0.35, "joints": joints });
+    std::fs::write(&input, recording.to_string()).unwrap();
+    let output = surgmoe(&["calibrate", "trocar", "--input", &input.to_string_lossy()]);
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let point: Vec<f64> = serde_json::from_value(report["point"].clone()).unwrap();
+    for (got, want) in point.iter().zip(setup.trocar_base.iter()) {
+        assert!((got - want).abs() < 1e-9, "{report}");
+    }
+    assert_eq!(report["samples"], 8);
+}
+
+#[test]
+fn calibrates_the_camera_from_a_recording() {
+    let (setup, joints) = pivot_recording();
+    let pairs: Vec<serde_json::Value> = joints
+        .iter()
+        .map(|q| {
+            let camera = setup.camera.point_to_camera(&setup.tip_base(q));
+            serde_json::json!({ "camera": [camera.x, camera.y, camera.z], "joints": q })
+        })
+        .collect();
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("hand-eye.json");
+    let recording = serde_json::json!({ "tool_length_m": 0.35, "pairs": pairs });
+    std::fs::write(&input, recording.to_string()).unwrap();
+    let output = surgmoe(&["calibrate", "hand-eye", "--input", &input.to_string_lossy()]);
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let translation: Vec<f64> = serde_json::from_value(report["translation"].clone()).unwrap();
+    let truth = setup.camera.base_from_camera.translation.vector;
+    for (got, want) in translation.iter().zip(truth.iter()) {
+        assert!((got - want).abs() < 1e-9, "{report}");
+    }
+}
+
+#[test]
+fn bad_calibration_input_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("missing.json");
+    let output = surgmoe(&["calibrate", "trocar", "--input", &missing.to_string_lossy()]);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.starts_with("surgmoe: error: cannot read"),
+        "{stderr}"
+    );
+
+    let corrupt = dir.path().join("corrupt.json");
+    std::fs::write(&corrupt, r#"{"tool_length_m": 0.35, "joints": [[0, 1, 2"#).unwrap();
+    let output = surgmoe(&["calibrate", "trocar", "--input", &corrupt.to_string_lossy()]);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success());
+    assert!(stderr.contains("is not a valid recording"), "{stderr}");
+
+    let parallel = dir.path().join("parallel.json");
+    let (_, joints) = pivot_recording();
+    let same = vec![joints[0]; 5];
+    std::fs::write(
+        &parallel,
+        serde_json::json!({ "tool_length_m": 0.35, "joints": same }).to_string(),
+    )
+    .unwrap();
+    let output = surgmoe(&[
+        "calibrate",
+        "trocar",
+        "--input",
+        &parallel.to_string_lossy(),
+    ]);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success());
+    assert!(
+        stderr.contains("pivot the instrument more widely"),
+        "{stderr}"
+    );
+    assert!(output.stdout.is_empty());
+}
