@@ -8,6 +8,7 @@ pub mod calibration;
 pub mod driver;
 pub mod kinematics;
 pub mod rcm;
+pub mod rtde;
 
 /// TCP port of the UR controller's RTDE interface.
 pub const RTDE_PORT: u16 = 30004;
