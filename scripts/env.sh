@@ -4,6 +4,8 @@ export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/surgmoe/target}"
 # The wasm32 build uses Debian's toolchain (a different rustc), so it gets a directory of its own.
 export SURGMOE_WASM_TARGET_DIR="${SURGMOE_WASM_TARGET_DIR:-$CARGO_TARGET_DIR/wasm32-web}"
 export PATH="$HOME/.cargo/bin:$PATH"
+# Python tools of the tests (the ur-rtde conformance peer) live outside the repository.
+export SURGMOE_VENV="${SURGMOE_VENV:-$HOME/.cache/surgmoe/venv}"
 
 # Runs Debian's cargo/rustc-web for wasm32 with the standard library built from rust-web-src.
 wasm_cargo() {

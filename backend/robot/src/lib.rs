@@ -8,7 +8,9 @@ pub mod calibration;
 pub mod driver;
 pub mod kinematics;
 pub mod rcm;
+pub mod registers;
 pub mod rtde;
+pub mod ursim;
 
 /// TCP port of the UR controller's RTDE interface.
 pub const RTDE_PORT: u16 = 30004;

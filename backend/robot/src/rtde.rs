@@ -544,12 +544,12 @@ fn setup_reply(recipe_id: u8, types: &[String]) -> Vec<u8> {
     payload
 }
 
+/// Comma-separated names; empty entries are dropped because ur_rtde ends its lists with a comma.
 fn split_names(text: &str) -> Vec<String> {
-    if text.is_empty() {
-        Vec::new()
-    } else {
-        text.split(',').map(str::to_owned).collect()
-    }
+    text.split(',')
+        .filter(|name| !name.is_empty())
+        .map(str::to_owned)
+        .collect()
 }
 
 fn text_payload(message: &str, source: &str, level: u8) -> Result<Vec<u8>, RtdeError> {
@@ -674,6 +674,25 @@ mod tests {
         assert_eq!(&bytes[..3], &[0x00, (3 + 8 + 18) as u8, b'O']);
         assert_eq!(&bytes[3..11], &500f64.to_be_bytes());
         assert_eq!(&bytes[11..], b"timestamp,actual_q");
+    }
+
+    #[test]
+    fn a_trailing_comma_as_ur_rtde_sends_it_is_ignored() {
+        let mut payload = 500f64.to_be_bytes().to_vec();
+        payload.extend_from_slice(b"actual_q,actual_TCP_pose,robot_mode,safety_mode,timestamp,");
+        assert_eq!(
+            Request::decode(b'O', &payload).unwrap(),
+            Request::SetupOutputs {
+                frequency_hz: 500.0,
+                names: names(&[
+                    "actual_q",
+                    "actual_TCP_pose",
+                    "robot_mode",
+                    "safety_mode",
+                    "timestamp"
+                ]),
+            }
+        );
     }
 
     #[test]

@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use anyhow::Context as _;
 use clap::{Parser, Subcommand};
 use surgmoe_robot::calibration::{HandEyeInput, TrocarInput};
+use surgmoe_robot::ursim::{UrSim, UrSimConfig};
 use surgmoe_server::{ServeOptions, Server};
 
 #[derive(Debug, Parser)]
@@ -30,6 +31,12 @@ enum Command {
         /// Directory with index.html and the built console (static/pkg).
         #[arg(long, default_value = "static", env = "SURGMOE_STATIC_DIR")]
         static_dir: PathBuf,
+    },
+    /// Run the UR controller emulator (RTDE on port 30004 by default) until Ctrl-C.
+    Ursim {
+        /// Address of the RTDE server.
+        #[arg(long, default_value = "127.0.0.1:30004")]
+        bind: SocketAddr,
     },
     /// Calibrate the set-up from recordings (JSON in, JSON report on stdout).
     Calibrate {
@@ -79,8 +86,32 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve { bind, static_dir } => {
             runtime.block_on(serve(ServeOptions { bind, static_dir }))
         }
+        Command::Ursim { bind } => runtime.block_on(ursim(bind)),
         Command::Calibrate { target } => calibrate(&target),
     }
+}
+
+async fn ursim(bind: SocketAddr) -> anyhow::Result<()> {
+    let config = UrSimConfig {
+        rtde_bind: bind,
+        ..UrSimConfig::default()
+    };
+    let sim = UrSim::start(config).await?;
+    let state = sim.snapshot();
+    // One JSON line that scripts and conformance checks read to know where and what the arm is.
+    println!(
+        "{}",
+        serde_json::json!({
+            "rtde": sim.rtde_addr.to_string(),
+            "actual_q": state.joints,
+            "actual_TCP_pose": state.tcp_pose(),
+            "robot_mode": state.robot_mode,
+            "safety_mode": state.safety_mode,
+        })
+    );
+    tracing::info!(addr = %sim.rtde_addr, "UR controller emulator running");
+    shutdown_signal().await;
+    Ok(())
 }
 
 fn calibrate(target: &CalibrationTarget) -> anyhow::Result<()> {
