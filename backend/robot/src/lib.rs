@@ -10,6 +10,7 @@ pub mod kinematics;
 pub mod rcm;
 pub mod registers;
 pub mod rtde;
+pub mod rtde_arm;
 pub mod ursim;
 
 /// TCP port of the UR controller's RTDE interface.

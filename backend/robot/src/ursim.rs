@@ -91,6 +91,8 @@ pub struct Controller {
     pub output_double: [f64; 48],
     pub gripper_closed: bool,
     pub program: ProgramState,
+    /// Heartbeat stall at the moment the last watchdog stop tripped, seconds.
+    pub watchdog_tripped_after_s: Option<f64>,
     last_heartbeat: i32,
     heartbeat_changed_at_s: f64,
     config: UrSimConfig,
@@ -114,6 +116,7 @@ impl Controller {
             output_double: [0.0; 48],
             gripper_closed: false,
             program: ProgramState::Holding,
+            watchdog_tripped_after_s: None,
             last_heartbeat: 0,
             heartbeat_changed_at_s: 0.0,
             config,
@@ -137,6 +140,7 @@ impl Controller {
                 // Latched stops clear only through a Hold command.
                 ProgramState::WatchdogStop | ProgramState::RejectedTarget => self.program,
                 _ if self.time_s - self.heartbeat_changed_at_s > self.config.watchdog_s => {
+                    self.watchdog_tripped_after_s = Some(self.time_s - self.heartbeat_changed_at_s);
                     ProgramState::WatchdogStop
                 }
                 _ => {
