@@ -232,19 +232,19 @@ pub fn unwrap_near(angle: f64, reference: f64) -> f64 {
     reference + wrap_to_pi(angle - reference)
 }
 
-/// `joints` with each angle moved to its representative nearest `reference`; `None` when that
-/// representative is outside the UR5e's joint limits (±2π, elbow ±π).
-pub fn unwrap_within_limits(joints: &Joints, reference: &Joints) -> Option<Joints> {
+/// `joints` with each angle moved to its representative nearest `reference`; `Err(joint)` names
+/// the first joint whose representative is outside the UR5e's limits (±2π, elbow ±π).
+pub fn unwrap_within_limits(joints: &Joints, reference: &Joints) -> Result<Joints, usize> {
     let mut out = [0.0; 6];
     for i in 0..6 {
         let angle = unwrap_near(joints[i], reference[i]);
         let limit = if i == 2 { ELBOW_LIMIT } else { JOINT_LIMIT };
         if angle.abs() > limit + 1e-12 {
-            return None;
+            return Err(i);
         }
         out[i] = angle;
     }
-    Some(out)
+    Ok(out)
 }
 
 /// Position error (m) and rotation error (rad) between two poses.
@@ -397,14 +397,17 @@ pub(crate) mod tests {
         let unwrapped = unwrap_within_limits(&[-0.2, 0.0, 0.0, 0.0, 0.0, 0.0], &reference).unwrap();
         assert!((unwrapped[0] - (TAU - 0.2)).abs() < 1e-12);
         // Nearest representative beyond +2π is refused, not silently wrapped the long way.
-        assert!(unwrap_within_limits(&[0.2, 0.0, 0.0, 0.0, 0.0, 0.0], &reference).is_none());
+        assert_eq!(
+            unwrap_within_limits(&[0.2, 0.0, 0.0, 0.0, 0.0, 0.0], &reference),
+            Err(0)
+        );
         // The elbow may not pass ±π.
-        assert!(
+        assert_eq!(
             unwrap_within_limits(
                 &[0.0, 0.0, -3.0, 0.0, 0.0, 0.0],
                 &[0.0, 0.0, 3.0, 0.0, 0.0, 0.0]
-            )
-            .is_none()
+            ),
+            Err(2)
         );
     }
 }

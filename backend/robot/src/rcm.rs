@@ -517,16 +517,7 @@ pub fn select_on_branch(
         .iter()
         .find(|s| s.branch == branch)
         .ok_or(RcmError::BranchUnavailable { locked: branch })?;
-    unwrap_within_limits(&solution.joints, current).ok_or_else(|| {
-        let joint = (0..6)
-            .find(|&i| {
-                let mut one = *current;
-                one[i] = solution.joints[i];
-                unwrap_within_limits(&one, current).is_none()
-            })
-            .unwrap_or(0);
-        RcmError::JointLimit { joint }
-    })
+    unwrap_within_limits(&solution.joints, current).map_err(|joint| RcmError::JointLimit { joint })
 }
 
 #[cfg(test)]

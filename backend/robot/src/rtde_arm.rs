@@ -76,6 +76,8 @@ pub enum RtdeConnectError {
     NotFound { field: String },
     #[error("another client already writes {field}")]
     InUse { field: String },
+    #[error("the controller refused the recipe (id 0) although it knows every field")]
+    RecipeRefused,
     #[error("the controller refused to start streaming")]
     StartRefused,
     #[error("unexpected answer to the {step}: {reply:?}")]
@@ -371,10 +373,14 @@ fn recipe_from(
             _ => fields.push((name.clone(), rtde::DataType::from_name(type_name)?)),
         }
     }
-    if fields.len() != names.len() || recipe_id == 0 {
+    if let Some(missing) = names.get(types.len()) {
+        // Fewer types than names: the reply does not cover the field.
         return Err(RtdeConnectError::NotFound {
-            field: names.get(fields.len()).cloned().unwrap_or_default(),
+            field: missing.clone(),
         });
+    }
+    if recipe_id == 0 {
+        return Err(RtdeConnectError::RecipeRefused);
     }
     Ok(Recipe {
         id: recipe_id,
