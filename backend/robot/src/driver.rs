@@ -37,6 +37,8 @@ pub enum DriverError {
     Stopped { mode: RobotMode },
     #[error("the arm is not connected")]
     Disconnected,
+    #[error("the servo program is not running on the controller")]
+    ProgramNotRunning,
 }
 
 /// One interface for the simulated arm and the real UR5e.

@@ -11,6 +11,7 @@ pub mod rcm;
 pub mod registers;
 pub mod rtde;
 pub mod rtde_arm;
+pub mod urscript;
 pub mod ursim;
 
 /// TCP port of the UR controller's RTDE interface.

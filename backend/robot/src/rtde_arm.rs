@@ -24,7 +24,7 @@ use crate::registers::{self, Command, ProgramState};
 use crate::rtde::{self, Recipe, Reply, Request, RtdeError, Value};
 
 /// Output fields the driver reads every cycle.
-const OUTPUTS: [&str; 8] = [
+const OUTPUTS: [&str; 9] = [
     "timestamp",
     "actual_q",
     "actual_qd",
@@ -33,7 +33,11 @@ const OUTPUTS: [&str; 8] = [
     "output_int_register_24",
     "output_int_register_25",
     "actual_digital_output_bits",
+    "runtime_state",
 ];
+
+/// `runtime_state` of a playing program.
+const RUNTIME_PLAYING: u32 = 2;
 
 /// Input fields the driver writes every cycle.
 fn input_fields() -> Vec<String> {
@@ -87,6 +91,16 @@ pub enum RtdeConnectError {
     },
     #[error("malformed RTDE")]
     Protocol(#[from] RtdeError),
+    #[error("the servo program cannot be rendered")]
+    Script(#[from] crate::urscript::ScriptError),
+    #[error("cannot send the servo program to {addr}")]
+    Upload {
+        addr: SocketAddr,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("the controller did not start the servo program")]
+    ProgramNotStarted,
 }
 
 /// What the driver wants the program to do.
@@ -129,6 +143,8 @@ pub struct RtdeState {
     pub robot_mode: i32,
     pub heartbeat_echo: i32,
     pub program: Option<ProgramState>,
+    /// `runtime_state` (2 = our program is playing).
+    pub runtime_state: u32,
     /// Output packages received.
     pub packages: u64,
 }
@@ -142,7 +158,35 @@ pub struct RtdeArm {
 }
 
 impl RtdeArm {
-    /// Connects, negotiates the recipes (v2, 500 Hz) and starts the cycle.
+    /// Sends our servo program on the secondary interface, connects over RTDE and waits until
+    /// the controller runs the program. The arm holds until the first servo command.
+    pub async fn start(
+        rtde_addr: SocketAddr,
+        secondary_addr: SocketAddr,
+        parameters: &crate::urscript::ServoParameters,
+        timeout: Duration,
+    ) -> Result<RtdeArm, RtdeConnectError> {
+        let program = crate::urscript::render(parameters)?;
+        upload_program(secondary_addr, &program, timeout).await?;
+        let mut arm = RtdeArm::connect(rtde_addr, timeout).await?;
+        let started = tokio::time::timeout(timeout, async {
+            while arm.rtde_state().runtime_state != RUNTIME_PLAYING {
+                if arm.task.is_finished() {
+                    return false;
+                }
+                arm.next_state().await;
+            }
+            true
+        })
+        .await;
+        match started {
+            Ok(true) => Ok(arm),
+            _ => Err(RtdeConnectError::ProgramNotStarted),
+        }
+    }
+
+    /// Connects, negotiates the recipes (v2, 500 Hz) and starts the cycle. Motion needs our
+    /// program running on the controller (see [`RtdeArm::start`]).
     pub async fn connect(addr: SocketAddr, timeout: Duration) -> Result<RtdeArm, RtdeConnectError> {
         let mut stream = tokio::time::timeout(timeout, TcpStream::connect(addr))
             .await
@@ -219,6 +263,7 @@ impl RtdeArm {
             robot_mode: 0,
             heartbeat_echo: 0,
             program: None,
+            runtime_state: 0,
             packages: 0,
         };
         let (state_tx, state_rx) = watch::channel(initial);
@@ -296,6 +341,9 @@ impl RtdeArm {
         if state.arm.mode == RobotMode::Disconnected || self.task.is_finished() {
             return Err(DriverError::Disconnected);
         }
+        if state.runtime_state != RUNTIME_PLAYING {
+            return Err(DriverError::ProgramNotRunning);
+        }
         if *self.shared.latched() {
             return Err(DriverError::Stopped {
                 mode: RobotMode::ProtectiveStop,
@@ -343,6 +391,26 @@ impl ArmDriver for RtdeArm {
         desired.command = Command::Hold;
         desired.target = joints;
     }
+}
+
+/// Sends a script on the secondary interface and closes, which tells the controller it is whole.
+async fn upload_program(
+    addr: SocketAddr,
+    program: &str,
+    timeout: Duration,
+) -> Result<(), RtdeConnectError> {
+    let send = async {
+        let mut stream = TcpStream::connect(addr).await?;
+        stream.write_all(program.as_bytes()).await?;
+        stream.write_all(b"\n").await?;
+        stream.shutdown().await
+    };
+    tokio::time::timeout(timeout, send)
+        .await
+        .map_err(|_| RtdeConnectError::Timeout {
+            step: "program upload",
+        })?
+        .map_err(|source| RtdeConnectError::Upload { addr, source })
 }
 
 fn unexpected(step: &'static str, reply: Reply) -> RtdeConnectError {
@@ -515,6 +583,7 @@ fn decode_state(values: &[Value], arm: &DhParameters, packages: u64) -> Option<R
         Value::Int32(heartbeat_echo),
         Value::Int32(program),
         Value::Uint64(digital_outputs),
+        Value::Uint32(runtime_state),
     ] = values
     else {
         return None;
@@ -533,6 +602,7 @@ fn decode_state(values: &[Value], arm: &DhParameters, packages: u64) -> Option<R
         robot_mode: *robot_mode_value,
         heartbeat_echo: *heartbeat_echo,
         program,
+        runtime_state: *runtime_state,
         packages,
     })
 }

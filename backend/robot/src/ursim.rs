@@ -33,8 +33,11 @@ pub const ROBOT_MODE_RUNNING: i32 = 7;
 /// `safety_mode` values.
 pub const SAFETY_MODE_NORMAL: i32 = 1;
 pub const SAFETY_MODE_PROTECTIVE_STOP: i32 = 3;
-/// `runtime_state`: program playing.
+/// `runtime_state`: program playing / stopped.
 pub const RUNTIME_PLAYING: u32 = 2;
+pub const RUNTIME_STOPPED: u32 = 1;
+/// Largest program the secondary interface accepts.
+const MAX_PROGRAM_BYTES: usize = 1 << 20;
 /// `joint_mode` of a running joint.
 const JOINT_MODE_RUNNING: i32 = 253;
 
@@ -42,6 +45,8 @@ const JOINT_MODE_RUNNING: i32 = 253;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct UrSimConfig {
     pub rtde_bind: SocketAddr,
+    /// Secondary interface, where the driver sends our URScript program.
+    pub secondary_bind: SocketAddr,
     pub initial_joints: Joints,
     /// Servo cycle of the emulated controller.
     pub tick_s: f64,
@@ -55,6 +60,7 @@ impl Default for UrSimConfig {
     fn default() -> Self {
         UrSimConfig {
             rtde_bind: SocketAddr::from(([127, 0, 0, 1], 30004)),
+            secondary_bind: SocketAddr::from(([127, 0, 0, 1], 30002)),
             initial_joints: [0.0, -FRAC_PI_2, FRAC_PI_2, -FRAC_PI_2, -FRAC_PI_2, 0.0],
             tick_s: 0.002,
             watchdog_s: 0.02,
@@ -66,7 +72,7 @@ impl Default for UrSimConfig {
 /// Why the emulator could not start.
 #[derive(Debug, thiserror::Error)]
 pub enum UrSimError {
-    #[error("cannot bind the RTDE port {addr}")]
+    #[error("cannot bind the port {addr}")]
     Bind {
         addr: SocketAddr,
         #[source]
@@ -91,6 +97,8 @@ pub struct Controller {
     pub output_double: [f64; 48],
     pub gripper_closed: bool,
     pub program: ProgramState,
+    /// Our URScript program has been received and runs.
+    pub program_running: bool,
     /// Heartbeat stall at the moment the last watchdog stop tripped, seconds.
     pub watchdog_tripped_after_s: Option<f64>,
     last_heartbeat: i32,
@@ -116,6 +124,7 @@ impl Controller {
             output_double: [0.0; 48],
             gripper_closed: false,
             program: ProgramState::Holding,
+            program_running: false,
             watchdog_tripped_after_s: None,
             last_heartbeat: 0,
             heartbeat_changed_at_s: 0.0,
@@ -123,10 +132,23 @@ impl Controller {
         })
     }
 
+    /// Starts our program (it arrived on the secondary interface): it holds until commanded.
+    pub fn start_program(&mut self) {
+        self.program_running = true;
+        self.program = ProgramState::Holding;
+        self.last_heartbeat = self.input_int[registers::HEARTBEAT];
+        self.heartbeat_changed_at_s = self.time_s;
+    }
+
     /// One servo cycle of the program.
     pub fn tick(&mut self) {
         let dt = self.config.tick_s;
         self.time_s += dt;
+        if !self.program_running {
+            // No program: the arm holds and no register is served.
+            self.joint_speeds = [0.0; 6];
+            return;
+        }
         let heartbeat = self.input_int[registers::HEARTBEAT];
         if heartbeat != self.last_heartbeat {
             self.last_heartbeat = heartbeat;
@@ -236,7 +258,11 @@ impl Controller {
             "robot_mode" => Value::Int32(self.robot_mode),
             "safety_mode" | "safety_status" => Value::Int32(self.safety_mode),
             "joint_mode" => Value::Vector6Int32([JOINT_MODE_RUNNING; 6]),
-            "runtime_state" => Value::Uint32(RUNTIME_PLAYING),
+            "runtime_state" => Value::Uint32(if self.program_running {
+                RUNTIME_PLAYING
+            } else {
+                RUNTIME_STOPPED
+            }),
             "robot_status_bits" => Value::Uint32(status_bits),
             "safety_status_bits" => Value::Uint32(1 << (self.safety_mode - 1).clamp(0, 31)),
             "speed_scaling" | "target_speed_fraction" => Value::Double(1.0),
@@ -329,6 +355,7 @@ impl Shared {
 #[derive(Debug)]
 pub struct UrSim {
     pub rtde_addr: SocketAddr,
+    pub secondary_addr: SocketAddr,
     shared: Arc<Shared>,
     tasks: Vec<JoinHandle<()>>,
 }
@@ -345,6 +372,16 @@ impl UrSim {
             })?;
         let rtde_addr = listener.local_addr().map_err(|source| UrSimError::Bind {
             addr: config.rtde_bind,
+            source,
+        })?;
+        let secondary = TcpListener::bind(config.secondary_bind)
+            .await
+            .map_err(|source| UrSimError::Bind {
+                addr: config.secondary_bind,
+                source,
+            })?;
+        let secondary_addr = secondary.local_addr().map_err(|source| UrSimError::Bind {
+            addr: config.secondary_bind,
             source,
         })?;
         let shared = Arc::new(Shared {
@@ -382,10 +419,20 @@ impl UrSim {
                 }
             })
         };
+        let programs = {
+            let shared = Arc::clone(&shared);
+            tokio::spawn(async move {
+                while let Ok((stream, _)) = secondary.accept().await {
+                    let shared = Arc::clone(&shared);
+                    tokio::spawn(async move { receive_program(stream, &shared).await });
+                }
+            })
+        };
         Ok(UrSim {
             rtde_addr,
+            secondary_addr,
             shared,
-            tasks: vec![physics, accept],
+            tasks: vec![physics, accept, programs],
         })
     }
 
@@ -408,6 +455,30 @@ impl Drop for UrSim {
         for task in &self.tasks {
             task.abort();
         }
+    }
+}
+
+/// Reads one script from a secondary-interface connection (the sender closes when done) and
+/// starts it if it is our complete program; anything else is ignored, as the robot would refuse
+/// to run it.
+async fn receive_program(mut stream: TcpStream, shared: &Shared) {
+    let mut text = Vec::new();
+    let read = tokio::time::timeout(
+        Duration::from_secs(5),
+        (&mut stream)
+            .take(MAX_PROGRAM_BYTES as u64)
+            .read_to_end(&mut text),
+    )
+    .await;
+    match (read, std::str::from_utf8(&text)) {
+        (Ok(Ok(_)), Ok(program)) if crate::urscript::is_complete_program(program) => {
+            shared.controller().start_program();
+            tracing::info!(bytes = text.len(), "program received and started");
+        }
+        _ => tracing::warn!(
+            bytes = text.len(),
+            "secondary interface: not our complete program, ignored"
+        ),
     }
 }
 
@@ -663,8 +734,16 @@ mod tests {
     fn config() -> UrSimConfig {
         UrSimConfig {
             rtde_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            secondary_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
             ..UrSimConfig::default()
         }
+    }
+
+    /// A controller running our program.
+    fn running() -> Controller {
+        let mut controller = Controller::new(config()).unwrap();
+        controller.start_program();
+        controller
     }
 
     fn servo(controller: &mut Controller, target: &Joints, heartbeat: i32) {
@@ -677,7 +756,7 @@ mod tests {
 
     #[test]
     fn the_program_servoes_with_a_step_clamp_while_the_heartbeat_advances() {
-        let mut controller = Controller::new(config()).unwrap();
+        let mut controller = running();
         let start = controller.joints;
         let mut target = start;
         target[0] += 0.5;
@@ -695,7 +774,7 @@ mod tests {
 
     #[test]
     fn a_stalled_heartbeat_stops_within_one_watchdog_period_plus_a_cycle() {
-        let mut controller = Controller::new(config()).unwrap();
+        let mut controller = running();
         let mut target = controller.joints;
         target[1] += 1.0;
         servo(&mut controller, &target, 1);
@@ -724,7 +803,7 @@ mod tests {
     #[test]
     fn non_finite_and_out_of_limit_targets_are_rejected_without_moving() {
         for bad in [f64::NAN, f64::INFINITY, 7.0] {
-            let mut controller = Controller::new(config()).unwrap();
+            let mut controller = running();
             let start = controller.joints;
             let mut target = start;
             target[3] = bad;
@@ -736,7 +815,7 @@ mod tests {
 
     #[test]
     fn a_protective_stop_holds_until_unlocked() {
-        let mut controller = Controller::new(config()).unwrap();
+        let mut controller = running();
         let mut target = controller.joints;
         target[0] += 0.3;
         servo(&mut controller, &target, 1);
@@ -750,6 +829,29 @@ mod tests {
         controller.unlock_protective_stop();
         servo(&mut controller, &target, 30);
         assert_eq!(controller.program, ProgramState::Servoing);
+    }
+
+    #[test]
+    fn without_the_program_nothing_moves() {
+        let mut controller = Controller::new(config()).unwrap();
+        let start = controller.joints;
+        let mut target = start;
+        target[0] += 0.3;
+        for beat in 1..20 {
+            servo(&mut controller, &target, beat);
+        }
+        assert_eq!(controller.joints, start);
+        assert_eq!(
+            controller.output("runtime_state"),
+            Some(Value::Uint32(RUNTIME_STOPPED))
+        );
+        controller.start_program();
+        servo(&mut controller, &target, 21);
+        assert_ne!(controller.joints, start);
+        assert_eq!(
+            controller.output("runtime_state"),
+            Some(Value::Uint32(RUNTIME_PLAYING))
+        );
     }
 
     #[test]

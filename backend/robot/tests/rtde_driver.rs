@@ -7,6 +7,7 @@ use std::time::Duration;
 use surgmoe_robot::driver::{ArmDriver as _, DriverError};
 use surgmoe_robot::registers::ProgramState;
 use surgmoe_robot::rtde_arm::{RtdeArm, RtdeConnectError};
+use surgmoe_robot::urscript::ServoParameters;
 use surgmoe_robot::ursim::{UrSim, UrSimConfig};
 use surgmoe_shared::message::RobotMode;
 
@@ -15,8 +16,21 @@ const TIMEOUT: Duration = Duration::from_secs(5);
 async fn emulator() -> UrSim {
     UrSim::start(UrSimConfig {
         rtde_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+        secondary_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
         ..UrSimConfig::default()
     })
+    .await
+    .unwrap()
+}
+
+/// The driver with our program uploaded and running.
+async fn started(sim: &UrSim) -> RtdeArm {
+    RtdeArm::start(
+        sim.rtde_addr,
+        sim.secondary_addr,
+        &ServoParameters::default(),
+        TIMEOUT,
+    )
     .await
     .unwrap()
 }
@@ -46,7 +60,7 @@ async fn wait_for(
 #[tokio::test]
 async fn handshake_and_streaming_at_500_hz() {
     let sim = emulator().await;
-    let mut arm = RtdeArm::connect(sim.rtde_addr, TIMEOUT).await.unwrap();
+    let mut arm = started(&sim).await;
     wait_for(&mut arm, "the first package", |s| s.packages > 0).await;
     assert_eq!(arm.state().joints, sim.snapshot().joints);
     let first = arm.rtde_state();
@@ -65,7 +79,7 @@ async fn handshake_and_streaming_at_500_hz() {
 #[tokio::test]
 async fn servo_moves_the_emulated_arm() {
     let sim = emulator().await;
-    let mut arm = RtdeArm::connect(sim.rtde_addr, TIMEOUT).await.unwrap();
+    let mut arm = started(&sim).await;
     wait_for(&mut arm, "the first package", |s| s.packages > 0).await;
     let mut target = arm.state().joints;
     target[0] += 0.1;
@@ -81,7 +95,7 @@ async fn servo_moves_the_emulated_arm() {
 async fn a_heartbeat_stall_stops_within_one_watchdog_period_plus_one_cycle() {
     let sim = emulator().await;
     let config = UrSimConfig::default();
-    let mut arm = RtdeArm::connect(sim.rtde_addr, TIMEOUT).await.unwrap();
+    let mut arm = started(&sim).await;
     wait_for(&mut arm, "the first package", |s| s.packages > 0).await;
     let mut target = arm.state().joints;
     target[1] += 1.0; // far: the arm is still moving when the heartbeat stops
@@ -110,7 +124,7 @@ async fn a_heartbeat_stall_stops_within_one_watchdog_period_plus_one_cycle() {
 #[tokio::test]
 async fn a_protective_stop_is_reported_and_refuses_motion_until_reset() {
     let sim = emulator().await;
-    let mut arm = RtdeArm::connect(sim.rtde_addr, TIMEOUT).await.unwrap();
+    let mut arm = started(&sim).await;
     wait_for(&mut arm, "the first package", |s| s.packages > 0).await;
     let mut target = arm.state().joints;
     target[0] += 0.05;
@@ -149,7 +163,7 @@ async fn a_protective_stop_is_reported_and_refuses_motion_until_reset() {
 #[tokio::test]
 async fn a_dropped_socket_stops_the_arm() {
     let sim = emulator().await;
-    let mut arm = RtdeArm::connect(sim.rtde_addr, TIMEOUT).await.unwrap();
+    let mut arm = started(&sim).await;
     wait_for(&mut arm, "the first package", |s| s.packages > 0).await;
     let mut target = arm.state().joints;
     target[2] -= 1.0;
@@ -173,7 +187,7 @@ async fn a_dropped_socket_stops_the_arm() {
 #[tokio::test]
 async fn non_finite_targets_are_rejected_before_they_are_sent() {
     let sim = emulator().await;
-    let mut arm = RtdeArm::connect(sim.rtde_addr, TIMEOUT).await.unwrap();
+    let mut arm = started(&sim).await;
     wait_for(&mut arm, "the first package", |s| s.packages > 0).await;
     let mut target = arm.state().joints;
     target[4] = f64::NAN;
@@ -189,6 +203,29 @@ async fn non_finite_targets_are_rejected_before_they_are_sent() {
         "no servo command went out"
     );
     assert!(state.input_double[24..30].iter().all(|v| v.is_finite()));
+}
+
+#[tokio::test]
+async fn without_our_program_the_driver_refuses_motion() {
+    let sim = emulator().await;
+    let mut arm = RtdeArm::connect(sim.rtde_addr, TIMEOUT).await.unwrap();
+    wait_for(&mut arm, "the first package", |s| s.packages > 0).await;
+    let target = arm.state().joints;
+    assert_eq!(arm.servo(&target), Err(DriverError::ProgramNotRunning));
+    // A script that is not ours is not started.
+    let mut foreign = tokio::net::TcpStream::connect(sim.secondary_addr)
+        .await
+        .unwrap();
+    tokio::io::AsyncWriteExt::write_all(
+        &mut foreign,
+        b"def other():\n  movej([0,0,0,0,0,0])\nend\n",
+    )
+    .await
+    .unwrap();
+    drop(foreign);
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    assert!(!sim.snapshot().program_running);
+    assert_eq!(arm.servo(&target), Err(DriverError::ProgramNotRunning));
 }
 
 #[tokio::test]

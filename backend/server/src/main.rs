@@ -37,6 +37,9 @@ enum Command {
         /// Address of the RTDE server.
         #[arg(long, default_value = "127.0.0.1:30004")]
         bind: SocketAddr,
+        /// Address of the secondary interface that accepts the servo program.
+        #[arg(long, default_value = "127.0.0.1:30002")]
+        secondary_bind: SocketAddr,
     },
     /// Calibrate the set-up from recordings (JSON in, JSON report on stdout).
     Calibrate {
@@ -86,14 +89,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve { bind, static_dir } => {
             runtime.block_on(serve(ServeOptions { bind, static_dir }))
         }
-        Command::Ursim { bind } => runtime.block_on(ursim(bind)),
+        Command::Ursim {
+            bind,
+            secondary_bind,
+        } => runtime.block_on(ursim(bind, secondary_bind)),
         Command::Calibrate { target } => calibrate(&target),
     }
 }
 
-async fn ursim(bind: SocketAddr) -> anyhow::Result<()> {
+async fn ursim(bind: SocketAddr, secondary_bind: SocketAddr) -> anyhow::Result<()> {
     let config = UrSimConfig {
         rtde_bind: bind,
+        secondary_bind,
         ..UrSimConfig::default()
     };
     let sim = UrSim::start(config).await?;
@@ -103,6 +110,7 @@ async fn ursim(bind: SocketAddr) -> anyhow::Result<()> {
         "{}",
         serde_json::json!({
             "rtde": sim.rtde_addr.to_string(),
+            "secondary": sim.secondary_addr.to_string(),
             "actual_q": state.joints,
             "actual_TCP_pose": state.tcp_pose(),
             "robot_mode": state.robot_mode,
