@@ -29,6 +29,8 @@ pub const CONTROLLER_VERSION: (u32, u32, u32, u32) = (5, 21, 0, 0);
 pub const MAX_FREQUENCY_HZ: f64 = 500.0;
 
 /// `robot_mode` values (UR client library `datatypes.h`).
+pub const ROBOT_MODE_POWER_OFF: i32 = 3;
+pub const ROBOT_MODE_IDLE: i32 = 5;
 pub const ROBOT_MODE_RUNNING: i32 = 7;
 /// `safety_mode` values.
 pub const SAFETY_MODE_NORMAL: i32 = 1;
@@ -47,6 +49,8 @@ pub struct UrSimConfig {
     pub rtde_bind: SocketAddr,
     /// Secondary interface, where the driver sends our URScript program.
     pub secondary_bind: SocketAddr,
+    /// Dashboard server (power, brakes, play/stop, modes, unlocking protective stops).
+    pub dashboard_bind: SocketAddr,
     pub initial_joints: Joints,
     /// Servo cycle of the emulated controller.
     pub tick_s: f64,
@@ -61,6 +65,7 @@ impl Default for UrSimConfig {
         UrSimConfig {
             rtde_bind: SocketAddr::from(([127, 0, 0, 1], 30004)),
             secondary_bind: SocketAddr::from(([127, 0, 0, 1], 30002)),
+            dashboard_bind: SocketAddr::from(([127, 0, 0, 1], 29999)),
             initial_joints: [0.0, -FRAC_PI_2, FRAC_PI_2, -FRAC_PI_2, -FRAC_PI_2, 0.0],
             tick_s: 0.002,
             watchdog_s: 0.02,
@@ -97,7 +102,9 @@ pub struct Controller {
     pub output_double: [f64; 48],
     pub gripper_closed: bool,
     pub program: ProgramState,
-    /// Our URScript program has been received and runs.
+    /// Our URScript program has been received (and can be played again after a stop).
+    pub program_loaded: bool,
+    /// Our program runs.
     pub program_running: bool,
     /// Heartbeat stall at the moment the last watchdog stop tripped, seconds.
     pub watchdog_tripped_after_s: Option<f64>,
@@ -124,6 +131,7 @@ impl Controller {
             output_double: [0.0; 48],
             gripper_closed: false,
             program: ProgramState::Holding,
+            program_loaded: false,
             program_running: false,
             watchdog_tripped_after_s: None,
             last_heartbeat: 0,
@@ -134,6 +142,7 @@ impl Controller {
 
     /// Starts our program (it arrived on the secondary interface): it holds until commanded.
     pub fn start_program(&mut self) {
+        self.program_loaded = true;
         self.program_running = true;
         self.program = ProgramState::Holding;
         self.last_heartbeat = self.input_int[registers::HEARTBEAT];
@@ -144,8 +153,8 @@ impl Controller {
     pub fn tick(&mut self) {
         let dt = self.config.tick_s;
         self.time_s += dt;
-        if !self.program_running {
-            // No program: the arm holds and no register is served.
+        if !self.program_running || self.robot_mode != ROBOT_MODE_RUNNING {
+            // No program, or no power / brakes: the arm holds and no register is served.
             self.joint_speeds = [0.0; 6];
             return;
         }
@@ -356,6 +365,7 @@ impl Shared {
 pub struct UrSim {
     pub rtde_addr: SocketAddr,
     pub secondary_addr: SocketAddr,
+    pub dashboard_addr: SocketAddr,
     shared: Arc<Shared>,
     tasks: Vec<JoinHandle<()>>,
 }
@@ -382,6 +392,16 @@ impl UrSim {
             })?;
         let secondary_addr = secondary.local_addr().map_err(|source| UrSimError::Bind {
             addr: config.secondary_bind,
+            source,
+        })?;
+        let dashboard = TcpListener::bind(config.dashboard_bind)
+            .await
+            .map_err(|source| UrSimError::Bind {
+                addr: config.dashboard_bind,
+                source,
+            })?;
+        let dashboard_addr = dashboard.local_addr().map_err(|source| UrSimError::Bind {
+            addr: config.dashboard_bind,
             source,
         })?;
         let shared = Arc::new(Shared {
@@ -428,11 +448,25 @@ impl UrSim {
                 }
             })
         };
+        let dashboards = {
+            let shared = Arc::clone(&shared);
+            tokio::spawn(async move {
+                while let Ok((stream, _)) = dashboard.accept().await {
+                    let shared = Arc::clone(&shared);
+                    tokio::spawn(async move {
+                        if let Err(error) = serve_dashboard(stream, &shared).await {
+                            tracing::debug!(%error, "dashboard connection ended");
+                        }
+                    });
+                }
+            })
+        };
         Ok(UrSim {
             rtde_addr,
             secondary_addr,
+            dashboard_addr,
             shared,
-            tasks: vec![physics, accept, programs],
+            tasks: vec![physics, accept, programs, dashboards],
         })
     }
 
@@ -480,6 +514,85 @@ async fn receive_program(mut stream: TcpStream, shared: &Shared) {
             "secondary interface: not our complete program, ignored"
         ),
     }
+}
+
+/// The dashboard's answer to one command line (UR e-Series wording).
+pub fn dashboard_reply(controller: &mut Controller, command: &str) -> String {
+    let robot_mode_name = |mode: i32| match mode {
+        ROBOT_MODE_POWER_OFF => "POWER_OFF",
+        ROBOT_MODE_IDLE => "IDLE",
+        ROBOT_MODE_RUNNING => "RUNNING",
+        _ => "DISCONNECTED",
+    };
+    let safety_mode_name = |mode: i32| match mode {
+        SAFETY_MODE_NORMAL => "NORMAL",
+        SAFETY_MODE_PROTECTIVE_STOP => "PROTECTIVE_STOP",
+        _ => "FAULT",
+    };
+    match command.trim() {
+        "power on" => {
+            if controller.robot_mode == ROBOT_MODE_POWER_OFF {
+                controller.robot_mode = ROBOT_MODE_IDLE;
+            }
+            "Powering on".to_owned()
+        }
+        "power off" => {
+            controller.robot_mode = ROBOT_MODE_POWER_OFF;
+            controller.program_running = false;
+            "Powering off".to_owned()
+        }
+        "brake release" => {
+            if controller.robot_mode == ROBOT_MODE_IDLE {
+                controller.robot_mode = ROBOT_MODE_RUNNING;
+            }
+            "Brake releasing".to_owned()
+        }
+        "play" if controller.program_loaded && controller.robot_mode == ROBOT_MODE_RUNNING => {
+            controller.start_program();
+            "Starting program".to_owned()
+        }
+        "play" => "Failed to execute: play".to_owned(),
+        "stop" => {
+            controller.program_running = false;
+            "Stopped".to_owned()
+        }
+        "programState" => format!(
+            "{} surgmoe_servo",
+            if controller.program_running {
+                "PLAYING"
+            } else {
+                "STOPPED"
+            }
+        ),
+        "robotmode" => format!("Robotmode: {}", robot_mode_name(controller.robot_mode)),
+        "safetymode" => format!("Safetymode: {}", safety_mode_name(controller.safety_mode)),
+        "safetystatus" => format!("Safetystatus: {}", safety_mode_name(controller.safety_mode)),
+        "unlock protective stop" => {
+            controller.unlock_protective_stop();
+            "Protective stop releasing".to_owned()
+        }
+        "close safety popup" => "closing safety popup".to_owned(),
+        "is in remote control" => "true".to_owned(),
+        other => format!("could not understand: '{other}'"),
+    }
+}
+
+async fn serve_dashboard(stream: TcpStream, shared: &Shared) -> std::io::Result<()> {
+    use tokio::io::AsyncBufReadExt as _;
+    let (read, mut write) = stream.into_split();
+    write
+        .write_all(b"Connected: Universal Robots Dashboard Server\n")
+        .await?;
+    let mut lines = tokio::io::BufReader::new(read.take(1 << 16)).lines();
+    while let Some(line) = lines.next_line().await? {
+        if line.trim() == "quit" {
+            write.write_all(b"Disconnected\n").await?;
+            return Ok(());
+        }
+        let reply = dashboard_reply(&mut shared.controller(), &line);
+        write.write_all(format!("{reply}\n").as_bytes()).await?;
+    }
+    Ok(())
 }
 
 /// Why an RTDE connection ended.
@@ -735,6 +848,7 @@ mod tests {
         UrSimConfig {
             rtde_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
             secondary_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            dashboard_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
             ..UrSimConfig::default()
         }
     }
@@ -851,6 +965,83 @@ mod tests {
         assert_eq!(
             controller.output("runtime_state"),
             Some(Value::Uint32(RUNTIME_PLAYING))
+        );
+    }
+
+    #[test]
+    fn the_dashboard_drives_power_brakes_program_and_protective_stops() {
+        let mut c = running();
+        assert_eq!(dashboard_reply(&mut c, "robotmode"), "Robotmode: RUNNING");
+        assert_eq!(dashboard_reply(&mut c, "power off"), "Powering off");
+        assert_eq!(dashboard_reply(&mut c, "robotmode"), "Robotmode: POWER_OFF");
+        let start = c.joints;
+        let mut target = start;
+        target[0] += 0.2;
+        servo(&mut c, &target, 1);
+        assert_eq!(c.joints, start, "no motion without power");
+        assert_eq!(dashboard_reply(&mut c, "play"), "Failed to execute: play");
+        assert_eq!(dashboard_reply(&mut c, "power on"), "Powering on");
+        assert_eq!(dashboard_reply(&mut c, "robotmode"), "Robotmode: IDLE");
+        assert_eq!(dashboard_reply(&mut c, "brake release"), "Brake releasing");
+        assert_eq!(dashboard_reply(&mut c, "play"), "Starting program");
+        assert_eq!(
+            dashboard_reply(&mut c, "programState"),
+            "PLAYING surgmoe_servo"
+        );
+        servo(&mut c, &target, 2);
+        assert_ne!(c.joints, start);
+        c.inject_protective_stop();
+        assert_eq!(
+            dashboard_reply(&mut c, "safetymode"),
+            "Safetymode: PROTECTIVE_STOP"
+        );
+        assert_eq!(
+            dashboard_reply(&mut c, "unlock protective stop"),
+            "Protective stop releasing"
+        );
+        assert_eq!(
+            dashboard_reply(&mut c, "safetystatus"),
+            "Safetystatus: NORMAL"
+        );
+        assert_eq!(dashboard_reply(&mut c, "stop"), "Stopped");
+        assert_eq!(
+            dashboard_reply(&mut c, "programState"),
+            "STOPPED surgmoe_servo"
+        );
+        assert_eq!(
+            dashboard_reply(&mut c, "jump"),
+            "could not understand: 'jump'"
+        );
+    }
+
+    #[tokio::test]
+    async fn the_dashboard_answers_over_tcp() {
+        use tokio::io::{AsyncBufReadExt as _, AsyncWriteExt as _};
+        let sim = UrSim::start(config()).await.unwrap();
+        let stream = TcpStream::connect(sim.dashboard_addr).await.unwrap();
+        let (read, mut write) = stream.into_split();
+        let mut lines = tokio::io::BufReader::new(read).lines();
+        assert_eq!(
+            lines.next_line().await.unwrap().unwrap(),
+            "Connected: Universal Robots Dashboard Server"
+        );
+        sim.inject_protective_stop();
+        write
+            .write_all(b"safetymode\nunlock protective stop\nsafetymode\nquit\n")
+            .await
+            .unwrap();
+        let mut replies = Vec::new();
+        while let Some(line) = lines.next_line().await.unwrap() {
+            replies.push(line);
+        }
+        assert_eq!(
+            replies,
+            [
+                "Safetymode: PROTECTIVE_STOP",
+                "Protective stop releasing",
+                "Safetymode: NORMAL",
+                "Disconnected"
+            ]
         );
     }
 

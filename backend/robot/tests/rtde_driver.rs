@@ -17,6 +17,7 @@ async fn emulator() -> UrSim {
     UrSim::start(UrSimConfig {
         rtde_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
         secondary_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+        dashboard_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
         ..UrSimConfig::default()
     })
     .await

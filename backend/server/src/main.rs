@@ -40,6 +40,9 @@ enum Command {
         /// Address of the secondary interface that accepts the servo program.
         #[arg(long, default_value = "127.0.0.1:30002")]
         secondary_bind: SocketAddr,
+        /// Address of the dashboard server.
+        #[arg(long, default_value = "127.0.0.1:29999")]
+        dashboard_bind: SocketAddr,
     },
     /// Calibrate the set-up from recordings (JSON in, JSON report on stdout).
     Calibrate {
@@ -92,17 +95,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Ursim {
             bind,
             secondary_bind,
-        } => runtime.block_on(ursim(bind, secondary_bind)),
+            dashboard_bind,
+        } => runtime.block_on(ursim(UrSimConfig {
+            rtde_bind: bind,
+            secondary_bind,
+            dashboard_bind,
+            ..UrSimConfig::default()
+        })),
         Command::Calibrate { target } => calibrate(&target),
     }
 }
 
-async fn ursim(bind: SocketAddr, secondary_bind: SocketAddr) -> anyhow::Result<()> {
-    let config = UrSimConfig {
-        rtde_bind: bind,
-        secondary_bind,
-        ..UrSimConfig::default()
-    };
+async fn ursim(config: UrSimConfig) -> anyhow::Result<()> {
     let sim = UrSim::start(config).await?;
     let state = sim.snapshot();
     // One JSON line that scripts and conformance checks read to know where and what the arm is.
@@ -111,6 +115,7 @@ async fn ursim(bind: SocketAddr, secondary_bind: SocketAddr) -> anyhow::Result<(
         serde_json::json!({
             "rtde": sim.rtde_addr.to_string(),
             "secondary": sim.secondary_addr.to_string(),
+            "dashboard": sim.dashboard_addr.to_string(),
             "actual_q": state.joints,
             "actual_TCP_pose": state.tcp_pose(),
             "robot_mode": state.robot_mode,
