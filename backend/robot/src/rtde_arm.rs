@@ -5,8 +5,10 @@
 //! So the heartbeat advances only while this process reads and writes; a hung process or a dropped
 //! socket stalls it and the robot-side program stops the arm (`rtde_set_watchdog` on the real
 //! controller, the emulator's watchdog here). When several packages are queued only the newest is
-//! used (stale ones are counted and dropped). A protective or emergency stop latches in the driver:
-//! motion is refused until [`RtdeArm::reset_protective_stop`], even after the controller clears it.
+//! used (stale ones are counted and dropped). A protective or emergency stop, and a reconnection,
+//! latch in the driver: motion is refused until [`RtdeArm::acknowledge_stop`], even after the
+//! controller has cleared the stop. [`RtdeArm::reconnect`] retries with exponential backoff and
+//! never resumes motion by itself.
 
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -101,6 +103,8 @@ pub enum RtdeConnectError {
     },
     #[error("the controller did not start the servo program")]
     ProgramNotStarted,
+    #[error("this driver was connected without its program endpoint and cannot reconnect")]
+    NotReconnectable,
 }
 
 /// What the driver wants the program to do.
@@ -149,12 +153,40 @@ pub struct RtdeState {
     pub packages: u64,
 }
 
+/// How [`RtdeArm::reconnect`] retries.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReconnectPolicy {
+    pub attempts: u32,
+    pub initial_backoff: Duration,
+    pub max_backoff: Duration,
+}
+
+impl Default for ReconnectPolicy {
+    fn default() -> Self {
+        ReconnectPolicy {
+            attempts: 5,
+            initial_backoff: Duration::from_millis(100),
+            max_backoff: Duration::from_secs(2),
+        }
+    }
+}
+
+/// Where and how the driver connected, kept for reconnecting.
+#[derive(Debug, Clone, Copy)]
+struct Endpoint {
+    rtde: SocketAddr,
+    secondary: SocketAddr,
+    parameters: crate::urscript::ServoParameters,
+    timeout: Duration,
+}
+
 /// The UR5e over RTDE.
 #[derive(Debug)]
 pub struct RtdeArm {
     shared: Arc<Shared>,
     state: watch::Receiver<RtdeState>,
     task: JoinHandle<()>,
+    endpoint: Option<Endpoint>,
 }
 
 impl RtdeArm {
@@ -169,6 +201,12 @@ impl RtdeArm {
         let program = crate::urscript::render(parameters)?;
         upload_program(secondary_addr, &program, timeout).await?;
         let mut arm = RtdeArm::connect(rtde_addr, timeout).await?;
+        arm.endpoint = Some(Endpoint {
+            rtde: rtde_addr,
+            secondary: secondary_addr,
+            parameters: *parameters,
+            timeout,
+        });
         let started = tokio::time::timeout(timeout, async {
             while arm.rtde_state().runtime_state != RUNTIME_PLAYING {
                 if arm.task.is_finished() {
@@ -290,7 +328,48 @@ impl RtdeArm {
             shared,
             state: state_rx,
             task,
+            endpoint: None,
         })
+    }
+
+    /// The connection to the controller is gone (socket closed or failed).
+    pub fn is_disconnected(&self) -> bool {
+        self.task.is_finished() || self.rtde_state().arm.mode == RobotMode::Disconnected
+    }
+
+    /// After a lost connection: uploads the program and connects again, retrying with
+    /// exponential backoff. The arm holds afterwards and motion stays refused until
+    /// [`RtdeArm::acknowledge_stop`]: a reconnection never resumes motion by itself.
+    pub async fn reconnect(&mut self, policy: &ReconnectPolicy) -> Result<(), RtdeConnectError> {
+        let endpoint = self.endpoint.ok_or(RtdeConnectError::NotReconnectable)?;
+        let mut backoff = policy.initial_backoff;
+        let mut last_error = RtdeConnectError::ProgramNotStarted;
+        for attempt in 0..policy.attempts.max(1) {
+            if attempt > 0 {
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(policy.max_backoff);
+            }
+            match RtdeArm::start(
+                endpoint.rtde,
+                endpoint.secondary,
+                &endpoint.parameters,
+                endpoint.timeout,
+            )
+            .await
+            {
+                Ok(fresh) => {
+                    *fresh.shared.latched() = true;
+                    // Replacing self drops the old connection's task.
+                    *self = fresh;
+                    return Ok(());
+                }
+                Err(error) => {
+                    tracing::warn!(%error, attempt, "reconnect failed");
+                    last_error = error;
+                }
+            }
+        }
+        Err(last_error)
     }
 
     /// The latest state with the program's registers.
@@ -311,9 +390,9 @@ impl RtdeArm {
             .load(std::sync::atomic::Ordering::Relaxed)
     }
 
-    /// Acknowledges a protective stop once the controller has cleared it; the arm then holds
-    /// until the next servo command.
-    pub fn reset_protective_stop(&mut self) -> Result<(), DriverError> {
+    /// Acknowledges a protective stop (once the controller has cleared it) or a reconnection;
+    /// the arm then holds until the next servo command.
+    pub fn acknowledge_stop(&mut self) -> Result<(), DriverError> {
         let state = self.rtde_state();
         if state.safety_mode != SAFETY_MODE_NORMAL {
             return Err(DriverError::Stopped {

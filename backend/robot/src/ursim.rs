@@ -342,6 +342,8 @@ struct Shared {
     /// Controller cycle counter: outputs go out on controller cycles, one package per due
     /// recipe, each with a fresh timestamp, as on the real controller.
     cycle: tokio::sync::watch::Sender<u64>,
+    /// Set when the emulator stops: open connections close, as when a controller goes away.
+    shutdown: tokio::sync::watch::Sender<bool>,
 }
 
 impl Shared {
@@ -408,6 +410,7 @@ impl UrSim {
             controller: Mutex::new(controller),
             input_owners: Mutex::new(HashMap::new()),
             cycle: tokio::sync::watch::channel(0).0,
+            shutdown: tokio::sync::watch::channel(false).0,
         });
         let physics = {
             let shared = Arc::clone(&shared);
@@ -486,6 +489,7 @@ impl UrSim {
 
 impl Drop for UrSim {
     fn drop(&mut self) {
+        self.shared.shutdown.send_replace(true);
         for task in &self.tasks {
             task.abort();
         }
@@ -623,6 +627,7 @@ async fn serve_rtde(
     let mut next_recipe_id = 1u8;
     let mut streaming = false;
     let mut cycles = shared.cycle.subscribe();
+    let mut shutdown = shared.shutdown.subscribe();
     loop {
         let now_cycle = *cycles.borrow() as f64;
         tokio::select! {
@@ -654,6 +659,7 @@ async fn serve_rtde(
                     }
                 }
             }
+            _ = shutdown.changed() => return Ok(()),
             changed = cycles.changed(), if streaming => {
                 if changed.is_err() {
                     return Ok(()); // the controller stopped

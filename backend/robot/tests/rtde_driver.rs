@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use surgmoe_robot::driver::{ArmDriver as _, DriverError};
 use surgmoe_robot::registers::ProgramState;
-use surgmoe_robot::rtde_arm::{RtdeArm, RtdeConnectError};
+use surgmoe_robot::rtde_arm::{ReconnectPolicy, RtdeArm, RtdeConnectError};
 use surgmoe_robot::urscript::ServoParameters;
 use surgmoe_robot::ursim::{UrSim, UrSimConfig};
 use surgmoe_shared::message::RobotMode;
@@ -141,7 +141,7 @@ async fn a_protective_stop_is_reported_and_refuses_motion_until_reset() {
         })
     );
     assert!(
-        arm.reset_protective_stop().is_err(),
+        arm.acknowledge_stop().is_err(),
         "not while the controller is still stopped"
     );
     sim.unlock_protective_stop();
@@ -153,7 +153,7 @@ async fn a_protective_stop_is_reported_and_refuses_motion_until_reset() {
     ));
     let before = sim.snapshot().joints;
     assert_eq!(before, arm.state().joints);
-    arm.reset_protective_stop().unwrap();
+    arm.acknowledge_stop().unwrap();
     arm.servo(&target).unwrap();
     wait_for(&mut arm, "motion after reset", |s| {
         (s.arm.joints[0] - target[0]).abs() < 1e-6
@@ -183,6 +183,63 @@ async fn a_dropped_socket_stops_the_arm() {
         (stopped.joints[2] - target[2]).abs() > 0.5,
         "it stopped short of the target"
     );
+}
+
+#[tokio::test]
+async fn reconnecting_after_a_lost_controller_never_resumes_motion_by_itself() {
+    let sim = emulator().await;
+    let (rtde, secondary, dashboard) = (sim.rtde_addr, sim.secondary_addr, sim.dashboard_addr);
+    let mut arm = started(&sim).await;
+    wait_for(&mut arm, "the first package", |s| s.packages > 0).await;
+    let mut target = arm.state().joints;
+    target[0] += 0.05;
+    drop(sim); // the controller goes away
+    wait_for(&mut arm, "the disconnection", |s| {
+        s.arm.mode == RobotMode::Disconnected
+    })
+    .await;
+    assert!(arm.is_disconnected());
+    assert_eq!(arm.servo(&target), Err(DriverError::Disconnected));
+
+    // Nothing listens: the policy gives up with the connect error.
+    let quick = ReconnectPolicy {
+        attempts: 2,
+        initial_backoff: Duration::from_millis(10),
+        max_backoff: Duration::from_millis(20),
+    };
+    assert!(matches!(
+        arm.reconnect(&quick).await,
+        Err(RtdeConnectError::Upload { .. } | RtdeConnectError::Connect { .. })
+    ));
+
+    // The controller is back on the same ports.
+    let sim = UrSim::start(UrSimConfig {
+        rtde_bind: rtde,
+        secondary_bind: secondary,
+        dashboard_bind: dashboard,
+        ..UrSimConfig::default()
+    })
+    .await
+    .unwrap();
+    arm.reconnect(&ReconnectPolicy::default()).await.unwrap();
+    wait_for(&mut arm, "packages again", |s| s.packages > 0).await;
+    assert!(
+        matches!(arm.servo(&target), Err(DriverError::Stopped { .. })),
+        "latched"
+    );
+    let before = sim.snapshot().joints;
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    assert_eq!(
+        sim.snapshot().joints,
+        before,
+        "the arm holds after reconnecting"
+    );
+    arm.acknowledge_stop().unwrap();
+    arm.servo(&target).unwrap();
+    wait_for(&mut arm, "motion after acknowledging", |s| {
+        (s.arm.joints[0] - target[0]).abs() < 1e-6
+    })
+    .await;
 }
 
 #[tokio::test]
