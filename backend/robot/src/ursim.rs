@@ -376,36 +376,9 @@ impl UrSim {
     /// Binds the RTDE port and starts the controller.
     pub async fn start(config: UrSimConfig) -> Result<UrSim, UrSimError> {
         let controller = Controller::new(config)?;
-        let listener = TcpListener::bind(config.rtde_bind)
-            .await
-            .map_err(|source| UrSimError::Bind {
-                addr: config.rtde_bind,
-                source,
-            })?;
-        let rtde_addr = listener.local_addr().map_err(|source| UrSimError::Bind {
-            addr: config.rtde_bind,
-            source,
-        })?;
-        let secondary = TcpListener::bind(config.secondary_bind)
-            .await
-            .map_err(|source| UrSimError::Bind {
-                addr: config.secondary_bind,
-                source,
-            })?;
-        let secondary_addr = secondary.local_addr().map_err(|source| UrSimError::Bind {
-            addr: config.secondary_bind,
-            source,
-        })?;
-        let dashboard = TcpListener::bind(config.dashboard_bind)
-            .await
-            .map_err(|source| UrSimError::Bind {
-                addr: config.dashboard_bind,
-                source,
-            })?;
-        let dashboard_addr = dashboard.local_addr().map_err(|source| UrSimError::Bind {
-            addr: config.dashboard_bind,
-            source,
-        })?;
+        let (listener, rtde_addr) = bind(config.rtde_bind).await?;
+        let (secondary, secondary_addr) = bind(config.secondary_bind).await?;
+        let (dashboard, dashboard_addr) = bind(config.dashboard_bind).await?;
         let shared = Arc::new(Shared {
             controller: Mutex::new(controller),
             input_owners: Mutex::new(HashMap::new()),
@@ -494,6 +467,18 @@ impl Drop for UrSim {
             task.abort();
         }
     }
+}
+
+/// Binds one of the emulator's ports; port 0 picks a free one, hence the returned address.
+async fn bind(addr: SocketAddr) -> Result<(TcpListener, SocketAddr), UrSimError> {
+    let bound = async {
+        let listener = TcpListener::bind(addr).await?;
+        let local = listener.local_addr()?;
+        Ok((listener, local))
+    };
+    bound
+        .await
+        .map_err(|source| UrSimError::Bind { addr, source })
 }
 
 /// Reads one script from a secondary-interface connection (the sender closes when done) and
