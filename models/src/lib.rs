@@ -1,9 +1,20 @@
-//! surgmoe-models: the MoE-ACT policy, its ACT baseline and the PhaseNet gating model.
-//!
-//! The network, training and dataset IO arrive with the model issue; the phase vocabulary they are
-//! trained on is fixed here already, so the number of experts can never drift from the protocol.
+//! surgmoe-models: the MoE-ACT policy, its ACT baseline and the PhaseNet gating model, their losses,
+//! checkpoints and inference API.
 
 use surgmoe_shared::{NUM_PHASES, Phase};
+
+pub mod act;
+pub mod backbone;
+pub mod config;
+pub mod error;
+pub mod heads;
+pub mod layers;
+pub mod params;
+pub mod position;
+pub mod rng;
+pub mod transformer;
+
+pub use error::{ModelError, Result};
 
 /// Number of experts in the phase-aware MoE block: one per task phase (H in the paper).
 pub const NUM_EXPERTS: usize = NUM_PHASES;

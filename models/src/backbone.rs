@@ -1,0 +1,195 @@
+//! ResNet-18 with frozen batch norm, returning the layer4 feature map (LeRobot's
+//! `IntermediateLayerGetter(return_layers={"layer4": ...})`; no avgpool, no fc).
+//!
+//! Frozen BN is `y = x * s + (b - mean * s)` with `s = w / sqrt(var + eps)`; it is folded into the
+//! convolution before it (weights scaled per output channel, BN shift as the conv bias). In training
+//! the fold is recomputed every forward pass so gradients reach the conv weights; at inference the
+//! folded weights are cached (`refresh_inference_cache` after the weights change).
+
+use candle_core::Tensor;
+
+use crate::error::Result;
+use crate::params::{Builder, Init};
+
+pub const BATCH_NORM_EPS: f64 = 1e-5;
+
+/// Spatial size after the backbone's five stride-2 stages (ceil at each, as torch's padding gives).
+pub fn output_size(input: usize) -> usize {
+    (0..5).fold(input, |size, _| size.div_ceil(2))
+}
+
+#[derive(Debug, Clone)]
+struct ConvBn {
+    weight: Tensor,
+    /// Per-output-channel BN scale, shaped (C, 1, 1, 1) for the weight fold.
+    scale: Tensor,
+    /// Per-output-channel BN shift, shaped (1, C, 1, 1).
+    shift: Tensor,
+    stride: usize,
+    padding: usize,
+    folded_weight: Tensor,
+}
+
+impl ConvBn {
+    fn new(
+        b: &mut Builder,
+        conv: &str,
+        bn: &str,
+        (in_c, out_c, kernel): (usize, usize, usize),
+        stride: usize,
+        padding: usize,
+    ) -> Result<Self> {
+        let weight = b.param(
+            &format!("{conv}.weight"),
+            &[out_c, in_c, kernel, kernel],
+            Init::KaimingNormalFanOut { fan_out: out_c * kernel * kernel },
+        )?;
+        let gamma = b.frozen(&format!("{bn}.weight"), &[out_c], Init::Constant(1.0))?;
+        let beta = b.frozen(&format!("{bn}.bias"), &[out_c], Init::Constant(0.0))?;
+        let mean = b.frozen(&format!("{bn}.running_mean"), &[out_c], Init::Constant(0.0))?;
+        let var = b.frozen(&format!("{bn}.running_var"), &[out_c], Init::Constant(1.0))?;
+        let scale = gamma.broadcast_div(&(var + BATCH_NORM_EPS)?.sqrt()?)?;
+        let shift = (beta - mean.mul(&scale)?)?;
+        let scale = scale.reshape((out_c, 1, 1, 1))?;
+        let shift = shift.reshape((1, out_c, 1, 1))?;
+        let folded_weight = weight.broadcast_mul(&scale)?.detach();
+        Ok(Self { weight, scale, shift, stride, padding, folded_weight })
+    }
+
+    fn forward(&self, x: &Tensor, training: bool) -> Result<Tensor> {
+        let weight = if training { self.weight.broadcast_mul(&self.scale)? } else { self.folded_weight.clone() };
+        let y = x.conv2d(&weight, self.padding, self.stride, 1, 1)?;
+        Ok(y.broadcast_add(&self.shift)?)
+    }
+
+    fn refresh(&mut self) -> Result<()> {
+        self.folded_weight = self.weight.broadcast_mul(&self.scale)?.detach();
+        Ok(())
+    }
+}
+
+#[derive(Debug, Clone)]
+struct BasicBlock {
+    conv1: ConvBn,
+    conv2: ConvBn,
+    downsample: Option<ConvBn>,
+}
+
+impl BasicBlock {
+    fn new(b: &mut Builder, name: &str, in_c: usize, out_c: usize, stride: usize) -> Result<Self> {
+        let conv1 = ConvBn::new(b, &format!("{name}.conv1"), &format!("{name}.bn1"), (in_c, out_c, 3), stride, 1)?;
+        let conv2 = ConvBn::new(b, &format!("{name}.conv2"), &format!("{name}.bn2"), (out_c, out_c, 3), 1, 1)?;
+        let downsample = if stride != 1 || in_c != out_c {
+            Some(ConvBn::new(
+                b,
+                &format!("{name}.downsample.0"),
+                &format!("{name}.downsample.1"),
+                (in_c, out_c, 1),
+                stride,
+                0,
+            )?)
+        } else {
+            None
+        };
+        Ok(Self { conv1, conv2, downsample })
+    }
+
+    fn forward(&self, x: &Tensor, training: bool) -> Result<Tensor> {
+        let y = self.conv1.forward(x, training)?.relu()?;
+        let y = self.conv2.forward(&y, training)?;
+        let shortcut = match &self.downsample {
+            Some(down) => down.forward(x, training)?,
+            None => x.clone(),
+        };
+        Ok((y + shortcut)?.relu()?)
+    }
+
+    fn convs_mut(&mut self) -> impl Iterator<Item = &mut ConvBn> {
+        [&mut self.conv1, &mut self.conv2].into_iter().chain(self.downsample.as_mut())
+    }
+}
+
+/// ResNet-18 trunk (conv1, bn1, relu, maxpool, layer1..layer4) at configurable widths.
+#[derive(Debug, Clone)]
+pub struct Backbone {
+    stem: ConvBn,
+    blocks: Vec<BasicBlock>,
+    out_channels: usize,
+}
+
+impl Backbone {
+    /// `name` is the prefix, e.g. `model.backbone`.
+    pub fn new(b: &mut Builder, name: &str, widths: [usize; 4]) -> Result<Self> {
+        let stem = ConvBn::new(b, &format!("{name}.conv1"), &format!("{name}.bn1"), (3, widths[0], 7), 2, 3)?;
+        let mut blocks = Vec::with_capacity(8);
+        let mut in_c = widths[0];
+        for (stage, &out_c) in widths.iter().enumerate() {
+            let stride = if stage == 0 { 1 } else { 2 };
+            blocks.push(BasicBlock::new(b, &format!("{name}.layer{}.0", stage + 1), in_c, out_c, stride)?);
+            blocks.push(BasicBlock::new(b, &format!("{name}.layer{}.1", stage + 1), out_c, out_c, 1)?);
+            in_c = out_c;
+        }
+        Ok(Self { stem, blocks, out_channels: widths[3] })
+    }
+
+    pub fn out_channels(&self) -> usize {
+        self.out_channels
+    }
+
+    /// (B, 3, H, W) normalised images -> (B, C4, ceil(H/32), ceil(W/32)).
+    pub fn forward(&self, images: &Tensor, training: bool) -> Result<Tensor> {
+        let x = self.stem.forward(images, training)?.relu()?;
+        // 3x3/2 max pool with padding 1: zero padding equals torch's -inf padding after a ReLU.
+        let x = x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?.max_pool2d_with_stride(3, 2)?;
+        let mut x = x;
+        for block in &self.blocks {
+            x = block.forward(&x, training)?;
+        }
+        Ok(x)
+    }
+
+    /// Re-folds batch norm into the conv weights after training changed them.
+    pub fn refresh_inference_cache(&mut self) -> Result<()> {
+        self.stem.refresh()?;
+        for block in &mut self.blocks {
+            for conv in block.convs_mut() {
+                conv.refresh()?;
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn output_sizes_follow_torch_rounding() {
+        assert_eq!(output_size(480), 15);
+        assert_eq!(output_size(640), 20);
+        assert_eq!(output_size(96), 3);
+        assert_eq!(output_size(240), 8);
+        assert_eq!(output_size(320), 10);
+    }
+
+    #[test]
+    fn feature_map_shape_and_fold_equals_unfolded() {
+        let dev = Device::Cpu;
+        let mut b = Builder::init(1, &dev);
+        let net = Backbone::new(&mut b, "model.backbone", [4, 8, 8, 16]).unwrap();
+        let store = b.finish().unwrap();
+        // 4 stages x 2 blocks x 2 convs + stem + 3 downsamples = 20 convs, each with 4 BN tensors.
+        assert_eq!(store.buffers().len(), 20 * 4);
+        assert!(store.params().contains_key("model.backbone.layer2.0.downsample.0.weight"));
+        assert!(!store.params().contains_key("model.backbone.layer1.0.downsample.0.weight"));
+        let x = Tensor::randn(0f32, 1.0, (2, 3, 70, 45), &dev).unwrap();
+        let y = net.forward(&x, false).unwrap();
+        assert_eq!(y.dims(), &[2, 16, output_size(70), output_size(45)]);
+        let y_train = net.forward(&x, true).unwrap();
+        let diff = (y - &y_train).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-5, "{diff}");
+        assert_eq!(y_train.dtype(), DType::F32);
+    }
+}

@@ -1,0 +1,107 @@
+//! LeRobot's post-norm `ACTEncoderLayer` and `ACTDecoderLayer` (pre_norm = False, ReLU).
+
+use candle_core::Tensor;
+
+use crate::config::ModelConfig;
+use crate::error::Result;
+use crate::layers::{LayerNorm, Linear, Mode, MultiHeadAttention, dropout};
+use crate::params::Builder;
+
+#[derive(Debug, Clone)]
+struct FeedForward {
+    linear1: Linear,
+    linear2: Linear,
+}
+
+impl FeedForward {
+    fn new(b: &mut Builder, name: &str, config: &ModelConfig, xavier: bool) -> Result<Self> {
+        Ok(Self {
+            linear1: Linear::new(b, &format!("{name}.linear1"), config.dim_model, config.dim_feedforward, xavier)?,
+            linear2: Linear::new(b, &format!("{name}.linear2"), config.dim_feedforward, config.dim_model, xavier)?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, p: f64, mode: &mut Mode) -> Result<Tensor> {
+        let hidden = dropout(&self.linear1.forward(x)?.relu()?, p, mode)?;
+        self.linear2.forward(&hidden)
+    }
+}
+
+/// `x = norm1(x + SelfAttn(x + pos, x + pos, x)); x = norm2(x + FFN(x))`.
+#[derive(Debug, Clone)]
+pub struct EncoderLayer {
+    self_attn: MultiHeadAttention,
+    ffn: FeedForward,
+    norm1: LayerNorm,
+    norm2: LayerNorm,
+    dropout: f64,
+}
+
+impl EncoderLayer {
+    pub fn new(b: &mut Builder, name: &str, config: &ModelConfig, xavier: bool) -> Result<Self> {
+        let d = config.dim_model;
+        Ok(Self {
+            self_attn: MultiHeadAttention::new(b, &format!("{name}.self_attn"), d, config.n_heads, config.dropout, xavier)?,
+            ffn: FeedForward::new(b, name, config, xavier)?,
+            norm1: LayerNorm::new(b, &format!("{name}.norm1"), d)?,
+            norm2: LayerNorm::new(b, &format!("{name}.norm2"), d)?,
+            dropout: config.dropout,
+        })
+    }
+
+    /// x, pos: (B, S, D) (pos may broadcast over B); `key_padding` (B, S), 1.0 = padding.
+    pub fn forward(&self, x: &Tensor, pos: &Tensor, key_padding: Option<&Tensor>, mode: &mut Mode) -> Result<Tensor> {
+        let qk = x.broadcast_add(pos)?;
+        let attended = self.self_attn.forward(&qk, &qk, x, key_padding, mode)?;
+        let x = self.norm1.forward(&(x + dropout(&attended, self.dropout, mode)?)?, mode.training)?;
+        let fed = self.ffn.forward(&x, self.dropout, mode)?;
+        self.norm2.forward(&(&x + dropout(&fed, self.dropout, mode)?)?, mode.training)
+    }
+}
+
+/// Self-attention over the queries (query embedding on q and k), cross-attention to the encoder
+/// memory (query embedding on q, memory embedding on k, raw memory as v), then the FFN.
+#[derive(Debug, Clone)]
+pub struct DecoderLayer {
+    self_attn: MultiHeadAttention,
+    cross_attn: MultiHeadAttention,
+    ffn: FeedForward,
+    norm1: LayerNorm,
+    norm2: LayerNorm,
+    norm3: LayerNorm,
+    dropout: f64,
+}
+
+impl DecoderLayer {
+    pub fn new(b: &mut Builder, name: &str, config: &ModelConfig) -> Result<Self> {
+        let d = config.dim_model;
+        Ok(Self {
+            self_attn: MultiHeadAttention::new(b, &format!("{name}.self_attn"), d, config.n_heads, config.dropout, true)?,
+            cross_attn: MultiHeadAttention::new(b, &format!("{name}.multihead_attn"), d, config.n_heads, config.dropout, true)?,
+            ffn: FeedForward::new(b, name, config, true)?,
+            norm1: LayerNorm::new(b, &format!("{name}.norm1"), d)?,
+            norm2: LayerNorm::new(b, &format!("{name}.norm2"), d)?,
+            norm3: LayerNorm::new(b, &format!("{name}.norm3"), d)?,
+            dropout: config.dropout,
+        })
+    }
+
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        memory: &Tensor,
+        query_pos: &Tensor,
+        memory_pos: &Tensor,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
+        let qk = x.broadcast_add(query_pos)?;
+        let attended = self.self_attn.forward(&qk, &qk, x, None, mode)?;
+        let x = self.norm1.forward(&(x + dropout(&attended, self.dropout, mode)?)?, mode.training)?;
+        let q = x.broadcast_add(query_pos)?;
+        let k = memory.broadcast_add(memory_pos)?;
+        let crossed = self.cross_attn.forward(&q, &k, memory, None, mode)?;
+        let x = self.norm2.forward(&(&x + dropout(&crossed, self.dropout, mode)?)?, mode.training)?;
+        let fed = self.ffn.forward(&x, self.dropout, mode)?;
+        self.norm3.forward(&(&x + dropout(&fed, self.dropout, mode)?)?, mode.training)
+    }
+}
