@@ -47,6 +47,8 @@ pub struct HeadOutput {
     pub gate_probs: Option<Tensor>,
     /// Per-expert actions mu_{h,j}: (B, K, H, action_dim); MoE only.
     pub expert_actions: Option<Tensor>,
+    /// The gripper head's logit (B, K); ACT only (LeRobot's fourth action channel).
+    pub gripper_logit: Option<Tensor>,
 }
 
 #[derive(Debug, Clone)]
@@ -79,13 +81,17 @@ impl Head {
 
     pub fn forward(&self, hidden: &Tensor, training: bool) -> Result<HeadOutput> {
         match self {
-            Self::Act { action, gripper } => Ok(HeadOutput {
-                actions: action.forward(hidden)?,
-                gripper_prob: candle_nn::ops::sigmoid(&gripper.forward(hidden)?.squeeze(D::Minus1)?)?,
-                gate_logits: None,
-                gate_probs: None,
-                expert_actions: None,
-            }),
+            Self::Act { action, gripper } => {
+                let logit = gripper.forward(hidden)?.squeeze(D::Minus1)?;
+                Ok(HeadOutput {
+                    actions: action.forward(hidden)?,
+                    gripper_prob: candle_nn::ops::sigmoid(&logit)?,
+                    gate_logits: None,
+                    gate_probs: None,
+                    expert_actions: None,
+                    gripper_logit: Some(logit),
+                })
+            }
             Self::Moe { action_experts, gripper_experts, gate } => {
                 let gate_logits = gate.forward(hidden)?;
                 let gate_probs = softmax_last(&gate_logits, training)?;
@@ -103,6 +109,7 @@ impl Head {
                     gate_logits: Some(gate_logits),
                     gate_probs: Some(gate_probs),
                     expert_actions: Some(expert_actions),
+                    gripper_logit: None,
                 })
             }
         }
