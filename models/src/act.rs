@@ -76,11 +76,29 @@ impl ActModel {
         let backbone = Backbone::new(b, "model.backbone", config.backbone_widths)?;
         let c4 = backbone.out_channels();
         // A 1x1 conv is a linear map over channels; stored with torch's conv shape.
-        let proj_w = b.param("model.encoder_img_feat_input_proj.weight", &[d, c4, 1, 1], Init::TorchDefault { fan_in: c4 })?;
-        let proj_b = b.param("model.encoder_img_feat_input_proj.bias", &[d], Init::TorchDefault { fan_in: c4 })?;
-        let img_proj = Linear::from_tensors(proj_w.reshape((d, c4))?, Some(proj_b));
-        let latent_proj = Linear::new(b, "model.encoder_latent_input_proj", config.latent_dim, d, false)?;
-        let latent_pos = b.param("model.encoder_1d_feature_pos_embed.weight", &[1, d], Init::StandardNormal)?;
+        let proj_w = b.param(
+            "model.encoder_img_feat_input_proj.weight",
+            &[d, c4, 1, 1],
+            Init::TorchDefault { fan_in: c4 },
+        )?;
+        let proj_b = b.param(
+            "model.encoder_img_feat_input_proj.bias",
+            &[d],
+            Init::TorchDefault { fan_in: c4 },
+        )?;
+        let img_proj = Linear::from_tensors(b, proj_w.reshape((d, c4))?, Some(proj_b))?;
+        let latent_proj = Linear::new(
+            b,
+            "model.encoder_latent_input_proj",
+            config.latent_dim,
+            d,
+            false,
+        )?;
+        let latent_pos = b.param(
+            "model.encoder_1d_feature_pos_embed.weight",
+            &[1, d],
+            Init::StandardNormal,
+        )?;
         let encoder = (0..config.n_encoder_layers)
             .map(|i| EncoderLayer::new(b, &format!("model.encoder.layers.{i}"), config, true))
             .collect::<Result<Vec<_>>>()?;
@@ -88,16 +106,47 @@ impl ActModel {
             .map(|i| DecoderLayer::new(b, &format!("model.decoder.layers.{i}"), config))
             .collect::<Result<Vec<_>>>()?;
         let decoder_norm = LayerNorm::new(b, "model.decoder.norm", d)?;
-        let decoder_pos = b.param("model.decoder_pos_embed.weight", &[k, d], Init::StandardNormal)?;
+        let decoder_pos = b.param(
+            "model.decoder_pos_embed.weight",
+            &[k, d],
+            Init::StandardNormal,
+        )?;
         let vae = if config.use_vae {
-            let cls = b.param("model.vae_encoder_cls_embed.weight", &[1, d], Init::StandardNormal)?;
-            let action_proj = Linear::new(b, "model.vae_encoder_action_input_proj", config.vae_action_dim(), d, false)?;
+            let cls = b.param(
+                "model.vae_encoder_cls_embed.weight",
+                &[1, d],
+                Init::StandardNormal,
+            )?;
+            let action_proj = Linear::new(
+                b,
+                "model.vae_encoder_action_input_proj",
+                config.vae_action_dim(),
+                d,
+                false,
+            )?;
             let layers = (0..config.n_vae_encoder_layers)
-                .map(|i| EncoderLayer::new(b, &format!("model.vae_encoder.layers.{i}"), config, false))
+                .map(|i| {
+                    EncoderLayer::new(b, &format!("model.vae_encoder.layers.{i}"), config, false)
+                })
                 .collect::<Result<Vec<_>>>()?;
-            let latent_out = Linear::new(b, "model.vae_encoder_latent_output_proj", d, 2 * config.latent_dim, false)?;
-            let pos = b.computed_buffer("model.vae_encoder_pos_enc", position::sine_1d(k + 1, d, &device)?.unsqueeze(0)?)?;
-            Some(VaeEncoder { cls, action_proj, layers, latent_out, pos })
+            let latent_out = Linear::new(
+                b,
+                "model.vae_encoder_latent_output_proj",
+                d,
+                2 * config.latent_dim,
+                false,
+            )?;
+            let pos = b.computed_buffer(
+                "model.vae_encoder_pos_enc",
+                position::sine_1d(k + 1, d, &device)?.unsqueeze(0)?,
+            )?;
+            Some(VaeEncoder {
+                cls,
+                action_proj,
+                layers,
+                latent_out,
+                pos,
+            })
         } else {
             None
         };
@@ -126,11 +175,30 @@ impl ActModel {
         })
     }
 
-    /// A randomly initialised model and its tensors.
-    pub fn init(config: &ModelConfig, seed: u64, device: &candle_core::Device) -> Result<(Self, ParamStore)> {
+    /// An inference copy of a model's current parameters (fast layouts precomputed).
+    pub fn snapshot(config: &ModelConfig, store: &ParamStore) -> Result<Self> {
+        let device = candle_core::Device::Cpu;
+        let mut b = Builder::load(store.tensors(), &device).for_inference();
+        let model = Self::build(config, &mut b)?;
+        b.finish().map_err(|problems| ModelError::TensorMismatch {
+            path: "<snapshot>".into(),
+            problems,
+        })?;
+        Ok(model)
+    }
+
+    /// A randomly initialised model (for training) and its tensors.
+    pub fn init(
+        config: &ModelConfig,
+        seed: u64,
+        device: &candle_core::Device,
+    ) -> Result<(Self, ParamStore)> {
         let mut b = Builder::init(seed, device);
         let model = Self::build(config, &mut b)?;
-        let store = b.finish().map_err(|problems| ModelError::TensorMismatch { path: "<init>".into(), problems })?;
+        let store = b.finish().map_err(|problems| ModelError::TensorMismatch {
+            path: "<init>".into(),
+            problems,
+        })?;
         Ok((model, store))
     }
 
@@ -138,14 +206,11 @@ impl ActModel {
         &self.config
     }
 
-    /// Must follow every optimiser step before inference (re-folds batch norm into the convs).
-    pub fn refresh_inference_cache(&mut self) -> Result<()> {
-        self.backbone.refresh_inference_cache()
-    }
-
     /// Images in [0, 1], (B, 3, H, W) per eye -> MEAN_STD normalised, as LeRobot's preprocessor.
     pub fn normalize_images(&self, images: &Tensor) -> Result<Tensor> {
-        Ok(images.broadcast_sub(&self.image_mean)?.broadcast_div(&self.image_std)?)
+        Ok(images
+            .broadcast_sub(&self.image_mean)?
+            .broadcast_div(&self.image_std)?)
     }
 
     fn check_images(&self, left: &Tensor, right: &Tensor) -> Result<()> {
@@ -162,20 +227,33 @@ impl ActModel {
             }
         }
         if left.dims()[0] != right.dims()[0] {
-            return Err(ModelError::InvalidInput("left and right batches differ in size".into()));
+            return Err(ModelError::InvalidInput(
+                "left and right batches differ in size".into(),
+            ));
         }
         Ok(())
     }
 
     fn posterior(&self, target: &ChunkTarget, mode: &mut Mode) -> Result<Option<(Tensor, Tensor)>> {
-        let Some(vae) = &self.vae else { return Ok(None) };
+        let Some(vae) = &self.vae else {
+            return Ok(None);
+        };
         let batch = target.actions.dims()[0];
         let d = self.config.dim_model;
-        let action = Tensor::cat(&[&target.actions, &target.gripper.unsqueeze(D::Minus1)?], D::Minus1)?;
+        let action = Tensor::cat(
+            &[&target.actions, &target.gripper.unsqueeze(D::Minus1)?],
+            D::Minus1,
+        )?;
         let action_tokens = vae.action_proj.forward(&action)?;
         let cls = vae.cls.unsqueeze(0)?.broadcast_as((batch, 1, d))?;
         let mut x = Tensor::cat(&[&cls, &action_tokens], 1)?;
-        let pad = Tensor::cat(&[&Tensor::zeros((batch, 1), DType::F32, x.device())?, &target.is_pad], 1)?;
+        let pad = Tensor::cat(
+            &[
+                &Tensor::zeros((batch, 1), DType::F32, x.device())?,
+                &target.is_pad,
+            ],
+            1,
+        )?;
         for layer in &vae.layers {
             x = layer.forward(&x, &vae.pos, Some(&pad), mode)?;
         }
@@ -185,7 +263,13 @@ impl ActModel {
     }
 
     /// Normalised images (B, 3, H, W) per eye; `target` drives the posterior in training.
-    pub fn forward(&self, left: &Tensor, right: &Tensor, target: Option<&ChunkTarget>, mode: &mut Mode) -> Result<ModelOutput> {
+    pub fn forward(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        target: Option<&ChunkTarget>,
+        mode: &mut Mode,
+    ) -> Result<ModelOutput> {
         self.check_images(left, right)?;
         let batch = left.dims()[0];
         let d = self.config.dim_model;
@@ -196,7 +280,8 @@ impl ActModel {
         };
         let z = match &posterior {
             Some((mu, log_var)) => {
-                let noise = Tensor::from_vec(mode.rng.normal_vec(batch * l, 1.0), (batch, l), mu.device())?;
+                let noise =
+                    Tensor::from_vec(mode.rng.normal_vec(batch * l, 1.0), (batch, l), mu.device())?;
                 (mu + (log_var * 0.5)?.exp()?.mul(&noise)?)?
             }
             None => Tensor::zeros((batch, l), DType::F32, left.device())?,
@@ -222,7 +307,10 @@ impl ActModel {
             x = layer.forward(&x, &memory, &query_pos, &memory_pos, mode)?;
         }
         let hidden = self.decoder_norm.forward(&x, mode.training)?;
-        Ok(ModelOutput { head: self.head.forward(&hidden, mode.training)?, posterior })
+        Ok(ModelOutput {
+            head: self.head.forward(&hidden, mode.training)?,
+            posterior,
+        })
     }
 }
 
@@ -235,8 +323,12 @@ mod tests {
     fn images(config: &ModelConfig, batch: usize, seed: u64) -> Tensor {
         let mut rng = crate::rng::Rng::new(seed);
         let n = batch * 3 * config.image_height * config.image_width;
-        Tensor::from_vec(rng.uniform_vec(n, 0.0, 1.0), (batch, 3, config.image_height, config.image_width), &Device::Cpu)
-            .unwrap()
+        Tensor::from_vec(
+            rng.uniform_vec(n, 0.0, 1.0),
+            (batch, 3, config.image_height, config.image_width),
+            &Device::Cpu,
+        )
+        .unwrap()
     }
 
     #[test]
@@ -246,7 +338,9 @@ mod tests {
             let (model, store) = ActModel::init(&config, 5, &Device::Cpu).unwrap();
             let left = model.normalize_images(&images(&config, 2, 1)).unwrap();
             let right = model.normalize_images(&images(&config, 2, 2)).unwrap();
-            let out = model.forward(&left, &right, None, &mut Mode::inference()).unwrap();
+            let out = model
+                .forward(&left, &right, None, &mut Mode::inference())
+                .unwrap();
             let k = config.chunk_size;
             assert_eq!(out.head.actions.dims(), &[2, k, 3]);
             assert_eq!(out.head.gripper_prob.dims(), &[2, k]);
@@ -262,7 +356,10 @@ mod tests {
                     assert!(store.params().contains_key("model.action_head.weight"));
                 }
             }
-            assert_eq!(store.buffers()["model.vae_encoder_pos_enc"].dims(), &[1, k + 1, config.dim_model]);
+            assert_eq!(
+                store.buffers()["model.vae_encoder_pos_enc"].dims(),
+                &[1, k + 1, config.dim_model]
+            );
         }
     }
 
@@ -280,14 +377,31 @@ mod tests {
         };
         let left = images(&config, 1, 3);
         let right = images(&config, 1, 4);
-        let out = model.forward(&left, &right, Some(&target), &mut Mode::training(1)).unwrap();
+        let out = model
+            .forward(&left, &right, Some(&target), &mut Mode::training(1))
+            .unwrap();
         let (mu, log_var) = out.posterior.unwrap();
         assert_eq!(mu.dims(), &[1, config.latent_dim]);
         assert_eq!(log_var.dims(), &[1, config.latent_dim]);
         // No camera embedding (as in LeRobot): swapping the eyes leaves the prediction unchanged.
-        let a = model.forward(&left, &right, None, &mut Mode::inference()).unwrap().head.actions;
-        let b = model.forward(&right, &left, None, &mut Mode::inference()).unwrap().head.actions;
-        let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let a = model
+            .forward(&left, &right, None, &mut Mode::inference())
+            .unwrap()
+            .head
+            .actions;
+        let b = model
+            .forward(&right, &left, None, &mut Mode::inference())
+            .unwrap()
+            .head
+            .actions;
+        let diff = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(diff < 1e-5, "{diff}");
     }
 
@@ -297,7 +411,13 @@ mod tests {
         let (model, _) = ActModel::init(&config, 1, &Device::Cpu).unwrap();
         let bad = Tensor::zeros((1, 3, 40, 64), DType::F32, &Device::Cpu).unwrap();
         let good = images(&config, 1, 1);
-        let err = model.forward(&bad, &good, None, &mut Mode::inference()).unwrap_err();
-        assert!(err.to_string().contains("left image batch has shape [1, 3, 40, 64]"), "{err}");
+        let err = model
+            .forward(&bad, &good, None, &mut Mode::inference())
+            .unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("left image batch has shape [1, 3, 40, 64]"),
+            "{err}"
+        );
     }
 }

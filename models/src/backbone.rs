@@ -3,8 +3,8 @@
 //!
 //! Frozen BN is `y = x * s + (b - mean * s)` with `s = w / sqrt(var + eps)`; it is folded into the
 //! convolution before it (weights scaled per output channel, BN shift as the conv bias). In training
-//! the fold is recomputed every forward pass so gradients reach the conv weights; at inference the
-//! folded weights are cached (`refresh_inference_cache` after the weights change).
+//! the fold is recomputed every forward pass so gradients reach the conv weights; a model built for
+//! inference caches the folded weights and runs the im2col convolution of `fastconv`.
 
 use candle_core::Tensor;
 
@@ -27,7 +27,9 @@ struct ConvBn {
     shift: Tensor,
     stride: usize,
     padding: usize,
-    folded_weight: Tensor,
+    kernel: usize,
+    /// Inference builders only: BN-folded weights as (O, C*k*k) for the im2col convolution.
+    folded_weight: Option<Tensor>,
 }
 
 impl ConvBn {
@@ -42,7 +44,9 @@ impl ConvBn {
         let weight = b.param(
             &format!("{conv}.weight"),
             &[out_c, in_c, kernel, kernel],
-            Init::KaimingNormalFanOut { fan_out: out_c * kernel * kernel },
+            Init::KaimingNormalFanOut {
+                fan_out: out_c * kernel * kernel,
+            },
         )?;
         let gamma = b.frozen(&format!("{bn}.weight"), &[out_c], Init::Constant(1.0))?;
         let beta = b.frozen(&format!("{bn}.bias"), &[out_c], Init::Constant(0.0))?;
@@ -52,19 +56,47 @@ impl ConvBn {
         let shift = (beta - mean.mul(&scale)?)?;
         let scale = scale.reshape((out_c, 1, 1, 1))?;
         let shift = shift.reshape((1, out_c, 1, 1))?;
-        let folded_weight = weight.broadcast_mul(&scale)?.detach();
-        Ok(Self { weight, scale, shift, stride, padding, folded_weight })
+        let folded_weight = if b.is_inference() {
+            Some(Self::fold(&weight, &scale)?)
+        } else {
+            None
+        };
+        Ok(Self {
+            weight,
+            scale,
+            shift,
+            stride,
+            padding,
+            kernel,
+            folded_weight,
+        })
+    }
+
+    fn fold(weight: &Tensor, scale: &Tensor) -> Result<Tensor> {
+        let out_c = weight.dims()[0];
+        Ok(weight
+            .broadcast_mul(scale)?
+            .detach()
+            .reshape((out_c, ()))?
+            .contiguous()?)
     }
 
     fn forward(&self, x: &Tensor, training: bool) -> Result<Tensor> {
-        let weight = if training { self.weight.broadcast_mul(&self.scale)? } else { self.folded_weight.clone() };
-        let y = x.conv2d(&weight, self.padding, self.stride, 1, 1)?;
-        Ok(y.broadcast_add(&self.shift)?)
-    }
-
-    fn refresh(&mut self) -> Result<()> {
-        self.folded_weight = self.weight.broadcast_mul(&self.scale)?.detach();
-        Ok(())
+        match &self.folded_weight {
+            Some(folded) if !training => crate::fastconv::conv2d(
+                x,
+                folded,
+                &self.shift,
+                self.kernel,
+                self.stride,
+                self.padding,
+            ),
+            _ => {
+                let weight = self.weight.broadcast_mul(&self.scale)?;
+                let y = x.conv2d(&weight, self.padding, self.stride, 1, 1)?;
+                Ok(y.broadcast_add(&self.shift)?)
+            }
+        }
     }
 }
 
@@ -77,8 +109,22 @@ struct BasicBlock {
 
 impl BasicBlock {
     fn new(b: &mut Builder, name: &str, in_c: usize, out_c: usize, stride: usize) -> Result<Self> {
-        let conv1 = ConvBn::new(b, &format!("{name}.conv1"), &format!("{name}.bn1"), (in_c, out_c, 3), stride, 1)?;
-        let conv2 = ConvBn::new(b, &format!("{name}.conv2"), &format!("{name}.bn2"), (out_c, out_c, 3), 1, 1)?;
+        let conv1 = ConvBn::new(
+            b,
+            &format!("{name}.conv1"),
+            &format!("{name}.bn1"),
+            (in_c, out_c, 3),
+            stride,
+            1,
+        )?;
+        let conv2 = ConvBn::new(
+            b,
+            &format!("{name}.conv2"),
+            &format!("{name}.bn2"),
+            (out_c, out_c, 3),
+            1,
+            1,
+        )?;
         let downsample = if stride != 1 || in_c != out_c {
             Some(ConvBn::new(
                 b,
@@ -91,7 +137,11 @@ impl BasicBlock {
         } else {
             None
         };
-        Ok(Self { conv1, conv2, downsample })
+        Ok(Self {
+            conv1,
+            conv2,
+            downsample,
+        })
     }
 
     fn forward(&self, x: &Tensor, training: bool) -> Result<Tensor> {
@@ -102,10 +152,6 @@ impl BasicBlock {
             None => x.clone(),
         };
         Ok((y + shortcut)?.relu()?)
-    }
-
-    fn convs_mut(&mut self) -> impl Iterator<Item = &mut ConvBn> {
-        [&mut self.conv1, &mut self.conv2].into_iter().chain(self.downsample.as_mut())
     }
 }
 
@@ -120,16 +166,39 @@ pub struct Backbone {
 impl Backbone {
     /// `name` is the prefix, e.g. `model.backbone`.
     pub fn new(b: &mut Builder, name: &str, widths: [usize; 4]) -> Result<Self> {
-        let stem = ConvBn::new(b, &format!("{name}.conv1"), &format!("{name}.bn1"), (3, widths[0], 7), 2, 3)?;
+        let stem = ConvBn::new(
+            b,
+            &format!("{name}.conv1"),
+            &format!("{name}.bn1"),
+            (3, widths[0], 7),
+            2,
+            3,
+        )?;
         let mut blocks = Vec::with_capacity(8);
         let mut in_c = widths[0];
         for (stage, &out_c) in widths.iter().enumerate() {
             let stride = if stage == 0 { 1 } else { 2 };
-            blocks.push(BasicBlock::new(b, &format!("{name}.layer{}.0", stage + 1), in_c, out_c, stride)?);
-            blocks.push(BasicBlock::new(b, &format!("{name}.layer{}.1", stage + 1), out_c, out_c, 1)?);
+            blocks.push(BasicBlock::new(
+                b,
+                &format!("{name}.layer{}.0", stage + 1),
+                in_c,
+                out_c,
+                stride,
+            )?);
+            blocks.push(BasicBlock::new(
+                b,
+                &format!("{name}.layer{}.1", stage + 1),
+                out_c,
+                out_c,
+                1,
+            )?);
             in_c = out_c;
         }
-        Ok(Self { stem, blocks, out_channels: widths[3] })
+        Ok(Self {
+            stem,
+            blocks,
+            out_channels: widths[3],
+        })
     }
 
     pub fn out_channels(&self) -> usize {
@@ -140,23 +209,15 @@ impl Backbone {
     pub fn forward(&self, images: &Tensor, training: bool) -> Result<Tensor> {
         let x = self.stem.forward(images, training)?.relu()?;
         // 3x3/2 max pool with padding 1: zero padding equals torch's -inf padding after a ReLU.
-        let x = x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?.max_pool2d_with_stride(3, 2)?;
+        let x = x
+            .pad_with_zeros(2, 1, 1)?
+            .pad_with_zeros(3, 1, 1)?
+            .max_pool2d_with_stride(3, 2)?;
         let mut x = x;
         for block in &self.blocks {
             x = block.forward(&x, training)?;
         }
         Ok(x)
-    }
-
-    /// Re-folds batch norm into the conv weights after training changed them.
-    pub fn refresh_inference_cache(&mut self) -> Result<()> {
-        self.stem.refresh()?;
-        for block in &mut self.blocks {
-            for conv in block.convs_mut() {
-                conv.refresh()?;
-            }
-        }
-        Ok(())
     }
 }
 
@@ -178,18 +239,42 @@ mod tests {
     fn feature_map_shape_and_fold_equals_unfolded() {
         let dev = Device::Cpu;
         let mut b = Builder::init(1, &dev);
-        let net = Backbone::new(&mut b, "model.backbone", [4, 8, 8, 16]).unwrap();
+        let trainable = Backbone::new(&mut b, "model.backbone", [4, 8, 8, 16]).unwrap();
         let store = b.finish().unwrap();
+        let mut b = Builder::load(store.tensors(), &dev).for_inference();
+        let net = Backbone::new(&mut b, "model.backbone", [4, 8, 8, 16]).unwrap();
         // 4 stages x 2 blocks x 2 convs + stem + 3 downsamples = 20 convs, each with 4 BN tensors.
         assert_eq!(store.buffers().len(), 20 * 4);
-        assert!(store.params().contains_key("model.backbone.layer2.0.downsample.0.weight"));
-        assert!(!store.params().contains_key("model.backbone.layer1.0.downsample.0.weight"));
+        assert!(
+            store
+                .params()
+                .contains_key("model.backbone.layer2.0.downsample.0.weight")
+        );
+        assert!(
+            !store
+                .params()
+                .contains_key("model.backbone.layer1.0.downsample.0.weight")
+        );
         let x = Tensor::randn(0f32, 1.0, (2, 3, 70, 45), &dev).unwrap();
         let y = net.forward(&x, false).unwrap();
         assert_eq!(y.dims(), &[2, 16, output_size(70), output_size(45)]);
-        let y_train = net.forward(&x, true).unwrap();
-        let diff = (y - &y_train).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-        assert!(diff < 1e-5, "{diff}");
+        let y_train = trainable.forward(&x, true).unwrap();
+        let diff = (y - &y_train)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let scale = y_train
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff <= 1e-5 * scale.max(1.0), "{diff} of {scale}");
         assert_eq!(y_train.dtype(), DType::F32);
     }
 }

@@ -48,9 +48,14 @@ impl Preset {
     }
 
     pub fn parse(name: &str) -> Result<Self, ModelError> {
-        Self::ALL.into_iter().find(|p| p.name() == name).ok_or_else(|| {
-            ModelError::InvalidConfig(format!("unknown preset {name:?} (expected paper, small or tiny)"))
-        })
+        Self::ALL
+            .into_iter()
+            .find(|p| p.name() == name)
+            .ok_or_else(|| {
+                ModelError::InvalidConfig(format!(
+                    "unknown preset {name:?} (expected paper, small or tiny)"
+                ))
+            })
     }
 }
 
@@ -66,7 +71,11 @@ pub struct ImageNormalization {
 impl ImageNormalization {
     /// LeRobot's IMAGENET_STATS (its default for every camera).
     pub fn imagenet() -> Self {
-        Self { mode: "mean_std".into(), mean: [0.485, 0.456, 0.406], std: [0.229, 0.224, 0.225] }
+        Self {
+            mode: "mean_std".into(),
+            mean: [0.485, 0.456, 0.406],
+            std: [0.229, 0.224, 0.225],
+        }
     }
 }
 
@@ -85,7 +94,12 @@ pub struct LossWeights {
 
 impl Default for LossWeights {
     fn default() -> Self {
-        Self { action_l1: 1.0, phase_ce: 1.0, gripper_bce: 1.0, kl: 10.0 }
+        Self {
+            action_l1: 1.0,
+            phase_ce: 1.0,
+            gripper_bce: 1.0,
+            kl: 10.0,
+        }
     }
 }
 
@@ -177,14 +191,18 @@ impl ModelConfig {
     /// Rejects configurations the network cannot be built from.
     pub fn validate(&self) -> Result<(), ModelError> {
         let fail = |why: String| Err(ModelError::InvalidConfig(why));
-        if self.dim_model == 0 || self.n_heads == 0 || self.dim_model % self.n_heads != 0 {
+        if self.dim_model == 0 || self.n_heads == 0 || !self.dim_model.is_multiple_of(self.n_heads)
+        {
             return fail(format!(
                 "dim_model {} must be a positive multiple of n_heads {}",
                 self.dim_model, self.n_heads
             ));
         }
-        if self.dim_model % 4 != 0 {
-            return fail(format!("dim_model {} must be divisible by 4 (2-D sine embedding)", self.dim_model));
+        if !self.dim_model.is_multiple_of(4) {
+            return fail(format!(
+                "dim_model {} must be divisible by 4 (2-D sine embedding)",
+                self.dim_model
+            ));
         }
         if self.chunk_size == 0 || self.latent_dim == 0 || self.action_dim == 0 {
             return fail("chunk_size, latent_dim and action_dim must be positive".into());
@@ -208,18 +226,30 @@ impl ModelConfig {
             return fail(format!("dropout {} is not in [0, 1)", self.dropout));
         }
         if self.phase_names.len() != surgmoe_shared::NUM_PHASES {
-            return fail(format!("{} phase names, expected {}", self.phase_names.len(), surgmoe_shared::NUM_PHASES));
+            return fail(format!(
+                "{} phase names, expected {}",
+                self.phase_names.len(),
+                surgmoe_shared::NUM_PHASES
+            ));
         }
         let norm = &self.image_normalization;
-        if norm.mode != "mean_std" || norm.std.iter().any(|s| !s.is_finite() || *s <= 0.0) || norm.mean.iter().any(|m| !m.is_finite()) {
-            return fail("image normalisation must be mean_std with finite means and positive stds".into());
+        if norm.mode != "mean_std"
+            || norm.std.iter().any(|s| !s.is_finite() || *s <= 0.0)
+            || norm.mean.iter().any(|m| !m.is_finite())
+        {
+            return fail(
+                "image normalisation must be mean_std with finite means and positive stds".into(),
+            );
         }
         Ok(())
     }
 
     /// Tokens per eye after the backbone (ceil at every stride-2 stage).
     pub fn feature_map_size(&self) -> (usize, usize) {
-        (crate::backbone::output_size(self.image_height), crate::backbone::output_size(self.image_width))
+        (
+            crate::backbone::output_size(self.image_height),
+            crate::backbone::output_size(self.image_width),
+        )
     }
 
     pub fn head_dim(&self) -> usize {

@@ -4,7 +4,9 @@
 //! from its name with the same formula, so no weights are committed.
 
 fn fnv1a32(name: &str) -> u32 {
-    name.bytes().fold(0x811C_9DC5u32, |h, b| (h ^ u32::from(b)).wrapping_mul(0x0100_0193))
+    name.bytes().fold(0x811C_9DC5u32, |h, b| {
+        (h ^ u32::from(b)).wrapping_mul(0x0100_0193)
+    })
 }
 
 /// u_i in [0, 1) for element i of the tensor called `name`.
@@ -12,7 +14,9 @@ pub fn hash_uniform(name: &str, n: usize) -> Vec<f64> {
     let seed = fnv1a32(name);
     (0..n)
         .map(|i| {
-            let mut x = ((i as u32).wrapping_add(1)).wrapping_mul(0x9E37_79B1).wrapping_add(seed);
+            let mut x = ((i as u32).wrapping_add(1))
+                .wrapping_mul(0x9E37_79B1)
+                .wrapping_add(seed);
             x ^= x >> 16;
             x = x.wrapping_mul(0x85EB_CA6B);
             x ^= x >> 13;

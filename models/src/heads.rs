@@ -53,8 +53,15 @@ pub struct HeadOutput {
 
 #[derive(Debug, Clone)]
 pub enum Head {
-    Moe { action_experts: Vec<Mlp>, gripper_experts: Vec<Linear>, gate: Mlp },
-    Act { action: Linear, gripper: Linear },
+    Moe {
+        action_experts: Vec<Mlp>,
+        gripper_experts: Vec<Linear>,
+        gate: Mlp,
+    },
+    Act {
+        action: Linear,
+        gripper: Linear,
+    },
 }
 
 impl Head {
@@ -70,7 +77,11 @@ impl Head {
                     .map(|h| Linear::new(b, &format!("model.moe.gripper_experts.{h}"), d, 1, false))
                     .collect::<Result<Vec<_>>>()?;
                 let gate = Mlp::new(b, "model.moe.gate", (d, d, NUM_EXPERTS))?;
-                Ok(Self::Moe { action_experts, gripper_experts, gate })
+                Ok(Self::Moe {
+                    action_experts,
+                    gripper_experts,
+                    gate,
+                })
             }
             Variant::Act => Ok(Self::Act {
                 action: Linear::new(b, "model.action_head", d, a, false)?,
@@ -92,17 +103,31 @@ impl Head {
                     gripper_logit: Some(logit),
                 })
             }
-            Self::Moe { action_experts, gripper_experts, gate } => {
+            Self::Moe {
+                action_experts,
+                gripper_experts,
+                gate,
+            } => {
                 let gate_logits = gate.forward(hidden)?;
                 let gate_probs = softmax_last(&gate_logits, training)?;
                 // (B, K, H, A): every expert's action for every step.
-                let mus = action_experts.iter().map(|e| e.forward(hidden)).collect::<Result<Vec<_>>>()?;
+                let mus = action_experts
+                    .iter()
+                    .map(|e| e.forward(hidden))
+                    .collect::<Result<Vec<_>>>()?;
                 let expert_actions = Tensor::stack(&mus, 2)?;
                 // (B, K, H): every expert's gripper logit.
-                let nus = gripper_experts.iter().map(|e| e.forward(hidden)).collect::<Result<Vec<_>>>()?;
+                let nus = gripper_experts
+                    .iter()
+                    .map(|e| e.forward(hidden))
+                    .collect::<Result<Vec<_>>>()?;
                 let expert_logits = Tensor::cat(&nus, D::Minus1)?;
-                let actions = expert_actions.broadcast_mul(&gate_probs.unsqueeze(D::Minus1)?)?.sum(2)?;
-                let gripper_prob = candle_nn::ops::sigmoid(&expert_logits)?.mul(&gate_probs)?.sum(D::Minus1)?;
+                let actions = expert_actions
+                    .broadcast_mul(&gate_probs.unsqueeze(D::Minus1)?)?
+                    .sum(2)?;
+                let gripper_prob = candle_nn::ops::sigmoid(&expert_logits)?
+                    .mul(&gate_probs)?
+                    .sum(D::Minus1)?;
                 Ok(HeadOutput {
                     actions,
                     gripper_prob,
@@ -133,15 +158,26 @@ mod tests {
         let out = head.forward(&hidden, false).unwrap();
         assert_eq!(out.actions.dims(), &[2, 3, 3]);
         assert_eq!(out.gripper_prob.dims(), &[2, 3]);
-        let Head::Moe { action_experts, gripper_experts, gate } = &head else { panic!("not MoE") };
+        let Head::Moe {
+            action_experts,
+            gripper_experts,
+            gate,
+        } = &head
+        else {
+            panic!("not MoE")
+        };
         let probs: Vec<Vec<Vec<f32>>> = out.gate_probs.unwrap().to_vec3().unwrap();
         let logits: Vec<Vec<Vec<f32>>> = gate.forward(&hidden).unwrap().to_vec3().unwrap();
         let actions: Vec<Vec<Vec<f32>>> = out.actions.to_vec3().unwrap();
         let grip: Vec<Vec<f32>> = out.gripper_prob.to_vec2().unwrap();
-        let mus: Vec<Vec<Vec<Vec<f32>>>> =
-            action_experts.iter().map(|e| e.forward(&hidden).unwrap().to_vec3().unwrap()).collect();
-        let nus: Vec<Vec<Vec<Vec<f32>>>> =
-            gripper_experts.iter().map(|e| e.forward(&hidden).unwrap().to_vec3().unwrap()).collect();
+        let mus: Vec<Vec<Vec<Vec<f32>>>> = action_experts
+            .iter()
+            .map(|e| e.forward(&hidden).unwrap().to_vec3().unwrap())
+            .collect();
+        let nus: Vec<Vec<Vec<Vec<f32>>>> = gripper_experts
+            .iter()
+            .map(|e| e.forward(&hidden).unwrap().to_vec3().unwrap())
+            .collect();
         for bi in 0..2 {
             for j in 0..3 {
                 let max = logits[bi][j].iter().cloned().fold(f32::MIN, f32::max);

@@ -14,13 +14,19 @@ use crate::error::Result;
 pub fn import_act_tensors(mut tensors: HashMap<String, Tensor>) -> Result<HashMap<String, Tensor>> {
     tensors.retain(|name, _| !(name.starts_with("normalize_") || name.starts_with("unnormalize_")));
     if !tensors.contains_key("model.gripper_head.weight")
-        && let (Some(w), Some(b)) = (tensors.remove("model.action_head.weight"), tensors.remove("model.action_head.bias"))
+        && let (Some(w), Some(b)) = (
+            tensors.remove("model.action_head.weight"),
+            tensors.remove("model.action_head.bias"),
+        )
     {
         let rows = w.dims()[0];
         if rows >= 2 {
             tensors.insert("model.action_head.weight".into(), w.narrow(0, 0, rows - 1)?);
             tensors.insert("model.action_head.bias".into(), b.narrow(0, 0, rows - 1)?);
-            tensors.insert("model.gripper_head.weight".into(), w.narrow(0, rows - 1, 1)?);
+            tensors.insert(
+                "model.gripper_head.weight".into(),
+                w.narrow(0, rows - 1, 1)?,
+            );
             tensors.insert("model.gripper_head.bias".into(), b.narrow(0, rows - 1, 1)?);
         } else {
             // Leave it for the loader to report as mis-shaped.

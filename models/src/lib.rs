@@ -5,14 +5,18 @@ use surgmoe_shared::{NUM_PHASES, Phase};
 
 pub mod act;
 pub mod backbone;
+pub mod checkpoint;
 pub mod config;
+pub mod ensemble;
 pub mod error;
+pub mod fastconv;
 pub mod hashinit;
 pub mod heads;
 pub mod layers;
 pub mod lerobot;
 pub mod loss;
 pub mod params;
+pub mod policy;
 pub mod position;
 pub mod rng;
 pub mod transformer;

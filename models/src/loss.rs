@@ -36,7 +36,9 @@ fn valid_mask(target: &ChunkTarget) -> Result<(Tensor, Tensor)> {
 pub fn action_l1(actions: &Tensor, target: &ChunkTarget) -> Result<Tensor> {
     let (valid, count) = valid_mask(target)?;
     let dims = actions.dims()[2] as f64;
-    let err = (actions - &target.actions)?.abs()?.broadcast_mul(&valid.unsqueeze(D::Minus1)?)?;
+    let err = (actions - &target.actions)?
+        .abs()?
+        .broadcast_mul(&valid.unsqueeze(D::Minus1)?)?;
     Ok(err.sum_all()?.broadcast_div(&(count * dims)?)?)
 }
 
@@ -44,8 +46,17 @@ pub fn action_l1(actions: &Tensor, target: &ChunkTarget) -> Result<Tensor> {
 pub fn phase_cross_entropy(gate_logits: &Tensor, target: &ChunkTarget) -> Result<Tensor> {
     let (valid, count) = valid_mask(target)?;
     let log_probs = candle_nn::ops::log_softmax(gate_logits, D::Minus1)?;
-    let picked = log_probs.gather(&target.phases.unsqueeze(D::Minus1)?.contiguous()?, D::Minus1)?.squeeze(D::Minus1)?;
-    Ok(picked.neg()?.mul(&valid)?.sum_all()?.broadcast_div(&count)?)
+    let picked = log_probs
+        .gather(
+            &target.phases.unsqueeze(D::Minus1)?.contiguous()?,
+            D::Minus1,
+        )?
+        .squeeze(D::Minus1)?;
+    Ok(picked
+        .neg()?
+        .mul(&valid)?
+        .sum_all()?
+        .broadcast_div(&count)?)
 }
 
 /// Binary cross-entropy of the mixture probability (B, K) against gripper commands in {0, 1}.
@@ -65,11 +76,19 @@ pub fn kl_divergence(mu: &Tensor, log_var: &Tensor) -> Result<Tensor> {
 }
 
 /// The weighted sum of every term that applies to this output.
-pub fn chunk_loss(output: &ModelOutput, target: &ChunkTarget, weights: &LossWeights) -> Result<Losses> {
+pub fn chunk_loss(
+    output: &ModelOutput,
+    target: &ChunkTarget,
+    weights: &LossWeights,
+) -> Result<Losses> {
     let head = &output.head;
     let scalar = |t: &Tensor| -> Result<f32> {
         let v = t.to_scalar::<f32>()?;
-        if v.is_finite() { Ok(v) } else { Err(ModelError::NonFinite("the loss")) }
+        if v.is_finite() {
+            Ok(v)
+        } else {
+            Err(ModelError::NonFinite("the loss"))
+        }
     };
     let l1 = action_l1(&head.actions, target)?;
     let bce = gripper_bce(&head.gripper_prob, target)?;
@@ -90,7 +109,13 @@ pub fn chunk_loss(output: &ModelOutput, target: &ChunkTarget, weights: &LossWeig
         }
         None => None,
     };
-    Ok(Losses { action_l1: scalar(&l1)?, phase_ce, gripper_bce: scalar(&bce)?, kl, total })
+    Ok(Losses {
+        action_l1: scalar(&l1)?,
+        phase_ce,
+        gripper_bce: scalar(&bce)?,
+        kl,
+        total,
+    })
 }
 
 #[cfg(test)]
@@ -103,7 +128,11 @@ mod tests {
         let dev = Device::Cpu;
         ChunkTarget {
             // B = 1, K = 3, last step padded.
-            actions: Tensor::new(&[[[1f32, 0.0, -1.0], [0.5, 0.5, 0.5], [9.0, 9.0, 9.0]]], &dev).unwrap(),
+            actions: Tensor::new(
+                &[[[1f32, 0.0, -1.0], [0.5, 0.5, 0.5], [9.0, 9.0, 9.0]]],
+                &dev,
+            )
+            .unwrap(),
             gripper: Tensor::new(&[[1f32, 0.0, 1.0]], &dev).unwrap(),
             phases: Tensor::new(&[[1u32, 3, 0]], &dev).unwrap(),
             is_pad: Tensor::new(&[[0f32, 0.0, 1.0]], &dev).unwrap(),
@@ -116,7 +145,11 @@ mod tests {
 
     #[test]
     fn l1_is_the_mean_over_valid_entries() {
-        let pred = Tensor::new(&[[[0f32, 0.0, 0.0], [0.0, 1.0, 0.5], [0.0, 0.0, 0.0]]], &Device::Cpu).unwrap();
+        let pred = Tensor::new(
+            &[[[0f32, 0.0, 0.0], [0.0, 1.0, 0.5], [0.0, 0.0, 0.0]]],
+            &Device::Cpu,
+        )
+        .unwrap();
         // |1|+0+|-1| + 0.5+0.5+0 = 3 over 2 valid steps x 3 dims; the padded step's error of 27 is ignored.
         assert!((value(&action_l1(&pred, &target()).unwrap()) - 0.5).abs() < 1e-6);
     }
@@ -124,7 +157,11 @@ mod tests {
     #[test]
     fn cross_entropy_matches_hand_values() {
         let logits = Tensor::new(
-            &[[[0f32, 1.0, 0.0, 0.0, 0.0], [2.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 50.0]]],
+            &[[
+                [0f32, 1.0, 0.0, 0.0, 0.0],
+                [2.0, 0.0, 0.0, 0.0, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 50.0],
+            ]],
             &Device::Cpu,
         )
         .unwrap();
@@ -143,7 +180,10 @@ mod tests {
         let wrong = Tensor::new(&[[0.0f32, 1.0, 0.5]], &Device::Cpu).unwrap();
         let v = value(&gripper_bce(&wrong, &target()).unwrap());
         // Both valid steps are fully wrong: about ln(1 / eps) each (f32 rounds 1 - eps slightly).
-        assert!(v.is_finite() && (v - (1.0 / BCE_EPS).ln()).abs() < 0.2, "{v}");
+        assert!(
+            v.is_finite() && (v - (1.0 / BCE_EPS).ln()).abs() < 0.2,
+            "{v}"
+        );
     }
 
     #[test]
@@ -154,7 +194,10 @@ mod tests {
         let e = std::f64::consts::E;
         let sample1 = -0.5 * ((1.0 - 1.0 - 1.0) + (1.0 + 1.0 - 0.0 - e));
         let sample2 = -0.5 * ((1.0 - 1.0 - 0.0 - 1.0 / e) + (1.0 + 0.0 - 4.0 - 1.0));
-        assert!((value(&kl_divergence(&mu, &log_var).unwrap()) - (sample1 + sample2) / 2.0).abs() < 1e-5);
+        assert!(
+            (value(&kl_divergence(&mu, &log_var).unwrap()) - (sample1 + sample2) / 2.0).abs()
+                < 1e-5
+        );
         // At the prior the KL is zero.
         let zeros = Tensor::zeros((3, 4), DType::F32, &dev).unwrap();
         assert!(value(&kl_divergence(&zeros, &zeros).unwrap()).abs() < 1e-7);
@@ -173,16 +216,28 @@ mod tests {
                 expert_actions: None,
                 gripper_logit: None,
             },
-            posterior: Some((Tensor::ones((1, 2), DType::F32, &dev).unwrap(), Tensor::zeros((1, 2), DType::F32, &dev).unwrap())),
+            posterior: Some((
+                Tensor::ones((1, 2), DType::F32, &dev).unwrap(),
+                Tensor::zeros((1, 2), DType::F32, &dev).unwrap(),
+            )),
         };
-        let weights = LossWeights { action_l1: 2.0, phase_ce: 3.0, gripper_bce: 5.0, kl: 7.0 };
+        let weights = LossWeights {
+            action_l1: 2.0,
+            phase_ce: 3.0,
+            gripper_bce: 5.0,
+            kl: 7.0,
+        };
         let losses = chunk_loss(&output, &target(), &weights).unwrap();
         let l1 = 3.5 / 6.0; // (2 + 1.5) / 6
         let ce = (5f64).ln();
         let bce = (2f64).ln();
         let kl = 1.0; // 0.5 * (1 + 1)
         let expected = 2.0 * l1 + 3.0 * ce + 5.0 * bce + 7.0 * kl;
-        assert!((value(&losses.total) - expected).abs() < 1e-4, "{} vs {expected}", value(&losses.total));
+        assert!(
+            (value(&losses.total) - expected).abs() < 1e-4,
+            "{} vs {expected}",
+            value(&losses.total)
+        );
         assert!((losses.phase_ce.unwrap() as f64 - ce).abs() < 1e-5);
         assert!((losses.kl.unwrap() as f64 - kl).abs() < 1e-6);
     }

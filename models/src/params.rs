@@ -15,11 +15,18 @@ use crate::rng::Rng;
 #[derive(Debug, Clone, Copy)]
 pub enum Init {
     /// U(-1/sqrt(fan_in), 1/sqrt(fan_in)): torch's default for Linear/Conv weights and biases.
-    TorchDefault { fan_in: usize },
+    TorchDefault {
+        fan_in: usize,
+    },
     /// Xavier/Glorot uniform: U(+-sqrt(6 / (fan_in + fan_out))).
-    XavierUniform { fan_in: usize, fan_out: usize },
+    XavierUniform {
+        fan_in: usize,
+        fan_out: usize,
+    },
     /// Kaiming normal, fan_out mode, ReLU gain: torchvision's ResNet conv init.
-    KaimingNormalFanOut { fan_out: usize },
+    KaimingNormalFanOut {
+        fan_out: usize,
+    },
     /// N(0, 1): torch's nn.Embedding.
     StandardNormal,
     Constant(f32),
@@ -45,7 +52,9 @@ impl ParamStore {
 
     /// The parameters an optimiser updates, as (name, var).
     pub fn trainable(&self) -> impl Iterator<Item = (&String, &Var)> {
-        self.params.iter().filter(|(name, _)| !self.frozen.contains(*name))
+        self.params
+            .iter()
+            .filter(|(name, _)| !self.frozen.contains(*name))
     }
 
     pub fn trainable_count(&self) -> usize {
@@ -65,8 +74,11 @@ impl ParamStore {
 
     /// Every tensor under its checkpoint name.
     pub fn tensors(&self) -> HashMap<String, Tensor> {
-        let mut all: HashMap<String, Tensor> =
-            self.params.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+        let mut all: HashMap<String, Tensor> = self
+            .params
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
         all.extend(self.buffers.iter().map(|(k, v)| (k.clone(), v.clone())));
         all
     }
@@ -74,7 +86,11 @@ impl ParamStore {
 
 enum Source {
     Init(Rng),
-    Load { tensors: HashMap<String, Tensor>, used: BTreeSet<String>, problems: Vec<TensorProblem> },
+    Load {
+        tensors: HashMap<String, Tensor>,
+        used: BTreeSet<String>,
+        problems: Vec<TensorProblem>,
+    },
 }
 
 /// Builds a model's tensors by name; one `Builder` per model construction.
@@ -82,25 +98,53 @@ pub struct Builder {
     device: Device,
     store: ParamStore,
     source: Source,
+    inference: bool,
 }
 
 impl std::fmt::Debug for Builder {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Builder").field("tensors", &(self.store.params.len() + self.store.buffers.len())).finish()
+        f.debug_struct("Builder")
+            .field(
+                "tensors",
+                &(self.store.params.len() + self.store.buffers.len()),
+            )
+            .finish()
     }
 }
 
 impl Builder {
     pub fn init(seed: u64, device: &Device) -> Self {
-        Self { device: device.clone(), store: ParamStore::default(), source: Source::Init(Rng::new(seed)) }
+        Self {
+            device: device.clone(),
+            store: ParamStore::default(),
+            source: Source::Init(Rng::new(seed)),
+            inference: false,
+        }
     }
 
     pub fn load(tensors: HashMap<String, Tensor>, device: &Device) -> Self {
         Self {
             device: device.clone(),
             store: ParamStore::default(),
-            source: Source::Load { tensors, used: BTreeSet::new(), problems: Vec::new() },
+            source: Source::Load {
+                tensors,
+                used: BTreeSet::new(),
+                problems: Vec::new(),
+            },
+            inference: false,
         }
+    }
+
+    /// Layers built from this builder precompute inference layouts (BN-folded convs, transposed
+    /// matrices). Those caches do not follow later changes to the parameters, so a model that is
+    /// trained must be built without this, and inference after training uses a fresh snapshot.
+    pub fn for_inference(mut self) -> Self {
+        self.inference = true;
+        self
+    }
+
+    pub fn is_inference(&self) -> bool {
+        self.inference
     }
 
     pub fn device(&self) -> &Device {
@@ -120,16 +164,25 @@ impl Builder {
                         let bound = (6.0 / (fan_in + fan_out).max(1) as f64).sqrt();
                         rng.uniform_vec(n, -bound, bound)
                     }
-                    Init::KaimingNormalFanOut { fan_out } => rng.normal_vec(n, (2.0 / fan_out.max(1) as f64).sqrt()),
+                    Init::KaimingNormalFanOut { fan_out } => {
+                        rng.normal_vec(n, (2.0 / fan_out.max(1) as f64).sqrt())
+                    }
                     Init::StandardNormal => rng.normal_vec(n, 1.0),
                     Init::Constant(value) => vec![value; n],
                 };
                 Ok(Tensor::from_vec(values, shape, &self.device)?)
             }
-            Source::Load { tensors, used, problems } => {
+            Source::Load {
+                tensors,
+                used,
+                problems,
+            } => {
                 let zeros = || Tensor::zeros(shape, DType::F32, &self.device);
                 let Some(found) = tensors.get(name) else {
-                    problems.push(TensorProblem::Missing { name: name.to_owned(), expected: shape.to_vec() });
+                    problems.push(TensorProblem::Missing {
+                        name: name.to_owned(),
+                        expected: shape.to_vec(),
+                    });
                     return Ok(zeros()?);
                 };
                 used.insert(name.to_owned());
@@ -142,7 +195,10 @@ impl Builder {
                     return Ok(zeros()?);
                 }
                 if found.dtype() != DType::F32 {
-                    problems.push(TensorProblem::NotF32 { name: name.to_owned(), dtype: format!("{:?}", found.dtype()) });
+                    problems.push(TensorProblem::NotF32 {
+                        name: name.to_owned(),
+                        dtype: format!("{:?}", found.dtype()),
+                    });
                     return Ok(zeros()?);
                 }
                 Ok(found.to_device(&self.device)?)
@@ -168,14 +224,24 @@ impl Builder {
 
     /// A buffer whose value is computed, stored in the checkpoint, and checked on load.
     pub fn computed_buffer(&mut self, name: &str, value: Tensor) -> Result<Tensor> {
-        if let Source::Load { tensors, used, problems } = &mut self.source {
+        if let Source::Load {
+            tensors,
+            used,
+            problems,
+        } = &mut self.source
+        {
             match tensors.get(name) {
-                None => problems.push(TensorProblem::Missing { name: name.to_owned(), expected: value.dims().to_vec() }),
-                Some(found) if found.dims() != value.dims() => problems.push(TensorProblem::Mismatched {
+                None => problems.push(TensorProblem::Missing {
                     name: name.to_owned(),
                     expected: value.dims().to_vec(),
-                    found: found.dims().to_vec(),
                 }),
+                Some(found) if found.dims() != value.dims() => {
+                    problems.push(TensorProblem::Mismatched {
+                        name: name.to_owned(),
+                        expected: value.dims().to_vec(),
+                        found: found.dims().to_vec(),
+                    });
+                }
                 Some(_) => {}
             }
             used.insert(name.to_owned());
@@ -193,15 +259,26 @@ impl Builder {
     pub fn finish(self) -> std::result::Result<ParamStore, Vec<TensorProblem>> {
         match self.source {
             Source::Init(_) => Ok(self.store),
-            Source::Load { tensors, used, mut problems } => {
+            Source::Load {
+                tensors,
+                used,
+                mut problems,
+            } => {
                 let mut unexpected: Vec<TensorProblem> = tensors
                     .iter()
                     .filter(|(name, _)| !used.contains(*name))
-                    .map(|(name, t)| TensorProblem::Unexpected { name: name.clone(), found: t.dims().to_vec() })
+                    .map(|(name, t)| TensorProblem::Unexpected {
+                        name: name.clone(),
+                        found: t.dims().to_vec(),
+                    })
                     .collect();
                 unexpected.sort_by(|a, b| format!("{a}").cmp(&format!("{b}")));
                 problems.extend(unexpected);
-                if problems.is_empty() { Ok(self.store) } else { Err(problems) }
+                if problems.is_empty() {
+                    Ok(self.store)
+                } else {
+                    Err(problems)
+                }
             }
         }
     }

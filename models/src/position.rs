@@ -12,8 +12,9 @@ pub fn sine_2d(h: usize, w: usize, dim: usize, device: &Device) -> Result<Tensor
     let half = dim / 2;
     let two_pi = std::f32::consts::TAU;
     let eps = 1e-6f32;
-    let inverse_frequency: Vec<f32> =
-        (0..half).map(|j| 10000f32.powf((2 * (j / 2)) as f32 / half as f32)).collect();
+    let inverse_frequency: Vec<f32> = (0..half)
+        .map(|j| 10000f32.powf((2 * (j / 2)) as f32 / half as f32))
+        .collect();
     let mut table = vec![0f32; h * w * dim];
     for y in 0..h {
         let y_norm = (y + 1) as f32 / (h as f32 + eps) * two_pi;
@@ -22,7 +23,11 @@ pub fn sine_2d(h: usize, w: usize, dim: usize, device: &Device) -> Result<Tensor
             let row = &mut table[(y * w + x) * dim..(y * w + x + 1) * dim];
             for j in 0..half {
                 let (yv, xv) = (y_norm / inverse_frequency[j], x_norm / inverse_frequency[j]);
-                let (ye, xe) = if j % 2 == 0 { (yv.sin(), xv.sin()) } else { (yv.cos(), xv.cos()) };
+                let (ye, xe) = if j % 2 == 0 {
+                    (yv.sin(), xv.sin())
+                } else {
+                    (yv.cos(), xv.cos())
+                };
                 row[j] = ye;
                 row[half + j] = xe;
             }
@@ -59,7 +64,16 @@ mod tests {
         let y = 2.0 / (2.0 + 1e-6) * tau;
         let x = 3.0 / (3.0 + 1e-6) * tau;
         let f1 = 10000f32.powf(2.0 / 4.0);
-        let expected = [y.sin(), y.cos(), (y / f1).sin(), (y / f1).cos(), x.sin(), x.cos(), (x / f1).sin(), (x / f1).cos()];
+        let expected = [
+            y.sin(),
+            y.cos(),
+            (y / f1).sin(),
+            (y / f1).cos(),
+            x.sin(),
+            x.cos(),
+            (x / f1).sin(),
+            (x / f1).cos(),
+        ];
         for (a, e) in rows[5].iter().zip(expected) {
             assert!((a - e).abs() < 1e-6, "{a} vs {e}");
         }

@@ -11,7 +11,9 @@ pub struct Rng {
 
 impl Rng {
     pub fn new(seed: u64) -> Self {
-        Self { state: seed ^ 0x5EED_0F_5A_4D0E }
+        Self {
+            state: seed ^ 0x5EED_0F5A_4D0E,
+        }
     }
 
     /// A child stream, so that adding a draw in one place does not shift every later draw.
@@ -50,7 +52,9 @@ impl Rng {
     }
 
     pub fn uniform_vec(&mut self, n: usize, low: f64, high: f64) -> Vec<f32> {
-        (0..n).map(|_| self.uniform_range(low, high) as f32).collect()
+        (0..n)
+            .map(|_| self.uniform_range(low, high) as f32)
+            .collect()
     }
 
     pub fn normal_vec(&mut self, n: usize, std: f64) -> Vec<f32> {

@@ -16,8 +16,20 @@ struct FeedForward {
 impl FeedForward {
     fn new(b: &mut Builder, name: &str, config: &ModelConfig, xavier: bool) -> Result<Self> {
         Ok(Self {
-            linear1: Linear::new(b, &format!("{name}.linear1"), config.dim_model, config.dim_feedforward, xavier)?,
-            linear2: Linear::new(b, &format!("{name}.linear2"), config.dim_feedforward, config.dim_model, xavier)?,
+            linear1: Linear::new(
+                b,
+                &format!("{name}.linear1"),
+                config.dim_model,
+                config.dim_feedforward,
+                xavier,
+            )?,
+            linear2: Linear::new(
+                b,
+                &format!("{name}.linear2"),
+                config.dim_feedforward,
+                config.dim_model,
+                xavier,
+            )?,
         })
     }
 
@@ -41,7 +53,14 @@ impl EncoderLayer {
     pub fn new(b: &mut Builder, name: &str, config: &ModelConfig, xavier: bool) -> Result<Self> {
         let d = config.dim_model;
         Ok(Self {
-            self_attn: MultiHeadAttention::new(b, &format!("{name}.self_attn"), d, config.n_heads, config.dropout, xavier)?,
+            self_attn: MultiHeadAttention::new(
+                b,
+                &format!("{name}.self_attn"),
+                d,
+                config.n_heads,
+                config.dropout,
+                xavier,
+            )?,
             ffn: FeedForward::new(b, name, config, xavier)?,
             norm1: LayerNorm::new(b, &format!("{name}.norm1"), d)?,
             norm2: LayerNorm::new(b, &format!("{name}.norm2"), d)?,
@@ -50,12 +69,22 @@ impl EncoderLayer {
     }
 
     /// x, pos: (B, S, D) (pos may broadcast over B); `key_padding` (B, S), 1.0 = padding.
-    pub fn forward(&self, x: &Tensor, pos: &Tensor, key_padding: Option<&Tensor>, mode: &mut Mode) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        pos: &Tensor,
+        key_padding: Option<&Tensor>,
+        mode: &mut Mode,
+    ) -> Result<Tensor> {
         let qk = x.broadcast_add(pos)?;
         let attended = self.self_attn.forward(&qk, &qk, x, key_padding, mode)?;
-        let x = self.norm1.forward(&(x + dropout(&attended, self.dropout, mode)?)?, mode.training)?;
+        let x = self.norm1.forward(
+            &(x + dropout(&attended, self.dropout, mode)?)?,
+            mode.training,
+        )?;
         let fed = self.ffn.forward(&x, self.dropout, mode)?;
-        self.norm2.forward(&(&x + dropout(&fed, self.dropout, mode)?)?, mode.training)
+        self.norm2
+            .forward(&(&x + dropout(&fed, self.dropout, mode)?)?, mode.training)
     }
 }
 
@@ -76,8 +105,22 @@ impl DecoderLayer {
     pub fn new(b: &mut Builder, name: &str, config: &ModelConfig) -> Result<Self> {
         let d = config.dim_model;
         Ok(Self {
-            self_attn: MultiHeadAttention::new(b, &format!("{name}.self_attn"), d, config.n_heads, config.dropout, true)?,
-            cross_attn: MultiHeadAttention::new(b, &format!("{name}.multihead_attn"), d, config.n_heads, config.dropout, true)?,
+            self_attn: MultiHeadAttention::new(
+                b,
+                &format!("{name}.self_attn"),
+                d,
+                config.n_heads,
+                config.dropout,
+                true,
+            )?,
+            cross_attn: MultiHeadAttention::new(
+                b,
+                &format!("{name}.multihead_attn"),
+                d,
+                config.n_heads,
+                config.dropout,
+                true,
+            )?,
             ffn: FeedForward::new(b, name, config, true)?,
             norm1: LayerNorm::new(b, &format!("{name}.norm1"), d)?,
             norm2: LayerNorm::new(b, &format!("{name}.norm2"), d)?,
@@ -96,12 +139,19 @@ impl DecoderLayer {
     ) -> Result<Tensor> {
         let qk = x.broadcast_add(query_pos)?;
         let attended = self.self_attn.forward(&qk, &qk, x, None, mode)?;
-        let x = self.norm1.forward(&(x + dropout(&attended, self.dropout, mode)?)?, mode.training)?;
+        let x = self.norm1.forward(
+            &(x + dropout(&attended, self.dropout, mode)?)?,
+            mode.training,
+        )?;
         let q = x.broadcast_add(query_pos)?;
         let k = memory.broadcast_add(memory_pos)?;
         let crossed = self.cross_attn.forward(&q, &k, memory, None, mode)?;
-        let x = self.norm2.forward(&(&x + dropout(&crossed, self.dropout, mode)?)?, mode.training)?;
+        let x = self.norm2.forward(
+            &(&x + dropout(&crossed, self.dropout, mode)?)?,
+            mode.training,
+        )?;
         let fed = self.ffn.forward(&x, self.dropout, mode)?;
-        self.norm3.forward(&(&x + dropout(&fed, self.dropout, mode)?)?, mode.training)
+        self.norm3
+            .forward(&(&x + dropout(&fed, self.dropout, mode)?)?, mode.training)
     }
 }

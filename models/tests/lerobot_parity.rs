@@ -38,7 +38,11 @@ struct Fixture {
 
 #[test]
 fn act_baseline_reproduces_lerobot_act_chunk() {
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/lerobot_act_parity.json")).unwrap();
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/lerobot_act_parity.json"
+    ))
+    .unwrap();
     let fixture: Fixture = serde_json::from_str(&text).unwrap();
     let c = &fixture.config;
     let config = ModelConfig {
@@ -79,7 +83,8 @@ fn act_baseline_reproduces_lerobot_act_chunk() {
     let theirs: BTreeSet<&String> = fixture.tensor_names.iter().collect();
     assert_eq!(ours, theirs);
 
-    let mut builder = Builder::load(import_act_tensors(lerobot).unwrap(), &dev);
+    // The deployment path: BN folded into the convs, im2col convolution, transposed matrices.
+    let mut builder = Builder::load(import_act_tensors(lerobot).unwrap(), &dev).for_inference();
     let model = ActModel::build(&config, &mut builder).unwrap();
     let store = builder.finish().unwrap();
     // Frozen BN tensors are buffers on both sides, so the trainable counts agree exactly.
@@ -88,16 +93,33 @@ fn act_baseline_reproduces_lerobot_act_chunk() {
     let shape = (c.batch, 3, c.image_height, c.image_width);
     let n = c.batch * 3 * c.image_height * c.image_width;
     let eye = |name: &str| {
-        let raw: Vec<f32> = hash_uniform(name, n).into_iter().map(|u| u as f32).collect();
-        model.normalize_images(&Tensor::from_vec(raw, shape, &dev).unwrap()).unwrap()
+        let raw: Vec<f32> = hash_uniform(name, n)
+            .into_iter()
+            .map(|u| u as f32)
+            .collect();
+        model
+            .normalize_images(&Tensor::from_vec(raw, shape, &dev).unwrap())
+            .unwrap()
     };
-    let out = model.forward(&eye("input.left"), &eye("input.right"), None, &mut Mode::inference()).unwrap();
+    let out = model
+        .forward(
+            &eye("input.left"),
+            &eye("input.right"),
+            None,
+            &mut Mode::inference(),
+        )
+        .unwrap();
     let actions: Vec<Vec<Vec<f32>>> = out.head.actions.to_vec3().unwrap();
     let gripper: Vec<Vec<f32>> = out.head.gripper_logit.unwrap().to_vec2().unwrap();
     let mut max_err = 0f64;
     for (b, chunk) in fixture.actions.iter().enumerate() {
         for (j, step) in chunk.iter().enumerate() {
-            let ours = [actions[b][j][0], actions[b][j][1], actions[b][j][2], gripper[b][j]];
+            let ours = [
+                actions[b][j][0],
+                actions[b][j][1],
+                actions[b][j][2],
+                gripper[b][j],
+            ];
             for (o, t) in ours.iter().zip(step) {
                 max_err = max_err.max((f64::from(*o) - t).abs());
             }

@@ -10,6 +10,8 @@ use surgmoe_robot::calibration::{HandEyeInput, TrocarInput};
 use surgmoe_robot::ursim::{UrSim, UrSimConfig};
 use surgmoe_server::{ServeOptions, Server};
 
+mod model_commands;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "surgmoe",
@@ -48,6 +50,68 @@ enum Command {
     Calibrate {
         #[command(subcommand)]
         target: CalibrationTarget,
+    },
+    /// Inspect and create MoE-ACT / ACT checkpoints.
+    Models {
+        #[command(subcommand)]
+        command: ModelsCommand,
+    },
+    /// Predict one action chunk from a stereo pair; prints the prediction as JSON.
+    Infer {
+        /// Checkpoint directory (config.json, model.safetensors, normaliser stats).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Left-eye image (PNG or JPEG) at the model's input size.
+        #[arg(long)]
+        left: PathBuf,
+        /// Right-eye image.
+        #[arg(long)]
+        right: PathBuf,
+    },
+    /// Benchmarks that print measured numbers.
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum ModelsCommand {
+    /// Print the parameter count per block and in total.
+    Info {
+        /// paper, small or tiny.
+        #[arg(long, default_value = "paper")]
+        preset: String,
+        /// The ACT baseline instead of ACT + MoE.
+        #[arg(long)]
+        act: bool,
+    },
+    /// Write a randomly initialised checkpoint (LeRobot's init: Xavier inside the transformer).
+    Init {
+        #[arg(long, default_value = "small")]
+        preset: String,
+        #[arg(long)]
+        act: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum BenchCommand {
+    /// Latency of one stereo prediction (p50 / p99, Hz) on this CPU.
+    Infer {
+        #[arg(long, default_value = "small")]
+        preset: String,
+        #[arg(long)]
+        act: bool,
+        /// Benchmark this checkpoint instead of a randomly initialised preset.
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        #[arg(long, default_value_t = 50)]
+        iterations: usize,
     },
 }
 
@@ -103,6 +167,28 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             ..UrSimConfig::default()
         })),
         Command::Calibrate { target } => calibrate(&target),
+        Command::Models { command } => match command {
+            ModelsCommand::Info { preset, act } => model_commands::info(&preset, act),
+            ModelsCommand::Init {
+                preset,
+                act,
+                seed,
+                out,
+            } => model_commands::init(&preset, act, seed, &out),
+        },
+        Command::Infer {
+            checkpoint,
+            left,
+            right,
+        } => model_commands::infer(&checkpoint, &left, &right),
+        Command::Bench { command } => match command {
+            BenchCommand::Infer {
+                preset,
+                act,
+                checkpoint,
+                iterations,
+            } => model_commands::bench_infer(&preset, act, checkpoint, iterations),
+        },
     }
 }
 

@@ -1,0 +1,163 @@
+//! `surgmoe models ...`, `surgmoe infer` and `surgmoe bench infer`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context as _;
+use candle_core::Device;
+use surgmoe_models::act::ActModel;
+use surgmoe_models::checkpoint::{self, ActionStats};
+use surgmoe_models::config::{ModelConfig, Preset, Variant};
+use surgmoe_models::policy::{Policy, read_image};
+
+/// The paper's table 2 counts, for comparison in `models info`.
+const PAPER_ACT_PARAMS: f64 = 52.0e6;
+const PAPER_MOE_PARAMS: f64 = 53.3e6;
+
+pub fn variant(act: bool) -> Variant {
+    if act { Variant::Act } else { Variant::MoeAct }
+}
+
+pub fn preset_config(preset: &str, act: bool) -> anyhow::Result<ModelConfig> {
+    Ok(ModelConfig::preset(Preset::parse(preset)?, variant(act)))
+}
+
+pub fn info(preset: &str, act: bool) -> anyhow::Result<()> {
+    let config = preset_config(preset, act)?;
+    let (_, store) = ActModel::init(&config, 0, &Device::Cpu)?;
+    println!(
+        "{} preset {}: D {}, {} heads, FF {}, {} encoder / {} decoder / {} VAE layers, latent {}, chunk {}, input 2x{}x{}",
+        config.variant.name(),
+        config.preset.name(),
+        config.dim_model,
+        config.n_heads,
+        config.dim_feedforward,
+        config.n_encoder_layers,
+        config.n_decoder_layers,
+        config.n_vae_encoder_layers,
+        config.latent_dim,
+        config.chunk_size,
+        config.image_height,
+        config.image_width
+    );
+    for (block, count) in store.count_by_block() {
+        println!("  {block:<40} {count:>12}");
+    }
+    let total = store.trainable_count();
+    println!("  {:<40} {total:>12}", "total (trainable)");
+    let buffers: usize = store
+        .buffers()
+        .values()
+        .map(candle_core::Tensor::elem_count)
+        .sum();
+    println!(
+        "  {:<40} {buffers:>12}",
+        "buffers (frozen BN, VAE position table)"
+    );
+    if config.preset == Preset::Paper {
+        let paper = if act {
+            PAPER_ACT_PARAMS
+        } else {
+            PAPER_MOE_PARAMS
+        };
+        println!(
+            "  paper: {:.1} M; this model {:.2} M ({:+.2} %)",
+            paper / 1e6,
+            total as f64 / 1e6,
+            (total as f64 / paper - 1.0) * 100.0
+        );
+    }
+    Ok(())
+}
+
+pub fn init(preset: &str, act: bool, seed: u64, out: &Path) -> anyhow::Result<()> {
+    let config = preset_config(preset, act)?;
+    let (_, store) = ActModel::init(&config, seed, &Device::Cpu)?;
+    checkpoint::save(
+        out,
+        &config,
+        &store,
+        &ActionStats::identity(config.action_dim),
+    )?;
+    println!(
+        "wrote a randomly initialised {} {} checkpoint ({} parameters, seed {seed}) to {}",
+        config.preset.name(),
+        config.variant.name(),
+        store.trainable_count(),
+        out.display()
+    );
+    Ok(())
+}
+
+pub fn infer(checkpoint_dir: &Path, left: &Path, right: &Path) -> anyhow::Result<()> {
+    let policy = Policy::load(checkpoint_dir)?;
+    let (left, right) = (read_image(left)?, read_image(right)?);
+    let prediction = policy.predict(&left, &right)?;
+    println!("{}", serde_json::to_string(&prediction)?);
+    Ok(())
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    let index = ((sorted.len() as f64 - 1.0) * p).round() as usize;
+    sorted[index.min(sorted.len() - 1)]
+}
+
+pub fn bench_infer(
+    preset: &str,
+    act: bool,
+    checkpoint_dir: Option<PathBuf>,
+    iterations: usize,
+) -> anyhow::Result<()> {
+    let policy = match checkpoint_dir {
+        Some(dir) => Policy::load(&dir)?,
+        None => {
+            let config = preset_config(preset, act)?;
+            let (_, store) = ActModel::init(&config, 0, &Device::Cpu)?;
+            Policy::new(
+                ActModel::snapshot(&config, &store)?,
+                ActionStats::identity(config.action_dim),
+            )?
+        }
+    };
+    let config = policy.config().clone();
+    let (w, h) = (config.image_width as u32, config.image_height as u32);
+    let left = image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([(x % 251) as u8, (y % 241) as u8, ((x + y) % 239) as u8])
+    });
+    let right = image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([(y % 251) as u8, (x % 241) as u8, ((x * y) % 239) as u8])
+    });
+    for _ in 0..3 {
+        policy
+            .predict(&left, &right)
+            .context("warm-up prediction failed")?;
+    }
+    let mut times = Vec::with_capacity(iterations);
+    let started = Instant::now();
+    for _ in 0..iterations.max(1) {
+        let t = Instant::now();
+        policy.predict(&left, &right)?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let wall = started.elapsed().as_secs_f64();
+    times.sort_by(f64::total_cmp);
+    let mean = times.iter().sum::<f64>() / times.len() as f64;
+    let threads = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
+    println!(
+        "bench infer: {} {} 2x{}x{} chunk {}, {} iterations on {threads} threads",
+        config.preset.name(),
+        config.variant.name(),
+        config.image_height,
+        config.image_width,
+        config.chunk_size,
+        times.len()
+    );
+    println!(
+        "  latency p50 {:.2} ms  p99 {:.2} ms  mean {mean:.2} ms  ->  {:.1} Hz (p50), {:.1} Hz (sustained)",
+        percentile(&times, 0.5),
+        percentile(&times, 0.99),
+        1e3 / percentile(&times, 0.5),
+        times.len() as f64 / wall
+    );
+    Ok(())
+}

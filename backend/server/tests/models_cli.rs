@@ -1,0 +1,152 @@
+//! `surgmoe models info|init`, `surgmoe infer` on real files, and their errors.
+#![allow(
+    clippy::unwrap_used,
+    reason = "test helpers fail the test on setup errors"
+)]
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn surgmoe(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_surgmoe"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .env("RUST_BACKTRACE", "1")
+        .output()
+        .expect("the surgmoe binary runs")
+}
+
+fn stdout(output: &Output) -> String {
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    String::from_utf8_lossy(&output.stdout).into_owned()
+}
+
+fn total(text: &str) -> f64 {
+    let line = text
+        .lines()
+        .find(|l| l.contains("total (trainable)"))
+        .unwrap();
+    line.split_whitespace().last().unwrap().parse().unwrap()
+}
+
+#[test]
+fn paper_preset_parameter_counts_are_within_two_percent_of_the_paper() {
+    let moe = total(&stdout(&surgmoe(&["models", "info", "--preset", "paper"])));
+    let act = total(&stdout(&surgmoe(&[
+        "models", "info", "--preset", "paper", "--act",
+    ])));
+    assert!((moe / 53.3e6 - 1.0).abs() < 0.02, "ACT+MoE {moe}");
+    assert!((act / 52.0e6 - 1.0).abs() < 0.02, "ACT {act}");
+    // LeRobot's own ACT at the same sizes (vision only, action 4) has exactly this many.
+    assert_eq!(act, 51_587_460.0);
+}
+
+fn write_png(path: &Path, width: u32, height: u32, seed: u8) {
+    let img = image::RgbImage::from_fn(width, height, |x, y| {
+        image::Rgb([
+            (x as u8).wrapping_mul(seed),
+            (y as u8).wrapping_add(seed),
+            seed,
+        ])
+    });
+    img.save(path).unwrap();
+}
+
+#[test]
+fn init_then_infer_prints_a_full_prediction() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("ckpt");
+    let ckpt_s = ckpt.to_string_lossy().into_owned();
+    let out = stdout(&surgmoe(&[
+        "models", "init", "--preset", "tiny", "--seed", "3", "--out", &ckpt_s,
+    ]));
+    assert!(out.contains("tiny moe_act"), "{out}");
+    for file in [
+        "config.json",
+        "model.safetensors",
+        "policy_preprocessor_step_3_normalizer_processor.safetensors",
+    ] {
+        assert!(ckpt.join(file).is_file(), "{file}");
+    }
+    let (left, right) = (dir.path().join("l.png"), dir.path().join("r.png"));
+    write_png(&left, 64, 64, 3);
+    write_png(&right, 64, 64, 7);
+    let json = stdout(&surgmoe(&[
+        "infer",
+        "--checkpoint",
+        &ckpt_s,
+        "--left",
+        &left.to_string_lossy(),
+        "--right",
+        &right.to_string_lossy(),
+    ]));
+    let value: serde_json::Value = serde_json::from_str(json.trim()).unwrap();
+    assert_eq!(value["actions"].as_array().unwrap().len(), 5);
+    assert_eq!(value["actions"][0].as_array().unwrap().len(), 3);
+    assert_eq!(value["gripper"].as_array().unwrap().len(), 5);
+    let phases = value["phases"].as_array().unwrap();
+    assert_eq!(phases.len(), 5);
+    let sum: f64 = phases[0]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p.as_f64().unwrap())
+        .sum();
+    assert!((sum - 1.0).abs() < 1e-4);
+    assert!(value["latency_ms"].as_f64().unwrap() > 0.0);
+    assert_eq!(value["model"], "moe_act");
+
+    // Wrong image size: refused with the sizes named.
+    let small = dir.path().join("small.png");
+    write_png(&small, 32, 40, 1);
+    let output = surgmoe(&[
+        "infer",
+        "--checkpoint",
+        &ckpt_s,
+        "--left",
+        &small.to_string_lossy(),
+        "--right",
+        &right.to_string_lossy(),
+    ]);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("left image is 32x40"), "{stderr}");
+
+    // A truncated model file: one line naming the file.
+    let model = ckpt.join("model.safetensors");
+    let bytes = std::fs::read(&model).unwrap();
+    std::fs::write(&model, &bytes[..100]).unwrap();
+    let output = surgmoe(&[
+        "infer",
+        "--checkpoint",
+        &ckpt_s,
+        "--left",
+        &left.to_string_lossy(),
+        "--right",
+        &right.to_string_lossy(),
+    ]);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.starts_with("surgmoe: error: "), "{stderr}");
+    assert!(stderr.contains("model.safetensors"), "{stderr}");
+    assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+
+    // Not an image at all (with the checkpoint intact again).
+    std::fs::write(&model, &bytes).unwrap();
+    std::fs::write(&left, b"not a png").unwrap();
+    let output = surgmoe(&[
+        "infer",
+        "--checkpoint",
+        &ckpt_s,
+        "--left",
+        &left.to_string_lossy(),
+        "--right",
+        &right.to_string_lossy(),
+    ]);
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("l.png"));
+}

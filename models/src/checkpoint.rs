@@ -1,0 +1,395 @@
+//! Checkpoint directories in LeRobot's layout:
+//!
+//! - `config.json`: every hyperparameter (`ModelConfig`), including preset, image size, phase names
+//!   and the image normalisation mode;
+//! - `model.safetensors`: every parameter and buffer under `model.`;
+//! - `policy_preprocessor_step_3_normalizer_processor.safetensors`: flat `<feature>.<stat>` keys —
+//!   `observation.images.{left,right}.{mean,std}` (3,1,1) and `action.{mean,std}` (4: dx, dy, dz,
+//!   gripper; the gripper entry is the identity 0 / 1 because the gripper is a binary target);
+//! - `policy_postprocessor_step_0_unnormalizer_processor.safetensors`: `action.{mean,std}`;
+//! - `policy_preprocessor.json` / `policy_postprocessor.json`: the step lists that name those files.
+//!
+//! Loading checks every tensor's name and shape and reports all problems at once, naming the file.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+
+use crate::act::ActModel;
+use crate::config::{ModelConfig, Variant};
+use crate::error::{ModelError, Result};
+use crate::lerobot::import_act_tensors;
+use crate::params::{Builder, ParamStore};
+
+pub const CONFIG_FILE: &str = "config.json";
+pub const MODEL_FILE: &str = "model.safetensors";
+pub const PREPROCESSOR_STATS_FILE: &str =
+    "policy_preprocessor_step_3_normalizer_processor.safetensors";
+pub const POSTPROCESSOR_STATS_FILE: &str =
+    "policy_postprocessor_step_0_unnormalizer_processor.safetensors";
+
+/// Mean and std of the Cartesian action deltas (camera frame), per dimension.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActionStats {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+}
+
+impl ActionStats {
+    pub fn identity(dims: usize) -> Self {
+        Self {
+            mean: vec![0.0; dims],
+            std: vec![1.0; dims],
+        }
+    }
+
+    pub fn validate(&self, dims: usize) -> std::result::Result<(), String> {
+        if self.mean.len() != dims || self.std.len() != dims {
+            return Err(format!(
+                "action stats have {} / {} entries, expected {dims}",
+                self.mean.len(),
+                self.std.len()
+            ));
+        }
+        if self.mean.iter().any(|m| !m.is_finite())
+            || self.std.iter().any(|s| !s.is_finite() || *s < 0.0)
+        {
+            return Err("action stats must be finite with non-negative stds".into());
+        }
+        Ok(())
+    }
+
+    /// LeRobot MEAN_STD: (x - mean) / (std + 1e-8).
+    pub fn normalize(&self, x: &[f32]) -> Vec<f32> {
+        x.iter()
+            .zip(&self.mean)
+            .zip(&self.std)
+            .map(|((x, m), s)| (x - m) / (s + 1e-8))
+            .collect()
+    }
+
+    /// LeRobot's inverse: x * std + mean (no eps).
+    pub fn unnormalize(&self, x: &[f32]) -> Vec<f32> {
+        x.iter()
+            .zip(&self.mean)
+            .zip(&self.std)
+            .map(|((x, m), s)| x * s + m)
+            .collect()
+    }
+}
+
+/// A model ready to use, with everything its checkpoint held.
+#[derive(Debug)]
+pub struct LoadedModel {
+    pub config: ModelConfig,
+    pub model: ActModel,
+    pub store: ParamStore,
+    pub stats: ActionStats,
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(|e| ModelError::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| ModelError::io(path, e))
+}
+
+fn save_tensors(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    candle_core::safetensors::save(tensors, &tmp)?;
+    std::fs::rename(&tmp, path).map_err(|e| ModelError::io(path, e))
+}
+
+/// Reads a safetensors file; any IO or format problem names the file.
+pub fn read_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
+    let bytes = std::fs::read(path).map_err(|e| ModelError::io(path, e))?;
+    candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| ModelError::CorruptTensors {
+        path: path.to_owned(),
+        reason: e.to_string(),
+    })
+}
+
+fn stats_tensors(
+    config: &ModelConfig,
+    stats: &ActionStats,
+    with_images: bool,
+    device: &Device,
+) -> Result<HashMap<String, Tensor>> {
+    let mut map = HashMap::new();
+    let mut mean = stats.mean.clone();
+    let mut std = stats.std.clone();
+    mean.push(0.0);
+    std.push(1.0);
+    let n = mean.len();
+    map.insert("action.mean".to_owned(), Tensor::from_vec(mean, n, device)?);
+    map.insert("action.std".to_owned(), Tensor::from_vec(std, n, device)?);
+    if with_images {
+        let norm = &config.image_normalization;
+        for eye in ["left", "right"] {
+            map.insert(
+                format!("observation.images.{eye}.mean"),
+                Tensor::from_slice(&norm.mean, (3, 1, 1), device)?,
+            );
+            map.insert(
+                format!("observation.images.{eye}.std"),
+                Tensor::from_slice(&norm.std, (3, 1, 1), device)?,
+            );
+        }
+    }
+    Ok(map)
+}
+
+fn processor_json(name: &str, step: &str, state_file: &str) -> serde_json::Value {
+    serde_json::json!({
+        "name": name,
+        "steps": [{ "registry_name": step, "config": { "eps": 1e-8, "norm_map": { "VISUAL": "MEAN_STD", "ACTION": "MEAN_STD" } }, "state_file": state_file }]
+    })
+}
+
+/// Writes a checkpoint directory (created if needed); files are replaced atomically.
+pub fn save(
+    dir: &Path,
+    config: &ModelConfig,
+    store: &ParamStore,
+    stats: &ActionStats,
+) -> Result<()> {
+    config.validate()?;
+    stats
+        .validate(config.action_dim)
+        .map_err(ModelError::InvalidConfig)?;
+    std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+    let json =
+        serde_json::to_vec_pretty(config).map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
+    write_atomic(&dir.join(CONFIG_FILE), &json)?;
+    save_tensors(&dir.join(MODEL_FILE), &store.tensors())?;
+    let device = Device::Cpu;
+    save_tensors(
+        &dir.join(PREPROCESSOR_STATS_FILE),
+        &stats_tensors(config, stats, true, &device)?,
+    )?;
+    save_tensors(
+        &dir.join(POSTPROCESSOR_STATS_FILE),
+        &stats_tensors(config, stats, false, &device)?,
+    )?;
+    for (file, name, step, state) in [
+        (
+            "policy_preprocessor.json",
+            "policy_preprocessor",
+            "normalizer_processor",
+            PREPROCESSOR_STATS_FILE,
+        ),
+        (
+            "policy_postprocessor.json",
+            "policy_postprocessor",
+            "unnormalizer_processor",
+            POSTPROCESSOR_STATS_FILE,
+        ),
+    ] {
+        let text = serde_json::to_vec_pretty(&processor_json(name, step, state))
+            .map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
+        write_atomic(&dir.join(file), &text)?;
+    }
+    Ok(())
+}
+
+pub fn read_config(dir: &Path) -> Result<ModelConfig> {
+    let path = dir.join(CONFIG_FILE);
+    let text = std::fs::read_to_string(&path).map_err(|e| ModelError::io(&path, e))?;
+    let config: ModelConfig =
+        serde_json::from_str(&text).map_err(|e| ModelError::BadConfigFile {
+            path: path.clone(),
+            reason: e.to_string(),
+        })?;
+    config.validate().map_err(|e| ModelError::BadConfigFile {
+        path,
+        reason: e.to_string(),
+    })?;
+    Ok(config)
+}
+
+fn read_stats(dir: &Path, config: &ModelConfig, device: &Device) -> Result<ActionStats> {
+    let path: PathBuf = dir.join(PREPROCESSOR_STATS_FILE);
+    let tensors = read_tensors(&path, device)?;
+    let bad = |reason: String| ModelError::BadConfigFile {
+        path: path.clone(),
+        reason,
+    };
+    let get = |key: &str| -> Result<Vec<f32>> {
+        let t = tensors
+            .get(key)
+            .ok_or_else(|| bad(format!("no {key} tensor")))?;
+        t.flatten_all()?
+            .to_vec1::<f32>()
+            .map_err(|e| bad(format!("{key}: {e}")))
+    };
+    let (mean, std) = (get("action.mean")?, get("action.std")?);
+    let dims = config.action_dim;
+    if mean.len() < dims || std.len() < dims {
+        return Err(bad(format!(
+            "action stats have {} entries, the model needs {dims}",
+            mean.len().min(std.len())
+        )));
+    }
+    let stats = ActionStats {
+        mean: mean[..dims].to_vec(),
+        std: std[..dims].to_vec(),
+    };
+    stats.validate(dims).map_err(bad)?;
+    Ok(stats)
+}
+
+/// Loads a checkpoint directory; every failure names the file (and the tensor).
+pub fn load(dir: &Path, device: &Device) -> Result<LoadedModel> {
+    let config = read_config(dir)?;
+    let model_path = dir.join(MODEL_FILE);
+    let mut tensors = read_tensors(&model_path, device)?;
+    if config.variant == Variant::Act {
+        tensors = import_act_tensors(tensors)?;
+    }
+    let mut builder = Builder::load(tensors, device).for_inference();
+    let model = ActModel::build(&config, &mut builder)?;
+    let store = builder
+        .finish()
+        .map_err(|problems| ModelError::TensorMismatch {
+            path: model_path,
+            problems,
+        })?;
+    let stats = read_stats(dir, &config, device)?;
+    Ok(LoadedModel {
+        config,
+        model,
+        store,
+        stats,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Preset;
+    use crate::layers::Mode;
+
+    fn saved(variant: Variant) -> (tempfile::TempDir, ModelConfig, ActModel) {
+        let dir = tempfile::tempdir().unwrap();
+        let config = ModelConfig::preset(Preset::Tiny, variant);
+        let (_, store) = ActModel::init(&config, 21, &Device::Cpu).unwrap();
+        let model = ActModel::snapshot(&config, &store).unwrap();
+        let stats = ActionStats {
+            mean: vec![0.1, -0.2, 0.3],
+            std: vec![0.5, 1.5, 2.0],
+        };
+        save(dir.path(), &config, &store, &stats).unwrap();
+        (dir, config, model)
+    }
+
+    #[test]
+    fn round_trip_gives_the_same_predictions() {
+        for variant in [Variant::MoeAct, Variant::Act] {
+            let (dir, config, model) = saved(variant);
+            let loaded = load(dir.path(), &Device::Cpu).unwrap();
+            assert_eq!(loaded.config, config);
+            assert_eq!(loaded.stats.std, vec![0.5, 1.5, 2.0]);
+            let x = Tensor::randn(
+                0f32,
+                1.0,
+                (1, 3, config.image_height, config.image_width),
+                &Device::Cpu,
+            )
+            .unwrap();
+            let a = model
+                .forward(&x, &x, None, &mut Mode::inference())
+                .unwrap()
+                .head
+                .actions;
+            let b = loaded
+                .model
+                .forward(&x, &x, None, &mut Mode::inference())
+                .unwrap()
+                .head
+                .actions;
+            assert_eq!(a.to_vec3::<f32>().unwrap(), b.to_vec3::<f32>().unwrap());
+        }
+    }
+
+    fn rewrite_model(dir: &Path, edit: impl FnOnce(&mut HashMap<String, Tensor>)) {
+        let path = dir.join(MODEL_FILE);
+        let mut tensors = read_tensors(&path, &Device::Cpu).unwrap();
+        edit(&mut tensors);
+        candle_core::safetensors::save(&tensors, &path).unwrap();
+    }
+
+    #[test]
+    fn missing_unexpected_and_mismatched_tensors_are_named() {
+        let (dir, _, _) = saved(Variant::MoeAct);
+        rewrite_model(dir.path(), |t| {
+            t.remove("model.moe.gate.0.weight");
+            t.insert(
+                "model.extra".into(),
+                Tensor::zeros(2, candle_core::DType::F32, &Device::Cpu).unwrap(),
+            );
+            t.insert(
+                "model.decoder.norm.bias".into(),
+                Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu).unwrap(),
+            );
+        });
+        let err = load(dir.path(), &Device::Cpu).unwrap_err().to_string();
+        assert!(err.contains("model.safetensors"), "{err}");
+        assert!(
+            err.contains("missing tensor model.moe.gate.0.weight"),
+            "{err}"
+        );
+        assert!(err.contains("unexpected tensor model.extra"), "{err}");
+        assert!(
+            err.contains("tensor model.decoder.norm.bias has shape [3], expected [16]"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn truncated_and_corrupt_files_are_clear_errors() {
+        let (dir, _, _) = saved(Variant::Act);
+        let path = dir.path().join(MODEL_FILE);
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+        let err = load(dir.path(), &Device::Cpu).unwrap_err().to_string();
+        assert!(err.contains("not a readable safetensors file"), "{err}");
+        std::fs::write(&path, b"\xff\xff\xff\xff\xff\xff\xff\x7fgarbage").unwrap();
+        assert!(
+            load(dir.path(), &Device::Cpu)
+                .unwrap_err()
+                .to_string()
+                .contains("model.safetensors")
+        );
+        std::fs::write(&path, b"").unwrap();
+        assert!(load(dir.path(), &Device::Cpu).is_err());
+
+        let (dir, _, _) = saved(Variant::Act);
+        std::fs::write(dir.path().join(CONFIG_FILE), b"{\"type\": \"act\"").unwrap();
+        let err = load(dir.path(), &Device::Cpu).unwrap_err().to_string();
+        assert!(err.contains("config.json"), "{err}");
+
+        let (dir, _, _) = saved(Variant::Act);
+        std::fs::remove_file(dir.path().join(PREPROCESSOR_STATS_FILE)).unwrap();
+        let err = load(dir.path(), &Device::Cpu).unwrap_err().to_string();
+        assert!(err.contains(PREPROCESSOR_STATS_FILE), "{err}");
+
+        let missing = load(Path::new("/nonexistent/checkpoint"), &Device::Cpu)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            missing.contains("/nonexistent/checkpoint/config.json"),
+            "{missing}"
+        );
+    }
+
+    #[test]
+    fn action_stats_follow_lerobot_formulas() {
+        let stats = ActionStats {
+            mean: vec![1.0, 2.0],
+            std: vec![2.0, 0.0],
+        };
+        let n = stats.normalize(&[3.0, 2.0]);
+        assert!((n[0] - 1.0).abs() < 1e-6 && n[1].abs() < 1e-6);
+        assert_eq!(stats.unnormalize(&[1.0, 5.0]), vec![3.0, 2.0]);
+    }
+}
