@@ -7,6 +7,8 @@ pub mod act;
 pub mod backbone;
 pub mod checkpoint;
 pub mod config;
+#[cfg(not(target_arch = "wasm32"))]
+pub mod dataset;
 pub mod ensemble;
 pub mod error;
 pub mod fastconv;
@@ -19,6 +21,8 @@ pub mod params;
 pub mod policy;
 pub mod position;
 pub mod rng;
+#[cfg(not(target_arch = "wasm32"))]
+pub mod synthetic;
 pub mod transformer;
 
 pub use error::{ModelError, Result};

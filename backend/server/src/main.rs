@@ -68,6 +68,11 @@ enum Command {
         #[arg(long)]
         right: PathBuf,
     },
+    /// LeRobotDataset v3.0 directories.
+    Dataset {
+        #[command(subcommand)]
+        command: DatasetCommand,
+    },
     /// Benchmarks that print measured numbers.
     Bench {
         #[command(subcommand)]
@@ -97,6 +102,24 @@ enum ModelsCommand {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+#[derive(Debug, Subcommand)]
+enum DatasetCommand {
+    /// Write a synthetic 2-D stand-in dataset (until the phantom generates real ones).
+    Synth {
+        #[arg(long, default_value_t = 40)]
+        episodes: usize,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Image size as WxH.
+        #[arg(long, default_value = "128x96")]
+        resolution: String,
+    },
+    /// Summarise a dataset: episodes, frames, phase counts.
+    Info { dir: PathBuf },
 }
 
 #[derive(Debug, Subcommand)]
@@ -175,6 +198,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 seed,
                 out,
             } => model_commands::init(&preset, act, seed, &out),
+        },
+        Command::Dataset { command } => match command {
+            DatasetCommand::Synth { episodes, out, seed, resolution } => {
+                model_commands::synth_dataset(episodes, &out, seed, &resolution)
+            }
+            DatasetCommand::Info { dir } => model_commands::dataset_info(&dir),
         },
         Command::Infer {
             checkpoint,

@@ -161,3 +161,38 @@ pub fn bench_infer(
     );
     Ok(())
 }
+
+/// "128x96" -> (128, 96).
+pub fn parse_resolution(text: &str) -> anyhow::Result<(u32, u32)> {
+    let parsed = text.split_once('x').and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)));
+    match parsed {
+        Some((w, h)) if w >= 32 && h >= 32 => Ok((w, h)),
+        _ => anyhow::bail!("resolution {text:?} is not WxH with both sides at least 32"),
+    }
+}
+
+pub fn synth_dataset(episodes: usize, out: &Path, seed: u64, resolution: &str) -> anyhow::Result<()> {
+    let size = parse_resolution(resolution)?;
+    surgmoe_models::synthetic::write_dataset(out, episodes, seed, size, |done| {
+        eprint!("\rsynthetic episodes {done}/{episodes}");
+    })?;
+    eprintln!();
+    dataset_info(out)
+}
+
+pub fn dataset_info(dir: &Path) -> anyhow::Result<()> {
+    let ds = surgmoe_models::dataset::Dataset::open(dir)?;
+    let mut counts = [0usize; surgmoe_shared::NUM_PHASES];
+    for p in &ds.phases {
+        counts[usize::from(*p)] += 1;
+    }
+    let (h, w) = ds.image_size().unwrap_or((0, 0));
+    println!(
+        "{}: {} episodes, {} frames at {} fps, images {w}x{h}, frames per phase {counts:?}",
+        dir.display(),
+        ds.episodes.len(),
+        ds.len(),
+        ds.info.fps
+    );
+    Ok(())
+}
