@@ -18,6 +18,31 @@ pub fn output_size(input: usize) -> usize {
     (0..5).fold(input, |size, _| size.div_ceil(2))
 }
 
+/// 3x3 stride-2 max pool (padding 1) from ops candle can differentiate (its `max_pool2d` backward
+/// needs kernel == stride): per axis, max(x[2i], x[2i+1], x[2i+2]) over the padded input.
+fn max_pool_3x3_s2_differentiable(x: &Tensor) -> Result<Tensor> {
+    let pool_axis = |x: &Tensor, axis: usize| -> Result<Tensor> {
+        let size = x.dims()[axis];
+        let out = (size - 1) / 2 + 1;
+        // Pad to 2*out + 2 so both windows below fit (one extra zero for odd sizes).
+        let padded = x.pad_with_zeros(axis, 1, 2 * out + 1 - size)?;
+        let mut pairs_shape = padded.dims().to_vec();
+        pairs_shape[axis] = out;
+        pairs_shape.insert(axis + 1, 2);
+        let first_two = padded
+            .narrow(axis, 0, 2 * out)?
+            .reshape(pairs_shape.clone())?
+            .max(axis + 1)?;
+        let third = padded
+            .narrow(axis, 2, 2 * out)?
+            .reshape(pairs_shape)?
+            .narrow(axis + 1, 0, 1)?
+            .squeeze(axis + 1)?;
+        Ok(first_two.maximum(&third)?)
+    };
+    pool_axis(&pool_axis(x, 3)?, 2)
+}
+
 #[derive(Debug, Clone)]
 struct ConvBn {
     weight: Tensor,
@@ -209,11 +234,13 @@ impl Backbone {
     pub fn forward(&self, images: &Tensor, training: bool) -> Result<Tensor> {
         let x = self.stem.forward(images, training)?.relu()?;
         // 3x3/2 max pool with padding 1: zero padding equals torch's -inf padding after a ReLU.
-        let x = x
-            .pad_with_zeros(2, 1, 1)?
-            .pad_with_zeros(3, 1, 1)?
-            .max_pool2d_with_stride(3, 2)?;
-        let mut x = x;
+        let mut x = if training {
+            max_pool_3x3_s2_differentiable(&x)?
+        } else {
+            x.pad_with_zeros(2, 1, 1)?
+                .pad_with_zeros(3, 1, 1)?
+                .max_pool2d_with_stride(3, 2)?
+        };
         for block in &self.blocks {
             x = block.forward(&x, training)?;
         }
@@ -225,6 +252,45 @@ impl Backbone {
 mod tests {
     use super::*;
     use candle_core::{DType, Device};
+
+    #[test]
+    fn differentiable_max_pool_equals_candle_pool_and_has_gradients() {
+        let dev = Device::Cpu;
+        for (h, w) in [(8, 8), (9, 7), (5, 6)] {
+            let x = Tensor::randn(0f32, 1.0, (2, 3, h, w), &dev)
+                .unwrap()
+                .relu()
+                .unwrap();
+            let fast = x
+                .pad_with_zeros(2, 1, 1)
+                .unwrap()
+                .pad_with_zeros(3, 1, 1)
+                .unwrap()
+                .max_pool2d_with_stride(3, 2)
+                .unwrap();
+            let ours = max_pool_3x3_s2_differentiable(&x).unwrap();
+            assert_eq!(ours.dims(), fast.dims());
+            let diff = (ours - fast)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert_eq!(diff, 0.0);
+        }
+        let var =
+            candle_core::Var::from_tensor(&Tensor::randn(0f32, 1.0, (1, 1, 6, 6), &dev).unwrap())
+                .unwrap();
+        let grads = max_pool_3x3_s2_differentiable(var.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(grads.get(var.as_tensor()).is_some());
+    }
 
     #[test]
     fn output_sizes_follow_torch_rounding() {

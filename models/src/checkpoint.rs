@@ -207,7 +207,7 @@ pub fn read_config(dir: &Path) -> Result<ModelConfig> {
     Ok(config)
 }
 
-fn read_stats(dir: &Path, config: &ModelConfig, device: &Device) -> Result<ActionStats> {
+pub fn read_stats(dir: &Path, config: &ModelConfig, device: &Device) -> Result<ActionStats> {
     let path: PathBuf = dir.join(PREPROCESSOR_STATS_FILE);
     let tensors = read_tensors(&path, device)?;
     let bad = |reason: String| ModelError::BadConfigFile {

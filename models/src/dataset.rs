@@ -14,7 +14,10 @@ use std::sync::Arc;
 use arrow_array::builder::{ListBuilder, StringBuilder};
 use arrow_array::cast::AsArray;
 use arrow_array::types::{Float32Type, Float64Type, Int32Type, Int64Type};
-use arrow_array::{Array, ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch, StringArray, StructArray};
+use arrow_array::{
+    Array, ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch,
+    StringArray, StructArray,
+};
 use arrow_schema::{DataType, Field, Fields, Schema};
 use image::RgbImage;
 use parquet::arrow::ArrowWriter;
@@ -39,7 +42,10 @@ pub const STATS_FILE: &str = "meta/stats.json";
 pub const ACTION_DIM: usize = 4;
 
 fn bad(path: &Path, reason: impl Into<String>) -> ModelError {
-    ModelError::Dataset { path: path.to_owned(), reason: reason.into() }
+    ModelError::Dataset {
+        path: path.to_owned(),
+        reason: reason.into(),
+    }
 }
 
 /// One recorded frame.
@@ -89,7 +95,12 @@ impl Accumulator {
     fn add(&mut self, values: &[f64]) {
         if self.sum.is_empty() {
             let n = values.len();
-            (self.sum, self.sum_sq, self.min, self.max) = (vec![0.0; n], vec![0.0; n], vec![f64::INFINITY; n], vec![f64::NEG_INFINITY; n]);
+            (self.sum, self.sum_sq, self.min, self.max) = (
+                vec![0.0; n],
+                vec![0.0; n],
+                vec![f64::INFINITY; n],
+                vec![f64::NEG_INFINITY; n],
+            );
         }
         for (i, v) in values.iter().enumerate() {
             self.sum[i] += v;
@@ -116,7 +127,12 @@ impl Accumulator {
         }
         let n = f64::from(image.width() * image.height()).max(1.0);
         if self.sum.is_empty() {
-            (self.sum, self.sum_sq, self.min, self.max) = (vec![0.0; 3], vec![0.0; 3], vec![f64::INFINITY; 3], vec![f64::NEG_INFINITY; 3]);
+            (self.sum, self.sum_sq, self.min, self.max) = (
+                vec![0.0; 3],
+                vec![0.0; 3],
+                vec![f64::INFINITY; 3],
+                vec![f64::NEG_INFINITY; 3],
+            );
         }
         for c in 0..3 {
             self.sum[c] += sum[c] / n;
@@ -130,14 +146,29 @@ impl Accumulator {
     fn finish(&self) -> FeatureStats {
         let n = (self.count as f64).max(1.0);
         let mean: Vec<f64> = self.sum.iter().map(|s| s / n).collect();
-        let std = self.sum_sq.iter().zip(&mean).map(|(sq, m)| (sq / n - m * m).max(0.0).sqrt()).collect();
-        FeatureStats { mean, std, min: self.min.clone(), max: self.max.clone(), count: self.count }
+        let std = self
+            .sum_sq
+            .iter()
+            .zip(&mean)
+            .map(|(sq, m)| (sq / n - m * m).max(0.0).sqrt())
+            .collect();
+        FeatureStats {
+            mean,
+            std,
+            min: self.min.clone(),
+            max: self.max.clone(),
+            count: self.count,
+        }
     }
 }
 
 fn stats_json(stats: &FeatureStats, image: bool) -> Value {
     let wrap = |v: &[f64]| -> Value {
-        if image { json!(v.iter().map(|x| json!([[x]])).collect::<Vec<_>>()) } else { json!(v) }
+        if image {
+            json!(v.iter().map(|x| json!([[x]])).collect::<Vec<_>>())
+        } else {
+            json!(v)
+        }
     };
     json!({ "mean": wrap(&stats.mean), "std": wrap(&stats.std), "min": wrap(&stats.min), "max": wrap(&stats.max), "count": [stats.count] })
 }
@@ -171,7 +202,10 @@ pub struct DatasetWriter {
 fn png(image: &RgbImage) -> Result<Vec<u8>> {
     let mut bytes = Vec::new();
     image
-        .write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
+        .write_to(
+            &mut std::io::Cursor::new(&mut bytes),
+            image::ImageFormat::Png,
+        )
         .map_err(|e| ModelError::InvalidInput(format!("cannot encode PNG: {e}")))?;
     Ok(bytes)
 }
@@ -185,7 +219,8 @@ fn write_parquet(path: &Path, batch: &RecordBatch) -> Result<()> {
     let props = parquet::file::properties::WriterProperties::builder()
         .set_compression(parquet::basic::Compression::SNAPPY)
         .build();
-    let mut writer = ArrowWriter::try_new(file, batch.schema(), Some(props)).map_err(|e| bad(path, e.to_string()))?;
+    let mut writer = ArrowWriter::try_new(file, batch.schema(), Some(props))
+        .map_err(|e| bad(path, e.to_string()))?;
     writer.write(batch).map_err(|e| bad(path, e.to_string()))?;
     writer.close().map_err(|e| bad(path, e.to_string()))?;
     std::fs::rename(&tmp, path).map_err(|e| ModelError::io(path, e))
@@ -193,22 +228,41 @@ fn write_parquet(path: &Path, batch: &RecordBatch) -> Result<()> {
 
 fn fixed_list(values: Vec<f32>, width: usize) -> Result<ArrayRef> {
     let field = Arc::new(Field::new("item", DataType::Float32, true));
-    let array = FixedSizeListArray::try_new(field, width as i32, Arc::new(Float32Array::from(values)), None)
-        .map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+    let array = FixedSizeListArray::try_new(
+        field,
+        width as i32,
+        Arc::new(Float32Array::from(values)),
+        None,
+    )
+    .map_err(|e| ModelError::InvalidInput(e.to_string()))?;
     Ok(Arc::new(array))
 }
 
 fn image_struct(pngs: &[Vec<u8>]) -> Result<ArrayRef> {
-    let fields = Fields::from(vec![Field::new("bytes", DataType::Binary, true), Field::new("path", DataType::Utf8, true)]);
-    let bytes: ArrayRef = Arc::new(BinaryArray::from_iter_values(pngs.iter().map(Vec::as_slice)));
+    let fields = Fields::from(vec![
+        Field::new("bytes", DataType::Binary, true),
+        Field::new("path", DataType::Utf8, true),
+    ]);
+    let bytes: ArrayRef = Arc::new(BinaryArray::from_iter_values(
+        pngs.iter().map(Vec::as_slice),
+    ));
     let paths: ArrayRef = Arc::new(StringArray::from(vec![None::<&str>; pngs.len()]));
-    Ok(Arc::new(StructArray::try_new(fields, vec![bytes, paths], None).map_err(|e| ModelError::InvalidInput(e.to_string()))?))
+    Ok(Arc::new(
+        StructArray::try_new(fields, vec![bytes, paths], None)
+            .map_err(|e| ModelError::InvalidInput(e.to_string()))?,
+    ))
 }
 
 fn batch(columns: Vec<(&str, ArrayRef)>) -> Result<RecordBatch> {
-    let fields: Vec<Field> = columns.iter().map(|(name, a)| Field::new(*name, a.data_type().clone(), true)).collect();
-    RecordBatch::try_new(Arc::new(Schema::new(fields)), columns.into_iter().map(|(_, a)| a).collect())
-        .map_err(|e| ModelError::InvalidInput(e.to_string()))
+    let fields: Vec<Field> = columns
+        .iter()
+        .map(|(name, a)| Field::new(*name, a.data_type().clone(), true))
+        .collect();
+    RecordBatch::try_new(
+        Arc::new(Schema::new(fields)),
+        columns.into_iter().map(|(_, a)| a).collect(),
+    )
+    .map_err(|e| ModelError::InvalidInput(e.to_string()))
 }
 
 impl DatasetWriter {
@@ -240,17 +294,30 @@ impl DatasetWriter {
 
     pub fn add_episode(&mut self, frames: &[FrameRecord]) -> Result<()> {
         if frames.is_empty() {
-            return Err(ModelError::InvalidInput("an episode needs at least one frame".into()));
+            return Err(ModelError::InvalidInput(
+                "an episode needs at least one frame".into(),
+            ));
         }
         let episode = self.episodes.len() as i64;
         let from = self.phases.len();
         for (i, frame) in frames.iter().enumerate() {
             let size = frame.left.dimensions();
             if frame.right.dimensions() != size || *self.size.get_or_insert(size) != size {
-                return Err(ModelError::InvalidInput(format!("frame {i}: every image must be {:?}", self.size)));
+                return Err(ModelError::InvalidInput(format!(
+                    "frame {i}: every image must be {:?}",
+                    self.size
+                )));
             }
-            if frame.action.iter().chain(&frame.state).any(|v| !v.is_finite()) || usize::from(frame.phase) >= surgmoe_shared::NUM_PHASES {
-                return Err(ModelError::InvalidInput(format!("frame {i}: non-finite action/state or phase out of range")));
+            if frame
+                .action
+                .iter()
+                .chain(&frame.state)
+                .any(|v| !v.is_finite())
+                || usize::from(frame.phase) >= surgmoe_shared::NUM_PHASES
+            {
+                return Err(ModelError::InvalidInput(format!(
+                    "frame {i}: non-finite action/state or phase out of range"
+                )));
             }
             self.left.push(png(&frame.left)?);
             self.right.push(png(&frame.right)?);
@@ -262,9 +329,18 @@ impl DatasetWriter {
             let stats = &mut self.stats;
             stats.entry(LEFT).or_default().add_image(&frame.left);
             stats.entry(RIGHT).or_default().add_image(&frame.right);
-            stats.entry(ACTION).or_default().add(&frame.action.map(f64::from));
-            stats.entry(STATE).or_default().add(&frame.state.map(f64::from));
-            stats.entry(PHASE).or_default().add(&[f64::from(frame.phase)]);
+            stats
+                .entry(ACTION)
+                .or_default()
+                .add(&frame.action.map(f64::from));
+            stats
+                .entry(STATE)
+                .or_default()
+                .add(&frame.state.map(f64::from));
+            stats
+                .entry(PHASE)
+                .or_default()
+                .add(&[f64::from(frame.phase)]);
         }
         self.episodes.push((from, self.phases.len()));
         Ok(())
@@ -272,7 +348,9 @@ impl DatasetWriter {
 
     /// Writes every file; the dataset is complete (and loadable by LeRobot) afterwards.
     pub fn finish(self) -> Result<PathBuf> {
-        let (w, h) = self.size.ok_or_else(|| ModelError::InvalidInput("no episodes were added".into()))?;
+        let (w, h) = self
+            .size
+            .ok_or_else(|| ModelError::InvalidInput("no episodes were added".into()))?;
         let n = self.phases.len();
         let fps = self.fps;
         let data = batch(vec![
@@ -280,11 +358,31 @@ impl DatasetWriter {
             (RIGHT, image_struct(&self.right)?),
             (ACTION, fixed_list(self.actions.clone(), ACTION_DIM)?),
             (STATE, fixed_list(self.states.clone(), ACTION_DIM)?),
-            (PHASE, Arc::new(Int64Array::from(self.phases.clone())) as ArrayRef),
-            ("timestamp", Arc::new(Float32Array::from(self.frame_of.iter().map(|f| *f as f32 / fps as f32).collect::<Vec<_>>()))),
-            ("frame_index", Arc::new(Int64Array::from(self.frame_of.clone()))),
-            ("episode_index", Arc::new(Int64Array::from(self.episode_of.clone()))),
-            ("index", Arc::new(Int64Array::from((0..n as i64).collect::<Vec<_>>()))),
+            (
+                PHASE,
+                Arc::new(Int64Array::from(self.phases.clone())) as ArrayRef,
+            ),
+            (
+                "timestamp",
+                Arc::new(Float32Array::from(
+                    self.frame_of
+                        .iter()
+                        .map(|f| *f as f32 / fps as f32)
+                        .collect::<Vec<_>>(),
+                )),
+            ),
+            (
+                "frame_index",
+                Arc::new(Int64Array::from(self.frame_of.clone())),
+            ),
+            (
+                "episode_index",
+                Arc::new(Int64Array::from(self.episode_of.clone())),
+            ),
+            (
+                "index",
+                Arc::new(Int64Array::from((0..n as i64).collect::<Vec<_>>())),
+            ),
             ("task_index", Arc::new(Int64Array::from(vec![0i64; n]))),
         ])?;
         write_parquet(&self.root.join(DATA_FILE), &data)?;
@@ -297,13 +395,40 @@ impl DatasetWriter {
         }
         let zeros = || Arc::new(Int64Array::from(vec![0i64; e])) as ArrayRef;
         let episodes = batch(vec![
-            ("episode_index", Arc::new(Int64Array::from((0..e as i64).collect::<Vec<_>>())) as ArrayRef),
+            (
+                "episode_index",
+                Arc::new(Int64Array::from((0..e as i64).collect::<Vec<_>>())) as ArrayRef,
+            ),
             ("tasks", Arc::new(tasks.finish())),
-            ("length", Arc::new(Int64Array::from(self.episodes.iter().map(|(a, b)| (b - a) as i64).collect::<Vec<_>>()))),
+            (
+                "length",
+                Arc::new(Int64Array::from(
+                    self.episodes
+                        .iter()
+                        .map(|(a, b)| (b - a) as i64)
+                        .collect::<Vec<_>>(),
+                )),
+            ),
             ("data/chunk_index", zeros()),
             ("data/file_index", zeros()),
-            ("dataset_from_index", Arc::new(Int64Array::from(self.episodes.iter().map(|(a, _)| *a as i64).collect::<Vec<_>>()))),
-            ("dataset_to_index", Arc::new(Int64Array::from(self.episodes.iter().map(|(_, b)| *b as i64).collect::<Vec<_>>()))),
+            (
+                "dataset_from_index",
+                Arc::new(Int64Array::from(
+                    self.episodes
+                        .iter()
+                        .map(|(a, _)| *a as i64)
+                        .collect::<Vec<_>>(),
+                )),
+            ),
+            (
+                "dataset_to_index",
+                Arc::new(Int64Array::from(
+                    self.episodes
+                        .iter()
+                        .map(|(_, b)| *b as i64)
+                        .collect::<Vec<_>>(),
+                )),
+            ),
             ("meta/episodes/chunk_index", zeros()),
             ("meta/episodes/file_index", zeros()),
         ])?;
@@ -320,17 +445,24 @@ impl DatasetWriter {
             "creator": {"library": "surgmoe", "version": env!("CARGO_PKG_VERSION")},
             "pandas_version": "2.2.3"
         });
-        let schema = Schema::new(vec![Field::new("task_index", DataType::Int64, true), Field::new("task", DataType::Utf8, true)])
-            .with_metadata([("pandas".to_owned(), pandas.to_string())].into());
+        let schema = Schema::new(vec![
+            Field::new("task_index", DataType::Int64, true),
+            Field::new("task", DataType::Utf8, true),
+        ])
+        .with_metadata([("pandas".to_owned(), pandas.to_string())].into());
         let tasks = RecordBatch::try_new(
             Arc::new(schema),
-            vec![Arc::new(Int64Array::from(vec![0i64])), Arc::new(StringArray::from(vec![self.task.as_str()]))],
+            vec![
+                Arc::new(Int64Array::from(vec![0i64])),
+                Arc::new(StringArray::from(vec![self.task.as_str()])),
+            ],
         )
         .map_err(|e| ModelError::InvalidInput(e.to_string()))?;
         write_parquet(&self.root.join(TASKS_FILE), &tasks)?;
 
         let scalar = |dtype: &str| json!({"dtype": dtype, "shape": [1], "names": null});
-        let image = json!({"dtype": "image", "shape": [h, w, 3], "names": ["height", "width", "channels"]});
+        let image =
+            json!({"dtype": "image", "shape": [h, w, 3], "names": ["height", "width", "channels"]});
         let info = json!({
             "codebase_version": CODEBASE_VERSION,
             "robot_type": "ur5e",
@@ -359,13 +491,19 @@ impl DatasetWriter {
         });
         let write_json = |file: &str, value: &Value| -> Result<()> {
             let path = self.root.join(file);
-            let text = serde_json::to_string_pretty(value).map_err(|e| bad(&path, e.to_string()))?;
+            let text =
+                serde_json::to_string_pretty(value).map_err(|e| bad(&path, e.to_string()))?;
             std::fs::write(&path, text).map_err(|e| ModelError::io(&path, e))
         };
         let stats: serde_json::Map<String, Value> = self
             .stats
             .iter()
-            .map(|(k, acc)| ((*k).to_owned(), stats_json(&acc.finish(), *k == LEFT || *k == RIGHT)))
+            .map(|(k, acc)| {
+                (
+                    (*k).to_owned(),
+                    stats_json(&acc.finish(), *k == LEFT || *k == RIGHT),
+                )
+            })
             .collect();
         write_json(STATS_FILE, &Value::Object(stats))?;
         // info.json last: its presence marks a complete dataset.
@@ -396,11 +534,15 @@ fn read_batches(path: &Path) -> Result<Vec<RecordBatch>> {
         .map_err(|e| bad(path, format!("not a readable parquet file: {e}")))?
         .build()
         .map_err(|e| bad(path, e.to_string()))?;
-    reader.map(|b| b.map_err(|e| bad(path, format!("corrupt parquet data: {e}")))).collect()
+    reader
+        .map(|b| b.map_err(|e| bad(path, format!("corrupt parquet data: {e}"))))
+        .collect()
 }
 
 fn column<'a>(batch: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a ArrayRef> {
-    batch.column_by_name(name).ok_or_else(|| bad(path, format!("no column {name:?}")))
+    batch
+        .column_by_name(name)
+        .ok_or_else(|| bad(path, format!("no column {name:?}")))
 }
 
 fn integers(array: &ArrayRef, name: &str, path: &Path) -> Result<Vec<i64>> {
@@ -409,7 +551,13 @@ fn integers(array: &ArrayRef, name: &str, path: &Path) -> Result<Vec<i64>> {
     } else if let Some(a) = array.as_primitive_opt::<Int32Type>() {
         a.iter().map(|v| v.map_or(-1, i64::from)).collect()
     } else {
-        return Err(bad(path, format!("column {name:?} is {}, expected integers", array.data_type())));
+        return Err(bad(
+            path,
+            format!(
+                "column {name:?} is {}, expected integers",
+                array.data_type()
+            ),
+        ));
     };
     if array.null_count() > 0 {
         return Err(bad(path, format!("column {name:?} has missing values")));
@@ -423,45 +571,96 @@ fn floats(array: &ArrayRef, name: &str, path: &Path) -> Result<Vec<f32>> {
     } else if let Some(a) = array.as_primitive_opt::<Float64Type>() {
         Ok(a.values().iter().map(|v| *v as f32).collect())
     } else {
-        Err(bad(path, format!("column {name:?} holds {}, expected floats", array.data_type())))
+        Err(bad(
+            path,
+            format!(
+                "column {name:?} holds {}, expected floats",
+                array.data_type()
+            ),
+        ))
     }
 }
 
 fn vectors(array: &ArrayRef, name: &str, path: &Path) -> Result<Vec<[f32; ACTION_DIM]>> {
-    let (values, widths): (ArrayRef, Vec<usize>) = if let Some(list) = array.as_fixed_size_list_opt() {
-        (list.values().clone(), vec![list.value_length() as usize; list.len()])
-    } else if let Some(list) = array.as_list_opt::<i32>() {
-        (list.values().clone(), list.offsets().windows(2).map(|w| (w[1] - w[0]) as usize).collect())
-    } else {
-        return Err(bad(path, format!("column {name:?} is {}, expected a list of floats", array.data_type())));
-    };
+    let (values, widths): (ArrayRef, Vec<usize>) =
+        if let Some(list) = array.as_fixed_size_list_opt() {
+            (
+                list.values().clone(),
+                vec![list.value_length() as usize; list.len()],
+            )
+        } else if let Some(list) = array.as_list_opt::<i32>() {
+            (
+                list.values().clone(),
+                list.offsets()
+                    .windows(2)
+                    .map(|w| (w[1] - w[0]) as usize)
+                    .collect(),
+            )
+        } else {
+            return Err(bad(
+                path,
+                format!(
+                    "column {name:?} is {}, expected a list of floats",
+                    array.data_type()
+                ),
+            ));
+        };
     if widths.iter().any(|w| *w != ACTION_DIM) {
-        return Err(bad(path, format!("column {name:?} must hold {ACTION_DIM} values per frame")));
+        return Err(bad(
+            path,
+            format!("column {name:?} must hold {ACTION_DIM} values per frame"),
+        ));
     }
     let flat = floats(&values, name, path)?;
     if flat.iter().any(|v| !v.is_finite()) {
-        return Err(bad(path, format!("column {name:?} holds non-finite values")));
+        return Err(bad(
+            path,
+            format!("column {name:?} holds non-finite values"),
+        ));
     }
-    Ok(flat.chunks_exact(ACTION_DIM).map(|c| [c[0], c[1], c[2], c[3]]).collect())
+    Ok(flat
+        .chunks_exact(ACTION_DIM)
+        .map(|c| [c[0], c[1], c[2], c[3]])
+        .collect())
 }
 
 fn images(array: &ArrayRef, name: &str, path: &Path) -> Result<Vec<Vec<u8>>> {
-    let s = array.as_struct_opt().ok_or_else(|| bad(path, format!("column {name:?} is not an image struct")))?;
-    let bytes = s.column_by_name("bytes").ok_or_else(|| bad(path, format!("column {name:?} has no bytes field")))?;
-    let bytes = bytes.as_binary_opt::<i32>().ok_or_else(|| bad(path, format!("{name:?}.bytes is not binary")))?;
+    let s = array
+        .as_struct_opt()
+        .ok_or_else(|| bad(path, format!("column {name:?} is not an image struct")))?;
+    let bytes = s
+        .column_by_name("bytes")
+        .ok_or_else(|| bad(path, format!("column {name:?} has no bytes field")))?;
+    let bytes = bytes
+        .as_binary_opt::<i32>()
+        .ok_or_else(|| bad(path, format!("{name:?}.bytes is not binary")))?;
     if bytes.null_count() > 0 {
-        return Err(bad(path, format!("column {name:?} has frames without embedded image bytes")));
+        return Err(bad(
+            path,
+            format!("column {name:?} has frames without embedded image bytes"),
+        ));
     }
-    Ok(bytes.iter().map(|b| b.unwrap_or_default().to_vec()).collect())
+    Ok(bytes
+        .iter()
+        .map(|b| b.unwrap_or_default().to_vec())
+        .collect())
 }
 
 impl Dataset {
     pub fn open(root: &Path) -> Result<Self> {
         let info_path = root.join(INFO_FILE);
-        let text = std::fs::read_to_string(&info_path).map_err(|e| ModelError::io(&info_path, e))?;
-        let info: DatasetInfo = serde_json::from_str(&text).map_err(|e| bad(&info_path, e.to_string()))?;
+        let text =
+            std::fs::read_to_string(&info_path).map_err(|e| ModelError::io(&info_path, e))?;
+        let info: DatasetInfo =
+            serde_json::from_str(&text).map_err(|e| bad(&info_path, e.to_string()))?;
         if info.codebase_version != CODEBASE_VERSION {
-            return Err(bad(&info_path, format!("codebase_version {} is not {CODEBASE_VERSION}", info.codebase_version)));
+            return Err(bad(
+                &info_path,
+                format!(
+                    "codebase_version {} is not {CODEBASE_VERSION}",
+                    info.codebase_version
+                ),
+            ));
         }
         for feature in [LEFT, RIGHT, ACTION, PHASE] {
             if !info.features.contains_key(feature) {
@@ -473,7 +672,12 @@ impl Dataset {
         let chunks = std::fs::read_dir(&data_dir).map_err(|e| ModelError::io(&data_dir, e))?;
         for chunk in chunks.flatten() {
             if let Ok(files) = std::fs::read_dir(chunk.path()) {
-                data_files.extend(files.flatten().map(|f| f.path()).filter(|p| p.extension().is_some_and(|e| e == "parquet")));
+                data_files.extend(
+                    files
+                        .flatten()
+                        .map(|f| f.path())
+                        .filter(|p| p.extension().is_some_and(|e| e == "parquet")),
+                );
             }
         }
         data_files.sort();
@@ -495,15 +699,26 @@ impl Dataset {
                 let left = images(column(&b, LEFT, path)?, LEFT, path)?;
                 let right = images(column(&b, RIGHT, path)?, RIGHT, path)?;
                 for (i, (l, r)) in left.into_iter().zip(right).enumerate() {
-                    let p = u8::try_from(phase[i]).ok().filter(|p| usize::from(*p) < surgmoe_shared::NUM_PHASES);
-                    let p = p.ok_or_else(|| bad(path, format!("row {i}: phase {} is not 0..4", phase[i])))?;
+                    let p = u8::try_from(phase[i])
+                        .ok()
+                        .filter(|p| usize::from(*p) < surgmoe_shared::NUM_PHASES);
+                    let p = p.ok_or_else(|| {
+                        bad(path, format!("row {i}: phase {} is not 0..4", phase[i]))
+                    })?;
                     rows.push((index[i], action[i], state[i], p, episode[i], frame[i], l, r));
                 }
             }
         }
         rows.sort_by_key(|r| (r.4, r.5));
         if rows.len() != info.total_frames {
-            return Err(bad(&info_path, format!("total_frames is {}, the data files hold {}", info.total_frames, rows.len())));
+            return Err(bad(
+                &info_path,
+                format!(
+                    "total_frames is {}, the data files hold {}",
+                    info.total_frames,
+                    rows.len()
+                ),
+            ));
         }
         let mut episodes: Vec<(usize, usize)> = Vec::new();
         let mut episode_of = Vec::with_capacity(rows.len());
@@ -517,19 +732,35 @@ impl Dataset {
         }
         let episodes_path = root.join(EPISODES_FILE);
         if !episodes_path.exists() {
-            return Err(bad(&episodes_path, "missing (every v3.0 dataset has episode metadata)"));
+            return Err(bad(
+                &episodes_path,
+                "missing (every v3.0 dataset has episode metadata)",
+            ));
         }
         let mut listed = 0;
         for b in read_batches(&episodes_path)? {
-            listed += integers(column(&b, "episode_index", &episodes_path)?, "episode_index", &episodes_path)?.len();
+            listed += integers(
+                column(&b, "episode_index", &episodes_path)?,
+                "episode_index",
+                &episodes_path,
+            )?
+            .len();
         }
         if listed != episodes.len() || info.total_episodes != episodes.len() {
-            return Err(bad(&episodes_path, format!("{listed} episodes listed, info.json says {}, the data holds {}", info.total_episodes, episodes.len())));
+            return Err(bad(
+                &episodes_path,
+                format!(
+                    "{listed} episodes listed, info.json says {}, the data holds {}",
+                    info.total_episodes,
+                    episodes.len()
+                ),
+            ));
         }
         let mut stats = BTreeMap::new();
         let stats_path = root.join(STATS_FILE);
         if let Ok(text) = std::fs::read_to_string(&stats_path) {
-            let value: Value = serde_json::from_str(&text).map_err(|e| bad(&stats_path, e.to_string()))?;
+            let value: Value =
+                serde_json::from_str(&text).map_err(|e| bad(&stats_path, e.to_string()))?;
             if let Value::Object(map) = value {
                 for (feature, s) in map {
                     let get = |k: &str| {
@@ -538,7 +769,16 @@ impl Dataset {
                         v
                     };
                     let count = get("count").first().copied().unwrap_or(0.0) as u64;
-                    stats.insert(feature, FeatureStats { mean: get("mean"), std: get("std"), min: get("min"), max: get("max"), count });
+                    stats.insert(
+                        feature,
+                        FeatureStats {
+                            mean: get("mean"),
+                            std: get("std"),
+                            min: get("min"),
+                            max: get("max"),
+                            count,
+                        },
+                    );
                 }
             }
         }
@@ -554,7 +794,18 @@ impl Dataset {
             left.push(l);
             right.push(r);
         }
-        Ok(Self { root: root.to_owned(), info, episodes, actions, states, phases, episode_of, left, right, stats })
+        Ok(Self {
+            root: root.to_owned(),
+            info,
+            episodes,
+            actions,
+            states,
+            phases,
+            episode_of,
+            left,
+            right,
+            stats,
+        })
     }
 
     pub fn len(&self) -> usize {
@@ -572,13 +823,19 @@ impl Dataset {
                 .map(|img| img.to_rgb8())
                 .map_err(|e| bad(&self.root.join(DATA_FILE), format!("frame {i} {eye}: {e}")))
         };
-        Ok((decode(&self.left[i], "left")?, decode(&self.right[i], "right")?))
+        Ok((
+            decode(&self.left[i], "left")?,
+            decode(&self.right[i], "right")?,
+        ))
     }
 
     /// Image size (height, width) declared in info.json.
     pub fn image_size(&self) -> Option<(usize, usize)> {
         let shape = self.info.features.get(LEFT)?.get("shape")?.as_array()?;
-        Some((shape.first()?.as_u64()? as usize, shape.get(1)?.as_u64()? as usize))
+        Some((
+            shape.first()?.as_u64()? as usize,
+            shape.get(1)?.as_u64()? as usize,
+        ))
     }
 }
 
@@ -593,7 +850,12 @@ pub(crate) mod tests {
                 FrameRecord {
                     left: RgbImage::from_pixel(8, 6, image::Rgb([shade, 10, 20])),
                     right: RgbImage::from_pixel(8, 6, image::Rgb([10, shade, 30])),
-                    action: [t as f32 * 0.001, -0.002, 0.0005 * episode as f32, f32::from(t > 2)],
+                    action: [
+                        t as f32 * 0.001,
+                        -0.002,
+                        0.0005 * episode as f32,
+                        f32::from(t > 2),
+                    ],
                     state: [0.01, 0.02, 0.1 + t as f32 * 0.001, f32::from(t > 2)],
                     phase: (t * 5 / len) as u8,
                 }
@@ -622,7 +884,10 @@ pub(crate) mod tests {
         assert_eq!(action.count, 12);
         assert!((action.mean[1] + 0.002).abs() < 1e-9);
         assert_eq!(ds.stats[LEFT].mean.len(), 3);
-        assert!(DatasetWriter::create(&root, 30, "again").is_err(), "never overwrites a dataset");
+        assert!(
+            DatasetWriter::create(&root, 30, "again").is_err(),
+            "never overwrites a dataset"
+        );
     }
 
     #[test]
@@ -644,7 +909,9 @@ pub(crate) mod tests {
         std::fs::write(root.join(INFO_FILE), "{").unwrap();
         let err = Dataset::open(&root).unwrap_err().to_string();
         assert!(err.contains("info.json"), "{err}");
-        let err = Dataset::open(&dir.path().join("nothing")).unwrap_err().to_string();
+        let err = Dataset::open(&dir.path().join("nothing"))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("nothing/meta/info.json"), "{err}");
     }
 }

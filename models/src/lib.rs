@@ -18,17 +18,32 @@ pub mod layers;
 pub mod lerobot;
 pub mod loss;
 pub mod params;
+pub mod phasenet;
+pub mod plot;
 pub mod policy;
 pub mod position;
 pub mod rng;
 #[cfg(not(target_arch = "wasm32"))]
 pub mod synthetic;
+#[cfg(not(target_arch = "wasm32"))]
+pub mod train;
 pub mod transformer;
 
 pub use error::{ModelError, Result};
 
 /// Number of experts in the phase-aware MoE block: one per task phase (H in the paper).
 pub const NUM_EXPERTS: usize = NUM_PHASES;
+
+/// Index of the largest value (the first on ties); 0 for an empty slice.
+pub fn argmax(values: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, v) in values.iter().enumerate() {
+        if *v > values[best] {
+            best = i;
+        }
+    }
+    best
+}
 
 /// The phase each expert is supervised towards, in gate-output order.
 pub fn expert_phases() -> [Phase; NUM_EXPERTS] {

@@ -16,6 +16,15 @@ impl Rng {
         }
     }
 
+    /// Resumes a stream from `state()`.
+    pub fn from_state(state: u64) -> Self {
+        Self { state }
+    }
+
+    pub fn state(&self) -> u64 {
+        self.state
+    }
+
     /// A child stream, so that adding a draw in one place does not shift every later draw.
     pub fn fork(&mut self, salt: u64) -> Self {
         Self::new(self.next_u64() ^ salt.wrapping_mul(0x9E37_79B9_7F4A_7C15))

@@ -68,6 +68,8 @@ enum Command {
         #[arg(long)]
         right: PathBuf,
     },
+    /// Train MoE-ACT (or the ACT baseline with --act) on a LeRobotDataset v3.0 directory.
+    Train(TrainArgs),
     /// LeRobotDataset v3.0 directories.
     Dataset {
         #[command(subcommand)]
@@ -102,6 +104,40 @@ enum ModelsCommand {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+#[derive(Debug, clap::Args)]
+pub(crate) struct TrainArgs {
+    #[arg(long, default_value = "small")]
+    pub(crate) preset: String,
+    #[arg(long)]
+    pub(crate) act: bool,
+    #[arg(long)]
+    pub(crate) dataset: PathBuf,
+    #[arg(long)]
+    pub(crate) out: PathBuf,
+    #[arg(long, default_value_t = 2000)]
+    pub(crate) steps: usize,
+    #[arg(long, default_value_t = 8)]
+    pub(crate) batch: usize,
+    #[arg(long, default_value_t = 1e-4)]
+    pub(crate) lr: f64,
+    #[arg(long, default_value_t = 1e-4)]
+    pub(crate) lr_backbone: f64,
+    #[arg(long, default_value_t = 1000)]
+    pub(crate) seed: u64,
+    /// Share of the training episodes to use (the paper's 0.25 / 0.5 / 1.0 ablation).
+    #[arg(long, default_value_t = 1.0)]
+    pub(crate) episodes_fraction: f64,
+    #[arg(long, default_value_t = 200)]
+    pub(crate) validate_every: usize,
+    #[arg(long, default_value_t = 500)]
+    pub(crate) checkpoint_every: usize,
+    #[arg(long, default_value_t = 512)]
+    pub(crate) validation_frames: usize,
+    /// Continue from OUT/checkpoints/last.
+    #[arg(long)]
+    pub(crate) resume: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -199,10 +235,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 out,
             } => model_commands::init(&preset, act, seed, &out),
         },
+        Command::Train(args) => model_commands::train(&args),
         Command::Dataset { command } => match command {
-            DatasetCommand::Synth { episodes, out, seed, resolution } => {
-                model_commands::synth_dataset(episodes, &out, seed, &resolution)
-            }
+            DatasetCommand::Synth {
+                episodes,
+                out,
+                seed,
+                resolution,
+            } => model_commands::synth_dataset(episodes, &out, seed, &resolution),
             DatasetCommand::Info { dir } => model_commands::dataset_info(&dir),
         },
         Command::Infer {

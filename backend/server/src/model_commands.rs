@@ -164,14 +164,21 @@ pub fn bench_infer(
 
 /// "128x96" -> (128, 96).
 pub fn parse_resolution(text: &str) -> anyhow::Result<(u32, u32)> {
-    let parsed = text.split_once('x').and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)));
+    let parsed = text
+        .split_once('x')
+        .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)));
     match parsed {
         Some((w, h)) if w >= 32 && h >= 32 => Ok((w, h)),
         _ => anyhow::bail!("resolution {text:?} is not WxH with both sides at least 32"),
     }
 }
 
-pub fn synth_dataset(episodes: usize, out: &Path, seed: u64, resolution: &str) -> anyhow::Result<()> {
+pub fn synth_dataset(
+    episodes: usize,
+    out: &Path,
+    seed: u64,
+    resolution: &str,
+) -> anyhow::Result<()> {
     let size = parse_resolution(resolution)?;
     surgmoe_models::synthetic::write_dataset(out, episodes, seed, size, |done| {
         eprint!("\rsynthetic episodes {done}/{episodes}");
@@ -194,5 +201,66 @@ pub fn dataset_info(dir: &Path) -> anyhow::Result<()> {
         ds.len(),
         ds.info.fps
     );
+    Ok(())
+}
+
+pub fn train(args: &crate::TrainArgs) -> anyhow::Result<()> {
+    use surgmoe_models::train::{TrainOptions, train as run};
+    let options = TrainOptions {
+        config: preset_config(&args.preset, args.act)?,
+        dataset: args.dataset.clone(),
+        out: args.out.clone(),
+        steps: args.steps,
+        batch: args.batch,
+        lr: args.lr,
+        lr_backbone: args.lr_backbone,
+        weight_decay: 1e-4,
+        grad_clip: 10.0,
+        seed: args.seed,
+        episodes_fraction: args.episodes_fraction,
+        validation_fraction: 0.1,
+        validate_every: args.validate_every,
+        checkpoint_every: args.checkpoint_every,
+        validation_frames: args.validation_frames,
+        resume: args.resume,
+    };
+    let steps = args.steps;
+    let summary = run(
+        &options,
+        |r| {
+            let width = 30;
+            let done = (r.step * width / steps.max(1)).min(width);
+            let eta = (steps - r.step.min(steps)) as f64 / r.steps_per_s.max(1e-9);
+            let opt = |v: Option<f32>| v.map_or("-".to_owned(), |v| format!("{v:.3}"));
+            eprint!(
+                "\r[{}{}] {}/{steps} loss {:.3} (l1 {:.3} ce {} bce {:.3} kl {}) |g| {:.2}  {:.2} it/s  eta {:.0}s ",
+                "#".repeat(done),
+                ".".repeat(width - done),
+                r.step,
+                r.total,
+                r.action_l1,
+                opt(r.phase_ce),
+                r.gripper_bce,
+                opt(r.kl),
+                r.grad_norm,
+                r.steps_per_s,
+                eta
+            );
+        },
+        |v| {
+            eprintln!();
+            eprintln!(
+                "validation at step {}: L1 {:.3} ({:.3} mm), phase accuracy {}, gripper accuracy {:.3}",
+                v.step,
+                v.action_l1,
+                v.action_l1_mm,
+                v.phase_accuracy
+                    .map_or("-".to_owned(), |a| format!("{a:.3}")),
+                v.gripper_accuracy
+            );
+        },
+    )?;
+    eprintln!();
+    println!("{}", serde_json::to_string_pretty(&summary)?);
     Ok(())
 }

@@ -1,0 +1,762 @@
+//! Training MoE-ACT and the ACT baseline on a LeRobotDataset v3.0 directory.
+//!
+//! LeRobot's recipe where the paper is silent: AdamW (betas 0.9/0.999, eps 1e-8, weight decay 1e-4)
+//! with the backbone in its own parameter group (`--lr-backbone`), gradient clipping at norm 10,
+//! uniform sampling over training frames, chunk targets `a[t..t+K]` with the last action repeated past
+//! the episode's end and those steps masked out of every loss term. 10 % of the episodes (at least
+//! one) are held out for validation; `--episodes-fraction` keeps a share of the rest for the
+//! paper's 25 / 50 / 100 % ablation. Everything random comes from the seed.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor, Var};
+use serde::{Deserialize, Serialize};
+
+use crate::act::{ActModel, ChunkTarget};
+use crate::checkpoint::{self, ActionStats};
+use crate::config::ModelConfig;
+use crate::dataset::Dataset;
+use crate::error::{ModelError, Result};
+use crate::layers::Mode;
+use crate::loss::chunk_loss;
+use crate::params::{Builder, ParamStore};
+use crate::plot;
+use crate::policy::image_tensor;
+use crate::rng::Rng;
+
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    pub config: ModelConfig,
+    pub dataset: PathBuf,
+    pub out: PathBuf,
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub lr_backbone: f64,
+    pub weight_decay: f64,
+    pub grad_clip: f64,
+    pub seed: u64,
+    pub episodes_fraction: f64,
+    pub validation_fraction: f64,
+    pub validate_every: usize,
+    pub checkpoint_every: usize,
+    /// Frames per validation pass (evenly spaced over the held-out episodes).
+    pub validation_frames: usize,
+    pub resume: bool,
+}
+
+/// One step's numbers, for the progress display.
+#[derive(Debug, Clone, Serialize)]
+pub struct StepReport {
+    pub step: usize,
+    pub total: f32,
+    pub action_l1: f32,
+    pub phase_ce: Option<f32>,
+    pub gripper_bce: f32,
+    pub kl: Option<f32>,
+    pub grad_norm: f32,
+    pub steps_per_s: f64,
+}
+
+/// A validation pass (written as JSON next to its figures).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ValidationReport {
+    pub step: usize,
+    pub frames: usize,
+    /// Mean |a - a*| over valid chunk steps, in normalised units and in millimetres.
+    pub action_l1: f64,
+    pub action_l1_mm: f64,
+    /// Gate argmax at the chunk's first step against the frame's phase label (MoE only).
+    pub phase_accuracy: Option<f64>,
+    /// Rows: true phase; columns: predicted.
+    pub confusion: Option<[[u64; 5]; 5]>,
+    /// Share of valid chunk steps whose gate argmax is each expert.
+    pub expert_utilisation: Option<[f64; 5]>,
+    pub gripper_accuracy: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainingState {
+    step: usize,
+    train_episodes: Vec<usize>,
+    validation_episodes: Vec<usize>,
+    rng_state: u64,
+}
+
+/// AdamW with two parameter groups, its moments saved for `--resume`.
+#[derive(Debug)]
+struct AdamW {
+    params: Vec<(String, Var, f64)>,
+    m: HashMap<String, Tensor>,
+    v: HashMap<String, Tensor>,
+    t: usize,
+    weight_decay: f64,
+}
+
+impl AdamW {
+    const BETA1: f64 = 0.9;
+    const BETA2: f64 = 0.999;
+    const EPS: f64 = 1e-8;
+
+    fn new(store: &ParamStore, lr: f64, lr_backbone: f64, weight_decay: f64) -> Self {
+        let params = store
+            .trainable()
+            .map(|(name, var)| {
+                let lr = if name.starts_with("model.backbone") {
+                    lr_backbone
+                } else {
+                    lr
+                };
+                (name.clone(), var.clone(), lr)
+            })
+            .collect();
+        Self {
+            params,
+            m: HashMap::new(),
+            v: HashMap::new(),
+            t: 0,
+            weight_decay,
+        }
+    }
+
+    /// Clips the global gradient norm to `clip` and applies one update; returns the norm before clipping.
+    fn step(&mut self, grads: &candle_core::backprop::GradStore, clip: f64) -> Result<f32> {
+        let mut sq = 0f64;
+        for (_, var, _) in &self.params {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                sq += f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?);
+            }
+        }
+        let norm = sq.sqrt();
+        if !norm.is_finite() {
+            return Err(ModelError::NonFinite("the gradients"));
+        }
+        let scale = if norm > clip {
+            clip / (norm + 1e-6)
+        } else {
+            1.0
+        };
+        self.t += 1;
+        let t = self.t as i32;
+        let (c1, c2) = (1.0 - Self::BETA1.powi(t), 1.0 - Self::BETA2.powi(t));
+        for (name, var, lr) in &self.params {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            let g = (g * scale)?;
+            let m = match self.m.get(name) {
+                Some(m) => ((m * Self::BETA1)? + (&g * (1.0 - Self::BETA1))?)?,
+                None => (&g * (1.0 - Self::BETA1))?,
+            };
+            let v = match self.v.get(name) {
+                Some(v) => ((v * Self::BETA2)? + (g.sqr()? * (1.0 - Self::BETA2))?)?,
+                None => (g.sqr()? * (1.0 - Self::BETA2))?,
+            };
+            let update = ((&m / c1)? / ((&v / c2)?.sqrt()? + Self::EPS)?)?;
+            let theta = ((var.as_tensor() * (1.0 - lr * self.weight_decay))? - (update * *lr)?)?;
+            var.set(&theta)?;
+            self.m.insert(name.clone(), m);
+            self.v.insert(name.clone(), v);
+        }
+        Ok(norm as f32)
+    }
+
+    fn save(&self, path: &Path) -> Result<()> {
+        let mut map = HashMap::new();
+        for (name, m) in &self.m {
+            map.insert(format!("m.{name}"), m.clone());
+        }
+        for (name, v) in &self.v {
+            map.insert(format!("v.{name}"), v.clone());
+        }
+        map.insert("t".into(), Tensor::new(&[self.t as u32], &Device::Cpu)?);
+        candle_core::safetensors::save(&map, path)?;
+        Ok(())
+    }
+
+    fn load(&mut self, path: &Path) -> Result<()> {
+        let map = checkpoint::read_tensors(path, &Device::Cpu)?;
+        for (key, tensor) in map {
+            if key == "t" {
+                self.t = tensor.to_vec1::<u32>()?.first().copied().unwrap_or(0) as usize;
+            } else if let Some(name) = key.strip_prefix("m.") {
+                self.m.insert(name.to_owned(), tensor);
+            } else if let Some(name) = key.strip_prefix("v.") {
+                self.v.insert(name.to_owned(), tensor);
+            }
+        }
+        Ok(())
+    }
+}
+
+fn split_episodes(
+    count: usize,
+    options: &TrainOptions,
+    rng: &mut Rng,
+) -> Result<(Vec<usize>, Vec<usize>)> {
+    if count < 2 {
+        return Err(ModelError::InvalidInput(format!(
+            "the dataset has {count} episode(s); training needs at least 2 (one is held out)"
+        )));
+    }
+    if !(options.episodes_fraction > 0.0 && options.episodes_fraction <= 1.0) {
+        return Err(ModelError::InvalidInput(format!(
+            "--episodes-fraction {} is not in (0, 1]",
+            options.episodes_fraction
+        )));
+    }
+    let mut order: Vec<usize> = (0..count).collect();
+    rng.shuffle(&mut order);
+    let held = ((count as f64 * options.validation_fraction).round() as usize).clamp(1, count - 1);
+    let mut validation = order[..held].to_vec();
+    let rest = &order[held..];
+    let keep =
+        ((rest.len() as f64 * options.episodes_fraction).ceil() as usize).clamp(1, rest.len());
+    let mut train = rest[..keep].to_vec();
+    train.sort_unstable();
+    validation.sort_unstable();
+    Ok((train, validation))
+}
+
+fn action_stats(ds: &Dataset, episodes: &[usize], dims: usize) -> ActionStats {
+    let mut sum = vec![0f64; dims];
+    let mut sq = vec![0f64; dims];
+    let mut n = 0f64;
+    for &e in episodes {
+        let (from, to) = ds.episodes[e];
+        for a in &ds.actions[from..to] {
+            for d in 0..dims {
+                sum[d] += f64::from(a[d]);
+                sq[d] += f64::from(a[d]).powi(2);
+            }
+            n += 1.0;
+        }
+    }
+    let mean: Vec<f64> = sum.iter().map(|s| s / n.max(1.0)).collect();
+    // A constant dimension keeps std 1 so that normalising it cannot blow up.
+    let std = sq
+        .iter()
+        .zip(&mean)
+        .map(|(s, m)| (s / n.max(1.0) - m * m).max(0.0).sqrt())
+        .map(|s| if s < 1e-6 { 1.0 } else { s });
+    ActionStats {
+        mean: mean.iter().map(|m| *m as f32).collect(),
+        std: std.map(|s| s as f32).collect(),
+    }
+}
+
+/// Builds the chunk target for frame `t` of its episode.
+fn chunk_target(
+    ds: &Dataset,
+    t: usize,
+    k: usize,
+    stats: &ActionStats,
+) -> (Vec<f32>, Vec<f32>, Vec<u32>, Vec<f32>) {
+    let (_, end) = ds.episodes[ds.episode_of[t]];
+    let dims = stats.mean.len();
+    let mut actions = Vec::with_capacity(k * dims);
+    let mut gripper = Vec::with_capacity(k);
+    let mut phases = Vec::with_capacity(k);
+    let mut pad = Vec::with_capacity(k);
+    for j in 0..k {
+        let idx = (t + j).min(end - 1);
+        let a = &ds.actions[idx];
+        actions.extend(stats.normalize(&a[..dims]));
+        gripper.push(if a[3] > 0.5 { 1.0 } else { 0.0 });
+        phases.push(u32::from(ds.phases[idx]));
+        pad.push(if t + j >= end { 1.0 } else { 0.0 });
+    }
+    (actions, gripper, phases, pad)
+}
+
+struct Batch {
+    left: Tensor,
+    right: Tensor,
+    target: ChunkTarget,
+}
+
+fn make_batch(
+    ds: &Dataset,
+    frames: &[usize],
+    model: &ActModel,
+    stats: &ActionStats,
+) -> Result<Batch> {
+    let config = model.config();
+    let (k, dims) = (config.chunk_size, config.action_dim);
+    let dev = Device::Cpu;
+    let (mut lefts, mut rights) = (Vec::new(), Vec::new());
+    let (mut actions, mut gripper, mut phases, mut pad) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for &t in frames {
+        let (l, r) = ds.images(t)?;
+        lefts.push(image_tensor(&l, &dev)?);
+        rights.push(image_tensor(&r, &dev)?);
+        let (a, g, p, m) = chunk_target(ds, t, k, stats);
+        actions.extend(a);
+        gripper.extend(g);
+        phases.extend(p);
+        pad.extend(m);
+    }
+    let b = frames.len();
+    Ok(Batch {
+        left: model.normalize_images(&Tensor::cat(&lefts, 0)?)?,
+        right: model.normalize_images(&Tensor::cat(&rights, 0)?)?,
+        target: ChunkTarget {
+            actions: Tensor::from_vec(actions, (b, k, dims), &dev)?,
+            gripper: Tensor::from_vec(gripper, (b, k), &dev)?,
+            phases: Tensor::from_vec(phases, (b, k), &dev)?,
+            is_pad: Tensor::from_vec(pad, (b, k), &dev)?,
+        },
+    })
+}
+
+/// Runs the validation metrics on an inference snapshot.
+pub fn validate(
+    model: &ActModel,
+    ds: &Dataset,
+    episodes: &[usize],
+    stats: &ActionStats,
+    max_frames: usize,
+    step: usize,
+) -> Result<ValidationReport> {
+    let frames: Vec<usize> = episodes
+        .iter()
+        .flat_map(|&e| ds.episodes[e].0..ds.episodes[e].1)
+        .collect();
+    let stride = frames.len().div_ceil(max_frames.max(1)).max(1);
+    let chosen: Vec<usize> = frames.iter().step_by(stride).copied().collect();
+    let k = model.config().chunk_size;
+    let dims = model.config().action_dim;
+    let (mut l1_sum, mut l1_mm_sum, mut valid) = (0f64, 0f64, 0f64);
+    let (mut correct, mut grip_ok) = (0u64, 0u64);
+    let mut confusion = [[0u64; 5]; 5];
+    let mut used = [0u64; 5];
+    let mut has_gate = false;
+    for batch in chosen.chunks(16) {
+        let b = make_batch(ds, batch, model, stats)?;
+        let out = model
+            .forward(&b.left, &b.right, None, &mut Mode::inference())?
+            .head;
+        let pred: Vec<Vec<Vec<f32>>> = out.actions.to_vec3()?;
+        let truth: Vec<Vec<Vec<f32>>> = b.target.actions.to_vec3()?;
+        let pad: Vec<Vec<f32>> = b.target.is_pad.to_vec2()?;
+        let grip: Vec<Vec<f32>> = out.gripper_prob.to_vec2()?;
+        let grip_truth: Vec<Vec<f32>> = b.target.gripper.to_vec2()?;
+        let gate: Option<Vec<Vec<Vec<f32>>>> =
+            out.gate_probs.as_ref().map(Tensor::to_vec3).transpose()?;
+        for (i, &t) in batch.iter().enumerate() {
+            for j in 0..k {
+                if pad[i][j] > 0.5 {
+                    continue;
+                }
+                valid += 1.0;
+                for d in 0..dims {
+                    let err = f64::from((pred[i][j][d] - truth[i][j][d]).abs());
+                    l1_sum += err;
+                    l1_mm_sum += err * f64::from(stats.std[d]) * 1e3;
+                }
+                if (grip[i][j] > 0.5) == (grip_truth[i][j] > 0.5) {
+                    grip_ok += 1;
+                }
+                if let Some(gate) = &gate {
+                    let arg = crate::argmax(&gate[i][j]);
+                    used[arg] += 1;
+                    if j == 0 {
+                        has_gate = true;
+                        let truth = usize::from(ds.phases[t]);
+                        confusion[truth][arg] += 1;
+                        if arg == truth {
+                            correct += 1;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let n = chosen.len() as f64;
+    let total_used: u64 = used.iter().sum();
+    Ok(ValidationReport {
+        step,
+        frames: chosen.len(),
+        action_l1: l1_sum / (valid * dims as f64).max(1.0),
+        action_l1_mm: l1_mm_sum / (valid * dims as f64).max(1.0),
+        phase_accuracy: has_gate.then(|| correct as f64 / n.max(1.0)),
+        confusion: has_gate.then_some(confusion),
+        expert_utilisation: has_gate.then(|| used.map(|u| u as f64 / (total_used as f64).max(1.0))),
+        gripper_accuracy: grip_ok as f64 / valid.max(1.0),
+    })
+}
+
+fn write_validation(out: &Path, report: &ValidationReport) -> Result<()> {
+    let dir = out.join("validation");
+    std::fs::create_dir_all(&dir).map_err(|e| ModelError::io(&dir, e))?;
+    let path = dir.join(format!("step-{:06}.json", report.step));
+    let text = serde_json::to_string_pretty(report)
+        .map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+    std::fs::write(&path, text).map_err(|e| ModelError::io(&path, e))?;
+    if let (Some(confusion), Some(shares)) = (&report.confusion, &report.expert_utilisation) {
+        for (name, img) in [
+            ("confusion", plot::confusion_png(confusion)),
+            ("experts", plot::utilisation_png(shares)),
+        ] {
+            let path = dir.join(format!("{name}-{:06}.png", report.step));
+            img.save(&path).map_err(|e| ModelError::Image {
+                path: path.clone(),
+                reason: e.to_string(),
+            })?;
+        }
+    }
+    Ok(())
+}
+
+fn save_checkpoint(
+    out: &Path,
+    step: usize,
+    config: &ModelConfig,
+    store: &ParamStore,
+    stats: &ActionStats,
+    optimizer: &AdamW,
+    state: &TrainingState,
+) -> Result<PathBuf> {
+    let dir = out.join("checkpoints").join(format!("{step:06}"));
+    checkpoint::save(&dir.join("pretrained_model"), config, store, stats)?;
+    let training = dir.join("training_state");
+    std::fs::create_dir_all(&training).map_err(|e| ModelError::io(&training, e))?;
+    optimizer.save(&training.join("optimizer_state.safetensors"))?;
+    let path = training.join("training_step.json");
+    let text =
+        serde_json::to_string_pretty(state).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+    std::fs::write(&path, text).map_err(|e| ModelError::io(&path, e))?;
+    // `last` names the newest checkpoint (a file, not a link, so it works on every filesystem).
+    let last = out.join("checkpoints").join("last");
+    std::fs::write(&last, format!("{step:06}\n")).map_err(|e| ModelError::io(&last, e))?;
+    Ok(dir)
+}
+
+/// What a finished run reports.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainSummary {
+    pub steps: usize,
+    pub first_loss: Option<f32>,
+    pub last_loss: Option<f32>,
+    pub validation: Option<ValidationReport>,
+    pub checkpoint: PathBuf,
+    pub seconds: f64,
+}
+
+pub fn train(
+    options: &TrainOptions,
+    mut on_step: impl FnMut(&StepReport),
+    mut on_validation: impl FnMut(&ValidationReport),
+) -> Result<TrainSummary> {
+    let started = Instant::now();
+    let ds = Dataset::open(&options.dataset)?;
+    let mut config = options.config.clone();
+    if let Some((h, w)) = ds.image_size() {
+        // The model takes the dataset's resolution (LeRobot does not resize either).
+        config.image_height = h;
+        config.image_width = w;
+    }
+    config.validate()?;
+    if options.batch == 0 || options.steps == 0 {
+        return Err(ModelError::InvalidInput(
+            "--steps and --batch must be positive".into(),
+        ));
+    }
+    let mut rng = Rng::new(options.seed);
+    let dev = Device::Cpu;
+    let last = options.out.join("checkpoints").join("last");
+    let (model, store, mut state, stats, mut optimizer) = if options.resume && last.exists() {
+        let name = std::fs::read_to_string(&last).map_err(|e| ModelError::io(&last, e))?;
+        let dir = options.out.join("checkpoints").join(name.trim());
+        let loaded_config = checkpoint::read_config(&dir.join("pretrained_model"))?;
+        let tensors = checkpoint::read_tensors(
+            &dir.join("pretrained_model").join(checkpoint::MODEL_FILE),
+            &dev,
+        )?;
+        let mut b = Builder::load(tensors, &dev);
+        let model = ActModel::build(&loaded_config, &mut b)?;
+        let store = b.finish().map_err(|problems| ModelError::TensorMismatch {
+            path: dir.clone(),
+            problems,
+        })?;
+        let stats = checkpoint::read_stats(&dir.join("pretrained_model"), &loaded_config, &dev)?;
+        let state_path = dir.join("training_state").join("training_step.json");
+        let text =
+            std::fs::read_to_string(&state_path).map_err(|e| ModelError::io(&state_path, e))?;
+        let state: TrainingState =
+            serde_json::from_str(&text).map_err(|e| ModelError::BadConfigFile {
+                path: state_path,
+                reason: e.to_string(),
+            })?;
+        let mut optimizer = AdamW::new(
+            &store,
+            options.lr,
+            options.lr_backbone,
+            options.weight_decay,
+        );
+        optimizer.load(
+            &dir.join("training_state")
+                .join("optimizer_state.safetensors"),
+        )?;
+        rng = Rng::from_state(state.rng_state);
+        config = loaded_config;
+        (model, store, state, stats, optimizer)
+    } else {
+        let (train_eps, val_eps) = split_episodes(ds.episodes.len(), options, &mut rng)?;
+        let stats = action_stats(&ds, &train_eps, config.action_dim);
+        let (model, store) = ActModel::init(&config, options.seed, &dev)?;
+        let optimizer = AdamW::new(
+            &store,
+            options.lr,
+            options.lr_backbone,
+            options.weight_decay,
+        );
+        let state = TrainingState {
+            step: 0,
+            train_episodes: train_eps,
+            validation_episodes: val_eps,
+            rng_state: 0,
+        };
+        (model, store, state, stats, optimizer)
+    };
+    let train_frames: Vec<usize> = state
+        .train_episodes
+        .iter()
+        .flat_map(|&e| ds.episodes[e].0..ds.episodes[e].1)
+        .collect();
+    let mut first_loss = None;
+    let mut last_loss = None;
+    let mut last_validation = None;
+    let mut checkpoint_dir = options.out.clone();
+    let window = Instant::now();
+    let start_step = state.step;
+    while state.step < options.steps {
+        let frames: Vec<usize> = (0..options.batch)
+            .map(|_| train_frames[rng.below(train_frames.len())])
+            .collect();
+        let batch = make_batch(&ds, &frames, &model, &stats)?;
+        let mut mode = Mode::training(rng.next_u64());
+        let out = model.forward(&batch.left, &batch.right, Some(&batch.target), &mut mode)?;
+        let losses = chunk_loss(&out, &batch.target, &config.loss_weights)?;
+        let grads = losses.total.backward()?;
+        let grad_norm = optimizer.step(&grads, options.grad_clip)?;
+        state.step += 1;
+        let total = losses.total.to_scalar::<f32>()?;
+        first_loss.get_or_insert(total);
+        last_loss = Some(total);
+        on_step(&StepReport {
+            step: state.step,
+            total,
+            action_l1: losses.action_l1,
+            phase_ce: losses.phase_ce,
+            gripper_bce: losses.gripper_bce,
+            kl: losses.kl,
+            grad_norm,
+            steps_per_s: (state.step - start_step) as f64
+                / window.elapsed().as_secs_f64().max(1e-9),
+        });
+        let finished = state.step == options.steps;
+        if finished || (options.validate_every > 0 && state.step % options.validate_every == 0) {
+            let snapshot = ActModel::snapshot(&config, &store)?;
+            let report = validate(
+                &snapshot,
+                &ds,
+                &state.validation_episodes,
+                &stats,
+                options.validation_frames,
+                state.step,
+            )?;
+            write_validation(&options.out, &report)?;
+            on_validation(&report);
+            last_validation = Some(report);
+        }
+        if finished || (options.checkpoint_every > 0 && state.step % options.checkpoint_every == 0)
+        {
+            state.rng_state = rng.state();
+            checkpoint_dir = save_checkpoint(
+                &options.out,
+                state.step,
+                &config,
+                &store,
+                &stats,
+                &optimizer,
+                &state,
+            )?;
+        }
+    }
+    Ok(TrainSummary {
+        steps: state.step,
+        first_loss,
+        last_loss,
+        validation: last_validation,
+        checkpoint: checkpoint_dir.join("pretrained_model"),
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// PhaseNet training: cross-entropy on each frame's phase label, same split rule and optimiser.
+#[derive(Debug, Clone)]
+pub struct PhaseNetTrainOptions {
+    pub dataset: PathBuf,
+    pub out: PathBuf,
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub seed: u64,
+    pub validate_every: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PhaseNetReport {
+    pub step: usize,
+    pub accuracy: f64,
+    pub confusion: [[u64; 5]; 5],
+    pub frames: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PhaseNetSummary {
+    pub steps: usize,
+    pub parameters: usize,
+    pub validation: PhaseNetReport,
+    pub weights: PathBuf,
+    pub seconds: f64,
+}
+
+pub const PHASENET_WEIGHTS: &str = "phasenet.safetensors";
+pub const PHASENET_CONFIG: &str = "phasenet.json";
+
+fn phasenet_inputs(
+    net: &crate::phasenet::PhaseNet,
+    ds: &Dataset,
+    frames: &[usize],
+) -> Result<(Tensor, Tensor)> {
+    let (mut ls, mut rs) = (Vec::new(), Vec::new());
+    for &t in frames {
+        let (l, r) = ds.images(t)?;
+        ls.push(net.input(&l)?);
+        rs.push(net.input(&r)?);
+    }
+    Ok((Tensor::cat(&ls, 0)?, Tensor::cat(&rs, 0)?))
+}
+
+fn phasenet_validate(
+    net: &crate::phasenet::PhaseNet,
+    ds: &Dataset,
+    frames: &[usize],
+    step: usize,
+) -> Result<PhaseNetReport> {
+    let mut confusion = [[0u64; 5]; 5];
+    let mut correct = 0;
+    for chunk in frames.chunks(32) {
+        let (l, r) = phasenet_inputs(net, ds, chunk)?;
+        let logits: Vec<Vec<f32>> = net.logits(&l, &r, false)?.to_vec2()?;
+        for (row, &t) in logits.iter().zip(chunk) {
+            let (truth, pred) = (usize::from(ds.phases[t]), crate::argmax(row));
+            confusion[truth][pred] += 1;
+            correct += usize::from(truth == pred);
+        }
+    }
+    Ok(PhaseNetReport {
+        step,
+        accuracy: correct as f64 / frames.len().max(1) as f64,
+        confusion,
+        frames: frames.len(),
+    })
+}
+
+pub fn train_phasenet(
+    options: &PhaseNetTrainOptions,
+    mut on_step: impl FnMut(usize, f32, f64),
+    mut on_validation: impl FnMut(&PhaseNetReport),
+) -> Result<PhaseNetSummary> {
+    use crate::phasenet::{PhaseNet, PhaseNetConfig};
+    let started = Instant::now();
+    let ds = Dataset::open(&options.dataset)?;
+    let mut rng = Rng::new(options.seed);
+    let split = TrainOptions {
+        config: ModelConfig::preset(crate::config::Preset::Tiny, crate::config::Variant::MoeAct),
+        dataset: options.dataset.clone(),
+        out: options.out.clone(),
+        steps: options.steps,
+        batch: options.batch,
+        lr: options.lr,
+        lr_backbone: options.lr,
+        weight_decay: 1e-4,
+        grad_clip: 10.0,
+        seed: options.seed,
+        episodes_fraction: 1.0,
+        validation_fraction: 0.1,
+        validate_every: 0,
+        checkpoint_every: 0,
+        validation_frames: 0,
+        resume: false,
+    };
+    let (train_eps, val_eps) = split_episodes(ds.episodes.len(), &split, &mut rng)?;
+    let frames = |eps: &[usize]| -> Vec<usize> {
+        eps.iter()
+            .flat_map(|&e| ds.episodes[e].0..ds.episodes[e].1)
+            .collect()
+    };
+    let (train_frames, val_frames) = (frames(&train_eps), frames(&val_eps));
+    let config = PhaseNetConfig::default();
+    let (net, store) = PhaseNet::init(&config, options.seed, &Device::Cpu)?;
+    let mut optimizer = AdamW::new(&store, options.lr, options.lr, 1e-4);
+    let window = Instant::now();
+    let mut report = None;
+    for step in 1..=options.steps {
+        let batch: Vec<usize> = (0..options.batch)
+            .map(|_| train_frames[rng.below(train_frames.len())])
+            .collect();
+        let (l, r) = phasenet_inputs(&net, &ds, &batch)?;
+        let labels = Tensor::from_vec(
+            batch
+                .iter()
+                .map(|&t| u32::from(ds.phases[t]))
+                .collect::<Vec<_>>(),
+            batch.len(),
+            &Device::Cpu,
+        )?;
+        let log_probs =
+            candle_nn::ops::log_softmax(&net.logits(&l, &r, true)?, candle_core::D::Minus1)?;
+        let loss = log_probs
+            .gather(&labels.unsqueeze(1)?, 1)?
+            .neg()?
+            .mean_all()?;
+        let grads = loss.backward()?;
+        optimizer.step(&grads, 10.0)?;
+        on_step(
+            step,
+            loss.to_scalar::<f32>()?,
+            step as f64 / window.elapsed().as_secs_f64().max(1e-9),
+        );
+        if step == options.steps
+            || (options.validate_every > 0 && step % options.validate_every == 0)
+        {
+            let mut b = Builder::load(store.tensors(), &Device::Cpu);
+            let snapshot = PhaseNet::build(&config, &mut b)?;
+            let r = phasenet_validate(&snapshot, &ds, &val_frames, step)?;
+            on_validation(&r);
+            report = Some(r);
+        }
+    }
+    std::fs::create_dir_all(&options.out).map_err(|e| ModelError::io(&options.out, e))?;
+    let weights = options.out.join(PHASENET_WEIGHTS);
+    candle_core::safetensors::save(&store.tensors(), &weights)?;
+    let config_path = options.out.join(PHASENET_CONFIG);
+    let text = serde_json::to_string_pretty(&config)
+        .map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+    std::fs::write(&config_path, text).map_err(|e| ModelError::io(&config_path, e))?;
+    let validation =
+        report.ok_or_else(|| ModelError::InvalidInput("--steps must be positive".into()))?;
+    Ok(PhaseNetSummary {
+        steps: options.steps,
+        parameters: store.trainable_count(),
+        validation,
+        weights,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
