@@ -118,7 +118,7 @@ impl ConvBn {
             ),
             _ => {
                 let weight = self.weight.broadcast_mul(&self.scale)?;
-                let y = x.conv2d(&weight, self.padding, self.stride, 1, 1)?;
+                let y = crate::layers::conv2d_train(x, &weight, self.stride, self.padding)?;
                 Ok(y.broadcast_add(&self.shift)?)
             }
         }

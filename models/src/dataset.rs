@@ -512,6 +512,9 @@ impl DatasetWriter {
     }
 }
 
+/// One frame while reading: (index, action, state, phase, episode, frame, left PNG, right PNG).
+type Row = (i64, [f32; 4], [f32; 4], u8, i64, i64, Vec<u8>, Vec<u8>);
+
 /// A dataset in memory: per-frame columns plus the embedded (still encoded) images.
 #[derive(Debug)]
 pub struct Dataset {
@@ -684,7 +687,7 @@ impl Dataset {
         if data_files.is_empty() {
             return Err(bad(&data_dir, "no data/chunk-*/file-*.parquet files"));
         }
-        let mut rows: Vec<(i64, [f32; 4], [f32; 4], u8, i64, i64, Vec<u8>, Vec<u8>)> = Vec::new();
+        let mut rows: Vec<Row> = Vec::new();
         for path in &data_files {
             for b in read_batches(path)? {
                 let index = integers(column(&b, "index", path)?, "index", path)?;

@@ -59,6 +59,40 @@ pub fn softmax_last(x: &Tensor, training: bool) -> Result<Tensor> {
     }
 }
 
+/// Differentiable convolution for training. candle 0.11's conv2d backward derives one output
+/// padding from the height only, so a strided convolution whose input has an odd height and an even
+/// width (or the reverse) fails in backward. Those cases run at stride 1 and keep every second
+/// output (the same values torch's strided convolution produces).
+pub fn conv2d_train(x: &Tensor, weight: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    if stride == 1 || h % 2 == w % 2 {
+        return Ok(x.conv2d(weight, padding, stride, 1, 1)?);
+    }
+    let full = x.conv2d(weight, padding, 1, 1, 1)?;
+    let keep_even = |t: &Tensor, axis: usize| -> Result<Tensor> {
+        let size = t.dims()[axis];
+        let t = if size % 2 == 1 {
+            t.pad_with_zeros(axis, 0, 1)?
+        } else {
+            t.clone()
+        };
+        let mut shape = t.dims().to_vec();
+        shape[axis] = size.div_ceil(2);
+        shape.insert(axis + 1, 2);
+        Ok(t.reshape(shape)?
+            .narrow(axis + 1, 0, 1)?
+            .squeeze(axis + 1)?)
+    };
+    let out = keep_even(&keep_even(&full, 2)?, 3)?;
+    if stride == 2 {
+        Ok(out)
+    } else {
+        Err(crate::error::ModelError::InvalidInput(format!(
+            "stride {stride} with mixed-parity input is not supported"
+        )))
+    }
+}
+
 /// `nn.Linear`: weight [out, in], bias [out].
 #[derive(Debug, Clone)]
 pub struct Linear {
@@ -301,6 +335,32 @@ mod tests {
             for (a, e) in y.iter().zip(expected) {
                 assert!((a - e).abs() < 1e-5);
             }
+        }
+    }
+
+    #[test]
+    fn training_convolution_matches_torch_strides_and_differentiates() {
+        let dev = Device::Cpu;
+        for (h, w, k, p) in [(3, 4, 3, 1), (7, 6, 7, 3), (5, 8, 1, 0), (6, 6, 3, 1)] {
+            let x = candle_core::Var::from_tensor(
+                &Tensor::randn(0f32, 1.0, (2, 3, h, w), &dev).unwrap(),
+            )
+            .unwrap();
+            let weight = Tensor::randn(0f32, 1.0, (4, 3, k, k), &dev).unwrap();
+            let ours = conv2d_train(x.as_tensor(), &weight, 2, p).unwrap();
+            let reference = x.as_tensor().conv2d(&weight, p, 2, 1, 1).unwrap();
+            assert_eq!(ours.dims(), reference.dims());
+            let diff = (&ours - reference)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(diff < 1e-4, "{h}x{w} k{k}: {diff}");
+            let grads = ours.sum_all().unwrap().backward().unwrap();
+            assert_eq!(grads.get(x.as_tensor()).unwrap().dims(), &[2, 3, h, w]);
         }
     }
 

@@ -128,7 +128,7 @@ impl PhaseNet {
         let mut x = x.clone();
         for conv in &self.convs {
             x = if training {
-                x.conv2d(&conv.weight, 1, 2, 1, 1)?
+                crate::layers::conv2d_train(&x, &conv.weight, 2, 1)?
                     .broadcast_add(&conv.bias.reshape((1, (), 1, 1))?)?
             } else {
                 crate::fastconv::conv2d(&x, &conv.weight2d, &conv.bias4, 3, 2, 1)?

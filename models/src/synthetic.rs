@@ -219,9 +219,9 @@ pub fn episode(seed: u64, width: u32, height: u32) -> Vec<FrameRecord> {
             1 => {
                 state.surgeon_tip = Some([target[0], target[1] - 0.004, depth]);
                 if arrived {
-                    close = true
+                    close = true;
                 } else {
-                    delta = towards(state.tip, target, SPEED_M_PER_FRAME)
+                    delta = towards(state.tip, target, SPEED_M_PER_FRAME);
                 }
             }
             2 => state.surgeon_tip = Some([other_end[0], other_end[1] - 0.002, depth]),

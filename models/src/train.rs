@@ -25,6 +25,8 @@ use crate::params::{Builder, ParamStore};
 use crate::plot;
 use crate::policy::image_tensor;
 use crate::rng::Rng;
+#[cfg(test)]
+use image::RgbImage;
 
 #[derive(Debug, Clone)]
 pub struct TrainOptions {
@@ -759,4 +761,168 @@ pub fn train_phasenet(
         weights,
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{Preset, Variant};
+
+    fn dataset(dir: &Path) -> PathBuf {
+        let root = dir.join("ds");
+        crate::synthetic::write_dataset(&root, 4, 7, (64, 48), |_| {}).unwrap();
+        root
+    }
+
+    fn options(ds: &Path, out: &Path, steps: usize) -> TrainOptions {
+        TrainOptions {
+            config: ModelConfig::preset(Preset::Tiny, Variant::MoeAct),
+            dataset: ds.to_owned(),
+            out: out.to_owned(),
+            steps,
+            batch: 2,
+            lr: 1e-3,
+            lr_backbone: 1e-3,
+            weight_decay: 1e-4,
+            grad_clip: 10.0,
+            seed: 5,
+            episodes_fraction: 1.0,
+            validation_fraction: 0.1,
+            validate_every: 0,
+            checkpoint_every: 3,
+            validation_frames: 16,
+            resume: false,
+        }
+    }
+
+    fn final_weights(out: &Path, step: usize) -> HashMap<String, Vec<f32>> {
+        let path = out
+            .join("checkpoints")
+            .join(format!("{step:06}"))
+            .join("pretrained_model")
+            .join(checkpoint::MODEL_FILE);
+        checkpoint::read_tensors(&path, &Device::Cpu)
+            .unwrap()
+            .into_iter()
+            .map(|(k, t)| (k, t.flatten_all().unwrap().to_vec1().unwrap()))
+            .collect()
+    }
+
+    #[test]
+    fn training_lowers_the_loss_and_writes_reports() {
+        let dir = tempfile::tempdir().unwrap();
+        let ds = dataset(dir.path());
+        let out = dir.path().join("run");
+        let mut losses = Vec::new();
+        let mut opts = options(&ds, &out, 40);
+        opts.checkpoint_every = 0;
+        let summary = train(&opts, |r| losses.push(r.total), |_| {}).unwrap();
+        let head: f32 = losses[..5].iter().sum::<f32>() / 5.0;
+        let tail: f32 = losses[35..].iter().sum::<f32>() / 5.0;
+        assert!(tail < head, "loss went from {head} to {tail}");
+        let v = summary.validation.unwrap();
+        assert!(v.phase_accuracy.is_some() && v.confusion.is_some());
+        assert!(out.join("validation/step-000040.json").is_file());
+        assert!(out.join("validation/confusion-000040.png").is_file());
+        assert!(out.join("validation/experts-000040.png").is_file());
+        // The final checkpoint loads for inference.
+        let loaded = checkpoint::load(&summary.checkpoint, &Device::Cpu).unwrap();
+        assert_eq!(loaded.config.image_width, 64);
+    }
+
+    #[test]
+    fn same_seed_same_weights_and_resume_continues_exactly() {
+        let dir = tempfile::tempdir().unwrap();
+        let ds = dataset(dir.path());
+        let straight = dir.path().join("a");
+        train(&options(&ds, &straight, 6), |_| {}, |_| {}).unwrap();
+        let again = dir.path().join("b");
+        train(&options(&ds, &again, 6), |_| {}, |_| {}).unwrap();
+        assert_eq!(
+            final_weights(&straight, 6),
+            final_weights(&again, 6),
+            "not deterministic for a seed"
+        );
+
+        let resumed = dir.path().join("c");
+        train(&options(&ds, &resumed, 3), |_| {}, |_| {}).unwrap();
+        let mut opts = options(&ds, &resumed, 6);
+        opts.resume = true;
+        let mut first_step = None;
+        train(
+            &opts,
+            |r| {
+                first_step.get_or_insert(r.step);
+            },
+            |_| {},
+        )
+        .unwrap();
+        assert_eq!(
+            first_step,
+            Some(4),
+            "resume starts after the last checkpoint"
+        );
+        assert_eq!(
+            final_weights(&straight, 6),
+            final_weights(&resumed, 6),
+            "resume diverged"
+        );
+    }
+
+    #[test]
+    fn bad_options_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let ds = dataset(dir.path());
+        let mut opts = options(&ds, &dir.path().join("x"), 2);
+        opts.episodes_fraction = 0.0;
+        assert!(
+            train(&opts, |_| {}, |_| {})
+                .unwrap_err()
+                .to_string()
+                .contains("episodes-fraction")
+        );
+        let err = train(
+            &options(&dir.path().join("missing"), &dir.path().join("y"), 2),
+            |_| {},
+            |_| {},
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("missing/meta/info.json"), "{err}");
+    }
+
+    #[test]
+    fn episode_fraction_keeps_a_share_and_validation_is_disjoint() {
+        let mut opts = options(Path::new("."), Path::new("."), 1);
+        opts.episodes_fraction = 0.25;
+        let (train, val) = split_episodes(41, &opts, &mut Rng::new(1)).unwrap();
+        assert_eq!(val.len(), 4);
+        assert_eq!(train.len(), 10); // ceil(37 * 0.25)
+        assert!(train.iter().all(|e| !val.contains(e)));
+    }
+
+    #[test]
+    fn phasenet_trains_and_saves_loadable_weights() {
+        let dir = tempfile::tempdir().unwrap();
+        let ds = dataset(dir.path());
+        let out = dir.path().join("pn");
+        let opts = PhaseNetTrainOptions {
+            dataset: ds,
+            out: out.clone(),
+            steps: 4,
+            batch: 4,
+            lr: 1e-3,
+            seed: 1,
+            validate_every: 0,
+        };
+        let summary = train_phasenet(&opts, |_, _, _| {}, |_| {}).unwrap();
+        assert!(summary.parameters < 1_000_000);
+        let net = crate::phasenet::PhaseNet::from_bytes(
+            &std::fs::read(out.join(PHASENET_CONFIG)).unwrap(),
+            &std::fs::read(out.join(PHASENET_WEIGHTS)).unwrap(),
+        )
+        .unwrap();
+        let img = RgbImage::new(64, 48);
+        assert!((net.predict(&img, &img).unwrap().iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        assert!(crate::phasenet::PhaseNet::from_bytes(b"{}", b"").is_err());
+    }
 }

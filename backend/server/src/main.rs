@@ -70,6 +70,11 @@ enum Command {
     },
     /// Train MoE-ACT (or the ACT baseline with --act) on a LeRobotDataset v3.0 directory.
     Train(TrainArgs),
+    /// The small phase classifier that runs in the review page.
+    Phasenet {
+        #[command(subcommand)]
+        command: PhasenetCommand,
+    },
     /// LeRobotDataset v3.0 directories.
     Dataset {
         #[command(subcommand)]
@@ -138,6 +143,27 @@ pub(crate) struct TrainArgs {
     /// Continue from OUT/checkpoints/last.
     #[arg(long)]
     pub(crate) resume: bool,
+}
+
+#[derive(Debug, Subcommand)]
+enum PhasenetCommand {
+    /// Train PhaseNet on a dataset's phase labels; writes phasenet.json + phasenet.safetensors.
+    Train {
+        #[arg(long)]
+        dataset: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1500)]
+        steps: usize,
+        #[arg(long, default_value_t = 32)]
+        batch: usize,
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        #[arg(long, default_value_t = 1000)]
+        seed: u64,
+        #[arg(long, default_value_t = 250)]
+        validate_every: usize,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -236,6 +262,25 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             } => model_commands::init(&preset, act, seed, &out),
         },
         Command::Train(args) => model_commands::train(&args),
+        Command::Phasenet { command } => match command {
+            PhasenetCommand::Train {
+                dataset,
+                out,
+                steps,
+                batch,
+                lr,
+                seed,
+                validate_every,
+            } => model_commands::train_phasenet(&surgmoe_models::train::PhaseNetTrainOptions {
+                dataset,
+                out,
+                steps,
+                batch,
+                lr,
+                seed,
+                validate_every,
+            }),
+        },
         Command::Dataset { command } => match command {
             DatasetCommand::Synth {
                 episodes,

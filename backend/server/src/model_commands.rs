@@ -264,3 +264,20 @@ pub fn train(args: &crate::TrainArgs) -> anyhow::Result<()> {
     println!("{}", serde_json::to_string_pretty(&summary)?);
     Ok(())
 }
+
+pub fn train_phasenet(options: &surgmoe_models::train::PhaseNetTrainOptions) -> anyhow::Result<()> {
+    let steps = options.steps;
+    let summary = surgmoe_models::train::train_phasenet(
+        options,
+        |step, loss, rate| eprint!("\rphasenet {step}/{steps} loss {loss:.3}  {rate:.1} it/s "),
+        |r| {
+            eprintln!();
+            eprintln!(
+                "validation at step {}: phase accuracy {:.3} on {} frames",
+                r.step, r.accuracy, r.frames
+            );
+        },
+    )?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
+}
