@@ -194,6 +194,13 @@ pub fn dataset_info(dir: &Path) -> anyhow::Result<()> {
         counts[usize::from(*p)] += 1;
     }
     let (h, w) = ds.image_size().unwrap_or((0, 0));
+    // Decoding the first and the last frame checks that the embedded images are really there.
+    for i in [0, ds.len().saturating_sub(1)] {
+        let (left, right) = ds.images(i)?;
+        if left.dimensions() != (w as u32, h as u32) || right.dimensions() != left.dimensions() {
+            anyhow::bail!("frame {i}: images are {:?}, info.json declares {w}x{h}", left.dimensions());
+        }
+    }
     println!(
         "{}: {} episodes, {} frames at {} fps, images {w}x{h}, frames per phase {counts:?}",
         dir.display(),
