@@ -198,7 +198,10 @@ pub fn dataset_info(dir: &Path) -> anyhow::Result<()> {
     for i in [0, ds.len().saturating_sub(1)] {
         let (left, right) = ds.images(i)?;
         if left.dimensions() != (w as u32, h as u32) || right.dimensions() != left.dimensions() {
-            anyhow::bail!("frame {i}: images are {:?}, info.json declares {w}x{h}", left.dimensions());
+            anyhow::bail!(
+                "frame {i}: images are {:?}, info.json declares {w}x{h}",
+                left.dimensions()
+            );
         }
     }
     println!(

@@ -150,3 +150,91 @@ fn init_then_infer_prints_a_full_prediction() {
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("l.png"));
 }
+
+#[test]
+fn synth_dataset_then_train_then_infer_with_the_trained_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    let ds_s = ds.to_string_lossy().into_owned();
+    let info = stdout(&surgmoe(&[
+        "dataset",
+        "synth",
+        "--episodes",
+        "3",
+        "--out",
+        &ds_s,
+        "--resolution",
+        "64x48",
+    ]));
+    assert!(info.contains("3 episodes"), "{info}");
+    assert!(info.contains("images 64x48"), "{info}");
+    // Never overwrites an existing dataset.
+    let again = surgmoe(&["dataset", "synth", "--episodes", "3", "--out", &ds_s]);
+    assert!(!again.status.success());
+
+    let run = dir.path().join("run");
+    let output = surgmoe(&[
+        "train",
+        "--preset",
+        "tiny",
+        "--dataset",
+        &ds_s,
+        "--out",
+        &run.to_string_lossy(),
+        "--steps",
+        "3",
+        "--batch",
+        "2",
+        "--validate-every",
+        "0",
+        "--checkpoint-every",
+        "0",
+        "--validation-frames",
+        "8",
+    ]);
+    let summary: serde_json::Value = serde_json::from_str(&stdout(&output)).unwrap();
+    assert_eq!(summary["steps"], 3);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("3/3 loss"), "progress bar: {stderr}");
+    assert!(stderr.contains("validation at step 3"), "{stderr}");
+    let checkpoint = summary["checkpoint"].as_str().unwrap().to_owned();
+    assert!(Path::new(&checkpoint).join("model.safetensors").is_file());
+    assert_eq!(
+        std::fs::read_to_string(run.join("checkpoints/last"))
+            .unwrap()
+            .trim(),
+        "000003"
+    );
+
+    let (left, right) = (dir.path().join("l.png"), dir.path().join("r.png"));
+    write_png(&left, 64, 48, 2);
+    write_png(&right, 64, 48, 5);
+    let json = stdout(&surgmoe(&[
+        "infer",
+        "--checkpoint",
+        &checkpoint,
+        "--left",
+        &left.to_string_lossy(),
+        "--right",
+        &right.to_string_lossy(),
+    ]));
+    let value: serde_json::Value = serde_json::from_str(json.trim()).unwrap();
+    assert_eq!(value["actions"].as_array().unwrap().len(), 5);
+
+    // A directory that is not a dataset: one line naming the file.
+    let output = surgmoe(&[
+        "train",
+        "--preset",
+        "tiny",
+        "--dataset",
+        &dir.path().to_string_lossy(),
+        "--out",
+        &run.to_string_lossy(),
+    ]);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("meta/info.json") && stderr.trim().lines().count() == 1,
+        "{stderr}"
+    );
+}
