@@ -53,8 +53,10 @@ struct ConvBn {
     stride: usize,
     padding: usize,
     kernel: usize,
-    /// Inference builders only: BN-folded weights as (O, C*k*k) for the im2col convolution.
+    /// Inference builders only: BN-folded weights as (k*k*C, O) for the NHWC im2col convolution.
     folded_weight: Option<Tensor>,
+    /// The BN shift as a plain (O) bias for the NHWC path.
+    shift_flat: Tensor,
 }
 
 impl ConvBn {
@@ -80,6 +82,7 @@ impl ConvBn {
         let scale = gamma.broadcast_div(&(var + BATCH_NORM_EPS)?.sqrt()?)?;
         let shift = (beta - mean.mul(&scale)?)?;
         let scale = scale.reshape((out_c, 1, 1, 1))?;
+        let shift_flat = shift.clone();
         let shift = shift.reshape((1, out_c, 1, 1))?;
         let folded_weight = if b.is_inference() {
             Some(Self::fold(&weight, &scale)?)
@@ -94,34 +97,39 @@ impl ConvBn {
             padding,
             kernel,
             folded_weight,
+            shift_flat,
         })
     }
 
     fn fold(weight: &Tensor, scale: &Tensor) -> Result<Tensor> {
-        let out_c = weight.dims()[0];
-        Ok(weight
-            .broadcast_mul(scale)?
-            .detach()
-            .reshape((out_c, ()))?
-            .contiguous()?)
+        let (out_c, in_c, k, _) = weight.dims4()?;
+        let folded = weight.broadcast_mul(scale)?.detach();
+        Ok(folded
+            .permute((2, 3, 1, 0))?
+            .contiguous()?
+            .reshape((k * k * in_c, out_c))?)
     }
 
-    fn forward(&self, x: &Tensor, training: bool) -> Result<Tensor> {
+    /// Inference on NHWC activations (only for models built for inference).
+    fn forward_nhwc(&self, x: &Tensor) -> Result<Option<Tensor>> {
         match &self.folded_weight {
-            Some(folded) if !training => crate::fastconv::conv2d(
+            Some(w) => Ok(Some(crate::fastconv::conv2d_nhwc(
                 x,
-                folded,
-                &self.shift,
+                w,
+                &self.shift_flat,
                 self.kernel,
                 self.stride,
                 self.padding,
-            ),
-            _ => {
-                let weight = self.weight.broadcast_mul(&self.scale)?;
-                let y = crate::layers::conv2d_train(x, &weight, self.stride, self.padding)?;
-                Ok(y.broadcast_add(&self.shift)?)
-            }
+            )?)),
+            None => Ok(None),
         }
+    }
+
+    /// The differentiable path (training, and models not built for inference).
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let weight = self.weight.broadcast_mul(&self.scale)?;
+        let y = crate::layers::conv2d_train(x, &weight, self.stride, self.padding)?;
+        Ok(y.broadcast_add(&self.shift)?)
     }
 }
 
@@ -169,14 +177,31 @@ impl BasicBlock {
         })
     }
 
-    fn forward(&self, x: &Tensor, training: bool) -> Result<Tensor> {
-        let y = self.conv1.forward(x, training)?.relu()?;
-        let y = self.conv2.forward(&y, training)?;
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = self.conv1.forward(x)?.relu()?;
+        let y = self.conv2.forward(&y)?;
         let shortcut = match &self.downsample {
-            Some(down) => down.forward(x, training)?,
+            Some(down) => down.forward(x)?,
             None => x.clone(),
         };
         Ok((y + shortcut)?.relu()?)
+    }
+
+    fn forward_nhwc(&self, x: &Tensor) -> Result<Option<Tensor>> {
+        let Some(y) = self.conv1.forward_nhwc(x)? else {
+            return Ok(None);
+        };
+        let Some(y) = self.conv2.forward_nhwc(&y.relu()?)? else {
+            return Ok(None);
+        };
+        let shortcut = match &self.downsample {
+            Some(down) => match down.forward_nhwc(x)? {
+                Some(s) => s,
+                None => return Ok(None),
+            },
+            None => x.clone(),
+        };
+        Ok(Some((y + shortcut)?.relu()?))
     }
 }
 
@@ -232,7 +257,10 @@ impl Backbone {
 
     /// (B, 3, H, W) normalised images -> (B, C4, ceil(H/32), ceil(W/32)).
     pub fn forward(&self, images: &Tensor, training: bool) -> Result<Tensor> {
-        let x = self.stem.forward(images, training)?.relu()?;
+        if !training && let Some(features) = self.forward_nhwc(images)? {
+            return Ok(features);
+        }
+        let x = self.stem.forward(images)?.relu()?;
         // 3x3/2 max pool with padding 1: zero padding equals torch's -inf padding after a ReLU.
         let mut x = if training {
             max_pool_3x3_s2_differentiable(&x)?
@@ -242,9 +270,26 @@ impl Backbone {
                 .max_pool2d_with_stride(3, 2)?
         };
         for block in &self.blocks {
-            x = block.forward(&x, training)?;
+            x = block.forward(&x)?;
         }
         Ok(x)
+    }
+
+    /// The inference path: activations stay NHWC from the stem to layer4 (patch rows are
+    /// contiguous channel runs), and only the small layer4 map is turned back to NCHW.
+    fn forward_nhwc(&self, images: &Tensor) -> Result<Option<Tensor>> {
+        let x = images.permute((0, 2, 3, 1))?.contiguous()?;
+        let Some(x) = self.stem.forward_nhwc(&x)? else {
+            return Ok(None);
+        };
+        let mut x = crate::fastconv::max_pool_3x3_s2_nhwc(&x.relu()?)?;
+        for block in &self.blocks {
+            match block.forward_nhwc(&x)? {
+                Some(y) => x = y,
+                None => return Ok(None),
+            }
+        }
+        Ok(Some(x.permute((0, 3, 1, 2))?.contiguous()?))
     }
 }
 

@@ -167,3 +167,158 @@ mod tests {
         }
     }
 }
+
+/// NHWC inference convolution: each patch row is k*k runs of C contiguous values, and the product
+/// patches (B*OH*OW, k*k*C) x weight (k*k*C, O) is already NHWC, so nothing is transposed.
+pub fn conv2d_nhwc(
+    x: &Tensor,
+    weight_kkc_o: &Tensor,
+    bias: &Tensor,
+    kernel: usize,
+    stride: usize,
+    padding: usize,
+) -> Result<Tensor> {
+    let (batch, h, w, channels) = x.dims4()?;
+    let out_c = weight_kkc_o.dims()[1];
+    let (oh, ow) = (
+        conv_out(h, kernel, stride, padding),
+        conv_out(w, kernel, stride, padding),
+    );
+    let rows = batch * oh * ow;
+    let y = if kernel == 1 && stride == 1 && padding == 0 {
+        x.reshape((rows, channels))?.matmul(weight_kkc_o)?
+    } else {
+        let row_len = kernel * kernel * channels;
+        let cols = with_f32(x, |data| {
+            let mut cols = vec![0f32; rows * row_len];
+            // One parallel task per output image row.
+            cols.par_chunks_mut(ow * row_len)
+                .enumerate()
+                .for_each(|(r, out_row)| {
+                    let (b, oy) = (r / oh, r % oh);
+                    for ox in 0..ow {
+                        let dst = &mut out_row[ox * row_len..(ox + 1) * row_len];
+                        for ky in 0..kernel {
+                            let iy = (oy * stride + ky) as isize - padding as isize;
+                            if iy < 0 || iy >= h as isize {
+                                continue;
+                            }
+                            for kx in 0..kernel {
+                                let ix = (ox * stride + kx) as isize - padding as isize;
+                                if ix < 0 || ix >= w as isize {
+                                    continue;
+                                }
+                                let src = ((b * h + iy as usize) * w + ix as usize) * channels;
+                                let at = (ky * kernel + kx) * channels;
+                                dst[at..at + channels].copy_from_slice(&data[src..src + channels]);
+                            }
+                        }
+                    }
+                });
+            cols
+        })?;
+        Tensor::from_vec(cols, (rows, row_len), x.device())?.matmul(weight_kkc_o)?
+    };
+    Ok(y.broadcast_add(bias)?.reshape((batch, oh, ow, out_c))?)
+}
+
+/// 3x3 stride-2 max pool with padding 1 on NHWC values that are >= 0 (after a ReLU).
+pub fn max_pool_3x3_s2_nhwc(x: &Tensor) -> Result<Tensor> {
+    let (batch, h, w, c) = x.dims4()?;
+    let (oh, ow) = (conv_out(h, 3, 2, 1), conv_out(w, 3, 2, 1));
+    let out = with_f32(x, |data| {
+        let mut out = vec![0f32; batch * oh * ow * c];
+        out.par_chunks_mut(ow * c).enumerate().for_each(|(r, row)| {
+            let (b, oy) = (r / oh, r % oh);
+            for ox in 0..ow {
+                let dst = &mut row[ox * c..(ox + 1) * c];
+                for iy in (oy * 2).saturating_sub(1)..(oy * 2 + 2).min(h) {
+                    for ix in (ox * 2).saturating_sub(1)..(ox * 2 + 2).min(w) {
+                        let src = &data[((b * h + iy) * w + ix) * c..][..c];
+                        for (d, s) in dst.iter_mut().zip(src) {
+                            *d = d.max(*s);
+                        }
+                    }
+                }
+            }
+        });
+        out
+    })?;
+    Ok(Tensor::from_vec(out, (batch, oh, ow, c), x.device())?)
+}
+
+#[cfg(test)]
+mod nhwc_tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn nhwc_convolution_and_pool_match_candle() {
+        let dev = Device::Cpu;
+        for (k, stride, pad, h, w) in [
+            (3, 1, 1, 9, 7),
+            (3, 2, 1, 10, 13),
+            (7, 2, 3, 17, 12),
+            (1, 2, 0, 8, 9),
+            (1, 1, 0, 5, 4),
+        ] {
+            let x = Tensor::randn(0f32, 1.0, (2, 5, h, w), &dev).unwrap();
+            let weight = Tensor::randn(0f32, 1.0, (4, 5, k, k), &dev).unwrap();
+            let bias = Tensor::randn(0f32, 1.0, 4, &dev).unwrap();
+            let expected = x
+                .conv2d(&weight, pad, stride, 1, 1)
+                .unwrap()
+                .broadcast_add(&bias.reshape((1, 4, 1, 1)).unwrap())
+                .unwrap();
+            let w_kkc_o = weight
+                .permute((2, 3, 1, 0))
+                .unwrap()
+                .contiguous()
+                .unwrap()
+                .reshape((k * k * 5, 4))
+                .unwrap();
+            let x_nhwc = x.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap();
+            let ours = conv2d_nhwc(&x_nhwc, &w_kkc_o, &bias, k, stride, pad)
+                .unwrap()
+                .permute((0, 3, 1, 2))
+                .unwrap();
+            assert_eq!(ours.dims(), expected.dims());
+            let diff = (ours - expected)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(diff < 1e-4, "k {k} s {stride}: {diff}");
+        }
+        for (h, w) in [(8, 8), (9, 7), (5, 6)] {
+            let x = Tensor::randn(0f32, 1.0, (2, 3, h, w), &dev)
+                .unwrap()
+                .relu()
+                .unwrap();
+            let expected = x
+                .pad_with_zeros(2, 1, 1)
+                .unwrap()
+                .pad_with_zeros(3, 1, 1)
+                .unwrap()
+                .max_pool2d_with_stride(3, 2)
+                .unwrap();
+            let ours =
+                max_pool_3x3_s2_nhwc(&x.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap())
+                    .unwrap()
+                    .permute((0, 3, 1, 2))
+                    .unwrap();
+            let diff = (ours - expected)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert_eq!(diff, 0.0);
+        }
+    }
+}
