@@ -1,7 +1,10 @@
 //! surgmoe-sim: the simulated laparoscopic phantom.
 //!
-//! Physics, rendering, the scripted expert and the success metrics arrive with the phantom issue.
-//! The stereo endoscope's nominal geometry (DESIGN.md §5) is fixed here already.
+//! The XPBD chain the bowel is made of is here (`xpbd`); rendering, the instruments, the scripted
+//! expert and the success metrics arrive with the rest of the phantom issue. The stereo
+//! endoscope's nominal geometry (DESIGN.md §5) is fixed here already.
+
+pub mod xpbd;
 
 /// Distance between the two camera centres of the stereo endoscope, metres.
 pub const STEREO_BASELINE_M: f64 = 0.005;
