@@ -162,8 +162,13 @@ impl Chain {
             for p in &mut self.positions {
                 p.z = p.z.max(floor);
             }
-            for i in 0..self.positions.len() {
-                self.velocities[i] = (self.positions[i] - previous[i]) / h * keep;
+            for ((v, p), before) in self
+                .velocities
+                .iter_mut()
+                .zip(&self.positions)
+                .zip(&previous)
+            {
+                *v = (p - before) / h * keep;
             }
         }
         let finite = self
