@@ -4,6 +4,8 @@
 //! expert and the success metrics arrive with the rest of the phantom issue. The stereo
 //! endoscope's nominal geometry (DESIGN.md §5) is fixed here already.
 
+pub mod grasp;
+pub mod metrics;
 pub mod xpbd;
 
 /// Distance between the two camera centres of the stereo endoscope, metres.
