@@ -5,6 +5,7 @@
 //! endoscope's nominal geometry (DESIGN.md §5) is fixed here already.
 
 pub mod grasp;
+pub mod labels;
 pub mod metrics;
 pub mod xpbd;
 
