@@ -346,6 +346,28 @@ mod tests {
     }
 
     #[test]
+    fn a_scalar_act_head_is_a_named_error_not_a_panic() {
+        let (dir, _, _) = saved(Variant::Act);
+        rewrite_model(dir.path(), |t| {
+            t.remove("model.gripper_head.weight");
+            t.remove("model.gripper_head.bias");
+            t.insert(
+                "model.action_head.weight".into(),
+                Tensor::new(1f32, &Device::Cpu).unwrap(),
+            );
+        });
+        let err = load(dir.path(), &Device::Cpu).unwrap_err().to_string();
+        assert!(
+            err.contains("tensor model.action_head.weight has shape []"),
+            "{err}"
+        );
+        assert!(
+            err.contains("missing tensor model.gripper_head.weight"),
+            "{err}"
+        );
+    }
+
+    #[test]
     fn truncated_and_corrupt_files_are_clear_errors() {
         let (dir, _, _) = saved(Variant::Act);
         let path = dir.path().join(MODEL_FILE);

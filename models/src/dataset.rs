@@ -288,10 +288,6 @@ impl DatasetWriter {
         })
     }
 
-    pub fn episodes(&self) -> usize {
-        self.episodes.len()
-    }
-
     pub fn add_episode(&mut self, frames: &[FrameRecord]) -> Result<()> {
         if frames.is_empty() {
             return Err(ModelError::InvalidInput(

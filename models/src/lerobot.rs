@@ -19,8 +19,9 @@ pub fn import_act_tensors(mut tensors: HashMap<String, Tensor>) -> Result<HashMa
             tensors.remove("model.action_head.bias"),
         )
     {
-        let rows = w.dims()[0];
-        if rows >= 2 {
+        // A scalar or one-row head is left as is for the loader to report as mis-shaped.
+        let rows = w.dims().first().copied().unwrap_or(0);
+        if rows >= 2 && b.dims().first() == Some(&rows) {
             tensors.insert("model.action_head.weight".into(), w.narrow(0, 0, rows - 1)?);
             tensors.insert("model.action_head.bias".into(), b.narrow(0, 0, rows - 1)?);
             tensors.insert(
@@ -29,7 +30,6 @@ pub fn import_act_tensors(mut tensors: HashMap<String, Tensor>) -> Result<HashMa
             );
             tensors.insert("model.gripper_head.bias".into(), b.narrow(0, rows - 1, 1)?);
         } else {
-            // Leave it for the loader to report as mis-shaped.
             tensors.insert("model.action_head.weight".into(), w);
             tensors.insert("model.action_head.bias".into(), b);
         }

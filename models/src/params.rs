@@ -37,8 +37,6 @@ pub enum Init {
 pub struct ParamStore {
     params: BTreeMap<String, Var>,
     buffers: BTreeMap<String, Tensor>,
-    /// Parameters that stay fixed in training even though they are stored as `Var`s.
-    frozen: BTreeSet<String>,
 }
 
 impl ParamStore {
@@ -52,9 +50,7 @@ impl ParamStore {
 
     /// The parameters an optimiser updates, as (name, var).
     pub fn trainable(&self) -> impl Iterator<Item = (&String, &Var)> {
-        self.params
-            .iter()
-            .filter(|(name, _)| !self.frozen.contains(*name))
+        self.params.iter()
     }
 
     pub fn trainable_count(&self) -> usize {
@@ -248,11 +244,6 @@ impl Builder {
         }
         self.store.buffers.insert(name.to_owned(), value.clone());
         Ok(value)
-    }
-
-    /// Marks an already created parameter as fixed during training.
-    pub fn freeze(&mut self, name: &str) {
-        self.store.frozen.insert(name.to_owned());
     }
 
     /// The finished store, or every problem found while loading.

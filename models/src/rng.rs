@@ -25,11 +25,6 @@ impl Rng {
         self.state
     }
 
-    /// A child stream, so that adding a draw in one place does not shift every later draw.
-    pub fn fork(&mut self, salt: u64) -> Self {
-        Self::new(self.next_u64() ^ salt.wrapping_mul(0x9E37_79B9_7F4A_7C15))
-    }
-
     pub fn next_u64(&mut self) -> u64 {
         self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = self.state;
