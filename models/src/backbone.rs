@@ -102,12 +102,7 @@ impl ConvBn {
     }
 
     fn fold(weight: &Tensor, scale: &Tensor) -> Result<Tensor> {
-        let (out_c, in_c, k, _) = weight.dims4()?;
-        let folded = weight.broadcast_mul(scale)?.detach();
-        Ok(folded
-            .permute((2, 3, 1, 0))?
-            .contiguous()?
-            .reshape((k * k * in_c, out_c))?)
+        crate::fastconv::nhwc_weight(&weight.broadcast_mul(scale)?)
     }
 
     /// Inference on NHWC activations (only for models built for inference).

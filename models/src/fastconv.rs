@@ -1,8 +1,10 @@
-//! Inference convolution: im2col (parallel over patch rows) followed by one gemm per image.
+//! Inference convolution on NHWC activations: im2col (parallel over output rows) followed by one
+//! gemm for the whole batch.
 //!
 //! candle 0.11's CPU conv2d (tiled im2col via NHWC) took 281 ms for the paper backbone's two eyes
-//! at 240x320 on 2 cores; laying the patches out as (C*k*k, OH*OW) makes the product
-//! W (O, C*k*k) x cols land directly in NCHW order, so there is no transpose afterwards.
+//! at 240x320 on 2 cores. Here every patch row is k*k contiguous channel runs, and the product
+//! patches (B*OH*OW, k*k*C) x weights (k*k*C, O) is already NHWC, so layers chain without
+//! transposes (backbone 100-111 ms).
 
 use candle_core::{Storage, Tensor};
 use rayon::prelude::*;
@@ -25,147 +27,19 @@ fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
     Ok(f(&data[start..end]))
 }
 
+/// A torch-layout conv weight (O, C, k, k) as the (k*k*C, O) matrix `conv2d_nhwc` multiplies by.
+pub fn nhwc_weight(weight: &Tensor) -> Result<Tensor> {
+    let (out_c, in_c, k, _) = weight.dims4()?;
+    Ok(weight
+        .detach()
+        .permute((2, 3, 1, 0))?
+        .contiguous()?
+        .reshape((k * k * in_c, out_c))?)
+}
+
 /// Output size of a convolution (torch's floor formula).
 pub fn conv_out(size: usize, kernel: usize, stride: usize, padding: usize) -> usize {
     (size + 2 * padding - kernel) / stride + 1
-}
-
-/// Patches of every image side by side: row (c, ky, kx) holds image 0's OH*OW columns, then
-/// image 1's, and so on.
-fn im2col(
-    data: &[f32],
-    (batch, channels): (usize, usize),
-    (h, w): (usize, usize),
-    kernel: usize,
-    stride: usize,
-    padding: usize,
-    (oh, ow): (usize, usize),
-) -> Vec<f32> {
-    let n = oh * ow;
-    let mut cols = vec![0f32; channels * kernel * kernel * batch * n];
-    cols.par_chunks_mut(batch * n)
-        .enumerate()
-        .for_each(|(row, batch_row)| {
-            for (b, out) in batch_row.chunks_exact_mut(n).enumerate() {
-                let image = &data[b * channels * h * w..(b + 1) * channels * h * w];
-                let c = row / (kernel * kernel);
-                let ky = (row / kernel) % kernel;
-                let kx = row % kernel;
-                let plane = &image[c * h * w..(c + 1) * h * w];
-                // Output columns whose input column lies inside the image: ox*stride + kx - padding in [0, w).
-                let ox_lo = padding.saturating_sub(kx).div_ceil(stride).min(ow);
-                let ox_hi = if w + padding > kx {
-                    ((w + padding - kx - 1) / stride + 1).min(ow)
-                } else {
-                    0
-                };
-                for oy in 0..oh {
-                    let iy = (oy * stride + ky) as isize - padding as isize;
-                    if iy < 0 || iy >= h as isize || ox_lo >= ox_hi {
-                        continue; // zero padding: already zero
-                    }
-                    let src = &plane[iy as usize * w..(iy as usize + 1) * w];
-                    let dst = &mut out[oy * ow + ox_lo..oy * ow + ox_hi];
-                    let first = ox_lo * stride + kx - padding;
-                    if stride == 1 {
-                        dst.copy_from_slice(&src[first..first + dst.len()]);
-                    } else {
-                        for (d, s) in dst.iter_mut().zip(src[first..].iter().step_by(stride)) {
-                            *d = *s;
-                        }
-                    }
-                }
-            }
-        });
-    cols
-}
-
-/// `x` (B, C, H, W) convolved with `weight2d` (O, C*k*k) plus `bias` (1, O, 1, 1).
-pub fn conv2d(
-    x: &Tensor,
-    weight2d: &Tensor,
-    bias: &Tensor,
-    kernel: usize,
-    stride: usize,
-    padding: usize,
-) -> Result<Tensor> {
-    let (batch, channels, h, w) = x.dims4()?;
-    let out_c = weight2d.dims()[0];
-    let (oh, ow) = (
-        conv_out(h, kernel, stride, padding),
-        conv_out(w, kernel, stride, padding),
-    );
-    let n = oh * ow;
-    let rows = channels * kernel * kernel;
-    // One gemm over every image's patches side by side: a wider N keeps the kernel efficient on
-    // the deep layers, whose maps are small.
-    let cols = with_f32(x, |data| {
-        im2col(
-            data,
-            (batch, channels),
-            (h, w),
-            kernel,
-            stride,
-            padding,
-            (oh, ow),
-        )
-    })?;
-    let cols = Tensor::from_vec(cols, (rows, batch * n), x.device())?;
-    let y = weight2d.matmul(&cols)?;
-    let y = if batch == 1 {
-        y.reshape((1, out_c, oh, ow))?
-    } else {
-        y.reshape((out_c, batch, n))?
-            .transpose(0, 1)?
-            .contiguous()?
-            .reshape((batch, out_c, oh, ow))?
-    };
-    Ok(y.broadcast_add(bias)?)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use candle_core::Device;
-
-    #[test]
-    fn matches_candle_conv2d() {
-        let dev = Device::Cpu;
-        for (k, stride, pad, h, w) in [
-            (3, 1, 1, 9, 7),
-            (3, 2, 1, 10, 13),
-            (7, 2, 3, 17, 12),
-            (1, 2, 0, 8, 9),
-        ] {
-            let x = Tensor::randn(0f32, 1.0, (2, 5, h, w), &dev).unwrap();
-            let weight = Tensor::randn(0f32, 1.0, (4, 5, k, k), &dev).unwrap();
-            let bias = Tensor::randn(0f32, 1.0, (1, 4, 1, 1), &dev).unwrap();
-            let expected = x
-                .conv2d(&weight, pad, stride, 1, 1)
-                .unwrap()
-                .broadcast_add(&bias)
-                .unwrap();
-            let ours = conv2d(
-                &x,
-                &weight.reshape((4, 5 * k * k)).unwrap(),
-                &bias,
-                k,
-                stride,
-                pad,
-            )
-            .unwrap();
-            assert_eq!(ours.dims(), expected.dims());
-            let diff = (ours - expected)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            assert!(diff < 1e-4, "k {k} s {stride}: {diff}");
-        }
-    }
 }
 
 /// NHWC inference convolution: each patch row is k*k runs of C contiguous values, and the product

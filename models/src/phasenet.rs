@@ -46,9 +46,8 @@ impl Default for PhaseNetConfig {
 struct Conv {
     weight: Tensor,
     bias: Tensor,
-    /// (O, C*9) for the im2col path at inference.
-    weight2d: Tensor,
-    bias4: Tensor,
+    /// (9*C, O) for the NHWC im2col convolution at inference.
+    weight_nhwc: Tensor,
 }
 
 #[derive(Debug, Clone)]
@@ -86,13 +85,11 @@ impl PhaseNet {
                 &[out_c],
                 Init::TorchDefault { fan_in },
             )?;
-            let weight2d = weight.reshape((out_c, fan_in))?.detach();
-            let bias4 = bias.reshape((1, out_c, 1, 1))?;
+            let weight_nhwc = crate::fastconv::nhwc_weight(&weight)?;
             convs.push(Conv {
                 weight,
                 bias,
-                weight2d,
-                bias4,
+                weight_nhwc,
             });
             in_c = out_c;
         }
@@ -125,18 +122,22 @@ impl PhaseNet {
     }
 
     fn trunk(&self, x: &Tensor, training: bool) -> Result<Tensor> {
-        let mut x = x.clone();
-        for conv in &self.convs {
-            x = if training {
-                crate::layers::conv2d_train(&x, &conv.weight, 2, 1)?
+        if training {
+            let mut x = x.clone();
+            for conv in &self.convs {
+                x = crate::layers::conv2d_train(&x, &conv.weight, 2, 1)?
                     .broadcast_add(&conv.bias.reshape((1, (), 1, 1))?)?
-            } else {
-                crate::fastconv::conv2d(&x, &conv.weight2d, &conv.bias4, 3, 2, 1)?
+                    .relu()?;
             }
-            .relu()?;
+            // Global average pool: (B, C, h, w) -> (B, C).
+            return Ok(x.flatten_from(2)?.mean(D::Minus1)?);
         }
-        // Global average pool: (B, C, h, w) -> (B, C).
-        Ok(x.flatten_from(2)?.mean(D::Minus1)?)
+        let mut x = x.permute((0, 2, 3, 1))?.contiguous()?;
+        for conv in &self.convs {
+            x = crate::fastconv::conv2d_nhwc(&x, &conv.weight_nhwc, &conv.bias, 3, 2, 1)?.relu()?;
+        }
+        // Global average pool: (B, h, w, C) -> (B, C).
+        Ok(x.flatten(1, 2)?.mean(1)?)
     }
 
     /// Logits (B, 5) for images in [0, 1], (B, 3, H, W) per eye.
