@@ -207,7 +207,7 @@ pub fn read_config(dir: &Path) -> Result<ModelConfig> {
     Ok(config)
 }
 
-pub fn read_stats(dir: &Path, config: &ModelConfig, device: &Device) -> Result<ActionStats> {
+fn read_stats(dir: &Path, config: &ModelConfig, device: &Device) -> Result<ActionStats> {
     let path: PathBuf = dir.join(PREPROCESSOR_STATS_FILE);
     let tensors = read_tensors(&path, device)?;
     let bad = |reason: String| ModelError::BadConfigFile {
@@ -240,13 +240,25 @@ pub fn read_stats(dir: &Path, config: &ModelConfig, device: &Device) -> Result<A
 
 /// Loads a checkpoint directory; every failure names the file (and the tensor).
 pub fn load(dir: &Path, device: &Device) -> Result<LoadedModel> {
+    load_built(dir, device, true)
+}
+
+/// Loads a checkpoint to continue training it (no inference caches that would go stale).
+pub fn load_for_training(dir: &Path, device: &Device) -> Result<LoadedModel> {
+    load_built(dir, device, false)
+}
+
+fn load_built(dir: &Path, device: &Device, inference: bool) -> Result<LoadedModel> {
     let config = read_config(dir)?;
     let model_path = dir.join(MODEL_FILE);
     let mut tensors = read_tensors(&model_path, device)?;
     if config.variant == Variant::Act {
         tensors = import_act_tensors(tensors)?;
     }
-    let mut builder = Builder::load(tensors, device).for_inference();
+    let mut builder = Builder::load(tensors, device);
+    if inference {
+        builder = builder.for_inference();
+    }
     let model = ActModel::build(&config, &mut builder)?;
     let store = builder
         .finish()

@@ -811,6 +811,14 @@ impl Dataset {
         self.phases.len()
     }
 
+    /// Every frame index of the given episodes, in order.
+    pub fn frames_of(&self, episodes: &[usize]) -> Vec<usize> {
+        episodes
+            .iter()
+            .flat_map(|&e| self.episodes[e].0..self.episodes[e].1)
+            .collect()
+    }
+
     pub fn is_empty(&self) -> bool {
         self.phases.is_empty()
     }

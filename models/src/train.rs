@@ -193,9 +193,12 @@ impl AdamW {
     }
 }
 
+/// Shuffles the episodes with the seed's stream, holds out `validation_fraction` of them (at least
+/// one) and keeps `episodes_fraction` of the rest for training.
 fn split_episodes(
     count: usize,
-    options: &TrainOptions,
+    validation_fraction: f64,
+    episodes_fraction: f64,
     rng: &mut Rng,
 ) -> Result<(Vec<usize>, Vec<usize>)> {
     if count < 2 {
@@ -203,19 +206,17 @@ fn split_episodes(
             "the dataset has {count} episode(s); training needs at least 2 (one is held out)"
         )));
     }
-    if !(options.episodes_fraction > 0.0 && options.episodes_fraction <= 1.0) {
+    if !(episodes_fraction > 0.0 && episodes_fraction <= 1.0) {
         return Err(ModelError::InvalidInput(format!(
-            "--episodes-fraction {} is not in (0, 1]",
-            options.episodes_fraction
+            "--episodes-fraction {episodes_fraction} is not in (0, 1]"
         )));
     }
     let mut order: Vec<usize> = (0..count).collect();
     rng.shuffle(&mut order);
-    let held = ((count as f64 * options.validation_fraction).round() as usize).clamp(1, count - 1);
+    let held = ((count as f64 * validation_fraction).round() as usize).clamp(1, count - 1);
     let mut validation = order[..held].to_vec();
     let rest = &order[held..];
-    let keep =
-        ((rest.len() as f64 * options.episodes_fraction).ceil() as usize).clamp(1, rest.len());
+    let keep = ((rest.len() as f64 * episodes_fraction).ceil() as usize).clamp(1, rest.len());
     let mut train = rest[..keep].to_vec();
     train.sort_unstable();
     validation.sort_unstable();
@@ -323,10 +324,7 @@ pub fn validate(
     max_frames: usize,
     step: usize,
 ) -> Result<ValidationReport> {
-    let frames: Vec<usize> = episodes
-        .iter()
-        .flat_map(|&e| ds.episodes[e].0..ds.episodes[e].1)
-        .collect();
+    let frames = ds.frames_of(episodes);
     let stride = frames.len().div_ceil(max_frames.max(1)).max(1);
     let chosen: Vec<usize> = frames.iter().step_by(stride).copied().collect();
     let k = model.config().chunk_size;
@@ -473,18 +471,7 @@ pub fn train(
     let (model, store, mut state, stats, mut optimizer) = if options.resume && last.exists() {
         let name = std::fs::read_to_string(&last).map_err(|e| ModelError::io(&last, e))?;
         let dir = options.out.join("checkpoints").join(name.trim());
-        let loaded_config = checkpoint::read_config(&dir.join("pretrained_model"))?;
-        let tensors = checkpoint::read_tensors(
-            &dir.join("pretrained_model").join(checkpoint::MODEL_FILE),
-            &dev,
-        )?;
-        let mut b = Builder::load(tensors, &dev);
-        let model = ActModel::build(&loaded_config, &mut b)?;
-        let store = b.finish().map_err(|problems| ModelError::TensorMismatch {
-            path: dir.clone(),
-            problems,
-        })?;
-        let stats = checkpoint::read_stats(&dir.join("pretrained_model"), &loaded_config, &dev)?;
+        let loaded = checkpoint::load_for_training(&dir.join("pretrained_model"), &dev)?;
         let state_path = dir.join("training_state").join("training_step.json");
         let text =
             std::fs::read_to_string(&state_path).map_err(|e| ModelError::io(&state_path, e))?;
@@ -494,7 +481,7 @@ pub fn train(
                 reason: e.to_string(),
             })?;
         let mut optimizer = AdamW::new(
-            &store,
+            &loaded.store,
             options.lr,
             options.lr_backbone,
             options.weight_decay,
@@ -504,10 +491,15 @@ pub fn train(
                 .join("optimizer_state.safetensors"),
         )?;
         rng = Rng::from_state(state.rng_state);
-        config = loaded_config;
-        (model, store, state, stats, optimizer)
+        config = loaded.config;
+        (loaded.model, loaded.store, state, loaded.stats, optimizer)
     } else {
-        let (train_eps, val_eps) = split_episodes(ds.episodes.len(), options, &mut rng)?;
+        let (train_eps, val_eps) = split_episodes(
+            ds.episodes.len(),
+            options.validation_fraction,
+            options.episodes_fraction,
+            &mut rng,
+        )?;
         let stats = action_stats(&ds, &train_eps, config.action_dim);
         let (model, store) = ActModel::init(&config, options.seed, &dev)?;
         let optimizer = AdamW::new(
@@ -524,11 +516,7 @@ pub fn train(
         };
         (model, store, state, stats, optimizer)
     };
-    let train_frames: Vec<usize> = state
-        .train_episodes
-        .iter()
-        .flat_map(|&e| ds.episodes[e].0..ds.episodes[e].1)
-        .collect();
+    let train_frames = ds.frames_of(&state.train_episodes);
     let mut first_loss = None;
     let mut last_loss = None;
     let mut last_validation = None;
@@ -679,31 +667,8 @@ pub fn train_phasenet(
     let started = Instant::now();
     let ds = Dataset::open(&options.dataset)?;
     let mut rng = Rng::new(options.seed);
-    let split = TrainOptions {
-        config: ModelConfig::preset(crate::config::Preset::Tiny, crate::config::Variant::MoeAct),
-        dataset: options.dataset.clone(),
-        out: options.out.clone(),
-        steps: options.steps,
-        batch: options.batch,
-        lr: options.lr,
-        lr_backbone: options.lr,
-        weight_decay: 1e-4,
-        grad_clip: 10.0,
-        seed: options.seed,
-        episodes_fraction: 1.0,
-        validation_fraction: 0.1,
-        validate_every: 0,
-        checkpoint_every: 0,
-        validation_frames: 0,
-        resume: false,
-    };
-    let (train_eps, val_eps) = split_episodes(ds.episodes.len(), &split, &mut rng)?;
-    let frames = |eps: &[usize]| -> Vec<usize> {
-        eps.iter()
-            .flat_map(|&e| ds.episodes[e].0..ds.episodes[e].1)
-            .collect()
-    };
-    let (train_frames, val_frames) = (frames(&train_eps), frames(&val_eps));
+    let (train_eps, val_eps) = split_episodes(ds.episodes.len(), 0.1, 1.0, &mut rng)?;
+    let (train_frames, val_frames) = (ds.frames_of(&train_eps), ds.frames_of(&val_eps));
     let config = PhaseNetConfig::default();
     let (net, store) = PhaseNet::init(&config, options.seed, &Device::Cpu)?;
     let mut optimizer = AdamW::new(&store, options.lr, options.lr, 1e-4);
@@ -892,9 +857,7 @@ mod tests {
 
     #[test]
     fn episode_fraction_keeps_a_share_and_validation_is_disjoint() {
-        let mut opts = options(Path::new("."), Path::new("."), 1);
-        opts.episodes_fraction = 0.25;
-        let (train, val) = split_episodes(41, &opts, &mut Rng::new(1)).unwrap();
+        let (train, val) = split_episodes(41, 0.1, 0.25, &mut Rng::new(1)).unwrap();
         assert_eq!(val.len(), 4);
         assert_eq!(train.len(), 10); // ceil(37 * 0.25)
         assert!(train.iter().all(|e| !val.contains(e)));
