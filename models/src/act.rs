@@ -394,14 +394,7 @@ mod tests {
             .unwrap()
             .head
             .actions;
-        let diff = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = crate::max_abs_diff(&a, &b);
         assert!(diff < 1e-5, "{diff}");
     }
 

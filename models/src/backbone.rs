@@ -310,14 +310,7 @@ mod tests {
                 .unwrap();
             let ours = max_pool_3x3_s2_differentiable(&x).unwrap();
             assert_eq!(ours.dims(), fast.dims());
-            let diff = (ours - fast)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let diff = crate::max_abs_diff(&ours, &fast);
             assert_eq!(diff, 0.0);
         }
         let var =
@@ -365,21 +358,8 @@ mod tests {
         let y = net.forward(&x, false).unwrap();
         assert_eq!(y.dims(), &[2, 16, output_size(70), output_size(45)]);
         let y_train = trainable.forward(&x, true).unwrap();
-        let diff = (y - &y_train)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        let scale = y_train
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = crate::max_abs_diff(&y, &y_train);
+        let scale = crate::max_abs(&y_train);
         assert!(diff <= 1e-5 * scale.max(1.0), "{diff} of {scale}");
         assert_eq!(y_train.dtype(), DType::F32);
     }

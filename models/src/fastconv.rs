@@ -157,14 +157,7 @@ mod nhwc_tests {
                 .permute((0, 3, 1, 2))
                 .unwrap();
             assert_eq!(ours.dims(), expected.dims());
-            let diff = (ours - expected)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let diff = crate::max_abs_diff(&ours, &expected);
             assert!(diff < 1e-4, "k {k} s {stride}: {diff}");
         }
         for (h, w) in [(8, 8), (9, 7), (5, 6)] {
@@ -184,14 +177,7 @@ mod nhwc_tests {
                     .unwrap()
                     .permute((0, 3, 1, 2))
                     .unwrap();
-            let diff = (ours - expected)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let diff = crate::max_abs_diff(&ours, &expected);
             assert_eq!(diff, 0.0);
         }
     }

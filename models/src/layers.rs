@@ -350,14 +350,7 @@ mod tests {
             let ours = conv2d_train(x.as_tensor(), &weight, 2, p).unwrap();
             let reference = x.as_tensor().conv2d(&weight, p, 2, 1, 1).unwrap();
             assert_eq!(ours.dims(), reference.dims());
-            let diff = (&ours - reference)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let diff = crate::max_abs_diff(&ours, &reference);
             assert!(diff < 1e-4, "{h}x{w} k{k}: {diff}");
             let grads = ours.sum_all().unwrap().backward().unwrap();
             assert_eq!(grads.get(x.as_tensor()).unwrap().dims(), &[2, 3, h, w]);
@@ -384,14 +377,7 @@ mod tests {
         let noise = Tensor::randn(0f32, 5.0, (2, 2, 8), &dev).unwrap();
         let kv2 = Tensor::cat(&[kv.narrow(1, 0, 3).unwrap(), noise], 1).unwrap();
         let other = attn.forward(&q, &kv2, &kv2, Some(&pad), &mut mode).unwrap();
-        let diff = (base - other)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = crate::max_abs_diff(&base, &other);
         assert!(diff < 1e-6, "{diff}");
     }
 }

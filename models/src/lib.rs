@@ -50,6 +50,21 @@ pub fn expert_phases() -> [Phase; NUM_EXPERTS] {
     Phase::ALL
 }
 
+/// Largest absolute value of a tensor (test helper).
+#[cfg(test)]
+pub(crate) fn max_abs(t: &candle_core::Tensor) -> f32 {
+    t.abs()
+        .and_then(|t| t.max_all())
+        .and_then(|t| t.to_scalar::<f32>())
+        .unwrap_or(f32::INFINITY)
+}
+
+/// Largest absolute difference of two same-shaped tensors (test helper; infinite if they differ).
+#[cfg(test)]
+pub(crate) fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    a.sub(b).map_or(f32::INFINITY, |d| max_abs(&d))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

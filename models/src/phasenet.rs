@@ -226,14 +226,7 @@ mod tests {
         let x = net.input(&img).unwrap();
         let a = net.logits(&x, &x, false).unwrap();
         let b = net.logits(&x, &x, true).unwrap();
-        let diff = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = crate::max_abs_diff(&a, &b);
         assert!(diff < 1e-4, "{diff}");
     }
 }
