@@ -92,16 +92,15 @@ struct Accumulator {
 }
 
 impl Accumulator {
-    fn add(&mut self, values: &[f64]) {
+    fn ensure(&mut self, n: usize) {
         if self.sum.is_empty() {
-            let n = values.len();
-            (self.sum, self.sum_sq, self.min, self.max) = (
-                vec![0.0; n],
-                vec![0.0; n],
-                vec![f64::INFINITY; n],
-                vec![f64::NEG_INFINITY; n],
-            );
+            (self.sum, self.sum_sq) = (vec![0.0; n], vec![0.0; n]);
+            (self.min, self.max) = (vec![f64::INFINITY; n], vec![f64::NEG_INFINITY; n]);
         }
+    }
+
+    fn add(&mut self, values: &[f64]) {
+        self.ensure(values.len());
         for (i, v) in values.iter().enumerate() {
             self.sum[i] += v;
             self.sum_sq[i] += v * v;
@@ -126,14 +125,7 @@ impl Accumulator {
             }
         }
         let n = f64::from(image.width() * image.height()).max(1.0);
-        if self.sum.is_empty() {
-            (self.sum, self.sum_sq, self.min, self.max) = (
-                vec![0.0; 3],
-                vec![0.0; 3],
-                vec![f64::INFINITY; 3],
-                vec![f64::NEG_INFINITY; 3],
-            );
-        }
+        self.ensure(3);
         for c in 0..3 {
             self.sum[c] += sum[c] / n;
             self.sum_sq[c] += sum_sq[c] / n;

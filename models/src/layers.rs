@@ -110,14 +110,7 @@ impl Linear {
         out_dim: usize,
         xavier: bool,
     ) -> Result<Self> {
-        let weight_init = if xavier {
-            Init::XavierUniform {
-                fan_in: in_dim,
-                fan_out: out_dim,
-            }
-        } else {
-            Init::TorchDefault { fan_in: in_dim }
-        };
+        let weight_init = Init::matrix(in_dim, out_dim, xavier);
         let weight = b.param(&format!("{name}.weight"), &[out_dim, in_dim], weight_init)?;
         let bias = b.param(
             &format!("{name}.bias"),
@@ -237,14 +230,7 @@ impl MultiHeadAttention {
             &[3 * dim],
             Init::Constant(0.0),
         )?;
-        let out_init = if xavier_out {
-            Init::XavierUniform {
-                fan_in: dim,
-                fan_out: dim,
-            }
-        } else {
-            Init::TorchDefault { fan_in: dim }
-        };
+        let out_init = Init::matrix(dim, dim, xavier_out);
         let out_w = b.param(&format!("{name}.out_proj.weight"), &[dim, dim], out_init)?;
         let out_b = b.param(
             &format!("{name}.out_proj.bias"),

@@ -32,6 +32,17 @@ pub enum Init {
     Constant(f32),
 }
 
+impl Init {
+    /// A weight matrix's init: Xavier inside LeRobot's transformer, torch's default elsewhere.
+    pub fn matrix(fan_in: usize, fan_out: usize, xavier: bool) -> Self {
+        if xavier {
+            Self::XavierUniform { fan_in, fan_out }
+        } else {
+            Self::TorchDefault { fan_in }
+        }
+    }
+}
+
 /// Every tensor of a model: trainable parameters (as `Var`s) and fixed buffers.
 #[derive(Debug, Default, Clone)]
 pub struct ParamStore {

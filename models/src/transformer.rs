@@ -39,6 +39,17 @@ impl FeedForward {
     }
 }
 
+/// The post-norm residual step: `norm(x + dropout(sublayer))`.
+fn add_norm(
+    norm: &LayerNorm,
+    x: &Tensor,
+    sublayer: &Tensor,
+    p: f64,
+    mode: &mut Mode,
+) -> Result<Tensor> {
+    norm.forward(&(x + dropout(sublayer, p, mode)?)?, mode.training)
+}
+
 /// `x = norm1(x + SelfAttn(x + pos, x + pos, x)); x = norm2(x + FFN(x))`.
 #[derive(Debug, Clone)]
 pub struct EncoderLayer {
@@ -78,13 +89,9 @@ impl EncoderLayer {
     ) -> Result<Tensor> {
         let qk = x.broadcast_add(pos)?;
         let attended = self.self_attn.forward(&qk, &qk, x, key_padding, mode)?;
-        let x = self.norm1.forward(
-            &(x + dropout(&attended, self.dropout, mode)?)?,
-            mode.training,
-        )?;
+        let x = add_norm(&self.norm1, x, &attended, self.dropout, mode)?;
         let fed = self.ffn.forward(&x, self.dropout, mode)?;
-        self.norm2
-            .forward(&(&x + dropout(&fed, self.dropout, mode)?)?, mode.training)
+        add_norm(&self.norm2, &x, &fed, self.dropout, mode)
     }
 }
 
@@ -139,19 +146,12 @@ impl DecoderLayer {
     ) -> Result<Tensor> {
         let qk = x.broadcast_add(query_pos)?;
         let attended = self.self_attn.forward(&qk, &qk, x, None, mode)?;
-        let x = self.norm1.forward(
-            &(x + dropout(&attended, self.dropout, mode)?)?,
-            mode.training,
-        )?;
+        let x = add_norm(&self.norm1, x, &attended, self.dropout, mode)?;
         let q = x.broadcast_add(query_pos)?;
         let k = memory.broadcast_add(memory_pos)?;
         let crossed = self.cross_attn.forward(&q, &k, memory, None, mode)?;
-        let x = self.norm2.forward(
-            &(&x + dropout(&crossed, self.dropout, mode)?)?,
-            mode.training,
-        )?;
+        let x = add_norm(&self.norm2, &x, &crossed, self.dropout, mode)?;
         let fed = self.ffn.forward(&x, self.dropout, mode)?;
-        self.norm3
-            .forward(&(&x + dropout(&fed, self.dropout, mode)?)?, mode.training)
+        add_norm(&self.norm3, &x, &fed, self.dropout, mode)
     }
 }

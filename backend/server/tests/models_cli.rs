@@ -45,6 +45,19 @@ fn paper_preset_parameter_counts_are_within_two_percent_of_the_paper() {
     assert_eq!(act, 51_587_460.0);
 }
 
+/// `surgmoe infer` on a checkpoint and a stereo pair.
+fn infer(checkpoint: &str, left: &Path, right: &Path) -> Output {
+    surgmoe(&[
+        "infer",
+        "--checkpoint",
+        checkpoint,
+        "--left",
+        &left.to_string_lossy(),
+        "--right",
+        &right.to_string_lossy(),
+    ])
+}
+
 fn write_png(path: &Path, width: u32, height: u32, seed: u8) {
     let img = image::RgbImage::from_fn(width, height, |x, y| {
         image::Rgb([
@@ -75,15 +88,7 @@ fn init_then_infer_prints_a_full_prediction() {
     let (left, right) = (dir.path().join("l.png"), dir.path().join("r.png"));
     write_png(&left, 64, 64, 3);
     write_png(&right, 64, 64, 7);
-    let json = stdout(&surgmoe(&[
-        "infer",
-        "--checkpoint",
-        &ckpt_s,
-        "--left",
-        &left.to_string_lossy(),
-        "--right",
-        &right.to_string_lossy(),
-    ]));
+    let json = stdout(&infer(&ckpt_s, &left, &right));
     let value: serde_json::Value = serde_json::from_str(json.trim()).unwrap();
     assert_eq!(value["actions"].as_array().unwrap().len(), 5);
     assert_eq!(value["actions"][0].as_array().unwrap().len(), 3);
@@ -103,15 +108,7 @@ fn init_then_infer_prints_a_full_prediction() {
     // Wrong image size: refused with the sizes named.
     let small = dir.path().join("small.png");
     write_png(&small, 32, 40, 1);
-    let output = surgmoe(&[
-        "infer",
-        "--checkpoint",
-        &ckpt_s,
-        "--left",
-        &small.to_string_lossy(),
-        "--right",
-        &right.to_string_lossy(),
-    ]);
+    let output = infer(&ckpt_s, &small, &right);
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("left image is 32x40"), "{stderr}");
@@ -120,15 +117,7 @@ fn init_then_infer_prints_a_full_prediction() {
     let model = ckpt.join("model.safetensors");
     let bytes = std::fs::read(&model).unwrap();
     std::fs::write(&model, &bytes[..100]).unwrap();
-    let output = surgmoe(&[
-        "infer",
-        "--checkpoint",
-        &ckpt_s,
-        "--left",
-        &left.to_string_lossy(),
-        "--right",
-        &right.to_string_lossy(),
-    ]);
+    let output = infer(&ckpt_s, &left, &right);
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.starts_with("surgmoe: error: "), "{stderr}");
@@ -138,15 +127,7 @@ fn init_then_infer_prints_a_full_prediction() {
     // Not an image at all (with the checkpoint intact again).
     std::fs::write(&model, &bytes).unwrap();
     std::fs::write(&left, b"not a png").unwrap();
-    let output = surgmoe(&[
-        "infer",
-        "--checkpoint",
-        &ckpt_s,
-        "--left",
-        &left.to_string_lossy(),
-        "--right",
-        &right.to_string_lossy(),
-    ]);
+    let output = infer(&ckpt_s, &left, &right);
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("l.png"));
 }
@@ -209,15 +190,7 @@ fn synth_dataset_then_train_then_infer_with_the_trained_checkpoint() {
     let (left, right) = (dir.path().join("l.png"), dir.path().join("r.png"));
     write_png(&left, 64, 48, 2);
     write_png(&right, 64, 48, 5);
-    let json = stdout(&surgmoe(&[
-        "infer",
-        "--checkpoint",
-        &checkpoint,
-        "--left",
-        &left.to_string_lossy(),
-        "--right",
-        &right.to_string_lossy(),
-    ]));
+    let json = stdout(&infer(&checkpoint, &left, &right));
     let value: serde_json::Value = serde_json::from_str(json.trim()).unwrap();
     assert_eq!(value["actions"].as_array().unwrap().len(), 5);
 
