@@ -4,6 +4,7 @@
 //! * [`message`]: protocol v1 JSON messages on the WebSockets, tagged by `"type"` and versioned by `"v"`.
 //! * [`rest`]: request and response bodies of the REST API under `/api`.
 //! * [`frame`]: the binary stereo-JPEG frame sent on `/ws/stream`.
+//! * [`rng`]: the seeded random stream every reproducible run draws from.
 //!
 //! Decoders never panic on bad input: they return [`ProtocolError`] or [`FrameError`].
 
@@ -11,6 +12,7 @@ pub mod frame;
 pub mod message;
 pub mod phase;
 pub mod rest;
+pub mod rng;
 
 pub use frame::{FrameError, StereoFrame};
 pub use message::{ClientMessage, ProtocolError, ServerMessage};

@@ -296,8 +296,8 @@ mod tests {
 
     fn gaussian(rng: &mut Rng) -> f64 {
         // Box–Muller
-        let u1 = rng.uniform(1e-12, 1.0);
-        let u2 = rng.uniform(0.0, 1.0);
+        let u1 = rng.uniform_range(1e-12, 1.0);
+        let u2 = rng.uniform_range(0.0, 1.0);
         (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
     }
 
@@ -314,14 +314,14 @@ mod tests {
     ) -> Vec<(Point3<f64>, Unit<Vector3<f64>>)> {
         (0..n)
             .map(|_| {
-                let tilt = rng.uniform(0.0, 25f64.to_radians());
-                let azimuth = rng.uniform(0.0, 2.0 * std::f64::consts::PI);
+                let tilt = rng.uniform_range(0.0, 25f64.to_radians());
+                let azimuth = rng.uniform_range(0.0, 2.0 * std::f64::consts::PI);
                 let axis = Unit::new_normalize(Vector3::new(
                     tilt.sin() * azimuth.cos(),
                     tilt.sin() * azimuth.sin(),
                     -tilt.cos(),
                 ));
-                let depth = rng.uniform(0.04, 0.12);
+                let depth = rng.uniform_range(0.04, 0.12);
                 (trocar + axis.into_inner() * depth + noisy(rng, sigma), axis)
             })
             .collect()
@@ -376,9 +376,9 @@ mod tests {
         let camera: Vec<Point3<f64>> = (0..15)
             .map(|_| {
                 Point3::new(
-                    rng.uniform(-0.05, 0.05),
-                    rng.uniform(-0.05, 0.05),
-                    rng.uniform(0.05, 0.15),
+                    rng.uniform_range(-0.05, 0.05),
+                    rng.uniform_range(-0.05, 0.05),
+                    rng.uniform_range(0.05, 0.15),
                 )
             })
             .collect();

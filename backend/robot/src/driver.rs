@@ -240,9 +240,9 @@ mod tests {
             let tip = setup.tip_base(&state.joints);
             velocity = velocity * 0.9
                 + Vector3::new(
-                    rng.uniform(-1.0, 1.0),
-                    rng.uniform(-1.0, 1.0),
-                    rng.uniform(-1.0, 1.0),
+                    rng.uniform_range(-1.0, 1.0),
+                    rng.uniform_range(-1.0, 1.0),
+                    rng.uniform_range(-1.0, 1.0),
                 ) * 0.006
                 + (home - tip) * 0.1;
             if velocity.norm() > 0.03 {

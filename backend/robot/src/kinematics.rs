@@ -259,24 +259,7 @@ pub fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
 pub(crate) mod tests {
     use super::*;
 
-    /// A small deterministic generator (SplitMix64) so the tests need no RNG dependency.
-    pub(crate) struct Rng(u64);
-
-    impl Rng {
-        pub(crate) fn new(seed: u64) -> Rng {
-            Rng(seed)
-        }
-        pub(crate) fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        }
-        pub(crate) fn uniform(&mut self, low: f64, high: f64) -> f64 {
-            low + (high - low) * (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-        }
-    }
+    pub(crate) use surgmoe_shared::rng::Rng;
 
     #[test]
     fn zero_configuration_matches_the_dh_table() {
@@ -295,7 +278,7 @@ pub(crate) mod tests {
         let mut worst_rotation = 0.0f64;
         let mut branch_counts = std::collections::HashMap::new();
         while checked < 10_000 {
-            let q: Joints = std::array::from_fn(|_| rng.uniform(-PI, PI));
+            let q: Joints = std::array::from_fn(|_| rng.uniform_range(-PI, PI));
             let margins = UR5E.margins(&q);
             if margins.wrist < 1e-3 || margins.shoulder_m < 1e-3 || margins.elbow < 1e-6 {
                 continue;

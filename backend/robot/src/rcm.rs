@@ -568,9 +568,9 @@ pub(crate) mod tests {
             let pull = (home - tip) * 2.0;
             velocity = velocity * 0.95
                 + Vector3::new(
-                    rng.uniform(-1.0, 1.0),
-                    rng.uniform(-1.0, 1.0),
-                    rng.uniform(-1.0, 1.0),
+                    rng.uniform_range(-1.0, 1.0),
+                    rng.uniform_range(-1.0, 1.0),
+                    rng.uniform_range(-1.0, 1.0),
                 ) * 0.004
                 + pull * 0.05;
             if velocity.norm() > 0.03 {
@@ -578,7 +578,7 @@ pub(crate) mod tests {
             }
             let target = tip + velocity * DT;
             let command = controller
-                .step(&target, rng.uniform(-0.002, 0.002), &q, DT)
+                .step(&target, rng.uniform_range(-0.002, 0.002), &q, DT)
                 .unwrap();
             path_m += (command.tip_base - tip).norm();
             q = command.joints;

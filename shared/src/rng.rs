@@ -1,7 +1,8 @@
-//! A seeded random source for initialisation, dropout masks and the VAE's noise.
+//! A seeded random source: model initialisation, dropout masks and the VAE noise, and the
+//! phantom's episode variability.
 //!
-//! candle's CPU RNG cannot be seeded, and training must be reproducible for a seed, so every random
-//! number the models use comes from here.
+//! candle's CPU RNG cannot be seeded, and training and episode generation must be reproducible for
+//! a seed, so every random number the models and the phantom use comes from here.
 
 /// SplitMix64: small, fast, and good enough for weights and masks; the stream is fixed by the seed.
 #[derive(Debug, Clone)]
