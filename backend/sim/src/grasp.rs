@@ -34,13 +34,20 @@ impl Default for GraspParams {
     }
 }
 
+/// Consecutive overloaded checks (frames) before the tissue slips out.
+pub const SLIP_CHECKS: u32 = 3;
+
+/// How much softer the hold on the particles beside the jaw tip is than on the nearest one.
+const NEIGHBOUR_COMPLIANCE_FACTOR: f64 = 30.0;
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Attachment {
     pub particle: usize,
     /// Arc length from the chain's first particle to the grasped one, at the moment of grasping.
     pub arc_position_m: f64,
-    /// Offset from the jaw tip to the particle, kept while held.
-    offset: Vector3<f64>,
+    /// The particles between the jaws (the nearest one and its neighbours: the jaws hold a
+    /// length of bowel, not a point) with their offsets from the jaw tip, kept while held.
+    held: [Option<(usize, Vector3<f64>)>; 3],
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -57,36 +64,51 @@ pub struct Grasper {
     pub attached: Option<Attachment>,
     /// The jaws must open past `open_at` before they can grip again (after a slip or a release).
     armed: bool,
+    /// Tag of this grasper's anchors in the chain.
+    tag: u32,
+    /// Consecutive checks with the force above the slip threshold.
+    overloaded: u32,
 }
 
 impl Grasper {
-    pub fn new(params: GraspParams) -> Self {
+    /// A grasper whose constraints carry `tag` (distinct per grasper and from the tissue's).
+    pub fn new(params: GraspParams, tag: u32) -> Self {
         Self {
             params,
             attached: None,
             armed: true,
+            tag,
+            overloaded: 0,
         }
     }
 
-    fn remove_anchor(chain: &mut Chain, particle: usize) {
-        chain.anchors.retain(|a| a.particle != particle);
+    fn remove_anchor(&self, chain: &mut Chain) {
+        chain.anchors.retain(|a| a.tag != self.tag);
     }
+
+
 
     /// Call before each physics step with the jaw tip and closure; updates the grasp constraint.
     pub fn command(&mut self, chain: &mut Chain, tip: Vector3<f64>, closure: f64) -> GraspEvent {
         let p = self.params;
         if closure <= p.open_at {
             self.armed = true;
-            if let Some(a) = self.attached.take() {
-                Self::remove_anchor(chain, a.particle);
+            if self.attached.take().is_some() {
+                self.remove_anchor(chain);
                 return GraspEvent::Released;
             }
             return GraspEvent::None;
         }
         if let Some(a) = &self.attached {
-            let target = tip + a.offset;
-            if let Some(anchor) = chain.anchors.iter_mut().find(|x| x.particle == a.particle) {
-                anchor.target = target;
+            let tag = self.tag;
+            for (particle, offset) in a.held.iter().flatten() {
+                if let Some(anchor) = chain
+                    .anchors
+                    .iter_mut()
+                    .find(|x| x.tag == tag && x.particle == *particle)
+                {
+                    anchor.target = tip + offset;
+                }
             }
             return GraspEvent::None;
         }
@@ -100,16 +122,31 @@ impl Grasper {
             if let Some((i, d)) = nearest
                 && d <= p.bowel_radius_m + p.reach_m
             {
-                let offset = chain.positions[i] - tip;
+                let mut held = [None; 3];
+                let neighbours = [Some(i), i.checked_sub(1), Some(i + 1)];
+                for (slot, j) in held.iter_mut().zip(neighbours) {
+                    let Some(j) = j.filter(|&j| j < chain.positions.len()) else {
+                        continue;
+                    };
+                    let offset = chain.positions[j] - tip;
+                    *slot = Some((j, offset));
+                    // The tissue beside the jaw tip pivots in the jaws: those constraints are soft.
+                    let compliance = if j == i {
+                        p.compliance
+                    } else {
+                        p.compliance * NEIGHBOUR_COMPLIANCE_FACTOR
+                    };
+                    chain.anchors.push(Anchor {
+                        particle: j,
+                        target: tip + offset,
+                        compliance,
+                        tag: self.tag,
+                    });
+                }
                 self.attached = Some(Attachment {
                     particle: i,
                     arc_position_m: chain.arc_length(0, i),
-                    offset,
-                });
-                chain.anchors.push(Anchor {
-                    particle: i,
-                    target: tip + offset,
-                    compliance: p.compliance,
+                    held,
                 });
                 self.armed = false;
                 return GraspEvent::Attached;
@@ -118,24 +155,33 @@ impl Grasper {
         GraspEvent::None
     }
 
-    /// The grasp constraint's force after a step, N (0 when nothing is held).
+    /// The force the jaws exert on the tissue after a step, N (0 when nothing is held): the
+    /// resultant of the grasp constraints (XPBD: f = -C / alpha at convergence).
     pub fn force_n(&self, chain: &Chain) -> f64 {
-        let Some(a) = &self.attached else { return 0.0 };
+        if self.attached.is_none() {
+            return 0.0;
+        }
         chain
             .anchors
             .iter()
-            .find(|x| x.particle == a.particle)
-            .map_or(0.0, |anchor| {
-                (chain.positions[a.particle] - anchor.target).norm() / anchor.compliance.max(1e-12)
-            })
+            .filter(|a| a.tag == self.tag)
+            .map(|a| (a.target - chain.positions[a.particle]) / a.compliance.max(1e-12))
+            .sum::<Vector3<f64>>()
+            .norm()
     }
 
-    /// Call after each physics step: a grasp pulled harder than the slip force lets go.
+    /// Call after each physics step: a grasp pulled harder than the slip force for
+    /// [`SLIP_CHECKS`] consecutive checks lets go (one contact spike does not pull tissue out
+    /// of the jaws; a sustained overload does).
     pub fn check_slip(&mut self, chain: &mut Chain) -> GraspEvent {
-        if self.force_n(chain) > self.params.slip_force_n
-            && let Some(a) = self.attached.take()
-        {
-            Self::remove_anchor(chain, a.particle);
+        if self.force_n(chain) <= self.params.slip_force_n {
+            self.overloaded = 0;
+            return GraspEvent::None;
+        }
+        self.overloaded += 1;
+        if self.overloaded >= SLIP_CHECKS && self.attached.take().is_some() {
+            self.overloaded = 0;
+            self.remove_anchor(chain);
             return GraspEvent::Slipped;
         }
         GraspEvent::None
@@ -162,7 +208,7 @@ mod tests {
     #[test]
     fn attaches_within_reach_holds_with_hysteresis_and_releases() {
         let mut chain = bowel();
-        let mut g = Grasper::new(GraspParams::default());
+        let mut g = Grasper::new(GraspParams::default(), 1);
         let far = Vector3::new(0.1, 0.0, 0.03);
         assert_eq!(
             g.command(&mut chain, far, 1.0),
@@ -202,10 +248,13 @@ mod tests {
     #[test]
     fn slips_when_pulled_beyond_the_threshold() {
         let mut chain = bowel();
-        let mut g = Grasper::new(GraspParams {
-            slip_force_n: 0.5,
-            ..GraspParams::default()
-        });
+        let mut g = Grasper::new(
+            GraspParams {
+                slip_force_n: 0.5,
+                ..GraspParams::default()
+            },
+            1,
+        );
         let near = Vector3::new(0.1, 0.0, 0.013);
         assert_eq!(g.command(&mut chain, near, 1.0), GraspEvent::Attached);
         // Pinned ends: pulling 10 cm straight up stretches the bowel beyond what the jaws can hold.

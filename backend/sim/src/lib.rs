@@ -4,9 +4,14 @@
 //! expert and the success metrics arrive with the rest of the phantom issue. The stereo
 //! endoscope's nominal geometry (DESIGN.md §5) is fixed here already.
 
+pub mod episode;
+pub mod expert;
 pub mod grasp;
 pub mod labels;
 pub mod metrics;
+pub mod scene;
+pub mod success;
+pub mod world;
 pub mod xpbd;
 
 /// Distance between the two camera centres of the stereo endoscope, metres.

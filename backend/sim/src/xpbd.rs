@@ -17,12 +17,42 @@ struct Distance {
     compliance: f64,
 }
 
+/// A rigid capsule (an instrument's shaft and jaws) that pushes the bowel out of its way.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Capsule {
+    pub a: Vector3<f64>,
+    pub b: Vector3<f64>,
+    /// Distance from the capsule axis to the bowel centreline at contact: tool radius plus the
+    /// compressed bowel radius.
+    pub contact_radius_m: f64,
+}
+
+impl Capsule {
+    /// Closest point on the axis segment to `p`.
+    pub fn closest_point(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        let ab = self.b - self.a;
+        let len2 = ab.norm_squared();
+        let t = if len2 > 0.0 {
+            ((p - self.a).dot(&ab) / len2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        self.a + ab * t
+    }
+}
+
+/// The tag of anchors that belong to the tissue itself (mesentery, continuing bowel); every
+/// other tag is a grasp.
+pub const TISSUE_TAG: u32 = 0;
+
 /// A compliant attachment of a particle to a target point (mesentery, continuing bowel, a grasp).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Anchor {
     pub particle: usize,
     pub target: Vector3<f64>,
     pub compliance: f64,
+    /// Who owns the anchor (tissue, or which grasper), so owners remove only their own.
+    pub tag: u32,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -41,6 +71,9 @@ pub struct ChainParams {
     pub substeps: usize,
     /// Height of the organ bed (z, camera-independent world frame); particles stay above it.
     pub floor_z: f64,
+    /// Share of a resting particle's sliding on the bed undone each substep (Coulomb-like
+    /// friction of wet serosa on the organ bed; 0 = frictionless).
+    pub floor_friction: f64,
 }
 
 impl Default for ChainParams {
@@ -55,6 +88,7 @@ impl Default for ChainParams {
             gravity: Vector3::new(0.0, 0.0, -9.81),
             substeps: 20,
             floor_z: 0.0,
+            floor_friction: 0.0,
         }
     }
 }
@@ -67,6 +101,8 @@ pub struct Chain {
     inv_mass: Vec<f64>,
     distances: Vec<Distance>,
     pub anchors: Vec<Anchor>,
+    /// Instruments in the scene this step; particles are projected out of them.
+    pub capsules: Vec<Capsule>,
 }
 
 impl Chain {
@@ -98,6 +134,7 @@ impl Chain {
             positions,
             distances,
             anchors: Vec::new(),
+            capsules: Vec::new(),
         }
     }
 
@@ -122,6 +159,10 @@ impl Chain {
             return false;
         }
         let saved = (self.positions.clone(), self.velocities.clone());
+        let mut held = vec![false; self.positions.len()];
+        for anchor in self.anchors.iter().filter(|a| a.tag != TISSUE_TAG) {
+            held[anchor.particle] = true;
+        }
         let n_sub = self.params.substeps.max(1);
         let h = dt / n_sub as f64;
         let keep = (1.0 - self.params.damping_per_s * h).clamp(0.0, 1.0);
@@ -158,9 +199,27 @@ impl Chain {
                 let dlambda = -len / (w + anchor.compliance / h2);
                 self.positions[anchor.particle] += delta / len * (dlambda * w);
             }
-            let floor = self.params.floor_z;
-            for p in &mut self.positions {
-                p.z = p.z.max(floor);
+            for (i, p) in self.positions.iter_mut().enumerate() {
+                // Tissue held in jaws moves with the jaws, not against the shafts.
+                if self.inv_mass[i] == 0.0 || held[i] {
+                    continue;
+                }
+                for capsule in &self.capsules {
+                    let closest = capsule.closest_point(p);
+                    let away = *p - closest;
+                    let d = away.norm();
+                    if d < capsule.contact_radius_m && d > 1e-9 {
+                        *p = closest + away * (capsule.contact_radius_m / d);
+                    }
+                }
+            }
+            let (floor, friction) = (self.params.floor_z, self.params.floor_friction);
+            for (p, before) in self.positions.iter_mut().zip(&previous) {
+                if p.z <= floor {
+                    p.z = floor;
+                    p.x -= (p.x - before.x) * friction;
+                    p.y -= (p.y - before.y) * friction;
+                }
             }
             for ((v, p), before) in self
                 .velocities
@@ -180,6 +239,23 @@ impl Chain {
             (self.positions, self.velocities) = saved;
         }
         finite
+    }
+
+    /// Mean axial tension of the stretch constraints between particles `a` and `b`, N (from the
+    /// constraint violation: XPBD converges to C = -alpha f).
+    pub fn stretch_tension_n(&self, a: usize, b: usize) -> f64 {
+        let (a, b) = (a.min(b), a.max(b));
+        if a == b {
+            return 0.0;
+        }
+        let total: f64 = self.distances[a..b]
+            .iter()
+            .map(|d| {
+                let len = (self.positions[d.b] - self.positions[d.a]).norm();
+                (len - d.rest) / d.compliance.max(1e-12)
+            })
+            .sum();
+        total / (b - a) as f64
     }
 
     /// Arc length of the chain between particles `a` and `b`.
@@ -240,6 +316,7 @@ mod tests {
             particle: 20,
             target: Vector3::new(1000.0, 0.0, 0.0),
             compliance: 0.0,
+            tag: 0,
         });
         for _ in 0..10 {
             assert!(chain.step(1.0 / 60.0));
@@ -270,6 +347,7 @@ mod tests {
                 particle: 0,
                 target: Vector3::new(0.0, 0.0, 0.03),
                 compliance: 1e-4,
+                tag: 0,
             });
             for _ in 0..100 {
                 chain.step(1.0 / 60.0);
