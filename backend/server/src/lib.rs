@@ -1,9 +1,11 @@
 //! surgmoe-server: the axum application behind the `surgmoe` binary.
 //!
 //! [`app::router`] builds the HTTP application (console assets, REST API); [`serve::Server`]
-//! checks the console is built, binds the address and runs it until shutdown.
+//! checks the console is built, binds the address and runs it until shutdown; [`generate`] turns
+//! the phantom's expert demonstrations into LeRobot datasets.
 
 pub mod app;
+pub mod generate;
 pub mod serve;
 
 pub use app::{AppState, router};

@@ -11,6 +11,7 @@ use surgmoe_robot::ursim::{UrSim, UrSimConfig};
 use surgmoe_server::{ServeOptions, Server};
 
 mod model_commands;
+mod sim_commands;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -84,6 +85,69 @@ enum Command {
     Bench {
         #[command(subcommand)]
         command: BenchCommand,
+    },
+    /// Generate expert demonstrations in the phantom as a LeRobotDataset v3.0 directory
+    /// (resumable: run the same command again after an interruption).
+    Generate {
+        #[arg(long)]
+        episodes: usize,
+        /// fixed (the paper's 120-episode set) or random (camera pose randomised, 50 episodes).
+        #[arg(long, default_value = "fixed")]
+        viewpoint: String,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Per-eye image size, WxH.
+        #[arg(long, default_value = "128x96")]
+        resolution: String,
+        /// Write the expert's own phases instead of the automatic labeller's.
+        #[arg(long)]
+        truth_labels: bool,
+    },
+    /// The simulated phantom: look at it, benchmark it, evaluate the scripted expert.
+    Sim {
+        #[command(subcommand)]
+        command: SimCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum SimCommand {
+    /// Render one stereo frame (left | right side by side) of a condition's first trial.
+    Render {
+        /// id, novel-grasp, low-light, occlusion, camera-angle, ex-vivo, unseen-viewpoint.
+        #[arg(long, default_value = "id")]
+        condition: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Control frame to render (the expert runs up to it).
+        #[arg(long, default_value_t = 150)]
+        frame: usize,
+        #[arg(long, default_value = "320x240")]
+        resolution: String,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Physics steps per second and rendered stereo frames per second (with physics).
+    Bench {
+        #[arg(long, default_value = "128x96")]
+        resolution: String,
+        #[arg(long, default_value_t = 600)]
+        frames: usize,
+    },
+    /// Success of the scripted expert per sub-task under the evaluation protocol.
+    Expert {
+        /// A condition name, or all.
+        #[arg(long, default_value = "all")]
+        condition: String,
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        /// Also write the reports as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
 }
 
@@ -302,6 +366,37 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 checkpoint,
                 iterations,
             } => model_commands::bench_infer(&preset, act, checkpoint, iterations),
+        },
+        Command::Generate {
+            episodes,
+            viewpoint,
+            out,
+            seed,
+            resolution,
+            truth_labels,
+        } => sim_commands::generate_dataset(
+            episodes,
+            &viewpoint,
+            &out,
+            seed,
+            &resolution,
+            truth_labels,
+        ),
+        Command::Sim { command } => match command {
+            SimCommand::Render {
+                condition,
+                seed,
+                frame,
+                resolution,
+                out,
+            } => sim_commands::render(&condition, seed, frame, &resolution, &out),
+            SimCommand::Bench { resolution, frames } => sim_commands::bench(&resolution, frames),
+            SimCommand::Expert {
+                condition,
+                episodes,
+                seed,
+                json,
+            } => sim_commands::expert(&condition, episodes, seed, json.as_deref()),
         },
     }
 }

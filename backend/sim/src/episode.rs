@@ -80,7 +80,10 @@ where
         refusals += usize::from(report.refused.is_some());
         monitor.observe(&world);
     }
-    let tips: Vec<[f64; 3]> = frames.iter().map(|f| [f.state[0], f.state[1], f.state[2]]).collect();
+    let tips: Vec<[f64; 3]> = frames
+        .iter()
+        .map(|f| [f.state[0], f.state[1], f.state[2]])
+        .collect();
     let closed: Vec<bool> = frames.iter().map(|f| f.state[3] >= CLOSED_AT).collect();
     let labels = label_episode(&tips, &closed, LabellerParams::default());
     for (frame, label) in frames.iter_mut().zip(&labels) {
@@ -88,7 +91,9 @@ where
     }
     let truth: Vec<Phase> = frames.iter().map(|f| f.phase).collect();
     let (label_agreement, label_confusion) = agreement(&truth, &labels);
-    let failure = expert.failure.or((!expert.done()).then_some(ExpertFailure::RetractTimeout));
+    let failure = expert
+        .failure
+        .or((!expert.done()).then_some(ExpertFailure::RetractTimeout));
     Ok(ExpertEpisode {
         success: monitor.verdict(world.dt()),
         spec: world.spec,
@@ -120,13 +125,22 @@ mod tests {
     #[test]
     fn the_expert_completes_an_in_distribution_episode_in_phase_order() {
         let episode = physics_only(EpisodeSpec::evaluation(Condition::Id, 0, 1));
-        assert!(episode.accepted(), "{:?} {:?}", episode.failure, episode.success);
+        assert!(
+            episode.accepted(),
+            "{:?} {:?}",
+            episode.failure,
+            episode.success
+        );
         let mut last = 0;
         for frame in &episode.frames {
             assert!(frame.phase.id() >= last, "phases go forward");
             last = frame.phase.id();
         }
         assert_eq!(last, Phase::MaintainTension.id());
-        assert!(episode.label_agreement >= 0.9, "{}", episode.label_agreement);
+        assert!(
+            episode.label_agreement >= 0.9,
+            "{}",
+            episode.label_agreement
+        );
     }
 }

@@ -164,7 +164,11 @@ impl Expert {
         self.stage_time_s += dt;
         let tip = world.robot.tip();
         let holding = world.robot.grasper.attached.is_some();
-        if matches!(self.phase, Phase::Hold | Phase::Retract | Phase::MaintainTension) && !holding {
+        if matches!(
+            self.phase,
+            Phase::Hold | Phase::Retract | Phase::MaintainTension
+        ) && !holding
+        {
             self.failure = Some(ExpertFailure::LostGrasp);
         }
         // World-frame displacement and gripper command of the clean action.
@@ -255,8 +259,8 @@ impl Expert {
             }
         };
         let clean_world = capped(delta, p.max_step_m);
-        let moving = matches!(self.phase, Phase::ApproachGrasp | Phase::Retract)
-            && clean_world.norm() > 0.0;
+        let moving =
+            matches!(self.phase, Phase::ApproachGrasp | Phase::Retract) && clean_world.norm() > 0.0;
         let mut noise = Vector3::zeros();
         if moving {
             let sigma = p.noise_fraction * clean_world.norm();

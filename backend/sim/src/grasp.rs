@@ -86,8 +86,6 @@ impl Grasper {
         chain.anchors.retain(|a| a.tag != self.tag);
     }
 
-
-
     /// Call before each physics step with the jaw tip and closure; updates the grasp constraint.
     pub fn command(&mut self, chain: &mut Chain, tip: Vector3<f64>, closure: f64) -> GraspEvent {
         let p = self.params;

@@ -5,10 +5,12 @@
 //! endoscope's nominal geometry (DESIGN.md §5) is fixed here already.
 
 pub mod episode;
+pub mod evaluate;
 pub mod expert;
 pub mod grasp;
 pub mod labels;
 pub mod metrics;
+pub mod render;
 pub mod scene;
 pub mod success;
 pub mod world;

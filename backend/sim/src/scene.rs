@@ -164,7 +164,8 @@ impl Orbit {
 
     pub fn camera(self, look_at: Point3<f64>) -> CameraSpec {
         let horizontal = Vector3::new(self.azimuth_rad.sin(), self.azimuth_rad.cos(), 0.0);
-        let direction = horizontal * self.elevation_rad.cos() + Vector3::z() * self.elevation_rad.sin();
+        let direction =
+            horizontal * self.elevation_rad.cos() + Vector3::z() * self.elevation_rad.sin();
         CameraSpec {
             eye: look_at + direction * self.distance_m,
             look_at,
@@ -381,7 +382,12 @@ pub fn evaluation_start(i: usize) -> Vector3<f64> {
     let ring = (i / 12) as f64;
     let angle = (sector as f64 + 0.5 + 0.35 * ring) * (2.0 * PI / 12.0);
     let radius = 0.030 + 0.012 * ring;
-    SCENE_CENTRE + Vector3::new(radius * angle.cos(), radius * angle.sin(), 0.045 + 0.01 * ring)
+    SCENE_CENTRE
+        + Vector3::new(
+            radius * angle.cos(),
+            radius * angle.sin(),
+            0.045 + 0.01 * ring,
+        )
 }
 
 /// Everything that makes one episode what it is.
@@ -425,7 +431,15 @@ impl EpisodeSpec {
                 radius * angle.sin(),
                 rng.uniform_range(0.04, 0.06),
             );
-        Self::assemble(&mut rng, seed, Condition::Id, viewpoint, layout_index, target, start)
+        Self::assemble(
+            &mut rng,
+            seed,
+            Condition::Id,
+            viewpoint,
+            layout_index,
+            target,
+            start,
+        )
     }
 
     /// Evaluation trial `trial` of `condition` (the paper's design: trial mod 20 picks the
@@ -440,11 +454,25 @@ impl EpisodeSpec {
             Viewpoint::Fixed
         };
         let (layout_index, target) = if condition == Condition::NovelGrasp {
-            (TRAINING_LAYOUTS, NOVEL_GRASPS_M[combination % NOVEL_GRASPS_M.len()])
+            (
+                TRAINING_LAYOUTS,
+                NOVEL_GRASPS_M[combination % NOVEL_GRASPS_M.len()],
+            )
         } else {
-            (trial % TRAINING_LAYOUTS, ID_GRASPS_M[combination % ID_GRASPS_M.len()])
+            (
+                trial % TRAINING_LAYOUTS,
+                ID_GRASPS_M[combination % ID_GRASPS_M.len()],
+            )
         };
-        Self::assemble(&mut rng, seed, condition, viewpoint, layout_index, target, start)
+        Self::assemble(
+            &mut rng,
+            seed,
+            condition,
+            viewpoint,
+            layout_index,
+            target,
+            start,
+        )
     }
 
     fn assemble(
@@ -464,7 +492,8 @@ impl EpisodeSpec {
                 // Beyond the random set's azimuth range, on either side.
                 let side = if rng.uniform() < 0.5 { -1.0 } else { 1.0 };
                 orbit.azimuth_rad = side * rng.uniform_range(0.50, 0.65);
-                orbit.elevation_rad = rng.uniform_range(RANDOM_ELEVATION_RAD.0, RANDOM_ELEVATION_RAD.1);
+                orbit.elevation_rad =
+                    rng.uniform_range(RANDOM_ELEVATION_RAD.0, RANDOM_ELEVATION_RAD.1);
             }
             (_, Condition::CameraAngle) => {
                 let side = if rng.uniform() < 0.5 { -1.0 } else { 1.0 };
@@ -478,7 +507,8 @@ impl EpisodeSpec {
             }
             (Viewpoint::Random, _) => {
                 orbit.azimuth_rad = jitter(rng, RANDOM_AZIMUTH_RAD);
-                orbit.elevation_rad = rng.uniform_range(RANDOM_ELEVATION_RAD.0, RANDOM_ELEVATION_RAD.1);
+                orbit.elevation_rad =
+                    rng.uniform_range(RANDOM_ELEVATION_RAD.0, RANDOM_ELEVATION_RAD.1);
                 orbit.distance_m = rng.uniform_range(0.115, 0.145);
             }
         }
@@ -559,7 +589,11 @@ fn occluding_fat(rng: &mut Rng, layout: &BowelLayout, target_arc_m: f64) -> Vec<
         .map(|arc| {
             let c = at(arc);
             FatBlob {
-                centre: Point3::new(c.x, c.y + rng.uniform_range(-0.004, 0.004), BOWEL_RADIUS_M * 1.3),
+                centre: Point3::new(
+                    c.x,
+                    c.y + rng.uniform_range(-0.004, 0.004),
+                    BOWEL_RADIUS_M * 1.3,
+                ),
                 radii: Vector3::new(
                     rng.uniform_range(0.012, 0.018),
                     rng.uniform_range(0.016, 0.022),
@@ -605,18 +639,31 @@ mod tests {
 
     #[test]
     fn specs_are_reproducible_and_conditions_leave_the_training_ranges() {
-        assert_eq!(EpisodeSpec::training(Viewpoint::Fixed, 5), EpisodeSpec::training(Viewpoint::Fixed, 5));
-        assert_ne!(EpisodeSpec::training(Viewpoint::Fixed, 5), EpisodeSpec::training(Viewpoint::Fixed, 6));
+        assert_eq!(
+            EpisodeSpec::training(Viewpoint::Fixed, 5),
+            EpisodeSpec::training(Viewpoint::Fixed, 5)
+        );
+        assert_ne!(
+            EpisodeSpec::training(Viewpoint::Fixed, 5),
+            EpisodeSpec::training(Viewpoint::Fixed, 6)
+        );
         for trial in 0..40 {
             let low = EpisodeSpec::evaluation(Condition::LowLight, trial, 1);
             assert!(low.lighting.intensity < 0.5);
             let id = EpisodeSpec::evaluation(Condition::Id, trial, 1);
             assert!(id.lighting.intensity >= 0.85 && id.fat.is_empty());
-            assert!(!EpisodeSpec::evaluation(Condition::Occlusion, trial, 1).fat.is_empty());
+            assert!(
+                !EpisodeSpec::evaluation(Condition::Occlusion, trial, 1)
+                    .fat
+                    .is_empty()
+            );
             let novel = EpisodeSpec::evaluation(Condition::NovelGrasp, trial, 1);
             assert_eq!(novel.layout_index, TRAINING_LAYOUTS);
         }
-        assert_eq!("camera-angle".parse::<Condition>(), Ok(Condition::CameraAngle));
+        assert_eq!(
+            "camera-angle".parse::<Condition>(),
+            Ok(Condition::CameraAngle)
+        );
         assert!("sideways".parse::<Condition>().is_err());
     }
 }

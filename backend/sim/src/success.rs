@@ -105,7 +105,9 @@ impl SuccessMonitor {
         let window = ((MAINTAIN_WINDOW_S / dt).round() as usize).max(1);
         let maintaining = self.retracted
             && self.maintain_ok.len() >= window
-            && self.maintain_ok[self.maintain_ok.len() - window..].iter().all(|&ok| ok);
+            && self.maintain_ok[self.maintain_ok.len() - window..]
+                .iter()
+                .all(|&ok| ok);
         let (reaching, grasping, retracting) = (self.reached, self.grasped, self.retracted);
         Success {
             reaching,

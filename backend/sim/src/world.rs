@@ -14,8 +14,7 @@ use surgmoe_robot::rcm::{Aabb, CameraFrame, RcmController, RcmError, RcmLimits, 
 use crate::grasp::{GraspEvent, GraspParams, Grasper};
 use crate::metrics::{Straightness, straightness};
 use crate::scene::{
-    BOWEL_LENGTH_M, BOWEL_PARTICLES, BOWEL_RADIUS_M, EpisodeSpec, FPS, robot_trocar,
-    surgeon_trocar,
+    BOWEL_LENGTH_M, BOWEL_PARTICLES, BOWEL_RADIUS_M, EpisodeSpec, FPS, robot_trocar, surgeon_trocar,
 };
 use crate::xpbd::{Anchor, Capsule, Chain, ChainParams, TISSUE_TAG};
 
@@ -35,7 +34,9 @@ const SURGEON_GRASP_TAG: u32 = 2;
 
 #[derive(Debug, thiserror::Error)]
 pub enum WorldError {
-    #[error("no joint configuration puts the robot's tip at the start {start:?} through its trocar")]
+    #[error(
+        "no joint configuration puts the robot's tip at the start {start:?} through its trocar"
+    )]
     UnreachableStart { start: [f64; 3] },
     #[error("the RCM controller refused the start: {0}")]
     Controller(#[from] RcmError),
@@ -71,7 +72,10 @@ pub struct RobotInstrument {
 impl RobotInstrument {
     /// Measured tip position, world frame.
     pub fn tip(&self) -> Vector3<f64> {
-        self.controller.setup().tip_base(&self.arm.state().joints).coords
+        self.controller
+            .setup()
+            .tip_base(&self.arm.state().joints)
+            .coords
     }
 
     pub fn joints(&self) -> Joints {
@@ -181,10 +185,16 @@ impl World {
         // The two ends continue into the rest of the bowel; the mesentery holds the segment from
         // below the bed every few particles.
         let mut anchor_rest = Vec::new();
-        for (particle, compliance) in [(0, END_ANCHOR_COMPLIANCE), (BOWEL_PARTICLES - 1, END_ANCHOR_COMPLIANCE)]
-            .into_iter()
-            .chain((5..BOWEL_PARTICLES - 5).step_by(5).map(|i| (i, MESENTERY_COMPLIANCE)))
-        {
+        for (particle, compliance) in [
+            (0, END_ANCHOR_COMPLIANCE),
+            (BOWEL_PARTICLES - 1, END_ANCHOR_COMPLIANCE),
+        ]
+        .into_iter()
+        .chain(
+            (5..BOWEL_PARTICLES - 5)
+                .step_by(5)
+                .map(|i| (i, MESENTERY_COMPLIANCE)),
+        ) {
             let target = if compliance == END_ANCHOR_COMPLIANCE {
                 centreline[particle]
             } else {
@@ -206,9 +216,12 @@ impl World {
             start: spec.robot_start.into(),
         };
         let axis = Unit::try_new(shaft, 1e-9).ok_or(unreachable)?;
-        let joints = setup.joints_on_shaft(axis, shaft.norm()).ok_or(WorldError::UnreachableStart {
-            start: spec.robot_start.into(),
-        })?;
+        let joints =
+            setup
+                .joints_on_shaft(axis, shaft.norm())
+                .ok_or(WorldError::UnreachableStart {
+                    start: spec.robot_start.into(),
+                })?;
         let controller = RcmController::new(setup, &joints)?;
         let arm = SimArm::new(setup.arm, joints)?;
         let grasp = GraspParams {
@@ -307,7 +320,9 @@ impl World {
 
     /// Shaft capsule of a grasper whose tip is at `tip` and whose shaft passes `trocar`.
     pub fn shaft(trocar: Vector3<f64>, tip: Vector3<f64>) -> Capsule {
-        let u = (tip - trocar).try_normalize(1e-9).unwrap_or_else(|| -Vector3::z());
+        let u = (tip - trocar)
+            .try_normalize(1e-9)
+            .unwrap_or_else(|| -Vector3::z());
         Capsule {
             a: trocar,
             b: tip - u * JAW_LENGTH_M,
@@ -319,14 +334,20 @@ impl World {
     pub fn step(&mut self, action: &Action) -> StepReport {
         let dt = self.dt();
         let joints = self.robot.joints();
-        let refused = match self
-            .robot
-            .controller
-            .step_camera_delta(&action.delta_camera, 0.0, &joints, dt)
-        {
-            Ok(command) => self.robot.arm.servo(&command.joints).err().map(|_| RcmError::Unreachable),
-            Err(error) => Some(error),
-        };
+        let refused =
+            match self
+                .robot
+                .controller
+                .step_camera_delta(&action.delta_camera, 0.0, &joints, dt)
+            {
+                Ok(command) => self
+                    .robot
+                    .arm
+                    .servo(&command.joints)
+                    .err()
+                    .map(|_| RcmError::Unreachable),
+                Err(error) => Some(error),
+            };
         self.robot.close_command = action.close;
         let end_time = self.time_s + dt;
         while self.robot.arm.state().time_s < end_time - 1e-9 {
@@ -343,14 +364,14 @@ impl World {
             anchor.target = rest + drift;
         }
         let robot_tip = self.robot.tip();
-        let robot_event = self
-            .robot
-            .grasper
-            .command(&mut self.chain, robot_tip, self.robot.closure);
-        let surgeon_event = self
-            .surgeon
-            .grasper
-            .command(&mut self.chain, self.surgeon.tip, self.surgeon.closure);
+        let robot_event =
+            self.robot
+                .grasper
+                .command(&mut self.chain, robot_tip, self.robot.closure);
+        let surgeon_event =
+            self.surgeon
+                .grasper
+                .command(&mut self.chain, self.surgeon.tip, self.surgeon.closure);
         self.chain.capsules = vec![
             Self::shaft(robot_trocar().coords, robot_tip),
             Self::shaft(surgeon_trocar().coords, self.surgeon.tip),
@@ -362,8 +383,16 @@ impl World {
         self.frame += 1;
         StepReport {
             refused,
-            robot_event: if robot_slip == GraspEvent::None { robot_event } else { robot_slip },
-            surgeon_event: if surgeon_slip == GraspEvent::None { surgeon_event } else { surgeon_slip },
+            robot_event: if robot_slip == GraspEvent::None {
+                robot_event
+            } else {
+                robot_slip
+            },
+            surgeon_event: if surgeon_slip == GraspEvent::None {
+                surgeon_event
+            } else {
+                surgeon_slip
+            },
             physics_ok,
         }
     }
@@ -393,7 +422,11 @@ impl World {
                     + Vector3::new(0.0, 0.0, BOWEL_RADIUS_M);
                 // Over the end first, then down onto it.
                 let above = surface + Vector3::new(0.0, 0.0, 0.015);
-                let goal = if (s.tip - above).xy().norm() > 0.003 { above } else { surface };
+                let goal = if (s.tip - above).xy().norm() > 0.003 {
+                    above
+                } else {
+                    surface
+                };
                 let (tip, arrived) = approach(s.tip, goal, max_step);
                 s.tip = tip;
                 (arrived && goal == surface).then_some(SurgeonStage::Grasping)

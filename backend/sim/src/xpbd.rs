@@ -241,23 +241,6 @@ impl Chain {
         finite
     }
 
-    /// Mean axial tension of the stretch constraints between particles `a` and `b`, N (from the
-    /// constraint violation: XPBD converges to C = -alpha f).
-    pub fn stretch_tension_n(&self, a: usize, b: usize) -> f64 {
-        let (a, b) = (a.min(b), a.max(b));
-        if a == b {
-            return 0.0;
-        }
-        let total: f64 = self.distances[a..b]
-            .iter()
-            .map(|d| {
-                let len = (self.positions[d.b] - self.positions[d.a]).norm();
-                (len - d.rest) / d.compliance.max(1e-12)
-            })
-            .sum();
-        total / (b - a) as f64
-    }
-
     /// Arc length of the chain between particles `a` and `b`.
     pub fn arc_length(&self, a: usize, b: usize) -> f64 {
         let (a, b) = (a.min(b), a.max(b));
