@@ -13,3 +13,11 @@ wasm_cargo() {
         CARGO_TARGET_DIR="$SURGMOE_WASM_TARGET_DIR" \
         /usr/bin/cargo "$@"
 }
+
+# Mesa's Vulkan driver (lavapipe, which renders the phantom on CPU machines) complains on every
+# device it opens when the session has no runtime directory (headless machines, CI); a private
+# one keeps the output clean.
+if [ -z "${XDG_RUNTIME_DIR:-}" ]; then
+    export XDG_RUNTIME_DIR="${TMPDIR:-/tmp}/surgmoe-runtime-$(id -u)"
+    mkdir -p -m 700 "$XDG_RUNTIME_DIR"
+fi

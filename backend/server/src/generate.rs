@@ -9,6 +9,7 @@
 
 use std::fs;
 use std::io::Read as _;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
 use image::RgbImage;
@@ -45,6 +46,8 @@ pub enum GenerateError {
         "staged episode {path} is corrupt ({reason}); delete it and run again to regenerate it"
     )]
     CorruptStage { path: PathBuf, reason: String },
+    #[error("interrupted after {done} of {total} episodes; run the same command again to resume")]
+    Interrupted { done: usize, total: usize },
     #[error("slot {slot}: no successful demonstration in {MAX_ATTEMPTS} attempts")]
     NoSuccess { slot: usize },
     #[error(transparent)]
@@ -294,11 +297,12 @@ fn run_slot(
     Err(GenerateError::NoSuccess { slot })
 }
 
-/// Generates (or resumes generating) the dataset in `out`.
+/// Generates (or resumes generating) the dataset in `out`. `progress` is told after every slot
+/// and may stop the run (what is staged stays; the next run resumes from it).
 pub fn generate(
     options: &GenerateOptions,
     out: &Path,
-    mut progress: impl FnMut(Progress),
+    mut progress: impl FnMut(Progress) -> ControlFlow<()>,
 ) -> Result<GenerateSummary, GenerateError> {
     let viewpoint: Viewpoint = options
         .viewpoint
@@ -355,13 +359,19 @@ pub fn generate(
         frames += summary.frames;
         attempts += summary.attempts;
         slots.push(summary);
-        progress(Progress {
+        let report = Progress {
             done: slot + 1,
             total: options.episodes,
             resumed,
             frames,
             attempts,
-        });
+        };
+        if progress(report).is_break() && slot + 1 < options.episodes {
+            return Err(GenerateError::Interrupted {
+                done: slot + 1,
+                total: options.episodes,
+            });
+        }
     }
 
     let mut writer = DatasetWriter::create(out, FPS, TASK)?;

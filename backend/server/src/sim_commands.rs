@@ -58,7 +58,10 @@ pub fn generate_dataset(
         },
     };
     let started = Instant::now();
-    let summary = generate(&options, out, |p| progress_line(p, started))?;
+    let summary = generate(&options, out, |p| {
+        progress_line(p, started);
+        std::ops::ControlFlow::Continue(())
+    })?;
     eprintln!();
     println!(
         "{}: {} episodes, {} frames, expert success {:.1} % of attempts, labeller agreement {:.2} % ({:.0} s, {})",

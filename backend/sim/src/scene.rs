@@ -514,7 +514,7 @@ impl EpisodeSpec {
         }
         let camera = orbit.camera(look_at);
         let intensity = if condition == Condition::LowLight {
-            rng.uniform_range(0.25, 0.40)
+            rng.uniform_range(0.12, 0.25)
         } else {
             rng.uniform_range(0.85, 1.15)
         };
@@ -595,9 +595,9 @@ fn occluding_fat(rng: &mut Rng, layout: &BowelLayout, target_arc_m: f64) -> Vec<
                     BOWEL_RADIUS_M * 1.3,
                 ),
                 radii: Vector3::new(
-                    rng.uniform_range(0.012, 0.018),
-                    rng.uniform_range(0.016, 0.022),
-                    rng.uniform_range(0.009, 0.012),
+                    rng.uniform_range(0.018, 0.026),
+                    rng.uniform_range(0.018, 0.024),
+                    rng.uniform_range(0.011, 0.015),
                 ),
             }
         })

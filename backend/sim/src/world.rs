@@ -462,3 +462,74 @@ impl World {
         [p.x, p.y, p.z, self.robot.closure]
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::{Condition, EpisodeSpec};
+
+    fn world() -> World {
+        World::new(EpisodeSpec::evaluation(Condition::Id, 0, 1)).expect("reachable start")
+    }
+
+    #[test]
+    fn the_robot_starts_where_the_spec_says_with_its_shaft_through_the_trocar() {
+        let w = world();
+        assert!((w.robot.tip() - w.spec.robot_start).norm() < 1e-9);
+        let setup = w.robot.controller.setup();
+        assert!(setup.rcm_error_m(&w.robot.joints()) < 1e-9);
+    }
+
+    #[test]
+    fn actions_the_controller_refuses_do_not_move_the_arm() {
+        let mut w = world();
+        let joints = w.robot.joints();
+        for delta in [
+            Vector3::new(f64::NAN, 0.0, 0.0),
+            Vector3::new(0.0, 0.0, 0.05),
+            Vector3::new(0.3, 0.0, 0.0),
+        ] {
+            let report = w.step(&Action {
+                delta_camera: delta,
+                close: false,
+            });
+            assert!(report.refused.is_some(), "{delta:?} must be refused");
+            assert_eq!(w.robot.joints(), joints, "the arm stayed put");
+        }
+        // A small move is accepted and moves the tip by that much (after the arm settles).
+        let delta = Vector3::new(0.001, 0.0, 0.0);
+        let start = w.point_to_camera(&w.robot.tip());
+        assert!(
+            w.step(&Action {
+                delta_camera: delta,
+                close: false
+            })
+            .refused
+            .is_none()
+        );
+        for _ in 0..10 {
+            w.step(&Action::HOLD_OPEN);
+        }
+        let moved = w.point_to_camera(&w.robot.tip()) - start;
+        assert!((moved - delta).norm() < 1e-5, "moved {moved:?}");
+    }
+
+    #[test]
+    fn the_surgeon_points_at_the_target_then_waits_for_the_robot() {
+        let mut w = world();
+        for _ in 0..300 {
+            w.step(&Action::HOLD_OPEN);
+        }
+        assert_eq!(
+            w.surgeon.stage,
+            SurgeonStage::Pointing,
+            "still pointing: the robot never grasped"
+        );
+        let over = w.surgeon.tip - w.target_surface();
+        assert!(
+            over.z > 0.01 && over.xy().norm() < 0.03,
+            "hovering over the target: {over:?}"
+        );
+        assert!(w.surgeon.grasper.attached.is_none());
+    }
+}

@@ -208,8 +208,15 @@ impl Chain {
                     let closest = capsule.closest_point(p);
                     let away = *p - closest;
                     let d = away.norm();
-                    if d < capsule.contact_radius_m && d > 1e-9 {
-                        *p = closest + away * (capsule.contact_radius_m / d);
+                    if d < capsule.contact_radius_m {
+                        // On the axis itself any perpendicular will do; pick one deterministically.
+                        let direction = away.try_normalize(1e-9).unwrap_or_else(|| {
+                            let axis = capsule.b - capsule.a;
+                            axis.cross(&Vector3::z())
+                                .try_normalize(1e-9)
+                                .unwrap_or_else(Vector3::x)
+                        });
+                        *p = closest + direction * capsule.contact_radius_m;
                     }
                 }
             }
@@ -338,5 +345,39 @@ mod tests {
             chain.positions
         };
         assert_eq!(run(), run());
+    }
+
+    #[test]
+    fn instruments_push_the_bowel_aside_but_not_tissue_they_hold() {
+        let params = ChainParams {
+            gravity: Vector3::zeros(),
+            floor_z: -1.0,
+            ..ChainParams::default()
+        };
+        let mut chain = Chain::straight(params, Vector3::zeros(), Vector3::x());
+        // A vertical shaft through the middle of the chain.
+        chain.capsules.push(Capsule {
+            a: Vector3::new(0.1, 0.0, -0.05),
+            b: Vector3::new(0.1, 0.0, 0.05),
+            contact_radius_m: 0.01,
+        });
+        for _ in 0..30 {
+            assert!(chain.step(1.0 / 60.0));
+        }
+        for p in &chain.positions {
+            let d = (p - chain.capsules[0].closest_point(p)).norm();
+            assert!(d >= 0.01 - 1e-9, "inside the shaft: {d}");
+        }
+        // A particle held by a grasp is left where the grasp puts it.
+        let mut held = Chain::straight(params, Vector3::zeros(), Vector3::x());
+        held.capsules = chain.capsules.clone();
+        held.anchors.push(Anchor {
+            particle: 10,
+            target: Vector3::new(0.1, 0.0, 0.0),
+            compliance: 0.0,
+            tag: 1,
+        });
+        assert!(held.step(1.0 / 60.0));
+        assert!((held.positions[10] - Vector3::new(0.1, 0.0, 0.0)).norm() < 1e-6);
     }
 }
