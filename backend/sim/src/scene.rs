@@ -268,6 +268,22 @@ impl Appearance {
         },
     };
 
+    /// The instruments: a dark shaft and polished steel jaws (the same in every condition).
+    pub const SHAFT: Material = Material {
+        albedo: [0.05, 0.05, 0.06],
+        secondary: [0.08, 0.08, 0.09],
+        specular: 0.5,
+        shininess: 60.0,
+        texture_per_m: 10.0,
+    };
+    pub const JAW: Material = Material {
+        albedo: [0.55, 0.56, 0.58],
+        secondary: [0.45, 0.46, 0.48],
+        specular: 0.9,
+        shininess: 120.0,
+        texture_per_m: 10.0,
+    };
+
     /// Ex vivo porcine bowel: paler, greyer, drier (weaker, broader highlights), finer texture.
     pub const EX_VIVO_BOWEL: Material = Material {
         albedo: [0.80, 0.62, 0.58],

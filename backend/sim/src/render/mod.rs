@@ -8,7 +8,7 @@ use image::RgbImage;
 use nalgebra::{Matrix4, Vector3};
 use wgpu::util::DeviceExt;
 
-use crate::scene::{Eye, Material};
+use crate::scene::{Appearance, Eye, Material};
 use crate::world::World;
 use mesh::{Detail, Mesh, OBJECT_BOWEL, OBJECT_FAT, VERTEX_BYTES};
 
@@ -524,22 +524,8 @@ impl Renderer {
         let mut materials = Vec::with_capacity(MATERIALS * 48);
         material_bytes(&appearance.bed, 0.0, &mut materials);
         material_bytes(&appearance.bowel, 1.0, &mut materials);
-        let shaft = Material {
-            albedo: [0.05, 0.05, 0.06],
-            secondary: [0.08, 0.08, 0.09],
-            specular: 0.5,
-            shininess: 60.0,
-            texture_per_m: 10.0,
-        };
-        let jaw = Material {
-            albedo: [0.55, 0.56, 0.58],
-            secondary: [0.45, 0.46, 0.48],
-            specular: 0.9,
-            shininess: 120.0,
-            texture_per_m: 10.0,
-        };
-        material_bytes(&shaft, 2.0, &mut materials);
-        material_bytes(&jaw, 2.0, &mut materials);
+        material_bytes(&Appearance::SHAFT, 2.0, &mut materials);
+        material_bytes(&Appearance::JAW, 2.0, &mut materials);
         material_bytes(&appearance.fat, 0.0, &mut materials);
         self.queue
             .write_buffer(&self.material_buffer, 0, &materials);
