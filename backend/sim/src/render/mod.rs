@@ -22,6 +22,8 @@ pub enum RenderError {
     Device(String),
     #[error("image size {width}x{height} is not supported (each side 8..=2048 px)")]
     InvalidSize { width: u32, height: u32 },
+    #[error("the GPU rejected the work: {0}")]
+    Gpu(String),
     #[error("reading the frame back failed: {0}")]
     Readback(String),
 }
@@ -223,6 +225,10 @@ impl Renderer {
         }))
         .map_err(|e| RenderError::Device(e.to_string()))?;
 
+        let creation = [
+            device.push_error_scope(wgpu::ErrorFilter::Validation),
+            device.push_error_scope(wgpu::ErrorFilter::OutOfMemory),
+        ];
         let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some("endoscope.wgsl"),
             source: wgpu::ShaderSource::Wgsl(include_str!("endoscope.wgsl").into()),
@@ -423,6 +429,7 @@ impl Renderer {
             contents: &index_bytes(&bed),
             usage: wgpu::BufferUsages::INDEX,
         });
+        Self::pop_scopes(creation)?;
         Ok(Renderer {
             colour_readback: readback("colour readback"),
             id_readback: readback("id readback"),
@@ -520,6 +527,34 @@ impl Renderer {
 
     /// Renders the world as the endoscope sees it now.
     pub fn render(&mut self, world: &World) -> Result<StereoFrame, RenderError> {
+        // Errors become this frame's error instead of wgpu's default panic.
+        let scopes = self.error_scopes();
+        let frame = self.render_frame(world);
+        let scoped = Self::pop_scopes(scopes);
+        let frame = frame?;
+        scoped.map(|()| frame)
+    }
+
+    fn error_scopes(&self) -> [wgpu::ErrorScopeGuard; 2] {
+        [
+            self.device.push_error_scope(wgpu::ErrorFilter::Validation),
+            self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory),
+        ]
+    }
+
+    fn pop_scopes(scopes: [wgpu::ErrorScopeGuard; 2]) -> Result<(), RenderError> {
+        let [validation, memory] = scopes;
+        let errors = [
+            pollster::block_on(memory.pop()),
+            pollster::block_on(validation.pop()),
+        ];
+        match errors.into_iter().flatten().next() {
+            Some(error) => Err(RenderError::Gpu(error.to_string())),
+            None => Ok(()),
+        }
+    }
+
+    fn render_frame(&mut self, world: &World) -> Result<StereoFrame, RenderError> {
         let appearance = &world.spec.appearance;
         let mut materials = Vec::with_capacity(MATERIALS * 48);
         material_bytes(&appearance.bed, 0.0, &mut materials);
