@@ -6,6 +6,7 @@
 //! the fold is recomputed every forward pass so gradients reach the conv weights; a model built for
 //! inference caches the folded weights and runs the im2col convolution of `fastconv`.
 
+use crate::fastconv::Epilogue;
 use candle_core::Tensor;
 
 use crate::error::Result;
@@ -105,8 +106,9 @@ impl ConvBn {
         crate::fastconv::nhwc_weight(&weight.broadcast_mul(scale)?)
     }
 
-    /// Inference on NHWC activations (only for models built for inference).
-    fn forward_nhwc(&self, x: &Tensor) -> Result<Option<Tensor>> {
+    /// Inference on NHWC activations (only for models built for inference), with the block's
+    /// residual add and ReLU fused into the bias pass.
+    fn forward_nhwc(&self, x: &Tensor, epilogue: Epilogue<'_>) -> Result<Option<Tensor>> {
         match &self.folded_weight {
             Some(w) => Ok(Some(crate::fastconv::conv2d_nhwc(
                 x,
@@ -115,6 +117,7 @@ impl ConvBn {
                 self.kernel,
                 self.stride,
                 self.padding,
+                epilogue,
             )?)),
             None => Ok(None),
         }
@@ -183,20 +186,27 @@ impl BasicBlock {
     }
 
     fn forward_nhwc(&self, x: &Tensor) -> Result<Option<Tensor>> {
-        let Some(y) = self.conv1.forward_nhwc(x)? else {
-            return Ok(None);
+        let relu = Epilogue {
+            residual: None,
+            relu: true,
         };
-        let Some(y) = self.conv2.forward_nhwc(&y.relu()?)? else {
+        let Some(y) = self.conv1.forward_nhwc(x, relu)? else {
             return Ok(None);
         };
         let shortcut = match &self.downsample {
-            Some(down) => match down.forward_nhwc(x)? {
+            Some(down) => match down.forward_nhwc(x, Epilogue::default())? {
                 Some(s) => s,
                 None => return Ok(None),
             },
             None => x.clone(),
         };
-        Ok(Some((y + shortcut)?.relu()?))
+        self.conv2.forward_nhwc(
+            &y,
+            Epilogue {
+                residual: Some(&shortcut),
+                relu: true,
+            },
+        )
     }
 }
 
@@ -274,10 +284,14 @@ impl Backbone {
     /// contiguous channel runs), and only the small layer4 map is turned back to NCHW.
     fn forward_nhwc(&self, images: &Tensor) -> Result<Option<Tensor>> {
         let x = images.permute((0, 2, 3, 1))?.contiguous()?;
-        let Some(x) = self.stem.forward_nhwc(&x)? else {
+        let relu = Epilogue {
+            residual: None,
+            relu: true,
+        };
+        let Some(x) = self.stem.forward_nhwc(&x, relu)? else {
             return Ok(None);
         };
-        let mut x = crate::fastconv::max_pool_3x3_s2_nhwc(&x.relu()?)?;
+        let mut x = crate::fastconv::max_pool_3x3_s2_nhwc(&x)?;
         for block in &self.blocks {
             match block.forward_nhwc(&x)? {
                 Some(y) => x = y,

@@ -27,6 +27,63 @@ fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
     Ok(f(&data[start..end]))
 }
 
+/// The epilogue of an inference layer in one pass and one allocation: `y + bias` (bias along the
+/// last dimension), plus `residual` (same shape as `y`) if given, then ReLU if asked. candle would
+/// take one pass and one buffer per step, and its broadcast add is the slowest of them.
+pub fn bias_epilogue(
+    y: &Tensor,
+    bias: &Tensor,
+    residual: Option<&Tensor>,
+    relu: bool,
+) -> Result<Tensor> {
+    let dims = y.dims().to_vec();
+    let n = dims.last().copied().unwrap_or(1).max(1);
+    if bias.elem_count() != n || residual.is_some_and(|r| r.dims() != dims.as_slice()) {
+        return Err(ModelError::InvalidInput(format!(
+            "epilogue shapes: y {dims:?}, bias {:?}, residual {:?}",
+            bias.dims(),
+            residual.map(Tensor::dims)
+        )));
+    }
+    // Rows per parallel task: enough work to amortise the scheduling.
+    let rows_per_task = (16_384 / n).max(1);
+    let out = with_f32(y, |y| {
+        with_f32(bias, |bias| {
+            let apply = |residual: Option<&[f32]>| {
+                let mut out = vec![0f32; y.len()];
+                out.par_chunks_mut(rows_per_task * n)
+                    .enumerate()
+                    .for_each(|(task, chunk)| {
+                        let start = task * rows_per_task * n;
+                        let src = &y[start..start + chunk.len()];
+                        for (r, (dst, row)) in chunk.chunks_mut(n).zip(src.chunks(n)).enumerate() {
+                            for ((d, v), b) in dst.iter_mut().zip(row).zip(bias) {
+                                *d = v + b;
+                            }
+                            if let Some(res) = residual {
+                                let at = start + r * n;
+                                for (d, x) in dst.iter_mut().zip(&res[at..at + n]) {
+                                    *d += x;
+                                }
+                            }
+                            if relu {
+                                for d in dst.iter_mut() {
+                                    *d = d.max(0.0);
+                                }
+                            }
+                        }
+                    });
+                out
+            };
+            match residual {
+                Some(r) => with_f32(r, |r| apply(Some(r))),
+                None => Ok(apply(None)),
+            }
+        })
+    })???;
+    Ok(Tensor::from_vec(out, dims, y.device())?)
+}
+
 /// A torch-layout conv weight (O, C, k, k) as the (k*k*C, O) matrix `conv2d_nhwc` multiplies by.
 pub fn nhwc_weight(weight: &Tensor) -> Result<Tensor> {
     let (out_c, in_c, k, _) = weight.dims4()?;
@@ -44,6 +101,13 @@ pub fn conv_out(size: usize, kernel: usize, stride: usize, padding: usize) -> us
 
 /// NHWC inference convolution: each patch row is k*k runs of C contiguous values, and the product
 /// patches (B*OH*OW, k*k*C) x weight (k*k*C, O) is already NHWC, so nothing is transposed.
+/// The rest of an inference layer after its product: see [`bias_epilogue`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Epilogue<'a> {
+    pub residual: Option<&'a Tensor>,
+    pub relu: bool,
+}
+
 pub fn conv2d_nhwc(
     x: &Tensor,
     weight_kkc_o: &Tensor,
@@ -51,6 +115,7 @@ pub fn conv2d_nhwc(
     kernel: usize,
     stride: usize,
     padding: usize,
+    epilogue: Epilogue<'_>,
 ) -> Result<Tensor> {
     let (batch, h, w, channels) = x.dims4()?;
     let out_c = weight_kkc_o.dims()[1];
@@ -93,7 +158,12 @@ pub fn conv2d_nhwc(
         })?;
         Tensor::from_vec(cols, (rows, row_len), x.device())?.matmul(weight_kkc_o)?
     };
-    Ok(y.broadcast_add(bias)?.reshape((batch, oh, ow, out_c))?)
+    let residual = epilogue
+        .residual
+        .map(|r| r.reshape((rows, out_c)))
+        .transpose()?;
+    Ok(bias_epilogue(&y, bias, residual.as_ref(), epilogue.relu)?
+        .reshape((batch, oh, ow, out_c))?)
 }
 
 /// 3x3 stride-2 max pool with padding 1 on NHWC values that are >= 0 (after a ReLU).
@@ -127,6 +197,24 @@ mod nhwc_tests {
     use candle_core::Device;
 
     #[test]
+    fn the_fused_epilogue_equals_bias_residual_relu_step_by_step() {
+        let dev = Device::Cpu;
+        // More rows than one parallel task takes, so the task boundaries are exercised too.
+        let y = Tensor::randn(0f32, 1.0, (3000, 7), &dev).unwrap();
+        let bias = Tensor::randn(0f32, 1.0, 7, &dev).unwrap();
+        let residual = Tensor::randn(0f32, 1.0, (3000, 7), &dev).unwrap();
+        let plain = y.broadcast_add(&bias).unwrap();
+        let fused = bias_epilogue(&y, &bias, None, false).unwrap();
+        assert_eq!(crate::max_abs_diff(&fused, &plain), 0.0);
+        let expected = (&plain + &residual).unwrap().relu().unwrap();
+        let fused = bias_epilogue(&y, &bias, Some(&residual), true).unwrap();
+        assert_eq!(crate::max_abs_diff(&fused, &expected), 0.0);
+        let wrong = Tensor::zeros((3000, 6), candle_core::DType::F32, &dev).unwrap();
+        assert!(bias_epilogue(&y, &bias, Some(&wrong), true).is_err());
+        assert!(bias_epilogue(&y, &wrong.narrow(0, 0, 1).unwrap(), None, true).is_err());
+    }
+
+    #[test]
     fn nhwc_convolution_and_pool_match_candle() {
         let dev = Device::Cpu;
         for (k, stride, pad, h, w) in [
@@ -152,10 +240,18 @@ mod nhwc_tests {
                 .reshape((k * k * 5, 4))
                 .unwrap();
             let x_nhwc = x.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap();
-            let ours = conv2d_nhwc(&x_nhwc, &w_kkc_o, &bias, k, stride, pad)
-                .unwrap()
-                .permute((0, 3, 1, 2))
-                .unwrap();
+            let ours = conv2d_nhwc(
+                &x_nhwc,
+                &w_kkc_o,
+                &bias,
+                k,
+                stride,
+                pad,
+                Epilogue::default(),
+            )
+            .unwrap()
+            .permute((0, 3, 1, 2))
+            .unwrap();
             assert_eq!(ours.dims(), expected.dims());
             let diff = crate::max_abs_diff(&ours, &expected);
             assert!(diff < 1e-4, "k {k} s {stride}: {diff}");

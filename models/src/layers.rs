@@ -139,21 +139,42 @@ impl Linear {
 
     /// x: (..., in) -> (..., out); flattened to 2-D so that the gemm sees one large product.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_then(x, false)
+    }
+
+    /// `relu(forward(x))`; in an inference build the bias and the ReLU are one fused pass.
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_then(x, true)
+    }
+
+    fn forward_then(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
         let dims = x.dims().to_vec();
         let in_dim = dims[dims.len() - 1];
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let flat = x.reshape((rows, in_dim))?;
-        let mut y = match &self.weight_t {
-            Some(t) => flat.matmul(t)?,
-            None => flat.matmul(&self.weight.t()?)?,
+        let y = match (&self.weight_t, &self.bias) {
+            // Inference build: no gradients needed, so the epilogue may leave candle's graph.
+            (Some(t), Some(bias)) => {
+                crate::fastconv::bias_epilogue(&flat.matmul(t)?, bias, None, relu)?
+            }
+            (Some(t), None) => Self::maybe_relu(flat.matmul(t)?, relu)?,
+            (None, bias) => {
+                let y = flat.matmul(&self.weight.t()?)?;
+                let y = match bias {
+                    Some(bias) => y.broadcast_add(bias)?,
+                    None => y,
+                };
+                Self::maybe_relu(y, relu)?
+            }
         };
-        if let Some(bias) = &self.bias {
-            y = y.broadcast_add(bias)?;
-        }
         let mut out_dims = dims;
         let last = out_dims.len() - 1;
         out_dims[last] = self.out_dim();
         Ok(y.reshape(out_dims)?)
+    }
+
+    fn maybe_relu(y: Tensor, relu: bool) -> Result<Tensor> {
+        Ok(if relu { y.relu()? } else { y })
     }
 }
 

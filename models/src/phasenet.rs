@@ -134,7 +134,11 @@ impl PhaseNet {
         }
         let mut x = x.permute((0, 2, 3, 1))?.contiguous()?;
         for conv in &self.convs {
-            x = crate::fastconv::conv2d_nhwc(&x, &conv.weight_nhwc, &conv.bias, 3, 2, 1)?.relu()?;
+            let relu = crate::fastconv::Epilogue {
+                residual: None,
+                relu: true,
+            };
+            x = crate::fastconv::conv2d_nhwc(&x, &conv.weight_nhwc, &conv.bias, 3, 2, 1, relu)?;
         }
         // Global average pool: (B, h, w, C) -> (B, C).
         Ok(x.flatten(1, 2)?.mean(1)?)

@@ -34,7 +34,7 @@ impl FeedForward {
     }
 
     fn forward(&self, x: &Tensor, p: f64, mode: &mut Mode) -> Result<Tensor> {
-        let hidden = dropout(&self.linear1.forward(x)?.relu()?, p, mode)?;
+        let hidden = dropout(&self.linear1.forward_relu(x)?, p, mode)?;
         self.linear2.forward(&hidden)
     }
 }
