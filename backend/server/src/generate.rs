@@ -36,6 +36,8 @@ pub enum GenerateError {
         path: PathBuf,
         source: std::io::Error,
     },
+    #[error(transparent)]
+    InvalidOption(#[from] surgmoe_sim::scene::UnknownName),
     #[error("{0} already holds a finished dataset")]
     AlreadyComplete(PathBuf),
     #[error(
@@ -304,10 +306,7 @@ pub fn generate(
     out: &Path,
     mut progress: impl FnMut(Progress) -> ControlFlow<()>,
 ) -> Result<GenerateSummary, GenerateError> {
-    let viewpoint: Viewpoint = options
-        .viewpoint
-        .parse()
-        .map_err(|e: surgmoe_sim::scene::UnknownName| GenerateError::Encode(e.to_string()))?;
+    let viewpoint: Viewpoint = options.viewpoint.parse()?;
     if out.join(INFO_FILE).exists() {
         return Err(GenerateError::AlreadyComplete(out.to_owned()));
     }

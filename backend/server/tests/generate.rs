@@ -98,6 +98,18 @@ fn a_resumed_run_writes_the_same_dataset_as_an_uninterrupted_one() {
 fn other_options_or_a_corrupt_staged_episode_are_clear_errors() {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("ds");
+    let sideways = GenerateOptions {
+        viewpoint: "sideways".into(),
+        ..options(9)
+    };
+    let refused = generate(&sideways, &out, |_| ControlFlow::Continue(()));
+    match refused {
+        Err(e @ GenerateError::InvalidOption(_)) => {
+            assert!(e.to_string().contains("fixed, random"), "{e}");
+        }
+        other => panic!("expected an invalid-option error, got {other:?}"),
+    }
+    assert!(!out.exists(), "a refused run writes nothing");
     interrupted_after_one(&options(9), &out);
     let mismatch = generate(&options(10), &out, |_| ControlFlow::Continue(()));
     assert!(
