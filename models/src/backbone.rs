@@ -311,17 +311,8 @@ mod tests {
     fn differentiable_max_pool_equals_candle_pool_and_has_gradients() {
         let dev = Device::Cpu;
         for (h, w) in [(8, 8), (9, 7), (5, 6)] {
-            let x = Tensor::randn(0f32, 1.0, (2, 3, h, w), &dev)
-                .unwrap()
-                .relu()
-                .unwrap();
-            let fast = x
-                .pad_with_zeros(2, 1, 1)
-                .unwrap()
-                .pad_with_zeros(3, 1, 1)
-                .unwrap()
-                .max_pool2d_with_stride(3, 2)
-                .unwrap();
+            let x = crate::random_relu_nchw((2, 3, h, w));
+            let fast = crate::reference_max_pool_3x3_s2(&x);
             let ours = max_pool_3x3_s2_differentiable(&x).unwrap();
             assert_eq!(ours.dims(), fast.dims());
             let diff = crate::max_abs_diff(&ours, &fast);

@@ -257,17 +257,8 @@ mod nhwc_tests {
             assert!(diff < 1e-4, "k {k} s {stride}: {diff}");
         }
         for (h, w) in [(8, 8), (9, 7), (5, 6)] {
-            let x = Tensor::randn(0f32, 1.0, (2, 3, h, w), &dev)
-                .unwrap()
-                .relu()
-                .unwrap();
-            let expected = x
-                .pad_with_zeros(2, 1, 1)
-                .unwrap()
-                .pad_with_zeros(3, 1, 1)
-                .unwrap()
-                .max_pool2d_with_stride(3, 2)
-                .unwrap();
+            let x = crate::random_relu_nchw((2, 3, h, w));
+            let expected = crate::reference_max_pool_3x3_s2(&x);
             let ours =
                 max_pool_3x3_s2_nhwc(&x.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap())
                     .unwrap()

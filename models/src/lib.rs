@@ -65,6 +65,24 @@ pub(crate) fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> 
     a.sub(b).map_or(f32::INFINITY, |d| max_abs(&d))
 }
 
+/// candle's own 3x3 stride-2 max pool with padding 1 on non-negative NCHW values: the reference
+/// both of our pools are checked against (test helper).
+#[cfg(test)]
+pub(crate) fn reference_max_pool_3x3_s2(x: &candle_core::Tensor) -> candle_core::Tensor {
+    x.pad_with_zeros(2, 1, 1)
+        .and_then(|x| x.pad_with_zeros(3, 1, 1))
+        .and_then(|x| x.max_pool2d_with_stride(3, 2))
+        .expect("candle pools a padded 4-D tensor")
+}
+
+/// A non-negative (post-ReLU) random NCHW tensor (test helper).
+#[cfg(test)]
+pub(crate) fn random_relu_nchw(dims: (usize, usize, usize, usize)) -> candle_core::Tensor {
+    candle_core::Tensor::randn(0f32, 1.0, dims, &candle_core::Device::Cpu)
+        .and_then(|x| x.relu())
+        .expect("a random tensor")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

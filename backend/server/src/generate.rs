@@ -18,6 +18,7 @@ use surgmoe_models::dataset::{DatasetWriter, FrameRecord, INFO_FILE};
 use surgmoe_shared::Phase;
 use surgmoe_sim::episode::{ExpertEpisode, run_expert};
 use surgmoe_sim::expert::ExpertParams;
+use surgmoe_sim::labels::{Confusion, add_confusion, diagonal_share};
 use surgmoe_sim::render::{RenderError, Renderer};
 use surgmoe_sim::scene::{EpisodeSpec, FPS, Viewpoint};
 use surgmoe_sim::world::WorldError;
@@ -97,7 +98,7 @@ pub struct SlotSummary {
     pub spec_seed: u64,
     pub frames: usize,
     pub label_agreement: f64,
-    pub label_confusion: [[u64; 5]; 5],
+    pub label_confusion: Confusion,
     /// Ground-truth phase per frame, one digit each.
     pub true_phases: String,
 }
@@ -112,7 +113,7 @@ pub struct GenerateSummary {
     /// Share of attempted demonstrations that succeeded.
     pub expert_success_rate: f64,
     pub label_agreement: f64,
-    pub label_confusion: [[u64; 5]; 5],
+    pub label_confusion: Confusion,
     pub adapter: String,
     pub slots: Vec<SlotSummary>,
 }
@@ -379,21 +380,15 @@ pub fn generate(
     }
     let mut confusion = [[0u64; 5]; 5];
     for s in &slots {
-        for (row, counts) in confusion.iter_mut().zip(&s.label_confusion) {
-            for (c, n) in row.iter_mut().zip(counts) {
-                *c += n;
-            }
-        }
+        add_confusion(&mut confusion, &s.label_confusion);
     }
-    let total: u64 = confusion.iter().flatten().sum();
-    let agree: u64 = (0..5).map(|i| confusion[i][i]).sum();
     let summary = GenerateSummary {
         options: options.clone(),
         episodes: options.episodes,
         frames,
         attempts,
         expert_success_rate: options.episodes as f64 / f64::from(attempts.max(1)),
-        label_agreement: agree as f64 / total.max(1) as f64,
+        label_agreement: diagonal_share(&confusion),
         label_confusion: confusion,
         adapter: renderer.adapter_name().to_owned(),
         slots,

@@ -6,6 +6,7 @@ use std::time::Instant;
 use anyhow::Context as _;
 use surgmoe_server::generate::{GenerateOptions, LabelSource, Progress, generate, phase_names};
 use surgmoe_sim::expert::{Expert, ExpertParams};
+use surgmoe_sim::labels::Confusion;
 use surgmoe_sim::render::{Renderer, occluded_fraction};
 use surgmoe_sim::scene::{Condition, EpisodeSpec};
 use surgmoe_sim::world::World;
@@ -77,7 +78,7 @@ pub fn generate_dataset(
     Ok(())
 }
 
-fn print_confusion(confusion: &[[u64; 5]; 5]) {
+fn print_confusion(confusion: &Confusion) {
     let names = phase_names();
     println!("labeller confusion (rows: expert phase, columns: labeller):");
     for (name, row) in names.iter().zip(confusion) {

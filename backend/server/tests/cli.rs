@@ -5,17 +5,9 @@
 )]
 
 use std::net::TcpListener;
-use std::process::{Command, Output};
+mod common;
 
-fn surgmoe(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_surgmoe"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        // Operator-facing errors stay one clear line even where backtraces are switched on.
-        .env("RUST_BACKTRACE", "1")
-        .output()
-        .expect("the surgmoe binary runs")
-}
+use common::surgmoe;
 
 fn built_static_dir() -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();

@@ -5,25 +5,10 @@
 )]
 
 use std::path::Path;
-use std::process::{Command, Output};
+mod common;
 
-fn surgmoe(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_surgmoe"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .env("RUST_BACKTRACE", "1")
-        .output()
-        .expect("the surgmoe binary runs")
-}
-
-fn stdout(output: &Output) -> String {
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    String::from_utf8_lossy(&output.stdout).into_owned()
-}
+use common::{stdout, surgmoe};
+use std::process::Output;
 
 fn total(text: &str) -> f64 {
     let line = text

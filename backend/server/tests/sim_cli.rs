@@ -4,25 +4,9 @@
     reason = "test helpers fail the test on setup errors"
 )]
 
-use std::process::{Command, Output};
+mod common;
 
-fn surgmoe(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_surgmoe"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .env("RUST_BACKTRACE", "1")
-        .output()
-        .expect("the surgmoe binary runs")
-}
-
-fn stdout(output: &Output) -> String {
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    String::from_utf8_lossy(&output.stdout).into_owned()
-}
+use common::{stdout, surgmoe};
 
 #[test]
 fn render_writes_the_stereo_pair_and_measures_the_occlusion() {

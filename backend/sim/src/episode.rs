@@ -5,7 +5,7 @@
 use surgmoe_shared::Phase;
 
 use crate::expert::{Expert, ExpertFailure, ExpertParams};
-use crate::labels::{LabellerParams, agreement, label_episode};
+use crate::labels::{Confusion, LabellerParams, agreement, label_episode};
 use crate::scene::EpisodeSpec;
 use crate::success::{Success, SuccessMonitor};
 use crate::world::{World, WorldError};
@@ -39,7 +39,7 @@ pub struct ExpertEpisode {
     /// Share of frames where the labeller agrees with the ground truth, and the confusion
     /// (rows: ground truth).
     pub label_agreement: f64,
-    pub label_confusion: [[u64; 5]; 5],
+    pub label_confusion: Confusion,
 }
 
 impl ExpertEpisode {

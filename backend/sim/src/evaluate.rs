@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::episode::run_expert;
 use crate::expert::ExpertParams;
+use crate::labels::{Confusion, add_confusion, diagonal_share};
 use crate::scene::{Condition, EpisodeSpec};
 use crate::world::WorldError;
 
@@ -21,7 +22,7 @@ pub struct ConditionReport {
     /// Share of frames where the automatic labeller matches the expert's phase.
     pub label_agreement: f64,
     /// Rows: ground truth, columns: labeller; phase order of `Phase::ALL`.
-    pub label_confusion: [[u64; 5]; 5],
+    pub label_confusion: Confusion,
     /// Actions the RCM controller refused, over all trials.
     pub refusals: usize,
     pub frames: usize,
@@ -67,19 +68,9 @@ pub fn evaluate_expert(
         report.end_to_end += usize::from(s.end_to_end);
         report.refusals += episode.refusals;
         report.frames += episode.frames.len();
-        for (row, counts) in report
-            .label_confusion
-            .iter_mut()
-            .zip(&episode.label_confusion)
-        {
-            for (total, n) in row.iter_mut().zip(counts) {
-                *total += n;
-            }
-        }
+        add_confusion(&mut report.label_confusion, &episode.label_confusion);
     }
-    let total: u64 = report.label_confusion.iter().flatten().sum();
-    let agree: u64 = (0..5).map(|i| report.label_confusion[i][i]).sum();
-    report.label_agreement = agree as f64 / total.max(1) as f64;
+    report.label_agreement = diagonal_share(&report.label_confusion);
     Ok(report)
 }
 

@@ -86,15 +86,32 @@ pub fn label_episode(
     labels
 }
 
+/// Frame counts per (reference phase, label) pair, rows: reference, in `Phase::ALL` order.
+pub type Confusion = [[u64; 5]; 5];
+
 /// Share of frames where two labelings agree, and the confusion (rows: reference).
-pub fn agreement(reference: &[Phase], labels: &[Phase]) -> (f64, [[u64; 5]; 5]) {
+pub fn agreement(reference: &[Phase], labels: &[Phase]) -> (f64, Confusion) {
     let mut confusion = [[0u64; 5]; 5];
-    let mut same = 0usize;
     for (r, l) in reference.iter().zip(labels) {
         confusion[usize::from(r.id())][usize::from(l.id())] += 1;
-        same += usize::from(r == l);
     }
-    (same as f64 / reference.len().max(1) as f64, confusion)
+    (diagonal_share(&confusion), confusion)
+}
+
+/// Adds one episode's confusion to a running total.
+pub fn add_confusion(total: &mut Confusion, more: &Confusion) {
+    for (row, counts) in total.iter_mut().zip(more) {
+        for (t, n) in row.iter_mut().zip(counts) {
+            *t += n;
+        }
+    }
+}
+
+/// Share of the counted frames on the diagonal (where the labelings agree); 0 when empty.
+pub fn diagonal_share(confusion: &Confusion) -> f64 {
+    let total: u64 = confusion.iter().flatten().sum();
+    let same: u64 = (0..5).map(|i| confusion[i][i]).sum();
+    same as f64 / total.max(1) as f64
 }
 
 #[cfg(test)]

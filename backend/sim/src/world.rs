@@ -7,7 +7,7 @@
 //! reported in the step's result.
 
 use nalgebra::{Point3, Unit, Vector3};
-use surgmoe_robot::driver::{ArmDriver, SimArm};
+use surgmoe_robot::driver::{ArmDriver, DriverError, SimArm};
 use surgmoe_robot::kinematics::Joints;
 use surgmoe_robot::rcm::{Aabb, CameraFrame, RcmController, RcmError, RcmLimits, RcmSetup};
 
@@ -41,7 +41,7 @@ pub enum WorldError {
     #[error("the RCM controller refused the start: {0}")]
     Controller(#[from] RcmError),
     #[error("the simulated arm refused the start: {0}")]
-    Arm(#[from] surgmoe_robot::driver::DriverError),
+    Arm(#[from] DriverError),
 }
 
 /// One control action: a camera-frame tip displacement and the gripper command.
@@ -127,11 +127,20 @@ pub struct World {
     pub time_s: f64,
 }
 
+/// Why an action did not move the arm.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Refusal {
+    /// The RCM controller refused the target (a limit, or input it must reject).
+    Controller(RcmError),
+    /// The arm refused the joint command (e.g. it is in a protective stop).
+    Arm(DriverError),
+}
+
 /// What one step did.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StepReport {
-    /// Why the controller refused the action (the arm did not move), if it did.
-    pub refused: Option<RcmError>,
+    /// Why the action was refused (the arm did not move), if it was.
+    pub refused: Option<Refusal>,
     pub robot_event: GraspEvent,
     pub surgeon_event: GraspEvent,
     /// False when the physics rejected the step (a non-finite state): the chain stayed put.
@@ -212,16 +221,11 @@ impl World {
         let setup = rcm_setup(&spec);
         let start = Point3::from(spec.robot_start);
         let shaft = start - setup.trocar_base;
-        let unreachable = WorldError::UnreachableStart {
-            start: spec.robot_start.into(),
-        };
-        let axis = Unit::try_new(shaft, 1e-9).ok_or(unreachable)?;
-        let joints =
-            setup
-                .joints_on_shaft(axis, shaft.norm())
-                .ok_or(WorldError::UnreachableStart {
-                    start: spec.robot_start.into(),
-                })?;
+        let joints = Unit::try_new(shaft, 1e-9)
+            .and_then(|axis| setup.joints_on_shaft(axis, shaft.norm()))
+            .ok_or(WorldError::UnreachableStart {
+                start: spec.robot_start.into(),
+            })?;
         let controller = RcmController::new(setup, &joints)?;
         let arm = SimArm::new(setup.arm, joints)?;
         let grasp = GraspParams {
@@ -345,8 +349,8 @@ impl World {
                     .arm
                     .servo(&command.joints)
                     .err()
-                    .map(|_| RcmError::Unreachable),
-                Err(error) => Some(error),
+                    .map(Refusal::Arm),
+                Err(error) => Some(Refusal::Controller(error)),
             };
         self.robot.close_command = action.close;
         let end_time = self.time_s + dt;
@@ -400,6 +404,7 @@ impl World {
     fn script_surgeon(&mut self, dt: f64) {
         let max_step = SURGEON_SPEED_M_S * dt;
         let pointing_pose = self.target_surface() + Vector3::new(-0.018, 0.0, 0.022);
+        let surface = self.surgeon_surface();
         let robot_holds = self.robot.grasper.attached.is_some();
         let s = &mut self.surgeon;
         s.stage_time_s += dt;
@@ -418,8 +423,6 @@ impl World {
                 (robot_holds && s.stage_time_s > 0.3).then_some(SurgeonStage::GoingToEnd)
             }
             SurgeonStage::GoingToEnd => {
-                let surface = self.chain.positions[Self::particle_at(self.spec.surgeon_arc_m)]
-                    + Vector3::new(0.0, 0.0, BOWEL_RADIUS_M);
                 // Over the end first, then down onto it.
                 let above = surface + Vector3::new(0.0, 0.0, 0.015);
                 let goal = if (s.tip - above).xy().norm() > 0.003 {
@@ -493,9 +496,25 @@ mod tests {
                 delta_camera: delta,
                 close: false,
             });
-            assert!(report.refused.is_some(), "{delta:?} must be refused");
+            assert!(
+                matches!(report.refused, Some(Refusal::Controller(_))),
+                "{delta:?} must be refused"
+            );
             assert_eq!(w.robot.joints(), joints, "the arm stayed put");
         }
+        // A stopped arm refuses even a valid command, and the report says it was the arm.
+        let mut stopped = world();
+        stopped.robot.arm.inject_protective_stop();
+        let before = stopped.robot.joints();
+        let report = stopped.step(&Action {
+            delta_camera: Vector3::new(0.001, 0.0, 0.0),
+            close: false,
+        });
+        assert!(
+            matches!(report.refused, Some(Refusal::Arm(_))),
+            "{report:?}"
+        );
+        assert_eq!(stopped.robot.joints(), before);
         // A small move is accepted and moves the tip by that much (after the arm settles).
         let delta = Vector3::new(0.001, 0.0, 0.0);
         let start = w.point_to_camera(&w.robot.tip());

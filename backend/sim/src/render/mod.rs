@@ -463,18 +463,19 @@ impl Renderer {
         (self.width, self.height)
     }
 
+    /// Writes `bytes` into the buffer in `slot`, growing it (to a power of two) when too small.
+    /// Vertices (40 bytes) and indices (4 bytes) always meet wgpu's 4-byte copy alignment.
     fn upload(
-        &self,
+        device: &wgpu::Device,
+        queue: &wgpu::Queue,
         slot: &mut Option<(wgpu::Buffer, u64)>,
         bytes: &[u8],
         usage: wgpu::BufferUsages,
     ) {
-        let needed = (bytes.len() as u64)
-            .max(4)
-            .next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
+        let needed = (bytes.len() as u64).max(wgpu::COPY_BUFFER_ALIGNMENT);
         if slot.as_ref().is_none_or(|(_, capacity)| *capacity < needed) {
             let capacity = needed.next_power_of_two();
-            let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
+            let buffer = device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("dynamic geometry"),
                 size: capacity,
                 usage: usage | wgpu::BufferUsages::COPY_DST,
@@ -482,10 +483,10 @@ impl Renderer {
             });
             *slot = Some((buffer, capacity));
         }
-        if let Some((buffer, _)) = slot {
-            let mut padded = bytes.to_vec();
-            padded.resize(needed as usize, 0);
-            self.queue.write_buffer(buffer, 0, &padded);
+        if let Some((buffer, _)) = slot
+            && !bytes.is_empty()
+        {
+            queue.write_buffer(buffer, 0, bytes);
         }
     }
 
@@ -569,16 +570,20 @@ impl Renderer {
                 .write_buffer(buffer, 0, &self.eye_uniform(world, eye));
         }
         let mesh = Mesh::dynamic(world, self.detail);
-        let mut vertices = self.dynamic_vertices.take();
-        let mut indices = self.dynamic_indices.take();
-        self.upload(
-            &mut vertices,
+        Self::upload(
+            &self.device,
+            &self.queue,
+            &mut self.dynamic_vertices,
             &vertex_bytes(&mesh),
             wgpu::BufferUsages::VERTEX,
         );
-        self.upload(&mut indices, &index_bytes(&mesh), wgpu::BufferUsages::INDEX);
-        self.dynamic_vertices = vertices;
-        self.dynamic_indices = indices;
+        Self::upload(
+            &self.device,
+            &self.queue,
+            &mut self.dynamic_indices,
+            &index_bytes(&mesh),
+            wgpu::BufferUsages::INDEX,
+        );
 
         let colour_view = self
             .colour
