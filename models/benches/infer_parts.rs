@@ -27,6 +27,7 @@ fn time_ms(iterations: usize, mut f: impl FnMut()) -> (f64, f64) {
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
+    surgmoe_models::threads::reexec_with_thread_count()?;
     let preset = std::env::args()
         .skip(1)
         .find(|a| !a.starts_with('-'))
@@ -50,6 +51,39 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     });
     println!(
         "{} backbone, both eyes 2x3x{h}x{w}: p50 {p50:.2} ms, p99 {p99:.2} ms",
+        preset.name()
+    );
+    // Transformer layers alone, on the paper's token counts.
+    let tokens = 1 + 2 * config.image_height.div_ceil(32) * config.image_width.div_ceil(32);
+    let d = config.dim_model;
+    let mut b = Builder::init(0, &dev);
+    let _ = surgmoe_models::transformer::EncoderLayer::new(&mut b, "e", &config, true)?;
+    let _ = surgmoe_models::transformer::DecoderLayer::new(&mut b, "d", &config)?;
+    let store = b.finish().map_err(|p| format!("{p:?}"))?;
+    let mut b = Builder::load(store.tensors(), &dev).for_inference();
+    let enc = surgmoe_models::transformer::EncoderLayer::new(&mut b, "e", &config, true)?;
+    let dec = surgmoe_models::transformer::DecoderLayer::new(&mut b, "d", &config)?;
+    let memory = Tensor::randn(0f32, 1.0, (1, tokens, d), &dev)?;
+    let pos = Tensor::randn(0f32, 1.0, (1, tokens, d), &dev)?;
+    let (p50, p99) = time_ms(iterations * 3, || {
+        enc.forward(&memory, &pos, None, &mut Mode::inference())
+            .map(drop)
+            .unwrap_or_else(|e| panic!("{e}"));
+    });
+    println!(
+        "{} encoder layer, {tokens} tokens: p50 {p50:.2} ms, p99 {p99:.2} ms",
+        preset.name()
+    );
+    let k = config.chunk_size;
+    let queries = Tensor::randn(0f32, 1.0, (1, k, d), &dev)?;
+    let qpos = Tensor::randn(0f32, 1.0, (1, k, d), &dev)?;
+    let (p50, p99) = time_ms(iterations * 3, || {
+        dec.forward(&queries, &memory, &qpos, &pos, &mut Mode::inference())
+            .map(drop)
+            .unwrap_or_else(|e| panic!("{e}"));
+    });
+    println!(
+        "{} decoder layer, {k} queries: p50 {p50:.2} ms, p99 {p99:.2} ms",
         preset.name()
     );
     let (_, store) = ActModel::init(&config, 0, &dev)?;

@@ -207,10 +207,11 @@ impl ActModel {
     }
 
     /// Images in [0, 1], (B, 3, H, W) per eye -> MEAN_STD normalised, as LeRobot's preprocessor.
+    /// Images need no gradient, so this is one pass outside candle's graph in every mode.
     pub fn normalize_images(&self, images: &Tensor) -> Result<Tensor> {
-        Ok(images
-            .broadcast_sub(&self.image_mean)?
-            .broadcast_div(&self.image_std)?)
+        let mean: Vec<f32> = self.image_mean.flatten_all()?.to_vec1()?;
+        let std: Vec<f32> = self.image_std.flatten_all()?.to_vec1()?;
+        crate::fastconv::normalize_channels_nchw(images, &mean, &std)
     }
 
     fn check_images(&self, left: &Tensor, right: &Tensor) -> Result<()> {

@@ -44,6 +44,16 @@ fn max_pool_3x3_s2_differentiable(x: &Tensor) -> Result<Tensor> {
     pool_axis(&pool_axis(x, 3)?, 2)
 }
 
+/// An inference convolution's weight with the batch norm folded in, in the layout its algorithm
+/// multiplies by.
+#[derive(Debug, Clone)]
+enum FoldedWeight {
+    /// (k*k*C, O) for [`crate::fastconv::conv2d_nhwc`].
+    Patches(Tensor),
+    /// (16, C, O) for the 3x3 stride-1 layers: [`crate::winograd::conv3x3_winograd_nhwc`].
+    Winograd(Tensor),
+}
+
 #[derive(Debug, Clone)]
 struct ConvBn {
     weight: Tensor,
@@ -54,8 +64,8 @@ struct ConvBn {
     stride: usize,
     padding: usize,
     kernel: usize,
-    /// Inference builders only: BN-folded weights as (k*k*C, O) for the NHWC im2col convolution.
-    folded_weight: Option<Tensor>,
+    /// Inference builders only: the BN-folded weight for the NHWC convolution.
+    folded_weight: Option<FoldedWeight>,
     /// The BN shift as a plain (O) bias for the NHWC path.
     shift_flat: Tensor,
 }
@@ -85,10 +95,15 @@ impl ConvBn {
         let scale = scale.reshape((out_c, 1, 1, 1))?;
         let shift_flat = shift.clone();
         let shift = shift.reshape((1, out_c, 1, 1))?;
-        let folded_weight = if b.is_inference() {
-            Some(Self::fold(&weight, &scale)?)
-        } else {
+        let folded_weight = if !b.is_inference() {
             None
+        } else if (kernel, stride, padding) == (3, 1, 1) {
+            let folded = weight.detach().broadcast_mul(&scale)?;
+            Some(FoldedWeight::Winograd(crate::winograd::winograd_weight(
+                &folded,
+            )?))
+        } else {
+            Some(FoldedWeight::Patches(Self::fold(&weight, &scale)?))
         };
         Ok(Self {
             weight,
@@ -110,13 +125,19 @@ impl ConvBn {
     /// residual add and ReLU fused into the bias pass.
     fn forward_nhwc(&self, x: &Tensor, epilogue: Epilogue<'_>) -> Result<Option<Tensor>> {
         match &self.folded_weight {
-            Some(w) => Ok(Some(crate::fastconv::conv2d_nhwc(
+            Some(FoldedWeight::Patches(w)) => Ok(Some(crate::fastconv::conv2d_nhwc(
                 x,
                 w,
                 &self.shift_flat,
                 self.kernel,
                 self.stride,
                 self.padding,
+                epilogue,
+            )?)),
+            Some(FoldedWeight::Winograd(u)) => Ok(Some(crate::winograd::conv3x3_winograd_nhwc(
+                x,
+                u,
+                &self.shift_flat,
                 epilogue,
             )?)),
             None => Ok(None),

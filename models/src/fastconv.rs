@@ -6,13 +6,15 @@
 //! patches (B*OH*OW, k*k*C) x weights (k*k*C, O) is already NHWC, so layers chain without
 //! transposes (backbone 100-111 ms).
 
-use candle_core::{Storage, Tensor};
+use std::sync::{Mutex, PoisonError};
+
+use candle_core::{CpuStorage, DType, Device, InplaceOp1, Layout, Storage, Tensor};
 use rayon::prelude::*;
 
 use crate::error::{ModelError, Result};
 
 /// Runs `f` on the tensor's contiguous f32 data without copying it.
-fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+pub(crate) fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
     let t = t.contiguous()?;
     let (storage, layout) = t.storage_and_layout();
     let Storage::Cpu(cpu) = &*storage else {
@@ -27,11 +29,14 @@ fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
     Ok(f(&data[start..end]))
 }
 
-/// The epilogue of an inference layer in one pass and one allocation: `y + bias` (bias along the
-/// last dimension), plus `residual` (same shape as `y`) if given, then ReLU if asked. candle would
-/// take one pass and one buffer per step, and its broadcast add is the slowest of them.
+/// The epilogue of an inference layer in one pass and in place: `y + bias` (bias along the last
+/// dimension), plus `residual` (same shape as `y`) if given, then ReLU if asked. candle would take
+/// one pass and one fresh buffer per step, and its broadcast add is the slowest of them.
+///
+/// `y` is overwritten: pass a tensor that nothing else reads, such as the product just computed
+/// (a clone or a reshape of `y` shares its storage and would see the change).
 pub fn bias_epilogue(
-    y: &Tensor,
+    y: Tensor,
     bias: &Tensor,
     residual: Option<&Tensor>,
     relu: bool,
@@ -45,43 +50,125 @@ pub fn bias_epilogue(
             residual.map(Tensor::dims)
         )));
     }
-    // Rows per parallel task: enough work to amortise the scheduling.
-    let rows_per_task = (16_384 / n).max(1);
-    let out = with_f32(y, |y| {
-        with_f32(bias, |bias| {
-            let apply = |residual: Option<&[f32]>| {
-                let mut out = vec![0f32; y.len()];
-                out.par_chunks_mut(rows_per_task * n)
-                    .enumerate()
-                    .for_each(|(task, chunk)| {
-                        let start = task * rows_per_task * n;
-                        let src = &y[start..start + chunk.len()];
-                        for (r, (dst, row)) in chunk.chunks_mut(n).zip(src.chunks(n)).enumerate() {
-                            for ((d, v), b) in dst.iter_mut().zip(row).zip(bias) {
-                                *d = v + b;
-                            }
-                            if let Some(res) = residual {
-                                let at = start + r * n;
-                                for (d, x) in dst.iter_mut().zip(&res[at..at + n]) {
-                                    *d += x;
-                                }
-                            }
-                            if relu {
-                                for d in dst.iter_mut() {
-                                    *d = d.max(0.0);
-                                }
-                            }
-                        }
-                    });
-                out
-            };
-            match residual {
-                Some(r) => with_f32(r, |r| apply(Some(r))),
-                None => Ok(apply(None)),
-            }
-        })
+    let y = if y.is_contiguous() {
+        y
+    } else {
+        y.contiguous()?
+    };
+    with_f32(bias, |bias| match residual {
+        Some(r) => with_f32(r, |residual| {
+            y.inplace_op1(&EpilogueOp {
+                bias,
+                residual: Some(residual),
+                relu,
+            })
+        }),
+        None => Ok(y.inplace_op1(&EpilogueOp {
+            bias,
+            residual: None,
+            relu,
+        })),
     })???;
-    Ok(Tensor::from_vec(out, dims, y.device())?)
+    Ok(y)
+}
+
+struct EpilogueOp<'a> {
+    bias: &'a [f32],
+    residual: Option<&'a [f32]>,
+    relu: bool,
+}
+
+impl InplaceOp1 for EpilogueOp<'_> {
+    fn name(&self) -> &'static str {
+        "bias-residual-relu"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
+        let CpuStorage::F32(values) = storage else {
+            candle_core::bail!("the epilogue needs f32 values");
+        };
+        let (start, end) = layout.contiguous_offsets().ok_or_else(|| {
+            candle_core::Error::Msg("the epilogue needs contiguous values".into())
+        })?;
+        let n = self.bias.len();
+        let y = &mut values[start..end];
+        if self.residual.is_some_and(|r| r.len() != y.len()) || y.len() % n != 0 {
+            candle_core::bail!("epilogue sizes");
+        }
+        // Rows per parallel task: enough work to amortise the scheduling.
+        let rows_per_task = (16_384 / n).max(1);
+        y.par_chunks_mut(rows_per_task * n)
+            .enumerate()
+            .for_each(|(task, chunk)| {
+                let start = task * rows_per_task * n;
+                for (r, row) in chunk.chunks_mut(n).enumerate() {
+                    for (d, b) in row.iter_mut().zip(self.bias) {
+                        *d += b;
+                    }
+                    if let Some(res) = self.residual {
+                        let at = start + r * n;
+                        for (d, x) in row.iter_mut().zip(&res[at..at + n]) {
+                            *d += x;
+                        }
+                    }
+                    if self.relu {
+                        for d in row.iter_mut() {
+                            *d = d.max(0.0);
+                        }
+                    }
+                }
+            });
+        Ok(())
+    }
+}
+
+/// `x + y` where `y` repeats over the leading dimensions of `x` (a position embedding over the
+/// batch), in one pass into a fresh buffer. candle's elementwise ops hand tensors of 64K values or
+/// more to its barrier pool, whose helper thread then spins for a while on one of the two cores
+/// that the next product needs.
+pub fn add_repeating(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    let (n, period) = (x.elem_count(), y.elem_count());
+    let leading_ones = y.dims().iter().take_while(|&&d| d == 1).count();
+    if period == 0 || !x.dims().ends_with(&y.dims()[leading_ones..]) {
+        return Err(ModelError::InvalidInput(format!(
+            "cannot add {:?} repeating over {:?}",
+            y.dims(),
+            x.dims()
+        )));
+    }
+    let out = with_f32(x, |x| {
+        with_f32(y, |y| {
+            let mut out = Vec::with_capacity(n);
+            for chunk in x.chunks(period) {
+                out.extend(chunk.iter().zip(y).map(|(a, b)| a + b));
+            }
+            out
+        })
+    })??;
+    Ok(Tensor::from_vec(out, x.dims(), x.device())?)
+}
+
+/// `(x - mean[c]) / std[c]` over the channels of NCHW images, in one pass (see [`add_repeating`]
+/// for why not candle's broadcast ops).
+pub fn normalize_channels_nchw(images: &Tensor, mean: &[f32], std: &[f32]) -> Result<Tensor> {
+    let (_, c, h, w) = images.dims4()?;
+    if mean.len() != c || std.len() != c {
+        return Err(ModelError::InvalidInput(format!(
+            "{c} channels but {} means and {} deviations",
+            mean.len(),
+            std.len()
+        )));
+    }
+    let plane = h * w;
+    let out = with_f32(images, |x| {
+        let mut out = Vec::with_capacity(x.len());
+        for (i, chunk) in x.chunks(plane).enumerate() {
+            let (m, s) = (mean[i % c], std[i % c]);
+            out.extend(chunk.iter().map(|v| (v - m) / s));
+        }
+        out
+    })?;
+    Ok(Tensor::from_vec(out, images.dims(), images.device())?)
 }
 
 /// A torch-layout conv weight (O, C, k, k) as the (k*k*C, O) matrix `conv2d_nhwc` multiplies by.
@@ -127,43 +214,148 @@ pub fn conv2d_nhwc(
     let y = if kernel == 1 && stride == 1 && padding == 0 {
         x.reshape((rows, channels))?.matmul(weight_kkc_o)?
     } else {
+        let geometry = Im2col {
+            h,
+            w,
+            channels,
+            oh,
+            ow,
+            kernel,
+            stride,
+            padding,
+        };
         let row_len = kernel * kernel * channels;
-        let cols = with_f32(x, |data| {
-            let mut cols = vec![0f32; rows * row_len];
-            // One parallel task per output image row.
-            cols.par_chunks_mut(ow * row_len)
-                .enumerate()
-                .for_each(|(r, out_row)| {
-                    let (b, oy) = (r / oh, r % oh);
-                    for ox in 0..ow {
-                        let dst = &mut out_row[ox * row_len..(ox + 1) * row_len];
-                        for ky in 0..kernel {
-                            let iy = (oy * stride + ky) as isize - padding as isize;
-                            if iy < 0 || iy >= h as isize {
-                                continue;
-                            }
-                            for kx in 0..kernel {
-                                let ix = (ox * stride + kx) as isize - padding as isize;
-                                if ix < 0 || ix >= w as isize {
-                                    continue;
-                                }
-                                let src = ((b * h + iy as usize) * w + ix as usize) * channels;
-                                let at = (ky * kernel + kx) * channels;
-                                dst[at..at + channels].copy_from_slice(&data[src..src + channels]);
-                            }
-                        }
-                    }
-                });
-            cols
-        })?;
-        Tensor::from_vec(cols, (rows, row_len), x.device())?.matmul(weight_kkc_o)?
+        let buffer = scratch_take(rows * row_len, x.device())?;
+        let patches = buffer
+            .narrow(0, 0, rows * row_len)?
+            .reshape((rows, row_len))?;
+        with_f32(x, |data| {
+            patches.inplace_op1(&Im2colFill { data, geometry })
+        })??;
+        let y = patches.matmul(weight_kkc_o);
+        drop(patches);
+        scratch_give(buffer);
+        y?
     };
     let residual = epilogue
         .residual
         .map(|r| r.reshape((rows, out_c)))
         .transpose()?;
-    Ok(bias_epilogue(&y, bias, residual.as_ref(), epilogue.relu)?
-        .reshape((batch, oh, ow, out_c))?)
+    Ok(
+        bias_epilogue(y, bias, residual.as_ref(), epilogue.relu)?
+            .reshape((batch, oh, ow, out_c))?,
+    )
+}
+
+/// Patch buffers kept between calls. Allocating the patch matrix afresh costs a full zeroing pass
+/// (glibc's calloc on reused memory) over ~170 MB per `paper` prediction, on one thread. One
+/// buffer per concurrent forward pass is kept, grown to the largest patch matrix seen (23 MB for
+/// the `paper` stem); at most [`SCRATCH_KEEP`] are held.
+static SCRATCH: Mutex<Vec<Tensor>> = Mutex::new(Vec::new());
+const SCRATCH_KEEP: usize = 4;
+
+pub(crate) fn scratch_take(len: usize, device: &Device) -> Result<Tensor> {
+    let reused = SCRATCH
+        .lock()
+        .unwrap_or_else(PoisonError::into_inner)
+        .pop()
+        .filter(|t| t.elem_count() >= len && t.device().same_device(device));
+    match reused {
+        Some(t) => Ok(t),
+        None => Ok(Tensor::zeros(len, DType::F32, device)?),
+    }
+}
+
+pub(crate) fn scratch_give(buffer: Tensor) {
+    let mut pool = SCRATCH.lock().unwrap_or_else(PoisonError::into_inner);
+    if pool.len() < SCRATCH_KEEP {
+        pool.push(buffer);
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Im2col {
+    h: usize,
+    w: usize,
+    channels: usize,
+    oh: usize,
+    ow: usize,
+    kernel: usize,
+    stride: usize,
+    padding: usize,
+}
+
+impl Im2col {
+    /// Writes the patch rows of output image row `r` (batch-major) into `out`: for every kernel
+    /// row, the in-image pixels are one contiguous NHWC run, copied at once; padding is zeroed
+    /// explicitly because the buffer is reused.
+    fn fill_row(&self, data: &[f32], r: usize, out: &mut [f32]) {
+        let &Self {
+            h,
+            w,
+            channels: c,
+            oh,
+            ow,
+            kernel: k,
+            stride,
+            padding,
+        } = self;
+        let (b, oy) = (r / oh, r % oh);
+        let row_len = k * k * c;
+        for ox in 0..ow {
+            let dst = &mut out[ox * row_len..(ox + 1) * row_len];
+            // Kernel columns that land inside the image: kx in [kx0, kx1).
+            let left = ox * stride;
+            let kx0 = padding.saturating_sub(left).min(k);
+            let kx1 = (w + padding).saturating_sub(left).min(k).max(kx0);
+            for ky in 0..k {
+                let seg = &mut dst[ky * k * c..(ky + 1) * k * c];
+                let iy = (oy * stride + ky).wrapping_sub(padding);
+                if iy >= h || kx0 == kx1 {
+                    seg.fill(0.0);
+                    continue;
+                }
+                seg[..kx0 * c].fill(0.0);
+                seg[kx1 * c..].fill(0.0);
+                let ix0 = left + kx0 - padding;
+                let src = ((b * h + iy) * w + ix0) * c;
+                seg[kx0 * c..kx1 * c].copy_from_slice(&data[src..src + (kx1 - kx0) * c]);
+            }
+        }
+    }
+}
+
+/// Fills a patch matrix in place (see [`Im2col::fill_row`]), one parallel task per output row.
+struct Im2colFill<'a> {
+    data: &'a [f32],
+    geometry: Im2col,
+}
+
+impl InplaceOp1 for Im2colFill<'_> {
+    fn name(&self) -> &'static str {
+        "im2col-nhwc"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
+        let CpuStorage::F32(values) = storage else {
+            candle_core::bail!("im2col needs an f32 buffer");
+        };
+        let g = self.geometry;
+        let row_len = g.kernel * g.kernel * g.channels;
+        let len = layout.shape().elem_count();
+        let start = layout.start_offset();
+        if !layout.is_contiguous()
+            || values.len() < start + len
+            || !len.is_multiple_of(g.ow * row_len)
+        {
+            candle_core::bail!("im2col buffer layout {layout:?}");
+        }
+        values[start..start + len]
+            .par_chunks_mut(g.ow * row_len)
+            .enumerate()
+            .for_each(|(r, out)| g.fill_row(self.data, r, out));
+        Ok(())
+    }
 }
 
 /// 3x3 stride-2 max pool with padding 1 on NHWC values that are >= 0 (after a ReLU).
@@ -204,14 +396,54 @@ mod nhwc_tests {
         let bias = Tensor::randn(0f32, 1.0, 7, &dev).unwrap();
         let residual = Tensor::randn(0f32, 1.0, (3000, 7), &dev).unwrap();
         let plain = y.broadcast_add(&bias).unwrap();
-        let fused = bias_epilogue(&y, &bias, None, false).unwrap();
+        let fresh = || y.copy().unwrap();
+        let fused = bias_epilogue(fresh(), &bias, None, false).unwrap();
         assert_eq!(crate::max_abs_diff(&fused, &plain), 0.0);
         let expected = (&plain + &residual).unwrap().relu().unwrap();
-        let fused = bias_epilogue(&y, &bias, Some(&residual), true).unwrap();
+        let fused = bias_epilogue(fresh(), &bias, Some(&residual), true).unwrap();
         assert_eq!(crate::max_abs_diff(&fused, &expected), 0.0);
+        // A strided input is made contiguous first and still gets the right values.
+        let strided = fresh().t().unwrap().contiguous().unwrap().t().unwrap();
+        let fused = bias_epilogue(strided, &bias, None, false).unwrap();
+        assert_eq!(crate::max_abs_diff(&fused, &plain), 0.0);
         let wrong = Tensor::zeros((3000, 6), candle_core::DType::F32, &dev).unwrap();
-        assert!(bias_epilogue(&y, &bias, Some(&wrong), true).is_err());
-        assert!(bias_epilogue(&y, &wrong.narrow(0, 0, 1).unwrap(), None, true).is_err());
+        assert!(bias_epilogue(fresh(), &bias, Some(&wrong), true).is_err());
+        assert!(bias_epilogue(fresh(), &wrong.narrow(0, 0, 1).unwrap(), None, true).is_err());
+    }
+
+    #[test]
+    fn repeating_add_and_channel_normalisation_equal_candle_broadcasts() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (3, 4, 5), &dev).unwrap();
+        let pos = Tensor::randn(0f32, 1.0, (1, 4, 5), &dev).unwrap();
+        let ours = add_repeating(&x, &pos).unwrap();
+        assert_eq!(
+            crate::max_abs_diff(&ours, &x.broadcast_add(&pos).unwrap()),
+            0.0
+        );
+        let row = pos.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
+        assert!(add_repeating(&x, &row).is_ok());
+        assert!(add_repeating(&x, &pos.narrow(1, 0, 3).unwrap()).is_err());
+        let images = Tensor::rand(0f32, 1.0, (2, 3, 4, 6), &dev).unwrap();
+        let (mean, std) = ([0.485f32, 0.456, 0.406], [0.229f32, 0.224, 0.225]);
+        let expected = images
+            .broadcast_sub(
+                &Tensor::new(&mean, &dev)
+                    .unwrap()
+                    .reshape((1, 3, 1, 1))
+                    .unwrap(),
+            )
+            .unwrap()
+            .broadcast_div(
+                &Tensor::new(&std, &dev)
+                    .unwrap()
+                    .reshape((1, 3, 1, 1))
+                    .unwrap(),
+            )
+            .unwrap();
+        let ours = normalize_channels_nchw(&images, &mean, &std).unwrap();
+        assert_eq!(crate::max_abs_diff(&ours, &expected), 0.0);
+        assert!(normalize_channels_nchw(&images, &mean[..2], &std).is_err());
     }
 
     #[test]

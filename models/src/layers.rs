@@ -1,7 +1,8 @@
 //! The building blocks shared by the networks: linear layers, layer norm, dropout and torch's
 //! `nn.MultiheadAttention` (packed `in_proj_weight`, rows in q, k, v order).
 
-use candle_core::{D, Tensor};
+use candle_core::{CpuStorage, D, InplaceOp1, Layout, Tensor};
+use rayon::prelude::*;
 
 use crate::error::Result;
 use crate::params::{Builder, Init};
@@ -139,29 +140,43 @@ impl Linear {
 
     /// x: (..., in) -> (..., out); flattened to 2-D so that the gemm sees one large product.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_then(x, false)
+        self.forward_then(x, false, None)
     }
 
     /// `relu(forward(x))`; in an inference build the bias and the ReLU are one fused pass.
     pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_then(x, true)
+        self.forward_then(x, true, None)
     }
 
-    fn forward_then(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+    /// `forward(x) + residual` (residual shaped like the output); fused in an inference build.
+    pub fn forward_residual(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
+        self.forward_then(x, false, Some(residual))
+    }
+
+    fn forward_then(&self, x: &Tensor, relu: bool, residual: Option<&Tensor>) -> Result<Tensor> {
         let dims = x.dims().to_vec();
         let in_dim = dims[dims.len() - 1];
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let flat = x.reshape((rows, in_dim))?;
+        let flat_residual = residual
+            .map(|r| r.reshape((rows, self.out_dim())))
+            .transpose()?;
         let y = match (&self.weight_t, &self.bias) {
             // Inference build: no gradients needed, so the epilogue may leave candle's graph.
             (Some(t), Some(bias)) => {
-                crate::fastconv::bias_epilogue(&flat.matmul(t)?, bias, None, relu)?
+                crate::fastconv::bias_epilogue(flat.matmul(t)?, bias, flat_residual.as_ref(), relu)?
             }
-            (Some(t), None) => Self::maybe_relu(flat.matmul(t)?, relu)?,
-            (None, bias) => {
-                let y = flat.matmul(&self.weight.t()?)?;
+            (weight_t, bias) => {
+                let y = match weight_t {
+                    Some(t) => flat.matmul(t)?,
+                    None => flat.matmul(&self.weight.t()?)?,
+                };
                 let y = match bias {
                     Some(bias) => y.broadcast_add(bias)?,
+                    None => y,
+                };
+                let y = match &flat_residual {
+                    Some(r) => (y + r)?,
                     None => y,
                 };
                 Self::maybe_relu(y, relu)?
@@ -278,18 +293,54 @@ impl MultiHeadAttention {
         key_padding: Option<&Tensor>,
         mode: &mut Mode,
     ) -> Result<Tensor> {
+        self.attend(query, key, value, key_padding, mode)?
+            .project(&self.out, None)
+    }
+
+    /// `residual + forward(..)` at inference (no dropout in between), the addition fused into the
+    /// output projection's epilogue.
+    pub fn forward_inference_residual(
+        &self,
+        query: &Tensor,
+        key: &Tensor,
+        value: &Tensor,
+        residual: &Tensor,
+    ) -> Result<Tensor> {
+        self.attend(query, key, value, None, &mut Mode::inference())?
+            .project(&self.out, Some(residual))
+    }
+
+    /// Everything up to the output projection: the heads' contexts side by side, (B, Sq, D).
+    fn attend(
+        &self,
+        query: &Tensor,
+        key: &Tensor,
+        value: &Tensor,
+        key_padding: Option<&Tensor>,
+        mode: &mut Mode,
+    ) -> Result<Context> {
         let (batch, q_len, dim) = query.dims3()?;
         let k_len = key.dims()[1];
         let head_dim = dim / self.heads;
+        let scale = 1.0 / (head_dim as f64).sqrt();
+        if !mode.training && key_padding.is_none() {
+            let q = self.q.forward(query)?;
+            let k = self.k.forward(key)?;
+            let v = self.v.forward(value)?;
+            return Ok(Context(attend_inference(
+                &q,
+                &k,
+                &v,
+                self.heads,
+                scale as f32,
+            )?));
+        }
         let split = |x: Tensor, len: usize| -> Result<Tensor> {
             Ok(x.reshape((batch, len, self.heads, head_dim))?
                 .transpose(1, 2)?
                 .contiguous()?)
         };
-        let q = split(
-            (self.q.forward(query)? * (1.0 / (head_dim as f64).sqrt()))?,
-            q_len,
-        )?;
+        let q = split((self.q.forward(query)? * scale)?, q_len)?;
         let k = split(self.k.forward(key)?, k_len)?;
         let v = split(self.v.forward(value)?, k_len)?;
         let mut scores = q.matmul(&k.t()?)?;
@@ -304,7 +355,83 @@ impl MultiHeadAttention {
             .matmul(&v)?
             .transpose(1, 2)?
             .reshape((batch, q_len, dim))?;
-        self.out.forward(&context)
+        Ok(Context(context))
+    }
+}
+
+/// The attention's heads side by side, before the output projection.
+struct Context(Tensor);
+
+impl Context {
+    fn project(&self, out: &Linear, residual: Option<&Tensor>) -> Result<Tensor> {
+        match residual {
+            Some(r) => out.forward_residual(&self.0, r),
+            None => out.forward(&self.0),
+        }
+    }
+}
+
+/// Scaled dot-product attention at inference on projected q (B, Sq, D), k and v (B, Sk, D).
+/// Every (batch, head) pair is its own parallel task on strided views of the projections, so there
+/// are no head-split copies, and the scale is folded into an in-place softmax. candle's batched
+/// matmul would run the heads one after another, each too small to keep both cores busy.
+fn attend_inference(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    heads: usize,
+    scale: f32,
+) -> Result<Tensor> {
+    let (batch, _, dim) = q.dims3()?;
+    let head_dim = dim / heads;
+    let contexts = (0..batch * heads)
+        .into_par_iter()
+        .map(|pair| -> Result<Tensor> {
+            let (b, h) = (pair / heads, pair % heads);
+            let head = |t: &Tensor| t.get(b)?.narrow(1, h * head_dim, head_dim);
+            let scores = head(q)?.matmul(&head(k)?.t()?)?;
+            scores.inplace_op1(&ScaledSoftmax { scale })?;
+            Ok(scores.matmul(&head(v)?)?)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let rows = contexts
+        .chunks(heads)
+        .map(|per_head| Tensor::cat(per_head, 1))
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    Ok(Tensor::stack(&rows, 0)?)
+}
+
+/// `softmax(scale * x)` over the rows of a fresh, contiguous score matrix, in place.
+struct ScaledSoftmax {
+    scale: f32,
+}
+
+impl InplaceOp1 for ScaledSoftmax {
+    fn name(&self) -> &'static str {
+        "scaled-softmax"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
+        let CpuStorage::F32(values) = storage else {
+            candle_core::bail!("the softmax needs f32 scores");
+        };
+        let (start, end) = layout
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("the softmax needs contiguous scores".into()))?;
+        let row_len = layout.dims().last().copied().unwrap_or(1).max(1);
+        for row in values[start..end].chunks_mut(row_len) {
+            let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+            let mut sum = 0.0;
+            for x in row.iter_mut() {
+                *x = ((*x - max) * self.scale).exp();
+                sum += *x;
+            }
+            let inv = 1.0 / sum;
+            for x in row.iter_mut() {
+                *x *= inv;
+            }
+        }
+        Ok(())
     }
 }
 

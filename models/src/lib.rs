@@ -25,9 +25,11 @@ pub mod position;
 pub use surgmoe_shared::rng;
 #[cfg(not(target_arch = "wasm32"))]
 pub mod synthetic;
+pub mod threads;
 #[cfg(not(target_arch = "wasm32"))]
 pub mod train;
 pub mod transformer;
+pub mod winograd;
 
 pub use error::{ModelError, Result};
 

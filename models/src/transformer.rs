@@ -4,6 +4,7 @@ use candle_core::Tensor;
 
 use crate::config::ModelConfig;
 use crate::error::Result;
+use crate::fastconv::add_repeating;
 use crate::layers::{LayerNorm, Linear, Mode, MultiHeadAttention, dropout};
 use crate::params::Builder;
 
@@ -36,6 +37,12 @@ impl FeedForward {
     fn forward(&self, x: &Tensor, p: f64, mode: &mut Mode) -> Result<Tensor> {
         let hidden = dropout(&self.linear1.forward_relu(x)?, p, mode)?;
         self.linear2.forward(&hidden)
+    }
+
+    /// `x + FFN(x)` at inference, the residual fused into the second layer's epilogue.
+    fn forward_inference_residual(&self, x: &Tensor) -> Result<Tensor> {
+        self.linear2
+            .forward_residual(&self.linear1.forward_relu(x)?, x)
     }
 }
 
@@ -87,6 +94,14 @@ impl EncoderLayer {
         key_padding: Option<&Tensor>,
         mode: &mut Mode,
     ) -> Result<Tensor> {
+        if !mode.training && key_padding.is_none() {
+            // The same maths without candle's elementwise passes (see `fastconv::add_repeating`).
+            let qk = add_repeating(x, pos)?;
+            let x = self.self_attn.forward_inference_residual(&qk, &qk, x, x)?;
+            let x = self.norm1.forward(&x, false)?;
+            let x = self.ffn.forward_inference_residual(&x)?;
+            return self.norm2.forward(&x, false);
+        }
         let qk = x.broadcast_add(pos)?;
         let attended = self.self_attn.forward(&qk, &qk, x, key_padding, mode)?;
         let x = add_norm(&self.norm1, x, &attended, self.dropout, mode)?;
@@ -144,6 +159,19 @@ impl DecoderLayer {
         memory_pos: &Tensor,
         mode: &mut Mode,
     ) -> Result<Tensor> {
+        if !mode.training {
+            let qk = add_repeating(x, query_pos)?;
+            let x = self.self_attn.forward_inference_residual(&qk, &qk, x, x)?;
+            let x = self.norm1.forward(&x, false)?;
+            let q = add_repeating(&x, query_pos)?;
+            let k = add_repeating(memory, memory_pos)?;
+            let x = self
+                .cross_attn
+                .forward_inference_residual(&q, &k, memory, &x)?;
+            let x = self.norm2.forward(&x, false)?;
+            let x = self.ffn.forward_inference_residual(&x)?;
+            return self.norm3.forward(&x, false);
+        }
         let qk = x.broadcast_add(query_pos)?;
         let attended = self.self_attn.forward(&qk, &qk, x, None, mode)?;
         let x = add_norm(&self.norm1, x, &attended, self.dropout, mode)?;
@@ -153,5 +181,50 @@ impl DecoderLayer {
         let x = add_norm(&self.norm2, &x, &crossed, self.dropout, mode)?;
         let fed = self.ffn.forward(&x, self.dropout, mode)?;
         add_norm(&self.norm3, &x, &fed, self.dropout, mode)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{Preset, Variant};
+    use candle_core::Device;
+
+    /// The inference paths (fused residuals, parallel heads, in-place softmax) compute the same
+    /// layers as the differentiable ones; with dropout off the two must agree.
+    #[test]
+    fn inference_layers_equal_the_differentiable_layers() {
+        let dev = Device::Cpu;
+        let mut config = ModelConfig::preset(Preset::Tiny, Variant::Act);
+        config.dropout = 0.0;
+        let d = config.dim_model;
+        let mut b = Builder::init(5, &dev);
+        let _ = EncoderLayer::new(&mut b, "e", &config, true).unwrap();
+        let _ = DecoderLayer::new(&mut b, "d", &config).unwrap();
+        let store = b.finish().unwrap();
+        let mut b = Builder::load(store.tensors(), &dev).for_inference();
+        let encoder = EncoderLayer::new(&mut b, "e", &config, true).unwrap();
+        let decoder = DecoderLayer::new(&mut b, "d", &config).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (2, 7, d), &dev).unwrap();
+        let pos = Tensor::randn(0f32, 1.0, (1, 7, d), &dev).unwrap();
+        let queries = Tensor::randn(0f32, 1.0, (2, 5, d), &dev).unwrap();
+        let query_pos = Tensor::randn(0f32, 1.0, (1, 5, d), &dev).unwrap();
+        let fast = encoder
+            .forward(&x, &pos, None, &mut Mode::inference())
+            .unwrap();
+        let reference = encoder
+            .forward(&x, &pos, None, &mut Mode::training(1))
+            .unwrap();
+        let diff = crate::max_abs_diff(&fast, &reference);
+        assert!(diff < 1e-5, "encoder: {diff}");
+        let fast = decoder
+            .forward(&queries, &x, &query_pos, &pos, &mut Mode::inference())
+            .unwrap();
+        let reference = decoder
+            .forward(&queries, &x, &query_pos, &pos, &mut Mode::training(1))
+            .unwrap();
+        let diff = crate::max_abs_diff(&fast, &reference);
+        assert!(diff < 1e-5, "decoder: {diff}");
+        assert_eq!(fast.dims(), &[2, 5, d]);
     }
 }

@@ -281,6 +281,8 @@ enum CalibrationTarget {
 }
 
 fn main() -> ExitCode {
+    // Before anything else runs: see `surgmoe_models::threads`.
+    let reexec_error = surgmoe_models::threads::reexec_with_thread_count().err();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -288,6 +290,9 @@ fn main() -> ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
+    if let Some(error) = reexec_error {
+        tracing::warn!(%error, "could not re-execute with RAYON_NUM_THREADS set; products run slower");
+    }
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
