@@ -304,8 +304,12 @@ impl ActModel {
         let k = self.config.chunk_size;
         let query_pos = self.decoder_pos.unsqueeze(0)?;
         let mut x = Tensor::zeros((batch, k, d), DType::F32, left.device())?;
-        for layer in &self.decoder {
-            x = layer.forward(&x, &memory, &query_pos, &memory_pos, mode)?;
+        for (i, layer) in self.decoder.iter().enumerate() {
+            x = if i == 0 && !mode.training {
+                layer.forward_from_zeros(batch, k, &memory, &query_pos, &memory_pos)?
+            } else {
+                layer.forward(&x, &memory, &query_pos, &memory_pos, mode)?
+            };
         }
         let hidden = self.decoder_norm.forward(&x, mode.training)?;
         Ok(ModelOutput {

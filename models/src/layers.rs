@@ -310,6 +310,22 @@ impl MultiHeadAttention {
             .project(&self.out, Some(residual))
     }
 
+    /// The output for values that are all zero before the value projection: each head's
+    /// context is then the value bias (attention weights sum to one), so the result is
+    /// `out_proj(v_bias)`, (1, 1, D), whatever the queries and keys.
+    pub fn output_for_zero_values(&self) -> Result<Tensor> {
+        let dim = self.out.out_dim();
+        let context = match &self.v.bias {
+            Some(bias) => bias.reshape((1, 1, dim))?,
+            None => Tensor::zeros(
+                (1, 1, dim),
+                candle_core::DType::F32,
+                self.out.weight.device(),
+            )?,
+        };
+        self.out.forward(&context)
+    }
+
     /// Everything up to the output projection: the heads' contexts side by side, (B, Sq, D).
     fn attend(
         &self,
@@ -324,9 +340,13 @@ impl MultiHeadAttention {
         let head_dim = dim / self.heads;
         let scale = 1.0 / (head_dim as f64).sqrt();
         if !mode.training && key_padding.is_none() {
-            let q = self.q.forward(query)?;
-            let k = self.k.forward(key)?;
-            let v = self.v.forward(value)?;
+            // Three independent products: side by side on the two cores, each product keeps
+            // one core busier than one product split over both (measured 15-25 % faster).
+            let (q, (k, v)) = rayon::join(
+                || self.q.forward(query),
+                || rayon::join(|| self.k.forward(key), || self.v.forward(value)),
+            );
+            let (q, k, v) = (q?, k?, v?);
             return Ok(Context(attend_inference(
                 &q,
                 &k,
@@ -421,18 +441,43 @@ impl InplaceOp1 for ScaledSoftmax {
         let row_len = layout.dims().last().copied().unwrap_or(1).max(1);
         for row in values[start..end].chunks_mut(row_len) {
             let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
-            let mut sum = 0.0;
+            // Separate passes: the exponentials vectorise, the (ordered) sum does not.
             for x in row.iter_mut() {
-                *x = ((*x - max) * self.scale).exp();
-                sum += *x;
+                *x = exp_non_positive((*x - max) * self.scale);
             }
-            let inv = 1.0 / sum;
+            let inv = 1.0 / row.iter().sum::<f32>();
             for x in row.iter_mut() {
                 *x *= inv;
             }
         }
         Ok(())
     }
+}
+
+/// `exp(x)` for x <= 0 (softmax arguments after the maximum is subtracted), within 2e-7 relative
+/// of `f32::exp` and free of branches and library calls, so that a loop over it vectorises (libm's
+/// `expf` was a third of the attention's softmax). Cephes' single-precision method: x = n ln 2 + r
+/// with |r| <= ln 2 / 2, a degree-6 polynomial for exp(r), and 2^n put into the exponent bits.
+pub fn exp_non_positive(x: f32) -> f32 {
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    // ln 2 in two parts, so that n * LN2_HI is exact.
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // Adding and subtracting 1.5 * 2^23 rounds to the nearest integer without `round()`.
+    const ROUNDER: f32 = 12_582_912.0;
+    let x = x.clamp(-87.0, 0.0);
+    let n = (x * LOG2_E + ROUNDER) - ROUNDER;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    // Plain multiply-adds: `mul_add` is a library call without FMA in the target features.
+    let p = 1.987_569_2e-4_f32;
+    let p = p * r + 1.398_2e-3;
+    let p = p * r + 8.333_452e-3;
+    let p = p * r + 4.166_579_6e-2;
+    let p = p * r + 1.666_666_5e-1;
+    let p = p * r + 5.000_000_1e-1;
+    let p = p * r * r + r + 1.0;
+    // n is in [-126, 0], so 2^n is a normal float.
+    f32::from_bits(((n as i32 + 127) as u32) << 23) * p
 }
 
 #[cfg(test)]
@@ -489,6 +534,23 @@ mod tests {
             let grads = ours.sum_all().unwrap().backward().unwrap();
             assert_eq!(grads.get(x.as_tensor()).unwrap().dims(), &[2, 3, h, w]);
         }
+    }
+
+    #[test]
+    fn fast_exponential_matches_the_library_one() {
+        let mut worst = 0f32;
+        for i in 0..=200_000 {
+            let x = -90.0 * i as f32 / 200_000.0;
+            let (ours, exact) = (exp_non_positive(x), x.exp());
+            if exact > 1e-30 {
+                worst = worst.max((ours - exact).abs() / exact);
+            } else {
+                assert!(ours < 1e-30, "{x}: {ours}");
+            }
+        }
+        assert!(worst < 3e-7, "relative error {worst}");
+        assert_eq!(exp_non_positive(0.0), 1.0);
+        assert!(exp_non_positive(f32::NEG_INFINITY) < 1e-37);
     }
 
     #[test]

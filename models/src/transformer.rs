@@ -163,14 +163,7 @@ impl DecoderLayer {
             let qk = add_repeating(x, query_pos)?;
             let x = self.self_attn.forward_inference_residual(&qk, &qk, x, x)?;
             let x = self.norm1.forward(&x, false)?;
-            let q = add_repeating(&x, query_pos)?;
-            let k = add_repeating(memory, memory_pos)?;
-            let x = self
-                .cross_attn
-                .forward_inference_residual(&q, &k, memory, &x)?;
-            let x = self.norm2.forward(&x, false)?;
-            let x = self.ffn.forward_inference_residual(&x)?;
-            return self.norm3.forward(&x, false);
+            return self.cross_and_feed_forward(&x, memory, query_pos, memory_pos);
         }
         let qk = x.broadcast_add(query_pos)?;
         let attended = self.self_attn.forward(&qk, &qk, x, None, mode)?;
@@ -181,6 +174,45 @@ impl DecoderLayer {
         let x = add_norm(&self.norm2, &x, &crossed, self.dropout, mode)?;
         let fed = self.ffn.forward(&x, self.dropout, mode)?;
         add_norm(&self.norm3, &x, &fed, self.dropout, mode)
+    }
+
+    /// [`Self::forward`] at inference for the first layer, whose input is ACT's zero queries.
+    /// Self-attention over zeros has the value projection's bias as every value, and attention
+    /// weights sum to one, so its output is `out_proj(v_bias)` for every query whatever the
+    /// scores: the same vector, computed once instead of two (k x D x D) products and k x k scores.
+    pub fn forward_from_zeros(
+        &self,
+        batch: usize,
+        queries: usize,
+        memory: &Tensor,
+        query_pos: &Tensor,
+        memory_pos: &Tensor,
+    ) -> Result<Tensor> {
+        let d = memory.dims()[2];
+        let x = self
+            .norm1
+            .forward(&self.self_attn.output_for_zero_values()?, false)?
+            .broadcast_as((batch, queries, d))?
+            .contiguous()?;
+        self.cross_and_feed_forward(&x, memory, query_pos, memory_pos)
+    }
+
+    /// Inference: cross-attention to the memory and the FFN, each with its residual and norm.
+    fn cross_and_feed_forward(
+        &self,
+        x: &Tensor,
+        memory: &Tensor,
+        query_pos: &Tensor,
+        memory_pos: &Tensor,
+    ) -> Result<Tensor> {
+        let q = add_repeating(x, query_pos)?;
+        let k = add_repeating(memory, memory_pos)?;
+        let x = self
+            .cross_attn
+            .forward_inference_residual(&q, &k, memory, x)?;
+        let x = self.norm2.forward(&x, false)?;
+        let x = self.ffn.forward_inference_residual(&x)?;
+        self.norm3.forward(&x, false)
     }
 }
 
@@ -226,5 +258,15 @@ mod tests {
         let diff = crate::max_abs_diff(&fast, &reference);
         assert!(diff < 1e-5, "decoder: {diff}");
         assert_eq!(fast.dims(), &[2, 5, d]);
+        // ACT's first decoder layer sees zero queries: the shortcut equals the full layer.
+        let zeros = queries.zeros_like().unwrap();
+        let shortcut = decoder
+            .forward_from_zeros(2, 5, &x, &query_pos, &pos)
+            .unwrap();
+        let full = decoder
+            .forward(&zeros, &x, &query_pos, &pos, &mut Mode::training(1))
+            .unwrap();
+        let diff = crate::max_abs_diff(&shortcut, &full);
+        assert!(diff < 1e-5, "zero queries: {diff}");
     }
 }
