@@ -474,7 +474,7 @@ pub fn exp_non_positive(x: f32) -> f32 {
     let p = p * r + 8.333_452e-3;
     let p = p * r + 4.166_579_6e-2;
     let p = p * r + 1.666_666_5e-1;
-    let p = p * r + 5.000_000_1e-1;
+    let p = p * r + 0.5;
     let p = p * r * r + r + 1.0;
     // n is in [-126, 0], so 2^n is a normal float.
     f32::from_bits(((n as i32 + 127) as u32) << 23) * p
