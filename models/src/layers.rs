@@ -440,18 +440,32 @@ impl InplaceOp1 for ScaledSoftmax {
             .ok_or_else(|| candle_core::Error::Msg("the softmax needs contiguous scores".into()))?;
         let row_len = layout.dims().last().copied().unwrap_or(1).max(1);
         for row in values[start..end].chunks_mut(row_len) {
-            let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
-            // Separate passes: the exponentials vectorise, the (ordered) sum does not.
+            let max = eight_lanes(row, f32::NEG_INFINITY, f32::max);
             for x in row.iter_mut() {
                 *x = exp_non_positive((*x - max) * self.scale);
             }
-            let inv = 1.0 / row.iter().sum::<f32>();
+            let inv = 1.0 / eight_lanes(row, 0.0, |a, b| a + b);
             for x in row.iter_mut() {
                 *x *= inv;
             }
         }
         Ok(())
     }
+}
+
+/// A reduction over eight independent lanes, then across them: an ordered fold is one long
+/// dependency chain that the compiler may not reorder (floating point), eight lanes vectorise.
+fn eight_lanes(values: &[f32], init: f32, op: impl Fn(f32, f32) -> f32) -> f32 {
+    let mut lanes = [init; 8];
+    let chunks = values.chunks_exact(8);
+    let rest = chunks.remainder();
+    for chunk in chunks {
+        for (lane, &x) in lanes.iter_mut().zip(chunk) {
+            *lane = op(*lane, x);
+        }
+    }
+    rest.iter()
+        .fold(lanes.into_iter().fold(init, &op), |acc, &x| op(acc, x))
 }
 
 /// `exp(x)` for x <= 0 (softmax arguments after the maximum is subtracted), within 2e-7 relative
@@ -476,8 +490,10 @@ pub fn exp_non_positive(x: f32) -> f32 {
     let p = p * r + 1.666_666_5e-1;
     let p = p * r + 0.5;
     let p = p * r * r + r + 1.0;
-    // n is in [-126, 0], so 2^n is a normal float.
-    f32::from_bits(((n as i32 + 127) as u32) << 23) * p
+    // 2^n from its biased exponent n + 127 in [1, 127], taken from the mantissa of
+    // 2^23 + (n + 127) by bit operations only (an `as` cast saturates, which does not vectorise).
+    let biased = (n + 127.0 + 8_388_608.0).to_bits() - 0x4B00_0000;
+    f32::from_bits(biased << 23) * p
 }
 
 #[cfg(test)]
