@@ -72,6 +72,41 @@ pub fn bias_epilogue(
     Ok(y)
 }
 
+/// One output row of an inference layer after its product: `+ bias`, `+ residual`, ReLU.
+pub(crate) fn finish_row(row: &mut [f32], bias: &[f32], residual: Option<&[f32]>, relu: bool) {
+    for (d, b) in row.iter_mut().zip(bias) {
+        *d += b;
+    }
+    if let Some(res) = residual {
+        for (d, x) in row.iter_mut().zip(res) {
+            *d += x;
+        }
+    }
+    if relu {
+        for d in row.iter_mut() {
+            *d = d.max(0.0);
+        }
+    }
+}
+
+/// The values an in-place op may write: the contiguous f32 run that `layout` describes. `op`
+/// names the operation in the error.
+pub(crate) fn contiguous_f32_mut<'a>(
+    storage: &'a mut CpuStorage,
+    layout: &Layout,
+    op: &str,
+) -> candle_core::Result<&'a mut [f32]> {
+    let CpuStorage::F32(values) = storage else {
+        candle_core::bail!("{op} needs f32 values");
+    };
+    let Some((start, end)) = layout.contiguous_offsets() else {
+        candle_core::bail!("{op} needs contiguous values, not {layout:?}");
+    };
+    values.get_mut(start..end).ok_or_else(|| {
+        candle_core::Error::Msg(format!("{op}: layout {layout:?} outside its buffer"))
+    })
+}
+
 struct EpilogueOp<'a> {
     bias: &'a [f32],
     residual: Option<&'a [f32]>,
@@ -84,14 +119,8 @@ impl InplaceOp1 for EpilogueOp<'_> {
     }
 
     fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
-        let CpuStorage::F32(values) = storage else {
-            candle_core::bail!("the epilogue needs f32 values");
-        };
-        let (start, end) = layout.contiguous_offsets().ok_or_else(|| {
-            candle_core::Error::Msg("the epilogue needs contiguous values".into())
-        })?;
+        let y = contiguous_f32_mut(storage, layout, "the epilogue")?;
         let n = self.bias.len();
-        let y = &mut values[start..end];
         if self.residual.is_some_and(|r| r.len() != y.len()) || y.len() % n != 0 {
             candle_core::bail!("epilogue sizes");
         }
@@ -102,20 +131,9 @@ impl InplaceOp1 for EpilogueOp<'_> {
             .for_each(|(task, chunk)| {
                 let start = task * rows_per_task * n;
                 for (r, row) in chunk.chunks_mut(n).enumerate() {
-                    for (d, b) in row.iter_mut().zip(self.bias) {
-                        *d += b;
-                    }
-                    if let Some(res) = self.residual {
-                        let at = start + r * n;
-                        for (d, x) in row.iter_mut().zip(&res[at..at + n]) {
-                            *d += x;
-                        }
-                    }
-                    if self.relu {
-                        for d in row.iter_mut() {
-                            *d = d.max(0.0);
-                        }
-                    }
+                    let at = start + r * n;
+                    let residual = self.residual.map(|res| &res[at..at + n]);
+                    finish_row(row, self.bias, residual, self.relu);
                 }
             });
         Ok(())
@@ -337,20 +355,13 @@ impl InplaceOp1 for Im2colFill<'_> {
     }
 
     fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
-        let CpuStorage::F32(values) = storage else {
-            candle_core::bail!("im2col needs an f32 buffer");
-        };
+        let patches = contiguous_f32_mut(storage, layout, "im2col")?;
         let g = self.geometry;
         let row_len = g.kernel * g.kernel * g.channels;
-        let len = layout.shape().elem_count();
-        let start = layout.start_offset();
-        if !layout.is_contiguous()
-            || values.len() < start + len
-            || !len.is_multiple_of(g.ow * row_len)
-        {
+        if !patches.len().is_multiple_of(g.ow * row_len) {
             candle_core::bail!("im2col buffer layout {layout:?}");
         }
-        values[start..start + len]
+        patches
             .par_chunks_mut(g.ow * row_len)
             .enumerate()
             .for_each(|(r, out)| g.fill_row(self.data, r, out));

@@ -432,14 +432,9 @@ impl InplaceOp1 for ScaledSoftmax {
     }
 
     fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
-        let CpuStorage::F32(values) = storage else {
-            candle_core::bail!("the softmax needs f32 scores");
-        };
-        let (start, end) = layout
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("the softmax needs contiguous scores".into()))?;
+        let scores = crate::fastconv::contiguous_f32_mut(storage, layout, "the softmax")?;
         let row_len = layout.dims().last().copied().unwrap_or(1).max(1);
-        for row in values[start..end].chunks_mut(row_len) {
+        for row in scores.chunks_mut(row_len) {
             let max = eight_lanes(row, f32::NEG_INFINITY, f32::max);
             for x in row.iter_mut() {
                 *x = exp_non_positive((*x - max) * self.scale);

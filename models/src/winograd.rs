@@ -12,7 +12,9 @@ use candle_core::{CpuStorage, InplaceOp1, Layout, Tensor};
 use rayon::prelude::*;
 
 use crate::error::{ModelError, Result};
-use crate::fastconv::{Epilogue, scratch_give, scratch_take, with_f32};
+use crate::fastconv::{
+    Epilogue, contiguous_f32_mut, finish_row, scratch_give, scratch_take, with_f32,
+};
 
 /// A torch-layout 3x3 weight (O, C, 3, 3) transformed to U, laid out (16, C, O).
 pub fn winograd_weight(weight: &Tensor) -> Result<Tensor> {
@@ -125,20 +127,14 @@ impl InplaceOp1 for InputTransform<'_> {
     }
 
     fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
-        let CpuStorage::F32(values) = storage else {
-            candle_core::bail!("the Winograd transform needs an f32 buffer");
-        };
+        let v = contiguous_f32_mut(storage, layout, "the Winograd input transform")?;
         let t = self.tiles;
         let c = t.channels;
-        let (start, end) = layout.contiguous_offsets().ok_or_else(|| {
-            candle_core::Error::Msg("the transform buffer must be contiguous".into())
-        })?;
-        if end - start != t.count() * 16 * c {
+        if v.len() != t.count() * 16 * c {
             candle_core::bail!("Winograd buffer size");
         }
         let zeros = vec![0f32; c];
-        values[start..end]
-            .par_chunks_mut(t.cols * 16 * c)
+        v.par_chunks_mut(t.cols * 16 * c)
             .enumerate()
             .for_each(|(tile_row, out)| {
                 let (b, ty) = (tile_row / t.rows, tile_row % t.rows);
@@ -261,21 +257,10 @@ fn output_transform(
                             continue;
                         }
                         let dst = &mut rows_out[i * row_len + ox * out_c..][..out_c];
-                        let src = &y[(i * 2 + j) * out_c..(i * 2 + j + 1) * out_c];
-                        for ((d, s), bb) in dst.iter_mut().zip(src).zip(bias) {
-                            *d = s + bb;
-                        }
-                        if let Some(res) = residual {
-                            let at = ((b * t.h + oy) * t.w + ox) * out_c;
-                            for (d, r) in dst.iter_mut().zip(&res[at..at + out_c]) {
-                                *d += r;
-                            }
-                        }
-                        if relu {
-                            for d in dst.iter_mut() {
-                                *d = d.max(0.0);
-                            }
-                        }
+                        dst.copy_from_slice(&y[(i * 2 + j) * out_c..(i * 2 + j + 1) * out_c]);
+                        let at = ((b * t.h + oy) * t.w + ox) * out_c;
+                        let residual = residual.map(|res| &res[at..at + out_c]);
+                        finish_row(dst, bias, residual, relu);
                     }
                 }
             }
