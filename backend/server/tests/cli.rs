@@ -191,3 +191,41 @@ fn bad_calibration_input_is_a_clear_error() {
     );
     assert!(output.stdout.is_empty());
 }
+
+/// candle looks up its thread count on every product, and without RAYON_NUM_THREADS that lookup
+/// parses /proc/cpuinfo; the binary re-executes itself once with the variable set
+/// (`surgmoe_models::threads`). The same process (same pid) must carry it and still serve.
+#[cfg(target_os = "linux")]
+#[test]
+fn the_binary_runs_with_its_thread_count_in_the_environment() {
+    use std::io::{BufRead, BufReader};
+    use std::process::{Command, Stdio};
+
+    let dir = built_static_dir();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_surgmoe"))
+        .args(["serve", "--bind", "127.0.0.1:0", "--static-dir"])
+        .arg(dir.path())
+        .env_remove("RAYON_NUM_THREADS")
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let environ = std::fs::read(format!("/proc/{}/environ", child.id())).unwrap();
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(line.contains("http://127.0.0.1:"), "serving: {line}");
+    let threads = environ
+        .split(|&b| b == 0)
+        .filter_map(|entry| entry.strip_prefix(b"RAYON_NUM_THREADS="))
+        .map(|value| String::from_utf8_lossy(value).parse::<usize>().unwrap())
+        .next();
+    assert!(
+        threads.is_some_and(|n| n >= 1),
+        "RAYON_NUM_THREADS not set after the re-exec: {threads:?}"
+    );
+}
