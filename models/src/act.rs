@@ -62,8 +62,9 @@ pub struct ActModel {
     head: Head,
     /// (1, 2*h*w, D) image-token embeddings for both eyes (they are identical per eye, as in LeRobot).
     image_pos: Tensor,
-    image_mean: Tensor,
-    image_std: Tensor,
+    /// Per-channel image statistics, the deviation with LeRobot's 1e-8 added.
+    image_mean: Vec<f32>,
+    image_std: Vec<f32>,
 }
 
 impl ActModel {
@@ -155,8 +156,8 @@ impl ActModel {
         let eye = position::sine_2d(h, w, d, &device)?;
         let image_pos = Tensor::cat(&[&eye, &eye], 0)?.unsqueeze(0)?;
         let norm = &config.image_normalization;
-        let image_mean = Tensor::from_slice(&norm.mean, (1, 3, 1, 1), &device)?;
-        let image_std = (Tensor::from_slice(&norm.std, (1, 3, 1, 1), &device)? + 1e-8)?;
+        let image_mean = norm.mean.to_vec();
+        let image_std = norm.std.iter().map(|s| s + 1e-8).collect();
         Ok(Self {
             config: config.clone(),
             backbone,
@@ -209,9 +210,7 @@ impl ActModel {
     /// Images in [0, 1], (B, 3, H, W) per eye -> MEAN_STD normalised, as LeRobot's preprocessor.
     /// Images need no gradient, so this is one pass outside candle's graph in every mode.
     pub fn normalize_images(&self, images: &Tensor) -> Result<Tensor> {
-        let mean: Vec<f32> = self.image_mean.flatten_all()?.to_vec1()?;
-        let std: Vec<f32> = self.image_std.flatten_all()?.to_vec1()?;
-        crate::fastconv::normalize_channels_nchw(images, &mean, &std)
+        crate::fastconv::normalize_channels_nchw(images, &self.image_mean, &self.image_std)
     }
 
     fn check_images(&self, left: &Tensor, right: &Tensor) -> Result<()> {

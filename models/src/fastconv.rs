@@ -1,10 +1,13 @@
-//! Inference convolution on NHWC activations: im2col (parallel over output rows) followed by one
-//! gemm for the whole batch.
+//! The CPU kernels of an inference build, around candle's gemm.
 //!
-//! candle 0.11's CPU conv2d (tiled im2col via NHWC) took 281 ms for the paper backbone's two eyes
-//! at 240x320 on 2 cores. Here every patch row is k*k contiguous channel runs, and the product
-//! patches (B*OH*OW, k*k*C) x weights (k*k*C, O) is already NHWC, so layers chain without
-//! transposes (backbone 100-111 ms).
+//! - NHWC convolution: im2col (parallel over output rows, into a reused buffer) followed by one
+//!   gemm for the whole batch. candle 0.11's CPU conv2d took 281 ms for the paper backbone's two
+//!   eyes at 240x320 on 2 cores. Here every patch row is k*k contiguous channel runs, and the
+//!   product patches (B*OH*OW, k*k*C) x weights (k*k*C, O) is already NHWC, so layers chain
+//!   without transposes. The 3x3 stride-1 layers use `winograd` instead.
+//! - The layer epilogue (bias, residual, ReLU) in place on the product.
+//! - Elementwise passes (position-embedding additions, image normalisation) that stay out of
+//!   candle's barrier pool.
 
 use std::sync::{Mutex, PoisonError};
 
@@ -35,7 +38,7 @@ pub(crate) fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> 
 ///
 /// `y` is overwritten: pass a tensor that nothing else reads, such as the product just computed
 /// (a clone or a reshape of `y` shares its storage and would see the change).
-pub fn bias_epilogue(
+pub(crate) fn bias_epilogue(
     y: Tensor,
     bias: &Tensor,
     residual: Option<&Tensor>,

@@ -293,8 +293,8 @@ impl MultiHeadAttention {
         key_padding: Option<&Tensor>,
         mode: &mut Mode,
     ) -> Result<Tensor> {
-        self.attend(query, key, value, key_padding, mode)?
-            .project(&self.out, None)
+        self.out
+            .forward(&self.attend(query, key, value, key_padding, mode)?)
     }
 
     /// `residual + forward(..)` at inference (no dropout in between), the addition fused into the
@@ -306,8 +306,10 @@ impl MultiHeadAttention {
         value: &Tensor,
         residual: &Tensor,
     ) -> Result<Tensor> {
-        self.attend(query, key, value, None, &mut Mode::inference())?
-            .project(&self.out, Some(residual))
+        self.out.forward_residual(
+            &self.attend(query, key, value, None, &mut Mode::inference())?,
+            residual,
+        )
     }
 
     /// The output for values that are all zero before the value projection: each head's
@@ -334,7 +336,7 @@ impl MultiHeadAttention {
         value: &Tensor,
         key_padding: Option<&Tensor>,
         mode: &mut Mode,
-    ) -> Result<Context> {
+    ) -> Result<Tensor> {
         let (batch, q_len, dim) = query.dims3()?;
         let k_len = key.dims()[1];
         let head_dim = dim / self.heads;
@@ -347,13 +349,7 @@ impl MultiHeadAttention {
                 || rayon::join(|| self.k.forward(key), || self.v.forward(value)),
             );
             let (q, k, v) = (q?, k?, v?);
-            return Ok(Context(attend_inference(
-                &q,
-                &k,
-                &v,
-                self.heads,
-                scale as f32,
-            )?));
+            return attend_inference(&q, &k, &v, self.heads, scale as f32);
         }
         let split = |x: Tensor, len: usize| -> Result<Tensor> {
             Ok(x.reshape((batch, len, self.heads, head_dim))?
@@ -375,19 +371,7 @@ impl MultiHeadAttention {
             .matmul(&v)?
             .transpose(1, 2)?
             .reshape((batch, q_len, dim))?;
-        Ok(Context(context))
-    }
-}
-
-/// The attention's heads side by side, before the output projection.
-struct Context(Tensor);
-
-impl Context {
-    fn project(&self, out: &Linear, residual: Option<&Tensor>) -> Result<Tensor> {
-        match residual {
-            Some(r) => out.forward_residual(&self.0, r),
-            None => out.forward(&self.0),
-        }
+        Ok(context)
     }
 }
 

@@ -1,4 +1,5 @@
-//! A synthetic stereo dataset for exercising training before the phantom of `backend/sim` exists.
+//! A synthetic stereo dataset, made in seconds, for exercising training in tests (the phantom of
+//! `backend/sim` writes the real demonstrations).
 //!
 //! It is not the phantom: a flat 2-D drawing of the task with the right structure. A pinkish tissue
 //! background, a bowel band across the view, the surgeon's instrument entering from the right and

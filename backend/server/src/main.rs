@@ -232,7 +232,8 @@ enum PhasenetCommand {
 
 #[derive(Debug, Subcommand)]
 enum DatasetCommand {
-    /// Write a synthetic 2-D stand-in dataset (until the phantom generates real ones).
+    /// Write a synthetic 2-D stand-in dataset: seconds to make, for tests and quick training checks
+    /// (`surgmoe generate` writes the phantom's demonstrations).
     Synth {
         #[arg(long, default_value_t = 40)]
         episodes: usize,
