@@ -10,6 +10,7 @@ use surgmoe_robot::calibration::{HandEyeInput, TrocarInput};
 use surgmoe_robot::ursim::{UrSim, UrSimConfig};
 use surgmoe_server::{ServeOptions, Server};
 
+mod eval_commands;
 mod model_commands;
 mod sim_commands;
 
@@ -105,6 +106,9 @@ enum Command {
         #[arg(long)]
         truth_labels: bool,
     },
+    /// Evaluate a policy in the phantom with the paper's protocol (headless closed loop);
+    /// `eval merge` combines shards, `eval compare` tests two runs against each other.
+    Eval(eval_commands::EvalArgs),
     /// The simulated phantom: look at it, benchmark it, evaluate the scripted expert.
     Sim {
         #[command(subcommand)]
@@ -388,6 +392,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             &resolution,
             truth_labels,
         ),
+        Command::Eval(args) => eval_commands::eval(args),
         Command::Sim { command } => match command {
             SimCommand::Render {
                 condition,

@@ -1,8 +1,9 @@
 //! surgmoe-sim: the simulated laparoscopic phantom.
 //!
-//! The XPBD chain the bowel is made of is here (`xpbd`); rendering, the instruments, the scripted
-//! expert and the success metrics arrive with the rest of the phantom issue. The stereo
-//! endoscope's nominal geometry (DESIGN.md §5) is fixed here already.
+//! The XPBD bowel (`xpbd`), the world with its instruments (`world`, `grasp`), the wgpu stereo
+//! endoscope (`render`), the scripted expert (`expert`, `episode`), the per-sub-task success
+//! monitor (`success`), the automatic labeller (`labels`) and the true phase read off the state
+//! (`truth`). The runtime (`surgmoe-runtime`) drives all of it as the phantom rig.
 
 pub mod episode;
 pub mod evaluate;
@@ -13,6 +14,7 @@ pub mod metrics;
 pub mod render;
 pub mod scene;
 pub mod success;
+pub mod truth;
 pub mod world;
 pub mod xpbd;
 

@@ -100,7 +100,14 @@ impl SuccessMonitor {
             .push(self.grasped && !self.grasp_lost && straight && tension_ok);
     }
 
-    /// The verdict, with the final window counted back from the last observed frame.
+    /// How long, up to the last observed frame, the maintain-tension criteria have held without a
+    /// break, seconds.
+    pub fn maintained_s(&self, dt: f64) -> f64 {
+        self.maintain_ok.iter().rev().take_while(|&&ok| ok).count() as f64 * dt
+    }
+
+    /// The verdict, with the final window counted back from the last observed frame. Called
+    /// mid-episode it says which sub-tasks are reached so far (callers time them this way).
     pub fn verdict(&self, dt: f64) -> Success {
         let window = ((MAINTAIN_WINDOW_S / dt).round() as usize).max(1);
         let maintaining = self.retracted

@@ -353,12 +353,25 @@ impl World {
                 Err(error) => Some(Refusal::Controller(error)),
             };
         self.robot.close_command = action.close;
+        self.advance(refused)
+    }
+
+    /// Advances one control frame with the robot holding still: the arm stops where it is
+    /// (a controlled stop, as the supervisor orders) and the jaws keep their last command, so
+    /// held tissue stays held. The surgeon, the bowel and its drift go on.
+    pub fn step_holding(&mut self) -> StepReport {
+        self.robot.arm.stop();
+        self.advance(None)
+    }
+
+    fn advance(&mut self, refused: Option<Refusal>) -> StepReport {
+        let dt = self.dt();
         let end_time = self.time_s + dt;
         while self.robot.arm.state().time_s < end_time - 1e-9 {
             self.robot.arm.tick();
         }
         let jaw_step = JAW_RATE_PER_S * dt;
-        let wanted = if action.close { 1.0 } else { 0.0 };
+        let wanted = if self.robot.close_command { 1.0 } else { 0.0 };
         self.robot.closure += (wanted - self.robot.closure).clamp(-jaw_step, jaw_step);
         self.script_surgeon(dt);
 

@@ -1,0 +1,897 @@
+//! `surgmoe eval`: the paper's evaluation protocol, run headless through the real loop.
+//!
+//! Trial `t` of a condition is the phantom episode `EpisodeSpec::evaluation(condition, t, seed)`:
+//! trial mod 20 picks the (start, grasp) combination exactly as `surgmoe sim expert` does, and
+//! the episode depends only on (condition, seed, t). So two policies evaluated with one seed see
+//! identical episodes (paired trials), and the first trials of a long run equal a short run.
+//!
+//! Each trial runs the policy stage and the servo stage in simulated time on one thread, with an
+//! auto-approving supervisor and a virtual deadman ([`VirtualOperator`]): the code path of a live
+//! roll-out, minus the threads. Results go to `DIR/trials.jsonl`, one line appended as each trial
+//! finishes, so an interrupted run resumes where it stopped; `DIR/summary.json` and
+//! `DIR/summary.md` are computed from the trial lines alone (no timings), so a resumed run, a
+//! merge of shards and one uninterrupted run give byte-identical summaries.
+
+use std::collections::BTreeMap;
+use std::fs::{self, File, OpenOptions};
+use std::io::{BufRead as _, BufReader, Read as _, Write as _};
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+use surgmoe_shared::Phase;
+use surgmoe_shared::rest::RolloutState;
+use surgmoe_sim::expert::ExpertParams;
+use surgmoe_sim::render::Renderer;
+use surgmoe_sim::scene::{Condition, EpisodeSpec, ID_COMBINATIONS};
+use surgmoe_sim::success::{MAINTAIN_WINDOW_S, Success, SuccessMonitor};
+use surgmoe_sim::truth::TruePhase;
+
+use crate::clock::Stamp;
+use crate::engine::{ServoStage, VirtualOperator};
+use crate::phantom::{PhantomRig, frame_period};
+use crate::policy::{PolicyError, PolicySource, PolicyStage};
+use crate::rig::{Rig as _, RigError};
+use crate::stats::{fisher_exact, mcnemar_exact, wilson95};
+use crate::supervisor::{Command, State, SupervisorConfig};
+
+/// A trial that has not finished after this long has failed, seconds of simulated time.
+pub const MAX_TRIAL_S: f64 = 30.0;
+
+/// The sub-tasks, in order, with their JSON keys.
+pub const SUBTASKS: [&str; 5] = [
+    "reaching",
+    "grasping",
+    "retracting",
+    "maintaining",
+    "end_to_end",
+];
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+    #[error("trial {trial}: {source}")]
+    Rig { trial: usize, source: RigError },
+    #[error("cannot create the renderer: {0}")]
+    Renderer(#[from] surgmoe_sim::render::RenderError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path} line {line}: {reason}")]
+    Corrupt {
+        path: PathBuf,
+        line: usize,
+        reason: String,
+    },
+    #[error(
+        "{dir} holds another evaluation ({existing}); use a new --out directory or the same policy, condition, seed and shard"
+    )]
+    DifferentRun { dir: PathBuf, existing: String },
+    #[error("--shard {given:?} is not i/n with 0 <= i < n")]
+    BadShard { given: String },
+    #[error("cannot merge: {0}")]
+    Merge(String),
+    #[error("--trials must be at least 1")]
+    NoTrials,
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> EvalError + '_ {
+    move |source| EvalError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// Shard `index` of `count`: trials t with t mod count == index.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl Shard {
+    pub const WHOLE: Shard = Shard { index: 0, count: 1 };
+
+    pub fn parse(text: &str) -> Result<Shard, EvalError> {
+        let bad = || EvalError::BadShard {
+            given: text.to_owned(),
+        };
+        let (i, n) = text.split_once('/').ok_or_else(bad)?;
+        let index: usize = i.trim().parse().map_err(|_| bad())?;
+        let count: usize = n.trim().parse().map_err(|_| bad())?;
+        if count == 0 || index >= count {
+            return Err(bad());
+        }
+        Ok(Shard { index, count })
+    }
+
+    pub fn contains(self, trial: usize) -> bool {
+        trial % self.count == self.index
+    }
+}
+
+/// What identifies an evaluation run (`DIR/run.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunSpec {
+    pub policy: String,
+    /// FNV-1a of the checkpoint's config and weights ("expert" for the expert).
+    pub policy_digest: String,
+    pub condition: String,
+    pub seed: u64,
+    pub trials: usize,
+    pub shard: Shard,
+    pub supervisor: SupervisorConfig,
+}
+
+impl RunSpec {
+    fn same_run(&self, other: &RunSpec) -> bool {
+        self.policy_digest == other.policy_digest
+            && self.condition == other.condition
+            && self.seed == other.seed
+            && self.shard == other.shard
+            && self.supervisor == other.supervisor
+    }
+
+    fn describe(&self) -> String {
+        format!(
+            "policy {} ({}), condition {}, seed {}, shard {}/{}",
+            self.policy,
+            self.policy_digest,
+            self.condition,
+            self.seed,
+            self.shard.index,
+            self.shard.count
+        )
+    }
+}
+
+/// Seconds of simulated time to each sub-task, where reached.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct StageTimes {
+    pub reaching: Option<f64>,
+    pub grasping: Option<f64>,
+    pub retracting: Option<f64>,
+    pub maintaining: Option<f64>,
+}
+
+/// One finished trial (a line of `trials.jsonl`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrialRecord {
+    pub trial: usize,
+    pub condition: String,
+    pub seed: u64,
+    /// The (start, grasp) combination, trial mod 20.
+    pub combination: usize,
+    pub success: Success,
+    pub time_to_s: StageTimes,
+    pub frames: usize,
+    pub duration_s: f64,
+    /// How the roll-out ended: completed, aborted or faulted, and why.
+    pub end_state: RolloutState,
+    pub end_cause: String,
+    pub max_rcm_error_mm: f64,
+    pub refusals: u64,
+    pub holds: u64,
+    pub approvals: u32,
+    /// Share of frames whose phase estimate (the gate's argmax, the labeller's for ACT) equals the
+    /// true phase.
+    pub phase_gate_accuracy: Option<f64>,
+    pub policy_steps: u64,
+    /// Policy steps per second of wall time (the only wall-clock figure; not in the summary).
+    pub inference_hz: f64,
+}
+
+/// Everything a worker reuses between trials.
+#[derive(Debug)]
+pub struct TrialRunner {
+    stage: PolicyStage,
+    source: PolicySource,
+    renderer: Option<Renderer>,
+    supervisor: SupervisorConfig,
+}
+
+impl TrialRunner {
+    pub fn new(
+        source: &PolicySource,
+        supervisor: SupervisorConfig,
+    ) -> Result<TrialRunner, EvalError> {
+        let stage = PolicyStage::new(source, 0)?;
+        let renderer = match stage.image_size() {
+            Some((w, h)) => Some(Renderer::new(w, h)?),
+            None => None,
+        };
+        Ok(TrialRunner {
+            stage,
+            source: source.clone(),
+            renderer,
+            supervisor,
+        })
+    }
+
+    /// Runs trial `trial` of `condition` with `seed`.
+    pub fn run(
+        &mut self,
+        condition: Condition,
+        seed: u64,
+        trial: usize,
+    ) -> Result<TrialRecord, EvalError> {
+        let spec = EpisodeSpec::evaluation(condition, trial, seed);
+        let expert_seed = spec.seed;
+        if self.source == PolicySource::Expert {
+            // Seeded as `surgmoe sim expert` seeds it, so the two agree trial by trial.
+            self.stage = PolicyStage::expert(ExpertParams::default(), expert_seed);
+        } else {
+            self.stage.reset();
+        }
+        let share_world = self.source == PolicySource::Expert;
+        let mut rig = PhantomRig::new(spec, self.renderer.take(), share_world)
+            .map_err(|source| EvalError::Rig { trial, source })?;
+        let result = self.episode(&mut rig, condition, seed, trial);
+        self.renderer = rig.into_renderer();
+        result
+    }
+
+    fn episode(
+        &mut self,
+        rig: &mut PhantomRig,
+        condition: Condition,
+        seed: u64,
+        trial: usize,
+    ) -> Result<TrialRecord, EvalError> {
+        let period = frame_period();
+        let dt = period.as_secs_f64();
+        let maintain_s = ExpertParams::default().maintain_s;
+        let mut servo = ServoStage::new(self.supervisor, period, Stamp::ZERO);
+        let mut operator = VirtualOperator::default();
+        let mut monitor = SuccessMonitor::new();
+        let mut truth = TruePhase::new(ExpertParams::default());
+        let mut times = StageTimes::default();
+        let (mut agree, mut estimated) = (0usize, 0usize);
+        let mut policy_wall_s = 0.0;
+        let max_frames = (MAX_TRIAL_S / dt) as usize;
+        // Starting a fresh roll-out cannot be refused.
+        let _ = servo.command(&Command::Start, Stamp::ZERO);
+        let mut frames = 0;
+        let mut end_cause = "time_limit".to_owned();
+        while frames < max_frames {
+            let now = Stamp::from_secs_f64(frames as f64 * dt);
+            operator.act(&mut servo, now);
+            let true_phase = rig.world().map(|w| truth.observe(w));
+            let frame = rig
+                .capture(frames as u64, now)
+                .map_err(|source| EvalError::Rig { trial, source })?
+                .ok_or_else(|| EvalError::Rig {
+                    trial,
+                    source: RigError::Camera("the phantom gave no frame".into()),
+                })?;
+            let started = Instant::now();
+            let output = self.stage.step(&frame, || now);
+            policy_wall_s += started.elapsed().as_secs_f64();
+            if let (Some(estimate), Some(true_phase)) = (output.phase, true_phase) {
+                estimated += 1;
+                agree += usize::from(estimate == true_phase);
+            } else if true_phase.is_some() {
+                estimated += 1;
+            }
+            servo.cycle(rig, Some(&output), Some(frame.at), now);
+            frames += 1;
+            let Some(world) = rig.world() else { break };
+            monitor.observe(world);
+            let t = frames as f64 * dt;
+            let so_far = monitor.verdict(dt);
+            let mark = |slot: &mut Option<f64>, reached: bool| {
+                if reached && slot.is_none() {
+                    *slot = Some(t);
+                }
+            };
+            mark(&mut times.reaching, so_far.reaching);
+            mark(&mut times.grasping, so_far.grasping);
+            mark(&mut times.retracting, so_far.retracting);
+            mark(
+                &mut times.maintaining,
+                monitor.maintained_s(dt) >= MAINTAIN_WINDOW_S - 1e-9 && so_far.retracting,
+            );
+            if servo.state().is_terminal() {
+                end_cause = match servo.state() {
+                    State::Faulted { fault, .. } => fault.code().to_owned(),
+                    State::Aborted { .. } => "aborted".to_owned(),
+                    _ => "completed".to_owned(),
+                };
+                break;
+            }
+            if self.stage.gave_up() {
+                end_cause = "expert_gave_up".to_owned();
+                break;
+            }
+            if self.stage.done() || monitor.maintained_s(dt) >= maintain_s - 1e-9 {
+                end_cause = "finished".to_owned();
+                break;
+            }
+        }
+        if !servo.state().is_terminal() {
+            let now = Stamp::from_secs_f64(frames as f64 * dt);
+            let _ = servo.command(
+                &Command::Stop {
+                    reason: end_cause.clone(),
+                },
+                now,
+            );
+        }
+        let mut success = monitor.verdict(dt);
+        let completed = servo.state().rollout_state() == RolloutState::Completed;
+        // A roll-out that faulted or was aborted has not maintained anything for the surgeon.
+        success.maintaining &= completed;
+        success.end_to_end &= completed;
+        let stats = servo.stats();
+        let policy_steps = frames as u64;
+        Ok(TrialRecord {
+            trial,
+            condition: condition.name().to_owned(),
+            seed,
+            combination: trial % ID_COMBINATIONS,
+            success,
+            time_to_s: times,
+            frames,
+            duration_s: frames as f64 * dt,
+            end_state: servo.state().rollout_state(),
+            end_cause,
+            max_rcm_error_mm: stats.max_rcm_error_m * 1e3,
+            refusals: stats.refusals,
+            holds: stats.hold_events,
+            approvals: operator.approvals,
+            phase_gate_accuracy: (estimated > 0).then(|| agree as f64 / estimated as f64),
+            policy_steps,
+            inference_hz: if policy_wall_s > 0.0 {
+                policy_steps as f64 / policy_wall_s
+            } else {
+                0.0
+            },
+        })
+    }
+}
+
+/// FNV-1a 64 over the bytes of a checkpoint's config and weights.
+pub fn policy_digest(source: &PolicySource) -> Result<String, EvalError> {
+    let PolicySource::Checkpoint(dir) = source else {
+        return Ok("expert".to_owned());
+    };
+    let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
+    for name in ["config.json", "model.safetensors"] {
+        let path = dir.join(name);
+        let mut file = File::open(&path).map_err(io(&path))?;
+        let mut buffer = vec![0u8; 1 << 20];
+        loop {
+            let n = file.read(&mut buffer).map_err(io(&path))?;
+            if n == 0 {
+                break;
+            }
+            for &byte in &buffer[..n] {
+                hash ^= u64::from(byte);
+                hash = hash.wrapping_mul(0x0000_0100_0000_01b3);
+            }
+        }
+    }
+    Ok(format!("fnv1a64:{hash:016x}"))
+}
+
+/// Reads `trials.jsonl`; a torn last line (an interrupted write) is dropped, any other bad line is
+/// an error naming it.
+pub fn read_trials(path: &Path) -> Result<Vec<TrialRecord>, EvalError> {
+    let file = match File::open(path) {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(io(path)(e)),
+    };
+    let lines: Vec<String> = BufReader::new(file)
+        .lines()
+        .collect::<Result<_, _>>()
+        .map_err(io(path))?;
+    let mut trials = Vec::with_capacity(lines.len());
+    let last = lines.len();
+    for (i, line) in lines.iter().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        match serde_json::from_str::<TrialRecord>(line) {
+            Ok(t) => trials.push(t),
+            Err(_) if i + 1 == last => {
+                tracing::warn!(path = %path.display(), "dropping a torn last line");
+            }
+            Err(e) => {
+                return Err(EvalError::Corrupt {
+                    path: path.to_owned(),
+                    line: i + 1,
+                    reason: e.to_string(),
+                });
+            }
+        }
+    }
+    Ok(trials)
+}
+
+fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
+    let tmp = path.with_extension("tmp");
+    fs::write(&tmp, bytes).map_err(io(&tmp))?;
+    fs::rename(&tmp, path).map_err(io(path))
+}
+
+fn read_run(dir: &Path) -> Result<Option<RunSpec>, EvalError> {
+    let path = dir.join("run.json");
+    match fs::read_to_string(&path) {
+        Ok(text) => serde_json::from_str(&text)
+            .map(Some)
+            .map_err(|e| EvalError::Corrupt {
+                path: path.clone(),
+                line: e.line(),
+                reason: e.to_string(),
+            }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(io(&path)(e)),
+    }
+}
+
+/// The options of one `surgmoe eval` run.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    pub policy: PolicySource,
+    pub condition: Condition,
+    pub trials: usize,
+    pub seed: u64,
+    pub out: PathBuf,
+    pub shard: Shard,
+    pub jobs: usize,
+    pub supervisor: SupervisorConfig,
+}
+
+/// Progress of a run, for the caller's progress bar.
+#[derive(Debug, Clone, Copy)]
+pub struct Progress<'a> {
+    pub done: usize,
+    pub total: usize,
+    pub last: &'a TrialRecord,
+}
+
+/// Runs (or resumes) an evaluation and writes its summary. Returns the summary and the trials run
+/// now (for throughput figures).
+pub fn run_eval(
+    options: &EvalOptions,
+    mut progress: impl FnMut(Progress<'_>) + Send,
+) -> Result<(Summary, usize), EvalError> {
+    if options.trials == 0 {
+        return Err(EvalError::NoTrials);
+    }
+    let dir = &options.out;
+    fs::create_dir_all(dir).map_err(io(dir))?;
+    let spec = RunSpec {
+        policy: options.policy.name(),
+        policy_digest: policy_digest(&options.policy)?,
+        condition: options.condition.name().to_owned(),
+        seed: options.seed,
+        trials: options.trials,
+        shard: options.shard,
+        supervisor: options.supervisor,
+    };
+    if let Some(existing) = read_run(dir)?
+        && !existing.same_run(&spec)
+    {
+        return Err(EvalError::DifferentRun {
+            dir: dir.clone(),
+            existing: existing.describe(),
+        });
+    }
+    let run_bytes = serde_json::to_vec_pretty(&spec).unwrap_or_default();
+    write_atomically(&dir.join("run.json"), &run_bytes)?;
+    let trials_path = dir.join("trials.jsonl");
+    let existing = read_trials(&trials_path)?;
+    // Rewrite without a torn line, so appends start on a clean line.
+    let mut clean = String::new();
+    for t in &existing {
+        clean.push_str(&serde_json::to_string(t).unwrap_or_default());
+        clean.push('\n');
+    }
+    write_atomically(&trials_path, clean.as_bytes())?;
+    let done: std::collections::BTreeSet<usize> = existing.iter().map(|t| t.trial).collect();
+    let todo: Vec<usize> = (0..options.trials)
+        .filter(|&t| options.shard.contains(t) && !done.contains(&t))
+        .collect();
+    let total = (0..options.trials)
+        .filter(|&t| options.shard.contains(t))
+        .count();
+    let file = OpenOptions::new()
+        .append(true)
+        .open(&trials_path)
+        .map_err(io(&trials_path))?;
+    let shared = Mutex::new((file, done.len(), &mut progress, None::<EvalError>));
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let jobs = options.jobs.clamp(1, todo.len().max(1));
+    std::thread::scope(|scope| {
+        for _ in 0..jobs {
+            scope.spawn(|| {
+                let mut runner = match TrialRunner::new(&options.policy, options.supervisor) {
+                    Ok(r) => r,
+                    Err(e) => {
+                        if let Ok(mut s) = shared.lock() {
+                            s.3.get_or_insert(e);
+                        }
+                        return;
+                    }
+                };
+                loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(&trial) = todo.get(i) else { break };
+                    let result = runner.run(options.condition, options.seed, trial);
+                    let Ok(mut s) = shared.lock() else { break };
+                    if s.3.is_some() {
+                        break;
+                    }
+                    match result {
+                        Ok(record) => {
+                            let mut line = serde_json::to_string(&record).unwrap_or_default();
+                            line.push('\n');
+                            if let Err(e) =
+                                s.0.write_all(line.as_bytes()).and_then(|()| s.0.flush())
+                            {
+                                s.3 = Some(io(&trials_path)(e));
+                                break;
+                            }
+                            s.1 += 1;
+                            let done = s.1;
+                            (s.2)(Progress {
+                                done,
+                                total,
+                                last: &record,
+                            });
+                        }
+                        Err(e) => {
+                            s.3 = Some(e);
+                            break;
+                        }
+                    }
+                }
+            });
+        }
+    });
+    let (_, _, _, error) = shared
+        .into_inner()
+        .map_err(|_| EvalError::Merge("a worker panicked".into()))?;
+    if let Some(error) = error {
+        return Err(error);
+    }
+    let trials = read_trials(&trials_path)?;
+    let summary = Summary::of(&spec, &trials);
+    write_summary(dir, &summary)?;
+    Ok((summary, todo.len()))
+}
+
+/// Successes of one sub-task.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Rate {
+    pub successes: usize,
+    pub trials: usize,
+    pub rate: f64,
+    pub wilson95: [f64; 2],
+    /// Successes among the trials that passed the previous sub-task (conditional success).
+    pub given_previous: usize,
+    pub conditional_rate: f64,
+    /// Mean simulated time to reach it, over the trials that did, s.
+    pub mean_time_s: Option<f64>,
+}
+
+/// `summary.json`: per sub-task rates with Wilson 95 % intervals (cumulative: denominator = all
+/// trials) and conditional rates.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    pub policy: String,
+    pub policy_digest: String,
+    pub condition: String,
+    pub seed: u64,
+    pub trials: usize,
+    pub reaching: Rate,
+    pub grasping: Rate,
+    pub retracting: Rate,
+    pub maintaining: Rate,
+    pub end_to_end: Rate,
+    /// Mean share of frames whose phase estimate matched the true phase.
+    pub phase_gate_accuracy: Option<f64>,
+    pub mean_max_rcm_error_mm: f64,
+    pub refusals: u64,
+    pub holds: u64,
+    /// Trials per end cause ("finished", "time_limit", fault codes).
+    pub end_causes: BTreeMap<String, usize>,
+}
+
+fn stage_flags(s: &Success) -> [bool; 5] {
+    [
+        s.reaching,
+        s.grasping,
+        s.retracting,
+        s.maintaining,
+        s.end_to_end,
+    ]
+}
+
+fn stage_time(t: &StageTimes, stage: usize) -> Option<f64> {
+    match stage {
+        0 => t.reaching,
+        1 => t.grasping,
+        2 => t.retracting,
+        3 => t.maintaining,
+        _ => t.maintaining,
+    }
+}
+
+impl Summary {
+    /// The summary of a set of trials (order does not matter; duplicates count once).
+    pub fn of(spec: &RunSpec, trials: &[TrialRecord]) -> Summary {
+        let mut by_trial: BTreeMap<usize, &TrialRecord> = BTreeMap::new();
+        for t in trials {
+            by_trial.entry(t.trial).or_insert(t);
+        }
+        let sorted: Vec<&TrialRecord> = by_trial.into_values().collect();
+        let n = sorted.len();
+        let rate = |stage: usize| {
+            let successes = sorted
+                .iter()
+                .filter(|t| stage_flags(&t.success)[stage])
+                .count();
+            // The previous stage of end-to-end is maintaining.
+            let previous = stage.checked_sub(1);
+            let given_previous = previous.map_or(n, |p| {
+                sorted.iter().filter(|t| stage_flags(&t.success)[p]).count()
+            });
+            let times: Vec<f64> = sorted
+                .iter()
+                .filter(|t| stage_flags(&t.success)[stage])
+                .filter_map(|t| stage_time(&t.time_to_s, stage))
+                .collect();
+            Rate {
+                successes,
+                trials: n,
+                rate: successes as f64 / n.max(1) as f64,
+                wilson95: wilson95(successes, n),
+                given_previous,
+                conditional_rate: successes as f64 / given_previous.max(1) as f64,
+                mean_time_s: (!times.is_empty())
+                    .then(|| times.iter().sum::<f64>() / times.len() as f64),
+            }
+        };
+        let accuracies: Vec<f64> = sorted
+            .iter()
+            .filter_map(|t| t.phase_gate_accuracy)
+            .collect();
+        let mut end_causes = BTreeMap::new();
+        for t in &sorted {
+            *end_causes.entry(t.end_cause.clone()).or_insert(0) += 1;
+        }
+        Summary {
+            policy: spec.policy.clone(),
+            policy_digest: spec.policy_digest.clone(),
+            condition: spec.condition.clone(),
+            seed: spec.seed,
+            trials: n,
+            reaching: rate(0),
+            grasping: rate(1),
+            retracting: rate(2),
+            maintaining: rate(3),
+            end_to_end: rate(4),
+            phase_gate_accuracy: (!accuracies.is_empty())
+                .then(|| accuracies.iter().sum::<f64>() / accuracies.len() as f64),
+            mean_max_rcm_error_mm: sorted.iter().map(|t| t.max_rcm_error_mm).sum::<f64>()
+                / n.max(1) as f64,
+            refusals: sorted.iter().map(|t| t.refusals).sum(),
+            holds: sorted.iter().map(|t| t.holds).sum(),
+            end_causes,
+        }
+    }
+
+    pub fn rates(&self) -> [(&'static str, &Rate); 5] {
+        [
+            ("reaching", &self.reaching),
+            ("grasping", &self.grasping),
+            ("retracting", &self.retracting),
+            ("maintaining", &self.maintaining),
+            ("end_to_end", &self.end_to_end),
+        ]
+    }
+
+    /// The Markdown table of `summary.md`.
+    pub fn markdown(&self) -> String {
+        let mut out = format!(
+            "# Evaluation: {} on `{}` (seed {}, {} trials)\n\n| sub-task | successes | rate | Wilson 95 % | conditional | mean time (s) |\n|---|---:|---:|---|---:|---:|\n",
+            self.policy, self.condition, self.seed, self.trials
+        );
+        for (name, r) in self.rates() {
+            out.push_str(&format!(
+                "| {name} | {}/{} | {:.1} % | {:.1}–{:.1} % | {}/{} = {:.1} % | {} |\n",
+                r.successes,
+                r.trials,
+                100.0 * r.rate,
+                100.0 * r.wilson95[0],
+                100.0 * r.wilson95[1],
+                r.successes,
+                r.given_previous,
+                100.0 * r.conditional_rate,
+                r.mean_time_s.map_or("–".to_owned(), |t| format!("{t:.2}")),
+            ));
+        }
+        out.push_str(&format!(
+            "\nPhase-gate accuracy against the true phase: {}. Mean max RCM error {:.3} mm; {} refusals, {} holds. End causes: {}.\n",
+            self.phase_gate_accuracy
+                .map_or("n/a".to_owned(), |a| format!("{:.1} %", 100.0 * a)),
+            self.mean_max_rcm_error_mm,
+            self.refusals,
+            self.holds,
+            self.end_causes
+                .iter()
+                .map(|(k, v)| format!("{k} {v}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ));
+        out
+    }
+}
+
+fn write_summary(dir: &Path, summary: &Summary) -> Result<(), EvalError> {
+    let mut json = serde_json::to_vec_pretty(summary).unwrap_or_default();
+    json.push(b'\n');
+    write_atomically(&dir.join("summary.json"), &json)?;
+    write_atomically(&dir.join("summary.md"), summary.markdown().as_bytes())
+}
+
+/// Combines shard directories (or interrupted partial runs) into `out`: every trial 0..trials must
+/// be present exactly once in content; the summary equals that of one uninterrupted run.
+pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Summary, EvalError> {
+    let mut spec: Option<RunSpec> = None;
+    let mut trials: BTreeMap<usize, TrialRecord> = BTreeMap::new();
+    for dir in dirs {
+        let run = read_run(dir)?.ok_or_else(|| {
+            EvalError::Merge(format!(
+                "{} has no run.json (not an eval directory)",
+                dir.display()
+            ))
+        })?;
+        match &spec {
+            None => spec = Some(run.clone()),
+            Some(first) => {
+                let same = first.policy_digest == run.policy_digest
+                    && first.condition == run.condition
+                    && first.seed == run.seed
+                    && first.trials == run.trials
+                    && first.supervisor == run.supervisor;
+                if !same {
+                    return Err(EvalError::Merge(format!(
+                        "{} is another evaluation ({}) than the first ({})",
+                        dir.display(),
+                        run.describe(),
+                        first.describe()
+                    )));
+                }
+            }
+        }
+        for t in read_trials(&dir.join("trials.jsonl"))? {
+            if let Some(seen) = trials.get(&t.trial) {
+                let mut a = seen.clone();
+                a.inference_hz = t.inference_hz;
+                if a != t {
+                    return Err(EvalError::Merge(format!(
+                        "trial {} differs between directories",
+                        t.trial
+                    )));
+                }
+            } else {
+                trials.insert(t.trial, t);
+            }
+        }
+    }
+    let mut spec = spec.ok_or_else(|| EvalError::Merge("no directories given".into()))?;
+    let missing: Vec<usize> = (0..spec.trials)
+        .filter(|t| !trials.contains_key(t))
+        .collect();
+    if !missing.is_empty() {
+        return Err(EvalError::Merge(format!(
+            "trials {missing:?} are missing (run the remaining shards or resume them)"
+        )));
+    }
+    spec.shard = Shard::WHOLE;
+    fs::create_dir_all(out).map_err(io(out))?;
+    write_atomically(
+        &out.join("run.json"),
+        &serde_json::to_vec_pretty(&spec).unwrap_or_default(),
+    )?;
+    let mut lines = String::new();
+    for t in trials.values() {
+        lines.push_str(&serde_json::to_string(t).unwrap_or_default());
+        lines.push('\n');
+    }
+    write_atomically(&out.join("trials.jsonl"), lines.as_bytes())?;
+    let records: Vec<TrialRecord> = trials.into_values().collect();
+    let summary = Summary::of(&spec, &records);
+    write_summary(out, &summary)?;
+    Ok(summary)
+}
+
+/// One sub-task compared between two runs.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SubtaskComparison {
+    pub subtask: &'static str,
+    pub a_successes: usize,
+    pub a_trials: usize,
+    pub b_successes: usize,
+    pub b_trials: usize,
+    /// Two-sided Fisher's exact test (independent samples).
+    pub fisher_p: f64,
+    /// Paired trials (same condition, seed and trial index) and their discordant counts.
+    pub paired: usize,
+    pub a_only: usize,
+    pub b_only: usize,
+    /// McNemar's exact test on the pairs; absent when nothing is paired.
+    pub mcnemar_p: Option<f64>,
+}
+
+/// `surgmoe eval compare A B`.
+pub fn compare(a: &Path, b: &Path) -> Result<Vec<SubtaskComparison>, EvalError> {
+    let load = |dir: &Path| -> Result<BTreeMap<usize, TrialRecord>, EvalError> {
+        let trials = read_trials(&dir.join("trials.jsonl"))?;
+        if trials.is_empty() {
+            return Err(EvalError::Merge(format!("{} has no trials", dir.display())));
+        }
+        Ok(trials.into_iter().map(|t| (t.trial, t)).collect())
+    };
+    let (ta, tb) = (load(a)?, load(b)?);
+    let mut out = Vec::new();
+    for (stage, subtask) in SUBTASKS.into_iter().enumerate() {
+        let ok = |t: &TrialRecord| stage_flags(&t.success)[stage];
+        let a_successes = ta.values().filter(|t| ok(t)).count();
+        let b_successes = tb.values().filter(|t| ok(t)).count();
+        let pairs: Vec<(&TrialRecord, &TrialRecord)> = ta
+            .iter()
+            .filter_map(|(k, x)| tb.get(k).map(|y| (x, y)))
+            .filter(|(x, y)| x.condition == y.condition && x.seed == y.seed)
+            .collect();
+        let a_only = pairs.iter().filter(|(x, y)| ok(x) && !ok(y)).count();
+        let b_only = pairs.iter().filter(|(x, y)| !ok(x) && ok(y)).count();
+        out.push(SubtaskComparison {
+            subtask,
+            a_successes,
+            a_trials: ta.len(),
+            b_successes,
+            b_trials: tb.len(),
+            fisher_p: fisher_exact(
+                a_successes,
+                ta.len() - a_successes,
+                b_successes,
+                tb.len() - b_successes,
+            ),
+            paired: pairs.len(),
+            a_only,
+            b_only,
+            mcnemar_p: (!pairs.is_empty()).then(|| mcnemar_exact(a_only, b_only)),
+        });
+    }
+    Ok(out)
+}
+
+/// Which phases the supervisor gates, parsed from names (`retract,hold`) or `none`.
+pub fn parse_gates(text: &str) -> Result<[bool; surgmoe_shared::NUM_PHASES], String> {
+    let mut gates = [false; surgmoe_shared::NUM_PHASES];
+    if text.trim() == "none" {
+        return Ok(gates);
+    }
+    for name in text.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+        let phase = Phase::ALL
+            .into_iter()
+            .find(|p| p.key() == name || p.key().replace('_', "-") == name)
+            .ok_or_else(|| {
+                format!(
+                    "unknown phase {name:?}; expected none or a list of {}",
+                    Phase::ALL.map(Phase::key).join(", ")
+                )
+            })?;
+        gates[usize::from(phase.id())] = true;
+    }
+    Ok(gates)
+}

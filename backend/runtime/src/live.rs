@@ -1,0 +1,556 @@
+//! The live loop: the policy stage and the servo stage on named threads, paced by the monotonic
+//! clock, joined by latest-value channels (STYLE §1).
+//!
+//! ```text
+//! camera (phantom: rendered in the servo cycle; UR5e: its own thread) ─watch<Frame>─▶ policy thread
+//! policy thread ─watch<PolicyOutput>─▶ servo thread (rig rate) ─watch<Snapshot>, broadcast<Event>─▶ server
+//! server ─mpsc<Request> (bounded; drained with try_recv at the top of each cycle)─▶ servo thread
+//! ```
+//!
+//! A slow policy never builds a backlog: it always takes the newest frame, and the servo always
+//! takes the newest output. Servo deadlines are absolute (last + period); the lateness of every
+//! cycle goes into a fixed-bucket histogram in the snapshot, and a cycle that starts more than one
+//! period late is a missed deadline. The servo thread does not log, and waits only in its sleep.
+
+use std::io::Write as _;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use surgmoe_shared::message::DeadmanStatus;
+use surgmoe_shared::rest::RolloutState;
+use tokio::sync::{broadcast, mpsc, oneshot, watch};
+
+use crate::clock::{MonotonicClock, Stamp};
+use crate::engine::{ServoStage, ServoStats};
+use crate::frame::Frame;
+use crate::policy::{PolicyOutput, PolicyStage};
+use crate::rig::{Camera, Rig, RigStatus, ServoOrder};
+use crate::supervisor::{Command, Gate, Refusal, State, SupervisorConfig, SupervisorEvent};
+
+/// Upper edges of the lateness histogram's buckets, µs (the last bucket is open).
+pub const JITTER_BUCKETS_US: [u64; 10] = [
+    50, 100, 250, 500, 1_000, 2_000, 5_000, 10_000, 33_000, 100_000,
+];
+
+/// How late servo cycles started against their absolute deadlines.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct JitterHistogram {
+    pub counts: [u64; JITTER_BUCKETS_US.len() + 1],
+    pub max_us: u64,
+    /// Cycles that started more than one period late.
+    pub missed: u64,
+    pub cycles: u64,
+}
+
+impl JitterHistogram {
+    fn record(&mut self, late: Duration, period: Duration) {
+        let us = u64::try_from(late.as_micros()).unwrap_or(u64::MAX);
+        let bucket = JITTER_BUCKETS_US
+            .iter()
+            .position(|&edge| us <= edge)
+            .unwrap_or(JITTER_BUCKETS_US.len());
+        self.counts[bucket] += 1;
+        self.max_us = self.max_us.max(us);
+        self.missed += u64::from(late > period);
+        self.cycles += 1;
+    }
+
+    /// The smallest bucket edge at or below which `quantile` of the cycles started, µs.
+    pub fn quantile_us(&self, quantile: f64) -> u64 {
+        let wanted = (quantile * self.cycles as f64).ceil() as u64;
+        let mut seen = 0;
+        for (i, count) in self.counts.iter().enumerate() {
+            seen += count;
+            if seen >= wanted {
+                return JITTER_BUCKETS_US.get(i).copied().unwrap_or(self.max_us);
+            }
+        }
+        self.max_us
+    }
+}
+
+/// What the servo thread publishes every cycle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Snapshot {
+    pub at: Stamp,
+    pub cycle: u64,
+    pub state: State,
+    pub rollout: RolloutState,
+    pub gate: Gate,
+    pub order: ServoOrder,
+    pub status: RigStatus,
+    pub deadman: DeadmanSnapshot,
+    pub stats: ServoStats,
+    pub jitter: JitterHistogram,
+    /// The newest frame the servo saw, and the newest policy output.
+    pub frame_index: Option<u64>,
+    pub output: Option<PolicyOutput>,
+    /// Roll-outs started on this runtime (the current one included).
+    pub rollout_number: u64,
+}
+
+/// `DeadmanStatus` without the allocation-free-unfriendly parts (it is all `Copy`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DeadmanSnapshot {
+    pub held: bool,
+    pub fresh: bool,
+    pub last_seq: u64,
+    pub age_ms: Option<f64>,
+}
+
+impl From<DeadmanStatus> for DeadmanSnapshot {
+    fn from(d: DeadmanStatus) -> Self {
+        DeadmanSnapshot {
+            held: d.held,
+            fresh: d.fresh,
+            last_seq: d.last_seq,
+            age_ms: d.age_ms,
+        }
+    }
+}
+
+/// A request to the servo thread.
+#[derive(Debug)]
+pub enum Request {
+    /// A supervisor command, answered with its event or its refusal.
+    Command {
+        command: Command,
+        reply: Option<oneshot::Sender<Result<Option<SupervisorEvent>, Refusal>>>,
+    },
+    /// A fresh roll-out (allowed when the current one is idle or has ended): a new supervisor, the
+    /// policy's ensemble forgotten.
+    NewRollout {
+        reply: Option<oneshot::Sender<Result<(), Refusal>>>,
+    },
+    /// The recorder's health (a write failure faults the roll-out).
+    RecordingOk(bool),
+}
+
+/// Why the live runtime could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum LiveError {
+    #[error("cannot start the {name} thread: {source}")]
+    Thread {
+        name: &'static str,
+        source: std::io::Error,
+    },
+}
+
+/// Options of the live loop.
+#[derive(Debug, Clone)]
+pub struct LiveOptions {
+    pub supervisor: SupervisorConfig,
+    /// Time one policy action spans (the training data's frame period).
+    pub policy_period: Duration,
+    /// Where the servo cycles are recorded as JSON lines (`None`: not recorded). A write error
+    /// (a full disk) faults the roll-out.
+    pub record_to: Option<PathBuf>,
+}
+
+/// One servo cycle as the recorder writes it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct CycleRecord {
+    pub at_s: f64,
+    pub cycle: u64,
+    pub rollout: RolloutState,
+    pub moving: bool,
+    pub tip_camera_m: [f64; 3],
+    pub gripper_closed: bool,
+    pub rcm_error_mm: f64,
+    pub frame_index: Option<u64>,
+    pub commanded_delta_m: Option<[f64; 3]>,
+}
+
+/// Queue of the recorder: the servo never waits for the disk; a full queue drops a record.
+const RECORD_QUEUE: usize = 4096;
+
+fn recorder_loop(
+    path: &std::path::Path,
+    records: &std::sync::mpsc::Receiver<CycleRecord>,
+    requests: &mpsc::Sender<Request>,
+) {
+    let fail = |error: &dyn std::fmt::Display| {
+        tracing::error!(path = %path.display(), %error, "the recorder cannot write; faulting the roll-out");
+        // Retried until the servo takes it: losing this message would hide the failure.
+        let mut message = Request::RecordingOk(false);
+        loop {
+            match requests.try_send(message) {
+                Ok(()) => break,
+                Err(mpsc::error::TrySendError::Full(m)) => {
+                    message = m;
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                Err(mpsc::error::TrySendError::Closed(_)) => break,
+            }
+        }
+    };
+    let file = match std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+    {
+        Ok(f) => f,
+        Err(e) => return fail(&e),
+    };
+    let mut out = std::io::BufWriter::new(file);
+    let mut since_flush = 0;
+    while let Ok(record) = records.recv() {
+        let written = serde_json::to_writer(&mut out, &record)
+            .map_err(std::io::Error::from)
+            .and_then(|()| out.write_all(b"\n"));
+        since_flush += 1;
+        // Flushed often enough that a full disk shows within a fraction of a second.
+        let flushed = if since_flush >= 64 {
+            since_flush = 0;
+            out.flush()
+        } else {
+            Ok(())
+        };
+        if let Err(error) = written.and(flushed) {
+            return fail(&error);
+        }
+    }
+    if let Err(error) = out.flush() {
+        fail(&error);
+    }
+}
+
+/// The running loop; dropping it stops and joins its threads (the arm holds).
+#[derive(Debug)]
+pub struct LiveRuntime {
+    requests: mpsc::Sender<Request>,
+    snapshots: watch::Receiver<Snapshot>,
+    frames: watch::Receiver<Option<Arc<Frame>>>,
+    outputs: watch::Receiver<Option<PolicyOutput>>,
+    events: broadcast::Sender<SupervisorEvent>,
+    clock: MonotonicClock,
+    stop: Arc<AtomicBool>,
+    threads: Vec<JoinHandle<()>>,
+}
+
+/// Queue length of the request channel: a producer that finds it full is told "busy".
+const REQUEST_QUEUE: usize = 64;
+
+impl LiveRuntime {
+    /// Starts the loop on `rig` with `policy`. The first roll-out is created in `Idle`; send
+    /// [`Command::Start`] to ask for approval.
+    pub fn start(
+        mut rig: Box<dyn Rig>,
+        mut policy: PolicyStage,
+        options: &LiveOptions,
+    ) -> Result<LiveRuntime, LiveError> {
+        let clock = MonotonicClock::start();
+        let stop = Arc::new(AtomicBool::new(false));
+        let policy_generation = Arc::new(AtomicU64::new(0));
+        let (requests_tx, mut requests_rx) = mpsc::channel(REQUEST_QUEUE);
+        let (frames_tx, frames_rx) = watch::channel::<Option<Arc<Frame>>>(None);
+        let (outputs_tx, outputs_rx) = watch::channel::<Option<PolicyOutput>>(None);
+        let (events_tx, _) = broadcast::channel(256);
+        let now = clock.now();
+        let mut servo = ServoStage::new(options.supervisor, options.policy_period, now);
+        let policy_period = options.policy_period;
+        let initial = Snapshot {
+            at: now,
+            cycle: 0,
+            state: servo.state(),
+            rollout: servo.state().rollout_state(),
+            gate: Gate::Hold,
+            order: ServoOrder::Hold,
+            status: rig.status(),
+            deadman: servo.supervisor().deadman_status(now).into(),
+            stats: servo.stats(),
+            jitter: JitterHistogram::default(),
+            frame_index: None,
+            output: None,
+            rollout_number: 1,
+        };
+        let (snapshots_tx, snapshots_rx) = watch::channel(initial);
+        let mut threads = Vec::new();
+        let records = match &options.record_to {
+            Some(path) => {
+                let (records_tx, records_rx) = std::sync::mpsc::sync_channel(RECORD_QUEUE);
+                let (path, requests) = (path.clone(), requests_tx.clone());
+                threads.push(spawn("surgmoe-recorder", move || {
+                    recorder_loop(&path, &records_rx, &requests);
+                })?);
+                Some(records_tx)
+            }
+            None => None,
+        };
+
+        if let Some(mut camera) = rig.take_camera() {
+            let (stop, frames_tx) = (Arc::clone(&stop), frames_tx.clone());
+            threads.push(spawn("surgmoe-camera", move || {
+                camera_loop(camera.as_mut(), &frames_tx, &stop, clock);
+            })?);
+        }
+        {
+            let stop = Arc::clone(&stop);
+            let generation = Arc::clone(&policy_generation);
+            let mut frames = frames_rx.clone();
+            threads.push(spawn("surgmoe-policy", move || {
+                let mut seen_generation = 0;
+                while !stop.load(Ordering::Relaxed) {
+                    let wanted = generation.load(Ordering::Acquire);
+                    if wanted != seen_generation {
+                        policy.reset();
+                        seen_generation = wanted;
+                    }
+                    if !frames.has_changed().unwrap_or(false) {
+                        std::thread::sleep(Duration::from_millis(1));
+                        continue;
+                    }
+                    let frame = frames.borrow_and_update().clone();
+                    let Some(frame) = frame else { continue };
+                    let output = policy.step(&frame, || clock.now());
+                    outputs_tx.send_replace(Some(output));
+                }
+            })?);
+        }
+        {
+            let stop = Arc::clone(&stop);
+            let events = events_tx.clone();
+            let mut outputs = outputs_rx.clone();
+            let frames = frames_rx.clone();
+            threads.push(spawn("surgmoe-servo", move || {
+                let period = rig.servo_period();
+                let mut jitter = JitterHistogram::default();
+                let mut deadline = Instant::now();
+                let mut cycle = 0u64;
+                let mut rollout_number = 1u64;
+                let mut frame_at: Option<Stamp> = None;
+                let mut frame_index: Option<u64> = None;
+                while !stop.load(Ordering::Relaxed) {
+                    let started = Instant::now();
+                    jitter.record(started.saturating_duration_since(deadline), period);
+                    let now = clock.stamp(started);
+                    while let Ok(request) = requests_rx.try_recv() {
+                        match request {
+                            Request::Command { command, reply } => {
+                                let result = servo.command(&command, now);
+                                if let Ok(Some(event)) = &result {
+                                    let _ = events.send(event.clone());
+                                }
+                                if let Some(reply) = reply {
+                                    let _ = reply.send(result);
+                                }
+                            }
+                            Request::NewRollout { reply } => {
+                                let state = servo.state();
+                                let result = if state.is_terminal() || state == State::Idle {
+                                    servo = ServoStage::new(
+                                        *servo.supervisor().config(),
+                                        policy_period,
+                                        now,
+                                    );
+                                    policy_generation.fetch_add(1, Ordering::Release);
+                                    rollout_number += 1;
+                                    Ok(())
+                                } else {
+                                    Err(Refusal::InvalidState {
+                                        state: state.rollout_state(),
+                                        action: "start a new roll-out",
+                                        needed: "the current one to have ended",
+                                    })
+                                };
+                                if let Some(reply) = reply {
+                                    let _ = reply.send(result);
+                                }
+                            }
+                            Request::RecordingOk(ok) => servo.set_recording_ok(ok),
+                        }
+                    }
+                    let latest = *outputs.borrow_and_update();
+                    if let Some(frame) = frames.borrow().as_ref() {
+                        frame_at = Some(frame.at);
+                        frame_index = Some(frame.index);
+                    }
+                    let report = servo.cycle(rig.as_mut(), latest.as_ref(), frame_at, now);
+                    if let Some(event) = &report.decision.event {
+                        let _ = events.send(event.clone());
+                    }
+                    // The phantom's camera is part of its cycle: render the world it just stepped.
+                    let index = frame_index.map_or(0, |i| i + 1);
+                    if let Ok(Some(frame)) = rig.capture(index, clock.now()) {
+                        frame_at = Some(frame.at);
+                        frame_index = Some(frame.index);
+                        frames_tx.send_replace(Some(Arc::new(frame)));
+                    }
+                    cycle += 1;
+                    if let Some(records) = &records {
+                        let _ = records.try_send(CycleRecord {
+                            at_s: now.as_secs_f64(),
+                            cycle,
+                            rollout: report.decision.state,
+                            moving: report.decision.gate == Gate::Move,
+                            tip_camera_m: report.status.tip_camera_m,
+                            gripper_closed: report.status.gripper_closed,
+                            rcm_error_mm: report.status.rcm_error_m * 1e3,
+                            frame_index,
+                            commanded_delta_m: match report.order {
+                                ServoOrder::Move { delta_camera_m, .. } => Some(delta_camera_m),
+                                ServoOrder::Hold => None,
+                            },
+                        });
+                    }
+                    snapshots_tx.send_replace(Snapshot {
+                        at: now,
+                        cycle,
+                        state: servo.state(),
+                        rollout: report.decision.state,
+                        gate: report.decision.gate,
+                        order: report.order,
+                        status: report.status,
+                        deadman: servo.supervisor().deadman_status(now).into(),
+                        stats: servo.stats(),
+                        jitter,
+                        frame_index,
+                        output: latest,
+                        rollout_number,
+                    });
+                    deadline += period;
+                    let after = Instant::now();
+                    if deadline > after {
+                        std::thread::sleep(deadline - after);
+                    } else if after - deadline > period * 4 {
+                        // Far behind (the machine stalled): start afresh rather than burst.
+                        deadline = after;
+                    }
+                }
+                rig.shutdown();
+                // Dropping the record sender ends the recorder after it has written everything.
+                drop(records);
+            })?);
+        }
+        Ok(LiveRuntime {
+            requests: requests_tx,
+            snapshots: snapshots_rx,
+            frames: frames_rx,
+            outputs: outputs_rx,
+            events: events_tx,
+            clock,
+            stop,
+            threads,
+        })
+    }
+
+    pub fn clock(&self) -> MonotonicClock {
+        self.clock
+    }
+
+    /// The request queue (bounded: `try_send` and answer "busy" when it is full).
+    pub fn requests(&self) -> mpsc::Sender<Request> {
+        self.requests.clone()
+    }
+
+    pub fn snapshots(&self) -> watch::Receiver<Snapshot> {
+        self.snapshots.clone()
+    }
+
+    pub fn frames(&self) -> watch::Receiver<Option<Arc<Frame>>> {
+        self.frames.clone()
+    }
+
+    pub fn outputs(&self) -> watch::Receiver<Option<PolicyOutput>> {
+        self.outputs.clone()
+    }
+
+    pub fn events(&self) -> broadcast::Receiver<SupervisorEvent> {
+        self.events.subscribe()
+    }
+
+    /// Sends a command and waits for its answer (blocking; for tests, benches and the CLI).
+    pub fn command_blocking(
+        &self,
+        command: Command,
+    ) -> Result<Option<SupervisorEvent>, CommandError> {
+        let (reply, answer) = oneshot::channel();
+        self.requests
+            .try_send(Request::Command {
+                command,
+                reply: Some(reply),
+            })
+            .map_err(|_| CommandError::Busy)?;
+        answer
+            .blocking_recv()
+            .map_err(|_| CommandError::Stopped)?
+            .map_err(CommandError::Refused)
+    }
+
+    /// Asks for a fresh roll-out (blocking).
+    pub fn new_rollout_blocking(&self) -> Result<(), CommandError> {
+        let (reply, answer) = oneshot::channel();
+        self.requests
+            .try_send(Request::NewRollout { reply: Some(reply) })
+            .map_err(|_| CommandError::Busy)?;
+        answer
+            .blocking_recv()
+            .map_err(|_| CommandError::Stopped)?
+            .map_err(CommandError::Refused)
+    }
+
+    /// Stops the threads and joins them; the servo thread holds the arm on its way out.
+    pub fn shutdown(mut self) {
+        self.stop_threads();
+    }
+
+    fn stop_threads(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        for thread in self.threads.drain(..) {
+            let _ = thread.join();
+        }
+    }
+}
+
+impl Drop for LiveRuntime {
+    fn drop(&mut self) {
+        self.stop_threads();
+    }
+}
+
+/// Why a blocking command did not get an answer.
+#[derive(Debug, thiserror::Error)]
+pub enum CommandError {
+    #[error("the servo loop is busy (request queue full); try again")]
+    Busy,
+    #[error("the servo loop has stopped")]
+    Stopped,
+    #[error(transparent)]
+    Refused(Refusal),
+}
+
+fn spawn(
+    name: &'static str,
+    body: impl FnOnce() + Send + 'static,
+) -> Result<JoinHandle<()>, LiveError> {
+    std::thread::Builder::new()
+        .name(name.to_owned())
+        .spawn(body)
+        .map_err(|source| LiveError::Thread { name, source })
+}
+
+fn camera_loop(
+    camera: &mut dyn Camera,
+    frames: &watch::Sender<Option<Arc<Frame>>>,
+    stop: &AtomicBool,
+    clock: MonotonicClock,
+) {
+    let now = move || clock.now();
+    while !stop.load(Ordering::Relaxed) {
+        match camera.next_frame(Duration::from_millis(100), &now) {
+            Ok(Some(frame)) => {
+                frames.send_replace(Some(Arc::new(frame)));
+            }
+            Ok(None) => {}
+            Err(error) => {
+                // The frames stop; the supervisor's camera-stall rule faults the roll-out.
+                tracing::error!(%error, "the camera failed; no more frames");
+                break;
+            }
+        }
+    }
+}

@@ -1,0 +1,1394 @@
+//! The safety supervisor: the one place that decides whether the arm may move this cycle.
+//!
+//! It is a pure state machine. It does no I/O, reads no clock and owns no channel: the servo stage
+//! hands it the cycle's observations and `now`, and it returns a [`Decision`] (a [`Gate`] and
+//! at most one event). Operator and supervisor actions arrive as [`Command`]s; a refused command
+//! changes nothing ([`Supervisor::decide`] runs on `&self`, only an accepted one is applied). The
+//! same inputs give the same decisions, so headless evaluation replays exactly and every rule is
+//! tested without a socket.
+//!
+//! Motion ([`Gate::Move`]) needs every one of these at once; anything else holds the arm:
+//! - the roll-out is `Running`: approved at the start and at every phase gate passed so far;
+//! - the deadman is in the enabling position, its heartbeat is newer than the timeout, and it was
+//!   pressed (a release → press edge) after the last stop, approval, hold or fault;
+//! - no fault: camera frames and policy outputs are fresh, the policy's output is finite, the
+//!   robot is in a normal mode and connected, the measured RCM error is under its limit, the last
+//!   commands were not refused too many times in a row, the recorder is writing;
+//! - the tool force is under the tissue-tension limit, and this cycle's command is within limits.
+//!
+//! A fault ends the roll-out (`Faulted`): it never resumes; a new roll-out and a fresh approval
+//! are needed. An abort ends it as `Aborted`. [`Gate::default`] is a hold.
+
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use surgmoe_shared::message::{DeadmanStatus, RobotMode, Role};
+use surgmoe_shared::rest::RolloutState;
+use surgmoe_shared::{NUM_PHASES, Phase};
+
+use crate::clock::Stamp;
+
+/// `value` is at most `limit`; false for NaN, so a NaN measurement fails every limit.
+fn within(value: f64, limit: f64) -> bool {
+    value <= limit
+}
+
+/// Limits and timeouts of the supervisor (DESIGN.md §7; `docs/runtime.md` has the fault table).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SupervisorConfig {
+    /// A deadman heartbeat older than this holds the arm, ms.
+    pub heartbeat_timeout_ms: u64,
+    /// No new camera frame for this long is a fault, ms.
+    pub camera_stall_ms: u64,
+    /// No new policy output for this long is a fault, ms.
+    pub inference_stall_ms: u64,
+    /// This many refused commands in a row is a fault.
+    pub refusal_streak: u32,
+    /// Measured distance of the shaft from the trocar above this is a fault, m.
+    pub max_rcm_error_m: f64,
+    /// Tool (tissue-tension) force above this holds the arm, N.
+    pub max_tool_force_n: f64,
+    /// Largest tip displacement one policy step may ask for, m (the output-limit check).
+    pub max_policy_step_m: f64,
+    /// Phases whose entry needs the operator's approval, in phase id order.
+    pub approval_phases: [bool; NUM_PHASES],
+    /// Consecutive policy steps that must agree on a gated phase before the supervisor holds.
+    pub phase_debounce: u32,
+}
+
+impl Default for SupervisorConfig {
+    fn default() -> Self {
+        let mut approval_phases = [false; NUM_PHASES];
+        approval_phases[usize::from(Phase::Retract.id())] = true;
+        SupervisorConfig {
+            heartbeat_timeout_ms: 150,
+            camera_stall_ms: 250,
+            inference_stall_ms: 500,
+            refusal_streak: 5,
+            max_rcm_error_m: 0.003,
+            max_tool_force_n: 3.0,
+            max_policy_step_m: 0.003,
+            approval_phases,
+            phase_debounce: 3,
+        }
+    }
+}
+
+impl SupervisorConfig {
+    fn heartbeat_timeout(&self) -> Duration {
+        Duration::from_millis(self.heartbeat_timeout_ms)
+    }
+
+    /// The gated phases, by name, for display.
+    pub fn gated_phases(&self) -> Vec<Phase> {
+        Phase::ALL
+            .into_iter()
+            .filter(|p| self.approval_phases[usize::from(p.id())])
+            .collect()
+    }
+}
+
+/// The three positions of an enabling device (IEC 60204-1 §10.9): only the middle one enables.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DeadmanPosition {
+    Released,
+    Pressed,
+    /// Squeezed past the enabling position (a panic grip): stops like a release.
+    OverPressed,
+}
+
+/// What the supervisor knows of the deadman: the last accepted heartbeat and whether a fresh
+/// press edge has happened since the last stop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Deadman {
+    /// Unknown until the first heartbeat of a connection: no edge can come from "unknown".
+    position: Option<DeadmanPosition>,
+    last_seq: Option<u64>,
+    last_at: Option<Stamp>,
+    /// A release → press edge was seen since the last disarm.
+    armed: bool,
+}
+
+impl Deadman {
+    const fn new() -> Deadman {
+        Deadman {
+            position: None,
+            last_seq: None,
+            last_at: None,
+            armed: false,
+        }
+    }
+
+    fn fresh(&self, now: Stamp, timeout: Duration) -> bool {
+        self.last_at.is_some_and(|at| now.since(at) <= timeout)
+    }
+
+    fn enabling(&self, now: Stamp, timeout: Duration) -> bool {
+        self.position == Some(DeadmanPosition::Pressed) && self.fresh(now, timeout)
+    }
+
+    /// The heartbeat as it would be accepted; `None` for an old or repeated sequence number.
+    fn after_heartbeat(&self, seq: u64, position: DeadmanPosition, now: Stamp) -> Option<Deadman> {
+        if self.last_seq.is_some_and(|last| seq <= last) {
+            return None;
+        }
+        let edge = self.position == Some(DeadmanPosition::Released)
+            && position == DeadmanPosition::Pressed;
+        Some(Deadman {
+            position: Some(position),
+            last_seq: Some(seq),
+            last_at: Some(now),
+            armed: match position {
+                DeadmanPosition::Pressed => self.armed || edge,
+                DeadmanPosition::Released | DeadmanPosition::OverPressed => false,
+            },
+        })
+    }
+}
+
+/// Why the arm holds while the roll-out is still live.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HoldCause {
+    /// Approved (or stopped and resumable): waiting for a release → press edge.
+    AwaitingPressEdge,
+    DeadmanReleased,
+    DeadmanOverPressed,
+    HeartbeatLost,
+    /// The tool force is over the tissue-tension limit.
+    ForceOverLimit,
+}
+
+impl HoldCause {
+    pub const fn code(self) -> &'static str {
+        match self {
+            HoldCause::AwaitingPressEdge => "awaiting_press_edge",
+            HoldCause::DeadmanReleased => "deadman_released",
+            HoldCause::DeadmanOverPressed => "deadman_over_pressed",
+            HoldCause::HeartbeatLost => "heartbeat_lost",
+            HoldCause::ForceOverLimit => "force_over_limit",
+        }
+    }
+}
+
+/// What an approval is for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind", content = "phase")]
+pub enum ApprovalGate {
+    /// The start of the roll-out.
+    Start,
+    /// Entry into a phase that needs the operator.
+    Phase(Phase),
+}
+
+/// A fault: the roll-out ends in `Faulted` and the arm stops.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "code")]
+pub enum Fault {
+    CameraStall {
+        age_ms: f64,
+        limit_ms: u64,
+    },
+    InferenceStall {
+        age_ms: f64,
+        limit_ms: u64,
+    },
+    /// The policy produced NaN/inf or failed outright.
+    PolicyOutputInvalid,
+    RefusalStreak {
+        refusals: u32,
+    },
+    RcmError {
+        error_mm: f64,
+        limit_mm: f64,
+    },
+    DriverDisconnected,
+    ProtectiveStop,
+    EmergencyStop,
+    RecordingFailed,
+}
+
+impl Fault {
+    pub const fn code(&self) -> &'static str {
+        match self {
+            Fault::CameraStall { .. } => "camera_stall",
+            Fault::InferenceStall { .. } => "inference_stall",
+            Fault::PolicyOutputInvalid => "policy_output_invalid",
+            Fault::RefusalStreak { .. } => "refusal_streak",
+            Fault::RcmError { .. } => "rcm_error",
+            Fault::DriverDisconnected => "driver_disconnected",
+            Fault::ProtectiveStop => "protective_stop",
+            Fault::EmergencyStop => "emergency_stop",
+            Fault::RecordingFailed => "recording_failed",
+        }
+    }
+
+    pub fn message(&self) -> String {
+        match self {
+            Fault::CameraStall { age_ms, limit_ms } => {
+                format!("no camera frame for {age_ms:.0} ms (limit {limit_ms} ms)")
+            }
+            Fault::InferenceStall { age_ms, limit_ms } => {
+                format!("no policy output for {age_ms:.0} ms (limit {limit_ms} ms)")
+            }
+            Fault::PolicyOutputInvalid => "the policy's output was not finite or it failed".into(),
+            Fault::RefusalStreak { refusals } => {
+                format!(
+                    "{refusals} commands in a row were refused by the RCM controller or the arm"
+                )
+            }
+            Fault::RcmError { error_mm, limit_mm } => {
+                format!("RCM error {error_mm:.2} mm exceeds {limit_mm:.2} mm")
+            }
+            Fault::DriverDisconnected => "the arm driver is disconnected".into(),
+            Fault::ProtectiveStop => "the robot is in a protective stop".into(),
+            Fault::EmergencyStop => "the robot is in an emergency stop".into(),
+            Fault::RecordingFailed => "the episode recorder cannot write (disk full?)".into(),
+        }
+    }
+}
+
+/// The roll-out state with the data each state carries.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case", tag = "state")]
+pub enum State {
+    Idle,
+    AwaitingApproval { since: Stamp, gate: ApprovalGate },
+    Running { since: Stamp },
+    Held { since: Stamp, cause: HoldCause },
+    Completed { at: Stamp },
+    Aborted { at: Stamp, by: Role },
+    Faulted { at: Stamp, fault: Fault },
+}
+
+impl State {
+    pub const fn rollout_state(&self) -> RolloutState {
+        match self {
+            State::Idle => RolloutState::Idle,
+            State::AwaitingApproval { .. } => RolloutState::AwaitingApproval,
+            State::Running { .. } => RolloutState::Running,
+            State::Held { .. } => RolloutState::Held,
+            State::Completed { .. } => RolloutState::Completed,
+            State::Aborted { .. } => RolloutState::Aborted,
+            State::Faulted { .. } => RolloutState::Faulted,
+        }
+    }
+
+    pub const fn is_terminal(&self) -> bool {
+        self.rollout_state().is_terminal()
+    }
+}
+
+/// Why the supervisor did what it did: the cause of an event.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case", tag = "cause")]
+pub enum Cause {
+    Started,
+    Approved {
+        by: Role,
+        gate: ApprovalGate,
+    },
+    PhaseGate {
+        phase: Phase,
+    },
+    DeadmanPressEdge,
+    Hold {
+        hold: HoldCause,
+    },
+    Fault {
+        fault: Fault,
+    },
+    Aborted {
+        by: Role,
+        reason: String,
+    },
+    Stopped {
+        reason: String,
+    },
+    /// A command was refused (by the output-limit check or by the rig); the state is unchanged.
+    CommandRefused {
+        streak: u32,
+    },
+}
+
+impl Cause {
+    /// Stable code for telemetry, the audit log and `docs/runtime.md`.
+    pub fn code(&self) -> &'static str {
+        match self {
+            Cause::Started => "started",
+            Cause::Approved { .. } => "approved",
+            Cause::PhaseGate { .. } => "phase_gate",
+            Cause::DeadmanPressEdge => "deadman_press_edge",
+            Cause::Hold { hold } => hold.code(),
+            Cause::Fault { fault } => fault.code(),
+            Cause::Aborted { .. } => "aborted",
+            Cause::Stopped { .. } => "stopped",
+            Cause::CommandRefused { .. } => "command_refused",
+        }
+    }
+}
+
+/// One decision of the supervisor: when, why, and the state before and after.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SupervisorEvent {
+    pub at: Stamp,
+    #[serde(flatten)]
+    pub cause: Cause,
+    pub from: RolloutState,
+    pub to: RolloutState,
+}
+
+/// May the arm move this cycle?
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Gate {
+    /// Controlled stop: hold the current position (and the gripper as it is).
+    #[default]
+    Hold,
+    Move,
+}
+
+/// The result of one cycle.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    pub gate: Gate,
+    pub state: RolloutState,
+    pub event: Option<SupervisorEvent>,
+}
+
+/// What the servo stage observed this cycle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observations {
+    /// Capture time of the newest camera frame.
+    pub frame_at: Option<Stamp>,
+    /// Time of the newest policy output.
+    pub policy_at: Option<Stamp>,
+    /// The newest policy output is finite and the policy did not fail.
+    pub policy_ok: bool,
+    /// The newest output's tip step (m) for this cycle's command, when it would move.
+    pub policy_step_m: f64,
+    /// The phase the policy is in: the gate's argmax, or the motion labeller's for ACT.
+    pub phase: Option<Phase>,
+    /// The policy output is new this cycle: the phase debounce counts policy steps, not the
+    /// (faster) servo cycles.
+    pub fresh_policy_output: bool,
+    pub robot_mode: RobotMode,
+    /// Measured distance of the shaft from the trocar, m.
+    pub rcm_error_m: f64,
+    /// Measured tool force, N, where the rig measures one.
+    pub tool_force_n: Option<f64>,
+    /// The rig refused the previous command.
+    pub last_command_refused: bool,
+    /// The recorder is keeping up (no write error).
+    pub recording_ok: bool,
+}
+
+/// Operator, supervisor and system actions.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Command {
+    /// Idle → AwaitingApproval.
+    Start,
+    Approve {
+        by: Role,
+    },
+    Abort {
+        by: Role,
+        reason: String,
+    },
+    /// A normal end (operator stop, episode finished, time limit).
+    Stop {
+        reason: String,
+    },
+    Deadman {
+        seq: u64,
+        position: DeadmanPosition,
+    },
+    /// The operator's control connection closed (or the lease moved): as a release, and the next
+    /// connection's sequence numbers start afresh.
+    DeadmanLost,
+}
+
+/// Why a command was refused. Nothing changed.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum Refusal {
+    #[error("a {role:?} may not {action}")]
+    Forbidden { role: Role, action: &'static str },
+    #[error("the roll-out is {state:?}; {action} needs {needed}")]
+    InvalidState {
+        state: RolloutState,
+        action: &'static str,
+        needed: &'static str,
+    },
+    #[error("deadman heartbeat {seq} is not newer than {last}")]
+    StaleHeartbeat { seq: u64, last: u64 },
+}
+
+/// What an accepted command does, computed before anything is changed.
+#[derive(Debug, Clone, PartialEq)]
+struct Next {
+    state: State,
+    deadman: Deadman,
+    passed_gates: [bool; NUM_PHASES],
+    event: Option<SupervisorEvent>,
+}
+
+/// The roll-out's supervisor.
+#[derive(Debug, Clone)]
+pub struct Supervisor {
+    config: SupervisorConfig,
+    state: State,
+    deadman: Deadman,
+    /// Phase gates approved in this roll-out.
+    passed_gates: [bool; NUM_PHASES],
+    /// The phase estimate and for how many consecutive cycles it has been the same.
+    phase_run: Option<(Phase, u32)>,
+    refusals_in_a_row: u32,
+    created_at: Stamp,
+}
+
+impl Supervisor {
+    pub fn new(config: SupervisorConfig, now: Stamp) -> Supervisor {
+        Supervisor {
+            config,
+            state: State::Idle,
+            deadman: Deadman::new(),
+            passed_gates: [false; NUM_PHASES],
+            phase_run: None,
+            refusals_in_a_row: 0,
+            created_at: now,
+        }
+    }
+
+    pub fn config(&self) -> &SupervisorConfig {
+        &self.config
+    }
+
+    pub fn state(&self) -> State {
+        self.state
+    }
+
+    /// The deadman as telemetry reports it.
+    pub fn deadman_status(&self, now: Stamp) -> DeadmanStatus {
+        DeadmanStatus {
+            held: self.deadman.position == Some(DeadmanPosition::Pressed),
+            fresh: self.deadman.fresh(now, self.config.heartbeat_timeout()),
+            last_seq: self.deadman.last_seq.unwrap_or(0),
+            age_ms: self
+                .deadman
+                .last_at
+                .map(|at| now.since(at).as_secs_f64() * 1e3),
+        }
+    }
+
+    /// A press edge has been seen since the last stop (what a virtual operator waits for).
+    pub fn deadman_armed(&self) -> bool {
+        self.deadman.armed
+    }
+
+    /// Applies a command, or refuses it and changes nothing.
+    pub fn command(
+        &mut self,
+        command: &Command,
+        now: Stamp,
+    ) -> Result<Option<SupervisorEvent>, Refusal> {
+        let next = self.decide(command, now)?;
+        self.state = next.state;
+        self.deadman = next.deadman;
+        self.passed_gates = next.passed_gates;
+        Ok(next.event)
+    }
+
+    fn event(&self, now: Stamp, cause: Cause, to: &State) -> SupervisorEvent {
+        SupervisorEvent {
+            at: now,
+            cause,
+            from: self.state.rollout_state(),
+            to: to.rollout_state(),
+        }
+    }
+
+    fn next(&self, state: State, deadman: Deadman, event: Option<SupervisorEvent>) -> Next {
+        Next {
+            state,
+            deadman,
+            passed_gates: self.passed_gates,
+            event,
+        }
+    }
+
+    fn decide(&self, command: &Command, now: Stamp) -> Result<Next, Refusal> {
+        let disarmed = Deadman {
+            armed: false,
+            ..self.deadman
+        };
+        let invalid = |action, needed| Refusal::InvalidState {
+            state: self.state.rollout_state(),
+            action,
+            needed,
+        };
+        match command {
+            Command::Start => match self.state {
+                State::Idle => {
+                    let to = State::AwaitingApproval {
+                        since: now,
+                        gate: ApprovalGate::Start,
+                    };
+                    let event = self.event(now, Cause::Started, &to);
+                    Ok(self.next(to, disarmed, Some(event)))
+                }
+                _ => Err(invalid("start", "an idle roll-out")),
+            },
+            Command::Approve { by } => {
+                if *by != Role::Operator {
+                    return Err(Refusal::Forbidden {
+                        role: *by,
+                        action: "approve",
+                    });
+                }
+                let State::AwaitingApproval { gate, .. } = self.state else {
+                    return Err(invalid("approve", "a roll-out awaiting approval"));
+                };
+                // Approval never moves the arm by itself: a fresh press edge must follow.
+                let to = State::Held {
+                    since: now,
+                    cause: HoldCause::AwaitingPressEdge,
+                };
+                let event = self.event(now, Cause::Approved { by: *by, gate }, &to);
+                let mut next = self.next(to, disarmed, Some(event));
+                if let ApprovalGate::Phase(phase) = gate {
+                    next.passed_gates[usize::from(phase.id())] = true;
+                }
+                Ok(next)
+            }
+            Command::Abort { by, reason } => {
+                if *by == Role::Viewer {
+                    return Err(Refusal::Forbidden {
+                        role: *by,
+                        action: "abort",
+                    });
+                }
+                if self.state.is_terminal() {
+                    return Err(invalid("abort", "a roll-out that has not ended"));
+                }
+                let to = State::Aborted { at: now, by: *by };
+                let cause = Cause::Aborted {
+                    by: *by,
+                    reason: reason.clone(),
+                };
+                let event = self.event(now, cause, &to);
+                Ok(self.next(to, disarmed, Some(event)))
+            }
+            Command::Stop { reason } => {
+                if self.state.is_terminal() {
+                    return Err(invalid("stop", "a roll-out that has not ended"));
+                }
+                let to = State::Completed { at: now };
+                let cause = Cause::Stopped {
+                    reason: reason.clone(),
+                };
+                let event = self.event(now, cause, &to);
+                Ok(self.next(to, disarmed, Some(event)))
+            }
+            Command::Deadman { seq, position } => {
+                let deadman = self.deadman.after_heartbeat(*seq, *position, now).ok_or(
+                    Refusal::StaleHeartbeat {
+                        seq: *seq,
+                        last: self.deadman.last_seq.unwrap_or(0),
+                    },
+                )?;
+                // Release and over-press hold at once, not at the next tick.
+                let hold = match position {
+                    DeadmanPosition::Released => Some(HoldCause::DeadmanReleased),
+                    DeadmanPosition::OverPressed => Some(HoldCause::DeadmanOverPressed),
+                    DeadmanPosition::Pressed => None,
+                };
+                match (self.state, hold) {
+                    (State::Running { .. }, Some(cause)) => {
+                        let to = State::Held { since: now, cause };
+                        let event = self.event(now, Cause::Hold { hold: cause }, &to);
+                        Ok(self.next(to, deadman, Some(event)))
+                    }
+                    _ => Ok(self.next(self.state, deadman, None)),
+                }
+            }
+            Command::DeadmanLost => {
+                let deadman = Deadman {
+                    position: None,
+                    last_seq: None,
+                    armed: false,
+                    ..self.deadman
+                };
+                match self.state {
+                    State::Running { .. } => {
+                        let to = State::Held {
+                            since: now,
+                            cause: HoldCause::HeartbeatLost,
+                        };
+                        let event = self.event(
+                            now,
+                            Cause::Hold {
+                                hold: HoldCause::HeartbeatLost,
+                            },
+                            &to,
+                        );
+                        Ok(self.next(to, deadman, Some(event)))
+                    }
+                    _ => Ok(self.next(self.state, deadman, None)),
+                }
+            }
+        }
+    }
+
+    fn fault(&self, obs: &Observations, now: Stamp) -> Option<Fault> {
+        let age_ms =
+            |at: Option<Stamp>| now.since(at.unwrap_or(self.created_at)).as_secs_f64() * 1e3;
+        match obs.robot_mode {
+            RobotMode::Disconnected => return Some(Fault::DriverDisconnected),
+            RobotMode::ProtectiveStop => return Some(Fault::ProtectiveStop),
+            RobotMode::EmergencyStop => return Some(Fault::EmergencyStop),
+            RobotMode::Idle | RobotMode::Moving | RobotMode::Holding => {}
+        }
+        if !within(obs.rcm_error_m, self.config.max_rcm_error_m) {
+            return Some(Fault::RcmError {
+                error_mm: obs.rcm_error_m * 1e3,
+                limit_mm: self.config.max_rcm_error_m * 1e3,
+            });
+        }
+        let camera_age = age_ms(obs.frame_at);
+        if camera_age > self.config.camera_stall_ms as f64 {
+            return Some(Fault::CameraStall {
+                age_ms: camera_age,
+                limit_ms: self.config.camera_stall_ms,
+            });
+        }
+        if !obs.policy_ok {
+            return Some(Fault::PolicyOutputInvalid);
+        }
+        let policy_age = age_ms(obs.policy_at);
+        if policy_age > self.config.inference_stall_ms as f64 {
+            return Some(Fault::InferenceStall {
+                age_ms: policy_age,
+                limit_ms: self.config.inference_stall_ms,
+            });
+        }
+        if !obs.recording_ok {
+            return Some(Fault::RecordingFailed);
+        }
+        None
+    }
+
+    /// One servo cycle: faults first, then the phase gate, then the deadman and the force limit,
+    /// then the command check. Returns the gate for this cycle.
+    pub fn tick(&mut self, obs: &Observations, now: Stamp) -> Decision {
+        let decision = self.tick_inner(obs, now);
+        if let Some(event) = &decision.event
+            && event.from != event.to
+            && event.to != RolloutState::Running
+        {
+            // Every stop, hold and fault needs a fresh press edge before the next motion.
+            self.deadman.armed = false;
+        }
+        decision
+    }
+
+    fn tick_inner(&mut self, obs: &Observations, now: Stamp) -> Decision {
+        if self.state.is_terminal() || self.state == State::Idle {
+            return self.stay(None);
+        }
+        if obs.last_command_refused {
+            self.refusals_in_a_row += 1;
+        }
+        if obs.fresh_policy_output {
+            self.track_phase(obs.phase);
+        }
+        let fault = self.fault(obs, now).or_else(|| {
+            (self.refusals_in_a_row >= self.config.refusal_streak).then_some(Fault::RefusalStreak {
+                refusals: self.refusals_in_a_row,
+            })
+        });
+        if let Some(fault) = fault {
+            let to = State::Faulted { at: now, fault };
+            return self.go(to, Cause::Fault { fault }, now);
+        }
+        if let Some(phase) = self.gated_phase()
+            && matches!(self.state, State::Running { .. } | State::Held { .. })
+        {
+            let to = State::AwaitingApproval {
+                since: now,
+                gate: ApprovalGate::Phase(phase),
+            };
+            return self.go(to, Cause::PhaseGate { phase }, now);
+        }
+        let timeout = self.config.heartbeat_timeout();
+        let force_over = obs
+            .tool_force_n
+            .is_some_and(|f| !within(f, self.config.max_tool_force_n));
+        let hold_cause = if !self.deadman.fresh(now, timeout) {
+            Some(HoldCause::HeartbeatLost)
+        } else {
+            match self.deadman.position {
+                Some(DeadmanPosition::Pressed) if force_over => Some(HoldCause::ForceOverLimit),
+                Some(DeadmanPosition::Pressed) => None,
+                Some(DeadmanPosition::OverPressed) => Some(HoldCause::DeadmanOverPressed),
+                Some(DeadmanPosition::Released) | None => Some(HoldCause::DeadmanReleased),
+            }
+        };
+        match (self.state, hold_cause) {
+            (State::Running { .. }, Some(cause)) => {
+                let to = State::Held { since: now, cause };
+                self.go(to, Cause::Hold { hold: cause }, now)
+            }
+            (State::Running { .. }, None) => self.check_command(obs, now),
+            (State::Held { .. }, None) if self.deadman.armed => {
+                debug_assert!(self.deadman.enabling(now, timeout));
+                let to = State::Running { since: now };
+                let decision = self.go(to, Cause::DeadmanPressEdge, now);
+                // The cycle that resumes may move only with a command that passes the check.
+                match self.check_command(obs, now) {
+                    Decision {
+                        gate: Gate::Move, ..
+                    } => Decision {
+                        gate: Gate::Move,
+                        ..decision
+                    },
+                    refused => Decision {
+                        event: decision.event.or(refused.event),
+                        ..refused
+                    },
+                }
+            }
+            (State::Held { since, cause }, Some(new_cause)) if cause != new_cause => {
+                // Still held, for another reason now (e.g. a release after a heartbeat loss).
+                self.state = State::Held {
+                    since,
+                    cause: new_cause,
+                };
+                self.stay(None)
+            }
+            (State::Held { .. } | State::AwaitingApproval { .. }, _) => self.stay(None),
+            (
+                State::Idle
+                | State::Completed { .. }
+                | State::Aborted { .. }
+                | State::Faulted { .. },
+                _,
+            ) => self.stay(None),
+        }
+    }
+
+    /// The output-limit check of a cycle that may move: a step over the limit (or not finite)
+    /// holds this cycle and counts as a refusal.
+    fn check_command(&mut self, obs: &Observations, now: Stamp) -> Decision {
+        if obs.policy_step_m <= self.config.max_policy_step_m {
+            if !obs.last_command_refused {
+                self.refusals_in_a_row = 0;
+            }
+            return Decision {
+                gate: Gate::Move,
+                state: self.state.rollout_state(),
+                event: None,
+            };
+        }
+        self.refusals_in_a_row += 1;
+        if self.refusals_in_a_row >= self.config.refusal_streak {
+            let fault = Fault::RefusalStreak {
+                refusals: self.refusals_in_a_row,
+            };
+            let to = State::Faulted { at: now, fault };
+            return self.go(to, Cause::Fault { fault }, now);
+        }
+        let event = self.event(
+            now,
+            Cause::CommandRefused {
+                streak: self.refusals_in_a_row,
+            },
+            &self.state,
+        );
+        self.stay(Some(event))
+    }
+
+    fn track_phase(&mut self, phase: Option<Phase>) {
+        self.phase_run = match (self.phase_run, phase) {
+            (_, None) => None,
+            (Some((last, n)), Some(p)) if last == p => Some((p, n.saturating_add(1))),
+            (_, Some(p)) => Some((p, 1)),
+        };
+    }
+
+    /// A debounced phase whose entry needs approval and has not been approved yet.
+    fn gated_phase(&self) -> Option<Phase> {
+        let (phase, run) = self.phase_run?;
+        let index = usize::from(phase.id());
+        (run >= self.config.phase_debounce.max(1)
+            && self.config.approval_phases[index]
+            && !self.passed_gates[index])
+            .then_some(phase)
+    }
+
+    fn go(&mut self, to: State, cause: Cause, now: Stamp) -> Decision {
+        let event = self.event(now, cause, &to);
+        self.state = to;
+        Decision {
+            gate: Gate::Hold,
+            state: to.rollout_state(),
+            event: Some(event),
+        }
+    }
+
+    fn stay(&self, event: Option<SupervisorEvent>) -> Decision {
+        Decision {
+            gate: Gate::Hold,
+            state: self.state.rollout_state(),
+            event,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CYCLE: Duration = Duration::from_millis(8);
+
+    /// A supervisor with a clock, cycling with healthy observations unless a test changes them.
+    struct Bench {
+        sup: Supervisor,
+        now: Stamp,
+        seq: u64,
+        obs: Observations,
+    }
+
+    fn healthy() -> Observations {
+        Observations {
+            frame_at: None,
+            policy_at: None,
+            policy_ok: true,
+            policy_step_m: 0.001,
+            phase: Some(Phase::ApproachGrasp),
+            fresh_policy_output: true,
+            robot_mode: RobotMode::Idle,
+            rcm_error_m: 0.0001,
+            tool_force_n: Some(0.5),
+            last_command_refused: false,
+            recording_ok: true,
+        }
+    }
+
+    impl Bench {
+        fn new() -> Bench {
+            Bench::with(SupervisorConfig::default())
+        }
+
+        fn with(config: SupervisorConfig) -> Bench {
+            Bench {
+                sup: Supervisor::new(config, Stamp::ZERO),
+                now: Stamp::ZERO,
+                seq: 0,
+                obs: healthy(),
+            }
+        }
+
+        fn cmd(&mut self, command: &Command) -> Result<Option<SupervisorEvent>, Refusal> {
+            self.sup.command(command, self.now)
+        }
+
+        fn deadman(&mut self, position: DeadmanPosition) {
+            self.seq += 1;
+            self.cmd(&Command::Deadman {
+                seq: self.seq,
+                position,
+            })
+            .expect("heartbeat accepted");
+        }
+
+        /// One servo cycle with fresh frames and policy outputs and a heartbeat in `position`.
+        fn cycle(&mut self, position: Option<DeadmanPosition>) -> Decision {
+            self.now = self.now.after(CYCLE);
+            if let Some(position) = position {
+                self.deadman(position);
+            }
+            self.obs.frame_at = Some(self.now);
+            self.obs.policy_at = Some(self.now);
+            self.sup.tick(&self.obs, self.now)
+        }
+
+        /// Started, approved and pressed: running.
+        fn running() -> Bench {
+            let mut b = Bench::new();
+            b.enter_running();
+            b
+        }
+
+        fn enter_running(&mut self) {
+            self.cmd(&Command::Start).expect("start");
+            self.cycle(Some(DeadmanPosition::Released));
+            self.cmd(&Command::Approve { by: Role::Operator })
+                .expect("approve");
+            self.cycle(Some(DeadmanPosition::Released));
+            let d = self.cycle(Some(DeadmanPosition::Pressed));
+            assert_eq!(d.gate, Gate::Move, "{d:?}");
+            assert_eq!(self.sup.state().rollout_state(), RolloutState::Running);
+        }
+
+        fn assert_holds(&mut self, decision: &Decision, state: RolloutState) {
+            assert_eq!(decision.gate, Gate::Hold, "{decision:?}");
+            assert_eq!(decision.state, state, "{decision:?}");
+        }
+    }
+
+    #[test]
+    fn hold_is_the_default_gate() {
+        assert_eq!(Gate::default(), Gate::Hold);
+    }
+
+    #[test]
+    fn nothing_moves_before_approval_even_with_the_deadman_pressed() {
+        let mut b = Bench::new();
+        b.cmd(&Command::Start).unwrap();
+        b.cycle(Some(DeadmanPosition::Released));
+        for _ in 0..20 {
+            let d = b.cycle(Some(DeadmanPosition::Pressed));
+            b.assert_holds(&d, RolloutState::AwaitingApproval);
+        }
+    }
+
+    #[test]
+    fn approval_needs_a_fresh_press_edge_before_motion() {
+        let mut b = Bench::new();
+        b.cmd(&Command::Start).unwrap();
+        b.cycle(Some(DeadmanPosition::Released));
+        b.cycle(Some(DeadmanPosition::Pressed));
+        // Pressed through the approval: no edge after it, so no motion.
+        b.cmd(&Command::Approve { by: Role::Operator }).unwrap();
+        for _ in 0..5 {
+            let d = b.cycle(Some(DeadmanPosition::Pressed));
+            b.assert_holds(&d, RolloutState::Held);
+        }
+        b.cycle(Some(DeadmanPosition::Released));
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        assert_eq!(d.gate, Gate::Move);
+        assert_eq!(
+            d.event.map(|e| e.cause),
+            Some(Cause::DeadmanPressEdge),
+            "resuming is an event"
+        );
+    }
+
+    #[test]
+    fn only_the_operator_approves_and_a_viewer_cannot_abort() {
+        let mut b = Bench::new();
+        b.cmd(&Command::Start).unwrap();
+        for role in [Role::Supervisor, Role::Viewer] {
+            assert!(matches!(
+                b.cmd(&Command::Approve { by: role }),
+                Err(Refusal::Forbidden { .. })
+            ));
+        }
+        assert_eq!(
+            b.sup.state().rollout_state(),
+            RolloutState::AwaitingApproval
+        );
+        assert!(matches!(
+            b.cmd(&Command::Abort {
+                by: Role::Viewer,
+                reason: "x".into()
+            }),
+            Err(Refusal::Forbidden { .. })
+        ));
+        assert_eq!(
+            b.sup.state().rollout_state(),
+            RolloutState::AwaitingApproval
+        );
+        // The supervisor role may abort.
+        b.cmd(&Command::Abort {
+            by: Role::Supervisor,
+            reason: "watching remotely".into(),
+        })
+        .unwrap();
+        assert_eq!(b.sup.state().rollout_state(), RolloutState::Aborted);
+    }
+
+    #[test]
+    fn a_refused_command_changes_nothing() {
+        let mut b = Bench::running();
+        let before = b.sup.clone();
+        assert!(b.cmd(&Command::Approve { by: Role::Operator }).is_err());
+        assert!(b.cmd(&Command::Start).is_err());
+        assert!(matches!(
+            b.cmd(&Command::Deadman {
+                seq: b.seq,
+                position: DeadmanPosition::Released
+            }),
+            Err(Refusal::StaleHeartbeat { .. })
+        ));
+        assert_eq!(b.sup.state(), before.state());
+        assert_eq!(b.sup.deadman, before.deadman);
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        assert_eq!(d.gate, Gate::Move, "a repeated heartbeat did not release");
+    }
+
+    #[test]
+    fn deadman_release_holds_at_once_and_resuming_needs_a_new_press() {
+        let mut b = Bench::running();
+        b.seq += 1;
+        let event = b
+            .cmd(&Command::Deadman {
+                seq: b.seq,
+                position: DeadmanPosition::Released,
+            })
+            .unwrap()
+            .expect("release is an event");
+        assert_eq!(event.to, RolloutState::Held);
+        let d = b.cycle(None);
+        b.assert_holds(&d, RolloutState::Held);
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        assert_eq!(d.gate, Gate::Move, "release → press resumes");
+    }
+
+    #[test]
+    fn over_press_holds_and_needs_release_then_press() {
+        let mut b = Bench::running();
+        let d = b.cycle(Some(DeadmanPosition::OverPressed));
+        b.assert_holds(&d, RolloutState::Held);
+        // Coming back from over-press to the middle position is not a press edge.
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        b.assert_holds(&d, RolloutState::Held);
+        b.cycle(Some(DeadmanPosition::Released));
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        assert_eq!(d.gate, Gate::Move);
+    }
+
+    #[test]
+    fn heartbeat_loss_holds_and_resumed_heartbeats_alone_do_not_move() {
+        let mut b = Bench::running();
+        // Heartbeats stop; the cycles go on.
+        let mut held_after = None;
+        for i in 0..40 {
+            let d = b.cycle(None);
+            if d.gate == Gate::Hold {
+                held_after = Some(i);
+                break;
+            }
+        }
+        let held_after = held_after.expect("held");
+        assert!(
+            CYCLE * (held_after + 1) <= Duration::from_millis(150) + CYCLE,
+            "held within one cycle of the timeout"
+        );
+        assert_eq!(b.sup.state().rollout_state(), RolloutState::Held);
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        b.assert_holds(&d, RolloutState::Held);
+        b.cycle(Some(DeadmanPosition::Released));
+        assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+    }
+
+    #[test]
+    fn a_lost_control_connection_holds_and_sequence_numbers_restart() {
+        let mut b = Bench::running();
+        let event = b.cmd(&Command::DeadmanLost).unwrap().expect("event");
+        assert_eq!(event.to, RolloutState::Held);
+        // A new connection starts at seq 1 and must release then press.
+        b.seq = 0;
+        b.cycle(Some(DeadmanPosition::Pressed));
+        assert_eq!(b.sup.state().rollout_state(), RolloutState::Held);
+        b.cycle(Some(DeadmanPosition::Released));
+        assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+    }
+
+    #[test]
+    fn abort_stops_at_once_and_never_resumes() {
+        let mut b = Bench::running();
+        let event = b
+            .cmd(&Command::Abort {
+                by: Role::Operator,
+                reason: "surgeon asked".into(),
+            })
+            .unwrap()
+            .expect("event");
+        assert_eq!(
+            (event.from, event.to),
+            (RolloutState::Running, RolloutState::Aborted)
+        );
+        for position in [DeadmanPosition::Released, DeadmanPosition::Pressed] {
+            let d = b.cycle(Some(position));
+            b.assert_holds(&d, RolloutState::Aborted);
+        }
+        assert!(b.cmd(&Command::Approve { by: Role::Operator }).is_err());
+        assert!(b.cmd(&Command::Start).is_err());
+    }
+
+    #[test]
+    fn the_retract_gate_holds_at_the_boundary_until_approved() {
+        let mut b = Bench::running();
+        b.obs.phase = Some(Phase::Retract);
+        let mut gated = false;
+        for _ in 0..3 {
+            let d = b.cycle(Some(DeadmanPosition::Pressed));
+            if d.state == RolloutState::AwaitingApproval {
+                gated = true;
+                assert_eq!(d.gate, Gate::Hold);
+                assert_eq!(
+                    d.event.map(|e| e.cause),
+                    Some(Cause::PhaseGate {
+                        phase: Phase::Retract
+                    })
+                );
+            } else {
+                assert_eq!(d.gate, Gate::Move, "debounce: not yet");
+            }
+        }
+        assert!(gated, "the third consecutive Retract estimate gates");
+        for _ in 0..10 {
+            let d = b.cycle(Some(DeadmanPosition::Pressed));
+            b.assert_holds(&d, RolloutState::AwaitingApproval);
+        }
+        b.cmd(&Command::Approve { by: Role::Operator }).unwrap();
+        b.cycle(Some(DeadmanPosition::Released));
+        assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+        // Once approved, the same phase does not gate again in this roll-out.
+        for _ in 0..10 {
+            assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+        }
+    }
+
+    #[test]
+    fn a_flickering_phase_estimate_does_not_gate() {
+        let mut b = Bench::running();
+        for i in 0..20 {
+            b.obs.phase = Some(if i % 2 == 0 {
+                Phase::Retract
+            } else {
+                Phase::Hold
+            });
+            assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+        }
+    }
+
+    #[test]
+    fn the_phase_debounce_counts_policy_steps_not_servo_cycles() {
+        let mut b = Bench::running();
+        b.obs.phase = Some(Phase::Retract);
+        assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+        b.obs.fresh_policy_output = false;
+        for _ in 0..10 {
+            assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+        }
+        b.obs.fresh_policy_output = true;
+        assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        assert_eq!(d.state, RolloutState::AwaitingApproval);
+    }
+
+    #[test]
+    fn ungated_phases_pass_without_approval() {
+        let config = SupervisorConfig {
+            approval_phases: [false; NUM_PHASES],
+            ..SupervisorConfig::default()
+        };
+        let mut b = Bench::with(config);
+        b.enter_running();
+        b.obs.phase = Some(Phase::Retract);
+        for _ in 0..10 {
+            assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+        }
+    }
+
+    #[test]
+    fn force_over_the_tissue_limit_holds_until_it_drops_and_a_new_press() {
+        let mut b = Bench::running();
+        b.obs.tool_force_n = Some(3.5);
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        b.assert_holds(&d, RolloutState::Held);
+        b.obs.tool_force_n = Some(f64::NAN);
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        b.assert_holds(&d, RolloutState::Held);
+        b.obs.tool_force_n = Some(1.0);
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        b.assert_holds(&d, RolloutState::Held);
+        b.cycle(Some(DeadmanPosition::Released));
+        assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+    }
+
+    #[test]
+    fn a_policy_step_over_the_limit_holds_that_cycle_and_a_streak_faults() {
+        let mut b = Bench::running();
+        b.obs.policy_step_m = 0.01;
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        assert_eq!(d.gate, Gate::Hold);
+        assert_eq!(d.state, RolloutState::Running, "one refusal is not a fault");
+        b.obs.policy_step_m = 0.001;
+        assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+        b.obs.policy_step_m = f64::NAN;
+        for _ in 0..4 {
+            assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Hold);
+        }
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        b.assert_holds(&d, RolloutState::Faulted);
+    }
+
+    fn assert_fault(mut b: Bench, setup: impl FnOnce(&mut Observations), code: &str) {
+        setup(&mut b.obs);
+        b.now = b.now.after(CYCLE);
+        b.deadman(DeadmanPosition::Pressed);
+        let d = b.sup.tick(&b.obs, b.now);
+        b.assert_holds(&d, RolloutState::Faulted);
+        let event = d.event.expect("the fault is an event");
+        assert_eq!(event.cause.code(), code);
+        // Never auto-resumes, whatever happens next.
+        b.obs = healthy();
+        b.cycle(Some(DeadmanPosition::Released));
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        b.assert_holds(&d, RolloutState::Faulted);
+        assert!(b.cmd(&Command::Approve { by: Role::Operator }).is_err());
+    }
+
+    #[test]
+    fn camera_stall_faults() {
+        let mut b = Bench::running();
+        let stale = b.now;
+        b.now = b.now.after(Duration::from_millis(300));
+        b.deadman(DeadmanPosition::Pressed);
+        b.obs.frame_at = Some(stale);
+        b.obs.policy_at = Some(b.now);
+        let d = b.sup.tick(&b.obs, b.now);
+        b.assert_holds(&d, RolloutState::Faulted);
+        assert_eq!(d.event.unwrap().cause.code(), "camera_stall");
+    }
+
+    #[test]
+    fn inference_stall_faults() {
+        let mut b = Bench::running();
+        let stale = b.now;
+        b.now = b.now.after(Duration::from_millis(600));
+        b.deadman(DeadmanPosition::Pressed);
+        b.obs.frame_at = Some(b.now);
+        b.obs.policy_at = Some(stale);
+        let d = b.sup.tick(&b.obs, b.now);
+        b.assert_holds(&d, RolloutState::Faulted);
+        assert_eq!(d.event.unwrap().cause.code(), "inference_stall");
+    }
+
+    #[test]
+    fn a_non_finite_policy_output_faults() {
+        assert_fault(
+            Bench::running(),
+            |o| o.policy_ok = false,
+            "policy_output_invalid",
+        );
+    }
+
+    #[test]
+    fn rcm_error_over_its_limit_faults() {
+        assert_fault(Bench::running(), |o| o.rcm_error_m = 0.004, "rcm_error");
+        assert_fault(Bench::running(), |o| o.rcm_error_m = f64::NAN, "rcm_error");
+    }
+
+    #[test]
+    fn driver_disconnect_faults() {
+        assert_fault(
+            Bench::running(),
+            |o| o.robot_mode = RobotMode::Disconnected,
+            "driver_disconnected",
+        );
+    }
+
+    #[test]
+    fn protective_and_emergency_stops_fault() {
+        assert_fault(
+            Bench::running(),
+            |o| o.robot_mode = RobotMode::ProtectiveStop,
+            "protective_stop",
+        );
+        assert_fault(
+            Bench::running(),
+            |o| o.robot_mode = RobotMode::EmergencyStop,
+            "emergency_stop",
+        );
+    }
+
+    #[test]
+    fn a_recording_failure_faults() {
+        assert_fault(
+            Bench::running(),
+            |o| o.recording_ok = false,
+            "recording_failed",
+        );
+    }
+
+    #[test]
+    fn a_streak_of_rig_refusals_faults_and_an_accepted_command_resets_it() {
+        let mut b = Bench::running();
+        for _ in 0..4 {
+            b.obs.last_command_refused = true;
+            b.cycle(Some(DeadmanPosition::Pressed));
+        }
+        b.obs.last_command_refused = false;
+        assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+        for _ in 0..4 {
+            b.obs.last_command_refused = true;
+            assert_ne!(
+                b.cycle(Some(DeadmanPosition::Pressed)).state,
+                RolloutState::Faulted,
+                "the streak restarted"
+            );
+        }
+        b.obs.last_command_refused = true;
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        b.assert_holds(&d, RolloutState::Faulted);
+        assert_eq!(d.event.unwrap().cause.code(), "refusal_streak");
+    }
+
+    #[test]
+    fn faults_are_caught_while_awaiting_approval_too() {
+        let mut b = Bench::new();
+        b.cmd(&Command::Start).unwrap();
+        b.obs.robot_mode = RobotMode::ProtectiveStop;
+        let d = b.cycle(Some(DeadmanPosition::Released));
+        b.assert_holds(&d, RolloutState::Faulted);
+    }
+
+    #[test]
+    fn stop_completes_and_holds() {
+        let mut b = Bench::running();
+        let event = b
+            .cmd(&Command::Stop {
+                reason: "done".into(),
+            })
+            .unwrap()
+            .unwrap();
+        assert_eq!(event.to, RolloutState::Completed);
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        b.assert_holds(&d, RolloutState::Completed);
+    }
+
+    #[test]
+    fn every_transition_is_an_event_with_its_states() {
+        let mut b = Bench::new();
+        let started = b.cmd(&Command::Start).unwrap().unwrap();
+        assert_eq!(
+            (started.from, started.to, started.cause.code()),
+            (
+                RolloutState::Idle,
+                RolloutState::AwaitingApproval,
+                "started"
+            )
+        );
+        let approved = b
+            .cmd(&Command::Approve { by: Role::Operator })
+            .unwrap()
+            .unwrap();
+        assert_eq!(
+            (approved.from, approved.to, approved.cause.code()),
+            (
+                RolloutState::AwaitingApproval,
+                RolloutState::Held,
+                "approved"
+            )
+        );
+        let json = serde_json::to_value(&approved).unwrap();
+        assert_eq!(json["cause"], "approved");
+        assert_eq!(json["from"], "awaiting_approval");
+    }
+}

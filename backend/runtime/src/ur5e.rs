@@ -1,0 +1,280 @@
+//! The UR5e rig: a stereo camera, the RTDE driver and the RCM controller, with the set-up's
+//! calibration.
+//!
+//! A move is one RCM step from the last commanded tip (every limit of `RcmController`), streamed
+//! as a joint target with the gripper command; a hold is the driver's stop (the arm holds where it
+//! is; the gripper keeps its state). The camera runs on its own thread in live mode
+//! ([`Rig::take_camera`]); the servo cycle only streams joint targets.
+//!
+//! The calibration directory holds what `surgmoe calibrate` prints: `trocar.json` (the trocar
+//! point) and `hand_eye.json` (the endoscope's pose in the base frame); `setup.json` optionally
+//! sets the tool length, the port axis and the camera-frame workspace.
+
+use std::path::Path;
+use std::time::Duration;
+
+use nalgebra::{Isometry3, Point3, Quaternion, Translation3, Unit, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+use surgmoe_robot::driver::ArmDriver;
+use surgmoe_robot::kinematics::UR5E;
+use surgmoe_robot::rcm::{Aabb, CameraFrame, GrasperTool, RcmController, RcmLimits, RcmSetup};
+use surgmoe_robot::rtde_arm::RtdeArm;
+
+use crate::clock::Stamp;
+use crate::frame::Frame;
+use crate::rig::{Camera, Rig, RigError, RigStatus, ServoOrder, ServoReport};
+
+/// The e-Series servo period over RTDE (500 Hz).
+pub const RTDE_PERIOD: Duration = Duration::from_millis(2);
+
+#[derive(Debug, Clone, Deserialize)]
+struct TrocarFile {
+    point: [f64; 3],
+}
+
+#[derive(Debug, Clone, Deserialize)]
+struct HandEyeFile {
+    translation: [f64; 3],
+    rotation_xyzw: [f64; 4],
+}
+
+/// Optional `setup.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SetupFile {
+    #[serde(default = "default_tool_length")]
+    pub tool_length_m: f64,
+    /// Port axis into the patient, base frame; the shaft's direction at start-up when absent.
+    #[serde(default)]
+    pub port_axis: Option<[f64; 3]>,
+    /// Where the tip may go, camera frame, m.
+    #[serde(default)]
+    pub workspace_camera_min: Option<[f64; 3]>,
+    #[serde(default)]
+    pub workspace_camera_max: Option<[f64; 3]>,
+}
+
+fn default_tool_length() -> f64 {
+    0.35
+}
+
+/// The set-up calibration of a UR5e rig.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Calibration {
+    pub trocar_base: Point3<f64>,
+    pub base_from_camera: Isometry3<f64>,
+    pub tool_length_m: f64,
+    pub port_axis: Option<Unit<Vector3<f64>>>,
+    pub workspace_camera: Aabb,
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, RigError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| RigError::Calibration(format!("cannot read {}: {e}", path.display())))?;
+    serde_json::from_str(&text)
+        .map_err(|e| RigError::Calibration(format!("{} is not valid: {e}", path.display())))
+}
+
+impl Calibration {
+    /// Reads `DIR/trocar.json`, `DIR/hand_eye.json` and the optional `DIR/setup.json`.
+    pub fn load(dir: &Path) -> Result<Calibration, RigError> {
+        let trocar: TrocarFile = read_json(&dir.join("trocar.json"))?;
+        let hand_eye: HandEyeFile = read_json(&dir.join("hand_eye.json"))?;
+        let setup_path = dir.join("setup.json");
+        let setup: SetupFile = if setup_path.exists() {
+            read_json(&setup_path)?
+        } else {
+            SetupFile {
+                tool_length_m: default_tool_length(),
+                port_axis: None,
+                workspace_camera_min: None,
+                workspace_camera_max: None,
+            }
+        };
+        let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+        if !finite(&trocar.point)
+            || !finite(&hand_eye.translation)
+            || !finite(&hand_eye.rotation_xyzw)
+            || !setup.tool_length_m.is_finite()
+            || setup.tool_length_m <= 0.0
+        {
+            return Err(RigError::Calibration(format!(
+                "{} holds a non-finite or non-positive value",
+                dir.display()
+            )));
+        }
+        let [x, y, z, w] = hand_eye.rotation_xyzw;
+        let q = Quaternion::new(w, x, y, z);
+        if (q.norm() - 1.0).abs() > 1e-3 {
+            return Err(RigError::Calibration(format!(
+                "hand_eye.json rotation_xyzw has norm {:.4}, not a unit quaternion",
+                q.norm()
+            )));
+        }
+        let port_axis =
+            match setup.port_axis {
+                Some(a) => Some(Unit::try_new(Vector3::from(a), 1e-9).ok_or_else(|| {
+                    RigError::Calibration("setup.json port_axis is zero".to_owned())
+                })?),
+                None => None,
+            };
+        let reference = RcmSetup::reference().limits.workspace_camera;
+        Ok(Calibration {
+            trocar_base: Point3::from(trocar.point),
+            base_from_camera: Isometry3::from_parts(
+                Translation3::from(Vector3::from(hand_eye.translation)),
+                UnitQuaternion::from_quaternion(q),
+            ),
+            tool_length_m: setup.tool_length_m,
+            port_axis,
+            workspace_camera: Aabb {
+                min: setup
+                    .workspace_camera_min
+                    .map_or(reference.min, Vector3::from),
+                max: setup
+                    .workspace_camera_max
+                    .map_or(reference.max, Vector3::from),
+            },
+        })
+    }
+
+    /// The RCM set-up for the arm at `joints` (the port axis defaults to the current shaft).
+    pub fn setup(&self, joints: &[f64; 6]) -> RcmSetup {
+        let tool = GrasperTool::straight(self.tool_length_m);
+        let shaft = tool.tip_pose(&UR5E.forward(joints)).rotation * Vector3::z_axis();
+        RcmSetup {
+            arm: UR5E,
+            tool,
+            trocar_base: self.trocar_base,
+            camera: CameraFrame {
+                base_from_camera: self.base_from_camera,
+            },
+            limits: RcmLimits::new(self.port_axis.unwrap_or(shaft), self.workspace_camera),
+        }
+    }
+}
+
+/// The UR5e as a rig.
+#[derive(Debug)]
+pub struct Ur5eRig {
+    arm: RtdeArm,
+    controller: RcmController,
+    camera: Option<Box<dyn Camera>>,
+    gripper_closed: bool,
+}
+
+impl Ur5eRig {
+    /// Builds the rig on a connected, started driver: the RCM controller locks the IK branch of
+    /// the arm's current joints, which must already put the shaft through the trocar.
+    pub fn new(
+        arm: RtdeArm,
+        calibration: &Calibration,
+        camera: Box<dyn Camera>,
+    ) -> Result<Ur5eRig, RigError> {
+        let state = arm.state();
+        let setup = calibration.setup(&state.joints);
+        let controller = RcmController::new(setup, &state.joints)
+            .map_err(|e| RigError::Calibration(format!("the arm's start pose: {e}")))?;
+        Ok(Ur5eRig {
+            gripper_closed: state.gripper_closed,
+            arm,
+            controller,
+            camera: Some(camera),
+        })
+    }
+
+    pub fn arm(&self) -> &RtdeArm {
+        &self.arm
+    }
+}
+
+impl Rig for Ur5eRig {
+    fn servo_period(&self) -> Duration {
+        RTDE_PERIOD
+    }
+
+    fn status(&self) -> RigStatus {
+        let state = self.arm.state();
+        let setup = self.controller.setup();
+        let tip = setup.tool.tip_pose(&state.flange_base);
+        let tip_camera = setup
+            .camera
+            .point_to_camera(&Point3::from(tip.translation.vector));
+        let q = setup.camera.base_from_camera.rotation.inverse() * tip.rotation;
+        RigStatus {
+            mode: state.mode,
+            joints: state.joints,
+            tip_camera_m: tip_camera.coords.into(),
+            tip_orientation_xyzw: [q.i, q.j, q.k, q.w],
+            gripper_closed: state.gripper_closed,
+            rcm_error_m: setup.rcm_error_m(&state.joints),
+            // The force signal arrives with the robot-safety issue (I).
+            tool_force_n: None,
+        }
+    }
+
+    fn servo(&mut self, order: ServoOrder) -> ServoReport {
+        match order {
+            ServoOrder::Hold => {
+                self.arm.stop();
+                ServoReport::default()
+            }
+            ServoOrder::Move {
+                delta_camera_m,
+                close,
+            } => {
+                let joints = self.arm.state().joints;
+                let command = match self.controller.step_camera_delta(
+                    &Vector3::from(delta_camera_m),
+                    0.0,
+                    &joints,
+                    RTDE_PERIOD.as_secs_f64(),
+                ) {
+                    Ok(c) => c,
+                    Err(error) => {
+                        self.arm.stop();
+                        return ServoReport {
+                            refused: Some(error.to_string()),
+                        };
+                    }
+                };
+                if let Err(error) = self.arm.servo(&command.joints) {
+                    self.arm.stop();
+                    return ServoReport {
+                        refused: Some(error.to_string()),
+                    };
+                }
+                if close != self.gripper_closed {
+                    if let Err(error) = self.arm.set_gripper(close) {
+                        return ServoReport {
+                            refused: Some(error.to_string()),
+                        };
+                    }
+                    self.gripper_closed = close;
+                }
+                ServoReport::default()
+            }
+        }
+    }
+
+    fn capture(&mut self, index: u64, at: Stamp) -> Result<Option<Frame>, RigError> {
+        // Headless use: poll the camera in the loop (live mode takes it to its own thread).
+        match &mut self.camera {
+            Some(camera) => {
+                let now = move || at;
+                camera
+                    .next_frame(Duration::ZERO, &now)
+                    .map(|f| f.map(|frame| Frame { index, ..frame }))
+            }
+            None => Ok(None),
+        }
+    }
+
+    fn take_camera(&mut self) -> Option<Box<dyn Camera>> {
+        self.camera.take()
+    }
+
+    fn shutdown(&mut self) {
+        self.arm.stop();
+    }
+}

@@ -1,0 +1,204 @@
+//! The real loop on the phantom, headless: a tiny checkpoint drives the arm through the RCM
+//! controller and the supervisor, and every fault the phantom can produce for real reaches the
+//! safe state within its bound.
+#![allow(clippy::unwrap_used, reason = "test set-up fails the test")]
+
+mod common;
+
+use common::{Headless, phantom, tiny_stage};
+use nalgebra::Vector3;
+use surgmoe_robot::rcm::RcmController;
+use surgmoe_runtime::eval::TrialRunner;
+use surgmoe_runtime::policy::PolicySource;
+use surgmoe_runtime::rig::{Rig as _, ServoOrder};
+use surgmoe_runtime::supervisor::{DeadmanPosition, Gate, SupervisorConfig};
+use surgmoe_shared::rest::RolloutState;
+use surgmoe_sim::scene::Condition;
+
+const PRESSED: Option<DeadmanPosition> = Some(DeadmanPosition::Pressed);
+
+fn tip(h: &Headless) -> Vector3<f64> {
+    Vector3::from(h.rig.status().tip_camera_m)
+}
+
+#[test]
+fn a_tiny_checkpoint_drives_the_phantom_arm_only_when_approved_and_pressed() {
+    // Zero std: every action is exactly the mean, 0.5 mm along camera x per frame.
+    let mut h = Headless::new(
+        phantom(),
+        tiny_stage([0.0005, 0.0, 0.0], [0.0; 3]),
+        SupervisorConfig::default(),
+    );
+    let start = h.joints();
+    for _ in 0..10 {
+        let report = h.cycle(PRESSED);
+        assert_eq!(report.decision.gate, Gate::Hold);
+        assert_eq!(report.order, ServoOrder::Hold);
+    }
+    assert_eq!(h.joints(), start, "nothing moved before approval");
+    h.approve();
+    for _ in 0..5 {
+        h.cycle(PRESSED);
+    }
+    assert_eq!(h.joints(), start, "approved, but no press edge yet");
+    let before = tip(&h);
+    h.cycle(Some(DeadmanPosition::Released));
+    for _ in 0..20 {
+        let report = h.cycle(PRESSED);
+        assert_eq!(report.decision.gate, Gate::Move, "{report:?}");
+        assert!(report.refused.is_none(), "{report:?}");
+    }
+    let moved = tip(&h) - before;
+    assert!(
+        (moved.x - 0.010).abs() < 0.001 && moved.yz().norm() < 0.001,
+        "20 frames of 0.5 mm along x: moved {moved:?}"
+    );
+    // Releasing holds on that very cycle, and the arm stays put.
+    let report = h.cycle(Some(DeadmanPosition::Released));
+    assert_eq!(report.order, ServoOrder::Hold);
+    let held = h.joints();
+    for _ in 0..10 {
+        h.cycle(Some(DeadmanPosition::Released));
+    }
+    let drift: f64 = h
+        .joints()
+        .iter()
+        .zip(held)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(drift < 1e-4, "held still: {drift} rad");
+}
+
+#[test]
+fn a_protective_stop_faults_within_one_cycle_and_nothing_moves_after() {
+    let mut h = Headless::new(
+        phantom(),
+        tiny_stage([0.0005, 0.0, 0.0], [0.0; 3]),
+        SupervisorConfig::default(),
+    );
+    h.enter_running();
+    assert_eq!(h.cycle(PRESSED).decision.gate, Gate::Move);
+    h.rig.world_mut().robot.arm.inject_protective_stop();
+    let report = h.cycle(PRESSED);
+    assert_eq!(report.decision.state, RolloutState::Faulted);
+    assert_eq!(report.order, ServoOrder::Hold);
+    assert_eq!(
+        report.decision.event.unwrap().cause.code(),
+        "protective_stop"
+    );
+    // Even after the stop clears, the roll-out never resumes.
+    h.rig.world_mut().robot.arm.reset_protective_stop();
+    let joints = h.joints();
+    h.cycle(Some(DeadmanPosition::Released));
+    for _ in 0..5 {
+        assert_eq!(h.cycle(PRESSED).order, ServoOrder::Hold);
+    }
+    assert_eq!(h.joints(), joints);
+}
+
+#[test]
+fn a_shifted_trocar_is_an_rcm_error_fault() {
+    let config = SupervisorConfig {
+        max_rcm_error_m: 0.001,
+        ..SupervisorConfig::default()
+    };
+    let mut h = Headless::new(phantom(), tiny_stage([0.0; 3], [0.0; 3]), config);
+    h.enter_running();
+    assert_eq!(h.cycle(PRESSED).decision.gate, Gate::Move);
+    // The port slipped 1.5 mm: the measured shaft now misses the trocar by that much.
+    let joints = h.joints();
+    let mut setup = *h.rig.world_mut().robot.controller.setup();
+    setup.trocar_base.x += 0.0015;
+    h.rig.world_mut().robot.controller = RcmController::new(setup, &joints).unwrap();
+    let report = h.cycle(PRESSED);
+    assert_eq!(report.decision.state, RolloutState::Faulted);
+    assert_eq!(report.decision.event.unwrap().cause.code(), "rcm_error");
+}
+
+#[test]
+fn a_streak_of_rcm_refusals_faults() {
+    // 2.5 mm per frame straight along the camera's z: within the output limit, but the RCM
+    // controller refuses it (tip speed 75 mm/s > 50 mm/s), so nothing moves and the streak faults.
+    let mut h = Headless::new(
+        phantom(),
+        tiny_stage([0.0, 0.0, 0.0025], [0.0; 3]),
+        SupervisorConfig::default(),
+    );
+    h.enter_running();
+    let joints = h.joints();
+    let mut faulted_at = None;
+    for i in 0..10 {
+        let report = h.cycle(PRESSED);
+        if report.decision.state == RolloutState::Faulted {
+            faulted_at = Some(i);
+            assert_eq!(
+                report.decision.event.unwrap().cause.code(),
+                "refusal_streak"
+            );
+            break;
+        }
+        assert!(report.refused.is_some(), "{report:?}");
+    }
+    assert_eq!(
+        faulted_at,
+        Some(5),
+        "the fifth refusal in a row faults at the next cycle"
+    );
+    assert_eq!(h.joints(), joints, "refused moves never moved the arm");
+}
+
+#[test]
+fn a_policy_step_beyond_the_output_limit_never_reaches_the_arm() {
+    let mut h = Headless::new(
+        phantom(),
+        tiny_stage([0.0, 0.004, 0.0], [0.0; 3]),
+        SupervisorConfig::default(),
+    );
+    h.enter_running();
+    let joints = h.joints();
+    for _ in 0..4 {
+        let report = h.cycle(PRESSED);
+        assert_eq!(report.order, ServoOrder::Hold);
+        assert_eq!(report.decision.state, RolloutState::Running);
+    }
+    assert_eq!(h.cycle(PRESSED).decision.state, RolloutState::Faulted);
+    assert_eq!(h.joints(), joints);
+}
+
+#[test]
+fn a_checkpoint_that_overflows_to_infinity_faults_and_never_moves() {
+    // The normaliser turns every positive output into +inf: `Policy::predict` refuses it.
+    let mut h = Headless::new(
+        phantom(),
+        tiny_stage([f32::MAX; 3], [f32::MAX; 3]),
+        SupervisorConfig::default(),
+    );
+    let joints = h.joints();
+    let report = h.cycle(PRESSED);
+    assert_eq!(report.decision.state, RolloutState::Faulted);
+    assert_eq!(
+        report.decision.event.unwrap().cause.code(),
+        "policy_output_invalid"
+    );
+    assert_eq!(h.joints(), joints);
+}
+
+#[test]
+fn headless_trials_are_deterministic() {
+    let dir = tempfile::tempdir().unwrap();
+    let checkpoint = dir.path().join("tiny");
+    common::save_tiny_checkpoint(&checkpoint, [0.0002, 0.0, -0.0002], [0.0003; 3]);
+    let source = PolicySource::Checkpoint(checkpoint);
+    let mut a = TrialRunner::new(&source, SupervisorConfig::default()).unwrap();
+    let mut b = TrialRunner::new(&source, SupervisorConfig::default()).unwrap();
+    let mut first = a.run(Condition::Id, 3, 1).unwrap();
+    // The same runner again (renderer and model reused) and a fresh one agree.
+    let mut again = a.run(Condition::Id, 3, 1).unwrap();
+    let mut fresh = b.run(Condition::Id, 3, 1).unwrap();
+    for r in [&mut first, &mut again, &mut fresh] {
+        r.inference_hz = 0.0;
+    }
+    assert_eq!(first, again);
+    assert_eq!(first, fresh);
+    assert!(first.frames > 10, "{first:?}");
+}
