@@ -4,13 +4,16 @@
 //! ```text
 //! camera (phantom: rendered in the servo cycle; UR5e: its own thread) ─watch<Frame>─▶ policy thread
 //! policy thread ─watch<PolicyOutput>─▶ servo thread (rig rate) ─watch<Snapshot>, broadcast<Event>─▶ server
-//! server ─mpsc<Request> (bounded; drained with try_recv at the top of each cycle)─▶ servo thread
+//! server ─sync_channel<Request> (bounded, try_send)─▶ servo thread (drained at the top of each
+//!        cycle, and listened to while it waits for the next one)
 //! ```
 //!
 //! A slow policy never builds a backlog: it always takes the newest frame, and the servo always
 //! takes the newest output. Servo deadlines are absolute (last + period); the lateness of every
 //! cycle goes into a fixed-bucket histogram in the snapshot, and a cycle that starts more than one
-//! period late is a missed deadline. The servo thread does not log, and waits only in its sleep.
+//! period late is a missed deadline. Between cycles the servo thread waits on its request queue,
+//! so a release, an abort or a lost connection stops the arm as it arrives ([`Rig::hold_now`]),
+//! and the next cycle holds as well. The servo thread does not log.
 
 use std::io::Write as _;
 use std::path::PathBuf;
@@ -20,9 +23,11 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
+use std::sync::mpsc::{SyncSender, TrySendError};
 use surgmoe_shared::message::DeadmanStatus;
 use surgmoe_shared::rest::RolloutState;
-use tokio::sync::{broadcast, mpsc, oneshot, watch};
+
+use tokio::sync::{broadcast, oneshot, watch};
 
 use crate::clock::{MonotonicClock, Stamp};
 use crate::engine::{ServoStage, ServoStats};
@@ -91,6 +96,8 @@ pub struct Snapshot {
     pub output: Option<PolicyOutput>,
     /// Roll-outs started on this runtime (the current one included).
     pub rollout_number: u64,
+    /// When the last stop ordered between cycles (a release, an abort) reached the rig.
+    pub last_stop_at: Option<Stamp>,
 }
 
 /// `DeadmanStatus` without the allocation-free-unfriendly parts (it is all `Copy`).
@@ -128,6 +135,59 @@ pub enum Request {
     },
     /// The recorder's health (a write failure faults the roll-out).
     RecordingOk(bool),
+}
+
+/// What the servo thread owns besides its loop variables.
+struct ServoThread {
+    rig: Box<dyn Rig>,
+    servo: ServoStage,
+    events: broadcast::Sender<SupervisorEvent>,
+    policy_generation: Arc<AtomicU64>,
+    policy_period: Duration,
+    rollout_number: u64,
+    /// When a stop last reached the rig outside the cycle (release, abort, heartbeat loss).
+    last_stop_at: Option<Stamp>,
+}
+
+impl ServoThread {
+    fn handle(&mut self, request: Request, now: Stamp, clock: MonotonicClock) {
+        match request {
+            Request::Command { command, reply } => {
+                let result = self.servo.command(&command, now);
+                if let Ok(Some(event)) = &result {
+                    if event.from == RolloutState::Running && event.to != RolloutState::Running {
+                        // The arm stops now; the next cycle holds as well.
+                        self.rig.hold_now();
+                        self.last_stop_at = Some(clock.now());
+                    }
+                    let _ = self.events.send(event.clone());
+                }
+                if let Some(reply) = reply {
+                    let _ = reply.send(result);
+                }
+            }
+            Request::NewRollout { reply } => {
+                let state = self.servo.state();
+                let result = if state.is_terminal() || state == State::Idle {
+                    self.servo =
+                        ServoStage::new(*self.servo.supervisor().config(), self.policy_period, now);
+                    self.policy_generation.fetch_add(1, Ordering::Release);
+                    self.rollout_number += 1;
+                    Ok(())
+                } else {
+                    Err(Refusal::InvalidState {
+                        state: state.rollout_state(),
+                        action: "start a new roll-out",
+                        needed: "the current one to have ended",
+                    })
+                };
+                if let Some(reply) = reply {
+                    let _ = reply.send(result);
+                }
+            }
+            Request::RecordingOk(ok) => self.servo.set_recording_ok(ok),
+        }
+    }
 }
 
 /// Why the live runtime could not start.
@@ -171,7 +231,7 @@ const RECORD_QUEUE: usize = 4096;
 fn recorder_loop(
     path: &std::path::Path,
     records: &std::sync::mpsc::Receiver<CycleRecord>,
-    requests: &mpsc::Sender<Request>,
+    requests: &SyncSender<Request>,
 ) {
     let fail = |error: &dyn std::fmt::Display| {
         tracing::error!(path = %path.display(), %error, "the recorder cannot write; faulting the roll-out");
@@ -180,11 +240,11 @@ fn recorder_loop(
         loop {
             match requests.try_send(message) {
                 Ok(()) => break,
-                Err(mpsc::error::TrySendError::Full(m)) => {
+                Err(TrySendError::Full(m)) => {
                     message = m;
                     std::thread::sleep(Duration::from_millis(1));
                 }
-                Err(mpsc::error::TrySendError::Closed(_)) => break,
+                Err(TrySendError::Disconnected(_)) => break,
             }
         }
     };
@@ -197,20 +257,21 @@ fn recorder_loop(
         Err(e) => return fail(&e),
     };
     let mut out = std::io::BufWriter::new(file);
-    let mut since_flush = 0;
-    while let Ok(record) = records.recv() {
-        let written = serde_json::to_writer(&mut out, &record)
+    let mut write = |record: &CycleRecord, out: &mut std::io::BufWriter<std::fs::File>| {
+        serde_json::to_writer(&mut *out, record)
             .map_err(std::io::Error::from)
-            .and_then(|()| out.write_all(b"\n"));
-        since_flush += 1;
-        // Flushed often enough that a full disk shows within a fraction of a second.
-        let flushed = if since_flush >= 64 {
-            since_flush = 0;
-            out.flush()
-        } else {
-            Ok(())
-        };
-        if let Err(error) = written.and(flushed) {
+            .and_then(|()| out.write_all(b"\n"))
+    };
+    while let Ok(record) = records.recv() {
+        // Everything queued is written, then flushed: a full disk shows within a cycle or two.
+        let mut result = write(&record, &mut out);
+        while result.is_ok() {
+            match records.try_recv() {
+                Ok(more) => result = write(&more, &mut out),
+                Err(_) => break,
+            }
+        }
+        if let Err(error) = result.and_then(|()| out.flush()) {
             return fail(&error);
         }
     }
@@ -222,7 +283,7 @@ fn recorder_loop(
 /// The running loop; dropping it stops and joins its threads (the arm holds).
 #[derive(Debug)]
 pub struct LiveRuntime {
-    requests: mpsc::Sender<Request>,
+    requests: SyncSender<Request>,
     snapshots: watch::Receiver<Snapshot>,
     frames: watch::Receiver<Option<Arc<Frame>>>,
     outputs: watch::Receiver<Option<PolicyOutput>>,
@@ -246,12 +307,12 @@ impl LiveRuntime {
         let clock = MonotonicClock::start();
         let stop = Arc::new(AtomicBool::new(false));
         let policy_generation = Arc::new(AtomicU64::new(0));
-        let (requests_tx, mut requests_rx) = mpsc::channel(REQUEST_QUEUE);
+        let (requests_tx, requests_rx) = std::sync::mpsc::sync_channel(REQUEST_QUEUE);
         let (frames_tx, frames_rx) = watch::channel::<Option<Arc<Frame>>>(None);
         let (outputs_tx, outputs_rx) = watch::channel::<Option<PolicyOutput>>(None);
         let (events_tx, _) = broadcast::channel(256);
         let now = clock.now();
-        let mut servo = ServoStage::new(options.supervisor, options.policy_period, now);
+        let servo = ServoStage::new(options.supervisor, options.policy_period, now);
         let policy_period = options.policy_period;
         let initial = Snapshot {
             at: now,
@@ -267,6 +328,7 @@ impl LiveRuntime {
             frame_index: None,
             output: None,
             rollout_number: 1,
+            last_stop_at: None,
         };
         let (snapshots_tx, snapshots_rx) = watch::channel(initial);
         let mut threads = Vec::new();
@@ -317,11 +379,19 @@ impl LiveRuntime {
             let mut outputs = outputs_rx.clone();
             let frames = frames_rx.clone();
             threads.push(spawn("surgmoe-servo", move || {
-                let period = rig.servo_period();
+                let mut thread = ServoThread {
+                    rig,
+                    servo,
+                    events,
+                    policy_generation,
+                    policy_period,
+                    rollout_number: 1,
+                    last_stop_at: None,
+                };
+                let period = thread.rig.servo_period();
                 let mut jitter = JitterHistogram::default();
                 let mut deadline = Instant::now();
                 let mut cycle = 0u64;
-                let mut rollout_number = 1u64;
                 let mut frame_at: Option<Stamp> = None;
                 let mut frame_index: Option<u64> = None;
                 while !stop.load(Ordering::Relaxed) {
@@ -329,53 +399,23 @@ impl LiveRuntime {
                     jitter.record(started.saturating_duration_since(deadline), period);
                     let now = clock.stamp(started);
                     while let Ok(request) = requests_rx.try_recv() {
-                        match request {
-                            Request::Command { command, reply } => {
-                                let result = servo.command(&command, now);
-                                if let Ok(Some(event)) = &result {
-                                    let _ = events.send(event.clone());
-                                }
-                                if let Some(reply) = reply {
-                                    let _ = reply.send(result);
-                                }
-                            }
-                            Request::NewRollout { reply } => {
-                                let state = servo.state();
-                                let result = if state.is_terminal() || state == State::Idle {
-                                    servo = ServoStage::new(
-                                        *servo.supervisor().config(),
-                                        policy_period,
-                                        now,
-                                    );
-                                    policy_generation.fetch_add(1, Ordering::Release);
-                                    rollout_number += 1;
-                                    Ok(())
-                                } else {
-                                    Err(Refusal::InvalidState {
-                                        state: state.rollout_state(),
-                                        action: "start a new roll-out",
-                                        needed: "the current one to have ended",
-                                    })
-                                };
-                                if let Some(reply) = reply {
-                                    let _ = reply.send(result);
-                                }
-                            }
-                            Request::RecordingOk(ok) => servo.set_recording_ok(ok),
-                        }
+                        thread.handle(request, now, clock);
                     }
                     let latest = *outputs.borrow_and_update();
                     if let Some(frame) = frames.borrow().as_ref() {
                         frame_at = Some(frame.at);
                         frame_index = Some(frame.index);
                     }
-                    let report = servo.cycle(rig.as_mut(), latest.as_ref(), frame_at, now);
+                    let report =
+                        thread
+                            .servo
+                            .cycle(thread.rig.as_mut(), latest.as_ref(), frame_at, now);
                     if let Some(event) = &report.decision.event {
-                        let _ = events.send(event.clone());
+                        let _ = thread.events.send(event.clone());
                     }
                     // The phantom's camera is part of its cycle: render the world it just stepped.
                     let index = frame_index.map_or(0, |i| i + 1);
-                    if let Ok(Some(frame)) = rig.capture(index, clock.now()) {
+                    if let Ok(Some(frame)) = thread.rig.capture(index, clock.now()) {
                         frame_at = Some(frame.at);
                         frame_index = Some(frame.index);
                         frames_tx.send_replace(Some(Arc::new(frame)));
@@ -400,28 +440,45 @@ impl LiveRuntime {
                     snapshots_tx.send_replace(Snapshot {
                         at: now,
                         cycle,
-                        state: servo.state(),
+                        state: thread.servo.state(),
                         rollout: report.decision.state,
                         gate: report.decision.gate,
                         order: report.order,
                         status: report.status,
-                        deadman: servo.supervisor().deadman_status(now).into(),
-                        stats: servo.stats(),
+                        deadman: thread.servo.supervisor().deadman_status(now).into(),
+                        stats: thread.servo.stats(),
                         jitter,
                         frame_index,
                         output: latest,
-                        rollout_number,
+                        rollout_number: thread.rollout_number,
+                        last_stop_at: thread.last_stop_at,
                     });
                     deadline += period;
-                    let after = Instant::now();
-                    if deadline > after {
-                        std::thread::sleep(deadline - after);
-                    } else if after - deadline > period * 4 {
-                        // Far behind (the machine stalled): start afresh rather than burst.
-                        deadline = after;
+                    // The wait for the next cycle listens for requests: a release, an abort or a
+                    // fault reaches the rig at once, not at the next cycle.
+                    loop {
+                        let after = Instant::now();
+                        if deadline <= after {
+                            if after - deadline > period * 4 {
+                                // Far behind (the machine stalled): start afresh, no burst.
+                                deadline = after;
+                            }
+                            break;
+                        }
+                        match requests_rx.recv_timeout(deadline - after) {
+                            Ok(request) => {
+                                let at = clock.now();
+                                thread.handle(request, at, clock);
+                            }
+                            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => break,
+                            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                                std::thread::sleep(deadline - after);
+                                break;
+                            }
+                        }
                     }
                 }
-                rig.shutdown();
+                thread.rig.shutdown();
                 // Dropping the record sender ends the recorder after it has written everything.
                 drop(records);
             })?);
@@ -443,7 +500,7 @@ impl LiveRuntime {
     }
 
     /// The request queue (bounded: `try_send` and answer "busy" when it is full).
-    pub fn requests(&self) -> mpsc::Sender<Request> {
+    pub fn requests(&self) -> SyncSender<Request> {
         self.requests.clone()
     }
 
@@ -461,6 +518,19 @@ impl LiveRuntime {
 
     pub fn events(&self) -> broadcast::Receiver<SupervisorEvent> {
         self.events.subscribe()
+    }
+
+    /// Sends a command without waiting for its answer (heartbeats); `Busy` when the queue is full.
+    pub fn send(&self, command: Command) -> Result<(), CommandError> {
+        self.requests
+            .try_send(Request::Command {
+                command,
+                reply: None,
+            })
+            .map_err(|e| match e {
+                TrySendError::Full(_) => CommandError::Busy,
+                TrySendError::Disconnected(_) => CommandError::Stopped,
+            })
     }
 
     /// Sends a command and waits for its answer (blocking; for tests, benches and the CLI).

@@ -99,6 +99,10 @@ impl Rig for PhantomRig {
         }
     }
 
+    fn hold_now(&mut self) {
+        self.world.robot.arm.stop();
+    }
+
     fn capture(&mut self, index: u64, at: Stamp) -> Result<Option<Frame>, RigError> {
         let (left, right) = match &mut self.renderer {
             Some(renderer) => {

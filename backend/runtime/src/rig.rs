@@ -84,6 +84,9 @@ pub trait Rig: Send {
     fn status(&self) -> RigStatus;
     /// One servo cycle.
     fn servo(&mut self, order: ServoOrder) -> ServoReport;
+    /// Stops the arm at once, between cycles, without advancing anything (a release or an
+    /// abort arriving mid-period). Never fails: a stop must always be possible.
+    fn hold_now(&mut self);
     /// The frame of this cycle when the camera is part of the loop (the phantom renders the
     /// world it just stepped); `None` when frames come from a [`Camera`] thread.
     fn capture(&mut self, index: u64, at: Stamp) -> Result<Option<Frame>, RigError>;

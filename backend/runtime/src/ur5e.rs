@@ -257,6 +257,10 @@ impl Rig for Ur5eRig {
         }
     }
 
+    fn hold_now(&mut self) {
+        self.arm.stop();
+    }
+
     fn capture(&mut self, index: u64, at: Stamp) -> Result<Option<Frame>, RigError> {
         // Headless use: poll the camera in the loop (live mode takes it to its own thread).
         match &mut self.camera {

@@ -1,0 +1,476 @@
+//! The live loop on its threads: the phantom rig paced by the wall clock, and the UR5e rig over
+//! real RTDE sockets against the controller emulator, with GStreamer (`videotestsrc`) and replayed
+//! cameras. Bounds are asserted in servo cycles where the rule is about cycles; wall-clock waits
+//! are generous and say what they waited for.
+#![allow(clippy::unwrap_used, reason = "test set-up fails the test")]
+
+mod common;
+
+use std::net::SocketAddr;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use common::{phantom, tiny_policy, tiny_stage};
+use surgmoe_models::dataset::{DatasetWriter, FrameRecord};
+use surgmoe_robot::driver::ArmDriver as _;
+use surgmoe_robot::rcm::RcmSetup;
+use surgmoe_robot::rtde_arm::RtdeArm;
+use surgmoe_robot::urscript::ServoParameters;
+use surgmoe_robot::ursim::{UrSim, UrSimConfig};
+use surgmoe_runtime::capture::{GstCamera, StereoLayout};
+use surgmoe_runtime::live::{LiveOptions, LiveRuntime, Snapshot};
+use surgmoe_runtime::phantom::frame_period;
+use surgmoe_runtime::policy::PolicyStage;
+use surgmoe_runtime::replay::ReplayCamera;
+use surgmoe_runtime::rig::{Camera, ServoOrder};
+use surgmoe_runtime::supervisor::{Command, DeadmanPosition, Gate, SupervisorConfig};
+use surgmoe_runtime::ur5e::{Calibration, Ur5eRig};
+use surgmoe_shared::message::Role;
+use surgmoe_shared::rest::RolloutState;
+
+const WAIT: Duration = Duration::from_secs(10);
+
+fn options(supervisor: SupervisorConfig) -> LiveOptions {
+    LiveOptions {
+        supervisor,
+        policy_period: frame_period(),
+        record_to: None,
+    }
+}
+
+/// Waits (bounded) for a snapshot that satisfies `condition`.
+fn wait_for(runtime: &LiveRuntime, what: &str, condition: impl Fn(&Snapshot) -> bool) -> Snapshot {
+    let mut snapshots = runtime.snapshots();
+    let started = Instant::now();
+    loop {
+        let snapshot = *snapshots.borrow_and_update();
+        if condition(&snapshot) {
+            return snapshot;
+        }
+        assert!(
+            started.elapsed() < WAIT,
+            "timed out after {WAIT:?} waiting for {what}; last snapshot: {snapshot:?}"
+        );
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+/// An operator: heartbeats every 30 ms in the position the test sets, on its own thread.
+struct Operator {
+    position: std::sync::Arc<std::sync::Mutex<Option<DeadmanPosition>>>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Operator {
+    fn start(runtime: &LiveRuntime) -> Operator {
+        let position = std::sync::Arc::new(std::sync::Mutex::new(Some(DeadmanPosition::Released)));
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let requests = runtime.requests();
+        let thread = {
+            let (position, stop) = (position.clone(), stop.clone());
+            std::thread::spawn(move || {
+                let mut seq = 0;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    let current = *position.lock().unwrap();
+                    if let Some(p) = current {
+                        seq += 1;
+                        let _ = requests.try_send(surgmoe_runtime::live::Request::Command {
+                            command: Command::Deadman { seq, position: p },
+                            reply: None,
+                        });
+                    }
+                    std::thread::sleep(Duration::from_millis(30));
+                }
+            })
+        };
+        Operator {
+            position,
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    /// `None` stops the heartbeats (a frozen browser tab).
+    fn set(&self, position: Option<DeadmanPosition>) {
+        *self.position.lock().unwrap() = position;
+        // Two heartbeat periods, so the servo has seen it.
+        std::thread::sleep(Duration::from_millis(70));
+    }
+}
+
+impl Drop for Operator {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+fn start_and_approve(runtime: &LiveRuntime, operator: &Operator) {
+    runtime.command_blocking(Command::Start).unwrap();
+    operator.set(Some(DeadmanPosition::Released));
+    runtime
+        .command_blocking(Command::Approve { by: Role::Operator })
+        .unwrap();
+    operator.set(Some(DeadmanPosition::Released));
+    operator.set(Some(DeadmanPosition::Pressed));
+}
+
+#[test]
+fn live_phantom_moves_when_pressed_and_a_release_stops_the_arm_before_the_next_cycle() {
+    let rig = Box::new(phantom());
+    let runtime = LiveRuntime::start(
+        rig,
+        tiny_stage([0.0005, 0.0, 0.0], [0.0; 3]),
+        &options(SupervisorConfig::default()),
+    )
+    .unwrap();
+    let operator = Operator::start(&runtime);
+    start_and_approve(&runtime, &operator);
+    let moving = wait_for(&runtime, "motion", |s| s.gate == Gate::Move);
+    let start_tip = moving.status.tip_camera_m[0];
+    wait_for(&runtime, "10 mm of travel", |s| {
+        s.status.tip_camera_m[0] - start_tip > 0.01
+    });
+    // Release between two cycles: the stop reaches the arm as the release arrives, before the
+    // next cycle starts, and that cycle holds.
+    *operator.position.lock().unwrap() = Some(DeadmanPosition::Released);
+    let before = runtime.clock().now();
+    runtime
+        .command_blocking(Command::Deadman {
+            seq: 1_000_000,
+            position: DeadmanPosition::Released,
+        })
+        .unwrap();
+    let stop_at = wait_for(&runtime, "the stop", |s| {
+        s.last_stop_at.is_some_and(|t| t >= before)
+    })
+    .last_stop_at
+    .unwrap();
+    let next = wait_for(&runtime, "the next cycle", |s| s.at > stop_at);
+    assert_eq!(next.order, ServoOrder::Hold);
+    assert_eq!(next.rollout, RolloutState::Held);
+    assert!(
+        stop_at.since(before) < frame_period(),
+        "the stop reached the rig {:?} after the release (one cycle is {:?})",
+        stop_at.since(before),
+        frame_period()
+    );
+    let held = next.status.joints;
+    std::thread::sleep(Duration::from_millis(200));
+    let later = *runtime.snapshots().borrow();
+    let drift = held
+        .iter()
+        .zip(later.status.joints)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(drift < 1e-4, "held still: {drift} rad");
+    assert_eq!(later.jitter.missed, 0, "{:?}", later.jitter);
+    drop(operator);
+    runtime.shutdown();
+}
+
+#[test]
+fn live_heartbeat_loss_holds_and_abort_ends_the_rollout() {
+    let runtime = LiveRuntime::start(
+        Box::new(phantom()),
+        tiny_stage([0.0003, 0.0, 0.0], [0.0; 3]),
+        &options(SupervisorConfig::default()),
+    )
+    .unwrap();
+    let mut events = runtime.events();
+    let operator = Operator::start(&runtime);
+    start_and_approve(&runtime, &operator);
+    wait_for(&runtime, "motion", |s| s.gate == Gate::Move);
+    operator.set(None);
+    let held = wait_for(&runtime, "the hold", |s| s.rollout == RolloutState::Held);
+    assert_eq!(held.order, ServoOrder::Hold);
+    let age = held.deadman.age_ms.unwrap();
+    // It holds on the first cycle that finds the heartbeat stale (150 ms; one 33 ms cycle later
+    // at most, plus scheduling slack on a loaded machine).
+    assert!(
+        age > 150.0 && age < 150.0 + 33.4 + 100.0,
+        "held at heartbeat age {age} ms"
+    );
+    let mut causes = Vec::new();
+    while let Ok(event) = events.try_recv() {
+        causes.push(event.cause.code());
+    }
+    assert!(causes.contains(&"heartbeat_lost"), "{causes:?}");
+    // Heartbeats come back pressed: no motion without a release first.
+    operator.set(Some(DeadmanPosition::Pressed));
+    std::thread::sleep(Duration::from_millis(150));
+    assert_eq!(runtime.snapshots().borrow().gate, Gate::Hold);
+    runtime
+        .command_blocking(Command::Abort {
+            by: Role::Supervisor,
+            reason: "test".into(),
+        })
+        .unwrap();
+    let ended = wait_for(&runtime, "the abort", |s| {
+        s.rollout == RolloutState::Aborted
+    });
+    assert_eq!(ended.order, ServoOrder::Hold);
+    // A fresh roll-out may start after the end, never before.
+    runtime.new_rollout_blocking().unwrap();
+    assert!(
+        runtime.new_rollout_blocking().is_ok(),
+        "idle may be replaced too"
+    );
+    runtime.command_blocking(Command::Start).unwrap();
+    assert!(
+        runtime.new_rollout_blocking().is_err(),
+        "a live roll-out is not replaced"
+    );
+}
+
+#[test]
+fn a_full_disk_faults_the_rollout() {
+    let runtime = LiveRuntime::start(
+        Box::new(phantom()),
+        tiny_stage([0.0003, 0.0, 0.0], [0.0; 3]),
+        &LiveOptions {
+            record_to: Some("/dev/full".into()),
+            ..options(SupervisorConfig::default())
+        },
+    )
+    .unwrap();
+    let operator = Operator::start(&runtime);
+    runtime.command_blocking(Command::Start).unwrap();
+    let faulted = wait_for(&runtime, "the recording fault", |s| {
+        s.rollout == RolloutState::Faulted
+    });
+    assert_eq!(faulted.state.rollout_state(), RolloutState::Faulted);
+    assert!(
+        matches!(
+            faulted.state,
+            surgmoe_runtime::supervisor::State::Faulted {
+                fault: surgmoe_runtime::supervisor::Fault::RecordingFailed,
+                ..
+            }
+        ),
+        "{:?}",
+        faulted.state
+    );
+    drop(operator);
+}
+
+#[test]
+fn outputs_older_than_the_inference_bound_fault() {
+    // The bound below one phantom frame: every output is older than it when the servo reads it,
+    // as with a policy that cannot keep up.
+    let config = SupervisorConfig {
+        inference_stall_ms: 5,
+        ..SupervisorConfig::default()
+    };
+    let runtime = LiveRuntime::start(
+        Box::new(phantom()),
+        tiny_stage([0.0; 3], [0.0; 3]),
+        &options(config),
+    )
+    .unwrap();
+    runtime.command_blocking(Command::Start).unwrap();
+    let faulted = wait_for(&runtime, "the stall", |s| {
+        s.rollout == RolloutState::Faulted
+    });
+    assert!(
+        matches!(
+            faulted.state,
+            surgmoe_runtime::supervisor::State::Faulted {
+                fault: surgmoe_runtime::supervisor::Fault::InferenceStall { .. },
+                ..
+            }
+        ),
+        "{:?}",
+        faulted.state
+    );
+}
+
+/// The emulator with the arm 8 cm through the reference trocar, and that set-up's calibration
+/// files as `surgmoe calibrate` prints them.
+fn emulator_and_calibration(rt: &tokio::runtime::Runtime, dir: &Path) -> (UrSim, Calibration) {
+    let setup = RcmSetup::reference();
+    let joints = setup.joints_at_depth(0.08).unwrap();
+    let sim = rt
+        .block_on(UrSim::start(UrSimConfig {
+            rtde_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            secondary_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            dashboard_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            initial_joints: joints,
+            ..UrSimConfig::default()
+        }))
+        .unwrap();
+    let q = setup.camera.base_from_camera.rotation;
+    let t = setup.camera.base_from_camera.translation.vector;
+    std::fs::write(
+        dir.join("trocar.json"),
+        serde_json::json!({"point": [setup.trocar_base.x, setup.trocar_base.y, setup.trocar_base.z], "rms_m": 0.0001, "max_m": 0.0002, "samples": 12}).to_string(),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("hand_eye.json"),
+        serde_json::json!({"translation": [t.x, t.y, t.z], "rotation_xyzw": [q.i, q.j, q.k, q.w], "fre_rms_m": 0.0005, "tre_rms_m": 0.0008, "tre_max_m": 0.001, "pairs": 10}).to_string(),
+    )
+    .unwrap();
+    (sim, Calibration::load(dir).unwrap())
+}
+
+fn rtde_rig(
+    rt: &tokio::runtime::Runtime,
+    sim: &UrSim,
+    calibration: &Calibration,
+    camera: Box<dyn Camera>,
+) -> Ur5eRig {
+    let arm = rt
+        .block_on(RtdeArm::start(
+            sim.rtde_addr,
+            sim.secondary_addr,
+            &ServoParameters::default(),
+            Duration::from_secs(5),
+        ))
+        .unwrap();
+    // The first package must have arrived before the rig reads the start pose.
+    let started = Instant::now();
+    while arm.rtde_state().packages == 0 {
+        assert!(started.elapsed() < WAIT, "no RTDE package");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    Ur5eRig::new(arm, calibration, camera).unwrap()
+}
+
+#[test]
+fn the_rtde_rig_completes_a_short_rollout_against_the_emulator_with_a_videotestsrc_camera() {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (sim, calibration) = emulator_and_calibration(&rt, dir.path());
+    let camera = GstCamera::open(
+        &StereoLayout::SideBySide("videotestsrc pattern=ball is-live=true".into()),
+        64,
+        64,
+    )
+    .unwrap();
+    let rig = rtde_rig(&rt, &sim, &calibration, Box::new(camera));
+    let start_joints = sim.snapshot().joints;
+    // 0.3 mm per 1/30 s along camera x: 9 mm/s at the tip.
+    let stage =
+        PolicyStage::from_policy(tiny_policy([0.0003, 0.0, 0.0], [0.0; 3]), "tiny").unwrap();
+    let runtime =
+        LiveRuntime::start(Box::new(rig), stage, &options(SupervisorConfig::default())).unwrap();
+    wait_for(&runtime, "camera frames and policy outputs", |s| {
+        s.frame_index.is_some() && s.output.is_some()
+    });
+    let operator = Operator::start(&runtime);
+    start_and_approve(&runtime, &operator);
+    let moving = wait_for(&runtime, "motion", |s| s.gate == Gate::Move);
+    let x0 = moving.status.tip_camera_m[0];
+    let far = wait_for(&runtime, "5 mm of travel at the tip", |s| {
+        s.status.tip_camera_m[0] - x0 > 0.005
+    });
+    assert!(
+        far.status.rcm_error_m < 0.001,
+        "the shaft stays in the trocar: {far:?}"
+    );
+    let moved = sim
+        .snapshot()
+        .joints
+        .iter()
+        .zip(start_joints)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(moved > 1e-3, "the emulated arm moved {moved} rad");
+    runtime
+        .command_blocking(Command::Stop {
+            reason: "done".into(),
+        })
+        .unwrap();
+    let done = wait_for(&runtime, "completion", |s| {
+        s.rollout == RolloutState::Completed
+    });
+    assert_eq!(done.order, ServoOrder::Hold);
+    // The emulator sees the hold command register (0).
+    let started = Instant::now();
+    while sim.snapshot().input_int[surgmoe_robot::registers::COMMAND] != 0 {
+        assert!(started.elapsed() < WAIT, "the emulator never saw the hold");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    drop(operator);
+    runtime.shutdown();
+}
+
+/// A 12-frame episode written as a LeRobot dataset, to be replayed as the camera.
+fn replay_dataset(dir: &Path) -> std::path::PathBuf {
+    let root = dir.join("replay");
+    let mut writer = DatasetWriter::create(&root, 30, "grasp and retract").unwrap();
+    let frames: Vec<FrameRecord> = (0..12u8)
+        .map(|i| FrameRecord {
+            left: image::RgbImage::from_pixel(64, 64, image::Rgb([i * 10, 80, 90])),
+            right: image::RgbImage::from_pixel(64, 64, image::Rgb([i * 10, 90, 80])),
+            action: [0.0; 4],
+            state: [0.0; 4],
+            phase: 0,
+        })
+        .collect();
+    writer.add_episode(&frames).unwrap();
+    writer.finish().unwrap();
+    root
+}
+
+#[test]
+fn a_camera_that_stops_faults_as_a_camera_stall_and_a_lost_controller_as_a_disconnect() {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (sim, calibration) = emulator_and_calibration(&rt, dir.path());
+    let root = replay_dataset(dir.path());
+
+    // The replayed episode ends after 12 frames (0.4 s): then no frame comes any more.
+    let camera = ReplayCamera::open(&root, 0, false).unwrap();
+    let rig = rtde_rig(&rt, &sim, &calibration, Box::new(camera));
+    let stage = PolicyStage::from_policy(tiny_policy([0.0; 3], [0.0; 3]), "tiny").unwrap();
+    let runtime =
+        LiveRuntime::start(Box::new(rig), stage, &options(SupervisorConfig::default())).unwrap();
+    runtime.command_blocking(Command::Start).unwrap();
+    let faulted = wait_for(&runtime, "the camera stall", |s| {
+        s.rollout == RolloutState::Faulted
+    });
+    match faulted.state {
+        surgmoe_runtime::supervisor::State::Faulted {
+            fault: surgmoe_runtime::supervisor::Fault::CameraStall { age_ms, limit_ms },
+            ..
+        } => assert!(
+            age_ms > limit_ms as f64 && age_ms < limit_ms as f64 + 50.0,
+            "{age_ms}"
+        ),
+        other => panic!("expected a camera stall, got {other:?}"),
+    }
+    runtime.shutdown();
+
+    // A looping replay keeps the camera alive; the controller goes away.
+    let camera = ReplayCamera::open(&root, 0, true).unwrap();
+    let rig = rtde_rig(&rt, &sim, &calibration, Box::new(camera));
+    let stage = PolicyStage::from_policy(tiny_policy([0.0; 3], [0.0; 3]), "tiny").unwrap();
+    let runtime =
+        LiveRuntime::start(Box::new(rig), stage, &options(SupervisorConfig::default())).unwrap();
+    runtime.command_blocking(Command::Start).unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    assert_eq!(
+        runtime.snapshots().borrow().rollout,
+        RolloutState::AwaitingApproval
+    );
+    drop(sim);
+    let faulted = wait_for(&runtime, "the disconnect", |s| {
+        s.rollout == RolloutState::Faulted
+    });
+    assert!(
+        matches!(
+            faulted.state,
+            surgmoe_runtime::supervisor::State::Faulted {
+                fault: surgmoe_runtime::supervisor::Fault::DriverDisconnected,
+                ..
+            }
+        ),
+        "{:?}",
+        faulted.state
+    );
+}
