@@ -257,7 +257,7 @@ fn recorder_loop(
         Err(e) => return fail(&e),
     };
     let mut out = std::io::BufWriter::new(file);
-    let mut write = |record: &CycleRecord, out: &mut std::io::BufWriter<std::fs::File>| {
+    let write = |record: &CycleRecord, out: &mut std::io::BufWriter<std::fs::File>| {
         serde_json::to_writer(&mut *out, record)
             .map_err(std::io::Error::from)
             .and_then(|()| out.write_all(b"\n"))

@@ -138,6 +138,19 @@ impl Calibration {
         })
     }
 
+    /// The calibration of the reference set-up (`RcmSetup::reference`): what `surgmoe ursim`
+    /// emulates, for benches and demos without a robot.
+    pub fn reference() -> Calibration {
+        let setup = RcmSetup::reference();
+        Calibration {
+            trocar_base: setup.trocar_base,
+            base_from_camera: setup.camera.base_from_camera,
+            tool_length_m: 0.35,
+            port_axis: Some(setup.limits.port_axis),
+            workspace_camera: setup.limits.workspace_camera,
+        }
+    }
+
     /// The RCM set-up for the arm at `joints` (the port axis defaults to the current shaft).
     pub fn setup(&self, joints: &[f64; 6]) -> RcmSetup {
         let tool = GrasperTool::straight(self.tool_length_m);

@@ -12,6 +12,7 @@ use surgmoe_server::{ServeOptions, Server};
 
 mod eval_commands;
 mod model_commands;
+mod runtime_commands;
 mod sim_commands;
 
 #[derive(Debug, Parser)]
@@ -267,6 +268,22 @@ enum BenchCommand {
         #[arg(long, default_value_t = 50)]
         iterations: usize,
     },
+    /// The live closed loop on the phantom: policy rate, servo jitter, missed deadlines.
+    Loop {
+        /// A checkpoint directory, `expert`, or `preset:NAME` (random weights, small motions).
+        #[arg(long, default_value = "preset:small")]
+        policy: String,
+        #[arg(long, default_value_t = 60.0)]
+        duration_s: f64,
+    },
+    /// Deadman release -> hold command at the driver, over many trials.
+    Deadman {
+        /// phantom, or rtde (the UR controller emulator in-process, over real sockets).
+        #[arg(long, default_value = "phantom")]
+        rig: String,
+        #[arg(long, default_value_t = 1000)]
+        trials: usize,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -376,6 +393,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 checkpoint,
                 iterations,
             } => model_commands::bench_infer(&preset, act, checkpoint, iterations),
+            BenchCommand::Loop { policy, duration_s } => {
+                runtime_commands::bench_loop(&policy, duration_s)
+            }
+            BenchCommand::Deadman { rig, trials } => runtime_commands::bench_deadman(&rig, trials),
         },
         Command::Generate {
             episodes,

@@ -1,0 +1,390 @@
+//! `surgmoe bench loop` and `surgmoe bench deadman`: the live loop's numbers (policy rate, servo
+//! jitter, missed deadlines; deadman release → hold at the driver), printed, never asserted.
+
+use std::net::SocketAddr;
+use std::time::{Duration, Instant};
+
+use anyhow::Context as _;
+use candle_core::Device;
+use surgmoe_models::act::ActModel;
+use surgmoe_models::checkpoint::ActionStats;
+use surgmoe_models::policy::Policy;
+use surgmoe_robot::rcm::RcmSetup;
+use surgmoe_robot::rtde_arm::RtdeArm;
+use surgmoe_robot::urscript::ServoParameters;
+use surgmoe_robot::ursim::{UrSim, UrSimConfig};
+use surgmoe_runtime::capture::{GstCamera, StereoLayout};
+use surgmoe_runtime::clock::Stamp;
+use surgmoe_runtime::live::{JITTER_BUCKETS_US, LiveOptions, LiveRuntime, Request, Snapshot};
+use surgmoe_runtime::phantom::{PhantomRig, frame_period};
+use surgmoe_runtime::policy::{PolicySource, PolicyStage};
+use surgmoe_runtime::rig::Rig;
+use surgmoe_runtime::supervisor::{Command, DeadmanPosition, Gate, State, SupervisorConfig};
+use surgmoe_runtime::ur5e::{Calibration, Ur5eRig};
+use surgmoe_shared::message::Role;
+use surgmoe_sim::render::Renderer;
+use surgmoe_sim::scene::{Condition, EpisodeSpec};
+
+use crate::model_commands::preset_config;
+
+/// A randomly initialised preset whose actions are `std * output` (zero mean): it moves a little,
+/// which is all a timing bench needs.
+fn preset_policy(preset: &str, std_m: f32) -> anyhow::Result<PolicyStage> {
+    let config = preset_config(preset, false)?;
+    let (_, store) = ActModel::init(&config, 0, &Device::Cpu)?;
+    let policy = Policy::new(
+        ActModel::snapshot(&config, &store)?,
+        ActionStats {
+            mean: vec![0.0; 3],
+            std: vec![std_m; 3],
+        },
+    )?;
+    Ok(PolicyStage::from_policy(policy, preset)?)
+}
+
+fn policy_for(policy: &str) -> anyhow::Result<PolicyStage> {
+    match policy.strip_prefix("preset:") {
+        Some(preset) => preset_policy(preset, 0.0002),
+        None => Ok(PolicyStage::new(&PolicySource::parse(policy), 7)?),
+    }
+}
+
+fn phantom_rig(stage: &PolicyStage) -> anyhow::Result<PhantomRig> {
+    let renderer = match stage.image_size() {
+        Some((w, h)) => Some(Renderer::new(w, h)?),
+        None => None,
+    };
+    Ok(PhantomRig::new(
+        EpisodeSpec::evaluation(Condition::Id, 0, 7),
+        renderer,
+        stage.kind() == "expert",
+    )?)
+}
+
+/// Heartbeats and approvals on behalf of an operator, from the bench's own loop.
+struct BenchOperator {
+    seq: u64,
+    last_beat: Instant,
+    position: DeadmanPosition,
+    /// The servo cycle of the last change of position: the next change waits until a later
+    /// cycle has seen it (snapshots lag the requests by up to a cycle).
+    changed_at_cycle: u64,
+}
+
+impl BenchOperator {
+    fn new() -> BenchOperator {
+        BenchOperator {
+            seq: 0,
+            last_beat: Instant::now() - Duration::from_secs(1),
+            position: DeadmanPosition::Released,
+            changed_at_cycle: 0,
+        }
+    }
+
+    fn send(&mut self, runtime: &LiveRuntime, position: DeadmanPosition) {
+        self.seq += 1;
+        self.position = position;
+        self.last_beat = Instant::now();
+        let _ = runtime.requests().try_send(Request::Command {
+            command: Command::Deadman {
+                seq: self.seq,
+                position,
+            },
+            reply: None,
+        });
+    }
+
+    /// Keeps the roll-out running: approves, gives press edges, starts a new roll-out after an
+    /// end. Call every millisecond or so.
+    fn keep_running(&mut self, runtime: &LiveRuntime, snapshot: &Snapshot) {
+        match snapshot.state {
+            State::Idle => {
+                let _ = runtime.command_blocking(Command::Start);
+            }
+            State::AwaitingApproval { .. } => {
+                let _ = runtime.command_blocking(Command::Approve { by: Role::Operator });
+            }
+            State::Completed { .. } | State::Aborted { .. } | State::Faulted { .. } => {
+                let _ = runtime.new_rollout_blocking();
+            }
+            State::Running { .. } | State::Held { .. } => {}
+        }
+        let wanted = if matches!(snapshot.state, State::Held { .. })
+            && self.position == DeadmanPosition::Pressed
+        {
+            DeadmanPosition::Released
+        } else {
+            DeadmanPosition::Pressed
+        };
+        let settled = snapshot.cycle > self.changed_at_cycle + 1;
+        if wanted != self.position && settled {
+            self.changed_at_cycle = snapshot.cycle;
+            self.send(runtime, wanted);
+        } else if self.last_beat.elapsed() >= Duration::from_millis(30) {
+            self.send(runtime, self.position);
+        }
+    }
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((q * (sorted.len() - 1) as f64).round() as usize).min(sorted.len() - 1)]
+}
+
+fn print_distribution(what: &str, unit: &str, values: &mut [f64]) {
+    values.sort_by(f64::total_cmp);
+    let mean = values.iter().sum::<f64>() / values.len().max(1) as f64;
+    println!(
+        "{what}: n {} mean {mean:.3} p50 {:.3} p90 {:.3} p99 {:.3} max {:.3} {unit}",
+        values.len(),
+        percentile(values, 0.5),
+        percentile(values, 0.9),
+        percentile(values, 0.99),
+        values.last().copied().unwrap_or(f64::NAN),
+    );
+}
+
+/// `surgmoe bench loop`: the live phantom loop for `duration`.
+pub fn bench_loop(policy: &str, duration_s: f64) -> anyhow::Result<()> {
+    let stage = policy_for(policy)?;
+    let kind = stage.kind();
+    let rig = phantom_rig(&stage)?;
+    let period = rig.servo_period();
+    let runtime = LiveRuntime::start(
+        Box::new(rig),
+        stage,
+        &LiveOptions {
+            supervisor: SupervisorConfig::default(),
+            policy_period: frame_period(),
+            record_to: None,
+        },
+    )?;
+    let mut snapshots = runtime.snapshots();
+    let mut outputs = runtime.outputs();
+    let mut operator = BenchOperator::new();
+    let mut latencies = Vec::new();
+    let mut output_frames = 0u64;
+    let mut last_output: Option<u64> = None;
+    let (mut moving_cycles, mut rollouts) = (0u64, 1u64);
+    let mut last_cycle = 0;
+    let started = Instant::now();
+    let deadline = started + Duration::from_secs_f64(duration_s);
+    let mut next_report = started + Duration::from_secs(60);
+    while Instant::now() < deadline {
+        let snapshot = *snapshots.borrow_and_update();
+        operator.keep_running(&runtime, &snapshot);
+        if snapshot.cycle != last_cycle {
+            last_cycle = snapshot.cycle;
+            moving_cycles += u64::from(snapshot.gate == Gate::Move);
+            rollouts = snapshot.rollout_number;
+        }
+        if let Some(output) = *outputs.borrow_and_update()
+            && last_output != Some(output.frame_index)
+        {
+            last_output = Some(output.frame_index);
+            output_frames += 1;
+            latencies.push(f64::from(output.latency_ms));
+        }
+        if Instant::now() >= next_report {
+            next_report += Duration::from_secs(60);
+            eprintln!(
+                "{:.0} s: {} cycles, {} missed, max lateness {} µs",
+                started.elapsed().as_secs_f64(),
+                snapshot.jitter.cycles,
+                snapshot.jitter.missed,
+                snapshot.jitter.max_us
+            );
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let wall = started.elapsed().as_secs_f64();
+    let last = *runtime.snapshots().borrow();
+    runtime.shutdown();
+    println!(
+        "live loop, phantom rig, policy {policy} ({kind}), {wall:.0} s, servo period {:.2} ms",
+        period.as_secs_f64() * 1e3
+    );
+    println!(
+        "policy: {output_frames} outputs = {:.1} Hz (temporal ensembling on)",
+        output_frames as f64 / wall
+    );
+    print_distribution("policy step latency", "ms", &mut latencies);
+    let j = last.jitter;
+    println!(
+        "servo: {} cycles = {:.1} Hz, {} missed deadlines (started > one period late), max lateness {} µs, p99 ≤ {} µs",
+        j.cycles,
+        j.cycles as f64 / wall,
+        j.missed,
+        j.max_us,
+        j.quantile_us(0.99)
+    );
+    let mut line = String::from("lateness histogram (µs):");
+    let mut lower = 0;
+    for (i, count) in j.counts.iter().enumerate() {
+        match JITTER_BUCKETS_US.get(i) {
+            Some(edge) => line.push_str(&format!(" {lower}-{edge}: {count};")),
+            None => line.push_str(&format!(" >{lower}: {count}")),
+        }
+        lower = JITTER_BUCKETS_US.get(i).copied().unwrap_or(lower);
+    }
+    println!("{line}");
+    println!(
+        "moving cycles {moving_cycles}, roll-outs {rollouts}, refusals {}, holds {}",
+        last.stats.refusals, last.stats.hold_events
+    );
+    Ok(())
+}
+
+/// `surgmoe bench deadman`: release → hold at the driver, `trials` times.
+pub fn bench_deadman(rig_name: &str, trials: usize) -> anyhow::Result<()> {
+    let stage = preset_policy("tiny", 0.0)?;
+    match rig_name {
+        "phantom" => {
+            let rig = phantom_rig(&stage)?;
+            deadman_trials(Box::new(rig), stage, trials, None)
+        }
+        "rtde" => {
+            let tokio = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
+            let setup = RcmSetup::reference();
+            let joints = setup
+                .joints_at_depth(0.08)
+                .context("the reference set-up has no start pose")?;
+            let any = SocketAddr::from(([127, 0, 0, 1], 0));
+            let sim = tokio.block_on(UrSim::start(UrSimConfig {
+                rtde_bind: any,
+                secondary_bind: any,
+                dashboard_bind: any,
+                initial_joints: joints,
+                ..UrSimConfig::default()
+            }))?;
+            let arm = tokio.block_on(RtdeArm::start(
+                sim.rtde_addr,
+                sim.secondary_addr,
+                &ServoParameters::default(),
+                Duration::from_secs(5),
+            ))?;
+            let waiting = Instant::now();
+            while arm.rtde_state().packages == 0 {
+                anyhow::ensure!(
+                    waiting.elapsed() < Duration::from_secs(5),
+                    "no RTDE package"
+                );
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            let camera = GstCamera::open(
+                &StereoLayout::SideBySide("videotestsrc pattern=ball is-live=true".into()),
+                64,
+                64,
+            )?;
+            let rig = Ur5eRig::new(arm, &Calibration::reference(), Box::new(camera))?;
+            let result = deadman_trials(Box::new(rig), stage, trials, Some(&sim));
+            drop(tokio);
+            result
+        }
+        other => anyhow::bail!("unknown rig {other:?}; expected phantom or rtde"),
+    }
+}
+
+fn deadman_trials(
+    rig: Box<dyn Rig>,
+    stage: PolicyStage,
+    trials: usize,
+    emulator: Option<&UrSim>,
+) -> anyhow::Result<()> {
+    let period = rig.servo_period();
+    let runtime = LiveRuntime::start(
+        rig,
+        stage,
+        &LiveOptions {
+            supervisor: SupervisorConfig::default(),
+            policy_period: frame_period(),
+            record_to: None,
+        },
+    )?;
+    let clock = runtime.clock();
+    let mut snapshots = runtime.snapshots();
+    let mut operator = BenchOperator::new();
+    let mut latencies_ms = Vec::with_capacity(trials);
+    let mut rng = surgmoe_shared::rng::Rng::new(11);
+    let wait = |operator: &mut BenchOperator,
+                snapshots: &mut tokio::sync::watch::Receiver<Snapshot>,
+                what: &str,
+                done: &dyn Fn(&Snapshot) -> bool|
+     -> anyhow::Result<()> {
+        let started = Instant::now();
+        loop {
+            let snapshot = *snapshots.borrow_and_update();
+            if done(&snapshot) {
+                return Ok(());
+            }
+            operator.keep_running(&runtime, &snapshot);
+            anyhow::ensure!(
+                started.elapsed() < Duration::from_secs(10),
+                "timed out waiting for {what}: {snapshot:?}"
+            );
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    };
+    let command_register =
+        |sim: &UrSim| sim.snapshot().input_int[surgmoe_robot::registers::COMMAND];
+    for _ in 0..trials {
+        wait(&mut operator, &mut snapshots, "motion", &|s: &Snapshot| {
+            s.gate == Gate::Move && emulator.is_none_or(|sim| command_register(sim) == 1)
+        })?;
+        // Release at a random point of the servo period.
+        std::thread::sleep(Duration::from_secs_f64(
+            rng.uniform() * period.as_secs_f64(),
+        ));
+        let sent = Instant::now();
+        let sent_at: Stamp = clock.stamp(sent);
+        operator.send(&runtime, DeadmanPosition::Released);
+        let latency = match emulator {
+            Some(sim) => {
+                while command_register(sim) != 0 {
+                    anyhow::ensure!(
+                        sent.elapsed() < Duration::from_secs(5),
+                        "the emulator never saw the hold"
+                    );
+                    std::hint::spin_loop();
+                }
+                sent.elapsed()
+            }
+            None => loop {
+                let snapshot = *snapshots.borrow_and_update();
+                if let Some(at) = snapshot.last_stop_at
+                    && at >= sent_at
+                {
+                    break at.since(sent_at);
+                }
+                anyhow::ensure!(
+                    sent.elapsed() < Duration::from_secs(5),
+                    "the stop never reached the rig (released at {sent_at:?}): {snapshot:?}"
+                );
+                std::thread::sleep(Duration::from_micros(50));
+            },
+        };
+        latencies_ms.push(latency.as_secs_f64() * 1e3);
+    }
+    runtime.shutdown();
+    let where_measured = if emulator.is_some() {
+        "the emulator's command register reads Hold"
+    } else {
+        "the phantom's simulated arm is stopped"
+    };
+    println!(
+        "deadman release -> hold at the driver ({where_measured}), servo period {:.3} ms",
+        period.as_secs_f64() * 1e3
+    );
+    let within = latencies_ms
+        .iter()
+        .filter(|&&l| l <= period.as_secs_f64() * 1e3)
+        .count();
+    print_distribution("latency", "ms", &mut latencies_ms);
+    println!(
+        "{within} of {} trials within one servo cycle",
+        latencies_ms.len()
+    );
+    Ok(())
+}
