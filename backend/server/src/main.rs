@@ -175,6 +175,10 @@ enum ModelsCommand {
         act: bool,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Std of the action normaliser, metres per step (1 = identity). A small value makes
+        /// the random weights move the arm by millimetres, as loop tests and benches want.
+        #[arg(long, default_value_t = 1.0)]
+        action_std: f32,
         #[arg(long)]
         out: PathBuf,
     },
@@ -349,8 +353,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 preset,
                 act,
                 seed,
+                action_std,
                 out,
-            } => model_commands::init(&preset, act, seed, &out),
+            } => model_commands::init(&preset, act, seed, action_std, &out),
         },
         Command::Train(args) => model_commands::train(&args),
         Command::Phasenet { command } => match command {

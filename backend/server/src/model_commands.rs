@@ -70,15 +70,24 @@ pub fn info(preset: &str, act: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
-pub fn init(preset: &str, act: bool, seed: u64, out: &Path) -> anyhow::Result<()> {
+pub fn init(
+    preset: &str,
+    act: bool,
+    seed: u64,
+    action_std_m: f32,
+    out: &Path,
+) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        action_std_m.is_finite() && action_std_m > 0.0,
+        "--action-std must be a positive number of metres"
+    );
     let config = preset_config(preset, act)?;
     let (_, store) = ActModel::init(&config, seed, &Device::Cpu)?;
-    checkpoint::save(
-        out,
-        &config,
-        &store,
-        &ActionStats::identity(config.action_dim),
-    )?;
+    let stats = ActionStats {
+        mean: vec![0.0; config.action_dim],
+        std: vec![action_std_m; config.action_dim],
+    };
+    checkpoint::save(out, &config, &store, &stats)?;
     println!(
         "wrote a randomly initialised {} {} checkpoint ({} parameters, seed {seed}) to {}",
         config.preset.name(),
