@@ -67,6 +67,60 @@ pub struct IkSolution {
     pub branch: Branch,
 }
 
+/// At most eight IK solutions in a fixed array: the RCM controller solves IK every servo cycle,
+/// and the servo cycle allocates nothing.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IkSolutions {
+    items: [IkSolution; 8],
+    len: usize,
+}
+
+impl IkSolutions {
+    const fn new() -> IkSolutions {
+        IkSolutions {
+            items: [IkSolution {
+                joints: [0.0; 6],
+                branch: Branch {
+                    shoulder_positive: true,
+                    wrist_positive: true,
+                    elbow_positive: true,
+                },
+            }; 8],
+            len: 0,
+        }
+    }
+
+    fn push(&mut self, solution: IkSolution) {
+        if let Some(slot) = self.items.get_mut(self.len) {
+            *slot = solution;
+            self.len += 1;
+        }
+    }
+}
+
+impl std::ops::Deref for IkSolutions {
+    type Target = [IkSolution];
+    fn deref(&self) -> &[IkSolution] {
+        &self.items[..self.len]
+    }
+}
+
+impl IntoIterator for IkSolutions {
+    type Item = IkSolution;
+    type IntoIter = std::iter::Take<std::array::IntoIter<IkSolution, 8>>;
+    fn into_iter(self) -> Self::IntoIter {
+        self.items.into_iter().take(self.len)
+    }
+}
+
+impl<'a> IntoIterator for &'a IkSolutions {
+    type Item = &'a IkSolution;
+    type IntoIter = std::slice::Iter<'a, IkSolution>;
+    fn into_iter(self) -> Self::IntoIter {
+        self.iter()
+    }
+}
+
 /// How close a configuration is to each of the UR's singularities (larger is safer).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SingularityMargins {
@@ -154,18 +208,18 @@ impl DhParameters {
     /// Every IK solution of a flange pose (up to 8), angles in (−π, π]. `q6_hint` is used for θ6
     /// at the wrist singularity, where it is not determined. Empty when the pose is out of reach
     /// or not finite.
-    pub fn inverse(&self, flange: &Isometry3<f64>, q6_hint: f64) -> Vec<IkSolution> {
+    pub fn inverse(&self, flange: &Isometry3<f64>, q6_hint: f64) -> IkSolutions {
         let [_, a2, a3, ..] = self.a;
         let d4 = self.d[3];
         let rotation = flange.rotation.to_rotation_matrix();
         let p05 = self.wrist_centre(flange);
         let rho = p05.xy().norm();
         if !rho.is_finite() || !rotation.matrix().iter().all(|v| v.is_finite()) || rho < d4 {
-            return Vec::new();
+            return IkSolutions::new();
         }
         let psi = p05.y.atan2(p05.x);
         let spread = (d4 / rho).clamp(-1.0, 1.0).acos();
-        let mut solutions = Vec::with_capacity(8);
+        let mut solutions = IkSolutions::new();
         for shoulder_positive in [true, false] {
             let q1 = psi + PI / 2.0 + if shoulder_positive { -spread } else { spread };
             let frame1 = self.link(0, q1);

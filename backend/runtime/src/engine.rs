@@ -16,7 +16,7 @@ use surgmoe_shared::rest::RolloutState;
 
 use crate::clock::Stamp;
 use crate::policy::PolicyOutput;
-use crate::rig::{Rig, RigStatus, ServoOrder};
+use crate::rig::{Rig, RigRefusal, RigStatus, ServoOrder};
 use crate::supervisor::{
     Command, DeadmanPosition, Decision, Gate, Observations, Refusal, State, Supervisor,
     SupervisorConfig, SupervisorEvent,
@@ -86,7 +86,7 @@ pub struct CycleReport {
     pub order: ServoOrder,
     /// The state measured before the order.
     pub status: RigStatus,
-    pub refused: Option<String>,
+    pub refused: Option<RigRefusal>,
 }
 
 /// The servo stage.

@@ -14,11 +14,11 @@ use nalgebra::{UnitQuaternion, Vector3};
 use surgmoe_robot::driver::ArmDriver as _;
 use surgmoe_sim::render::Renderer;
 use surgmoe_sim::scene::{EpisodeSpec, FPS};
-use surgmoe_sim::world::{Action, World};
+use surgmoe_sim::world::{Action, Refusal, World};
 
 use crate::clock::Stamp;
 use crate::frame::Frame;
-use crate::rig::{Rig, RigError, RigStatus, ServoOrder, ServoReport};
+use crate::rig::{Rig, RigError, RigRefusal, RigStatus, ServoOrder, ServoReport};
 
 /// The phantom's frame period, which is also its servo period.
 pub fn frame_period() -> Duration {
@@ -95,7 +95,10 @@ impl Rig for PhantomRig {
             ServoOrder::Hold => self.world.step_holding(),
         };
         ServoReport {
-            refused: report.refused.map(|r| format!("{r:?}")),
+            refused: report.refused.map(|r| match r {
+                Refusal::Controller(e) => RigRefusal::Controller(e),
+                Refusal::Arm(e) => RigRefusal::Arm(e),
+            }),
         }
     }
 

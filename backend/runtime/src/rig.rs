@@ -27,11 +27,21 @@ pub enum ServoOrder {
     Hold,
 }
 
+/// Why a rig refused a move (the arm did not move). Typed, not text: the servo cycle allocates
+/// nothing, refusals included.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RigRefusal {
+    #[error("the RCM controller refused the target: {0}")]
+    Controller(surgmoe_robot::rcm::RcmError),
+    #[error("the arm refused the command: {0}")]
+    Arm(surgmoe_robot::driver::DriverError),
+}
+
 /// What the rig did with the order.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct ServoReport {
     /// The RCM controller or the arm refused the move (the arm did not move): why.
-    pub refused: Option<String>,
+    pub refused: Option<RigRefusal>,
 }
 
 /// Measured state of the rig.

@@ -22,7 +22,7 @@ use surgmoe_robot::rtde_arm::RtdeArm;
 
 use crate::clock::Stamp;
 use crate::frame::Frame;
-use crate::rig::{Camera, Rig, RigError, RigStatus, ServoOrder, ServoReport};
+use crate::rig::{Camera, Rig, RigError, RigRefusal, RigStatus, ServoOrder, ServoReport};
 
 /// The e-Series servo period over RTDE (500 Hz).
 pub const RTDE_PERIOD: Duration = Duration::from_millis(2);
@@ -247,20 +247,20 @@ impl Rig for Ur5eRig {
                     Err(error) => {
                         self.arm.stop();
                         return ServoReport {
-                            refused: Some(error.to_string()),
+                            refused: Some(RigRefusal::Controller(error)),
                         };
                     }
                 };
                 if let Err(error) = self.arm.servo(&command.joints) {
                     self.arm.stop();
                     return ServoReport {
-                        refused: Some(error.to_string()),
+                        refused: Some(RigRefusal::Arm(error)),
                     };
                 }
                 if close != self.gripper_closed {
                     if let Err(error) = self.arm.set_gripper(close) {
                         return ServoReport {
-                            refused: Some(error.to_string()),
+                            refused: Some(RigRefusal::Arm(error)),
                         };
                     }
                     self.gripper_closed = close;

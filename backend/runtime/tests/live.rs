@@ -6,25 +6,18 @@
 
 mod common;
 
-use std::net::SocketAddr;
-use std::path::Path;
 use std::time::{Duration, Instant};
 
-use common::{phantom, tiny_policy, tiny_stage};
-use surgmoe_models::dataset::{DatasetWriter, FrameRecord};
-use surgmoe_robot::driver::ArmDriver as _;
-use surgmoe_robot::rcm::RcmSetup;
-use surgmoe_robot::rtde_arm::RtdeArm;
-use surgmoe_robot::urscript::ServoParameters;
-use surgmoe_robot::ursim::{UrSim, UrSimConfig};
+use common::{
+    emulator_and_calibration, phantom, replay_dataset, rtde_rig, tiny_policy, tiny_stage,
+};
 use surgmoe_runtime::capture::{GstCamera, StereoLayout};
 use surgmoe_runtime::live::{LiveOptions, LiveRuntime, Snapshot};
 use surgmoe_runtime::phantom::frame_period;
 use surgmoe_runtime::policy::PolicyStage;
 use surgmoe_runtime::replay::ReplayCamera;
-use surgmoe_runtime::rig::{Camera, ServoOrder};
+use surgmoe_runtime::rig::ServoOrder;
 use surgmoe_runtime::supervisor::{Command, DeadmanPosition, Gate, SupervisorConfig};
-use surgmoe_runtime::ur5e::{Calibration, Ur5eRig};
 use surgmoe_shared::message::Role;
 use surgmoe_shared::rest::RolloutState;
 
@@ -288,58 +281,6 @@ fn outputs_older_than_the_inference_bound_fault() {
     );
 }
 
-/// The emulator with the arm 8 cm through the reference trocar, and that set-up's calibration
-/// files as `surgmoe calibrate` prints them.
-fn emulator_and_calibration(rt: &tokio::runtime::Runtime, dir: &Path) -> (UrSim, Calibration) {
-    let setup = RcmSetup::reference();
-    let joints = setup.joints_at_depth(0.08).unwrap();
-    let sim = rt
-        .block_on(UrSim::start(UrSimConfig {
-            rtde_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
-            secondary_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
-            dashboard_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
-            initial_joints: joints,
-            ..UrSimConfig::default()
-        }))
-        .unwrap();
-    let q = setup.camera.base_from_camera.rotation;
-    let t = setup.camera.base_from_camera.translation.vector;
-    std::fs::write(
-        dir.join("trocar.json"),
-        serde_json::json!({"point": [setup.trocar_base.x, setup.trocar_base.y, setup.trocar_base.z], "rms_m": 0.0001, "max_m": 0.0002, "samples": 12}).to_string(),
-    )
-    .unwrap();
-    std::fs::write(
-        dir.join("hand_eye.json"),
-        serde_json::json!({"translation": [t.x, t.y, t.z], "rotation_xyzw": [q.i, q.j, q.k, q.w], "fre_rms_m": 0.0005, "tre_rms_m": 0.0008, "tre_max_m": 0.001, "pairs": 10}).to_string(),
-    )
-    .unwrap();
-    (sim, Calibration::load(dir).unwrap())
-}
-
-fn rtde_rig(
-    rt: &tokio::runtime::Runtime,
-    sim: &UrSim,
-    calibration: &Calibration,
-    camera: Box<dyn Camera>,
-) -> Ur5eRig {
-    let arm = rt
-        .block_on(RtdeArm::start(
-            sim.rtde_addr,
-            sim.secondary_addr,
-            &ServoParameters::default(),
-            Duration::from_secs(5),
-        ))
-        .unwrap();
-    // The first package must have arrived before the rig reads the start pose.
-    let started = Instant::now();
-    while arm.rtde_state().packages == 0 {
-        assert!(started.elapsed() < WAIT, "no RTDE package");
-        std::thread::sleep(Duration::from_millis(2));
-    }
-    Ur5eRig::new(arm, calibration, camera).unwrap()
-}
-
 #[test]
 fn the_rtde_rig_completes_a_short_rollout_against_the_emulator_with_a_videotestsrc_camera() {
     let rt = tokio::runtime::Runtime::new().unwrap();
@@ -397,24 +338,6 @@ fn the_rtde_rig_completes_a_short_rollout_against_the_emulator_with_a_videotests
     }
     drop(operator);
     runtime.shutdown();
-}
-
-/// A 12-frame episode written as a LeRobot dataset, to be replayed as the camera.
-fn replay_dataset(dir: &Path) -> std::path::PathBuf {
-    let root = dir.join("replay");
-    let mut writer = DatasetWriter::create(&root, 30, "grasp and retract").unwrap();
-    let frames: Vec<FrameRecord> = (0..12u8)
-        .map(|i| FrameRecord {
-            left: image::RgbImage::from_pixel(64, 64, image::Rgb([i * 10, 80, 90])),
-            right: image::RgbImage::from_pixel(64, 64, image::Rgb([i * 10, 90, 80])),
-            action: [0.0; 4],
-            state: [0.0; 4],
-            phase: 0,
-        })
-        .collect();
-    writer.add_episode(&frames).unwrap();
-    writer.finish().unwrap();
-    root
 }
 
 #[test]

@@ -6,7 +6,21 @@
 )]
 #![allow(clippy::unwrap_used, reason = "test set-up fails the test")]
 
+use std::net::SocketAddr;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
 use candle_core::Device;
+use surgmoe_models::dataset::{DatasetWriter, FrameRecord};
+use surgmoe_robot::rcm::RcmSetup;
+use surgmoe_robot::rtde_arm::RtdeArm;
+use surgmoe_robot::urscript::ServoParameters;
+use surgmoe_robot::ursim::{UrSim, UrSimConfig};
+use surgmoe_runtime::rig::Camera;
+use surgmoe_runtime::ur5e::{Calibration, Ur5eRig};
+
+/// How long a test waits for something that should take milliseconds.
+pub const WAIT: Duration = Duration::from_secs(10);
 use surgmoe_models::act::ActModel;
 use surgmoe_models::checkpoint::ActionStats;
 use surgmoe_models::config::{ModelConfig, Preset, Variant};
@@ -133,4 +147,74 @@ pub fn save_tiny_checkpoint(dir: &std::path::Path, mean: [f32; 3], std: [f32; 3]
         std: std.to_vec(),
     };
     surgmoe_models::checkpoint::save(dir, &config, &store, &stats).unwrap();
+}
+
+/// The emulator with the arm 8 cm through the reference trocar, and that set-up's calibration
+/// files as `surgmoe calibrate` prints them.
+pub fn emulator_and_calibration(rt: &tokio::runtime::Runtime, dir: &Path) -> (UrSim, Calibration) {
+    let setup = RcmSetup::reference();
+    let joints = setup.joints_at_depth(0.08).unwrap();
+    let sim = rt
+        .block_on(UrSim::start(UrSimConfig {
+            rtde_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            secondary_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            dashboard_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            initial_joints: joints,
+            ..UrSimConfig::default()
+        }))
+        .unwrap();
+    let q = setup.camera.base_from_camera.rotation;
+    let t = setup.camera.base_from_camera.translation.vector;
+    std::fs::write(
+        dir.join("trocar.json"),
+        serde_json::json!({"point": [setup.trocar_base.x, setup.trocar_base.y, setup.trocar_base.z], "rms_m": 0.0001, "max_m": 0.0002, "samples": 12}).to_string(),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("hand_eye.json"),
+        serde_json::json!({"translation": [t.x, t.y, t.z], "rotation_xyzw": [q.i, q.j, q.k, q.w], "fre_rms_m": 0.0005, "tre_rms_m": 0.0008, "tre_max_m": 0.001, "pairs": 10}).to_string(),
+    )
+    .unwrap();
+    (sim, Calibration::load(dir).unwrap())
+}
+
+pub fn rtde_rig(
+    rt: &tokio::runtime::Runtime,
+    sim: &UrSim,
+    calibration: &Calibration,
+    camera: Box<dyn Camera>,
+) -> Ur5eRig {
+    let arm = rt
+        .block_on(RtdeArm::start(
+            sim.rtde_addr,
+            sim.secondary_addr,
+            &ServoParameters::default(),
+            Duration::from_secs(5),
+        ))
+        .unwrap();
+    // The first package must have arrived before the rig reads the start pose.
+    let started = Instant::now();
+    while arm.rtde_state().packages == 0 {
+        assert!(started.elapsed() < WAIT, "no RTDE package");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    Ur5eRig::new(arm, calibration, camera).unwrap()
+}
+
+/// A 12-frame episode written as a LeRobot dataset, to be replayed as the camera.
+pub fn replay_dataset(dir: &Path) -> std::path::PathBuf {
+    let root = dir.join("replay");
+    let mut writer = DatasetWriter::create(&root, 30, "grasp and retract").unwrap();
+    let frames: Vec<FrameRecord> = (0..12u8)
+        .map(|i| FrameRecord {
+            left: image::RgbImage::from_pixel(64, 64, image::Rgb([i * 10, 80, 90])),
+            right: image::RgbImage::from_pixel(64, 64, image::Rgb([i * 10, 90, 80])),
+            action: [0.0; 4],
+            state: [0.0; 4],
+            phase: 0,
+        })
+        .collect();
+    writer.add_episode(&frames).unwrap();
+    writer.finish().unwrap();
+    root
 }
