@@ -2,6 +2,8 @@
 //!
 //! A background task owns the socket. After every output package it receives it writes one input
 //! package: the next heartbeat and the desired command (hold or servo to the target registers).
+//! A stop does not wait for the next output package: [`ArmDriver::stop`] wakes the task, which
+//! writes the hold at once.
 //! So the heartbeat advances only while this process reads and writes; a hung process or a dropped
 //! socket stalls it and the robot-side program stops the arm (`rtde_set_watchdog` on the real
 //! controller, the emulator's watchdog here). When several packages are queued only the newest is
@@ -123,6 +125,9 @@ struct Shared {
     /// Test hook for the heartbeat watchdog: when set, input packages stop going out.
     heartbeat_frozen: std::sync::atomic::AtomicBool,
     stale_packages: std::sync::atomic::AtomicU64,
+    /// Wakes the cycle to send a hold at once instead of with the next output package: a stop
+    /// then reaches the controller within the socket's latency, not up to one RTDE period later.
+    stop_now: tokio::sync::Notify,
 }
 
 impl Shared {
@@ -314,6 +319,7 @@ impl RtdeArm {
             stop_latched: Mutex::new(false),
             heartbeat_frozen: std::sync::atomic::AtomicBool::new(false),
             stale_packages: std::sync::atomic::AtomicU64::new(0),
+            stop_now: tokio::sync::Notify::new(),
         });
         let task = tokio::spawn(run_cycle(
             stream,
@@ -467,8 +473,13 @@ impl ArmDriver for RtdeArm {
     fn stop(&mut self) {
         let joints = self.rtde_state().arm.joints;
         let mut desired = self.shared.desired();
+        let was_moving = desired.command != Command::Hold;
         desired.command = Command::Hold;
         desired.target = joints;
+        drop(desired);
+        if was_moving {
+            self.shared.stop_now.notify_one();
+        }
     }
 }
 
@@ -620,24 +631,16 @@ async fn run_cycle(
                     desired.target = state.arm.joints;
                 }
                 state_tx.send_replace(state);
-                if !shared
-                    .heartbeat_frozen
-                    .load(std::sync::atomic::Ordering::Relaxed)
-                {
-                    heartbeat = heartbeat.wrapping_add(1);
-                    let desired = *shared.desired();
-                    let mut values = vec![
-                        Value::Int32(heartbeat),
-                        Value::Int32(desired.command as i32),
-                        Value::Int32(i32::from(desired.gripper_closed)),
-                    ];
-                    values.extend(desired.target.iter().map(|q| Value::Double(*q)));
-                    stream
-                        .write_all(&Request::Data(inputs.pack(&values)?).encode()?)
-                        .await?;
-                }
+                write_inputs(&mut stream, &inputs, &shared, &mut heartbeat).await?;
             }
-            let n = stream.read(&mut chunk).await?;
+            // `read` is cancel-safe: a stop that wins the race loses no received bytes.
+            let n = tokio::select! {
+                read = stream.read(&mut chunk) => read?,
+                () = shared.stop_now.notified() => {
+                    write_inputs(&mut stream, &inputs, &shared, &mut heartbeat).await?;
+                    continue;
+                }
+            };
             if n == 0 {
                 return Ok(());
             }
@@ -650,6 +653,34 @@ async fn run_cycle(
     }
     // Whatever ended the cycle, the arm is no longer under our control.
     state_tx.send_modify(|state| state.arm.mode = RobotMode::Disconnected);
+}
+
+/// Writes one input package: the next heartbeat and the desired command (unless a test froze
+/// the heartbeat).
+async fn write_inputs(
+    stream: &mut TcpStream,
+    inputs: &Recipe,
+    shared: &Shared,
+    heartbeat: &mut i32,
+) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
+    if shared
+        .heartbeat_frozen
+        .load(std::sync::atomic::Ordering::Relaxed)
+    {
+        return Ok(());
+    }
+    *heartbeat = heartbeat.wrapping_add(1);
+    let desired = *shared.desired();
+    let mut values = vec![
+        Value::Int32(*heartbeat),
+        Value::Int32(desired.command as i32),
+        Value::Int32(i32::from(desired.gripper_closed)),
+    ];
+    values.extend(desired.target.iter().map(|q| Value::Double(*q)));
+    stream
+        .write_all(&Request::Data(inputs.pack(&values)?).encode()?)
+        .await?;
+    Ok(())
 }
 
 fn decode_state(values: &[Value], arm: &DhParameters, packages: u64) -> Option<RtdeState> {

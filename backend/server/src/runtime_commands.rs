@@ -69,6 +69,8 @@ struct BenchOperator {
     /// The servo cycle of the last change of position: the next change waits until a later
     /// cycle has seen it (snapshots lag the requests by up to a cycle).
     changed_at_cycle: u64,
+    /// The last cycle whose snapshot was acted on: one request per state, not one per poll.
+    acted_at_cycle: u64,
 }
 
 impl BenchOperator {
@@ -78,6 +80,7 @@ impl BenchOperator {
             last_beat: Instant::now() - Duration::from_secs(1),
             position: DeadmanPosition::Released,
             changed_at_cycle: 0,
+            acted_at_cycle: 0,
         }
     }
 
@@ -97,7 +100,10 @@ impl BenchOperator {
     /// Keeps the roll-out running: approves, gives press edges, starts a new roll-out after an
     /// end. Call every millisecond or so.
     fn keep_running(&mut self, runtime: &LiveRuntime, snapshot: &Snapshot) {
+        let fresh = snapshot.cycle > self.acted_at_cycle;
+        self.acted_at_cycle = self.acted_at_cycle.max(snapshot.cycle);
         match snapshot.state {
+            _ if !fresh => {}
             State::Idle => {
                 let _ = runtime.command_blocking(Command::Start);
             }
@@ -163,6 +169,8 @@ pub fn bench_loop(policy: &str, duration_s: f64) -> anyhow::Result<()> {
     )?;
     let mut snapshots = runtime.snapshots();
     let mut outputs = runtime.outputs();
+    let mut events = runtime.events();
+    let mut endings: std::collections::BTreeMap<&'static str, u64> = Default::default();
     let mut operator = BenchOperator::new();
     let mut latencies = Vec::new();
     let mut output_frames = 0u64;
@@ -186,6 +194,11 @@ pub fn bench_loop(policy: &str, duration_s: f64) -> anyhow::Result<()> {
             last_output = Some(output.frame_index);
             output_frames += 1;
             latencies.push(f64::from(output.latency_ms));
+        }
+        while let Ok(event) = events.try_recv() {
+            if event.to.is_terminal() {
+                *endings.entry(event.cause.code()).or_insert(0) += 1;
+            }
         }
         if Instant::now() >= next_report {
             next_report += Duration::from_secs(60);
@@ -231,8 +244,8 @@ pub fn bench_loop(policy: &str, duration_s: f64) -> anyhow::Result<()> {
     }
     println!("{line}");
     println!(
-        "moving cycles {moving_cycles}, roll-outs {rollouts}, refusals {}, holds {}",
-        last.stats.refusals, last.stats.hold_events
+        "moving cycles {moving_cycles} ({:.0} %), roll-outs {rollouts}, ended by {endings:?}",
+        100.0 * moving_cycles as f64 / j.cycles.max(1) as f64
     );
     Ok(())
 }
@@ -347,7 +360,9 @@ fn deadman_trials(
                         sent.elapsed() < Duration::from_secs(5),
                         "the emulator never saw the hold"
                     );
-                    std::hint::spin_loop();
+                    // Polling the emulator takes its lock: a short sleep keeps the poll from
+                    // starving the emulator it measures.
+                    std::thread::sleep(Duration::from_micros(20));
                 }
                 sent.elapsed()
             }
