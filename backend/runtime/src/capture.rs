@@ -31,6 +31,20 @@ pub enum StereoLayout {
     TwoSources { left: String, right: String },
 }
 
+impl StereoLayout {
+    /// From the command line: `--camera` alone is side by side, with `--camera-right` it is
+    /// the left eye's pipeline.
+    pub fn from_args(camera: &str, camera_right: Option<&str>) -> StereoLayout {
+        match camera_right {
+            Some(right) => StereoLayout::TwoSources {
+                left: camera.to_owned(),
+                right: right.to_owned(),
+            },
+            None => StereoLayout::SideBySide(camera.to_owned()),
+        }
+    }
+}
+
 #[derive(Debug)]
 struct Eye {
     pipeline: gst::Pipeline,

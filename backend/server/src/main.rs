@@ -110,11 +110,23 @@ enum Command {
     /// Evaluate a policy in the phantom with the paper's protocol (headless closed loop);
     /// `eval merge` combines shards, `eval compare` tests two runs against each other.
     Eval(eval_commands::EvalArgs),
+    /// The UR5e rig: `rig check` is the pre-flight (connection, servo program, calibration
+    /// against the start pose, camera frames), without motion.
+    Rig {
+        #[command(subcommand)]
+        command: RigCommand,
+    },
     /// The simulated phantom: look at it, benchmark it, evaluate the scripted expert.
     Sim {
         #[command(subcommand)]
         command: SimCommand,
     },
+}
+
+#[derive(Debug, Subcommand)]
+enum RigCommand {
+    /// Connect, check the set-up and the camera, hold the arm; prints a JSON report.
+    Check(runtime_commands::RigCheckArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -419,6 +431,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             truth_labels,
         ),
         Command::Eval(args) => eval_commands::eval(args),
+        Command::Rig {
+            command: RigCommand::Check(args),
+        } => runtime_commands::rig_check(&args),
         Command::Sim { command } => match command {
             SimCommand::Render {
                 condition,

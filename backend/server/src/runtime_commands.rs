@@ -403,3 +403,125 @@ fn deadman_trials(
     );
     Ok(())
 }
+
+/// `surgmoe rig check`: the UR5e rig's pre-flight, without motion. Connects, starts the servo
+/// program, checks that the start pose fits the calibration (the shaft through the trocar, the
+/// tip in the workspace), grabs camera frames, and holds the arm.
+pub fn rig_check(args: &RigCheckArgs) -> anyhow::Result<()> {
+    let calibration = Calibration::load(&args.calibration)?;
+    let (width, height) = crate::model_commands::parse_resolution(&args.size)?;
+    let rtde = resolve(&args.robot, surgmoe_robot::RTDE_PORT)?;
+    let secondary = SocketAddr::new(rtde.ip(), args.secondary_port);
+    let tokio = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
+    let arm = tokio
+        .block_on(RtdeArm::start(
+            rtde,
+            secondary,
+            &ServoParameters::default(),
+            Duration::from_secs(5),
+        ))
+        .with_context(|| format!("cannot start the servo program on {rtde}"))?;
+    let waiting = Instant::now();
+    while arm.rtde_state().packages == 0 {
+        anyhow::ensure!(
+            waiting.elapsed() < Duration::from_secs(5),
+            "the controller at {rtde} sends no RTDE data"
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let layout = StereoLayout::from_args(&args.camera, args.camera_right.as_deref());
+    let mut camera = GstCamera::open(&layout, width, height)?;
+    let started = Instant::now();
+    let mut frames = 0;
+    let mut first = None;
+    let clock = surgmoe_runtime::clock::MonotonicClock::start();
+    while frames < args.frames {
+        anyhow::ensure!(
+            started.elapsed() < Duration::from_secs(10),
+            "the camera gave {frames} of {} frames in 10 s",
+            args.frames
+        );
+        if let Some(frame) = surgmoe_runtime::rig::Camera::next_frame(
+            &mut camera,
+            Duration::from_millis(200),
+            &|| clock.now(),
+        )? {
+            frames += 1;
+            first.get_or_insert(frame);
+        }
+    }
+    let fps = f64::from(frames) / started.elapsed().as_secs_f64();
+    let rig = Ur5eRig::new(arm, &calibration, Box::new(camera))?;
+    let status = rig.status();
+    let rtde_state = rig.arm().rtde_state();
+    if let (Some(path), Some(frame)) = (&args.save, &first)
+        && let (Some(left), Some(right)) = (&frame.left, &frame.right)
+    {
+        let mut pair = image::RgbImage::new(2 * width, height);
+        image::imageops::replace(&mut pair, left, 0, 0);
+        image::imageops::replace(&mut pair, right, i64::from(width), 0);
+        pair.save(path)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    let mut rig = rig;
+    rig.shutdown();
+    println!(
+        "{}",
+        serde_json::json!({
+            "robot": rtde.to_string(),
+            "mode": status.mode,
+            "program": format!("{:?}", rtde_state.program),
+            "joints_rad": status.joints,
+            "rcm_error_mm": status.rcm_error_m * 1e3,
+            "tip_camera_m": status.tip_camera_m,
+            "camera_frames": frames,
+            "camera_fps": fps,
+            "image_size": [width, height],
+            "ready": true,
+        })
+    );
+    drop(tokio);
+    Ok(())
+}
+
+/// `HOST` or `HOST:PORT` (the default port when absent), resolved.
+fn resolve(text: &str, default_port: u16) -> anyhow::Result<SocketAddr> {
+    use std::net::ToSocketAddrs as _;
+    let with_port = if text.contains(':') {
+        text.to_owned()
+    } else {
+        format!("{text}:{default_port}")
+    };
+    with_port
+        .to_socket_addrs()
+        .with_context(|| format!("cannot resolve the robot address {text:?}"))?
+        .next()
+        .with_context(|| format!("the robot address {text:?} resolves to nothing"))
+}
+
+#[derive(Debug, clap::Args)]
+pub(crate) struct RigCheckArgs {
+    /// The UR controller: HOST or HOST:PORT (RTDE, default port 30004).
+    #[arg(long)]
+    pub(crate) robot: String,
+    /// Port of the controller's secondary interface (the servo program is sent there).
+    #[arg(long, default_value_t = 30002)]
+    pub(crate) secondary_port: u16,
+    /// The stereo capture's source pipeline (side by side), or the left eye's with --camera-right.
+    #[arg(long)]
+    pub(crate) camera: String,
+    #[arg(long)]
+    pub(crate) camera_right: Option<String>,
+    /// Calibration directory: trocar.json, hand_eye.json (as `surgmoe calibrate` prints them),
+    /// optional setup.json.
+    #[arg(long)]
+    pub(crate) calibration: std::path::PathBuf,
+    /// Per-eye image size the policy will get, WxH.
+    #[arg(long, default_value = "128x96")]
+    pub(crate) size: String,
+    #[arg(long, default_value_t = 30)]
+    pub(crate) frames: u32,
+    /// Write the first stereo pair (left | right) as a PNG.
+    #[arg(long)]
+    pub(crate) save: Option<std::path::PathBuf>,
+}
