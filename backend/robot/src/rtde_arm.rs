@@ -28,7 +28,7 @@ use crate::registers::{self, Command, ProgramState};
 use crate::rtde::{self, Recipe, Reply, Request, RtdeError, Value};
 
 /// Output fields the driver reads every cycle.
-const OUTPUTS: [&str; 9] = [
+const OUTPUTS: [&str; 10] = [
     "timestamp",
     "actual_q",
     "actual_qd",
@@ -38,6 +38,7 @@ const OUTPUTS: [&str; 9] = [
     "output_int_register_25",
     "actual_digital_output_bits",
     "runtime_state",
+    "actual_TCP_force",
 ];
 
 /// `runtime_state` of a playing program.
@@ -154,6 +155,8 @@ pub struct RtdeState {
     pub program: Option<ProgramState>,
     /// `runtime_state` (2 = our program is playing).
     pub runtime_state: u32,
+    /// `actual_TCP_force`: force (N) and torque (N m) at the tool centre point, base frame.
+    pub tcp_force: [f64; 6],
     /// Output packages received.
     pub packages: u64,
 }
@@ -307,6 +310,7 @@ impl RtdeArm {
             heartbeat_echo: 0,
             program: None,
             runtime_state: 0,
+            tcp_force: [0.0; 6],
             packages: 0,
         };
         let (state_tx, state_rx) = watch::channel(initial);
@@ -694,6 +698,7 @@ fn decode_state(values: &[Value], arm: &DhParameters, packages: u64) -> Option<R
         Value::Int32(program),
         Value::Uint64(digital_outputs),
         Value::Uint32(runtime_state),
+        Value::Vector6d(tcp_force),
     ] = values
     else {
         return None;
@@ -713,6 +718,7 @@ fn decode_state(values: &[Value], arm: &DhParameters, packages: u64) -> Option<R
         heartbeat_echo: *heartbeat_echo,
         program,
         runtime_state: *runtime_state,
+        tcp_force: *tcp_force,
         packages,
     })
 }

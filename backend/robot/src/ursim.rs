@@ -101,6 +101,9 @@ pub struct Controller {
     pub output_int: [i32; 48],
     pub output_double: [f64; 48],
     pub gripper_closed: bool,
+    /// External load at the tool centre point as `actual_TCP_force` reports it: force (N) and
+    /// torque (N m). Tests set it (tissue pulling on the grasper).
+    pub tcp_force: [f64; 6],
     pub program: ProgramState,
     /// Our URScript program has been received (and can be played again after a stop).
     pub program_loaded: bool,
@@ -130,6 +133,7 @@ impl Controller {
             output_int: [0; 48],
             output_double: [0.0; 48],
             gripper_closed: false,
+            tcp_force: [0.0; 6],
             program: ProgramState::Holding,
             program_loaded: false,
             program_running: false,
@@ -257,9 +261,8 @@ impl Controller {
             "timestamp" => Value::Double(self.time_s),
             "actual_q" | "target_q" => Value::Vector6d(self.joints),
             "actual_qd" | "target_qd" => Value::Vector6d(self.joint_speeds),
-            "target_qdd" | "actual_current" | "target_current" | "actual_TCP_force" => {
-                Value::Vector6d([0.0; 6])
-            }
+            "target_qdd" | "actual_current" | "target_current" => Value::Vector6d([0.0; 6]),
+            "actual_TCP_force" => Value::Vector6d(self.tcp_force),
             "actual_TCP_pose" | "target_TCP_pose" => Value::Vector6d(self.tcp_pose()),
             "actual_TCP_speed" | "target_TCP_speed" => Value::Vector6d(self.tcp_speed()),
             "tcp_offset" => Value::Vector6d([0.0; 6]),
@@ -457,6 +460,11 @@ impl UrSim {
 
     pub fn unlock_protective_stop(&self) {
         self.shared.controller().unlock_protective_stop();
+    }
+
+    /// Sets the load the controller reports as `actual_TCP_force`.
+    pub fn set_tcp_force(&self, force: [f64; 6]) {
+        self.shared.controller().tcp_force = force;
     }
 }
 

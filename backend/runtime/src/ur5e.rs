@@ -207,7 +207,8 @@ impl Rig for Ur5eRig {
     }
 
     fn status(&self) -> RigStatus {
-        let state = self.arm.state();
+        let rtde = self.arm.rtde_state();
+        let state = rtde.arm;
         let setup = self.controller.setup();
         let tip = setup.tool.tip_pose(&state.flange_base);
         let tip_camera = setup
@@ -221,8 +222,8 @@ impl Rig for Ur5eRig {
             tip_orientation_xyzw: [q.i, q.j, q.k, q.w],
             gripper_closed: state.gripper_closed,
             rcm_error_m: setup.rcm_error_m(&state.joints),
-            // The force signal arrives with the robot-safety issue (I).
-            tool_force_n: None,
+            // The magnitude of the TCP force the controller reports (the tissue's pull).
+            tool_force_n: Some(Vector3::from_row_slice(&rtde.tcp_force[..3]).norm()),
         }
     }
 

@@ -398,3 +398,43 @@ fn a_camera_that_stops_faults_as_a_camera_stall_and_a_lost_controller_as_a_disco
         faulted.state
     );
 }
+
+#[test]
+fn the_ur5e_force_signal_holds_the_arm_over_the_tissue_limit() {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (sim, calibration) = emulator_and_calibration(&rt, dir.path());
+    let root = replay_dataset(dir.path());
+    let camera = surgmoe_runtime::replay::ReplayCamera::open(&root, 0, true).unwrap();
+    let rig = rtde_rig(&rt, &sim, &calibration, Box::new(camera));
+    let stage = PolicyStage::from_policy(tiny_policy([0.0; 3], [0.0; 3]), "tiny").unwrap();
+    let runtime =
+        LiveRuntime::start(Box::new(rig), stage, &options(SupervisorConfig::default())).unwrap();
+    let operator = Operator::start(&runtime);
+    start_and_approve(&runtime, &operator);
+    wait_for(&runtime, "motion", |s| s.gate == Gate::Move);
+    // The tissue pulls 4 N on the grasper (limit 3 N): the controller reports it, the arm holds.
+    sim.set_tcp_force([0.0, 2.4, 3.2, 0.0, 0.0, 0.0]);
+    let held = wait_for(&runtime, "the force hold", |s| {
+        s.rollout == RolloutState::Held
+    });
+    assert!(
+        matches!(
+            held.state,
+            surgmoe_runtime::supervisor::State::Held {
+                cause: surgmoe_runtime::supervisor::HoldCause::ForceOverLimit,
+                ..
+            }
+        ),
+        "{:?}",
+        held.state
+    );
+    assert!((held.status.tool_force_n.unwrap() - 4.0).abs() < 1e-9);
+    // The pull eases: still held until a new press edge.
+    sim.set_tcp_force([0.0; 6]);
+    std::thread::sleep(Duration::from_millis(100));
+    assert_eq!(runtime.snapshots().borrow().gate, Gate::Hold);
+    operator.set(Some(DeadmanPosition::Released));
+    operator.set(Some(DeadmanPosition::Pressed));
+    wait_for(&runtime, "motion again", |s| s.gate == Gate::Move);
+}
