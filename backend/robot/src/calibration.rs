@@ -34,6 +34,28 @@ pub enum CalibrationError {
     IllConditioned { spread: f64, min: f64 },
     #[error("the points are (nearly) collinear: a rotation about their line is not determined")]
     Degenerate,
+    #[error("tool_length_m {length_m} is not a tool length (expected {min_m}..={max_m} m)")]
+    InvalidToolLength {
+        length_m: f64,
+        min_m: f64,
+        max_m: f64,
+    },
+}
+
+/// Plausible instrument lengths from the flange to the tip, m (laparoscopic graspers are
+/// 0.3–0.45 m; a wrong unit or a typo gives a wrong trocar and a wrong camera pose).
+const TOOL_LENGTH_RANGE_M: (f64, f64) = (0.05, 1.0);
+
+fn check_tool_length(length_m: f64) -> Result<GrasperTool, CalibrationError> {
+    let (min_m, max_m) = TOOL_LENGTH_RANGE_M;
+    if !(length_m >= min_m && length_m <= max_m) {
+        return Err(CalibrationError::InvalidToolLength {
+            length_m,
+            min_m,
+            max_m,
+        });
+    }
+    Ok(GrasperTool::straight(length_m))
 }
 
 /// Least-squares trocar point and how well the shaft lines meet there.
@@ -251,7 +273,7 @@ pub struct HandEyeReport {
 
 impl TrocarInput {
     pub fn solve(&self, arm: &DhParameters) -> Result<TrocarFit, CalibrationError> {
-        let tool = GrasperTool::straight(self.tool_length_m);
+        let tool = check_tool_length(self.tool_length_m)?;
         let lines: Vec<_> = self
             .joints
             .iter()
@@ -263,7 +285,7 @@ impl TrocarInput {
 
 impl HandEyeInput {
     pub fn solve(&self, arm: &DhParameters) -> Result<HandEyeReport, CalibrationError> {
-        let tool = GrasperTool::straight(self.tool_length_m);
+        let tool = check_tool_length(self.tool_length_m)?;
         let camera: Vec<Point3<f64>> = self.pairs.iter().map(|p| Point3::from(p.camera)).collect();
         let base: Vec<Point3<f64>> = self
             .pairs
@@ -479,6 +501,20 @@ mod tests {
             (Point3::from(fit.point) - setup.trocar_base).norm() < 1e-9,
             "{fit:?}"
         );
+        // A tool length in millimetres (or NaN) is refused, not solved.
+        for length_m in [350.0, 0.0, f64::NAN, -0.35] {
+            let wrong = TrocarInput {
+                tool_length_m: length_m,
+                joints: input.joints.clone(),
+            };
+            assert!(
+                matches!(
+                    wrong.solve(&setup.arm),
+                    Err(CalibrationError::InvalidToolLength { .. })
+                ),
+                "{length_m}"
+            );
+        }
 
         let pairs = input
             .joints

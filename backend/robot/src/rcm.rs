@@ -134,13 +134,24 @@ impl RcmLimits {
     }
 }
 
+/// The longest cycle a step may span, s: a longer `dt` would loosen every speed limit (the
+/// phantom's frame is 1/30 s, RTDE's 2 ms).
+pub const MAX_CYCLE_S: f64 = 0.05;
+
+/// Largest tip or RCM error of an IK solution checked by forward kinematics, m.
+pub const IK_TOLERANCE_M: f64 = 1e-6;
+
 /// Why a target was refused. Nothing was commanded.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum RcmError {
     #[error("{what} is not finite")]
     NonFinite { what: &'static str },
-    #[error("cycle time {dt_s} s is not positive and finite")]
-    InvalidTimeStep { dt_s: f64 },
+    #[error("cycle time {dt_s} s is not positive, finite and at most {max_s} s")]
+    InvalidTimeStep { dt_s: f64, max_s: f64 },
+    #[error(
+        "the IK solution misses the target by {error_m:.2e} m (or the trocar by that much): not commanded"
+    )]
+    IkMismatch { error_m: f64 },
     #[error("insertion depth {depth_m:.4} m is below the minimum {min_m:.4} m")]
     InsertionTooShallow { depth_m: f64, min_m: f64 },
     #[error("insertion depth {depth_m:.4} m exceeds the maximum {max_m:.4} m")]
@@ -382,8 +393,11 @@ impl RcmController {
             camera,
             limits,
         } = &self.setup;
-        if !(dt_s.is_finite() && dt_s > 0.0) {
-            return Err(RcmError::InvalidTimeStep { dt_s });
+        if !(dt_s.is_finite() && dt_s > 0.0 && dt_s <= MAX_CYCLE_S) {
+            return Err(RcmError::InvalidTimeStep {
+                dt_s,
+                max_s: MAX_CYCLE_S,
+            });
         }
         if target.iter().any(|v| !v.is_finite()) {
             return Err(RcmError::NonFinite { what: "tip target" });
@@ -394,6 +408,14 @@ impl RcmController {
         if current.iter().any(|q| !q.is_finite()) {
             return Err(RcmError::NonFinite {
                 what: "measured joints",
+            });
+        }
+        // The measured shaft must pass through the trocar on every cycle, not only at start-up.
+        let measured_rcm_m = self.setup.rcm_error_m(current);
+        if !(measured_rcm_m <= limits.max_rcm_error_m) {
+            return Err(RcmError::RcmViolation {
+                error_m: measured_rcm_m,
+                max_m: limits.max_rcm_error_m,
             });
         }
         for (joint, (measured, commanded)) in current.iter().zip(&self.last_joints).enumerate() {
@@ -459,6 +481,16 @@ impl RcmController {
 
         let solutions = arm.inverse(&flange, self.last_joints[5]);
         let joints = select_on_branch(&solutions, self.branch, &self.last_joints)?;
+        // Forward kinematics of what would be commanded: the tip on the target and the shaft
+        // through the trocar, or nothing is commanded.
+        let ik_error_m = (self.setup.tip_base(&joints) - target)
+            .norm()
+            .max(self.setup.rcm_error_m(&joints));
+        if !(ik_error_m <= IK_TOLERANCE_M) {
+            return Err(RcmError::IkMismatch {
+                error_m: ik_error_m,
+            });
+        }
 
         let margins = arm.margins(&joints);
         for (kind, margin, min) in [
@@ -674,6 +706,28 @@ pub(crate) mod tests {
         controller
             .step(&(tip + Vector3::new(0.0001, 0.0, 0.0)), 0.0, q, DT)
             .unwrap();
+    }
+
+    #[test]
+    fn a_long_cycle_and_a_measured_shaft_off_the_trocar_are_refused() {
+        let (mut c, q) = controller();
+        let tip = c.setup().tip_base(&q) + Vector3::new(0.0001, 0.0, 0.0);
+        // A 0.2 s cycle would allow 5x the speed per step.
+        assert_refused(
+            &mut c,
+            &q,
+            tip,
+            0.2,
+            |e| matches!(e, RcmError::InvalidTimeStep { max_s, .. } if *max_s == MAX_CYCLE_S),
+        );
+        assert_still_moves(&c, &q);
+        // The port slipped: the same joints now miss the trocar by 3 mm.
+        let mut setup = *c.setup();
+        setup.trocar_base.x += 0.003;
+        let mut slipped = RcmController { setup, ..c.clone() };
+        assert_refused(&mut slipped, &q, tip, DT, |e| {
+            matches!(e, RcmError::RcmViolation { .. })
+        });
     }
 
     #[test]
