@@ -412,7 +412,7 @@ impl RcmController {
         }
         // The measured shaft must pass through the trocar on every cycle, not only at start-up.
         let measured_rcm_m = self.setup.rcm_error_m(current);
-        if !(measured_rcm_m <= limits.max_rcm_error_m) {
+        if measured_rcm_m.is_nan() || measured_rcm_m > limits.max_rcm_error_m {
             return Err(RcmError::RcmViolation {
                 error_m: measured_rcm_m,
                 max_m: limits.max_rcm_error_m,
@@ -486,7 +486,7 @@ impl RcmController {
         let ik_error_m = (self.setup.tip_base(&joints) - target)
             .norm()
             .max(self.setup.rcm_error_m(&joints));
-        if !(ik_error_m <= IK_TOLERANCE_M) {
+        if ik_error_m.is_nan() || ik_error_m > IK_TOLERANCE_M {
             return Err(RcmError::IkMismatch {
                 error_m: ik_error_m,
             });
