@@ -1,8 +1,10 @@
 //! surgmoe-robot: UR5e kinematics, RCM control and drivers.
 //!
-//! Kinematics, the RCM solver, limits, the RTDE driver and the controller emulator arrive with the
-//! robot issue. The RTDE port and the input-register window that the driver and the emulator agree
-//! on are fixed here so both sides are written against one definition.
+//! UR5e kinematics with fixed-size IK (`kinematics`), the RCM controller and its limits (`rcm`),
+//! set-up calibration (`calibration`), the driver interface with the in-process arm (`driver`),
+//! the RTDE protocol and driver (`rtde`, `rtde_arm`, `registers`, `urscript`) and the UR controller
+//! emulator (`ursim`). The RTDE port and the input-register window that the driver and the emulator
+//! agree on are fixed here so both sides are written against one definition.
 
 pub mod calibration;
 pub mod driver;
