@@ -200,13 +200,7 @@ impl Camera for GstCamera {
         let Some((left, right)) = pair else {
             return Ok(None);
         };
-        let frame = Frame {
-            index: self.next,
-            at: now(),
-            left: Some(left),
-            right: Some(right),
-            world: None,
-        };
+        let frame = Frame::stereo(self.next, now(), left, right);
         self.next += 1;
         Ok(Some(frame))
     }

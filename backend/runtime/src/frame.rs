@@ -20,3 +20,16 @@ pub struct Frame {
     /// reads (a learned policy sees the images only).
     pub world: Option<Box<World>>,
 }
+
+impl Frame {
+    /// A camera's stereo pair (no simulated state).
+    pub fn stereo(index: u64, at: Stamp, left: RgbImage, right: RgbImage) -> Frame {
+        Frame {
+            index,
+            at,
+            left: Some(left),
+            right: Some(right),
+            world: None,
+        }
+    }
+}

@@ -211,6 +211,18 @@ pub struct LiveOptions {
     pub record_to: Option<PathBuf>,
 }
 
+impl Default for LiveOptions {
+    /// The default supervisor, actions spanning the phantom's (and the training data's) frame
+    /// period, nothing recorded.
+    fn default() -> Self {
+        LiveOptions {
+            supervisor: SupervisorConfig::default(),
+            policy_period: crate::phantom::frame_period(),
+            record_to: None,
+        }
+    }
+}
+
 /// One servo cycle as the recorder writes it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct CycleRecord {

@@ -84,13 +84,7 @@ impl Camera for ReplayCamera {
             .dataset
             .images(self.frames[slot])
             .map_err(|e| RigError::Camera(e.to_string()))?;
-        let frame = Frame {
-            index: self.next,
-            at: now(),
-            left: Some(left),
-            right: Some(right),
-            world: None,
-        };
+        let frame = Frame::stereo(self.next, now(), left, right);
         self.next += 1;
         Ok(Some(frame))
     }

@@ -13,7 +13,6 @@ use common::{
 };
 use surgmoe_runtime::capture::{GstCamera, StereoLayout};
 use surgmoe_runtime::live::{LiveOptions, LiveRuntime, Snapshot};
-use surgmoe_runtime::phantom::frame_period;
 use surgmoe_runtime::policy::PolicyStage;
 use surgmoe_runtime::replay::ReplayCamera;
 use surgmoe_runtime::rig::ServoOrder;
@@ -26,8 +25,7 @@ const WAIT: Duration = Duration::from_secs(10);
 fn options(supervisor: SupervisorConfig) -> LiveOptions {
     LiveOptions {
         supervisor,
-        policy_period: frame_period(),
-        record_to: None,
+        ..LiveOptions::default()
     }
 }
 

@@ -16,10 +16,10 @@ use surgmoe_robot::ursim::{UrSim, UrSimConfig};
 use surgmoe_runtime::capture::{GstCamera, StereoLayout};
 use surgmoe_runtime::clock::Stamp;
 use surgmoe_runtime::live::{JITTER_BUCKETS_US, LiveOptions, LiveRuntime, Request, Snapshot};
-use surgmoe_runtime::phantom::{PhantomRig, frame_period};
+use surgmoe_runtime::phantom::PhantomRig;
 use surgmoe_runtime::policy::{PolicySource, PolicyStage};
 use surgmoe_runtime::rig::Rig;
-use surgmoe_runtime::supervisor::{Command, DeadmanPosition, Gate, State, SupervisorConfig};
+use surgmoe_runtime::supervisor::{Command, DeadmanPosition, Gate, State};
 use surgmoe_runtime::ur5e::{Calibration, Ur5eRig};
 use surgmoe_shared::message::Role;
 use surgmoe_sim::render::Renderer;
@@ -158,15 +158,7 @@ pub fn bench_loop(policy: &str, duration_s: f64) -> anyhow::Result<()> {
     let kind = stage.kind();
     let rig = phantom_rig(&stage)?;
     let period = rig.servo_period();
-    let runtime = LiveRuntime::start(
-        Box::new(rig),
-        stage,
-        &LiveOptions {
-            supervisor: SupervisorConfig::default(),
-            policy_period: frame_period(),
-            record_to: None,
-        },
-    )?;
+    let runtime = LiveRuntime::start(Box::new(rig), stage, &LiveOptions::default())?;
     let mut snapshots = runtime.snapshots();
     let mut outputs = runtime.outputs();
     let mut events = runtime.events();
@@ -307,15 +299,7 @@ fn deadman_trials(
     emulator: Option<&UrSim>,
 ) -> anyhow::Result<()> {
     let period = rig.servo_period();
-    let runtime = LiveRuntime::start(
-        rig,
-        stage,
-        &LiveOptions {
-            supervisor: SupervisorConfig::default(),
-            policy_period: frame_period(),
-            record_to: None,
-        },
-    )?;
+    let runtime = LiveRuntime::start(rig, stage, &LiveOptions::default())?;
     let clock = runtime.clock();
     let mut snapshots = runtime.snapshots();
     let mut operator = BenchOperator::new();
