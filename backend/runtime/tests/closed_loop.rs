@@ -202,3 +202,25 @@ fn headless_trials_are_deterministic() {
     assert_eq!(first, fresh);
     assert!(first.frames > 10, "{first:?}");
 }
+
+#[test]
+fn an_act_checkpoint_drives_the_same_loop_with_the_labellers_phase() {
+    use surgmoe_models::config::Variant;
+    let policy = common::tiny_policy_of(Variant::Act, [0.0006, 0.0, 0.0], [0.0; 3]);
+    let stage = surgmoe_runtime::policy::PolicyStage::from_policy(policy, "tiny-act").unwrap();
+    assert_eq!(stage.kind(), "act");
+    let mut h = Headless::new(phantom(), stage, SupervisorConfig::default());
+    h.enter_running();
+    let before = tip(&h);
+    for _ in 0..10 {
+        let report = h.cycle(PRESSED);
+        assert_eq!(report.decision.gate, Gate::Move, "{report:?}");
+    }
+    // No gate: no phase probabilities, and the phase is the motion labeller's (moving, open).
+    let now = h.now();
+    let frame = h.rig.capture(h.frame, now).unwrap().unwrap();
+    let output = h.stage.step(&frame, || now);
+    assert!(output.phase_probs.is_none());
+    assert_eq!(output.phase, Some(surgmoe_shared::Phase::ApproachGrasp));
+    assert!((tip(&h) - before).x > 0.004, "moved {:?}", tip(&h) - before);
+}

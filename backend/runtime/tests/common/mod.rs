@@ -37,7 +37,12 @@ use surgmoe_sim::scene::{Condition, EpisodeSpec};
 
 /// A randomly initialised tiny MoE-ACT whose actions are `mean + std * output`.
 pub fn tiny_policy(mean: [f32; 3], std: [f32; 3]) -> Policy {
-    let config = ModelConfig::preset(Preset::Tiny, Variant::MoeAct);
+    tiny_policy_of(Variant::MoeAct, mean, std)
+}
+
+/// The same for either variant (the ACT baseline has no gate).
+pub fn tiny_policy_of(variant: Variant, mean: [f32; 3], std: [f32; 3]) -> Policy {
+    let config = ModelConfig::preset(Preset::Tiny, variant);
     let (model, _) = ActModel::init(&config, 3, &Device::Cpu).unwrap();
     Policy::new(
         model,
