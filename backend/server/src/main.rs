@@ -10,10 +10,7 @@ use surgmoe_robot::calibration::{HandEyeInput, TrocarInput};
 use surgmoe_robot::ursim::{UrSim, UrSimConfig};
 use surgmoe_server::{ServeOptions, Server};
 
-mod eval_commands;
-mod model_commands;
-mod runtime_commands;
-mod sim_commands;
+mod commands;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -109,7 +106,7 @@ enum Command {
     },
     /// Evaluate a policy in the phantom with the paper's protocol (headless closed loop);
     /// `eval merge` combines shards, `eval compare` tests two runs against each other.
-    Eval(eval_commands::EvalArgs),
+    Eval(commands::eval::EvalArgs),
     /// The UR5e rig: `rig check` is the pre-flight (connection, servo program, calibration
     /// against the start pose, camera frames), without motion.
     Rig {
@@ -126,7 +123,7 @@ enum Command {
 #[derive(Debug, Subcommand)]
 enum RigCommand {
     /// Connect, check the set-up and the camera, hold the arm; prints a JSON report.
-    Check(runtime_commands::RigCheckArgs),
+    Check(commands::rig::RigCheckArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -360,16 +357,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         })),
         Command::Calibrate { target } => calibrate(&target),
         Command::Models { command } => match command {
-            ModelsCommand::Info { preset, act } => model_commands::info(&preset, act),
+            ModelsCommand::Info { preset, act } => commands::models::info(&preset, act),
             ModelsCommand::Init {
                 preset,
                 act,
                 seed,
                 action_std,
                 out,
-            } => model_commands::init(&preset, act, seed, action_std, &out),
+            } => commands::models::init(&preset, act, seed, action_std, &out),
         },
-        Command::Train(args) => model_commands::train(&args),
+        Command::Train(args) => commands::models::train(&args),
         Command::Phasenet { command } => match command {
             PhasenetCommand::Train {
                 dataset,
@@ -379,7 +376,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 lr,
                 seed,
                 validate_every,
-            } => model_commands::train_phasenet(&surgmoe_models::train::PhaseNetTrainOptions {
+            } => commands::models::train_phasenet(&surgmoe_models::train::PhaseNetTrainOptions {
                 dataset,
                 out,
                 steps,
@@ -395,25 +392,25 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 out,
                 seed,
                 resolution,
-            } => model_commands::synth_dataset(episodes, &out, seed, &resolution),
-            DatasetCommand::Info { dir } => model_commands::dataset_info(&dir),
+            } => commands::models::synth_dataset(episodes, &out, seed, &resolution),
+            DatasetCommand::Info { dir } => commands::models::dataset_info(&dir),
         },
         Command::Infer {
             checkpoint,
             left,
             right,
-        } => model_commands::infer(&checkpoint, &left, &right),
+        } => commands::models::infer(&checkpoint, &left, &right),
         Command::Bench { command } => match command {
             BenchCommand::Infer {
                 preset,
                 act,
                 checkpoint,
                 iterations,
-            } => model_commands::bench_infer(&preset, act, checkpoint, iterations),
+            } => commands::models::bench_infer(&preset, act, checkpoint, iterations),
             BenchCommand::Loop { policy, duration_s } => {
-                runtime_commands::bench_loop(&policy, duration_s)
+                commands::rig::bench_loop(&policy, duration_s)
             }
-            BenchCommand::Deadman { rig, trials } => runtime_commands::bench_deadman(&rig, trials),
+            BenchCommand::Deadman { rig, trials } => commands::rig::bench_deadman(&rig, trials),
         },
         Command::Generate {
             episodes,
@@ -422,7 +419,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             resolution,
             truth_labels,
-        } => sim_commands::generate_dataset(
+        } => commands::sim::generate_dataset(
             episodes,
             &viewpoint,
             &out,
@@ -430,10 +427,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             &resolution,
             truth_labels,
         ),
-        Command::Eval(args) => eval_commands::eval(args),
+        Command::Eval(args) => commands::eval::eval(args),
         Command::Rig {
             command: RigCommand::Check(args),
-        } => runtime_commands::rig_check(&args),
+        } => commands::rig::rig_check(&args),
         Command::Sim { command } => match command {
             SimCommand::Render {
                 condition,
@@ -441,14 +438,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 frame,
                 resolution,
                 out,
-            } => sim_commands::render(&condition, seed, frame, &resolution, &out),
-            SimCommand::Bench { resolution, frames } => sim_commands::bench(&resolution, frames),
+            } => commands::sim::render(&condition, seed, frame, &resolution, &out),
+            SimCommand::Bench { resolution, frames } => commands::sim::bench(&resolution, frames),
             SimCommand::Expert {
                 condition,
                 episodes,
                 seed,
                 json,
-            } => sim_commands::expert(&condition, episodes, seed, json.as_deref()),
+            } => commands::sim::expert(&condition, episodes, seed, json.as_deref()),
         },
     }
 }

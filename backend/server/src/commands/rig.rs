@@ -25,7 +25,7 @@ use surgmoe_shared::message::Role;
 use surgmoe_sim::render::Renderer;
 use surgmoe_sim::scene::{Condition, EpisodeSpec};
 
-use crate::model_commands::preset_config;
+use crate::commands::models::preset_config;
 
 /// A randomly initialised preset whose actions are `std * output` (zero mean): it moves a little,
 /// which is all a timing bench needs.
@@ -393,7 +393,7 @@ fn deadman_trials(
 /// tip in the workspace), grabs camera frames, and holds the arm.
 pub fn rig_check(args: &RigCheckArgs) -> anyhow::Result<()> {
     let calibration = Calibration::load(&args.calibration)?;
-    let (width, height) = crate::model_commands::parse_resolution(&args.size)?;
+    let (width, height) = crate::commands::models::parse_resolution(&args.size)?;
     let rtde = resolve(&args.robot, surgmoe_robot::RTDE_PORT)?;
     let secondary = SocketAddr::new(rtde.ip(), args.secondary_port);
     let tokio = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;

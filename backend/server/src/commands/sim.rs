@@ -11,7 +11,7 @@ use surgmoe_sim::render::{Renderer, occluded_fraction};
 use surgmoe_sim::scene::{Condition, EpisodeSpec};
 use surgmoe_sim::world::World;
 
-use crate::model_commands::parse_resolution;
+use crate::commands::models::parse_resolution;
 
 fn progress_line(p: Progress, started: Instant) {
     let width = 30;

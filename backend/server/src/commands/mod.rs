@@ -1,0 +1,11 @@
+//! One module per command family; `main.rs` only parses and dispatches.
+//!
+//! * [`models`]: `models info|init`, `infer`, `train`, `phasenet train`, `dataset`, `bench infer`.
+//! * [`sim`]: `generate`, `sim render|bench|expert`.
+//! * [`eval`]: `eval`, `eval merge`, `eval compare`.
+//! * [`rig`]: `rig check`, `bench loop`, `bench deadman` (the live loop on a rig).
+
+pub mod eval;
+pub mod models;
+pub mod rig;
+pub mod sim;
