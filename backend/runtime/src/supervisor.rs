@@ -1363,6 +1363,172 @@ mod tests {
         b.assert_holds(&d, RolloutState::Completed);
     }
 
+    /// Random operators, heartbeats, clocks and observations, 200 000 cycles: whenever the gate
+    /// says Move, every condition of the module doc holds, checked here independently of the
+    /// supervisor's own bookkeeping; and the gate is Move often enough that the check means
+    /// something.
+    #[test]
+    fn a_move_only_ever_happens_when_every_condition_holds() {
+        let mut rng = surgmoe_shared::rng::Rng::new(2026);
+        let config = SupervisorConfig::default();
+        let timeout = Duration::from_millis(config.heartbeat_timeout_ms);
+        let mut moves = 0;
+        for episode in 0..200 {
+            let mut sup = Supervisor::new(config, Stamp::ZERO);
+            let mut now = Stamp::ZERO;
+            let mut seq = 0u64;
+            // The test's own model of the deadman: last accepted position and time, and whether
+            // a release → press edge came after the last stop.
+            let mut position: Option<DeadmanPosition> = None;
+            let mut last_beat: Option<Stamp> = None;
+            let mut edge_since_stop = false;
+            let mut approved_start = false;
+            for _ in 0..1000 {
+                now = now.after(Duration::from_millis(1 + rng.below(60) as u64));
+                let roll = rng.uniform();
+                let command = if roll < 0.02 {
+                    Some(Command::Start)
+                } else if roll < 0.06 {
+                    let by = [Role::Operator, Role::Supervisor, Role::Viewer][rng.below(3)];
+                    Some(Command::Approve { by })
+                } else if roll < 0.062 {
+                    Some(Command::Abort {
+                        by: [Role::Operator, Role::Supervisor, Role::Viewer][rng.below(3)],
+                        reason: "random".into(),
+                    })
+                } else if roll < 0.07 {
+                    Some(Command::DeadmanLost)
+                } else if roll < 0.6 {
+                    // Mostly pressed, sometimes released or over-pressed, sometimes stale seq.
+                    let p = match rng.below(10) {
+                        0 | 1 => DeadmanPosition::Released,
+                        2 => DeadmanPosition::OverPressed,
+                        _ => DeadmanPosition::Pressed,
+                    };
+                    if rng.below(20) != 0 {
+                        seq += 1;
+                    }
+                    Some(Command::Deadman { seq, position: p })
+                } else {
+                    None
+                };
+                let before = sup.state();
+                if let Some(command) = &command
+                    && let Ok(event) = sup.command(command, now)
+                {
+                    match command {
+                        Command::Deadman { position: p, .. } => {
+                            if *p == DeadmanPosition::Pressed
+                                && position == Some(DeadmanPosition::Released)
+                            {
+                                edge_since_stop = true;
+                            }
+                            if *p != DeadmanPosition::Pressed {
+                                edge_since_stop = false;
+                            }
+                            position = Some(*p);
+                            last_beat = Some(now);
+                        }
+                        Command::DeadmanLost => {
+                            position = None;
+                            edge_since_stop = false;
+                        }
+                        Command::Approve { .. } => {
+                            edge_since_stop = false;
+                            if matches!(
+                                before,
+                                State::AwaitingApproval {
+                                    gate: ApprovalGate::Start,
+                                    ..
+                                }
+                            ) {
+                                approved_start = true;
+                            }
+                        }
+                        Command::Start | Command::Abort { .. } | Command::Stop { .. } => {
+                            edge_since_stop = false;
+                        }
+                    }
+                    let _ = event;
+                }
+                let bad = rng.below(400) == 0;
+                let obs = Observations {
+                    frame_at: Some(if bad && rng.below(2) == 0 {
+                        Stamp(now.0.saturating_sub(400_000_000))
+                    } else {
+                        now
+                    }),
+                    policy_at: Some(now),
+                    policy_ok: !(bad && rng.below(3) == 0),
+                    policy_step_m: if rng.below(30) == 0 { 0.01 } else { 0.001 },
+                    phase: Some(Phase::ALL[rng.below(5)]),
+                    fresh_policy_output: rng.below(2) == 0,
+                    robot_mode: if bad && rng.below(4) == 0 {
+                        RobotMode::ProtectiveStop
+                    } else {
+                        RobotMode::Moving
+                    },
+                    rcm_error_m: if bad && rng.below(4) == 0 {
+                        0.01
+                    } else {
+                        0.0001
+                    },
+                    tool_force_n: Some(if rng.below(50) == 0 { 5.0 } else { 1.0 }),
+                    last_command_refused: rng.below(25) == 0,
+                    recording_ok: !(bad && rng.below(5) == 0),
+                };
+                let state_before_tick = sup.state();
+                let decision = sup.tick(&obs, now);
+                if decision.gate == Gate::Move {
+                    moves += 1;
+                    let fresh = last_beat.is_some_and(|at| now.since(at) <= timeout);
+                    assert!(
+                        approved_start,
+                        "episode {episode}: moved without the start's approval"
+                    );
+                    assert_eq!(decision.state, RolloutState::Running);
+                    assert_eq!(
+                        position,
+                        Some(DeadmanPosition::Pressed),
+                        "episode {episode}"
+                    );
+                    assert!(fresh, "episode {episode}: moved on a stale heartbeat");
+                    assert!(
+                        edge_since_stop,
+                        "episode {episode}: moved without a fresh press edge"
+                    );
+                    assert!(obs.policy_ok && obs.recording_ok);
+                    assert_eq!(obs.robot_mode, RobotMode::Moving);
+                    assert!(obs.rcm_error_m <= config.max_rcm_error_m);
+                    assert!(obs.policy_step_m <= config.max_policy_step_m);
+                    assert!(
+                        obs.tool_force_n
+                            .is_some_and(|f| f <= config.max_tool_force_n)
+                    );
+                    assert!(now.since(obs.frame_at.unwrap()) <= Duration::from_millis(250));
+                    assert!(matches!(
+                        state_before_tick,
+                        State::Running { .. } | State::Held { .. }
+                    ));
+                }
+                if decision
+                    .event
+                    .as_ref()
+                    .is_some_and(|e| e.from != e.to && e.to != RolloutState::Running)
+                {
+                    edge_since_stop = false;
+                }
+                if sup.state().is_terminal() {
+                    break;
+                }
+            }
+        }
+        assert!(
+            moves > 1000,
+            "only {moves} moves: the random operator rarely got the arm moving"
+        );
+    }
+
     #[test]
     fn every_transition_is_an_event_with_its_states() {
         let mut b = Bench::new();
