@@ -193,6 +193,8 @@ pub struct Ack {
 pub enum ErrorCode {
     /// The message could not be decoded.
     BadMessage,
+    /// No valid token was presented (REST `401`).
+    Unauthorized,
     /// The client's role may not do this.
     Forbidden,
     /// Another operator holds the control lease.

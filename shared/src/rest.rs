@@ -17,6 +17,13 @@ pub struct HealthResponse {
     pub uptime_s: f64,
 }
 
+/// `GET /api/whoami`: who the bearer token belongs to.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct WhoAmIResponse {
+    pub user: String,
+    pub role: crate::message::Role,
+}
+
 /// The states of a roll-out (DESIGN.md §7).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -31,3 +31,80 @@ async fn unknown_api_routes_answer_json_errors() -> anyhow::Result<()> {
     assert_eq!(error.code, ErrorCode::NotFound);
     Ok(())
 }
+
+#[tokio::test]
+async fn a_token_from_users_add_authenticates_over_http_and_nothing_else_does() -> anyhow::Result<()>
+{
+    use surgmoe_shared::message::Role;
+    use surgmoe_shared::rest::WhoAmIResponse;
+    let dir = tempfile::tempdir()?;
+    let config = dir.path().join("surgmoe.toml");
+    let config_arg = config.to_string_lossy().into_owned();
+    let add = |name: &str, role: &str| -> anyhow::Result<String> {
+        let output = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
+            .args([
+                "users",
+                "add",
+                name,
+                "--role",
+                role,
+                "--config",
+                &config_arg,
+            ])
+            .output()?;
+        anyhow::ensure!(
+            output.status.success(),
+            "{}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        Ok(String::from_utf8(output.stdout)?.trim().to_owned())
+    };
+    let operator = add("olivia", "operator")?;
+    let viewer = add("victor", "viewer")?;
+    let listed = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
+        .args(["users", "list", "--config", &config_arg])
+        .output()?;
+    let listed = String::from_utf8(listed.stdout)?;
+    assert!(
+        listed.contains("olivia\tOperator") && listed.contains("victor\tViewer"),
+        "{listed}"
+    );
+    assert!(
+        !std::fs::read_to_string(&config)?.contains(&operator),
+        "the token is not stored"
+    );
+
+    let static_dir = surgmoe_e2e::repo_root().join("static");
+    let server = SurgmoeServer::start_with(&[
+        "--static-dir",
+        &static_dir.to_string_lossy(),
+        "--config",
+        &config_arg,
+    ])
+    .await?;
+    let client = reqwest::Client::new();
+    for (token, user, role) in [
+        (&operator, "olivia", Role::Operator),
+        (&viewer, "victor", Role::Viewer),
+    ] {
+        let who: WhoAmIResponse = client
+            .get(server.at("api/whoami"))
+            .bearer_auth(token)
+            .send()
+            .await?
+            .json()
+            .await?;
+        assert_eq!((who.user.as_str(), who.role), (user, role));
+    }
+    for bad in [None, Some("smt_olivia_0000"), Some("nonsense")] {
+        let mut request = client.get(server.at("api/whoami"));
+        if let Some(token) = bad {
+            request = request.bearer_auth(token);
+        }
+        let response = request.send().await?;
+        assert_eq!(response.status(), 401, "{bad:?}");
+        let error: ApiError = response.json().await?;
+        assert_eq!(error.code, ErrorCode::Unauthorized);
+    }
+    Ok(())
+}

@@ -4,14 +4,17 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use axum::extract::{OriginalUri, State};
-use axum::http::{Method, StatusCode};
+use axum::extract::{FromRequestParts, OriginalUri, State};
+use axum::http::request::Parts;
+use axum::http::{Method, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Json, Router};
 use surgmoe_shared::PROTOCOL_VERSION;
-use surgmoe_shared::message::ErrorCode;
-use surgmoe_shared::rest::{ApiError, HealthResponse};
+use surgmoe_shared::message::{ErrorCode, Role};
+use surgmoe_shared::rest::{ApiError, HealthResponse, WhoAmIResponse};
+
+use crate::users::ServerConfig;
 use tower_http::services::{ServeDir, ServeFile};
 use tower_http::trace::TraceLayer;
 
@@ -23,13 +26,20 @@ pub const CONSOLE_PAGES: [&str; 3] = ["/", "/supervise", "/review"];
 pub struct AppState {
     started: Instant,
     static_dir: PathBuf,
+    config: ServerConfig,
 }
 
 impl AppState {
+    /// No users: only `/api/health` and the console's files answer.
     pub fn new(static_dir: impl Into<PathBuf>) -> Arc<AppState> {
+        AppState::with_config(static_dir, ServerConfig::default())
+    }
+
+    pub fn with_config(static_dir: impl Into<PathBuf>, config: ServerConfig) -> Arc<AppState> {
         Arc::new(AppState {
             started: Instant::now(),
             static_dir: static_dir.into(),
+            config,
         })
     }
 
@@ -56,7 +66,70 @@ pub fn router(state: Arc<AppState>) -> Router {
 fn api_router() -> Router<Arc<AppState>> {
     Router::new()
         .route("/health", get(health))
+        .route("/whoami", get(whoami))
         .fallback(api_not_found)
+}
+
+async fn whoami(caller: Caller) -> Json<WhoAmIResponse> {
+    Json(WhoAmIResponse {
+        user: caller.user,
+        role: caller.role,
+    })
+}
+
+/// The authenticated caller of a request (`Authorization: Bearer <token>`); handlers that take
+/// it refuse anonymous requests with `401 unauthorized`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Caller {
+    pub user: String,
+    pub role: Role,
+}
+
+fn unauthorized(message: &str) -> ApiFailure {
+    ApiFailure {
+        status: StatusCode::UNAUTHORIZED,
+        body: ApiError {
+            code: ErrorCode::Unauthorized,
+            message: message.to_owned(),
+        },
+    }
+}
+
+impl FromRequestParts<Arc<AppState>> for Caller {
+    type Rejection = ApiFailure;
+
+    async fn from_request_parts(
+        parts: &mut Parts,
+        state: &Arc<AppState>,
+    ) -> Result<Caller, ApiFailure> {
+        let token = parts
+            .headers
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "))
+            .map(str::to_owned)
+            .ok_or_else(|| {
+                unauthorized("send `Authorization: Bearer <token>`; `surgmoe users add` issues one")
+            })?;
+        let state = Arc::clone(state);
+        // argon2 is slow on purpose: verify off the async workers.
+        let user = tokio::task::spawn_blocking(move || {
+            state
+                .config
+                .verify(&token)
+                .map(|u| (u.name.clone(), u.role))
+        })
+        .await
+        .map_err(|_| ApiFailure {
+            status: StatusCode::INTERNAL_SERVER_ERROR,
+            body: ApiError {
+                code: ErrorCode::Internal,
+                message: "token verification failed".to_owned(),
+            },
+        })?;
+        let (user, role) = user.ok_or_else(|| unauthorized("the token is not valid"))?;
+        Ok(Caller { user, role })
+    }
 }
 
 async fn health(State(state): State<Arc<AppState>>) -> Json<HealthResponse> {
@@ -131,6 +204,47 @@ mod tests {
         assert_eq!(health.version, crate::VERSION);
         assert_eq!(health.protocol_version, 1);
         assert!(health.uptime_s >= 0.0 && health.uptime_s < 60.0);
+    }
+
+    #[tokio::test]
+    async fn whoami_needs_a_valid_token_and_names_its_user_and_role() {
+        let dir = static_dir();
+        let mut config = ServerConfig::default();
+        let token = config.add("olivia", Role::Operator).unwrap();
+        let app = router(AppState::with_config(dir.path(), config));
+        let ask = |auth: Option<String>| {
+            let app = app.clone();
+            async move {
+                let mut request = Request::get("/api/whoami");
+                if let Some(auth) = auth {
+                    request = request.header(header::AUTHORIZATION, auth);
+                }
+                let response = app
+                    .oneshot(request.body(Body::empty()).unwrap())
+                    .await
+                    .unwrap();
+                let status = response.status();
+                let body = response.into_body().collect().await.unwrap().to_bytes();
+                (status, body)
+            }
+        };
+        let (status, body) = ask(Some(format!("Bearer {token}"))).await;
+        assert_eq!(status, StatusCode::OK);
+        let who: WhoAmIResponse = serde_json::from_slice(&body).unwrap();
+        assert_eq!((who.user.as_str(), who.role), ("olivia", Role::Operator));
+        for auth in [
+            None,
+            Some("Bearer smt_olivia_00".to_owned()),
+            Some(token.clone()),
+        ] {
+            let (status, body) = ask(auth.clone()).await;
+            assert_eq!(status, StatusCode::UNAUTHORIZED, "{auth:?}");
+            let error: ApiError = serde_json::from_slice(&body).unwrap();
+            assert_eq!(error.code, ErrorCode::Unauthorized);
+        }
+        // Health stays public.
+        let (status, _, _) = get(&app, "/api/health").await;
+        assert_eq!(status, StatusCode::OK);
     }
 
     #[tokio::test]

@@ -7,6 +7,7 @@
 pub mod app;
 pub mod generate;
 pub mod serve;
+pub mod users;
 
 pub use app::{AppState, router};
 pub use serve::{ServeError, ServeOptions, Server};

@@ -33,6 +33,14 @@ enum Command {
         /// Directory with index.html and the built console (static/pkg).
         #[arg(long, default_value = "static", env = "SURGMOE_STATIC_DIR")]
         static_dir: PathBuf,
+        /// The server's TOML config (users and token hashes; `surgmoe users add` writes it).
+        #[arg(long, env = "SURGMOE_CONFIG")]
+        config: Option<PathBuf>,
+    },
+    /// Users and their tokens in the server's config file.
+    Users {
+        #[command(subcommand)]
+        command: UsersCommand,
     },
     /// Run the UR controller emulator (RTDE on port 30004 by default) until Ctrl-C.
     Ursim {
@@ -117,6 +125,30 @@ enum Command {
     Sim {
         #[command(subcommand)]
         command: SimCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum UsersCommand {
+    /// Add a user; prints its token once (only a hash is stored).
+    Add {
+        name: String,
+        /// operator, supervisor or viewer.
+        #[arg(long)]
+        role: String,
+        #[arg(long)]
+        config: PathBuf,
+    },
+    /// List the users and their roles.
+    List {
+        #[arg(long)]
+        config: PathBuf,
+    },
+    /// Remove a user (its token stops working when the server restarts).
+    Remove {
+        name: String,
+        #[arg(long)]
+        config: PathBuf,
     },
 }
 
@@ -342,9 +374,16 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     match cli.command {
-        Command::Serve { bind, static_dir } => {
-            runtime.block_on(serve(ServeOptions { bind, static_dir }))
-        }
+        Command::Serve {
+            bind,
+            static_dir,
+            config,
+        } => runtime.block_on(serve(ServeOptions {
+            bind,
+            static_dir,
+            config,
+        })),
+        Command::Users { command } => users(&command),
         Command::Ursim {
             bind,
             secondary_bind,
@@ -448,6 +487,35 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             } => commands::sim::expert(&condition, episodes, seed, json.as_deref()),
         },
     }
+}
+
+fn users(command: &UsersCommand) -> anyhow::Result<()> {
+    use surgmoe_server::users::{ServerConfig, parse_role};
+    match command {
+        UsersCommand::Add { name, role, config } => {
+            let role = parse_role(role)?;
+            let mut file = ServerConfig::load(config)?;
+            let token = file.add(name, role)?;
+            file.save(config)?;
+            eprintln!(
+                "added {name} ({role:?}) to {}; the token is shown only now:",
+                config.display()
+            );
+            println!("{token}");
+        }
+        UsersCommand::List { config } => {
+            for user in ServerConfig::load(config)?.users {
+                println!("{}\t{:?}", user.name, user.role);
+            }
+        }
+        UsersCommand::Remove { name, config } => {
+            let mut file = ServerConfig::load(config)?;
+            file.remove(name)?;
+            file.save(config)?;
+            eprintln!("removed {name} from {}", config.display());
+        }
+    }
+    Ok(())
 }
 
 async fn ursim(config: UrSimConfig) -> anyhow::Result<()> {

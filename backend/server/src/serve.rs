@@ -35,6 +35,8 @@ pub enum ServeError {
     },
     #[error("the server failed")]
     Run(#[source] io::Error),
+    #[error(transparent)]
+    Config(#[from] crate::users::UsersError),
 }
 
 /// What `surgmoe serve` was asked to do.
@@ -43,6 +45,8 @@ pub struct ServeOptions {
     pub bind: SocketAddr,
     /// Directory holding `index.html` and the built console under `pkg/`.
     pub static_dir: PathBuf,
+    /// The TOML config (users and their token hashes); without one, no token is valid.
+    pub config: Option<PathBuf>,
 }
 
 /// A server that has checked its inputs and bound its socket, ready to run.
@@ -56,6 +60,16 @@ impl Server {
     /// Checks that the console is built, then binds the address (port 0 picks a free port).
     pub async fn bind(options: &ServeOptions) -> Result<Server, ServeError> {
         check_frontend_built(&options.static_dir)?;
+        let config = match &options.config {
+            Some(path) if !path.is_file() => {
+                return Err(ServeError::Config(crate::users::UsersError::Read {
+                    path: path.clone(),
+                    source: io::Error::new(io::ErrorKind::NotFound, "no such file"),
+                }));
+            }
+            Some(path) => crate::users::ServerConfig::load(path)?,
+            None => crate::users::ServerConfig::default(),
+        };
         let listener =
             TcpListener::bind(options.bind)
                 .await
@@ -68,7 +82,7 @@ impl Server {
                 })?;
         Ok(Server {
             listener,
-            state: AppState::new(&options.static_dir),
+            state: AppState::with_config(&options.static_dir, config),
         })
     }
 
@@ -139,6 +153,7 @@ mod tests {
         let first = Server::bind(&ServeOptions {
             bind: "127.0.0.1:0".parse().unwrap(),
             static_dir: dir.path().to_owned(),
+            config: None,
         })
         .await
         .unwrap();
@@ -146,10 +161,20 @@ mod tests {
         let error = Server::bind(&ServeOptions {
             bind: taken,
             static_dir: dir.path().to_owned(),
+            config: None,
         })
         .await
         .unwrap_err();
         assert!(matches!(error, ServeError::AddressInUse { addr } if addr == taken));
         assert!(error.to_string().contains("already in use"));
+        let missing = dir.path().join("nope.toml");
+        let error = Server::bind(&ServeOptions {
+            bind: "127.0.0.1:0".parse().unwrap(),
+            static_dir: dir.path().to_owned(),
+            config: Some(missing),
+        })
+        .await
+        .unwrap_err();
+        assert!(error.to_string().contains("nope.toml"), "{error}");
     }
 }

@@ -1,0 +1,268 @@
+//! Users, roles and tokens.
+//!
+//! Each user has a role (operator, supervisor, viewer) and one bearer token. The server's TOML
+//! config stores only an argon2id hash of each token; `surgmoe users add` prints the token once.
+//! A token reads `smt_<user>_<64 hex digits>`: the user's name in it picks the one hash to verify
+//! (argon2 is slow on purpose, so the server does not try every user), and names are restricted
+//! to `[a-z0-9-]` so the token splits unambiguously.
+//!
+//! The config is rewritten atomically (a temporary file renamed over it), so an interrupted
+//! `users add` never leaves a half-written file.
+
+use std::path::{Path, PathBuf};
+
+use argon2::Argon2;
+use argon2::password_hash::{PasswordHash, PasswordHasher as _, PasswordVerifier as _, SaltString};
+use serde::{Deserialize, Serialize};
+use surgmoe_shared::message::Role;
+
+/// Why a users operation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum UsersError {
+    #[error("cannot read {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path} is not a valid surgmoe config: {reason}")]
+    Invalid { path: PathBuf, reason: String },
+    #[error("cannot write {path}: {source}")]
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("user name {name:?} must be 1 to 32 characters of a-z, 0-9 and -")]
+    BadName { name: String },
+    #[error("user {name:?} already exists; remove it first to issue a new token")]
+    Exists { name: String },
+    #[error("there is no user {name:?}")]
+    NoSuchUser { name: String },
+    #[error("unknown role {given:?}; expected operator, supervisor or viewer")]
+    BadRole { given: String },
+    #[error("cannot draw a random token from the operating system: {0}")]
+    Random(String),
+    #[error("cannot hash the token: {0}")]
+    Hash(String),
+}
+
+/// One user as the config stores it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UserRecord {
+    pub name: String,
+    pub role: Role,
+    /// argon2id PHC string of the token.
+    pub token_hash: String,
+}
+
+/// The server's config file. Unknown keys are refused, so a typo is an error, not a default.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServerConfig {
+    #[serde(default)]
+    pub users: Vec<UserRecord>,
+}
+
+impl ServerConfig {
+    /// Reads `path`; a missing file is an empty config (the first `users add` creates it).
+    pub fn load(path: &Path) -> Result<ServerConfig, UsersError> {
+        let text = match std::fs::read_to_string(path) {
+            Ok(text) => text,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return Ok(ServerConfig::default());
+            }
+            Err(source) => {
+                return Err(UsersError::Read {
+                    path: path.to_owned(),
+                    source,
+                });
+            }
+        };
+        let config: ServerConfig = toml::from_str(&text).map_err(|e| UsersError::Invalid {
+            path: path.to_owned(),
+            reason: e.to_string(),
+        })?;
+        for user in &config.users {
+            check_name(&user.name).map_err(|e| UsersError::Invalid {
+                path: path.to_owned(),
+                reason: e.to_string(),
+            })?;
+            PasswordHash::new(&user.token_hash).map_err(|e| UsersError::Invalid {
+                path: path.to_owned(),
+                reason: format!("user {}: token_hash is not a PHC hash: {e}", user.name),
+            })?;
+        }
+        Ok(config)
+    }
+
+    /// Writes the config atomically.
+    pub fn save(&self, path: &Path) -> Result<(), UsersError> {
+        let text = toml::to_string_pretty(self).map_err(|e| UsersError::Invalid {
+            path: path.to_owned(),
+            reason: e.to_string(),
+        })?;
+        let tmp = path.with_extension("tmp");
+        let write = |p: &Path, source| UsersError::Write {
+            path: p.to_owned(),
+            source,
+        };
+        std::fs::write(&tmp, text).map_err(|e| write(&tmp, e))?;
+        std::fs::rename(&tmp, path).map_err(|e| write(path, e))
+    }
+
+    /// Adds a user and returns its token (shown once; only the hash is kept).
+    pub fn add(&mut self, name: &str, role: Role) -> Result<String, UsersError> {
+        check_name(name)?;
+        if self.users.iter().any(|u| u.name == name) {
+            return Err(UsersError::Exists {
+                name: name.to_owned(),
+            });
+        }
+        let mut secret = [0u8; 32];
+        getrandom::fill(&mut secret).map_err(|e| UsersError::Random(e.to_string()))?;
+        let token = format!(
+            "smt_{name}_{}",
+            secret
+                .iter()
+                .map(|b| format!("{b:02x}"))
+                .collect::<String>()
+        );
+        let mut salt = [0u8; 16];
+        getrandom::fill(&mut salt).map_err(|e| UsersError::Random(e.to_string()))?;
+        let salt = SaltString::encode_b64(&salt).map_err(|e| UsersError::Hash(e.to_string()))?;
+        let token_hash = Argon2::default()
+            .hash_password(token.as_bytes(), &salt)
+            .map_err(|e| UsersError::Hash(e.to_string()))?
+            .to_string();
+        self.users.push(UserRecord {
+            name: name.to_owned(),
+            role,
+            token_hash,
+        });
+        Ok(token)
+    }
+
+    pub fn remove(&mut self, name: &str) -> Result<(), UsersError> {
+        let before = self.users.len();
+        self.users.retain(|u| u.name != name);
+        if self.users.len() == before {
+            return Err(UsersError::NoSuchUser {
+                name: name.to_owned(),
+            });
+        }
+        Ok(())
+    }
+
+    /// The user a token belongs to, if it is valid (argon2 verification: call it off the async
+    /// runtime's workers).
+    pub fn verify(&self, token: &str) -> Option<&UserRecord> {
+        let rest = token.strip_prefix("smt_")?;
+        let (name, _) = rest.split_once('_')?;
+        let user = self.users.iter().find(|u| u.name == name)?;
+        let hash = PasswordHash::new(&user.token_hash).ok()?;
+        Argon2::default()
+            .verify_password(token.as_bytes(), &hash)
+            .ok()
+            .map(|()| user)
+    }
+}
+
+fn check_name(name: &str) -> Result<(), UsersError> {
+    let ok = (1..=32).contains(&name.len())
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
+    if ok {
+        Ok(())
+    } else {
+        Err(UsersError::BadName {
+            name: name.to_owned(),
+        })
+    }
+}
+
+/// `operator`, `supervisor` or `viewer`.
+pub fn parse_role(text: &str) -> Result<Role, UsersError> {
+    match text {
+        "operator" => Ok(Role::Operator),
+        "supervisor" => Ok(Role::Supervisor),
+        "viewer" => Ok(Role::Viewer),
+        _ => Err(UsersError::BadRole {
+            given: text.to_owned(),
+        }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_token_verifies_for_its_user_only_and_survives_a_round_trip_through_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("surgmoe.toml");
+        let mut config = ServerConfig::load(&path).unwrap();
+        assert!(config.users.is_empty(), "a missing file is an empty config");
+        let alice = config.add("alice", Role::Operator).unwrap();
+        let bob = config.add("bob", Role::Viewer).unwrap();
+        config.save(&path).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(
+            !text.contains(&alice) && text.contains("$argon2id$"),
+            "only hashes are stored"
+        );
+        let loaded = ServerConfig::load(&path).unwrap();
+        assert_eq!(loaded.verify(&alice).map(|u| u.role), Some(Role::Operator));
+        assert_eq!(loaded.verify(&bob).map(|u| u.role), Some(Role::Viewer));
+        // Alice's secret under Bob's name, a changed digit, garbage: refused.
+        let forged = alice.replace("smt_alice_", "smt_bob_");
+        assert!(loaded.verify(&forged).is_none());
+        let mut changed = alice.clone();
+        let last = changed.pop().unwrap();
+        changed.push(if last == '0' { '1' } else { '0' });
+        assert!(loaded.verify(&changed).is_none());
+        for bad in ["", "smt_", "smt_alice", "Bearer x", "smt_carol_00"] {
+            assert!(loaded.verify(bad).is_none(), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn bad_names_duplicates_and_bad_files_are_errors() {
+        let mut config = ServerConfig::default();
+        for name in ["", "Alice", "a_b", "x".repeat(33).as_str()] {
+            assert!(matches!(
+                config.add(name, Role::Viewer),
+                Err(UsersError::BadName { .. })
+            ));
+        }
+        config.add("ann", Role::Viewer).unwrap();
+        assert!(matches!(
+            config.add("ann", Role::Operator),
+            Err(UsersError::Exists { .. })
+        ));
+        assert!(matches!(
+            config.remove("zed"),
+            Err(UsersError::NoSuchUser { .. })
+        ));
+        config.remove("ann").unwrap();
+        assert!(config.users.is_empty());
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        for text in [
+            "users = 3",
+            "[[users]]\nname = \"a\"\nrole = \"pilot\"\ntoken_hash = \"x\"",
+            "[[users]]\nname = \"a\"\nrole = \"viewer\"\ntoken_hash = \"not a hash\"",
+            "colour = \"blue\"",
+        ] {
+            std::fs::write(&path, text).unwrap();
+            assert!(
+                matches!(ServerConfig::load(&path), Err(UsersError::Invalid { .. })),
+                "{text}"
+            );
+        }
+        assert!(matches!(
+            parse_role("pilot"),
+            Err(UsersError::BadRole { .. })
+        ));
+    }
+}
