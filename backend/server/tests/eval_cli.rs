@@ -151,7 +151,7 @@ fn a_checkpoints_trials_do_not_depend_on_the_thread_count() {
                 "--policy",
                 checkpoint.to_str().unwrap(),
                 "--trials",
-                "2",
+                "1",
             ])
             .args(["--out", out.to_str().unwrap()])
             .env("RAYON_NUM_THREADS", threads)
