@@ -183,6 +183,9 @@ pub struct TrialRecord {
     pub policy_steps: u64,
     /// Policy steps per second of wall time (the only wall-clock figure; not in the summary).
     pub inference_hz: f64,
+    /// Why the rig refused the last refused move (RCM limit or arm), for failure analysis.
+    #[serde(default)]
+    pub last_refusal: Option<String>,
 }
 
 /// Everything a worker reuses between trials.
@@ -257,6 +260,7 @@ impl TrialRunner {
         let _ = servo.command(&Command::Start, Stamp::ZERO);
         let mut frames = 0;
         let mut end_cause = "time_limit".to_owned();
+        let mut last_refusal = None;
         while frames < max_frames {
             let now = Stamp::from_secs_f64(frames as f64 * dt);
             operator.act(&mut servo, now);
@@ -277,7 +281,10 @@ impl TrialRunner {
             } else if true_phase.is_some() {
                 estimated += 1;
             }
-            servo.cycle(rig, Some(&output), Some(frame.at), now);
+            let report = servo.cycle(rig, Some(&output), Some(frame.at), now);
+            if let Some(refusal) = &report.refused {
+                last_refusal = Some(refusal.to_string());
+            }
             frames += 1;
             let Some(world) = rig.world() else { break };
             monitor.observe(world);
@@ -350,6 +357,7 @@ impl TrialRunner {
             } else {
                 0.0
             },
+            last_refusal,
         })
     }
 }
@@ -574,7 +582,11 @@ pub struct Rate {
     pub trials: usize,
     pub rate: f64,
     pub wilson95: [f64; 2],
-    /// Successes among the trials that passed the previous sub-task (conditional success).
+    /// Trials that passed this sub-task and every earlier one (cumulative success), of all.
+    pub cumulative: usize,
+    pub cumulative_rate: f64,
+    /// Trials that passed every earlier sub-task; `cumulative / given_previous` is the
+    /// conditional success of this one.
     pub given_previous: usize,
     pub conditional_rate: f64,
     /// Mean simulated time to reach it, over the trials that did, s.
@@ -638,11 +650,15 @@ impl Summary {
                 .iter()
                 .filter(|t| stage_flags(&t.success)[stage])
                 .count();
-            // The previous stage of end-to-end is maintaining.
-            let previous = stage.checked_sub(1);
-            let given_previous = previous.map_or(n, |p| {
-                sorted.iter().filter(|t| stage_flags(&t.success)[p]).count()
-            });
+            // Passed every sub-task up to `last` (end to end is the fifth "sub-task": all four).
+            let passed_up_to = |last: usize| {
+                sorted
+                    .iter()
+                    .filter(|t| stage_flags(&t.success)[..=last].iter().all(|&ok| ok))
+                    .count()
+            };
+            let cumulative = passed_up_to(stage);
+            let given_previous = stage.checked_sub(1).map_or(n, passed_up_to);
             let times: Vec<f64> = sorted
                 .iter()
                 .filter(|t| stage_flags(&t.success)[stage])
@@ -653,8 +669,10 @@ impl Summary {
                 trials: n,
                 rate: successes as f64 / n.max(1) as f64,
                 wilson95: wilson95(successes, n),
+                cumulative,
+                cumulative_rate: cumulative as f64 / n.max(1) as f64,
                 given_previous,
-                conditional_rate: successes as f64 / given_previous.max(1) as f64,
+                conditional_rate: cumulative as f64 / given_previous.max(1) as f64,
                 mean_time_s: (!times.is_empty())
                     .then(|| times.iter().sum::<f64>() / times.len() as f64),
             }
@@ -701,18 +719,21 @@ impl Summary {
     /// The Markdown table of `summary.md`.
     pub fn markdown(&self) -> String {
         let mut out = format!(
-            "# Evaluation: {} on `{}` (seed {}, {} trials)\n\n| sub-task | successes | rate | Wilson 95 % | conditional | mean time (s) |\n|---|---:|---:|---|---:|---:|\n",
+            "# Evaluation: {} on `{}` (seed {}, {} trials)\n\n| sub-task | successes | rate | Wilson 95 % | cumulative | conditional | mean time (s) |\n|---|---:|---:|---|---:|---:|---:|\n",
             self.policy, self.condition, self.seed, self.trials
         );
         for (name, r) in self.rates() {
             out.push_str(&format!(
-                "| {name} | {}/{} | {:.1} % | {:.1}–{:.1} % | {}/{} = {:.1} % | {} |\n",
+                "| {name} | {}/{} | {:.1} % | {:.1}–{:.1} % | {}/{} = {:.1} % | {}/{} = {:.1} % | {} |\n",
                 r.successes,
                 r.trials,
                 100.0 * r.rate,
                 100.0 * r.wilson95[0],
                 100.0 * r.wilson95[1],
-                r.successes,
+                r.cumulative,
+                r.trials,
+                100.0 * r.cumulative_rate,
+                r.cumulative,
                 r.given_previous,
                 100.0 * r.conditional_rate,
                 r.mean_time_s.map_or("–".to_owned(), |t| format!("{t:.2}")),
@@ -894,4 +915,75 @@ pub fn parse_gates(text: &str) -> Result<[bool; surgmoe_shared::NUM_PHASES], Str
         gates[usize::from(phase.id())] = true;
     }
     Ok(gates)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn trial(index: usize, flags: [bool; 5]) -> TrialRecord {
+        TrialRecord {
+            trial: index,
+            condition: "id".into(),
+            seed: 7,
+            combination: index % ID_COMBINATIONS,
+            success: Success {
+                reaching: flags[0],
+                grasping: flags[1],
+                retracting: flags[2],
+                maintaining: flags[3],
+                end_to_end: flags[4],
+            },
+            time_to_s: StageTimes::default(),
+            frames: 10,
+            duration_s: 1.0,
+            end_state: RolloutState::Completed,
+            end_cause: "finished".into(),
+            max_rcm_error_mm: 0.0,
+            refusals: 0,
+            holds: 0,
+            approvals: 1,
+            phase_gate_accuracy: None,
+            policy_steps: 10,
+            inference_hz: 1.0,
+            last_refusal: None,
+        }
+    }
+
+    #[test]
+    fn cumulative_and_conditional_rates_count_only_trials_that_passed_every_earlier_sub_task() {
+        let spec = RunSpec {
+            policy: "p".into(),
+            policy_digest: "d".into(),
+            condition: "id".into(),
+            seed: 7,
+            trials: 4,
+            shard: Shard::WHOLE,
+            supervisor: SupervisorConfig::default(),
+        };
+        let trials = [
+            trial(0, [true, true, true, true, true]),
+            // Grasped without the open jaws reaching the target first.
+            trial(1, [false, true, true, false, false]),
+            trial(2, [true, true, false, false, false]),
+            trial(3, [true, false, false, false, false]),
+        ];
+        let s = Summary::of(&spec, &trials);
+        assert_eq!((s.grasping.successes, s.grasping.cumulative), (3, 2));
+        assert_eq!(s.grasping.given_previous, 3);
+        assert!((s.grasping.conditional_rate - 2.0 / 3.0).abs() < 1e-12);
+        assert_eq!(
+            (
+                s.retracting.successes,
+                s.retracting.cumulative,
+                s.retracting.given_previous
+            ),
+            (2, 1, 2)
+        );
+        assert_eq!(
+            (s.end_to_end.cumulative, s.end_to_end.given_previous),
+            (1, 1)
+        );
+        assert!(s.rates().iter().all(|(_, r)| r.conditional_rate <= 1.0));
+    }
 }
