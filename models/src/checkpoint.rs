@@ -44,6 +44,15 @@ impl ActionStats {
         }
     }
 
+    /// Zero mean and one std for every dimension: what a randomly initialised model's outputs
+    /// are scaled by when it should move by `std` per step (tests and benches).
+    pub fn zero_mean(dims: usize, std: f32) -> Self {
+        Self {
+            mean: vec![0.0; dims],
+            std: vec![std; dims],
+        }
+    }
+
     pub fn validate(&self, dims: usize) -> std::result::Result<(), String> {
         if self.mean.len() != dims || self.std.len() != dims {
             return Err(format!(

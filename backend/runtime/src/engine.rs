@@ -18,7 +18,7 @@ use crate::clock::Stamp;
 use crate::policy::PolicyOutput;
 use crate::rig::{Rig, RigRefusal, RigStatus, ServoOrder};
 use crate::supervisor::{
-    Command, DeadmanPosition, Decision, Gate, Observations, Refusal, State, Supervisor,
+    Cause, Command, DeadmanPosition, Decision, Gate, Observations, Refusal, State, Supervisor,
     SupervisorConfig, SupervisorEvent,
 };
 
@@ -201,7 +201,7 @@ impl ServoStage {
         let limit_refusal = decision
             .event
             .as_ref()
-            .is_some_and(|e| e.cause.code() == "command_refused");
+            .is_some_and(|e| matches!(e.cause, Cause::CommandRefused { .. }));
         s.refusals += u64::from(refused) + u64::from(limit_refusal);
         let held_now = matches!(
             decision.state,

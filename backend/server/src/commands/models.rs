@@ -83,10 +83,7 @@ pub fn init(
     );
     let config = preset_config(preset, act)?;
     let (_, store) = ActModel::init(&config, seed, &Device::Cpu)?;
-    let stats = ActionStats {
-        mean: vec![0.0; config.action_dim],
-        std: vec![action_std_m; config.action_dim],
-    };
+    let stats = ActionStats::zero_mean(config.action_dim, action_std_m);
     checkpoint::save(out, &config, &store, &stats)?;
     println!(
         "wrote a randomly initialised {} {} checkpoint ({} parameters, seed {seed}) to {}",

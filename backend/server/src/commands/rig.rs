@@ -34,10 +34,7 @@ fn preset_policy(preset: &str, std_m: f32) -> anyhow::Result<PolicyStage> {
     let (_, store) = ActModel::init(&config, 0, &Device::Cpu)?;
     let policy = Policy::new(
         ActModel::snapshot(&config, &store)?,
-        ActionStats {
-            mean: vec![0.0; 3],
-            std: vec![std_m; 3],
-        },
+        ActionStats::zero_mean(config.action_dim, std_m),
     )?;
     Ok(PolicyStage::from_policy(policy, preset)?)
 }
