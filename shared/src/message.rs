@@ -140,6 +140,43 @@ pub struct Telemetry {
     pub safety: SafetyState,
     /// The current roll-out; absent when none exists.
     pub rollout: Option<RolloutStatus>,
+    /// The policy's latest output; absent before the first one.
+    #[serde(default)]
+    pub policy: Option<PolicyTelemetry>,
+    /// How the loop keeps time; absent when no loop runs.
+    #[serde(default)]
+    pub timing: Option<LoopTiming>,
+}
+
+/// The policy's latest output as telemetry (the whole chunk travels in `prediction`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyTelemetry {
+    pub model: String,
+    /// Index of the stereo frame it was computed from.
+    pub frame_index: u64,
+    /// The phase the supervisor's gates see (the gate's argmax; ACT: the motion labeller's).
+    pub phase: Option<crate::Phase>,
+    /// The gate's distribution for the current step; absent for a model without a gate.
+    pub phase_probs: Option<[f32; NUM_PHASES]>,
+    /// Probability that the gripper is closed now, and the command after hysteresis.
+    pub gripper_prob: f32,
+    pub gripper_close: bool,
+    /// Forward pass, milliseconds, and policy outputs per second.
+    pub latency_ms: f32,
+    pub rate_hz: f32,
+}
+
+/// Timing of the servo loop since the server started.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LoopTiming {
+    /// Servo cycles run, and those that started more than one period late.
+    pub cycles: u64,
+    pub missed_deadlines: u64,
+    /// Lateness of cycle starts against their deadlines, microseconds (histogram bucket edge).
+    pub late_p99_us: u64,
+    pub late_max_us: u64,
+    /// Age of the newest stereo frame, milliseconds.
+    pub frame_age_ms: Option<f64>,
 }
 
 /// One output of the policy: a chunk of k future steps.
@@ -161,6 +198,11 @@ pub struct Prediction {
     pub latency_ms: f32,
     /// Name of the checkpoint that produced it.
     pub model: String,
+    /// `positions_m` projected into the left image, normalised coordinates (`[u, v]`, 0..1 from
+    /// the top-left corner, u right, v down); absent when the camera's intrinsics are unknown.
+    /// A point behind the camera is `null`.
+    #[serde(default)]
+    pub pixels_left: Option<Vec<Option<[f32; 2]>>>,
 }
 
 /// First message on every WebSocket: who the server is and how it admitted the client.
@@ -179,6 +221,20 @@ pub struct RolloutUpdate {
     pub rollout: RolloutStatus,
     /// State before the change; absent for a new roll-out.
     pub previous: Option<RolloutState>,
+}
+
+/// One decision of the roll-out's supervisor (a state change, a hold, a fault, a refusal), as
+/// the audit log records it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SupervisorEventNotice {
+    pub rollout_id: String,
+    /// Milliseconds since the Unix epoch.
+    pub at_ms: u64,
+    /// Stable cause code (docs/runtime.md, fault table), e.g. `approved`, `deadman_released`.
+    pub code: String,
+    pub message: String,
+    pub from: RolloutState,
+    pub to: RolloutState,
 }
 
 /// The server accepted a client request.
@@ -226,6 +282,7 @@ pub enum ServerMessage {
     Telemetry(Box<Telemetry>),
     Prediction(Prediction),
     RolloutUpdate(RolloutUpdate),
+    SupervisorEvent(SupervisorEventNotice),
     Ack(Ack),
     Error(ErrorNotice),
 }
@@ -355,6 +412,7 @@ impl WireMessage for ServerMessage {
         "telemetry",
         "prediction",
         "rollout_update",
+        "supervisor_event",
         "ack",
         "error",
     ];
@@ -365,6 +423,7 @@ impl WireMessage for ServerMessage {
             ServerMessage::Telemetry(_) => "telemetry",
             ServerMessage::Prediction(_) => "prediction",
             ServerMessage::RolloutUpdate(_) => "rollout_update",
+            ServerMessage::SupervisorEvent(_) => "supervisor_event",
             ServerMessage::Ack(_) => "ack",
             ServerMessage::Error(_) => "error",
         }
@@ -376,6 +435,7 @@ impl WireMessage for ServerMessage {
             ServerMessage::Prediction(prediction) => prediction.validate(),
             ServerMessage::Hello(_)
             | ServerMessage::RolloutUpdate(_)
+            | ServerMessage::SupervisorEvent(_)
             | ServerMessage::Ack(_)
             | ServerMessage::Error(_) => Ok(()),
         }
@@ -425,6 +485,21 @@ fn check_finite(
     }
 }
 
+fn check_phase_row(
+    type_name: &'static str,
+    field: &str,
+    row: &[f32; NUM_PHASES],
+) -> Result<(), ProtocolError> {
+    for (phase, p) in row.iter().enumerate() {
+        check_probability(type_name, &format!("{field}[{phase}]"), *p)?;
+    }
+    let sum: f32 = row.iter().sum();
+    if (sum - 1.0).abs() > PHASE_SUM_TOLERANCE {
+        return Err(invalid(type_name, format!("{field} sums to {sum}, not 1")));
+    }
+    Ok(())
+}
+
 fn check_probability(type_name: &'static str, field: &str, p: f32) -> Result<(), ProtocolError> {
     if p.is_finite() && (0.0..=1.0).contains(&p) {
         Ok(())
@@ -460,6 +535,17 @@ impl Telemetry {
             ));
         }
         check_finite(T, "robot.rcm_error_mm", [self.robot.rcm_error_mm])?;
+        if let Some(policy) = &self.policy {
+            check_probability(T, "policy.gripper_prob", policy.gripper_prob)?;
+            check_finite(
+                T,
+                "policy.latency_ms",
+                [f64::from(policy.latency_ms), f64::from(policy.rate_hz)],
+            )?;
+            if let Some(row) = &policy.phase_probs {
+                check_phase_row(T, "policy.phase_probs", row)?;
+            }
+        }
         check_finite(T, "time_s", [self.time_s])
     }
 }
@@ -508,16 +594,23 @@ impl Prediction {
             check_probability(T, &format!("gripper_prob[{step}]"), *p)?;
         }
         for (step, row) in self.phase_probs.iter().enumerate() {
-            for (phase, p) in row.iter().enumerate() {
-                check_probability(T, &format!("phase_probs[{step}][{phase}]"), *p)?;
-            }
-            let sum: f32 = row.iter().sum();
-            if (sum - 1.0).abs() > PHASE_SUM_TOLERANCE {
+            check_phase_row(T, &format!("phase_probs[{step}]"), row)?;
+        }
+        if let Some(pixels) = &self.pixels_left {
+            if pixels.len() != k {
                 return Err(invalid(
                     T,
-                    format!("phase_probs[{step}] sums to {sum}, not 1"),
+                    format!(
+                        "pixels_left has {} steps but deltas_m has {k}",
+                        pixels.len()
+                    ),
                 ));
             }
+            check_finite(
+                T,
+                "pixels_left",
+                pixels.iter().flatten().flatten().map(|v| f64::from(*v)),
+            )?;
         }
         Ok(())
     }
@@ -569,6 +662,23 @@ mod tests {
                 control_lease: Some("s-abc".to_owned()),
             },
             rollout: Some(rollout()),
+            policy: Some(PolicyTelemetry {
+                model: "moe-act-small".to_owned(),
+                frame_index: 99,
+                phase: Some(crate::Phase::Retract),
+                phase_probs: Some([0.0, 0.0, 0.1, 0.9, 0.0]),
+                gripper_prob: 0.97,
+                gripper_close: true,
+                latency_ms: 21.0,
+                rate_hz: 30.0,
+            }),
+            timing: Some(LoopTiming {
+                cycles: 9000,
+                missed_deadlines: 0,
+                late_p99_us: 250,
+                late_max_us: 1200,
+                frame_age_ms: Some(12.0),
+            }),
         }
     }
 
@@ -582,6 +692,7 @@ mod tests {
             phase_probs: vec![[0.0, 0.9, 0.1, 0.0, 0.0], [0.0, 0.5, 0.5, 0.0, 0.0]],
             latency_ms: 21.0,
             model: "moe-act-small".to_owned(),
+            pixels_left: Some(vec![Some([0.5, 0.52]), None]),
         }
     }
 
@@ -595,6 +706,14 @@ mod tests {
             }),
             ServerMessage::Telemetry(Box::new(telemetry())),
             ServerMessage::Prediction(prediction()),
+            ServerMessage::SupervisorEvent(SupervisorEventNotice {
+                rollout_id: "r-000001".to_owned(),
+                at_ms: 1_765_000_001_000,
+                code: "approved".to_owned(),
+                message: "operator approved the start".to_owned(),
+                from: RolloutState::AwaitingApproval,
+                to: RolloutState::Held,
+            }),
             ServerMessage::RolloutUpdate(RolloutUpdate {
                 rollout: rollout(),
                 previous: Some(RolloutState::AwaitingApproval),

@@ -114,6 +114,15 @@ pub struct RolloutList {
     pub rollouts: Vec<RolloutStatus>,
 }
 
+/// `GET /api/rollouts/{id}/events`: the supervisor's decisions in the roll-out, oldest first.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RolloutEvents {
+    pub rollout_id: String,
+    pub events: Vec<crate::message::SupervisorEventNotice>,
+    /// Older events not kept in memory (the audit log has them all).
+    pub dropped: u64,
+}
+
 /// How a recorded episode ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

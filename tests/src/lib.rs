@@ -180,3 +180,83 @@ impl ChromeDriver {
             .context("cannot open a Chromium session")
     }
 }
+
+/// Users of a test server, one per role (and a second operator), with their tokens.
+#[derive(Debug)]
+pub struct TestUsers {
+    pub dir: tempfile::TempDir,
+    pub config: PathBuf,
+    pub operator: String,
+    pub second_operator: String,
+    pub supervisor: String,
+    pub viewer: String,
+}
+
+impl TestUsers {
+    /// Adds the users with the real `surgmoe users add` into a fresh config.
+    pub fn create() -> anyhow::Result<TestUsers> {
+        let dir = tempfile::tempdir()?;
+        let config = dir.path().join("surgmoe.toml");
+        let add = |name: &str, role: &str| -> anyhow::Result<String> {
+            let output = std::process::Command::new(surgmoe_binary()?)
+                .args(["users", "add", name, "--role", role, "--config"])
+                .arg(&config)
+                .output()?;
+            ensure!(
+                output.status.success(),
+                "users add {name}: {}",
+                String::from_utf8_lossy(&output.stderr)
+            );
+            Ok(String::from_utf8(output.stdout)?.trim().to_owned())
+        };
+        Ok(TestUsers {
+            operator: add("olivia", "operator")?,
+            second_operator: add("oscar", "operator")?,
+            supervisor: add("sam", "supervisor")?,
+            viewer: add("vic", "viewer")?,
+            config,
+            dir,
+        })
+    }
+
+    pub fn data_dir(&self) -> PathBuf {
+        self.dir.path().join("data")
+    }
+}
+
+impl SurgmoeServer {
+    /// `surgmoe serve --sim` with the scripted expert, `users`' config and a data directory.
+    pub async fn start_sim(users: &TestUsers, extra: &[&str]) -> anyhow::Result<SurgmoeServer> {
+        let static_dir = repo_root().join("static");
+        ensure!(
+            static_dir.join("pkg/surgmoe_frontend_bg.wasm").is_file(),
+            "the console is not built: run scripts/build-frontend first"
+        );
+        let mut args = vec![
+            "--static-dir".to_owned(),
+            static_dir.to_string_lossy().into_owned(),
+            "--sim".to_owned(),
+            "--config".to_owned(),
+            users.config.to_string_lossy().into_owned(),
+            "--data-dir".to_owned(),
+            users.data_dir().to_string_lossy().into_owned(),
+        ];
+        args.extend(extra.iter().map(|a| (*a).to_owned()));
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        Self::start_with(&args).await
+    }
+
+    /// `ws://127.0.0.1:PORT/<path>`.
+    pub fn ws_url(&self, path: &str) -> String {
+        format!(
+            "{}{}",
+            self.url.replacen("http://", "ws://", 1),
+            path.trim_start_matches('/')
+        )
+    }
+
+    /// The server's process id (for `kill -9` tests).
+    pub fn pid(&self) -> Option<u32> {
+        self.child.id()
+    }
+}

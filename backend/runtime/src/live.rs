@@ -129,9 +129,10 @@ pub enum Request {
         reply: Option<oneshot::Sender<Result<Option<SupervisorEvent>, Refusal>>>,
     },
     /// A fresh roll-out (allowed when the current one is idle or has ended): a new supervisor, the
-    /// policy's ensemble forgotten.
+    /// policy's ensemble forgotten, the rig's next episode (the phantom resets its world).
+    /// Answered with the new roll-out's number.
     NewRollout {
-        reply: Option<oneshot::Sender<Result<(), Refusal>>>,
+        reply: Option<oneshot::Sender<Result<u64, Refusal>>>,
     },
     /// The recorder's health (a write failure faults the roll-out).
     RecordingOk(bool),
@@ -141,7 +142,7 @@ pub enum Request {
 struct ServoThread {
     rig: Box<dyn Rig>,
     servo: ServoStage,
-    events: broadcast::Sender<SupervisorEvent>,
+    events: broadcast::Sender<RolloutEvent>,
     policy_generation: Arc<AtomicU64>,
     policy_period: Duration,
     rollout_number: u64,
@@ -160,7 +161,10 @@ impl ServoThread {
                         self.rig.hold_now();
                         self.last_stop_at = Some(clock.now());
                     }
-                    let _ = self.events.send(event.clone());
+                    let _ = self.events.send(RolloutEvent {
+                        rollout_number: self.rollout_number,
+                        event: event.clone(),
+                    });
                 }
                 if let Some(reply) = reply {
                     let _ = reply.send(result);
@@ -169,11 +173,22 @@ impl ServoThread {
             Request::NewRollout { reply } => {
                 let state = self.servo.state();
                 let result = if state.is_terminal() || state == State::Idle {
-                    self.servo =
-                        ServoStage::new(*self.servo.supervisor().config(), self.policy_period, now);
-                    self.policy_generation.fetch_add(1, Ordering::Release);
-                    self.rollout_number += 1;
-                    Ok(())
+                    let number = self.rollout_number + 1;
+                    match self.rig.new_episode(number) {
+                        Ok(()) => {
+                            self.servo = ServoStage::new(
+                                *self.servo.supervisor().config(),
+                                self.policy_period,
+                                now,
+                            );
+                            self.policy_generation.fetch_add(1, Ordering::Release);
+                            self.rollout_number = number;
+                            Ok(number)
+                        }
+                        Err(error) => Err(Refusal::RigUnavailable {
+                            detail: error.to_string(),
+                        }),
+                    }
                 } else {
                     Err(Refusal::InvalidState {
                         state: state.rollout_state(),
@@ -188,6 +203,13 @@ impl ServoThread {
             Request::RecordingOk(ok) => self.servo.set_recording_ok(ok),
         }
     }
+}
+
+/// A supervisor event and the roll-out it belongs to (the number the snapshots carry).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RolloutEvent {
+    pub rollout_number: u64,
+    pub event: SupervisorEvent,
 }
 
 /// Why the live runtime could not start.
@@ -299,7 +321,7 @@ pub struct LiveRuntime {
     snapshots: watch::Receiver<Snapshot>,
     frames: watch::Receiver<Option<Arc<Frame>>>,
     outputs: watch::Receiver<Option<PolicyOutput>>,
-    events: broadcast::Sender<SupervisorEvent>,
+    events: broadcast::Sender<RolloutEvent>,
     clock: MonotonicClock,
     stop: Arc<AtomicBool>,
     threads: Vec<JoinHandle<()>>,
@@ -423,7 +445,10 @@ impl LiveRuntime {
                             .servo
                             .cycle(thread.rig.as_mut(), latest.as_ref(), frame_at, now);
                     if let Some(event) = &report.decision.event {
-                        let _ = thread.events.send(event.clone());
+                        let _ = thread.events.send(RolloutEvent {
+                            rollout_number: thread.rollout_number,
+                            event: event.clone(),
+                        });
                     }
                     // The phantom's camera is part of its cycle: render the world it just stepped.
                     let index = frame_index.map_or(0, |i| i + 1);
@@ -528,7 +553,7 @@ impl LiveRuntime {
         self.outputs.clone()
     }
 
-    pub fn events(&self) -> broadcast::Receiver<SupervisorEvent> {
+    pub fn events(&self) -> broadcast::Receiver<RolloutEvent> {
         self.events.subscribe()
     }
 
@@ -563,8 +588,8 @@ impl LiveRuntime {
             .map_err(CommandError::Refused)
     }
 
-    /// Asks for a fresh roll-out (blocking).
-    pub fn new_rollout_blocking(&self) -> Result<(), CommandError> {
+    /// Asks for a fresh roll-out (blocking); its number.
+    pub fn new_rollout_blocking(&self) -> Result<u64, CommandError> {
         let (reply, answer) = oneshot::channel();
         self.requests
             .try_send(Request::NewRollout { reply: Some(reply) })

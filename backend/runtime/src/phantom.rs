@@ -13,12 +13,12 @@ use std::time::Duration;
 use nalgebra::{UnitQuaternion, Vector3};
 use surgmoe_robot::driver::ArmDriver as _;
 use surgmoe_sim::render::Renderer;
-use surgmoe_sim::scene::{EpisodeSpec, FPS};
+use surgmoe_sim::scene::{Condition, EpisodeSpec, FPS};
 use surgmoe_sim::world::{Action, Refusal, World};
 
 use crate::clock::Stamp;
 use crate::frame::Frame;
-use crate::rig::{Rig, RigError, RigRefusal, RigStatus, ServoOrder, ServoReport};
+use crate::rig::{LeftEye, Rig, RigError, RigRefusal, RigStatus, ServoOrder, ServoReport};
 
 /// The phantom's frame period, which is also its servo period.
 pub fn frame_period() -> Duration {
@@ -32,6 +32,16 @@ pub struct PhantomRig {
     renderer: Option<Renderer>,
     /// Whether frames carry the world's state (for the scripted expert).
     share_world: bool,
+    /// Where a live session's next episodes come from (`None`: the world stays as it is).
+    episodes: Option<LiveEpisodes>,
+}
+
+/// The episodes of a live phantom session: roll-out n plays evaluation trial n − 1 of the
+/// condition, so a served session replays the evaluation protocol's starts and grasps in order.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LiveEpisodes {
+    pub condition: Condition,
+    pub seed: u64,
 }
 
 impl PhantomRig {
@@ -46,7 +56,24 @@ impl PhantomRig {
             world: World::new(spec)?,
             renderer,
             share_world,
+            episodes: None,
         })
+    }
+
+    /// A live session's rig: it starts in trial 0 of `episodes` and every new roll-out starts
+    /// the next trial in a fresh world.
+    pub fn live(
+        episodes: LiveEpisodes,
+        renderer: Option<Renderer>,
+        share_world: bool,
+    ) -> Result<PhantomRig, RigError> {
+        let mut rig = PhantomRig::new(
+            EpisodeSpec::evaluation(episodes.condition, 0, episodes.seed),
+            renderer,
+            share_world,
+        )?;
+        rig.episodes = Some(episodes);
+        Ok(rig)
     }
 
     /// Gives the renderer back for the next episode (creating one costs a device).
@@ -125,6 +152,28 @@ impl Rig for PhantomRig {
 
     fn world(&self) -> Option<&World> {
         Some(&self.world)
+    }
+
+    fn left_eye(&self) -> Option<LeftEye> {
+        let (width, height) = self.renderer.as_ref()?.size();
+        let camera = &self.world.spec.camera;
+        Some(LeftEye {
+            hfov_rad: camera.hfov_rad,
+            baseline_m: camera.baseline_m,
+            aspect: f64::from(width) / f64::from(height),
+        })
+    }
+
+    fn new_episode(&mut self, number: u64) -> Result<(), RigError> {
+        if let Some(episodes) = self.episodes {
+            let trial = usize::try_from(number.saturating_sub(1)).unwrap_or(usize::MAX);
+            self.world = World::new(EpisodeSpec::evaluation(
+                episodes.condition,
+                trial,
+                episodes.seed,
+            ))?;
+        }
+        Ok(())
     }
 
     fn shutdown(&mut self) {

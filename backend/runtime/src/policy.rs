@@ -144,6 +144,9 @@ pub struct ChunkBuf {
     /// Per-step tip deltas in the camera frame, m.
     pub deltas_m: [[f32; 3]; MAX_CHUNK],
     pub gripper_prob: [f32; MAX_CHUNK],
+    /// Per-step phase distributions: the MoE gate's rows; for a model without a gate (ACT) and
+    /// for the expert, the phase the supervisor sees, one-hot, on every step.
+    pub phase_probs: [[f32; NUM_PHASES]; MAX_CHUNK],
 }
 
 impl ChunkBuf {
@@ -151,6 +154,7 @@ impl ChunkBuf {
         len: 0,
         deltas_m: [[0.0; 3]; MAX_CHUNK],
         gripper_prob: [0.0; MAX_CHUNK],
+        phase_probs: [[0.0; NUM_PHASES]; MAX_CHUNK],
     };
 
     pub fn deltas(&self) -> &[[f32; 3]] {
@@ -159,6 +163,10 @@ impl ChunkBuf {
 
     pub fn gripper(&self) -> &[f32] {
         &self.gripper_prob[..self.len]
+    }
+
+    pub fn phases(&self) -> &[[f32; NUM_PHASES]] {
+        &self.phase_probs[..self.len]
     }
 }
 
@@ -375,6 +383,7 @@ impl PolicyStage {
                 chunk.len = 1;
                 chunk.deltas_m[0] = [d.x as f32, d.y as f32, d.z as f32];
                 chunk.gripper_prob[0] = f32::from(u8::from(step.executed.close));
+                chunk.phase_probs[0] = probs;
                 PolicyOutput {
                     frame_index: frame.index,
                     frame_at: frame.at,
@@ -439,6 +448,11 @@ impl CheckpointPolicy {
         {
             chunk.deltas_m[i] = *a;
             chunk.gripper_prob[i] = *g;
+            chunk.phase_probs[i] = match (&prediction.phases, phase) {
+                (Some(rows), _) => rows.get(i).copied().unwrap_or([0.0; NUM_PHASES]),
+                (None, Some(phase)) => one_hot(phase),
+                (None, None) => [0.0; NUM_PHASES],
+            };
         }
         PolicyOutput {
             frame_index: frame.index,
@@ -454,6 +468,12 @@ impl CheckpointPolicy {
             at: ready_at(),
         }
     }
+}
+
+fn one_hot(phase: Phase) -> [f32; NUM_PHASES] {
+    let mut probs = [0.0; NUM_PHASES];
+    probs[usize::from(phase.id())] = 1.0;
+    probs
 }
 
 /// Checks that `path` looks like a checkpoint directory before anything heavier runs.

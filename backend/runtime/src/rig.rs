@@ -60,6 +60,34 @@ pub struct RigStatus {
     pub tool_force_n: Option<f64>,
 }
 
+/// The left eye of a parallel stereo pinhole pair, enough to draw camera-frame points over the
+/// left image (the console's predicted trajectory).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LeftEye {
+    pub hfov_rad: f64,
+    /// The camera frame sits midway between the eyes; the left eye is half this to its −x.
+    pub baseline_m: f64,
+    /// Image width over height.
+    pub aspect: f64,
+}
+
+impl LeftEye {
+    /// `point_camera_m` (OpenCV camera frame: x right, y down, z forward) in normalised left-image
+    /// coordinates `[u, v]` (0..1 from the top-left corner); `None` behind or at the eye.
+    pub fn project(&self, point_camera_m: [f64; 3]) -> Option<[f32; 2]> {
+        let [x, y, z] = point_camera_m;
+        // Written so that NaN is refused too.
+        if z.partial_cmp(&1e-6) != Some(std::cmp::Ordering::Greater) {
+            return None;
+        }
+        let x_eye = x + 0.5 * self.baseline_m;
+        let tan = (0.5 * self.hfov_rad).tan();
+        let u = 0.5 + 0.5 * x_eye / (z * tan);
+        let v = 0.5 + 0.5 * self.aspect * y / (z * tan);
+        (u.is_finite() && v.is_finite()).then_some([u as f32, v as f32])
+    }
+}
+
 /// Why a rig could not give a frame or be set up.
 #[derive(Debug, thiserror::Error)]
 pub enum RigError {
@@ -108,6 +136,38 @@ pub trait Rig: Send {
     fn world(&self) -> Option<&World> {
         None
     }
+    /// The left eye's pinhole, when the rig knows its camera's intrinsics.
+    fn left_eye(&self) -> Option<LeftEye> {
+        None
+    }
+    /// Prepares episode `number` of a live session (a new roll-out): the phantom starts a fresh
+    /// world; hardware stays where it is.
+    fn new_episode(&mut self, number: u64) -> Result<(), RigError> {
+        let _ = number;
+        Ok(())
+    }
     /// Releases the arm for good at the end of a run (stops servoing).
     fn shutdown(&mut self) {}
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_left_eye_sees_the_optical_axis_right_of_its_centre_and_nothing_behind_it() {
+        let eye = LeftEye {
+            hfov_rad: 90f64.to_radians(),
+            baseline_m: 0.004,
+            aspect: 4.0 / 3.0,
+        };
+        // On the left eye's own axis: the image centre.
+        let [u, v] = eye.project([-0.002, 0.0, 0.1]).unwrap();
+        assert!((u - 0.5).abs() < 1e-6 && (v - 0.5).abs() < 1e-6, "{u} {v}");
+        // At 45° right (tan = 1): the right edge; 45°·(3/4) down: the bottom edge.
+        let [u, v] = eye.project([0.1 - 0.002, 0.075, 0.1]).unwrap();
+        assert!((u - 1.0).abs() < 1e-5 && (v - 1.0).abs() < 1e-5, "{u} {v}");
+        assert_eq!(eye.project([0.0, 0.0, -0.1]), None);
+        assert_eq!(eye.project([0.0, 0.0, f64::NAN]), None);
+    }
 }

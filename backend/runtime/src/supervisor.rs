@@ -328,6 +328,43 @@ impl Cause {
             Cause::CommandRefused { .. } => "command_refused",
         }
     }
+    /// A sentence for the console and the audit log.
+    pub fn message(&self) -> String {
+        match self {
+            Cause::Started => "the roll-out waits for approval to start".into(),
+            Cause::Approved { by, gate } => match gate {
+                ApprovalGate::Start => format!("{} approved the start", role_name(*by)),
+                ApprovalGate::Phase(phase) => {
+                    format!("{} approved entry into {}", role_name(*by), phase.name())
+                }
+            },
+            Cause::PhaseGate { phase } => {
+                format!("{} needs the operator's approval", phase.name())
+            }
+            Cause::DeadmanPressEdge => "the deadman was pressed: motion resumes".into(),
+            Cause::Hold { hold } => match hold {
+                HoldCause::AwaitingPressEdge => "release and press the deadman to move".into(),
+                HoldCause::DeadmanReleased => "the deadman was released".into(),
+                HoldCause::DeadmanOverPressed => "the deadman was squeezed past enabling".into(),
+                HoldCause::HeartbeatLost => "the deadman's heartbeats stopped".into(),
+                HoldCause::ForceOverLimit => "the tool force is over the tension limit".into(),
+            },
+            Cause::Fault { fault } => fault.message(),
+            Cause::Aborted { by, reason } => format!("{} aborted: {reason}", role_name(*by)),
+            Cause::Stopped { reason } => format!("stopped: {reason}"),
+            Cause::CommandRefused { streak } => {
+                format!("a command was refused ({streak} in a row)")
+            }
+        }
+    }
+}
+
+const fn role_name(role: Role) -> &'static str {
+    match role {
+        Role::Operator => "the operator",
+        Role::Supervisor => "the supervisor",
+        Role::Viewer => "a viewer",
+    }
 }
 
 /// One decision of the supervisor: when, why, and the state before and after.
@@ -423,6 +460,8 @@ pub enum Refusal {
     },
     #[error("deadman heartbeat {seq} is not newer than {last}")]
     StaleHeartbeat { seq: u64, last: u64 },
+    #[error("the rig cannot start a new episode: {detail}")]
+    RigUnavailable { detail: String },
 }
 
 /// What an accepted command does, computed before anything is changed.

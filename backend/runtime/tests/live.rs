@@ -188,7 +188,7 @@ fn live_heartbeat_loss_holds_and_abort_ends_the_rollout() {
     );
     let mut causes = Vec::new();
     while let Ok(event) = events.try_recv() {
-        causes.push(event.cause.code());
+        causes.push(event.event.cause.code());
     }
     assert!(causes.contains(&"heartbeat_lost"), "{causes:?}");
     // Heartbeats come back pressed: no motion without a release first.

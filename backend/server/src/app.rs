@@ -4,29 +4,41 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use axum::extract::{FromRequestParts, OriginalUri, State};
-use axum::http::request::Parts;
-use axum::http::{Method, StatusCode, header};
+use axum::extract::rejection::JsonRejection;
+use axum::extract::{DefaultBodyLimit, FromRequest, OriginalUri, Request, State};
+use axum::http::{Method, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Json, Router};
+use surgmoe_runtime::live::CommandError;
+use surgmoe_runtime::supervisor::Refusal;
 use surgmoe_shared::PROTOCOL_VERSION;
-use surgmoe_shared::message::{ErrorCode, Role};
+use surgmoe_shared::message::ErrorCode;
 use surgmoe_shared::rest::{ApiError, HealthResponse, WhoAmIResponse};
-
-use crate::users::ServerConfig;
 use tower_http::services::{ServeDir, ServeFile};
 use tower_http::trace::TraceLayer;
+
+use crate::audit::AuditTrail;
+pub use crate::auth::Caller;
+use crate::auth::VerifiedTokens;
+use crate::hub::{Hub, HubError};
+use crate::users::ServerConfig;
 
 /// Pages of the single-page console; each is answered with `index.html` and routed in the browser.
 pub const CONSOLE_PAGES: [&str; 3] = ["/", "/supervise", "/review"];
 
-/// State shared by all handlers.
+/// Largest request body the API reads (its bodies are a few hundred bytes).
+pub const BODY_LIMIT_BYTES: usize = 64 * 1024;
+
+/// State shared by all handlers: handles, not logic (STYLE §3).
 #[derive(Debug)]
 pub struct AppState {
     started: Instant,
     static_dir: PathBuf,
     config: ServerConfig,
+    verified: VerifiedTokens,
+    audit: AuditTrail,
+    hub: Option<Arc<Hub>>,
 }
 
 impl AppState {
@@ -36,15 +48,55 @@ impl AppState {
     }
 
     pub fn with_config(static_dir: impl Into<PathBuf>, config: ServerConfig) -> Arc<AppState> {
+        AppState::with_parts(static_dir, config, AuditTrail::new(None), None)
+    }
+
+    /// Everything: users, the audit log and the live loop's hub (`None`: no rig, console only).
+    pub fn with_parts(
+        static_dir: impl Into<PathBuf>,
+        config: ServerConfig,
+        audit: AuditTrail,
+        hub: Option<Arc<Hub>>,
+    ) -> Arc<AppState> {
         Arc::new(AppState {
             started: Instant::now(),
             static_dir: static_dir.into(),
             config,
+            verified: VerifiedTokens::default(),
+            audit,
+            hub,
         })
     }
 
     pub fn static_dir(&self) -> &Path {
         &self.static_dir
+    }
+
+    pub fn config(&self) -> &ServerConfig {
+        &self.config
+    }
+
+    pub(crate) fn verified(&self) -> &VerifiedTokens {
+        &self.verified
+    }
+
+    pub fn audit(&self) -> &AuditTrail {
+        &self.audit
+    }
+
+    pub fn hub(&self) -> Option<&Arc<Hub>> {
+        self.hub.as_ref()
+    }
+
+    /// The live loop, or the error that says how to start one.
+    pub fn live(&self) -> Result<&Arc<Hub>, ApiFailure> {
+        self.hub.as_ref().ok_or_else(|| {
+            ApiFailure::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                ErrorCode::InvalidState,
+                "this server runs no rig; start it with `surgmoe serve --sim` or `--robot HOST`",
+            )
+        })
     }
 }
 
@@ -57,8 +109,12 @@ pub fn router(state: Arc<AppState>) -> Router {
     }
     Router::new()
         .nest("/api", api_router())
+        .route("/metrics", get(crate::api::metrics::metrics))
+        .route("/ws/stream", get(crate::ws::stream::upgrade))
+        .route("/ws/control", get(crate::ws::control::upgrade))
         .merge(console)
         .fallback_service(ServeDir::new(&state.static_dir))
+        .layer(DefaultBodyLimit::max(BODY_LIMIT_BYTES))
         .layer(TraceLayer::new_for_http())
         .with_state(state)
 }
@@ -67,6 +123,7 @@ fn api_router() -> Router<Arc<AppState>> {
     Router::new()
         .route("/health", get(health))
         .route("/whoami", get(whoami))
+        .merge(crate::api::rollouts::router())
         .fallback(api_not_found)
 }
 
@@ -75,61 +132,6 @@ async fn whoami(caller: Caller) -> Json<WhoAmIResponse> {
         user: caller.user,
         role: caller.role,
     })
-}
-
-/// The authenticated caller of a request (`Authorization: Bearer <token>`); handlers that take
-/// it refuse anonymous requests with `401 unauthorized`.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Caller {
-    pub user: String,
-    pub role: Role,
-}
-
-fn unauthorized(message: &str) -> ApiFailure {
-    ApiFailure {
-        status: StatusCode::UNAUTHORIZED,
-        body: ApiError {
-            code: ErrorCode::Unauthorized,
-            message: message.to_owned(),
-        },
-    }
-}
-
-impl FromRequestParts<Arc<AppState>> for Caller {
-    type Rejection = ApiFailure;
-
-    async fn from_request_parts(
-        parts: &mut Parts,
-        state: &Arc<AppState>,
-    ) -> Result<Caller, ApiFailure> {
-        let token = parts
-            .headers
-            .get(header::AUTHORIZATION)
-            .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Bearer "))
-            .map(str::to_owned)
-            .ok_or_else(|| {
-                unauthorized("send `Authorization: Bearer <token>`; `surgmoe users add` issues one")
-            })?;
-        let state = Arc::clone(state);
-        // argon2 is slow on purpose: verify off the async workers.
-        let user = tokio::task::spawn_blocking(move || {
-            state
-                .config
-                .verify(&token)
-                .map(|u| (u.name.clone(), u.role))
-        })
-        .await
-        .map_err(|_| ApiFailure {
-            status: StatusCode::INTERNAL_SERVER_ERROR,
-            body: ApiError {
-                code: ErrorCode::Internal,
-                message: "token verification failed".to_owned(),
-            },
-        })?;
-        let (user, role) = user.ok_or_else(|| unauthorized("the token is not valid"))?;
-        Ok(Caller { user, role })
-    }
 }
 
 async fn health(State(state): State<Arc<AppState>>) -> Json<HealthResponse> {
@@ -148,20 +150,91 @@ pub struct ApiFailure {
     pub body: ApiError,
 }
 
+impl ApiFailure {
+    pub fn new(status: StatusCode, code: ErrorCode, message: &str) -> ApiFailure {
+        ApiFailure {
+            status,
+            body: ApiError {
+                code,
+                message: message.to_owned(),
+            },
+        }
+    }
+}
+
 impl IntoResponse for ApiFailure {
     fn into_response(self) -> Response {
+        if self.status.is_server_error() {
+            tracing::error!(status = %self.status, message = %self.body.message, "request failed");
+        }
         (self.status, Json(self.body)).into_response()
     }
 }
 
-async fn api_not_found(method: Method, OriginalUri(uri): OriginalUri) -> ApiFailure {
-    ApiFailure {
-        status: StatusCode::NOT_FOUND,
-        body: ApiError {
-            code: ErrorCode::NotFound,
-            message: format!("no API route {method} {uri}"),
-        },
+impl From<JsonRejection> for ApiFailure {
+    fn from(rejection: JsonRejection) -> Self {
+        let status = match &rejection {
+            JsonRejection::MissingJsonContentType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            JsonRejection::BytesRejection(_) => StatusCode::PAYLOAD_TOO_LARGE,
+            _ => StatusCode::BAD_REQUEST,
+        };
+        ApiFailure::new(status, ErrorCode::BadMessage, &rejection.body_text())
     }
+}
+
+impl From<HubError> for ApiFailure {
+    fn from(error: HubError) -> Self {
+        let message = error.to_string();
+        let (status, code) = match &error {
+            HubError::NotFound { .. } => (StatusCode::NOT_FOUND, ErrorCode::NotFound),
+            HubError::InvalidRequest(_) => (StatusCode::BAD_REQUEST, ErrorCode::InvalidRequest),
+            HubError::InvalidState(_) => (StatusCode::CONFLICT, ErrorCode::InvalidState),
+            HubError::LeaseHeld { .. } => (StatusCode::CONFLICT, ErrorCode::LeaseHeld),
+            HubError::Command(CommandError::Busy) => {
+                (StatusCode::SERVICE_UNAVAILABLE, ErrorCode::Internal)
+            }
+            HubError::Command(CommandError::Stopped) => {
+                (StatusCode::SERVICE_UNAVAILABLE, ErrorCode::Internal)
+            }
+            HubError::Command(CommandError::Refused(refusal)) => match refusal {
+                Refusal::Forbidden { .. } => (StatusCode::FORBIDDEN, ErrorCode::Forbidden),
+                Refusal::InvalidState { .. } | Refusal::StaleHeartbeat { .. } => {
+                    (StatusCode::CONFLICT, ErrorCode::InvalidState)
+                }
+                Refusal::RigUnavailable { .. } => {
+                    (StatusCode::SERVICE_UNAVAILABLE, ErrorCode::Internal)
+                }
+            },
+        };
+        ApiFailure::new(status, code, &message)
+    }
+}
+
+/// A JSON body whose rejections are [`ApiFailure`]s (the same error body as every other refusal).
+#[derive(Debug)]
+pub struct ApiJson<T>(pub T);
+
+impl<T, S> FromRequest<S> for ApiJson<T>
+where
+    Json<T>: FromRequest<S, Rejection = JsonRejection>,
+    S: Send + Sync,
+{
+    type Rejection = ApiFailure;
+
+    async fn from_request(request: Request, state: &S) -> Result<Self, ApiFailure> {
+        Json::<T>::from_request(request, state)
+            .await
+            .map(|Json(value)| ApiJson(value))
+            .map_err(ApiFailure::from)
+    }
+}
+
+async fn api_not_found(method: Method, OriginalUri(uri): OriginalUri) -> ApiFailure {
+    ApiFailure::new(
+        StatusCode::NOT_FOUND,
+        ErrorCode::NotFound,
+        &format!("no API route {method} {uri}"),
+    )
 }
 
 #[cfg(test)]
@@ -170,6 +243,7 @@ mod tests {
     use axum::body::Body;
     use axum::http::{Request, header};
     use http_body_util::BodyExt as _;
+    use surgmoe_shared::message::Role;
     use tower::ServiceExt as _;
 
     fn static_dir() -> tempfile::TempDir {

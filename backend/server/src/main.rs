@@ -8,7 +8,6 @@ use anyhow::Context as _;
 use clap::{Parser, Subcommand};
 use surgmoe_robot::calibration::{HandEyeInput, TrocarInput};
 use surgmoe_robot::ursim::{UrSim, UrSimConfig};
-use surgmoe_server::{ServeOptions, Server};
 
 mod commands;
 
@@ -25,17 +24,21 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Serve the OR console and the REST API.
-    Serve {
-        /// Address to listen on; port 0 picks a free port (the URL is printed).
-        #[arg(long, default_value = "127.0.0.1:8080")]
-        bind: SocketAddr,
-        /// Directory with index.html and the built console (static/pkg).
-        #[arg(long, default_value = "static", env = "SURGMOE_STATIC_DIR")]
-        static_dir: PathBuf,
-        /// The server's TOML config (users and token hashes; `surgmoe users add` writes it).
-        #[arg(long, env = "SURGMOE_CONFIG")]
-        config: Option<PathBuf>,
+    /// Serve the OR console, the REST API and the WebSockets, with the live loop on the phantom
+    /// (--sim) or a UR5e (--robot).
+    Serve(commands::serve::ServeArgs),
+    /// Read the audit log.
+    Audit {
+        /// The server's data directory (its audit.sqlite), or the log file itself.
+        #[arg(long, env = "SURGMOE_DATA_DIR")]
+        data_dir: PathBuf,
+        /// Only this roll-out's entries.
+        #[arg(long)]
+        rollout: Option<String>,
+        /// Only entries at or after this time: Unix milliseconds, or RFC 3339-like
+        /// `YYYY-MM-DDTHH:MM:SS` (UTC).
+        #[arg(long)]
+        since: Option<String>,
     },
     /// Users and their tokens in the server's config file.
     Users {
@@ -374,15 +377,15 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     match cli.command {
-        Command::Serve {
-            bind,
-            static_dir,
-            config,
-        } => runtime.block_on(serve(ServeOptions {
-            bind,
-            static_dir,
-            config,
-        })),
+        Command::Serve(args) => {
+            drop(runtime);
+            commands::serve::serve(&args)
+        }
+        Command::Audit {
+            data_dir,
+            rollout,
+            since,
+        } => commands::audit::audit(&data_dir, rollout, since.as_deref()),
         Command::Users { command } => users(&command),
         Command::Ursim {
             bind,
@@ -562,19 +565,8 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &std::path::Path) -> anyhow::
         .with_context(|| format!("{} is not a valid recording", path.display()))
 }
 
-async fn serve(options: ServeOptions) -> anyhow::Result<()> {
-    let server = Server::bind(&options).await?;
-    let addr = server.local_addr()?;
-    // One line on stdout that scripts and tests read to find the console.
-    println!("surgmoe console: http://{addr}/");
-    tracing::info!(%addr, static_dir = %options.static_dir.display(), "serving");
-    server.run(shutdown_signal()).await?;
-    tracing::info!("stopped");
-    Ok(())
-}
-
 /// Resolves on Ctrl-C or SIGTERM.
-async fn shutdown_signal() {
+pub(crate) async fn shutdown_signal() {
     let ctrl_c = async {
         if let Err(error) = tokio::signal::ctrl_c().await {
             tracing::error!(%error, "cannot listen for Ctrl-C");

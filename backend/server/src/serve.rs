@@ -37,6 +37,10 @@ pub enum ServeError {
     Run(#[source] io::Error),
     #[error(transparent)]
     Config(#[from] crate::users::UsersError),
+    #[error(transparent)]
+    Audit(#[from] crate::audit::AuditError),
+    #[error("cannot create the data directory {path}: {source}")]
+    DataDir { path: PathBuf, source: io::Error },
 }
 
 /// What `surgmoe serve` was asked to do.
@@ -47,6 +51,20 @@ pub struct ServeOptions {
     pub static_dir: PathBuf,
     /// The TOML config (users and their token hashes); without one, no token is valid.
     pub config: Option<PathBuf>,
+    /// Where the audit log (`audit.sqlite`) and the recordings go; `None`: nothing is kept.
+    pub data_dir: Option<PathBuf>,
+}
+
+/// The live loop a server runs: the started runtime and what it is.
+#[derive(Debug)]
+pub struct Live {
+    pub runtime: surgmoe_runtime::live::LiveRuntime,
+    pub setup: crate::hub::LiveSetup,
+}
+
+/// The audit log's file in a data directory.
+pub fn audit_path(data_dir: &Path) -> PathBuf {
+    data_dir.join("audit.sqlite")
 }
 
 /// A server that has checked its inputs and bound its socket, ready to run.
@@ -54,11 +72,37 @@ pub struct ServeOptions {
 pub struct Server {
     listener: TcpListener,
     state: std::sync::Arc<AppState>,
+    _stop: StopOnDrop,
+}
+
+/// Stops the loop when the server goes away, run or not: the arm holds, the loop's threads are
+/// joined, and the audit log is flushed.
+#[derive(Debug)]
+struct StopOnDrop(std::sync::Arc<AppState>);
+
+impl Drop for StopOnDrop {
+    fn drop(&mut self) {
+        if let Some(hub) = self.0.hub() {
+            hub.shutdown();
+        }
+        self.0.audit().note(
+            crate::audit::AuditKind::Server,
+            "server_stop",
+            None,
+            None,
+            None,
+            "stopped",
+        );
+        if let Some(audit) = self.0.audit().audit() {
+            audit.close();
+        }
+    }
 }
 
 impl Server {
     /// Checks that the console is built, then binds the address (port 0 picks a free port).
-    pub async fn bind(options: &ServeOptions) -> Result<Server, ServeError> {
+    /// With `live`, the server runs that loop (the rig); without, it serves the console only.
+    pub async fn bind(options: &ServeOptions, live: Option<Live>) -> Result<Server, ServeError> {
         check_frontend_built(&options.static_dir)?;
         let config = match &options.config {
             Some(path) if !path.is_file() => {
@@ -80,9 +124,41 @@ impl Server {
                         source,
                     },
                 })?;
+        let audit = match &options.data_dir {
+            Some(dir) => {
+                std::fs::create_dir_all(dir).map_err(|source| ServeError::DataDir {
+                    path: dir.clone(),
+                    source,
+                })?;
+                Some(std::sync::Arc::new(crate::audit::Audit::open(
+                    &audit_path(dir),
+                )?))
+            }
+            None => None,
+        };
+        let trail = crate::audit::AuditTrail::new(audit);
+        trail.note(
+            crate::audit::AuditKind::Server,
+            "server_start",
+            None,
+            None,
+            None,
+            &format!(
+                "surgmoe {} on {}{}",
+                crate::VERSION,
+                options.bind,
+                live.as_ref().map_or(String::from(" (no rig)"), |l| format!(
+                    ", {:?} source, policy {}",
+                    l.setup.source, l.setup.policy
+                ))
+            ),
+        );
+        let hub = live.map(|live| crate::hub::Hub::start(live.runtime, live.setup, trail.clone()));
+        let state = AppState::with_parts(&options.static_dir, config, trail, hub);
         Ok(Server {
             listener,
-            state: AppState::with_config(&options.static_dir, config),
+            _stop: StopOnDrop(std::sync::Arc::clone(&state)),
+            state,
         })
     }
 
@@ -96,10 +172,20 @@ impl Server {
         self,
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> Result<(), ServeError> {
-        axum::serve(self.listener, router(self.state))
+        let Server {
+            listener,
+            state,
+            _stop,
+        } = self;
+        axum::serve(listener, router(state))
             .with_graceful_shutdown(shutdown)
             .await
             .map_err(ServeError::Run)
+    }
+
+    /// The application state (for in-process tests).
+    pub fn state(&self) -> &std::sync::Arc<AppState> {
+        &self.state
     }
 }
 
@@ -150,29 +236,41 @@ mod tests {
     #[tokio::test]
     async fn a_taken_port_is_a_clear_error() {
         let dir = fake_built_console();
-        let first = Server::bind(&ServeOptions {
-            bind: "127.0.0.1:0".parse().unwrap(),
-            static_dir: dir.path().to_owned(),
-            config: None,
-        })
+        let first = Server::bind(
+            &ServeOptions {
+                bind: "127.0.0.1:0".parse().unwrap(),
+                static_dir: dir.path().to_owned(),
+                config: None,
+                data_dir: None,
+            },
+            None,
+        )
         .await
         .unwrap();
         let taken = first.local_addr().unwrap();
-        let error = Server::bind(&ServeOptions {
-            bind: taken,
-            static_dir: dir.path().to_owned(),
-            config: None,
-        })
+        let error = Server::bind(
+            &ServeOptions {
+                bind: taken,
+                static_dir: dir.path().to_owned(),
+                config: None,
+                data_dir: None,
+            },
+            None,
+        )
         .await
         .unwrap_err();
         assert!(matches!(error, ServeError::AddressInUse { addr } if addr == taken));
         assert!(error.to_string().contains("already in use"));
         let missing = dir.path().join("nope.toml");
-        let error = Server::bind(&ServeOptions {
-            bind: "127.0.0.1:0".parse().unwrap(),
-            static_dir: dir.path().to_owned(),
-            config: Some(missing),
-        })
+        let error = Server::bind(
+            &ServeOptions {
+                bind: "127.0.0.1:0".parse().unwrap(),
+                static_dir: dir.path().to_owned(),
+                config: Some(missing),
+                data_dir: None,
+            },
+            None,
+        )
         .await
         .unwrap_err();
         assert!(error.to_string().contains("nope.toml"), "{error}");

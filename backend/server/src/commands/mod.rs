@@ -4,8 +4,11 @@
 //! * [`sim`]: `generate`, `sim render|bench|expert`.
 //! * [`eval`]: `eval`, `eval merge`, `eval compare`.
 //! * [`rig`]: `rig check`, `bench loop`, `bench deadman` (the live loop on a rig).
+//! * [`serve`]: `serve` (console, API and the live loop); [`audit`]: `audit`.
 
+pub mod audit;
 pub mod eval;
 pub mod models;
 pub mod rig;
+pub mod serve;
 pub mod sim;

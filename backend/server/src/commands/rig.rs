@@ -39,7 +39,7 @@ fn preset_policy(preset: &str, std_m: f32) -> anyhow::Result<PolicyStage> {
     Ok(PolicyStage::from_policy(policy, preset)?)
 }
 
-fn policy_for(policy: &str) -> anyhow::Result<PolicyStage> {
+pub(crate) fn policy_for(policy: &str) -> anyhow::Result<PolicyStage> {
     match policy.strip_prefix("preset:") {
         Some(preset) => preset_policy(preset, 0.0002),
         None => Ok(PolicyStage::new(&PolicySource::parse(policy), 7)?),
@@ -185,8 +185,8 @@ pub fn bench_loop(policy: &str, duration_s: f64) -> anyhow::Result<()> {
             latencies.push(f64::from(output.latency_ms));
         }
         while let Ok(event) = events.try_recv() {
-            if event.to.is_terminal() {
-                *endings.entry(event.cause.code()).or_insert(0) += 1;
+            if event.event.to.is_terminal() {
+                *endings.entry(event.event.cause.code()).or_insert(0) += 1;
             }
         }
         if Instant::now() >= next_report {
@@ -466,7 +466,7 @@ pub fn rig_check(args: &RigCheckArgs) -> anyhow::Result<()> {
 }
 
 /// `HOST` or `HOST:PORT` (the default port when absent), resolved.
-fn resolve(text: &str, default_port: u16) -> anyhow::Result<SocketAddr> {
+pub(crate) fn resolve(text: &str, default_port: u16) -> anyhow::Result<SocketAddr> {
     use std::net::ToSocketAddrs as _;
     let with_port = if text.contains(':') {
         text.to_owned()

@@ -1,0 +1,221 @@
+//! `/api/rollouts`: how the console and other OR software create, approve, stop and abort
+//! roll-outs, and read their state and the supervisor's events.
+//!
+//! Who may do what: create, approve and stop need an operator; abort an operator or a
+//! supervisor; reading needs any valid token. Approving over REST also needs the control lease
+//! when an operator's console holds it (the operator at the console must not be surprised by an
+//! approval from elsewhere). Approval alone never moves the arm: the deadman must be pressed too.
+
+use std::sync::Arc;
+
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use surgmoe_shared::message::{ErrorCode, Role};
+use surgmoe_shared::rest::{
+    EndRolloutRequest, RolloutEvents, RolloutList, RolloutStatus, StartRolloutRequest,
+};
+
+use crate::app::{ApiFailure, ApiJson, AppState, Caller};
+use crate::audit::AuditKind;
+use crate::auth::require;
+
+/// The longest reason an abort or a stop may give.
+pub const MAX_REASON_CHARS: usize = 500;
+
+pub(crate) fn router() -> Router<Arc<AppState>> {
+    Router::new()
+        .route("/rollouts", post(create).get(list))
+        .route("/rollouts/{rollout_id}", get(one))
+        .route("/rollouts/{rollout_id}/events", get(events))
+        .route("/rollouts/{rollout_id}/approve", post(approve))
+        .route("/rollouts/{rollout_id}/abort", post(abort))
+        .route("/rollouts/{rollout_id}/stop", post(stop))
+}
+
+fn action(state: &AppState, caller: &Caller, code: &str, rollout_id: Option<&str>, detail: &str) {
+    state.audit().note(
+        AuditKind::Action,
+        code,
+        rollout_id,
+        Some(&caller.user),
+        Some(caller.role),
+        detail,
+    );
+}
+
+fn refused(
+    state: &AppState,
+    caller: &Caller,
+    rollout_id: Option<&str>,
+    failure: ApiFailure,
+) -> ApiFailure {
+    state.audit().note(
+        AuditKind::Refusal,
+        code_name(failure.body.code),
+        rollout_id,
+        Some(&caller.user),
+        Some(caller.role),
+        &failure.body.message,
+    );
+    failure
+}
+
+pub(crate) const fn code_name(code: ErrorCode) -> &'static str {
+    match code {
+        ErrorCode::BadMessage => "bad_message",
+        ErrorCode::Unauthorized => "unauthorized",
+        ErrorCode::Forbidden => "forbidden",
+        ErrorCode::LeaseHeld => "lease_held",
+        ErrorCode::InvalidState => "invalid_state",
+        ErrorCode::NotFound => "not_found",
+        ErrorCode::InvalidRequest => "invalid_request",
+        ErrorCode::Internal => "internal",
+    }
+}
+
+fn check_reason(reason: &str) -> Result<(), ApiFailure> {
+    if reason.trim().is_empty() || reason.chars().count() > MAX_REASON_CHARS {
+        return Err(ApiFailure::new(
+            StatusCode::BAD_REQUEST,
+            ErrorCode::InvalidRequest,
+            &format!("reason must be 1 to {MAX_REASON_CHARS} characters"),
+        ));
+    }
+    Ok(())
+}
+
+async fn create(
+    State(state): State<Arc<AppState>>,
+    caller: Caller,
+    body: Result<ApiJson<StartRolloutRequest>, ApiFailure>,
+) -> Result<(StatusCode, Json<RolloutStatus>), ApiFailure> {
+    require(&state, &caller, &[Role::Operator], "create a roll-out")?;
+    let ApiJson(request) = body.map_err(|f| refused(&state, &caller, None, f))?;
+    let hub = state.live()?;
+    let status = hub
+        .create(&request, &caller)
+        .await
+        .map_err(|e| refused(&state, &caller, None, e.into()))?;
+    action(
+        &state,
+        &caller,
+        "create",
+        Some(&status.id),
+        &format!(
+            "created (time limit {:?} s, note {:?})",
+            request.max_duration_s, request.note
+        ),
+    );
+    Ok((StatusCode::CREATED, Json(status)))
+}
+
+async fn list(
+    State(state): State<Arc<AppState>>,
+    _caller: Caller,
+) -> Result<Json<RolloutList>, ApiFailure> {
+    Ok(Json(RolloutList {
+        rollouts: state.live()?.list(),
+    }))
+}
+
+async fn one(
+    State(state): State<Arc<AppState>>,
+    _caller: Caller,
+    Path(rollout_id): Path<String>,
+) -> Result<Json<RolloutStatus>, ApiFailure> {
+    Ok(Json(state.live()?.status(&rollout_id)?))
+}
+
+async fn events(
+    State(state): State<Arc<AppState>>,
+    _caller: Caller,
+    Path(rollout_id): Path<String>,
+) -> Result<Json<RolloutEvents>, ApiFailure> {
+    let (events, dropped) = state.live()?.events(&rollout_id)?;
+    Ok(Json(RolloutEvents {
+        rollout_id,
+        events,
+        dropped,
+    }))
+}
+
+async fn approve(
+    State(state): State<Arc<AppState>>,
+    caller: Caller,
+    Path(rollout_id): Path<String>,
+) -> Result<Json<RolloutStatus>, ApiFailure> {
+    require(&state, &caller, &[Role::Operator], "approve a roll-out")?;
+    let hub = state.live()?;
+    if let Some(lease) = hub.lease()
+        && lease.user != caller.user
+    {
+        return Err(refused(
+            &state,
+            &caller,
+            Some(&rollout_id),
+            ApiFailure::new(
+                StatusCode::CONFLICT,
+                ErrorCode::LeaseHeld,
+                &format!(
+                    "{} holds the control lease at the console; only that operator may approve",
+                    lease.user
+                ),
+            ),
+        ));
+    }
+    let status = hub
+        .approve(&rollout_id, &caller)
+        .await
+        .map_err(|e| refused(&state, &caller, Some(&rollout_id), e.into()))?;
+    action(
+        &state,
+        &caller,
+        "approve",
+        Some(&rollout_id),
+        "approved over REST",
+    );
+    Ok(Json(status))
+}
+
+async fn abort(
+    State(state): State<Arc<AppState>>,
+    caller: Caller,
+    Path(rollout_id): Path<String>,
+    body: Result<ApiJson<EndRolloutRequest>, ApiFailure>,
+) -> Result<Json<RolloutStatus>, ApiFailure> {
+    require(
+        &state,
+        &caller,
+        &[Role::Operator, Role::Supervisor],
+        "abort a roll-out",
+    )?;
+    let ApiJson(request) = body.map_err(|f| refused(&state, &caller, Some(&rollout_id), f))?;
+    check_reason(&request.reason).map_err(|f| refused(&state, &caller, Some(&rollout_id), f))?;
+    let hub = state.live()?;
+    let status = hub
+        .abort(&rollout_id, &caller, &request.reason)
+        .await
+        .map_err(|e| refused(&state, &caller, Some(&rollout_id), e.into()))?;
+    action(&state, &caller, "abort", Some(&rollout_id), &request.reason);
+    Ok(Json(status))
+}
+
+async fn stop(
+    State(state): State<Arc<AppState>>,
+    caller: Caller,
+    Path(rollout_id): Path<String>,
+    body: Result<ApiJson<EndRolloutRequest>, ApiFailure>,
+) -> Result<Json<RolloutStatus>, ApiFailure> {
+    require(&state, &caller, &[Role::Operator], "stop a roll-out")?;
+    let ApiJson(request) = body.map_err(|f| refused(&state, &caller, Some(&rollout_id), f))?;
+    check_reason(&request.reason).map_err(|f| refused(&state, &caller, Some(&rollout_id), f))?;
+    let hub = state.live()?;
+    let status = hub
+        .stop(&rollout_id, &request.reason)
+        .await
+        .map_err(|e| refused(&state, &caller, Some(&rollout_id), e.into()))?;
+    action(&state, &caller, "stop", Some(&rollout_id), &request.reason);
+    Ok(Json(status))
+}

@@ -1,0 +1,908 @@
+//! The hub: the server's side of the live loop (DESIGN §7, STYLE §3).
+//!
+//! It holds the runtime's handles (the request queue, the snapshot, frame and output watches, the
+//! event broadcast) and turns what the loop publishes into protocol messages, each encoded once
+//! and shared by every client:
+//!
+//! ```text
+//! frames watch ──JPEG per eye (blocking pool)──▶ watch<Bytes>       ─┐
+//! outputs watch ──prediction JSON──────────────▶ watch<Utf8Bytes>   ─┼─▶ each /ws/stream client
+//! snapshots watch ──telemetry JSON at 30 Hz────▶ watch<Utf8Bytes>   ─┤   (newest only; gaps are
+//! events broadcast ──registry, audit───────────▶ broadcast<Utf8Bytes>┘    counted as drops)
+//! ```
+//!
+//! A slow client never slows any of this: watches keep only the newest value and the broadcast
+//! drops the oldest. The hub decides nothing about motion: commands go to the supervisor, which
+//! accepts or refuses them; the hub only checks what the API adds (roll-out ids, the lease).
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
+use std::sync::mpsc::{SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use axum::extract::ws::Utf8Bytes;
+use bytes::Bytes;
+use surgmoe_runtime::clock::{MonotonicClock, Stamp};
+use surgmoe_runtime::frame::Frame;
+use surgmoe_runtime::live::{CommandError, LiveRuntime, Request, RolloutEvent, Snapshot};
+use surgmoe_runtime::policy::PolicyOutput;
+use surgmoe_runtime::rig::LeftEye;
+use surgmoe_runtime::supervisor::{
+    ApprovalGate, Cause, Command, DeadmanPosition, Gate, Refusal, State, SupervisorEvent,
+};
+use surgmoe_shared::frame::StereoFrame;
+use surgmoe_shared::message::{
+    DeadmanStatus, LoopTiming, PolicyTelemetry, Prediction, RobotState, Role, RolloutUpdate,
+    SafetyFault, SafetyState, ServerMessage, SupervisorEventNotice, Telemetry, WireMessage as _,
+};
+use surgmoe_shared::rest::{RolloutStatus, StartRolloutRequest, StereoSourceKind};
+use tokio::sync::{broadcast, oneshot, watch};
+
+use crate::audit::{AuditKind, AuditTrail};
+use crate::auth::Caller;
+use crate::rollouts::{NewRollout, Registry, RolloutRecord};
+
+/// Telemetry rate: the frame rate of the phantom and of the paper's policy.
+pub const TELEMETRY_PERIOD: Duration = Duration::from_millis(33);
+/// JPEG quality of the streamed eyes (the policy sees the raw images, not these).
+pub const STREAM_JPEG_QUALITY: u8 = 85;
+/// Ordered notices (roll-out updates, supervisor events) a client may fall behind by before it
+/// starts losing the oldest.
+const NOTICE_QUEUE: usize = 1024;
+/// The longest time limit a roll-out may ask for.
+pub const MAX_DURATION_LIMIT_S: f64 = 3600.0;
+
+/// What the server runs, for the API and the telemetry.
+#[derive(Debug, Clone)]
+pub struct LiveSetup {
+    pub source: StereoSourceKind,
+    /// Name of the loaded policy (`expert` or the checkpoint's name).
+    pub policy: String,
+    /// The left eye's pinhole, to project the predicted trajectory (phantom; unknown on hardware).
+    pub left_eye: Option<LeftEye>,
+}
+
+/// One stereo frame as it goes on the wire.
+#[derive(Debug, Clone)]
+pub struct EncodedFrame {
+    pub index: u64,
+    pub bytes: Bytes,
+}
+
+/// The operator who holds the control lease.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Lease {
+    pub session: String,
+    pub user: String,
+}
+
+/// Why the hub refused a request (before or after the supervisor).
+#[derive(Debug, thiserror::Error)]
+pub enum HubError {
+    #[error("there is no roll-out {id}")]
+    NotFound { id: String },
+    #[error("{0}")]
+    InvalidRequest(String),
+    #[error("{0}")]
+    InvalidState(String),
+    #[error("{holder} holds the control lease; only that operator may {action}")]
+    LeaseHeld {
+        holder: String,
+        action: &'static str,
+    },
+    #[error(transparent)]
+    Command(#[from] CommandError),
+}
+
+/// Counters for `/metrics`.
+#[derive(Debug, Default)]
+pub struct Metrics {
+    pub frames_encoded: AtomicU64,
+    pub frame_encode_failures: AtomicU64,
+    /// Frames a stream client never got because a newer one replaced it.
+    pub frames_dropped: AtomicU64,
+    pub frames_sent: AtomicU64,
+    /// Notices a lagging client lost.
+    pub notices_dropped: AtomicU64,
+    /// Supervisor events the hub itself lost (reconciled from the snapshot).
+    pub events_lagged: AtomicU64,
+    pub telemetry_invalid: AtomicU64,
+    pub predictions_invalid: AtomicU64,
+    /// Connected clients: [stream, control] × [operator, supervisor, viewer].
+    pub clients: [[AtomicI64; 3]; 2],
+    /// Holds and faults by cause code.
+    pub causes: Mutex<BTreeMap<&'static str, u64>>,
+    /// Each connected stream client's counters, by session.
+    pub stream_clients: Mutex<BTreeMap<String, Arc<ClientCounters>>>,
+    /// Forward-pass latency histogram (ms edges below) and its sum.
+    pub inference: Mutex<LatencyHistogram>,
+}
+
+/// One stream client's counters.
+#[derive(Debug)]
+pub struct ClientCounters {
+    pub role: Role,
+    pub frames_sent: AtomicU64,
+    pub frames_dropped: AtomicU64,
+}
+
+/// Upper edges of the inference latency histogram, ms.
+pub const INFERENCE_BUCKETS_MS: [f64; 10] =
+    [1.0, 2.0, 5.0, 10.0, 20.0, 33.0, 50.0, 100.0, 250.0, 1000.0];
+
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LatencyHistogram {
+    pub counts: [u64; INFERENCE_BUCKETS_MS.len() + 1],
+    pub sum_ms: f64,
+    pub count: u64,
+}
+
+impl LatencyHistogram {
+    fn record(&mut self, ms: f64) {
+        let bucket = INFERENCE_BUCKETS_MS
+            .iter()
+            .position(|edge| ms <= *edge)
+            .unwrap_or(INFERENCE_BUCKETS_MS.len());
+        self.counts[bucket] += 1;
+        self.sum_ms += ms;
+        self.count += 1;
+    }
+}
+
+/// Which counter of [`Metrics::clients`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Channel {
+    Stream = 0,
+    Control = 1,
+}
+
+pub fn role_index(role: Role) -> usize {
+    match role {
+        Role::Operator => 0,
+        Role::Supervisor => 1,
+        Role::Viewer => 2,
+    }
+}
+
+/// Outputs per second, from the spacing of the last outputs (an EWMA).
+#[derive(Debug, Default)]
+struct RateMeter {
+    last: Option<Stamp>,
+    period_s: Option<f64>,
+}
+
+impl RateMeter {
+    fn tick(&mut self, at: Stamp) {
+        if let Some(last) = self.last {
+            let dt = at.since(last).as_secs_f64();
+            if dt > 0.0 {
+                self.period_s = Some(match self.period_s {
+                    Some(p) => 0.9 * p + 0.1 * dt,
+                    None => dt,
+                });
+            }
+        }
+        self.last = Some(at);
+    }
+
+    fn hz(&self) -> f32 {
+        self.period_s.map_or(0.0, |p| (1.0 / p) as f32)
+    }
+}
+
+/// The server's side of the live loop.
+#[derive(Debug)]
+pub struct Hub {
+    setup: LiveSetup,
+    runtime: Mutex<Option<LiveRuntime>>,
+    requests: SyncSender<Request>,
+    snapshots: watch::Receiver<Snapshot>,
+    stereo: watch::Receiver<Option<Arc<Frame>>>,
+    clock: MonotonicClock,
+    /// Unix time of the clock's zero, ms.
+    epoch_ms: f64,
+    registry: Mutex<Registry>,
+    /// Creating a roll-out is two requests to the loop; one creation at a time.
+    create_lock: tokio::sync::Mutex<()>,
+    lease: Mutex<Option<Lease>>,
+    next_session: AtomicU64,
+    frames: watch::Sender<Option<EncodedFrame>>,
+    telemetry: watch::Sender<Option<Utf8Bytes>>,
+    predictions: watch::Sender<Option<Utf8Bytes>>,
+    notices: broadcast::Sender<Utf8Bytes>,
+    policy_rate: Mutex<RateMeter>,
+    pub metrics: Metrics,
+    audit: AuditTrail,
+}
+
+fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    // A panic elsewhere must not take the control path down with it.
+    mutex
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+impl Hub {
+    /// Takes over a started runtime and spawns the hub's tasks (needs a tokio runtime).
+    pub fn start(runtime: LiveRuntime, setup: LiveSetup, audit: AuditTrail) -> Arc<Hub> {
+        let clock = runtime.clock();
+        let now_unix_ms = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64() * 1e3);
+        let epoch_ms = now_unix_ms - clock.now().as_secs_f64() * 1e3;
+        let events = runtime.events();
+        let outputs = runtime.outputs();
+        let hub = Arc::new(Hub {
+            setup,
+            requests: runtime.requests(),
+            snapshots: runtime.snapshots(),
+            stereo: runtime.frames(),
+            clock,
+            epoch_ms,
+            runtime: Mutex::new(Some(runtime)),
+            registry: Mutex::new(Registry::default()),
+            create_lock: tokio::sync::Mutex::new(()),
+            lease: Mutex::new(None),
+            next_session: AtomicU64::new(1),
+            frames: watch::channel(None).0,
+            telemetry: watch::channel(None).0,
+            predictions: watch::channel(None).0,
+            notices: broadcast::channel(NOTICE_QUEUE).0,
+            policy_rate: Mutex::new(RateMeter::default()),
+            metrics: Metrics::default(),
+            audit,
+        });
+        tokio::spawn(Arc::clone(&hub).follow_events(events));
+        tokio::spawn(Arc::clone(&hub).publish_telemetry());
+        tokio::spawn(Arc::clone(&hub).publish_predictions(outputs));
+        tokio::spawn(Arc::clone(&hub).encode_frames());
+        hub
+    }
+
+    pub fn setup(&self) -> &LiveSetup {
+        &self.setup
+    }
+
+    pub fn snapshot(&self) -> Snapshot {
+        *self.snapshots.borrow()
+    }
+
+    /// Stops the loop and joins its threads; the arm holds.
+    pub fn shutdown(&self) {
+        if let Some(runtime) = lock(&self.runtime).take() {
+            runtime.shutdown();
+        }
+    }
+
+    /// Wall time of a loop stamp, ms since the Unix epoch.
+    pub fn wall_ms(&self, at: Stamp) -> u64 {
+        (self.epoch_ms + at.as_secs_f64() * 1e3).max(0.0) as u64
+    }
+
+    fn now_ms(&self) -> u64 {
+        self.wall_ms(self.clock.now())
+    }
+
+    pub fn new_session_id(&self) -> String {
+        format!("s-{:06}", self.next_session.fetch_add(1, Ordering::Relaxed))
+    }
+
+    // ---- subscriptions -------------------------------------------------------------------
+
+    pub fn frames(&self) -> watch::Receiver<Option<EncodedFrame>> {
+        self.frames.subscribe()
+    }
+
+    pub fn telemetry(&self) -> watch::Receiver<Option<Utf8Bytes>> {
+        self.telemetry.subscribe()
+    }
+
+    pub fn predictions(&self) -> watch::Receiver<Option<Utf8Bytes>> {
+        self.predictions.subscribe()
+    }
+
+    pub fn notices(&self) -> broadcast::Receiver<Utf8Bytes> {
+        self.notices.subscribe()
+    }
+
+    // ---- the control lease ---------------------------------------------------------------
+
+    /// Takes the lease for `session`; the holder when another session has it.
+    pub fn take_lease(&self, session: &str, user: &str) -> Result<(), Lease> {
+        let mut lease = lock(&self.lease);
+        match lease.as_ref() {
+            Some(holder) if holder.session != session => Err(holder.clone()),
+            _ => {
+                *lease = Some(Lease {
+                    session: session.to_owned(),
+                    user: user.to_owned(),
+                });
+                Ok(())
+            }
+        }
+    }
+
+    /// Gives the lease back if `session` holds it; the deadman counts as released.
+    pub fn release_lease(&self, session: &str) {
+        let mut lease = lock(&self.lease);
+        if lease.as_ref().is_some_and(|l| l.session == session) {
+            *lease = None;
+            drop(lease);
+            // Lost, not merely released: the next holder's sequence numbers start afresh. Sent
+            // until the queue takes it: dropping this would leave a held deadman behind.
+            self.send_until_taken(Command::DeadmanLost);
+        }
+    }
+
+    pub fn lease(&self) -> Option<Lease> {
+        lock(&self.lease).clone()
+    }
+
+    fn send_until_taken(&self, command: Command) {
+        let mut request = Request::Command {
+            command,
+            reply: None,
+        };
+        for _ in 0..1000 {
+            match self.requests.try_send(request) {
+                Ok(()) | Err(TrySendError::Disconnected(_)) => return,
+                Err(TrySendError::Full(r)) => {
+                    request = r;
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+            }
+        }
+    }
+
+    // ---- commands ------------------------------------------------------------------------
+
+    /// Sends a command and waits for the supervisor's answer.
+    pub async fn command(&self, command: Command) -> Result<Option<SupervisorEvent>, CommandError> {
+        let (reply, answer) = oneshot::channel();
+        self.requests
+            .try_send(Request::Command {
+                command,
+                reply: Some(reply),
+            })
+            .map_err(|e| match e {
+                TrySendError::Full(_) => CommandError::Busy,
+                TrySendError::Disconnected(_) => CommandError::Stopped,
+            })?;
+        answer
+            .await
+            .map_err(|_| CommandError::Stopped)?
+            .map_err(CommandError::Refused)
+    }
+
+    /// A deadman heartbeat (fire and forget: the next one follows within 100 ms).
+    pub fn heartbeat(&self, seq: u64, held: bool) -> Result<(), CommandError> {
+        let position = if held {
+            DeadmanPosition::Pressed
+        } else {
+            DeadmanPosition::Released
+        };
+        self.requests
+            .try_send(Request::Command {
+                command: Command::Deadman { seq, position },
+                reply: None,
+            })
+            .map_err(|e| match e {
+                TrySendError::Full(_) => CommandError::Busy,
+                TrySendError::Disconnected(_) => CommandError::Stopped,
+            })
+    }
+
+    async fn new_rollout_number(&self) -> Result<u64, CommandError> {
+        let (reply, answer) = oneshot::channel();
+        self.requests
+            .try_send(Request::NewRollout { reply: Some(reply) })
+            .map_err(|e| match e {
+                TrySendError::Full(_) => CommandError::Busy,
+                TrySendError::Disconnected(_) => CommandError::Stopped,
+            })?;
+        answer
+            .await
+            .map_err(|_| CommandError::Stopped)?
+            .map_err(CommandError::Refused)
+    }
+
+    /// Creates a roll-out; it waits for approval.
+    pub async fn create(
+        &self,
+        request: &StartRolloutRequest,
+        caller: &Caller,
+    ) -> Result<RolloutStatus, HubError> {
+        if request.source != self.setup.source {
+            return Err(HubError::InvalidRequest(format!(
+                "this server runs the {:?} source; restart it to use {:?}",
+                self.setup.source, request.source
+            )));
+        }
+        if let Some(policy) = &request.policy
+            && *policy != self.setup.policy
+        {
+            return Err(HubError::InvalidRequest(format!(
+                "this server has the policy {:?} loaded, not {policy:?}; restart it with --policy",
+                self.setup.policy
+            )));
+        }
+        if let Some(limit) = request.max_duration_s
+            && !(limit > 0.0 && limit <= MAX_DURATION_LIMIT_S)
+        {
+            return Err(HubError::InvalidRequest(format!(
+                "max_duration_s must be in (0, {MAX_DURATION_LIMIT_S}] s, got {limit}"
+            )));
+        }
+        let _one_at_a_time = self.create_lock.lock().await;
+        if let Some(current) = lock(&self.registry).current()
+            && !current.status.state.is_terminal()
+        {
+            return Err(HubError::InvalidState(format!(
+                "roll-out {} is {:?}; stop or abort it first",
+                current.status.id, current.status.state
+            )));
+        }
+        let number = self.new_rollout_number().await?;
+        let status = lock(&self.registry).create(NewRollout {
+            number,
+            source: self.setup.source,
+            policy: self.setup.policy.clone(),
+            created_at_ms: self.now_ms(),
+            max_duration_s: request.max_duration_s,
+            note: request.note.clone(),
+            created_by: caller.user.clone(),
+        });
+        self.command(Command::Start).await?;
+        self.notify(&ServerMessage::RolloutUpdate(RolloutUpdate {
+            rollout: status.clone(),
+            previous: None,
+        }));
+        Ok(status)
+    }
+
+    /// The newest roll-out, when its id is `id` (only the newest can be acted on).
+    fn current_is(&self, id: &str) -> Result<RolloutRecord, HubError> {
+        let registry = lock(&self.registry);
+        match registry.current() {
+            Some(current) if current.status.id == id => Ok(current.clone()),
+            _ if registry.get(id).is_some() => Err(HubError::InvalidState(format!(
+                "roll-out {id} has ended; a newer one exists"
+            ))),
+            _ => Err(HubError::NotFound { id: id.to_owned() }),
+        }
+    }
+
+    /// The current roll-out's id, checked against `id` when one is given.
+    pub fn resolve(&self, id: Option<&str>) -> Result<String, HubError> {
+        match id {
+            Some(id) => self.current_is(id).map(|r| r.status.id),
+            None => lock(&self.registry)
+                .current()
+                .map(|r| r.status.id.clone())
+                .ok_or_else(|| HubError::InvalidState("there is no roll-out".to_owned())),
+        }
+    }
+
+    pub async fn approve(&self, id: &str, caller: &Caller) -> Result<RolloutStatus, HubError> {
+        self.current_is(id)?;
+        let event = self.command(Command::Approve { by: caller.role }).await?;
+        self.status_after(id, event.as_ref())
+    }
+
+    pub async fn abort(
+        &self,
+        id: &str,
+        caller: &Caller,
+        reason: &str,
+    ) -> Result<RolloutStatus, HubError> {
+        self.current_is(id)?;
+        let event = self
+            .command(Command::Abort {
+                by: caller.role,
+                reason: reason.to_owned(),
+            })
+            .await?;
+        self.status_after(id, event.as_ref())
+    }
+
+    pub async fn stop(&self, id: &str, reason: &str) -> Result<RolloutStatus, HubError> {
+        self.current_is(id)?;
+        let event = self
+            .command(Command::Stop {
+                reason: reason.to_owned(),
+            })
+            .await?;
+        self.status_after(id, event.as_ref())
+    }
+
+    /// A roll-out's status; the current one's state as the loop has it now.
+    pub fn status(&self, id: &str) -> Result<RolloutStatus, HubError> {
+        let registry = lock(&self.registry);
+        let record = registry
+            .get(id)
+            .ok_or_else(|| HubError::NotFound { id: id.to_owned() })?;
+        Ok(self.live_status(record))
+    }
+
+    /// The status right after a command: its event's state (the next snapshot is a cycle away).
+    fn status_after(
+        &self,
+        id: &str,
+        event: Option<&SupervisorEvent>,
+    ) -> Result<RolloutStatus, HubError> {
+        let mut status = self.status(id)?;
+        if let Some(event) = event {
+            status.state = event.to;
+            if matches!(
+                event.cause,
+                Cause::Approved {
+                    gate: ApprovalGate::Start,
+                    ..
+                }
+            ) && status.approved_at_ms.is_none()
+            {
+                status.approved_at_ms = Some(self.wall_ms(event.at));
+            }
+        }
+        Ok(status)
+    }
+
+    fn live_status(&self, record: &RolloutRecord) -> RolloutStatus {
+        let mut status = record.status.clone();
+        let snapshot = self.snapshots.borrow();
+        if snapshot.rollout_number == record.number {
+            status.state = snapshot.rollout;
+        }
+        status
+    }
+
+    pub fn list(&self) -> Vec<RolloutStatus> {
+        let registry = lock(&self.registry);
+        let mut list = registry.list();
+        if let (Some(last), Some(current)) = (list.last_mut(), registry.current()) {
+            *last = self.live_status(current);
+        }
+        list
+    }
+
+    pub fn events(&self, id: &str) -> Result<(Vec<SupervisorEventNotice>, u64), HubError> {
+        let registry = lock(&self.registry);
+        let record = registry
+            .get(id)
+            .ok_or_else(|| HubError::NotFound { id: id.to_owned() })?;
+        Ok((
+            record.events.iter().cloned().collect(),
+            record.events_dropped,
+        ))
+    }
+
+    fn notify(&self, message: &ServerMessage) {
+        let _ = self.notices.send(Utf8Bytes::from(message.encode()));
+    }
+
+    // ---- the tasks -------------------------------------------------------------------------
+
+    async fn follow_events(self: Arc<Self>, mut events: broadcast::Receiver<RolloutEvent>) {
+        loop {
+            match events.recv().await {
+                Ok(RolloutEvent {
+                    rollout_number,
+                    event,
+                }) => self.on_event(rollout_number, &event),
+                Err(broadcast::error::RecvError::Lagged(lost)) => {
+                    self.metrics
+                        .events_lagged
+                        .fetch_add(lost, Ordering::Relaxed);
+                    let snapshot = self.snapshot();
+                    let update = lock(&self.registry).reconcile(
+                        snapshot.rollout_number,
+                        snapshot.rollout,
+                        self.wall_ms(snapshot.at),
+                    );
+                    if let Some((status, previous)) = update {
+                        self.notify(&ServerMessage::RolloutUpdate(RolloutUpdate {
+                            rollout: status,
+                            previous: Some(previous),
+                        }));
+                    }
+                }
+                Err(broadcast::error::RecvError::Closed) => break,
+            }
+        }
+    }
+
+    fn on_event(&self, number: u64, event: &SupervisorEvent) {
+        let code = event.cause.code();
+        if matches!(event.cause, Cause::Hold { .. } | Cause::Fault { .. }) {
+            *lock(&self.metrics.causes).entry(code).or_insert(0) += 1;
+        }
+        let mut registry = lock(&self.registry);
+        let Some(rollout_id) = registry.by_number_mut(number).map(|r| r.status.id.clone()) else {
+            return;
+        };
+        let notice = SupervisorEventNotice {
+            rollout_id: rollout_id.clone(),
+            at_ms: self.wall_ms(event.at),
+            code: code.to_owned(),
+            message: event.cause.message(),
+            from: event.from,
+            to: event.to,
+        };
+        let approved_start = matches!(
+            event.cause,
+            Cause::Approved {
+                gate: ApprovalGate::Start,
+                ..
+            }
+        );
+        let update = registry.apply(number, notice.clone(), approved_start);
+        drop(registry);
+        let (kind, role) = match &event.cause {
+            Cause::Fault { .. } => (AuditKind::Fault, None),
+            Cause::Approved { by, .. } | Cause::Aborted { by, .. } => {
+                (AuditKind::Transition, Some(*by))
+            }
+            _ => (AuditKind::Transition, None),
+        };
+        self.audit.note(
+            kind,
+            code,
+            Some(&rollout_id),
+            None,
+            role,
+            &format!("{} ({:?} → {:?})", notice.message, event.from, event.to),
+        );
+        self.notify(&ServerMessage::SupervisorEvent(notice));
+        if let Some((status, previous)) = update {
+            self.notify(&ServerMessage::RolloutUpdate(RolloutUpdate {
+                rollout: status,
+                previous: Some(previous),
+            }));
+        }
+    }
+
+    async fn publish_telemetry(self: Arc<Self>) {
+        let mut tick = tokio::time::interval(TELEMETRY_PERIOD);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        let mut seq = 0u64;
+        loop {
+            tick.tick().await;
+            seq += 1;
+            let snapshot = self.snapshot();
+            self.enforce_time_limit(&snapshot);
+            let telemetry = self.telemetry_of(&snapshot, seq);
+            let message = ServerMessage::Telemetry(Box::new(telemetry));
+            if message.validate().is_err() {
+                self.metrics
+                    .telemetry_invalid
+                    .fetch_add(1, Ordering::Relaxed);
+                continue;
+            }
+            self.telemetry
+                .send_replace(Some(Utf8Bytes::from(message.encode())));
+        }
+    }
+
+    fn enforce_time_limit(&self, snapshot: &Snapshot) {
+        let mut registry = lock(&self.registry);
+        let Some(record) = registry.current_mut() else {
+            return;
+        };
+        let (Some(limit_s), Some(approved_ms)) =
+            (record.max_duration_s, record.status.approved_at_ms)
+        else {
+            return;
+        };
+        if record.number != snapshot.rollout_number
+            || snapshot.rollout.is_terminal()
+            || record.time_limit_sent
+        {
+            return;
+        }
+        let elapsed_s = (self.wall_ms(snapshot.at).saturating_sub(approved_ms)) as f64 / 1e3;
+        if elapsed_s >= limit_s {
+            record.time_limit_sent = true;
+            drop(registry);
+            self.send_until_taken(Command::Stop {
+                reason: format!("time limit of {limit_s} s reached"),
+            });
+        }
+    }
+
+    fn telemetry_of(&self, snapshot: &Snapshot, seq: u64) -> Telemetry {
+        let status = &snapshot.status;
+        let faults = match snapshot.state {
+            State::Faulted { fault, .. } => vec![SafetyFault {
+                code: fault.code().to_owned(),
+                message: fault.message(),
+            }],
+            _ => Vec::new(),
+        };
+        let rollout = {
+            let registry = lock(&self.registry);
+            registry.current().map(|record| {
+                let mut status = record.status.clone();
+                if record.number == snapshot.rollout_number {
+                    status.state = snapshot.rollout;
+                }
+                status
+            })
+        };
+        let frame_age_ms = self
+            .stereo
+            .borrow()
+            .as_ref()
+            .map(|frame| snapshot.at.since(frame.at).as_secs_f64() * 1e3);
+        Telemetry {
+            seq,
+            time_s: self.wall_ms(snapshot.at) as f64 / 1e3,
+            robot: RobotState {
+                joints_rad: status.joints,
+                tip_position_m: status.tip_camera_m,
+                tip_orientation_xyzw: status.tip_orientation_xyzw,
+                gripper_closed: status.gripper_closed,
+                rcm_error_mm: status.rcm_error_m * 1e3,
+                mode: status.mode,
+            },
+            safety: SafetyState {
+                deadman: DeadmanStatus {
+                    held: snapshot.deadman.held,
+                    fresh: snapshot.deadman.fresh,
+                    last_seq: snapshot.deadman.last_seq,
+                    age_ms: snapshot.deadman.age_ms,
+                },
+                motion_permitted: snapshot.gate == Gate::Move,
+                faults,
+                control_lease: self.lease().map(|l| l.session),
+            },
+            rollout,
+            policy: snapshot.output.filter(|o| o.ok).map(|o| PolicyTelemetry {
+                model: self.setup.policy.clone(),
+                frame_index: o.frame_index,
+                phase: o.phase,
+                phase_probs: o.phase_probs,
+                gripper_prob: o.gripper_prob.clamp(0.0, 1.0),
+                gripper_close: o.close,
+                latency_ms: o.latency_ms,
+                rate_hz: lock(&self.policy_rate).hz(),
+            }),
+            timing: Some(LoopTiming {
+                cycles: snapshot.jitter.cycles,
+                missed_deadlines: snapshot.jitter.missed,
+                late_p99_us: snapshot.jitter.quantile_us(0.99),
+                late_max_us: snapshot.jitter.max_us,
+                frame_age_ms,
+            }),
+        }
+    }
+
+    async fn publish_predictions(
+        self: Arc<Self>,
+        mut outputs: watch::Receiver<Option<PolicyOutput>>,
+    ) {
+        while outputs.changed().await.is_ok() {
+            let Some(output) = *outputs.borrow_and_update() else {
+                continue;
+            };
+            lock(&self.policy_rate).tick(output.at);
+            lock(&self.metrics.inference).record(f64::from(output.latency_ms));
+            if !output.ok {
+                continue;
+            }
+            let snapshot = self.snapshot();
+            {
+                let mut registry = lock(&self.registry);
+                if let Some(record) = registry.current_mut()
+                    && record.number == snapshot.rollout_number
+                    && !snapshot.rollout.is_terminal()
+                {
+                    record.status.frames += 1;
+                }
+            }
+            let message = ServerMessage::Prediction(self.prediction_of(&output, &snapshot));
+            if message.validate().is_err() {
+                self.metrics
+                    .predictions_invalid
+                    .fetch_add(1, Ordering::Relaxed);
+                continue;
+            }
+            self.predictions
+                .send_replace(Some(Utf8Bytes::from(message.encode())));
+        }
+    }
+
+    fn prediction_of(&self, output: &PolicyOutput, snapshot: &Snapshot) -> Prediction {
+        let mut tip = snapshot.status.tip_camera_m;
+        let mut positions = Vec::with_capacity(output.chunk.len);
+        for delta in output.chunk.deltas() {
+            for (axis, d) in tip.iter_mut().zip(delta) {
+                *axis += f64::from(*d);
+            }
+            positions.push(tip);
+        }
+        let pixels_left = self
+            .setup
+            .left_eye
+            .map(|eye| positions.iter().map(|p| eye.project(*p)).collect());
+        Prediction {
+            frame_index: output.frame_index,
+            time_s: self.wall_ms(output.at) as f64 / 1e3,
+            positions_m: positions
+                .iter()
+                .map(|p| [p[0] as f32, p[1] as f32, p[2] as f32])
+                .collect(),
+            deltas_m: output.chunk.deltas().to_vec(),
+            gripper_prob: output
+                .chunk
+                .gripper()
+                .iter()
+                .map(|g| g.clamp(0.0, 1.0))
+                .collect(),
+            phase_probs: output.chunk.phases().to_vec(),
+            latency_ms: output.latency_ms,
+            model: self.setup.policy.clone(),
+            pixels_left,
+        }
+    }
+
+    async fn encode_frames(self: Arc<Self>) {
+        let mut stereo = self.stereo.clone();
+        while stereo.changed().await.is_ok() {
+            let Some(frame) = stereo.borrow_and_update().clone() else {
+                continue;
+            };
+            if frame.left.is_none() {
+                continue;
+            }
+            let timestamp_us = (self.epoch_ms * 1e3 + frame.at.as_secs_f64() * 1e6).max(0.0) as u64;
+            let encoded =
+                tokio::task::spawn_blocking(move || encode_stereo(&frame, timestamp_us)).await;
+            match encoded {
+                Ok(Some(encoded)) => {
+                    self.metrics.frames_encoded.fetch_add(1, Ordering::Relaxed);
+                    self.frames.send_replace(Some(encoded));
+                }
+                _ => {
+                    self.metrics
+                        .frame_encode_failures
+                        .fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+    }
+}
+
+/// Both eyes as JPEG in one protocol frame; `None` when the frame has no images or the encoder
+/// refuses them.
+pub fn encode_stereo(frame: &Frame, timestamp_us: u64) -> Option<EncodedFrame> {
+    let (left, right) = (frame.left.as_ref()?, frame.right.as_ref()?);
+    let jpeg = |image: &image::RgbImage| -> Option<Vec<u8>> {
+        let mut out = Vec::with_capacity(16 * 1024);
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, STREAM_JPEG_QUALITY)
+            .encode_image(image)
+            .ok()?;
+        Some(out)
+    };
+    let (left_jpeg, right_jpeg) = (jpeg(left)?, jpeg(right)?);
+    let bytes = StereoFrame {
+        frame_index: frame.index,
+        timestamp_us,
+        width: u16::try_from(left.width()).ok()?,
+        height: u16::try_from(left.height()).ok()?,
+        left_jpeg: &left_jpeg,
+        right_jpeg: &right_jpeg,
+    }
+    .encode()
+    .ok()?;
+    Some(EncodedFrame {
+        index: frame.index,
+        bytes: Bytes::from(bytes),
+    })
+}
+
+impl From<Refusal> for HubError {
+    fn from(refusal: Refusal) -> Self {
+        HubError::Command(CommandError::Refused(refusal))
+    }
+}

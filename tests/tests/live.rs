@@ -1,0 +1,558 @@
+//! The live server end to end: the real binary with `--sim` and the scripted expert, real
+//! sockets, real tokens. Create → approve → deadman → the arm moves → release → Held → abort;
+//! the lease; roles that must never move the arm; heartbeat loss and disconnects; the audit log.
+
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context as _, bail, ensure};
+use futures_util::{SinkExt as _, StreamExt as _};
+use serde_json::{Value, json};
+use surgmoe_e2e::{SurgmoeServer, TestUsers};
+use surgmoe_shared::frame::StereoFrame;
+use surgmoe_shared::rest::{RolloutList, RolloutStatus};
+use tokio::net::TcpStream;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest as _;
+use tokio_tungstenite::tungstenite::http::HeaderValue;
+use tokio_tungstenite::tungstenite::{self, Message};
+use tokio_tungstenite::{MaybeTlsStream, WebSocketStream};
+
+type Ws = WebSocketStream<MaybeTlsStream<TcpStream>>;
+
+/// Generous: an e2e bound on a loaded 2-core CI machine, not a performance claim.
+const WAIT: Duration = Duration::from_secs(20);
+
+#[derive(Clone, Copy)]
+enum Auth<'a> {
+    Header(&'a str),
+    Subprotocol(&'a str),
+    None,
+}
+
+async fn connect(
+    server: &SurgmoeServer,
+    path: &str,
+    auth: Auth<'_>,
+) -> Result<Ws, tungstenite::Error> {
+    let mut request = server.ws_url(path).into_client_request()?;
+    let headers = request.headers_mut();
+    match auth {
+        Auth::Header(token) => {
+            headers.insert(
+                "authorization",
+                HeaderValue::from_str(&format!("Bearer {token}")).expect("token is a header value"),
+            );
+        }
+        Auth::Subprotocol(token) => {
+            headers.insert(
+                "sec-websocket-protocol",
+                HeaderValue::from_str(&format!("surgmoe.v1, bearer.{token}"))
+                    .expect("token is a header value"),
+            );
+        }
+        Auth::None => {}
+    }
+    let (ws, _) = tokio_tungstenite::connect_async(request).await?;
+    Ok(ws)
+}
+
+/// The next JSON text message (binary frames are skipped and counted).
+async fn next_json(ws: &mut Ws, frames: &mut u64) -> anyhow::Result<Value> {
+    loop {
+        let message = tokio::time::timeout(WAIT, ws.next())
+            .await
+            .context("no message in time")?
+            .context("the socket closed")??;
+        match message {
+            Message::Text(text) => return Ok(serde_json::from_str(text.as_str())?),
+            Message::Binary(bytes) => {
+                StereoFrame::decode(&bytes).map_err(|e| anyhow::anyhow!("bad frame: {e}"))?;
+                *frames += 1;
+            }
+            Message::Close(frame) => bail!("closed: {frame:?}"),
+            _ => {}
+        }
+    }
+}
+
+/// A viewer's `/ws/stream`, read until a telemetry message satisfies `wanted`.
+struct Watcher {
+    ws: Ws,
+    frames: u64,
+    predictions: Vec<Value>,
+    events: Vec<Value>,
+}
+
+impl Watcher {
+    async fn open(server: &SurgmoeServer, token: &str) -> anyhow::Result<Watcher> {
+        let mut ws = connect(server, "ws/stream", Auth::Subprotocol(token)).await?;
+        let mut frames = 0;
+        let hello = next_json(&mut ws, &mut frames).await?;
+        ensure!(
+            hello["type"] == "hello" && hello["role"] == "viewer",
+            "{hello}"
+        );
+        Ok(Watcher {
+            ws,
+            frames,
+            predictions: Vec::new(),
+            events: Vec::new(),
+        })
+    }
+
+    async fn telemetry_until(
+        &mut self,
+        what: &str,
+        wanted: impl Fn(&Value) -> bool,
+    ) -> anyhow::Result<Value> {
+        let started = Instant::now();
+        loop {
+            ensure!(started.elapsed() < WAIT, "telemetry never showed {what}");
+            let message = next_json(&mut self.ws, &mut self.frames).await?;
+            match message["type"].as_str() {
+                Some("telemetry") if wanted(&message) => return Ok(message),
+                Some("prediction") => self.predictions.push(message),
+                Some("supervisor_event") => self.events.push(message),
+                _ => {}
+            }
+        }
+    }
+
+    /// Every telemetry message for `span`.
+    async fn telemetry_for(&mut self, span: Duration) -> anyhow::Result<Vec<Value>> {
+        let started = Instant::now();
+        let mut seen = Vec::new();
+        while started.elapsed() < span {
+            let message = next_json(&mut self.ws, &mut self.frames).await?;
+            if message["type"] == "telemetry" {
+                seen.push(message);
+            }
+        }
+        Ok(seen)
+    }
+}
+
+fn state(telemetry: &Value) -> &str {
+    telemetry["rollout"]["state"].as_str().unwrap_or("none")
+}
+
+fn tip(telemetry: &Value) -> [f64; 3] {
+    let p = &telemetry["robot"]["tip_position_m"];
+    [0, 1, 2].map(|i| p[i].as_f64().unwrap_or(f64::NAN))
+}
+
+fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+    (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
+}
+
+/// An operator's `/ws/control`: heartbeats every 50 ms in the background (pressed or not, or
+/// none at all), requests in between.
+struct Operator {
+    held: Arc<Mutex<Option<bool>>>,
+    requests: tokio::sync::mpsc::UnboundedSender<Value>,
+    replies: tokio::sync::mpsc::UnboundedReceiver<Value>,
+    task: tokio::task::JoinHandle<()>,
+    next_request: u64,
+}
+
+impl Operator {
+    async fn open(server: &SurgmoeServer, token: &str) -> anyhow::Result<Operator> {
+        let mut ws = connect(server, "ws/control", Auth::Header(token)).await?;
+        let hello = next_json(&mut ws, &mut 0).await?;
+        ensure!(
+            hello["type"] == "hello" && hello["role"] == "operator",
+            "{hello}"
+        );
+        let held = Arc::new(Mutex::new(Some(false)));
+        let (requests, mut outgoing) = tokio::sync::mpsc::unbounded_channel::<Value>();
+        let (replies_tx, replies) = tokio::sync::mpsc::unbounded_channel();
+        let beat = Arc::clone(&held);
+        let task = tokio::spawn(async move {
+            let (mut sink, mut stream) = ws.split();
+            let mut seq = 0u64;
+            let mut tick = tokio::time::interval(Duration::from_millis(50));
+            loop {
+                tokio::select! {
+                    _ = tick.tick() => {
+                        let position = *beat.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+                        if let Some(held) = position {
+                            seq += 1;
+                            let beat = json!({"v":1,"type":"deadman","seq":seq,"held":held});
+                            if sink.send(Message::text(beat.to_string())).await.is_err() { break; }
+                        }
+                    }
+                    request = outgoing.recv() => {
+                        let Some(request) = request else { break };
+                        if sink.send(Message::text(request.to_string())).await.is_err() { break; }
+                    }
+                    incoming = stream.next() => match incoming {
+                        Some(Ok(Message::Text(text))) => {
+                            if let Ok(value) = serde_json::from_str::<Value>(text.as_str()) {
+                                let _ = replies_tx.send(value);
+                            }
+                        }
+                        Some(Ok(_)) => {}
+                        _ => break,
+                    },
+                }
+            }
+        });
+        Ok(Operator {
+            held,
+            requests,
+            replies,
+            task,
+            next_request: 1,
+        })
+    }
+
+    /// `Some(true)`: pressed; `Some(false)`: released; `None`: heartbeats stop.
+    fn set(&self, held: Option<bool>) {
+        *self
+            .held
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = held;
+    }
+
+    async fn request(&mut self, mut message: Value) -> anyhow::Result<Value> {
+        let id = self.next_request;
+        self.next_request += 1;
+        message["request_id"] = json!(id);
+        self.requests.send(message)?;
+        loop {
+            let reply = tokio::time::timeout(WAIT, self.replies.recv())
+                .await
+                .context("no reply in time")?
+                .context("the control socket closed")?;
+            if reply["request_id"] == json!(id) {
+                return Ok(reply);
+            }
+        }
+    }
+
+    /// Drops the connection without a close handshake (a browser tab that died).
+    fn vanish(self) {
+        self.task.abort();
+    }
+}
+
+async fn create(server: &SurgmoeServer, token: &str) -> anyhow::Result<RolloutStatus> {
+    let response = reqwest::Client::new()
+        .post(server.at("api/rollouts"))
+        .bearer_auth(token)
+        .json(&json!({"source":"sim","note":"e2e"}))
+        .send()
+        .await?;
+    ensure!(
+        response.status() == 201,
+        "create: {} {}",
+        response.status(),
+        response.text().await?
+    );
+    Ok(response.json().await?)
+}
+
+fn audit_codes(users: &TestUsers) -> anyhow::Result<Vec<(String, String)>> {
+    let output = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
+        .args(["audit", "--data-dir"])
+        .arg(users.data_dir())
+        .output()?;
+    ensure!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    String::from_utf8(output.stdout)?
+        .lines()
+        .map(|line| {
+            let row: Value = serde_json::from_str(line)?;
+            Ok((
+                row["kind"].as_str().unwrap_or_default().to_owned(),
+                row["code"].as_str().unwrap_or_default().to_owned(),
+            ))
+        })
+        .collect()
+}
+
+#[tokio::test]
+async fn approval_and_a_held_deadman_move_the_arm_release_holds_and_abort_ends_it()
+-> anyhow::Result<()> {
+    let users = TestUsers::create()?;
+    let server = SurgmoeServer::start_sim(&users, &[]).await?;
+    let mut watch = Watcher::open(&server, &users.viewer).await?;
+    let idle = watch
+        .telemetry_until("the first telemetry", |_| true)
+        .await?;
+    assert_eq!(idle["safety"]["motion_permitted"], false);
+
+    let rollout = create(&server, &users.operator).await?;
+    assert_eq!(rollout.id, "r-000001");
+    let mut operator = Operator::open(&server, &users.operator).await?;
+
+    // The lease: a second operator console is refused while the first is connected.
+    let mut second = connect(&server, "ws/control", Auth::Header(&users.second_operator)).await?;
+    let refusal = next_json(&mut second, &mut 0).await?;
+    assert_eq!(refusal["type"], "error", "{refusal}");
+    assert_eq!(refusal["code"], "lease_held", "{refusal}");
+
+    let ack = operator
+        .request(json!({"v":1,"type":"approve","rollout_id":rollout.id}))
+        .await?;
+    assert_eq!(ack["type"], "ack", "{ack}");
+    let approved = watch
+        .telemetry_until("the approved roll-out holding", |t| state(t) == "held")
+        .await?;
+    let start = tip(&approved);
+
+    // Nobody but the lease holder can move it, whatever they send.
+    for token in [&users.viewer, &users.supervisor] {
+        let mut ws = connect(&server, "ws/control", Auth::Header(token)).await?;
+        let _hello = next_json(&mut ws, &mut 0).await?;
+        for (i, message) in [
+            json!({"v":1,"type":"deadman","seq":1,"held":false}),
+            json!({"v":1,"type":"deadman","seq":2,"held":true}),
+            json!({"v":1,"type":"approve","request_id":7,"rollout_id":rollout.id}),
+            json!({"v":1,"type":"deadman","seq":3,"held":true}),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            ws.send(Message::text(message.to_string())).await?;
+            let reply = next_json(&mut ws, &mut 0).await?;
+            assert_eq!(reply["type"], "error", "message {i}: {reply}");
+            assert_eq!(reply["code"], "forbidden", "message {i}: {reply}");
+        }
+    }
+    for t in watch.telemetry_for(Duration::from_millis(500)).await? {
+        assert_eq!(t["safety"]["motion_permitted"], false, "{t}");
+    }
+
+    // Press (after the release the heartbeats have been sending): the arm moves.
+    operator.set(Some(true));
+    let running = watch
+        .telemetry_until("motion", |t| t["safety"]["motion_permitted"] == true)
+        .await?;
+    assert_eq!(state(&running), "running");
+    watch
+        .telemetry_until("the tip moving", |t| distance(tip(t), start) > 0.001)
+        .await?;
+    assert!(watch.frames > 0, "the stream carries stereo frames");
+    let prediction = watch
+        .predictions
+        .last()
+        .context("no prediction was streamed")?;
+    assert_eq!(prediction["model"], "expert");
+    assert!(prediction["pixels_left"].is_array(), "{prediction}");
+
+    // Release: Held, and the arm stays where it is.
+    let released = Instant::now();
+    operator.set(Some(false));
+    let held = watch
+        .telemetry_until("the hold", |t| state(t) == "held")
+        .await?;
+    let hold_latency = released.elapsed();
+    assert_eq!(held["safety"]["motion_permitted"], false);
+    // Telemetry runs at 30 Hz and heartbeats every 50 ms: a hold shows within a few of each.
+    assert!(
+        hold_latency < Duration::from_secs(2),
+        "held after {hold_latency:?}"
+    );
+    let settled = watch.telemetry_for(Duration::from_millis(200)).await?;
+    let at_rest = tip(settled.last().context("telemetry stopped")?);
+    for t in watch.telemetry_for(Duration::from_millis(500)).await? {
+        assert!(distance(tip(&t), at_rest) < 1e-4, "moved while held: {t}");
+    }
+
+    // The supervisor's abort ends it.
+    let mut supervisor =
+        connect(&server, "ws/control", Auth::Subprotocol(&users.supervisor)).await?;
+    let _hello = next_json(&mut supervisor, &mut 0).await?;
+    supervisor
+        .send(Message::text(
+            json!({"v":1,"type":"abort","request_id":9,"reason":"e2e abort"}).to_string(),
+        ))
+        .await?;
+    let ack = next_json(&mut supervisor, &mut 0).await?;
+    assert_eq!(ack["type"], "ack", "{ack}");
+    let aborted = watch
+        .telemetry_until("the abort", |t| state(t) == "aborted")
+        .await?;
+    assert!(
+        aborted["rollout"]["end_reason"]
+            .as_str()
+            .is_some_and(|r| r.contains("e2e abort")),
+        "{aborted}"
+    );
+    let list: RolloutList = reqwest::Client::new()
+        .get(server.at("api/rollouts"))
+        .bearer_auth(&users.viewer)
+        .send()
+        .await?
+        .json()
+        .await?;
+    assert_eq!(list.rollouts.len(), 1);
+    assert!(list.rollouts[0].approved_at_ms.is_some());
+    let events: Value = reqwest::Client::new()
+        .get(server.at(&format!("api/rollouts/{}/events", rollout.id)))
+        .bearer_auth(&users.viewer)
+        .send()
+        .await?
+        .json()
+        .await?;
+    let codes: Vec<&str> = events["events"]
+        .as_array()
+        .context("events")?
+        .iter()
+        .filter_map(|e| e["code"].as_str())
+        .collect();
+    for code in [
+        "started",
+        "approved",
+        "deadman_press_edge",
+        "deadman_released",
+        "aborted",
+    ] {
+        assert!(codes.contains(&code), "{code} missing from {codes:?}");
+    }
+
+    // The audit log has every step.
+    drop(operator);
+    server.kill().await?;
+    let audit = audit_codes(&users)?;
+    for (kind, code) in [
+        ("server", "server_start"),
+        ("login", "login"),
+        ("action", "create"),
+        ("action", "control_connect"),
+        ("refusal", "lease_held"),
+        ("refusal", "forbidden"),
+        ("action", "approve"),
+        ("transition", "approved"),
+        ("action", "deadman_pressed"),
+        ("transition", "deadman_press_edge"),
+        ("action", "deadman_released"),
+        ("transition", "deadman_released"),
+        ("action", "abort"),
+        ("transition", "aborted"),
+    ] {
+        assert!(
+            audit.iter().any(|(k, c)| k == kind && c == code),
+            "audit lacks {kind}/{code}: {audit:?}"
+        );
+    }
+    Ok(())
+}
+
+#[tokio::test]
+async fn lost_heartbeats_and_a_vanished_console_hold_the_arm_and_free_the_lease()
+-> anyhow::Result<()> {
+    let users = TestUsers::create()?;
+    let server = SurgmoeServer::start_sim(&users, &[]).await?;
+    let mut watch = Watcher::open(&server, &users.viewer).await?;
+    let rollout = create(&server, &users.operator).await?;
+    let mut operator = Operator::open(&server, &users.operator).await?;
+    let ack = operator
+        .request(json!({"v":1,"type":"approve","rollout_id":rollout.id}))
+        .await?;
+    assert_eq!(ack["type"], "ack", "{ack}");
+    operator.set(Some(true));
+    watch
+        .telemetry_until("motion", |t| state(t) == "running")
+        .await?;
+
+    // Heartbeats stop (a hung page): the supervisor holds.
+    operator.set(None);
+    let held = watch
+        .telemetry_until("the hold", |t| state(t) == "held")
+        .await?;
+    assert_eq!(held["safety"]["deadman"]["fresh"], false, "{held}");
+    // Heartbeats return pressed: no motion without a new press edge.
+    operator.set(Some(true));
+    for t in watch.telemetry_for(Duration::from_millis(400)).await? {
+        assert_eq!(t["safety"]["motion_permitted"], false, "{t}");
+    }
+    operator.set(Some(false));
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    operator.set(Some(true));
+    watch
+        .telemetry_until("motion again", |t| state(t) == "running")
+        .await?;
+
+    // The console vanishes mid-motion: the hold comes with the disconnect.
+    operator.vanish();
+    let held = watch
+        .telemetry_until("the hold", |t| state(t) == "held")
+        .await?;
+    assert_eq!(held["safety"]["motion_permitted"], false);
+    watch
+        .telemetry_until("the lease freed", |t| {
+            t["safety"]["control_lease"].is_null()
+        })
+        .await?;
+    // Another operator can take over; its first press is a fresh edge.
+    let next = Operator::open(&server, &users.second_operator).await?;
+    next.set(Some(false));
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    next.set(Some(true));
+    watch
+        .telemetry_until("motion under the new operator", |t| state(t) == "running")
+        .await?;
+    let stop = reqwest::Client::new()
+        .post(server.at(&format!("api/rollouts/{}/stop", rollout.id)))
+        .bearer_auth(&users.second_operator)
+        .json(&json!({"reason":"done"}))
+        .send()
+        .await?;
+    assert_eq!(stop.status(), 200);
+    watch
+        .telemetry_until("completion", |t| state(t) == "completed")
+        .await?;
+    Ok(())
+}
+
+#[tokio::test]
+async fn websockets_refuse_missing_and_wrong_tokens_and_rest_refuses_wrong_roles()
+-> anyhow::Result<()> {
+    let users = TestUsers::create()?;
+    let server = SurgmoeServer::start_sim(&users, &[]).await?;
+    for path in ["ws/stream", "ws/control"] {
+        for auth in [
+            Auth::None,
+            Auth::Header("smt_olivia_00"),
+            Auth::Subprotocol("smt_vic_0123"),
+        ] {
+            match connect(&server, path, auth).await {
+                Err(tungstenite::Error::Http(response)) => {
+                    assert_eq!(response.status(), 401, "{path}");
+                }
+                other => bail!("{path}: expected a 401, got {other:?}"),
+            }
+        }
+    }
+    let client = reqwest::Client::new();
+    for token in [&users.viewer, &users.supervisor] {
+        let response = client
+            .post(server.at("api/rollouts"))
+            .bearer_auth(token)
+            .json(&json!({"source":"sim"}))
+            .send()
+            .await?;
+        assert_eq!(response.status(), 403);
+    }
+    let response = client.get(server.at("api/rollouts")).send().await?;
+    assert_eq!(response.status(), 401);
+    let response = client.get(server.at("metrics")).send().await?;
+    assert_eq!(response.status(), 401);
+    let metrics = client
+        .get(server.at("metrics"))
+        .bearer_auth(&users.viewer)
+        .send()
+        .await?
+        .text()
+        .await?;
+    assert!(
+        metrics.contains("surgmoe_servo_deadline_misses_total"),
+        "{metrics}"
+    );
+    Ok(())
+}
