@@ -59,8 +59,50 @@ pub struct UserRecord {
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ServerConfig {
+    /// What `surgmoe serve` runs; each key is a flag's name (`--data-dir` is `data_dir`), and a
+    /// flag given on the command line overrides it.
+    #[serde(default, skip_serializing_if = "ServeSettings::is_empty")]
+    pub serve: ServeSettings,
     #[serde(default)]
     pub users: Vec<UserRecord>,
+}
+
+/// The `[serve]` table of the config file: the flags of `surgmoe serve`.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServeSettings {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bind: Option<std::net::SocketAddr>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub static_dir: Option<PathBuf>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub data_dir: Option<PathBuf>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sim: Option<bool>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub condition: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub view_size: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robot: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub secondary_port: Option<u16>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_right: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<PathBuf>,
+}
+
+impl ServeSettings {
+    pub fn is_empty(&self) -> bool {
+        *self == ServeSettings::default()
+    }
 }
 
 impl ServerConfig {
@@ -264,5 +306,32 @@ mod tests {
             parse_role("pilot"),
             Err(UsersError::BadRole { .. })
         ));
+    }
+}
+
+#[cfg(test)]
+mod serve_settings_tests {
+    use super::*;
+
+    #[test]
+    fn the_serve_table_survives_users_add_and_refuses_unknown_keys() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("surgmoe.toml");
+        std::fs::write(
+            &path,
+            "[serve]\nsim = true\npolicy = \"expert\"\nseed = 4\ndata_dir = \"/var/lib/surgmoe\"\n",
+        )
+        .unwrap();
+        let mut config = ServerConfig::load(&path).unwrap();
+        assert_eq!(config.serve.sim, Some(true));
+        assert_eq!(config.serve.seed, Some(4));
+        config.add("olivia", Role::Operator).unwrap();
+        config.save(&path).unwrap();
+        let again = ServerConfig::load(&path).unwrap();
+        assert_eq!(again.serve, config.serve);
+        assert_eq!(again.users.len(), 1);
+        std::fs::write(&path, "[serve]\nsimm = true\n").unwrap();
+        let error = ServerConfig::load(&path).unwrap_err();
+        assert!(error.to_string().contains("simm"), "{error}");
     }
 }

@@ -15,6 +15,7 @@ use surgmoe_runtime::rig::Rig;
 use surgmoe_runtime::ur5e::{Calibration, Ur5eRig};
 use surgmoe_server::hub::LiveSetup;
 use surgmoe_server::serve::Live;
+use surgmoe_server::users::ServeSettings;
 use surgmoe_server::{ServeOptions, Server};
 use surgmoe_shared::rest::StereoSourceKind;
 use surgmoe_sim::render::Renderer;
@@ -24,40 +25,43 @@ use crate::commands::rig::{policy_for, resolve};
 
 #[derive(Debug, clap::Args)]
 pub(crate) struct ServeArgs {
-    /// Address to listen on; port 0 picks a free port (the URL is printed).
-    #[arg(long, default_value = "127.0.0.1:8080")]
-    pub(crate) bind: SocketAddr,
-    /// Directory with index.html and the built console (static/pkg).
-    #[arg(long, default_value = "static", env = "SURGMOE_STATIC_DIR")]
-    pub(crate) static_dir: PathBuf,
-    /// The server's TOML config (users and token hashes; `surgmoe users add` writes it).
+    /// Address to listen on [default: 127.0.0.1:8080]; port 0 picks a free port (the URL is printed).
+    #[arg(long)]
+    pub(crate) bind: Option<SocketAddr>,
+    /// Directory with index.html and the built console (static/pkg) [default: static].
+    #[arg(long, env = "SURGMOE_STATIC_DIR")]
+    pub(crate) static_dir: Option<PathBuf>,
+    /// The server's TOML config: users and token hashes (`surgmoe users add` writes them) and a
+    /// `[serve]` table with any of these flags (`data_dir = "…"`); flags override it.
     #[arg(long, env = "SURGMOE_CONFIG")]
     pub(crate) config: Option<PathBuf>,
     /// Where the audit log (audit.sqlite) and recordings are kept; nothing is kept without it.
     #[arg(long, env = "SURGMOE_DATA_DIR")]
     pub(crate) data_dir: Option<PathBuf>,
     /// Run the live loop on the simulated phantom.
-    #[arg(long, conflicts_with = "robot")]
+    #[arg(long)]
     pub(crate) sim: bool,
     /// The policy: a checkpoint directory (`…/pretrained_model`), `expert` (the phantom's
-    /// scripted expert; --sim only) or `preset:NAME` (random weights, for timing).
-    #[arg(long, default_value = "expert")]
-    pub(crate) policy: String,
+    /// scripted expert; --sim only) or `preset:NAME` (random weights, for timing) [default: expert].
+    #[arg(long)]
+    pub(crate) policy: Option<String>,
     /// The phantom's evaluation condition (id, novel-grasp, low-light, occlusion, camera-angle,
-    /// ex-vivo, unseen-viewpoint); roll-out n plays its trial n − 1.
-    #[arg(long, default_value = "id")]
-    pub(crate) condition: String,
-    #[arg(long, default_value_t = 0)]
-    pub(crate) seed: u64,
-    /// Per-eye size of the phantom's rendered view when the policy does not fix it (the expert).
-    #[arg(long, default_value = "256x192")]
-    pub(crate) view_size: String,
+    /// ex-vivo, unseen-viewpoint); roll-out n plays its trial n − 1 [default: id].
+    #[arg(long)]
+    pub(crate) condition: Option<String>,
+    /// Seed of the phantom's episodes [default: 0].
+    #[arg(long)]
+    pub(crate) seed: Option<u64>,
+    /// Per-eye size of the phantom's rendered view when the policy does not fix it (the expert)
+    /// [default: 256x192].
+    #[arg(long)]
+    pub(crate) view_size: Option<String>,
     /// Run the live loop on a UR5e: its controller, HOST or HOST:PORT (RTDE, default 30004).
-    #[arg(long, requires_all = ["camera", "calibration"])]
+    #[arg(long)]
     pub(crate) robot: Option<String>,
-    /// Port of the controller's secondary interface (the servo program is sent there).
-    #[arg(long, default_value_t = 30002)]
-    pub(crate) secondary_port: u16,
+    /// Port of the controller's secondary interface (the servo program is sent there) [default: 30002].
+    #[arg(long)]
+    pub(crate) secondary_port: Option<u16>,
     /// The stereo capture's GStreamer source (side by side), or the left eye's with --camera-right.
     #[arg(long)]
     pub(crate) camera: Option<String>,
@@ -68,20 +72,101 @@ pub(crate) struct ServeArgs {
     pub(crate) calibration: Option<PathBuf>,
 }
 
+/// The flags with the config's `[serve]` table under them and the defaults under both.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct ServeSettingsResolved {
+    pub(crate) bind: SocketAddr,
+    pub(crate) static_dir: PathBuf,
+    pub(crate) data_dir: Option<PathBuf>,
+    pub(crate) sim: bool,
+    pub(crate) policy: String,
+    pub(crate) condition: String,
+    pub(crate) seed: u64,
+    pub(crate) view_size: String,
+    pub(crate) robot: Option<String>,
+    pub(crate) secondary_port: u16,
+    pub(crate) camera: Option<String>,
+    pub(crate) camera_right: Option<String>,
+    pub(crate) calibration: Option<PathBuf>,
+}
+
+pub(crate) fn resolve_settings(
+    args: &ServeArgs,
+    file: &ServeSettings,
+) -> anyhow::Result<ServeSettingsResolved> {
+    let resolved = ServeSettingsResolved {
+        bind: args
+            .bind
+            .or(file.bind)
+            .unwrap_or_else(|| SocketAddr::from(([127, 0, 0, 1], 8080))),
+        static_dir: args
+            .static_dir
+            .clone()
+            .or_else(|| file.static_dir.clone())
+            .unwrap_or_else(|| PathBuf::from("static")),
+        data_dir: args.data_dir.clone().or_else(|| file.data_dir.clone()),
+        sim: args.sim || file.sim.unwrap_or(false),
+        policy: args
+            .policy
+            .clone()
+            .or_else(|| file.policy.clone())
+            .unwrap_or_else(|| "expert".to_owned()),
+        condition: args
+            .condition
+            .clone()
+            .or_else(|| file.condition.clone())
+            .unwrap_or_else(|| "id".to_owned()),
+        seed: args.seed.or(file.seed).unwrap_or(0),
+        view_size: args
+            .view_size
+            .clone()
+            .or_else(|| file.view_size.clone())
+            .unwrap_or_else(|| "256x192".to_owned()),
+        robot: args.robot.clone().or_else(|| file.robot.clone()),
+        secondary_port: args.secondary_port.or(file.secondary_port).unwrap_or(30002),
+        camera: args.camera.clone().or_else(|| file.camera.clone()),
+        camera_right: args
+            .camera_right
+            .clone()
+            .or_else(|| file.camera_right.clone()),
+        calibration: args
+            .calibration
+            .clone()
+            .or_else(|| file.calibration.clone()),
+    };
+    anyhow::ensure!(
+        !(resolved.sim && resolved.robot.is_some()),
+        "--sim and --robot exclude each other (check the config's [serve] table too)"
+    );
+    if resolved.robot.is_some() {
+        anyhow::ensure!(resolved.camera.is_some(), "--robot needs --camera PIPELINE");
+        anyhow::ensure!(
+            resolved.calibration.is_some(),
+            "--robot needs --calibration DIR"
+        );
+    }
+    Ok(resolved)
+}
+
 pub(crate) fn serve(args: &ServeArgs) -> anyhow::Result<()> {
+    let file = match &args.config {
+        Some(path) if path.is_file() => surgmoe_server::users::ServerConfig::load(path)?.serve,
+        _ => ServeSettings::default(),
+    };
+    let settings = resolve_settings(args, &file)?;
     let tokio = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
-    let live = if args.sim {
-        Some(phantom_live(args)?)
-    } else if let Some(robot) = &args.robot {
-        Some(robot_live(args, robot, &tokio)?)
+    let live = if settings.sim {
+        Some(phantom_live(&settings)?)
+    } else if let Some(robot) = &settings.robot {
+        Some(robot_live(&settings, robot, &tokio)?)
     } else {
         None
     };
     let options = ServeOptions {
-        bind: args.bind,
-        static_dir: args.static_dir.clone(),
+        bind: settings.bind,
+        static_dir: settings.static_dir.clone(),
         config: args.config.clone(),
-        data_dir: args.data_dir.clone(),
+        data_dir: settings.data_dir.clone(),
     };
     tokio.block_on(async move {
         let described = live
@@ -103,7 +188,7 @@ pub(crate) fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     })
 }
 
-fn phantom_live(args: &ServeArgs) -> anyhow::Result<Live> {
+fn phantom_live(args: &ServeSettingsResolved) -> anyhow::Result<Live> {
     let stage = policy_for(&args.policy)?;
     let condition: Condition = args.condition.parse()?;
     let (width, height) = match stage.image_size() {
@@ -133,7 +218,7 @@ fn phantom_live(args: &ServeArgs) -> anyhow::Result<Live> {
 }
 
 fn robot_live(
-    args: &ServeArgs,
+    args: &ServeSettingsResolved,
     robot: &str,
     tokio: &tokio::runtime::Runtime,
 ) -> anyhow::Result<Live> {
@@ -181,4 +266,60 @@ fn robot_live(
             left_eye: None,
         },
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser as _;
+
+    #[derive(Debug, clap::Parser)]
+    struct Wrapper {
+        #[command(flatten)]
+        args: ServeArgs,
+    }
+
+    fn args(flags: &[&str]) -> ServeArgs {
+        Wrapper::parse_from(std::iter::once("serve").chain(flags.iter().copied())).args
+    }
+
+    #[test]
+    fn flags_override_the_config_which_overrides_the_defaults() {
+        let file = ServeSettings {
+            sim: Some(true),
+            seed: Some(4),
+            policy: Some("expert".to_owned()),
+            data_dir: Some(PathBuf::from("/var/lib/surgmoe")),
+            ..ServeSettings::default()
+        };
+        let resolved = resolve_settings(&args(&["--seed", "9"]), &file).unwrap();
+        assert!(resolved.sim);
+        assert_eq!(resolved.seed, 9);
+        assert_eq!(
+            resolved.data_dir.as_deref(),
+            Some(std::path::Path::new("/var/lib/surgmoe"))
+        );
+        assert_eq!(resolved.bind, SocketAddr::from(([127, 0, 0, 1], 8080)));
+        let plain = resolve_settings(&args(&[]), &ServeSettings::default()).unwrap();
+        assert!(!plain.sim);
+        assert_eq!(plain.policy, "expert");
+        assert_eq!(plain.condition, "id");
+    }
+
+    #[test]
+    fn contradictions_and_missing_robot_parts_are_errors() {
+        let file = ServeSettings {
+            sim: Some(true),
+            ..ServeSettings::default()
+        };
+        let error = resolve_settings(
+            &args(&["--robot", "10.0.0.2", "--camera", "x", "--calibration", "c"]),
+            &file,
+        )
+        .unwrap_err();
+        assert!(error.to_string().contains("exclude"), "{error}");
+        let error = resolve_settings(&args(&["--robot", "10.0.0.2"]), &ServeSettings::default())
+            .unwrap_err();
+        assert!(error.to_string().contains("--camera"), "{error}");
+    }
 }
