@@ -52,6 +52,7 @@ pub enum ProtocolError {
 
 /// The role a WebSocket client was admitted with.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum Role {
     /// May approve, hold the deadman and abort; one control lease at a time.
@@ -226,6 +227,7 @@ pub struct RolloutUpdate {
 /// One decision of the roll-out's supervisor (a state change, a hold, a fault, a refusal), as
 /// the audit log records it.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct SupervisorEventNotice {
     pub rollout_id: String,
     /// Milliseconds since the Unix epoch.
@@ -245,6 +247,7 @@ pub struct Ack {
 
 /// Stable error codes of [`ErrorNotice`] and of REST error bodies.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum ErrorCode {
     /// The message could not be decoded.

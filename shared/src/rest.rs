@@ -6,6 +6,7 @@ use crate::message::ErrorCode;
 
 /// `GET /api/health`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct HealthResponse {
     /// Always `"ok"` when the server answers.
     pub status: String,
@@ -19,6 +20,7 @@ pub struct HealthResponse {
 
 /// `GET /api/whoami`: who the bearer token belongs to.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct WhoAmIResponse {
     pub user: String,
     pub role: crate::message::Role,
@@ -26,6 +28,7 @@ pub struct WhoAmIResponse {
 
 /// The states of a roll-out (DESIGN.md §7).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum RolloutState {
     /// Created, nothing has happened yet.
@@ -56,6 +59,7 @@ impl RolloutState {
 
 /// Where the stereo frames of a roll-out come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum StereoSourceKind {
     /// The simulated phantom.
@@ -68,6 +72,7 @@ pub enum StereoSourceKind {
 
 /// `POST /api/rollouts`: create a roll-out; it waits for approval before anything moves.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct StartRolloutRequest {
     pub source: StereoSourceKind,
@@ -84,6 +89,7 @@ pub struct StartRolloutRequest {
 
 /// `POST /api/rollouts/{id}/stop` and `/abort`.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct EndRolloutRequest {
     pub reason: String,
@@ -91,6 +97,7 @@ pub struct EndRolloutRequest {
 
 /// A roll-out as the API reports it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct RolloutStatus {
     pub id: String,
     pub state: RolloutState,
@@ -110,12 +117,14 @@ pub struct RolloutStatus {
 
 /// `GET /api/rollouts`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct RolloutList {
     pub rollouts: Vec<RolloutStatus>,
 }
 
 /// `GET /api/rollouts/{id}/events`: the supervisor's decisions in the roll-out, oldest first.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct RolloutEvents {
     pub rollout_id: String,
     pub events: Vec<crate::message::SupervisorEventNotice>,
@@ -125,6 +134,7 @@ pub struct RolloutEvents {
 
 /// How a recorded episode ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum EpisodeOutcome {
     Success,
@@ -136,6 +146,7 @@ pub enum EpisodeOutcome {
 
 /// A recorded episode (one roll-out or one demonstration).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct EpisodeSummary {
     pub index: u64,
     pub rollout_id: Option<String>,
@@ -148,12 +159,14 @@ pub struct EpisodeSummary {
 
 /// `GET /api/episodes`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct EpisodeList {
     pub episodes: Vec<EpisodeSummary>,
 }
 
 /// The body of every non-2xx response under `/api`.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ApiError {
     pub code: ErrorCode,
     pub message: String,

@@ -5,16 +5,15 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use axum::extract::rejection::JsonRejection;
-use axum::extract::{DefaultBodyLimit, FromRequest, OriginalUri, Request, State};
+use axum::extract::{DefaultBodyLimit, FromRequest, OriginalUri, Request};
 use axum::http::{Method, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Json, Router};
 use surgmoe_runtime::live::CommandError;
 use surgmoe_runtime::supervisor::Refusal;
-use surgmoe_shared::PROTOCOL_VERSION;
 use surgmoe_shared::message::ErrorCode;
-use surgmoe_shared::rest::{ApiError, HealthResponse, WhoAmIResponse};
+use surgmoe_shared::rest::ApiError;
 use tower_http::services::{ServeDir, ServeFile};
 use tower_http::trace::TraceLayer;
 
@@ -66,6 +65,10 @@ impl AppState {
             audit,
             hub,
         })
+    }
+
+    pub fn uptime_s(&self) -> f64 {
+        self.started.elapsed().as_secs_f64()
     }
 
     pub fn static_dir(&self) -> &Path {
@@ -120,27 +123,16 @@ pub fn router(state: Arc<AppState>) -> Router {
 }
 
 fn api_router() -> Router<Arc<AppState>> {
-    Router::new()
-        .route("/health", get(health))
-        .route("/whoami", get(whoami))
-        .merge(crate::api::rollouts::router())
-        .fallback(api_not_found)
-}
-
-async fn whoami(caller: Caller) -> Json<WhoAmIResponse> {
-    Json(WhoAmIResponse {
-        user: caller.user,
-        role: caller.role,
-    })
-}
-
-async fn health(State(state): State<Arc<AppState>>) -> Json<HealthResponse> {
-    Json(HealthResponse {
-        status: "ok".to_owned(),
-        version: crate::VERSION.to_owned(),
-        protocol_version: PROTOCOL_VERSION,
-        uptime_s: state.started.elapsed().as_secs_f64(),
-    })
+    let (api, document) = crate::api::router();
+    let document = Arc::new(document);
+    api.route(
+        "/openapi.json",
+        get(move || {
+            let document = Arc::clone(&document);
+            async move { Json(document.as_ref().clone()) }
+        }),
+    )
+    .fallback(api_not_found)
 }
 
 /// An error answer of the REST API: a status and an [`ApiError`] body.
@@ -240,6 +232,7 @@ async fn api_not_found(method: Method, OriginalUri(uri): OriginalUri) -> ApiFail
 #[cfg(test)]
 mod tests {
     use super::*;
+    use surgmoe_shared::rest::{HealthResponse, WhoAmIResponse};
     use axum::body::Body;
     use axum::http::{Request, header};
     use http_body_util::BodyExt as _;
@@ -319,6 +312,39 @@ mod tests {
         // Health stays public.
         let (status, _, _) = get(&app, "/api/health").await;
         assert_eq!(status, StatusCode::OK);
+    }
+
+    #[tokio::test]
+    async fn the_openapi_document_describes_every_api_route_with_bearer_auth() {
+        let dir = static_dir();
+        let app = router(AppState::new(dir.path()));
+        let (status, content_type, body) = get(&app, "/api/openapi.json").await;
+        assert_eq!(status, StatusCode::OK);
+        assert_eq!(content_type, "application/json");
+        let document: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        assert_eq!(document["openapi"], "3.1.0");
+        assert_eq!(document["servers"][0]["url"], "/api");
+        for (path, method) in [
+            ("/health", "get"),
+            ("/whoami", "get"),
+            ("/rollouts", "get"),
+            ("/rollouts", "post"),
+            ("/rollouts/{rollout_id}", "get"),
+            ("/rollouts/{rollout_id}/events", "get"),
+            ("/rollouts/{rollout_id}/approve", "post"),
+            ("/rollouts/{rollout_id}/abort", "post"),
+            ("/rollouts/{rollout_id}/stop", "post"),
+        ] {
+            let operation = &document["paths"][path][method];
+            assert!(operation.is_object(), "{method} {path} is not documented");
+            let secured = operation["security"][0]["bearer"].is_array();
+            assert_eq!(secured, path != "/health", "{method} {path}: security");
+            assert!(operation["responses"]["200"].is_object() || operation["responses"]["201"].is_object());
+        }
+        assert_eq!(
+            document["components"]["securitySchemes"]["bearer"]["scheme"],
+            "bearer"
+        );
     }
 
     #[tokio::test]

@@ -1,4 +1,99 @@
-//! REST resources under `/api`, one module per resource (DESIGN §9).
+//! REST resources under `/api`, one module per resource (DESIGN §9), and the OpenAPI 3.1
+//! document generated from their handlers (`GET /api/openapi.json`).
+//!
+//! Each module's `router()` is an `OpenApiRouter` whose handlers carry `#[utoipa::path]`; this
+//! module nests them and splits the result into the axum router and the document, so the two
+//! cannot disagree. Only the JSON is served: Swagger UI would download assets at build time.
+
+use std::sync::Arc;
+
+use axum::Json;
+use axum::extract::State;
+use surgmoe_shared::PROTOCOL_VERSION;
+use surgmoe_shared::rest::{ApiError, HealthResponse, WhoAmIResponse};
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::{Modify, OpenApi};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use crate::app::{AppState, Caller};
 
 pub mod metrics;
 pub mod rollouts;
+
+/// The name of the bearer-token security scheme in the document.
+pub const BEARER: &str = "bearer";
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "surgmoe",
+        description = "Roll-outs of the MoE-ACT grasp-and-retract policy under the safety supervisor. \
+                       Every request but /api/health needs `Authorization: Bearer <token>` \
+                       (`surgmoe users add`). The WebSockets /ws/stream and /ws/control are \
+                       described in docs/protocol.md.",
+        license(name = "MIT OR Apache-2.0")
+    ),
+    modifiers(&BearerAuth),
+    tags(
+        (name = "server", description = "health and identity"),
+        (name = "rollouts", description = "create, approve, stop, abort and read roll-outs")
+    )
+)]
+struct ApiDoc;
+
+struct BearerAuth;
+
+impl Modify for BearerAuth {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        openapi
+            .components
+            .get_or_insert_with(Default::default)
+            .add_security_scheme(
+                BEARER,
+                SecurityScheme::Http(
+                    HttpBuilder::new()
+                        .scheme(HttpAuthScheme::Bearer)
+                        .bearer_format("smt_<user>_<64 hex digits>")
+                        .build(),
+                ),
+            );
+    }
+}
+
+/// The API's router and its OpenAPI document (paths without the `/api` prefix added here).
+pub(crate) fn router() -> (axum::Router<Arc<AppState>>, utoipa::openapi::OpenApi) {
+    let (router, mut document) = OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .routes(routes!(health))
+        .routes(routes!(whoami))
+        .merge(rollouts::router())
+        .split_for_parts();
+    // Served under /api: the document says so, so a client can use the paths as they are.
+    document.servers = Some(vec![utoipa::openapi::Server::new("/api")]);
+    (router, document)
+}
+
+/// Whether the server answers; the only route without a token.
+#[utoipa::path(get, path = "/health", tag = "server",
+    responses((status = 200, description = "the server answers", body = HealthResponse)))]
+async fn health(State(state): State<Arc<AppState>>) -> Json<HealthResponse> {
+    Json(HealthResponse {
+        status: "ok".to_owned(),
+        version: crate::VERSION.to_owned(),
+        protocol_version: PROTOCOL_VERSION,
+        uptime_s: state.uptime_s(),
+    })
+}
+
+/// Who the bearer token belongs to.
+#[utoipa::path(get, path = "/whoami", tag = "server", security(("bearer" = [])),
+    responses(
+        (status = 200, description = "the caller", body = WhoAmIResponse),
+        (status = 401, description = "no valid token", body = ApiError),
+    ))]
+async fn whoami(caller: Caller) -> Json<WhoAmIResponse> {
+    Json(WhoAmIResponse {
+        user: caller.user,
+        role: caller.role,
+    })
+}

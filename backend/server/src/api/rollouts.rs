@@ -10,28 +10,30 @@ use std::sync::Arc;
 
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
-use axum::routing::{get, post};
-use axum::{Json, Router};
+use axum::Json;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 use surgmoe_shared::message::{ErrorCode, Role};
 use surgmoe_shared::rest::{
     EndRolloutRequest, RolloutEvents, RolloutList, RolloutStatus, StartRolloutRequest,
 };
 
 use crate::app::{ApiFailure, ApiJson, AppState, Caller};
+use surgmoe_shared::rest::ApiError;
 use crate::audit::AuditKind;
 use crate::auth::require;
 
 /// The longest reason an abort or a stop may give.
 pub const MAX_REASON_CHARS: usize = 500;
 
-pub(crate) fn router() -> Router<Arc<AppState>> {
-    Router::new()
-        .route("/rollouts", post(create).get(list))
-        .route("/rollouts/{rollout_id}", get(one))
-        .route("/rollouts/{rollout_id}/events", get(events))
-        .route("/rollouts/{rollout_id}/approve", post(approve))
-        .route("/rollouts/{rollout_id}/abort", post(abort))
-        .route("/rollouts/{rollout_id}/stop", post(stop))
+pub(crate) fn router() -> OpenApiRouter<Arc<AppState>> {
+    OpenApiRouter::new()
+        .routes(routes!(create, list))
+        .routes(routes!(one))
+        .routes(routes!(events))
+        .routes(routes!(approve))
+        .routes(routes!(abort))
+        .routes(routes!(stop))
 }
 
 fn action(state: &AppState, caller: &Caller, code: &str, rollout_id: Option<&str>, detail: &str) {
@@ -86,6 +88,19 @@ fn check_reason(reason: &str) -> Result<(), ApiFailure> {
     Ok(())
 }
 
+/// Creates a roll-out on the server's rig and policy; it waits for approval (nothing moves).
+#[utoipa::path(post, path = "/rollouts", tag = "rollouts", security(("bearer" = [])),
+    request_body = StartRolloutRequest,
+    responses(
+        (status = 201, description = "created, awaiting approval", body = RolloutStatus),
+        (status = 400, description = "malformed body or refused values", body = ApiError),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 403, description = "not an operator", body = ApiError),
+        (status = 409, description = "a roll-out is still live", body = ApiError),
+        (status = 413, description = "body over 64 KiB", body = ApiError),
+        (status = 415, description = "not application/json", body = ApiError),
+        (status = 503, description = "no rig, or the loop is busy", body = ApiError),
+    ))]
 async fn create(
     State(state): State<Arc<AppState>>,
     caller: Caller,
@@ -111,6 +126,13 @@ async fn create(
     Ok((StatusCode::CREATED, Json(status)))
 }
 
+/// Every roll-out of this server run, oldest first.
+#[utoipa::path(get, path = "/rollouts", tag = "rollouts", security(("bearer" = [])),
+    responses(
+        (status = 200, description = "the roll-outs", body = RolloutList),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 503, description = "no rig", body = ApiError),
+    ))]
 async fn list(
     State(state): State<Arc<AppState>>,
     _caller: Caller,
@@ -120,6 +142,15 @@ async fn list(
     }))
 }
 
+/// One roll-out; the current one's state as the loop has it now.
+#[utoipa::path(get, path = "/rollouts/{rollout_id}", tag = "rollouts", security(("bearer" = [])),
+    params(("rollout_id" = String, Path, description = "`r-000001`, …")),
+    responses(
+        (status = 200, description = "the roll-out", body = RolloutStatus),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 404, description = "no such roll-out", body = ApiError),
+        (status = 503, description = "no rig", body = ApiError),
+    ))]
 async fn one(
     State(state): State<Arc<AppState>>,
     _caller: Caller,
@@ -128,6 +159,15 @@ async fn one(
     Ok(Json(state.live()?.status(&rollout_id)?))
 }
 
+/// The supervisor's decisions in a roll-out, oldest first.
+#[utoipa::path(get, path = "/rollouts/{rollout_id}/events", tag = "rollouts", security(("bearer" = [])),
+    params(("rollout_id" = String, Path, description = "`r-000001`, …")),
+    responses(
+        (status = 200, description = "the events", body = RolloutEvents),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 404, description = "no such roll-out", body = ApiError),
+        (status = 503, description = "no rig", body = ApiError),
+    ))]
 async fn events(
     State(state): State<Arc<AppState>>,
     _caller: Caller,
@@ -141,6 +181,18 @@ async fn events(
     }))
 }
 
+/// Approves the start (or the phase gate the roll-out waits at). The arm moves only while the
+/// operator's deadman is pressed as well.
+#[utoipa::path(post, path = "/rollouts/{rollout_id}/approve", tag = "rollouts", security(("bearer" = [])),
+    params(("rollout_id" = String, Path, description = "`r-000001`, …")),
+    responses(
+        (status = 200, description = "approved", body = RolloutStatus),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 403, description = "not an operator", body = ApiError),
+        (status = 404, description = "no such roll-out", body = ApiError),
+        (status = 409, description = "nothing to approve, or another operator holds the lease", body = ApiError),
+        (status = 503, description = "no rig, or the loop is busy", body = ApiError),
+    ))]
 async fn approve(
     State(state): State<Arc<AppState>>,
     caller: Caller,
@@ -179,6 +231,21 @@ async fn approve(
     Ok(Json(status))
 }
 
+/// Aborts the roll-out: the arm stops and the roll-out ends.
+#[utoipa::path(post, path = "/rollouts/{rollout_id}/abort", tag = "rollouts", security(("bearer" = [])),
+    params(("rollout_id" = String, Path, description = "`r-000001`, …")),
+    request_body = EndRolloutRequest,
+    responses(
+        (status = 200, description = "aborted", body = RolloutStatus),
+        (status = 400, description = "malformed body or empty reason", body = ApiError),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 403, description = "a viewer", body = ApiError),
+        (status = 404, description = "no such roll-out", body = ApiError),
+        (status = 409, description = "the roll-out has ended", body = ApiError),
+        (status = 413, description = "body over 64 KiB", body = ApiError),
+        (status = 415, description = "not application/json", body = ApiError),
+        (status = 503, description = "no rig, or the loop is busy", body = ApiError),
+    ))]
 async fn abort(
     State(state): State<Arc<AppState>>,
     caller: Caller,
@@ -202,6 +269,21 @@ async fn abort(
     Ok(Json(status))
 }
 
+/// Ends the roll-out normally (completed): the arm stops.
+#[utoipa::path(post, path = "/rollouts/{rollout_id}/stop", tag = "rollouts", security(("bearer" = [])),
+    params(("rollout_id" = String, Path, description = "`r-000001`, …")),
+    request_body = EndRolloutRequest,
+    responses(
+        (status = 200, description = "stopped", body = RolloutStatus),
+        (status = 400, description = "malformed body or empty reason", body = ApiError),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 403, description = "not an operator", body = ApiError),
+        (status = 404, description = "no such roll-out", body = ApiError),
+        (status = 409, description = "the roll-out has ended", body = ApiError),
+        (status = 413, description = "body over 64 KiB", body = ApiError),
+        (status = 415, description = "not application/json", body = ApiError),
+        (status = 503, description = "no rig, or the loop is busy", body = ApiError),
+    ))]
 async fn stop(
     State(state): State<Arc<AppState>>,
     caller: Caller,
