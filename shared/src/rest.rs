@@ -79,8 +79,9 @@ pub struct StartRolloutRequest {
     /// Checkpoint name; the server's default policy when absent.
     #[serde(default)]
     pub policy: Option<String>,
-    /// The roll-out completes by itself after this long.
+    /// The roll-out completes by itself this long after its approval (at most an hour).
     #[serde(default)]
+    #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0.0, maximum = 3600.0))]
     pub max_duration_s: Option<f64>,
     /// Free text for the audit log.
     #[serde(default)]
@@ -92,6 +93,11 @@ pub struct StartRolloutRequest {
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct EndRolloutRequest {
+    /// Why, for the audit log and the console (1 to 500 characters, not all blank).
+    #[cfg_attr(
+        feature = "openapi",
+        schema(min_length = 1, max_length = 500, pattern = r"\S")
+    )]
     pub reason: String,
 }
 

@@ -108,3 +108,50 @@ async fn a_token_from_users_add_authenticates_over_http_and_nothing_else_does() 
     }
     Ok(())
 }
+
+/// schemathesis (PyPI, in the test venv `scripts/setup` makes) generates requests from
+/// `/api/openapi.json` and checks every answer against it: no 5xx, documented statuses and
+/// content types, bodies matching their schemas, schema-valid requests accepted.
+#[tokio::test]
+async fn schemathesis_finds_nothing_against_the_openapi_document() -> anyhow::Result<()> {
+    let venv = std::env::var_os("SURGMOE_VENV").map_or_else(
+        || {
+            std::path::PathBuf::from(std::env::var_os("HOME").unwrap_or_default())
+                .join(".cache/surgmoe/venv")
+        },
+        std::path::PathBuf::from,
+    );
+    let schemathesis = venv.join("bin/schemathesis");
+    anyhow::ensure!(
+        schemathesis.is_file(),
+        "{} is missing: run scripts/setup",
+        schemathesis.display()
+    );
+    let users = surgmoe_e2e::TestUsers::create()?;
+    let server = SurgmoeServer::start_sim(&users, &[]).await?;
+    let reports = tempfile::tempdir()?;
+    let output = tokio::process::Command::new(&schemathesis)
+        .current_dir(reports.path())
+        .args(["run", &server.at("api/openapi.json")])
+        .args(["-H", &format!("Authorization: Bearer {}", users.operator)])
+        .args([
+            "--checks",
+            "all",
+            "--max-examples",
+            "50",
+            "--seed",
+            "1",
+            "--no-shrink",
+        ])
+        .args(["--workers", "1"])
+        .output()
+        .await?;
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    anyhow::ensure!(
+        output.status.success(),
+        "schemathesis found problems:\n{stdout}\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    assert!(stdout.contains("passed"), "{stdout}");
+    Ok(())
+}

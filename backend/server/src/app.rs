@@ -181,6 +181,7 @@ impl From<HubError> for ApiFailure {
             HubError::NotFound { .. } => (StatusCode::NOT_FOUND, ErrorCode::NotFound),
             HubError::InvalidRequest(_) => (StatusCode::BAD_REQUEST, ErrorCode::InvalidRequest),
             HubError::InvalidState(_) => (StatusCode::CONFLICT, ErrorCode::InvalidState),
+            HubError::Conflict(_) => (StatusCode::CONFLICT, ErrorCode::InvalidRequest),
             HubError::LeaseHeld { .. } => (StatusCode::CONFLICT, ErrorCode::LeaseHeld),
             HubError::Command(CommandError::Busy) => {
                 (StatusCode::SERVICE_UNAVAILABLE, ErrorCode::Internal)
@@ -232,11 +233,11 @@ async fn api_not_found(method: Method, OriginalUri(uri): OriginalUri) -> ApiFail
 #[cfg(test)]
 mod tests {
     use super::*;
-    use surgmoe_shared::rest::{HealthResponse, WhoAmIResponse};
     use axum::body::Body;
     use axum::http::{Request, header};
     use http_body_util::BodyExt as _;
     use surgmoe_shared::message::Role;
+    use surgmoe_shared::rest::{HealthResponse, WhoAmIResponse};
     use tower::ServiceExt as _;
 
     fn static_dir() -> tempfile::TempDir {
@@ -339,7 +340,10 @@ mod tests {
             assert!(operation.is_object(), "{method} {path} is not documented");
             let secured = operation["security"][0]["bearer"].is_array();
             assert_eq!(secured, path != "/health", "{method} {path}: security");
-            assert!(operation["responses"]["200"].is_object() || operation["responses"]["201"].is_object());
+            assert!(
+                operation["responses"]["200"].is_object()
+                    || operation["responses"]["201"].is_object()
+            );
         }
         assert_eq!(
             document["components"]["securitySchemes"]["bearer"]["scheme"],

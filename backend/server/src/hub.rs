@@ -86,6 +86,9 @@ pub enum HubError {
     InvalidRequest(String),
     #[error("{0}")]
     InvalidState(String),
+    /// A valid request that this server's setup (its rig, its policy) cannot serve.
+    #[error("{0}")]
+    Conflict(String),
     #[error("{holder} holds the control lease; only that operator may {action}")]
     LeaseHeld {
         holder: String,
@@ -414,7 +417,7 @@ impl Hub {
         caller: &Caller,
     ) -> Result<RolloutStatus, HubError> {
         if request.source != self.setup.source {
-            return Err(HubError::InvalidRequest(format!(
+            return Err(HubError::Conflict(format!(
                 "this server runs the {:?} source; restart it to use {:?}",
                 self.setup.source, request.source
             )));
@@ -422,7 +425,7 @@ impl Hub {
         if let Some(policy) = &request.policy
             && *policy != self.setup.policy
         {
-            return Err(HubError::InvalidRequest(format!(
+            return Err(HubError::Conflict(format!(
                 "this server has the policy {:?} loaded, not {policy:?}; restart it with --policy",
                 self.setup.policy
             )));

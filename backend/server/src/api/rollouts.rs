@@ -8,20 +8,20 @@
 
 use std::sync::Arc;
 
+use axum::Json;
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
-use axum::Json;
-use utoipa_axum::router::OpenApiRouter;
-use utoipa_axum::routes;
 use surgmoe_shared::message::{ErrorCode, Role};
 use surgmoe_shared::rest::{
     EndRolloutRequest, RolloutEvents, RolloutList, RolloutStatus, StartRolloutRequest,
 };
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use crate::app::{ApiFailure, ApiJson, AppState, Caller};
-use surgmoe_shared::rest::ApiError;
 use crate::audit::AuditKind;
 use crate::auth::require;
+use surgmoe_shared::rest::ApiError;
 
 /// The longest reason an abort or a stop may give.
 pub const MAX_REASON_CHARS: usize = 500;
@@ -96,7 +96,7 @@ fn check_reason(reason: &str) -> Result<(), ApiFailure> {
         (status = 400, description = "malformed body or refused values", body = ApiError),
         (status = 401, description = "no valid token", body = ApiError),
         (status = 403, description = "not an operator", body = ApiError),
-        (status = 409, description = "a roll-out is still live", body = ApiError),
+        (status = 409, description = "a roll-out is still live, or the server runs another source or policy", body = ApiError),
         (status = 413, description = "body over 64 KiB", body = ApiError),
         (status = 415, description = "not application/json", body = ApiError),
         (status = 503, description = "no rig, or the loop is busy", body = ApiError),
