@@ -97,3 +97,48 @@ async fn whoami(caller: Caller) -> Json<WhoAmIResponse> {
         role: caller.role,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each `curl` command of docs/api.md as (method, path), continuation lines joined.
+    fn curl_examples(markdown: &str) -> Vec<(String, String)> {
+        let joined = markdown.replace("\\\n", " ");
+        joined
+            .lines()
+            .filter(|line| line.trim_start().starts_with("curl "))
+            .filter_map(|line| {
+                let method = if line.contains("-X POST") { "post" } else { "get" };
+                let url = line.split_whitespace().find(|w| w.starts_with("http://"))?;
+                let path = url.split_once("/api").map(|(_, p)| p)?;
+                Some((method.to_owned(), path.to_owned()))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn docs_api_md_has_a_curl_example_for_every_operation() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../docs/api.md");
+        let markdown = std::fs::read_to_string(path).expect("docs/api.md");
+        let examples = curl_examples(&markdown);
+        let (_, document) = router();
+        let mut operations = 0;
+        for (path, item) in &document.paths.paths {
+            let item = serde_json::to_value(item).expect("path item");
+            for method in ["get", "post"] {
+                if item.get(method).is_none() {
+                    continue;
+                }
+                operations += 1;
+                let concrete = path.replace("{rollout_id}", "r-000001");
+                assert!(
+                    examples.iter().any(|(m, p)| m == method && *p == concrete),
+                    "docs/api.md has no curl example of {method} /api{path}"
+                );
+            }
+        }
+        assert!(operations >= 9, "only {operations} operations");
+        assert!(examples.iter().any(|(_, p)| p == "/openapi.json"));
+    }
+}
