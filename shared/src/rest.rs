@@ -138,6 +138,27 @@ pub struct RolloutEvents {
     pub dropped: u64,
 }
 
+/// A policy the server has loaded or can load.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ModelInfo {
+    /// `expert`, or the checkpoint's name.
+    pub name: String,
+    /// `expert`, `moe_act` or `act`.
+    pub kind: String,
+    /// The checkpoint directory; absent for the scripted expert.
+    pub path: Option<String>,
+}
+
+/// `GET /api/models`: the loaded policy and the checkpoints under the server's models directory.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ModelList {
+    /// The policy the live loop runs; absent when the server runs no rig.
+    pub loaded: Option<ModelInfo>,
+    pub available: Vec<ModelInfo>,
+}
+
 /// How a recorded episode ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]

@@ -38,6 +38,7 @@ pub struct AppState {
     verified: VerifiedTokens,
     audit: AuditTrail,
     hub: Option<Arc<Hub>>,
+    models_dir: Option<PathBuf>,
 }
 
 impl AppState {
@@ -64,6 +65,7 @@ impl AppState {
             verified: VerifiedTokens::default(),
             audit,
             hub,
+            models_dir: None,
         })
     }
 
@@ -85,6 +87,18 @@ impl AppState {
 
     pub fn audit(&self) -> &AuditTrail {
         &self.audit
+    }
+
+    /// Where `GET /api/models` looks for checkpoints.
+    pub fn with_models_dir(mut self: Arc<Self>, dir: Option<PathBuf>) -> Arc<AppState> {
+        if let Some(state) = Arc::get_mut(&mut self) {
+            state.models_dir = dir;
+        }
+        self
+    }
+
+    pub fn models_dir(&self) -> Option<&Path> {
+        self.models_dir.as_deref()
     }
 
     pub fn hub(&self) -> Option<&Arc<Hub>> {

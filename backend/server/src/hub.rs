@@ -59,6 +59,10 @@ pub struct LiveSetup {
     pub source: StereoSourceKind,
     /// Name of the loaded policy (`expert` or the checkpoint's name).
     pub policy: String,
+    /// `expert`, `moe_act` or `act`.
+    pub policy_kind: String,
+    /// The checkpoint directory (absent for the expert and random-weight presets).
+    pub policy_path: Option<String>,
     /// The left eye's pinhole, to project the predicted trajectory (phantom; unknown on hardware).
     pub left_eye: Option<LeftEye>,
 }
@@ -67,6 +71,9 @@ pub struct LiveSetup {
 #[derive(Debug, Clone)]
 pub struct EncodedFrame {
     pub index: u64,
+    /// Counts encoded frames: a client's gaps in it are frames it skipped (gaps in `index` also
+    /// count frames the encoder itself skipped).
+    pub seq: u64,
     pub bytes: Bytes,
 }
 
@@ -102,6 +109,8 @@ pub enum HubError {
 #[derive(Debug, Default)]
 pub struct Metrics {
     pub frames_encoded: AtomicU64,
+    /// Rendered or captured frames the encoder skipped because a newer one had arrived.
+    pub frames_not_encoded: AtomicU64,
     pub frame_encode_failures: AtomicU64,
     /// Frames a stream client never got because a newer one replaced it.
     pub frames_dropped: AtomicU64,
@@ -851,6 +860,8 @@ impl Hub {
 
     async fn encode_frames(self: Arc<Self>) {
         let mut stereo = self.stereo.clone();
+        let mut seq = 0u64;
+        let mut last_index: Option<u64> = None;
         while stereo.changed().await.is_ok() {
             let Some(frame) = stereo.borrow_and_update().clone() else {
                 continue;
@@ -858,11 +869,21 @@ impl Hub {
             if frame.left.is_none() {
                 continue;
             }
+            if let Some(last) = last_index
+                && frame.index > last + 1
+            {
+                self.metrics
+                    .frames_not_encoded
+                    .fetch_add(frame.index - last - 1, Ordering::Relaxed);
+            }
+            last_index = Some(frame.index);
             let timestamp_us = (self.epoch_ms * 1e3 + frame.at.as_secs_f64() * 1e6).max(0.0) as u64;
             let encoded =
                 tokio::task::spawn_blocking(move || encode_stereo(&frame, timestamp_us)).await;
             match encoded {
-                Ok(Some(encoded)) => {
+                Ok(Some(mut encoded)) => {
+                    seq += 1;
+                    encoded.seq = seq;
                     self.metrics.frames_encoded.fetch_add(1, Ordering::Relaxed);
                     self.frames.send_replace(Some(encoded));
                 }
@@ -900,6 +921,7 @@ pub fn encode_stereo(frame: &Frame, timestamp_us: u64) -> Option<EncodedFrame> {
     .ok()?;
     Some(EncodedFrame {
         index: frame.index,
+        seq: 0,
         bytes: Bytes::from(bytes),
     })
 }

@@ -339,6 +339,19 @@ enum BenchCommand {
         #[arg(long, default_value_t = 60.0)]
         duration_s: f64,
     },
+    /// Many /ws/stream viewers on a live `serve --sim` (a child process): frames per second per
+    /// viewer, missed servo deadlines, the server's CPU share.
+    Stream {
+        #[arg(long, default_value_t = 32)]
+        viewers: usize,
+        #[arg(long, default_value_t = 60.0)]
+        duration_s: f64,
+        /// A checkpoint directory, `expert`, or `preset:NAME` (random weights).
+        #[arg(long, default_value = "preset:small")]
+        policy: String,
+        #[arg(long, default_value = "static", env = "SURGMOE_STATIC_DIR")]
+        static_dir: PathBuf,
+    },
     /// Deadman release -> hold command at the driver, over many trials.
     Deadman {
         /// phantom, or rtde (the UR controller emulator in-process, over real sockets).
@@ -470,6 +483,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 commands::rig::bench_loop(&policy, duration_s)
             }
             BenchCommand::Deadman { rig, trials } => commands::rig::bench_deadman(&rig, trials),
+            BenchCommand::Stream {
+                viewers,
+                duration_s,
+                policy,
+                static_dir,
+            } => commands::bench_stream::bench_stream(viewers, duration_s, &policy, &static_dir),
         },
         Command::Generate {
             episodes,

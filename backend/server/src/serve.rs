@@ -53,6 +53,8 @@ pub struct ServeOptions {
     pub config: Option<PathBuf>,
     /// Where the audit log (`audit.sqlite`) and the recordings go; `None`: nothing is kept.
     pub data_dir: Option<PathBuf>,
+    /// Where `GET /api/models` looks for checkpoints.
+    pub models_dir: Option<PathBuf>,
 }
 
 /// The live loop a server runs: the started runtime and what it is.
@@ -154,7 +156,8 @@ impl Server {
             ),
         );
         let hub = live.map(|live| crate::hub::Hub::start(live.runtime, live.setup, trail.clone()));
-        let state = AppState::with_parts(&options.static_dir, config, trail, hub);
+        let state = AppState::with_parts(&options.static_dir, config, trail, hub)
+            .with_models_dir(options.models_dir.clone());
         Ok(Server {
             listener,
             _stop: StopOnDrop(std::sync::Arc::clone(&state)),
@@ -242,6 +245,7 @@ mod tests {
                 static_dir: dir.path().to_owned(),
                 config: None,
                 data_dir: None,
+                models_dir: None,
             },
             None,
         )
@@ -254,6 +258,7 @@ mod tests {
                 static_dir: dir.path().to_owned(),
                 config: None,
                 data_dir: None,
+                models_dir: None,
             },
             None,
         )
@@ -268,6 +273,7 @@ mod tests {
                 static_dir: dir.path().to_owned(),
                 config: Some(missing),
                 data_dir: None,
+                models_dir: None,
             },
             None,
         )

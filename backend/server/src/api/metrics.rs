@@ -230,6 +230,11 @@ fn render_clients(out: &mut String, metrics: &Metrics) {
             &metrics.frames_sent,
         ),
         (
+            "surgmoe_stream_frames_not_encoded_total",
+            "frames the encoder skipped for a newer one",
+            &metrics.frames_not_encoded,
+        ),
+        (
             "surgmoe_stream_frames_dropped_total",
             "stereo frames a slow client skipped, all clients",
             &metrics.frames_dropped,

@@ -19,6 +19,7 @@ use utoipa_axum::routes;
 use crate::app::{AppState, Caller};
 
 pub mod metrics;
+pub mod models;
 pub mod rollouts;
 
 /// The name of the bearer-token security scheme in the document.
@@ -67,6 +68,7 @@ pub(crate) fn router() -> (axum::Router<Arc<AppState>>, utoipa::openapi::OpenApi
         .routes(routes!(health))
         .routes(routes!(whoami))
         .merge(rollouts::router())
+        .merge(models::router())
         .split_for_parts();
     // Served under /api: the document says so, so a client can use the paths as they are.
     document.servers = Some(vec![utoipa::openapi::Server::new("/api")]);
@@ -109,7 +111,11 @@ mod tests {
             .lines()
             .filter(|line| line.trim_start().starts_with("curl "))
             .filter_map(|line| {
-                let method = if line.contains("-X POST") { "post" } else { "get" };
+                let method = if line.contains("-X POST") {
+                    "post"
+                } else {
+                    "get"
+                };
                 let url = line.split_whitespace().find(|w| w.starts_with("http://"))?;
                 let path = url.split_once("/api").map(|(_, p)| p)?;
                 Some((method.to_owned(), path.to_owned()))

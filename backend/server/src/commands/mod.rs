@@ -5,8 +5,10 @@
 //! * [`eval`]: `eval`, `eval merge`, `eval compare`.
 //! * [`rig`]: `rig check`, `bench loop`, `bench deadman` (the live loop on a rig).
 //! * [`serve`]: `serve` (console, API and the live loop); [`audit`]: `audit`.
+//! * [`bench_stream`]: `bench stream` (many viewers on a live server, measured from outside).
 
 pub mod audit;
+pub mod bench_stream;
 pub mod eval;
 pub mod models;
 pub mod rig;

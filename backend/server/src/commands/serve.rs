@@ -38,6 +38,9 @@ pub(crate) struct ServeArgs {
     /// Where the audit log (audit.sqlite) and recordings are kept; nothing is kept without it.
     #[arg(long, env = "SURGMOE_DATA_DIR")]
     pub(crate) data_dir: Option<PathBuf>,
+    /// Where `GET /api/models` looks for checkpoints [default: models/pretrained].
+    #[arg(long)]
+    pub(crate) models_dir: Option<PathBuf>,
     /// Run the live loop on the simulated phantom.
     #[arg(long)]
     pub(crate) sim: bool,
@@ -78,6 +81,7 @@ pub(crate) struct ServeSettingsResolved {
     pub(crate) bind: SocketAddr,
     pub(crate) static_dir: PathBuf,
     pub(crate) data_dir: Option<PathBuf>,
+    pub(crate) models_dir: PathBuf,
     pub(crate) sim: bool,
     pub(crate) policy: String,
     pub(crate) condition: String,
@@ -105,6 +109,11 @@ pub(crate) fn resolve_settings(
             .or_else(|| file.static_dir.clone())
             .unwrap_or_else(|| PathBuf::from("static")),
         data_dir: args.data_dir.clone().or_else(|| file.data_dir.clone()),
+        models_dir: args
+            .models_dir
+            .clone()
+            .or_else(|| file.models_dir.clone())
+            .unwrap_or_else(|| PathBuf::from("models/pretrained")),
         sim: args.sim || file.sim.unwrap_or(false),
         policy: args
             .policy
@@ -167,6 +176,7 @@ pub(crate) fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         static_dir: settings.static_dir.clone(),
         config: args.config.clone(),
         data_dir: settings.data_dir.clone(),
+        models_dir: Some(settings.models_dir.clone()),
     };
     tokio.block_on(async move {
         let described = live
@@ -188,6 +198,15 @@ pub(crate) fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     })
 }
 
+/// Name, kind and checkpoint path of the loaded policy.
+fn describe(
+    stage: &surgmoe_runtime::policy::PolicyStage,
+    given: &str,
+) -> (String, String, Option<String>) {
+    let path = (given != "expert" && !given.starts_with("preset:")).then(|| given.to_owned());
+    (stage.name().to_owned(), stage.kind().to_owned(), path)
+}
+
 fn phantom_live(args: &ServeSettingsResolved) -> anyhow::Result<Live> {
     let stage = policy_for(&args.policy)?;
     let condition: Condition = args.condition.parse()?;
@@ -205,13 +224,15 @@ fn phantom_live(args: &ServeSettingsResolved) -> anyhow::Result<Live> {
         stage.kind() == "expert",
     )?;
     let left_eye = rig.left_eye();
-    let policy = stage.name().to_owned();
+    let (policy, policy_kind, policy_path) = describe(&stage, &args.policy);
     let runtime = LiveRuntime::start(Box::new(rig), stage, &LiveOptions::default())?;
     Ok(Live {
         runtime,
         setup: LiveSetup {
             source: StereoSourceKind::Sim,
             policy,
+            policy_kind,
+            policy_path,
             left_eye,
         },
     })
@@ -256,13 +277,15 @@ fn robot_live(
     let layout = StereoLayout::from_args(camera, args.camera_right.as_deref());
     let camera = GstCamera::open(&layout, width, height)?;
     let rig = Ur5eRig::new(arm, &calibration, Box::new(camera))?;
-    let policy = stage.name().to_owned();
+    let (policy, policy_kind, policy_path) = describe(&stage, &args.policy);
     let runtime = LiveRuntime::start(Box::new(rig), stage, &LiveOptions::default())?;
     Ok(Live {
         runtime,
         setup: LiveSetup {
             source: StereoSourceKind::Capture,
             policy,
+            policy_kind,
+            policy_path,
             left_eye: None,
         },
     })

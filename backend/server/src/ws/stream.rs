@@ -123,13 +123,13 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
                     if changed.is_err() { break 'session; }
                     let Some(frame) = frames.borrow_and_update().clone() else { continue };
                     if let Some(last) = last_frame
-                        && frame.index > last + 1
+                        && frame.seq > last + 1
                     {
-                        let skipped = frame.index - last - 1;
+                        let skipped = frame.seq - last - 1;
                         counters.frames_dropped.fetch_add(skipped, Ordering::Relaxed);
                         hub.metrics.frames_dropped.fetch_add(skipped, Ordering::Relaxed);
                     }
-                    last_frame = Some(frame.index);
+                    last_frame = Some(frame.seq);
                     counters.frames_sent.fetch_add(1, Ordering::Relaxed);
                     hub.metrics.frames_sent.fetch_add(1, Ordering::Relaxed);
                     Message::Binary(frame.bytes)

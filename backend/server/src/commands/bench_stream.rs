@@ -1,0 +1,310 @@
+//! `surgmoe bench stream`: many `/ws/stream` viewers on a live server, measured from outside.
+//!
+//! The server is a child process (`surgmoe serve --sim`), so its CPU time is its own: the bench
+//! reads it from `/proc/<pid>/stat`. An operator connection keeps a roll-out approved with the
+//! deadman pressed (a new roll-out whenever one ends), so the loop moves the whole time. The
+//! viewers count frames and bytes; the server's own counters (servo cycles, missed deadlines,
+//! frames skipped per client) come from `/metrics` at the end. Numbers are printed, never asserted.
+
+use std::path::Path;
+use std::process::Stdio;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context as _, bail};
+use futures_util::{SinkExt as _, StreamExt as _};
+use serde_json::{Value, json};
+use surgmoe_server::users::ServerConfig;
+use surgmoe_shared::message::Role;
+use tokio::io::{AsyncBufReadExt as _, BufReader};
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest as _;
+use tokio_tungstenite::tungstenite::http::HeaderValue;
+
+#[derive(Debug, Default)]
+struct ViewerCounts {
+    frames: AtomicU64,
+    bytes: AtomicU64,
+    telemetry: AtomicU64,
+}
+
+fn clock_ticks_per_s() -> f64 {
+    // sysconf(_SC_CLK_TCK) is 100 on every Linux the project runs on.
+    100.0
+}
+
+/// utime + stime of a process, seconds.
+fn cpu_seconds(pid: u32) -> anyhow::Result<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .with_context(|| format!("cannot read /proc/{pid}/stat"))?;
+    // The command name may contain spaces; the fields after its closing parenthesis do not.
+    let after = stat
+        .rsplit_once(')')
+        .map(|(_, rest)| rest)
+        .context("bad stat")?;
+    let fields: Vec<&str> = after.split_whitespace().collect();
+    let ticks = |i: usize| -> anyhow::Result<f64> {
+        Ok(fields.get(i).context("short stat")?.parse::<f64>()?)
+    };
+    // After the name: state is field 0, utime 11, stime 12.
+    Ok((ticks(11)? + ticks(12)?) / clock_ticks_per_s())
+}
+
+async fn ws(
+    url: &str,
+    token: &str,
+) -> anyhow::Result<
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>,
+> {
+    let mut request = url.into_client_request()?;
+    request.headers_mut().insert(
+        "authorization",
+        HeaderValue::from_str(&format!("Bearer {token}"))?,
+    );
+    Ok(tokio_tungstenite::connect_async(request).await?.0)
+}
+
+pub(crate) fn bench_stream(
+    viewers: usize,
+    duration_s: f64,
+    policy: &str,
+    static_dir: &Path,
+) -> anyhow::Result<()> {
+    let tokio = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
+    tokio.block_on(run(viewers, duration_s, policy, static_dir))
+}
+
+async fn run(
+    viewers: usize,
+    duration_s: f64,
+    policy: &str,
+    static_dir: &Path,
+) -> anyhow::Result<()> {
+    let dir = tempfile::tempdir()?;
+    let config_path = dir.path().join("surgmoe.toml");
+    let mut config = ServerConfig::default();
+    let operator = config.add("bench-operator", Role::Operator)?;
+    let viewer = config.add("bench-viewer", Role::Viewer)?;
+    config.save(&config_path)?;
+    let mut child = tokio::process::Command::new(std::env::current_exe()?)
+        .args([
+            "serve",
+            "--sim",
+            "--bind",
+            "127.0.0.1:0",
+            "--policy",
+            policy,
+        ])
+        .arg("--config")
+        .arg(&config_path)
+        .arg("--static-dir")
+        .arg(static_dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .kill_on_drop(true)
+        .spawn()
+        .context("cannot start surgmoe serve")?;
+    let pid = child.id().context("the server has no pid")?;
+    let mut lines = BufReader::new(child.stdout.take().context("no stdout")?).lines();
+    let base = tokio::time::timeout(Duration::from_secs(60), async {
+        while let Some(line) = lines.next_line().await? {
+            if let Some(url) = line.strip_prefix("surgmoe console: ") {
+                return Ok(url.trim().to_owned());
+            }
+        }
+        bail!("the server exited before printing its URL")
+    })
+    .await
+    .context("the server did not come up in 60 s")??;
+    tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
+    let ws_base = base.replacen("http://", "ws://", 1);
+    let http = reqwest::Client::new();
+
+    // The operator keeps the loop moving: approve, press; a new roll-out whenever one ends.
+    let stop = Arc::new(AtomicBool::new(false));
+    let rollouts = Arc::new(AtomicU64::new(0));
+    let operator_task = {
+        let (stop, rollouts, http, base) = (
+            Arc::clone(&stop),
+            Arc::clone(&rollouts),
+            http.clone(),
+            base.clone(),
+        );
+        let mut control = ws(&format!("{ws_base}ws/control"), &operator).await?;
+        let operator = operator.clone();
+        tokio::spawn(async move {
+            let mut seq = 0u64;
+            let mut tick = tokio::time::interval(Duration::from_millis(50));
+            let mut current: Option<String> = None;
+            let mut press_at = Instant::now();
+            let mut checks = 0u64;
+            while !stop.load(Ordering::Relaxed) {
+                tick.tick().await;
+                checks += 1;
+                let live = match &current {
+                    // Asked once a second: the bench should not load the server it measures.
+                    Some(_) if !checks.is_multiple_of(20) => true,
+                    Some(id) => match http
+                        .get(format!("{base}api/rollouts/{id}"))
+                        .bearer_auth(&operator)
+                        .send()
+                        .await
+                    {
+                        Ok(response) => response.json::<Value>().await.map_or(true, |s| {
+                            !matches!(
+                                s["state"].as_str(),
+                                Some("completed" | "aborted" | "faulted")
+                            )
+                        }),
+                        Err(_) => true,
+                    },
+                    None => false,
+                };
+                if !live {
+                    let created = http
+                        .post(format!("{base}api/rollouts"))
+                        .bearer_auth(&operator)
+                        .json(&json!({"source":"sim"}))
+                        .send()
+                        .await;
+                    if let Ok(response) = created
+                        && let Ok(status) = response.json::<Value>().await
+                        && let Some(id) = status["id"].as_str()
+                    {
+                        current = Some(id.to_owned());
+                        rollouts.fetch_add(1, Ordering::Relaxed);
+                        let approve =
+                            json!({"v":1,"type":"approve","request_id":seq,"rollout_id":id});
+                        let _ = control.send(Message::text(approve.to_string())).await;
+                        press_at = Instant::now() + Duration::from_millis(200);
+                    }
+                }
+                seq += 1;
+                // Released until the press time, then pressed: a fresh edge for every roll-out.
+                let held = Instant::now() >= press_at;
+                let beat = json!({"v":1,"type":"deadman","seq":seq,"held":held});
+                if control.send(Message::text(beat.to_string())).await.is_err() {
+                    break;
+                }
+                // Drain acks and errors without blocking.
+                while let Some(Some(Ok(_))) = futures_util::FutureExt::now_or_never(control.next())
+                {
+                }
+            }
+        })
+    };
+
+    let counts: Vec<Arc<ViewerCounts>> = (0..viewers)
+        .map(|_| Arc::new(ViewerCounts::default()))
+        .collect();
+    let mut viewer_tasks = Vec::new();
+    for count in &counts {
+        let mut socket = ws(&format!("{ws_base}ws/stream"), &viewer).await?;
+        let (count, stop) = (Arc::clone(count), Arc::clone(&stop));
+        viewer_tasks.push(tokio::spawn(async move {
+            while !stop.load(Ordering::Relaxed) {
+                match tokio::time::timeout(Duration::from_millis(500), socket.next()).await {
+                    Ok(Some(Ok(Message::Binary(bytes)))) => {
+                        count.frames.fetch_add(1, Ordering::Relaxed);
+                        count.bytes.fetch_add(bytes.len() as u64, Ordering::Relaxed);
+                    }
+                    Ok(Some(Ok(Message::Text(text)))) => {
+                        if text.as_str().contains("\"type\":\"telemetry\"") {
+                            count.telemetry.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }
+                    Ok(Some(Ok(_))) | Err(_) => {}
+                    Ok(Some(Err(_)) | None) => break,
+                }
+            }
+        }));
+    }
+    // Warm-up, then the measured window.
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let before: Vec<(u64, u64, u64)> = counts
+        .iter()
+        .map(|c| {
+            (
+                c.frames.load(Ordering::Relaxed),
+                c.bytes.load(Ordering::Relaxed),
+                c.telemetry.load(Ordering::Relaxed),
+            )
+        })
+        .collect();
+    let metrics_before = scrape(&http, &base, &viewer).await?;
+    let cpu_before = cpu_seconds(pid)?;
+    let started = Instant::now();
+    eprintln!("bench stream: {viewers} viewers for {duration_s} s (policy {policy})");
+    tokio::time::sleep(Duration::from_secs_f64(duration_s)).await;
+    let wall = started.elapsed().as_secs_f64();
+    let cpu = cpu_seconds(pid)? - cpu_before;
+    let metrics_after = scrape(&http, &base, &viewer).await?;
+    let per_viewer: Vec<(f64, f64, f64)> = counts
+        .iter()
+        .zip(&before)
+        .map(|(c, (f, b, t))| {
+            (
+                (c.frames.load(Ordering::Relaxed) - f) as f64 / wall,
+                (c.bytes.load(Ordering::Relaxed) - b) as f64 / wall,
+                (c.telemetry.load(Ordering::Relaxed) - t) as f64 / wall,
+            )
+        })
+        .collect();
+    stop.store(true, Ordering::Relaxed);
+    let _ = operator_task.await;
+    for task in viewer_tasks {
+        let _ = task.await;
+    }
+    let _ = child.kill().await;
+    let fps: Vec<f64> = per_viewer.iter().map(|v| v.0).collect();
+    let delta = |name: &str| metric(&metrics_after, name) - metric(&metrics_before, name);
+    let encoded_fps = delta("surgmoe_stream_frames_encoded_total") / wall;
+    let cores = std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get);
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&json!({
+            "viewers": viewers,
+            "policy": policy,
+            "duration_s": wall,
+            "rollouts_started": rollouts.load(Ordering::Relaxed),
+            "frames_encoded_per_s": encoded_fps,
+            "viewer_frames_per_s": {
+                "min": fps.iter().copied().fold(f64::INFINITY, f64::min),
+                "mean": fps.iter().sum::<f64>() / fps.len().max(1) as f64,
+                "max": fps.iter().copied().fold(0.0, f64::max),
+            },
+            "viewer_kib_per_s_mean": per_viewer.iter().map(|v| v.1).sum::<f64>() / per_viewer.len().max(1) as f64 / 1024.0,
+            "viewer_telemetry_per_s_mean": per_viewer.iter().map(|v| v.2).sum::<f64>() / per_viewer.len().max(1) as f64,
+            "frames_skipped_all_viewers": delta("surgmoe_stream_frames_dropped_total"),
+            "frames_not_encoded": delta("surgmoe_stream_frames_not_encoded_total"),
+            "servo_cycles": delta("surgmoe_servo_cycles_total"),
+            "servo_deadline_misses": delta("surgmoe_servo_deadline_misses_total"),
+            "servo_lateness_max_s": metric(&metrics_after, "surgmoe_servo_lateness_max_seconds"),
+            "server_cpu_core_share": cpu / wall,
+            "server_cpu_machine_share": cpu / wall / cores as f64,
+            "cores": cores,
+        }))?
+    );
+    Ok(())
+}
+
+async fn scrape(http: &reqwest::Client, base: &str, token: &str) -> anyhow::Result<String> {
+    Ok(http
+        .get(format!("{base}metrics"))
+        .bearer_auth(token)
+        .send()
+        .await?
+        .text()
+        .await?)
+}
+
+/// The value of an unlabelled metric in Prometheus text.
+fn metric(text: &str, name: &str) -> f64 {
+    text.lines()
+        .find_map(|line| {
+            let (key, value) = line.split_once(' ')?;
+            (key == name).then(|| value.trim().parse().ok()).flatten()
+        })
+        .unwrap_or(0.0)
+}
