@@ -15,6 +15,7 @@ pub mod generate;
 pub mod hub;
 pub mod rollouts;
 pub mod serve;
+pub mod tls;
 pub mod users;
 pub mod ws;
 

@@ -39,6 +39,8 @@ pub enum ServeError {
     Config(#[from] crate::users::UsersError),
     #[error(transparent)]
     Audit(#[from] crate::audit::AuditError),
+    #[error(transparent)]
+    Tls(#[from] crate::tls::TlsError),
     #[error("cannot create the data directory {path}: {source}")]
     DataDir { path: PathBuf, source: io::Error },
 }
@@ -55,6 +57,8 @@ pub struct ServeOptions {
     pub data_dir: Option<PathBuf>,
     /// Where `GET /api/models` looks for checkpoints.
     pub models_dir: Option<PathBuf>,
+    /// Serve HTTPS and WSS with this certificate; plain HTTP without.
+    pub tls: Option<crate::tls::TlsFiles>,
 }
 
 /// The live loop a server runs: the started runtime and what it is.
@@ -73,6 +77,7 @@ pub fn audit_path(data_dir: &Path) -> PathBuf {
 #[derive(Debug)]
 pub struct Server {
     listener: TcpListener,
+    tls: Option<std::sync::Arc<rustls::ServerConfig>>,
     state: std::sync::Arc<AppState>,
     _stop: StopOnDrop,
 }
@@ -106,6 +111,11 @@ impl Server {
     /// With `live`, the server runs that loop (the rig); without, it serves the console only.
     pub async fn bind(options: &ServeOptions, live: Option<Live>) -> Result<Server, ServeError> {
         check_frontend_built(&options.static_dir)?;
+        let tls = options
+            .tls
+            .as_ref()
+            .map(crate::tls::server_config)
+            .transpose()?;
         let config = match &options.config {
             Some(path) if !path.is_file() => {
                 return Err(ServeError::Config(crate::users::UsersError::Read {
@@ -160,9 +170,15 @@ impl Server {
             .with_models_dir(options.models_dir.clone());
         Ok(Server {
             listener,
+            tls,
             _stop: StopOnDrop(std::sync::Arc::clone(&state)),
             state,
         })
+    }
+
+    /// `https` with a certificate, `http` without.
+    pub fn scheme(&self) -> &'static str {
+        if self.tls.is_some() { "https" } else { "http" }
     }
 
     /// The address actually bound.
@@ -177,13 +193,24 @@ impl Server {
     ) -> Result<(), ServeError> {
         let Server {
             listener,
+            tls,
             state,
             _stop,
         } = self;
-        axum::serve(listener, router(state))
-            .with_graceful_shutdown(shutdown)
-            .await
-            .map_err(ServeError::Run)
+        match tls {
+            Some(config) => {
+                let listener =
+                    crate::tls::TlsListener::new(listener, config).map_err(ServeError::Run)?;
+                axum::serve(listener, router(state))
+                    .with_graceful_shutdown(shutdown)
+                    .await
+                    .map_err(ServeError::Run)
+            }
+            None => axum::serve(listener, router(state))
+                .with_graceful_shutdown(shutdown)
+                .await
+                .map_err(ServeError::Run),
+        }
     }
 
     /// The application state (for in-process tests).
@@ -246,6 +273,7 @@ mod tests {
                 config: None,
                 data_dir: None,
                 models_dir: None,
+                tls: None,
             },
             None,
         )
@@ -259,6 +287,7 @@ mod tests {
                 config: None,
                 data_dir: None,
                 models_dir: None,
+                tls: None,
             },
             None,
         )
@@ -274,6 +303,7 @@ mod tests {
                 config: Some(missing),
                 data_dir: None,
                 models_dir: None,
+                tls: None,
             },
             None,
         )

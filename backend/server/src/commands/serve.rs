@@ -41,6 +41,12 @@ pub(crate) struct ServeArgs {
     /// Where `GET /api/models` looks for checkpoints [default: models/pretrained].
     #[arg(long)]
     pub(crate) models_dir: Option<PathBuf>,
+    /// Serve HTTPS and WSS with this PEM certificate chain (needs --tls-key).
+    #[arg(long)]
+    pub(crate) tls_cert: Option<PathBuf>,
+    /// The PEM private key of --tls-cert.
+    #[arg(long)]
+    pub(crate) tls_key: Option<PathBuf>,
     /// Run the live loop on the simulated phantom.
     #[arg(long)]
     pub(crate) sim: bool,
@@ -82,6 +88,7 @@ pub(crate) struct ServeSettingsResolved {
     pub(crate) static_dir: PathBuf,
     pub(crate) data_dir: Option<PathBuf>,
     pub(crate) models_dir: PathBuf,
+    pub(crate) tls: Option<surgmoe_server::tls::TlsFiles>,
     pub(crate) sim: bool,
     pub(crate) policy: String,
     pub(crate) condition: String,
@@ -114,6 +121,14 @@ pub(crate) fn resolve_settings(
             .clone()
             .or_else(|| file.models_dir.clone())
             .unwrap_or_else(|| PathBuf::from("models/pretrained")),
+        tls: match (
+            args.tls_cert.clone().or_else(|| file.tls_cert.clone()),
+            args.tls_key.clone().or_else(|| file.tls_key.clone()),
+        ) {
+            (Some(cert), Some(key)) => Some(surgmoe_server::tls::TlsFiles { cert, key }),
+            (None, None) => None,
+            _ => anyhow::bail!("--tls-cert and --tls-key go together"),
+        },
         sim: args.sim || file.sim.unwrap_or(false),
         policy: args
             .policy
@@ -177,6 +192,7 @@ pub(crate) fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         config: args.config.clone(),
         data_dir: settings.data_dir.clone(),
         models_dir: Some(settings.models_dir.clone()),
+        tls: settings.tls.clone(),
     };
     tokio.block_on(async move {
         let described = live
@@ -185,7 +201,7 @@ pub(crate) fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         let server = Server::bind(&options, live).await?;
         let addr = server.local_addr()?;
         // One line on stdout that scripts and tests read to find the console.
-        println!("surgmoe console: http://{addr}/");
+        println!("surgmoe console: {}://{addr}/", server.scheme());
         match described {
             Some((source, policy)) => {
                 tracing::info!(%addr, ?source, %policy, "serving with the live loop");
