@@ -240,6 +240,9 @@ impl SurgmoeServer {
             users.config.to_string_lossy().into_owned(),
             "--data-dir".to_owned(),
             users.data_dir().to_string_lossy().into_owned(),
+            // Small frames: several servers render at once on a 2-core CI machine.
+            "--view-size".to_owned(),
+            "128x96".to_owned(),
         ];
         args.extend(extra.iter().map(|a| (*a).to_owned()));
         let args: Vec<&str> = args.iter().map(String::as_str).collect();

@@ -25,7 +25,7 @@ async fn health_answers_over_http() -> anyhow::Result<()> {
 #[tokio::test]
 async fn unknown_api_routes_answer_json_errors() -> anyhow::Result<()> {
     let server = SurgmoeServer::start().await?;
-    let response = reqwest::get(server.at("api/rollouts/none")).await?;
+    let response = reqwest::get(server.at("api/no/such/route")).await?;
     assert_eq!(response.status(), 404);
     let error: ApiError = response.json().await?;
     assert_eq!(error.code, ErrorCode::NotFound);

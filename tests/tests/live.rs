@@ -455,6 +455,12 @@ async fn lost_heartbeats_and_a_vanished_console_hold_the_arm_and_free_the_lease(
         .request(json!({"v":1,"type":"approve","rollout_id":rollout.id}))
         .await?;
     assert_eq!(ack["type"], "ack", "{ack}");
+    // The approval needs a release → press edge after it: let released heartbeats reach the
+    // supervisor first (a press right after the approval is, correctly, no edge).
+    watch
+        .telemetry_until("the approval", |t| state(t) == "held")
+        .await?;
+    tokio::time::sleep(Duration::from_millis(150)).await;
     operator.set(Some(true));
     watch
         .telemetry_until("motion", |t| state(t) == "running")
