@@ -137,6 +137,16 @@ pub struct ClientCounters {
     pub role: Role,
     pub frames_sent: AtomicU64,
     pub frames_dropped: AtomicU64,
+    /// The encoder sequence number of the last frame handed to this client's socket.
+    pub last_seq: AtomicU64,
+}
+
+impl ClientCounters {
+    /// Encoded frames this client has not been given yet: 0 or 1 for a client that keeps up;
+    /// growing while its socket is stalled (its skip count is only known once it drains).
+    pub fn behind(&self, encoded: u64) -> u64 {
+        encoded.saturating_sub(self.last_seq.load(Ordering::Relaxed))
+    }
 }
 
 /// Upper edges of the inference latency histogram, ms.
@@ -929,5 +939,35 @@ pub fn encode_stereo(frame: &Frame, timestamp_us: u64) -> Option<EncodedFrame> {
 impl From<Refusal> for HubError {
     fn from(refusal: Refusal) -> Self {
         HubError::Command(CommandError::Refused(refusal))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_client_is_behind_by_the_frames_encoded_since_its_last() {
+        let client = ClientCounters {
+            role: Role::Viewer,
+            frames_sent: AtomicU64::new(0),
+            frames_dropped: AtomicU64::new(0),
+            last_seq: AtomicU64::new(0),
+        };
+        assert_eq!(client.behind(0), 0);
+        assert_eq!(client.behind(3), 3);
+        client.last_seq.store(3, Ordering::Relaxed);
+        assert_eq!(client.behind(3), 0);
+        assert_eq!(client.behind(40), 37);
+    }
+
+    #[test]
+    fn the_rate_meter_follows_the_spacing_of_outputs() {
+        let mut meter = RateMeter::default();
+        assert_eq!(meter.hz(), 0.0);
+        for i in 0..50u64 {
+            meter.tick(Stamp(i * 33_333_333));
+        }
+        assert!((meter.hz() - 30.0).abs() < 0.1, "{}", meter.hz());
     }
 }

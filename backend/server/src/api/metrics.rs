@@ -218,6 +218,20 @@ fn render_clients(out: &mut String, metrics: &Metrics) {
             client.frames_sent.load(Ordering::Relaxed)
         );
     }
+    let _ = writeln!(
+        out,
+        "# HELP surgmoe_stream_client_frames_behind encoded frames a stream client has not been given yet (a stalled socket grows it)"
+    );
+    let _ = writeln!(out, "# TYPE surgmoe_stream_client_frames_behind gauge");
+    let encoded = metrics.frames_encoded.load(Ordering::Relaxed);
+    for (session, client) in &clients {
+        let _ = writeln!(
+            out,
+            "surgmoe_stream_client_frames_behind{{session=\"{session}\",role=\"{}\"}} {}",
+            crate::auth::role_name(client.role),
+            client.behind(encoded)
+        );
+    }
     for (name, help, value) in [
         (
             "surgmoe_stream_frames_encoded_total",

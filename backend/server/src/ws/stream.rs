@@ -48,6 +48,7 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
         role: caller.role,
         frames_sent: AtomicU64::new(0),
         frames_dropped: AtomicU64::new(0),
+        last_seq: AtomicU64::new(0),
     });
     hub.metrics
         .stream_clients
@@ -131,6 +132,7 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
                     }
                     last_frame = Some(frame.seq);
                     counters.frames_sent.fetch_add(1, Ordering::Relaxed);
+                    counters.last_seq.store(frame.seq, Ordering::Relaxed);
                     hub.metrics.frames_sent.fetch_add(1, Ordering::Relaxed);
                     Message::Binary(frame.bytes)
                 },
