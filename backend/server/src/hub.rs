@@ -379,18 +379,21 @@ impl Hub {
 
     // ---- commands ------------------------------------------------------------------------
 
+    /// Puts a request on the loop's bounded queue; `Busy` when it is full.
+    fn queue(&self, request: Request) -> Result<(), CommandError> {
+        self.requests.try_send(request).map_err(|e| match e {
+            TrySendError::Full(_) => CommandError::Busy,
+            TrySendError::Disconnected(_) => CommandError::Stopped,
+        })
+    }
+
     /// Sends a command and waits for the supervisor's answer.
     pub async fn command(&self, command: Command) -> Result<Option<SupervisorEvent>, CommandError> {
         let (reply, answer) = oneshot::channel();
-        self.requests
-            .try_send(Request::Command {
-                command,
-                reply: Some(reply),
-            })
-            .map_err(|e| match e {
-                TrySendError::Full(_) => CommandError::Busy,
-                TrySendError::Disconnected(_) => CommandError::Stopped,
-            })?;
+        self.queue(Request::Command {
+            command,
+            reply: Some(reply),
+        })?;
         answer
             .await
             .map_err(|_| CommandError::Stopped)?
@@ -404,25 +407,15 @@ impl Hub {
         } else {
             DeadmanPosition::Released
         };
-        self.requests
-            .try_send(Request::Command {
-                command: Command::Deadman { seq, position },
-                reply: None,
-            })
-            .map_err(|e| match e {
-                TrySendError::Full(_) => CommandError::Busy,
-                TrySendError::Disconnected(_) => CommandError::Stopped,
-            })
+        self.queue(Request::Command {
+            command: Command::Deadman { seq, position },
+            reply: None,
+        })
     }
 
     async fn new_rollout_number(&self) -> Result<u64, CommandError> {
         let (reply, answer) = oneshot::channel();
-        self.requests
-            .try_send(Request::NewRollout { reply: Some(reply) })
-            .map_err(|e| match e {
-                TrySendError::Full(_) => CommandError::Busy,
-                TrySendError::Disconnected(_) => CommandError::Stopped,
-            })?;
+        self.queue(Request::NewRollout { reply: Some(reply) })?;
         answer
             .await
             .map_err(|_| CommandError::Stopped)?

@@ -77,6 +77,20 @@ pub(crate) const fn code_name(code: ErrorCode) -> &'static str {
     }
 }
 
+/// The checked reason of a stop or abort body; a refusal is audited.
+fn reason_of(
+    state: &AppState,
+    caller: &Caller,
+    rollout_id: &str,
+    body: Result<ApiJson<EndRolloutRequest>, ApiFailure>,
+) -> Result<String, ApiFailure> {
+    body.and_then(|ApiJson(request)| {
+        check_reason(&request.reason)?;
+        Ok(request.reason)
+    })
+    .map_err(|f| refused(state, caller, Some(rollout_id), f))
+}
+
 fn check_reason(reason: &str) -> Result<(), ApiFailure> {
     if reason.trim().is_empty() || reason.chars().count() > MAX_REASON_CHARS {
         return Err(ApiFailure::new(
@@ -258,14 +272,13 @@ async fn abort(
         &[Role::Operator, Role::Supervisor],
         "abort a roll-out",
     )?;
-    let ApiJson(request) = body.map_err(|f| refused(&state, &caller, Some(&rollout_id), f))?;
-    check_reason(&request.reason).map_err(|f| refused(&state, &caller, Some(&rollout_id), f))?;
+    let reason = reason_of(&state, &caller, &rollout_id, body)?;
     let hub = state.live()?;
     let status = hub
-        .abort(&rollout_id, &caller, &request.reason)
+        .abort(&rollout_id, &caller, &reason)
         .await
         .map_err(|e| refused(&state, &caller, Some(&rollout_id), e.into()))?;
-    action(&state, &caller, "abort", Some(&rollout_id), &request.reason);
+    action(&state, &caller, "abort", Some(&rollout_id), &reason);
     Ok(Json(status))
 }
 
@@ -291,13 +304,12 @@ async fn stop(
     body: Result<ApiJson<EndRolloutRequest>, ApiFailure>,
 ) -> Result<Json<RolloutStatus>, ApiFailure> {
     require(&state, &caller, &[Role::Operator], "stop a roll-out")?;
-    let ApiJson(request) = body.map_err(|f| refused(&state, &caller, Some(&rollout_id), f))?;
-    check_reason(&request.reason).map_err(|f| refused(&state, &caller, Some(&rollout_id), f))?;
+    let reason = reason_of(&state, &caller, &rollout_id, body)?;
     let hub = state.live()?;
     let status = hub
-        .stop(&rollout_id, &request.reason)
+        .stop(&rollout_id, &reason)
         .await
         .map_err(|e| refused(&state, &caller, Some(&rollout_id), e.into()))?;
-    action(&state, &caller, "stop", Some(&rollout_id), &request.reason);
+    action(&state, &caller, "stop", Some(&rollout_id), &reason);
     Ok(Json(status))
 }

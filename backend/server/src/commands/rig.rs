@@ -385,15 +385,15 @@ fn deadman_trials(
     Ok(())
 }
 
-/// `surgmoe rig check`: the UR5e rig's pre-flight, without motion. Connects, starts the servo
-/// program, checks that the start pose fits the calibration (the shaft through the trocar, the
-/// tip in the workspace), grabs camera frames, and holds the arm.
-pub fn rig_check(args: &RigCheckArgs) -> anyhow::Result<()> {
-    let calibration = Calibration::load(&args.calibration)?;
-    let (width, height) = crate::commands::models::parse_resolution(&args.size)?;
-    let rtde = resolve(&args.robot, surgmoe_robot::RTDE_PORT)?;
-    let secondary = SocketAddr::new(rtde.ip(), args.secondary_port);
-    let tokio = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
+/// Connects to the controller at `robot` (RTDE), uploads and starts the servo program through
+/// the secondary interface, and waits for the first RTDE package; the arm and its RTDE address.
+pub(crate) fn start_arm(
+    robot: &str,
+    secondary_port: u16,
+    tokio: &tokio::runtime::Runtime,
+) -> anyhow::Result<(RtdeArm, SocketAddr)> {
+    let rtde = resolve(robot, surgmoe_robot::RTDE_PORT)?;
+    let secondary = SocketAddr::new(rtde.ip(), secondary_port);
     let arm = tokio
         .block_on(RtdeArm::start(
             rtde,
@@ -410,6 +410,17 @@ pub fn rig_check(args: &RigCheckArgs) -> anyhow::Result<()> {
         );
         std::thread::sleep(Duration::from_millis(2));
     }
+    Ok((arm, rtde))
+}
+
+/// `surgmoe rig check`: the UR5e rig's pre-flight, without motion. Connects, starts the servo
+/// program, checks that the start pose fits the calibration (the shaft through the trocar, the
+/// tip in the workspace), grabs camera frames, and holds the arm.
+pub fn rig_check(args: &RigCheckArgs) -> anyhow::Result<()> {
+    let calibration = Calibration::load(&args.calibration)?;
+    let (width, height) = crate::commands::models::parse_resolution(&args.size)?;
+    let tokio = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
+    let (arm, rtde) = start_arm(&args.robot, args.secondary_port, &tokio)?;
     let layout = StereoLayout::from_args(&args.camera, args.camera_right.as_deref());
     let mut camera = GstCamera::open(&layout, width, height)?;
     let started = Instant::now();

@@ -3,11 +3,8 @@
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
-use surgmoe_robot::rtde_arm::RtdeArm;
-use surgmoe_robot::urscript::ServoParameters;
 use surgmoe_runtime::capture::{GstCamera, StereoLayout};
 use surgmoe_runtime::live::{LiveOptions, LiveRuntime};
 use surgmoe_runtime::phantom::{LiveEpisodes, PhantomRig};
@@ -21,7 +18,7 @@ use surgmoe_shared::rest::StereoSourceKind;
 use surgmoe_sim::render::Renderer;
 use surgmoe_sim::scene::Condition;
 
-use crate::commands::rig::{policy_for, resolve};
+use crate::commands::rig::{policy_for, start_arm};
 
 #[derive(Debug, clap::Args)]
 pub(crate) struct ServeArgs {
@@ -272,24 +269,7 @@ fn robot_live(
         .camera
         .as_deref()
         .context("--robot needs --camera PIPELINE")?;
-    let rtde = resolve(robot, surgmoe_robot::RTDE_PORT)?;
-    let secondary = SocketAddr::new(rtde.ip(), args.secondary_port);
-    let arm = tokio
-        .block_on(RtdeArm::start(
-            rtde,
-            secondary,
-            &ServoParameters::default(),
-            Duration::from_secs(5),
-        ))
-        .with_context(|| format!("cannot start the servo program on {rtde}"))?;
-    let waiting = Instant::now();
-    while arm.rtde_state().packages == 0 {
-        anyhow::ensure!(
-            waiting.elapsed() < Duration::from_secs(5),
-            "the controller at {rtde} sends no RTDE data"
-        );
-        std::thread::sleep(Duration::from_millis(2));
-    }
+    let (arm, _) = start_arm(robot, args.secondary_port, tokio)?;
     let layout = StereoLayout::from_args(camera, args.camera_right.as_deref());
     let camera = GstCamera::open(&layout, width, height)?;
     let rig = Ur5eRig::new(arm, &calibration, Box::new(camera))?;

@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use axum::extract::State;
 use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::http::HeaderMap;
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 use futures_util::{SinkExt as _, StreamExt as _};
 use surgmoe_shared::message::{
     Ack, ClientMessage, ErrorCode, ErrorNotice, Hello, Role, ServerMessage, WireMessage as _,
@@ -27,7 +27,7 @@ use surgmoe_shared::message::{
 
 use crate::app::AppState;
 use crate::audit::AuditKind;
-use crate::auth::{Caller, WS_PROTOCOL, authenticate, role_name};
+use crate::auth::{Caller, WS_PROTOCOL, role_name};
 use crate::hub::{Channel, Hub, HubError, role_index};
 
 /// A connection that has sent nothing (not even a pong) for this long is gone.
@@ -156,16 +156,12 @@ pub(crate) async fn upgrade(
     headers: HeaderMap,
     ws: WebSocketUpgrade,
 ) -> Response {
-    let caller = match authenticate(&state, &headers, "/ws/control").await {
-        Ok(caller) => caller,
-        Err(failure) => return failure.into_response(),
-    };
-    let hub = match state.live() {
-        Ok(hub) => Arc::clone(hub),
-        Err(failure) => return failure.into_response(),
-    };
-    ws.protocols([WS_PROTOCOL])
-        .on_upgrade(move |socket| run(socket, state, hub, caller))
+    match super::admit(&state, &headers, "/ws/control").await {
+        Ok((caller, hub)) => ws
+            .protocols([WS_PROTOCOL])
+            .on_upgrade(move |socket| run(socket, state, hub, caller)),
+        Err(refused) => refused,
+    }
 }
 
 fn text(message: &ServerMessage) -> Message {

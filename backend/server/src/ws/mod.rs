@@ -3,3 +3,25 @@
 
 pub mod control;
 pub mod stream;
+
+use std::sync::Arc;
+
+use axum::http::HeaderMap;
+use axum::response::{IntoResponse, Response};
+
+use crate::app::AppState;
+use crate::auth::{Caller, authenticate};
+use crate::hub::Hub;
+
+/// The caller and the live loop of an upgrade request, or the refusal to answer it with.
+async fn admit(
+    state: &Arc<AppState>,
+    headers: &HeaderMap,
+    path: &str,
+) -> Result<(Caller, Arc<Hub>), Response> {
+    let caller = authenticate(state, headers, path)
+        .await
+        .map_err(IntoResponse::into_response)?;
+    let hub = state.live().map_err(IntoResponse::into_response)?;
+    Ok((caller, Arc::clone(hub)))
+}

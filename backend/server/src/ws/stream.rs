@@ -13,14 +13,14 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use axum::extract::State;
 use axum::extract::ws::{Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::http::HeaderMap;
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 use futures_util::{SinkExt as _, StreamExt as _};
 use surgmoe_shared::message::{ErrorCode, ErrorNotice, Hello, ServerMessage, WireMessage as _};
 use tokio::sync::broadcast::error::RecvError;
 
 use crate::app::AppState;
 use crate::audit::AuditKind;
-use crate::auth::{Caller, WS_PROTOCOL, authenticate};
+use crate::auth::{Caller, WS_PROTOCOL};
 use crate::hub::{Channel, ClientCounters, Hub, role_index};
 
 /// `GET /ws/stream`: authenticate, then upgrade.
@@ -29,16 +29,12 @@ pub(crate) async fn upgrade(
     headers: HeaderMap,
     ws: WebSocketUpgrade,
 ) -> Response {
-    let caller = match authenticate(&state, &headers, "/ws/stream").await {
-        Ok(caller) => caller,
-        Err(failure) => return failure.into_response(),
-    };
-    let hub = match state.live() {
-        Ok(hub) => Arc::clone(hub),
-        Err(failure) => return failure.into_response(),
-    };
-    ws.protocols([WS_PROTOCOL])
-        .on_upgrade(move |socket| run(socket, state, hub, caller))
+    match super::admit(&state, &headers, "/ws/stream").await {
+        Ok((caller, hub)) => ws
+            .protocols([WS_PROTOCOL])
+            .on_upgrade(move |socket| run(socket, state, hub, caller)),
+        Err(refused) => refused,
+    }
 }
 
 async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Caller) {
