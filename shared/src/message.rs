@@ -147,6 +147,26 @@ pub struct Telemetry {
     /// How the loop keeps time; absent when no loop runs.
     #[serde(default)]
     pub timing: Option<LoopTiming>,
+    /// The recorder; absent when the server records nothing (no `--record-dir`).
+    #[serde(default)]
+    pub recording: Option<RecordingTelemetry>,
+}
+
+/// What the recorder is doing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordingTelemetry {
+    /// An episode is being recorded now (a roll-out is running or held).
+    pub active: bool,
+    /// The episode being recorded, or the last one committed.
+    pub episode_index: Option<u64>,
+    /// Frames of the episode so far.
+    pub frames: u64,
+    /// Frames the recorder could not keep up with since the server started.
+    pub frames_dropped: u64,
+    /// Episodes committed to the dataset.
+    pub episodes: u64,
+    /// The last write error; a write error faults the roll-out.
+    pub error: Option<String>,
 }
 
 /// The policy's latest output as telemetry (the whole chunk travels in `prediction`).
@@ -681,6 +701,14 @@ mod tests {
                 late_p99_us: 250,
                 late_max_us: 1200,
                 frame_age_ms: Some(12.0),
+            }),
+            recording: Some(RecordingTelemetry {
+                active: true,
+                episode_index: Some(3),
+                frames: 120,
+                frames_dropped: 0,
+                episodes: 3,
+                error: None,
             }),
         }
     }

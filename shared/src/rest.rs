@@ -164,24 +164,37 @@ pub struct ModelList {
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum EpisodeOutcome {
-    Success,
-    Failure,
+    /// The roll-out was stopped or finished.
+    Completed,
+    /// An operator or supervisor aborted it.
     Aborted,
-    /// Not judged yet.
-    Unknown,
+    /// The supervisor faulted it.
+    Faulted,
+    /// The server stopped (or crashed) during it; committed from what was staged.
+    Interrupted,
+    /// Not a roll-out: a demonstration in a dataset.
+    Demonstration,
 }
 
-/// A recorded episode (one roll-out or one demonstration).
+/// A recorded episode (one roll-out) or a dataset's demonstration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct EpisodeSummary {
+    /// `DATASET/INDEX`, the path the episode's routes take.
+    pub id: String,
+    /// The dataset's name (its directory's name).
+    pub dataset: String,
     pub index: u64,
-    pub rollout_id: Option<String>,
     pub frames: u64,
     pub fps: f64,
     pub duration_s: f64,
-    pub started_at_ms: u64,
+    /// The roll-out it records, its policy and when it was approved (Unix ms).
+    pub rollout_id: Option<String>,
+    pub policy: Option<String>,
+    pub started_at_ms: Option<u64>,
     pub outcome: EpisodeOutcome,
+    /// The recording carries the policy's predictions (phase probabilities, chunks).
+    pub has_predictions: bool,
 }
 
 /// `GET /api/episodes`.
@@ -189,6 +202,46 @@ pub struct EpisodeSummary {
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct EpisodeList {
     pub episodes: Vec<EpisodeSummary>,
+}
+
+/// `GET /api/episodes/{dataset}/{index}`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct EpisodeDetail {
+    pub summary: EpisodeSummary,
+    /// Per-eye image size, pixels.
+    pub width: u32,
+    pub height: u32,
+    /// How the images are stored: `jpeg` or `png`.
+    pub image_format: String,
+    /// The dataset's per-frame features.
+    pub features: Vec<String>,
+    pub end_reason: Option<String>,
+    /// The supervisor's decisions during the roll-out, oldest first.
+    pub events: Vec<crate::message::SupervisorEventNotice>,
+    /// Frames the recorder could not keep up with.
+    pub frames_dropped: u64,
+}
+
+/// `GET /api/episodes/{dataset}/{index}/series`: one value per frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct EpisodeSeries {
+    pub fps: f64,
+    /// Seconds from the episode's first frame.
+    pub timestamp_s: Vec<f32>,
+    /// Tip position in the camera frame, metres.
+    pub tip_m: Vec<[f32; 3]>,
+    pub gripper_closed: Vec<bool>,
+    /// The recorded action: tip delta in the camera frame (m) and gripper command.
+    pub action: Vec<[f32; 4]>,
+    /// The labeller's phase ids (0 idle … 4 maintain tension).
+    pub phase: Vec<u8>,
+    /// Recordings: the gate's phase probabilities, the gripper probability and the roll-out
+    /// state id per frame; absent for a demonstration.
+    pub predicted_phase_probs: Option<Vec<[f32; crate::NUM_PHASES]>>,
+    pub predicted_gripper_prob: Option<Vec<f32>>,
+    pub supervisor_events: Option<Vec<u32>>,
 }
 
 /// The body of every non-2xx response under `/api`.
@@ -258,20 +311,25 @@ mod tests {
             rollouts: vec![status(RolloutState::Held)],
         });
         for outcome in [
-            EpisodeOutcome::Success,
-            EpisodeOutcome::Failure,
+            EpisodeOutcome::Completed,
             EpisodeOutcome::Aborted,
-            EpisodeOutcome::Unknown,
+            EpisodeOutcome::Faulted,
+            EpisodeOutcome::Interrupted,
+            EpisodeOutcome::Demonstration,
         ] {
             round_trip(&EpisodeList {
                 episodes: vec![EpisodeSummary {
+                    id: "recordings/4".to_owned(),
+                    dataset: "recordings".to_owned(),
                     index: 4,
                     rollout_id: Some("r-000002".to_owned()),
+                    policy: Some("expert".to_owned()),
                     frames: 900,
                     fps: 30.0,
                     duration_s: 30.0,
-                    started_at_ms: 10,
+                    started_at_ms: Some(10),
                     outcome,
+                    has_predictions: true,
                 }],
             });
         }

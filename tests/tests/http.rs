@@ -128,7 +128,27 @@ async fn schemathesis_finds_nothing_against_the_openapi_document() -> anyhow::Re
         schemathesis.display()
     );
     let users = surgmoe_e2e::TestUsers::create()?;
-    let server = SurgmoeServer::start_sim(&users, &[]).await?;
+    // A small dataset for the episode routes to serve.
+    let dataset = users.data_dir().join("synth");
+    let made = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
+        .args([
+            "dataset",
+            "synth",
+            "--episodes",
+            "2",
+            "--resolution",
+            "48x32",
+            "--out",
+        ])
+        .arg(&dataset)
+        .output()?;
+    anyhow::ensure!(
+        made.status.success(),
+        "{}",
+        String::from_utf8_lossy(&made.stderr)
+    );
+    let dataset_arg = dataset.to_string_lossy().into_owned();
+    let server = SurgmoeServer::start_sim(&users, &["--dataset", &dataset_arg]).await?;
     let reports = tempfile::tempdir()?;
     let output = tokio::process::Command::new(&schemathesis)
         .current_dir(reports.path())

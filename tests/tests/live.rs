@@ -562,3 +562,222 @@ async fn websockets_refuse_missing_and_wrong_tokens_and_rest_refuses_wrong_roles
     );
     Ok(())
 }
+
+/// Approves the current roll-out, presses the deadman and waits until `frames` frames of it are
+/// recorded (telemetry says so).
+async fn record_frames(
+    watch: &mut Watcher,
+    operator: &mut Operator,
+    rollout_id: &str,
+    frames: u64,
+) -> anyhow::Result<Value> {
+    operator.set(Some(false));
+    let ack = operator
+        .request(json!({"v":1,"type":"approve","rollout_id":rollout_id}))
+        .await?;
+    ensure!(ack["type"] == "ack", "{ack}");
+    watch
+        .telemetry_until("the approved roll-out holding", |t| state(t) == "held")
+        .await?;
+    watch.telemetry_for(Duration::from_millis(150)).await?;
+    operator.set(Some(true));
+    watch
+        .telemetry_until("motion", |t| t["safety"]["motion_permitted"] == true)
+        .await?;
+    let started = Instant::now();
+    loop {
+        let t = watch
+            .telemetry_until("recording", |t| t["recording"]["active"] == true)
+            .await?;
+        if t["recording"]["frames"].as_u64().unwrap_or(0) >= frames {
+            return Ok(t);
+        }
+        ensure!(
+            started.elapsed() < WAIT * 2,
+            "the recording stalled: {}",
+            t["recording"]
+        );
+    }
+}
+
+async fn get_json(server: &SurgmoeServer, token: &str, path: &str) -> anyhow::Result<Value> {
+    let response = reqwest::Client::new()
+        .get(server.at(path))
+        .bearer_auth(token)
+        .send()
+        .await?;
+    ensure!(response.status() == 200, "{path}: {}", response.status());
+    Ok(response.json().await?)
+}
+
+/// LeRobot's own loader, when its virtualenv is installed (dev machines; CI has no PyTorch).
+fn lerobot_loads(dir: &std::path::Path) -> anyhow::Result<Option<String>> {
+    let python = std::env::var_os("SURGMOE_LEROBOT_PYTHON")
+        .map(std::path::PathBuf::from)
+        .or_else(|| {
+            let home = std::env::var_os("HOME")?;
+            Some(std::path::PathBuf::from(home).join(".cache/surgmoe/lerobot-venv/bin/python"))
+        })
+        .filter(|p| p.is_file());
+    let Some(python) = python else {
+        eprintln!("LeRobot is not installed here: only surgmoe's reader checks the recording");
+        return Ok(None);
+    };
+    let output = std::process::Command::new(python)
+        .arg(surgmoe_e2e::repo_root().join("scripts/check_lerobot_dataset.py"))
+        .arg(dir)
+        .output()?;
+    let text = String::from_utf8_lossy(&output.stdout).into_owned();
+    ensure!(
+        output.status.success(),
+        "LeRobot cannot load {}: {text}{}",
+        dir.display(),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    Ok(Some(text))
+}
+
+#[tokio::test]
+async fn roll_outs_are_recorded_and_a_killed_server_loses_at_most_the_last_batch()
+-> anyhow::Result<()> {
+    use surgmoe_models::dataset::Dataset;
+    let users = TestUsers::create()?;
+    let record = users.data_dir().join("recordings");
+    let record_arg = record.to_string_lossy().into_owned();
+    // 1 MB data files: the two episodes end up in more than one.
+    let flags = ["--record-dir", record_arg.as_str(), "--record-file-mb", "1"];
+    let server = SurgmoeServer::start_sim(&users, &flags).await?;
+    let mut watch = Watcher::open(&server, &users.viewer).await?;
+    let mut operator = Operator::open(&server, &users.operator).await?;
+
+    // A roll-out that ends normally: recorded, labelled and committed.
+    let first = create(&server, &users.operator).await?;
+    record_frames(&mut watch, &mut operator, &first.id, 90).await?;
+    operator.set(Some(false));
+    let stop = reqwest::Client::new()
+        .post(server.at(&format!("api/rollouts/{}/stop", first.id)))
+        .bearer_auth(&users.operator)
+        .json(&json!({"reason":"enough for the test"}))
+        .send()
+        .await?;
+    ensure!(stop.status() == 200, "stop: {}", stop.status());
+    watch
+        .telemetry_until("the episode committed", |t| {
+            t["recording"]["episodes"] == 1 && t["recording"]["active"] == false
+        })
+        .await?;
+    let list = get_json(&server, &users.viewer, "api/episodes").await?;
+    let episode = &list["episodes"][0];
+    assert_eq!(episode["id"], "recordings/0", "{list}");
+    assert_eq!(episode["rollout_id"], first.id.as_str());
+    assert_eq!(episode["outcome"], "completed", "{episode}");
+    let status = get_json(
+        &server,
+        &users.viewer,
+        &format!("api/rollouts/{}", first.id),
+    )
+    .await?;
+    assert_eq!(status["episode_index"], 0, "{status}");
+
+    // The episode's routes.
+    let detail = get_json(&server, &users.viewer, "api/episodes/recordings/0").await?;
+    assert_eq!(detail["image_format"], "jpeg", "{detail}");
+    assert_eq!(
+        (detail["width"].as_u64(), detail["height"].as_u64()),
+        (Some(128), Some(96))
+    );
+    assert!(
+        detail["events"].as_array().is_some_and(|e| !e.is_empty()),
+        "the supervisor's events are kept: {detail}"
+    );
+    let series = get_json(&server, &users.viewer, "api/episodes/recordings/0/series").await?;
+    let frames = series["phase"].as_array().map_or(0, Vec::len);
+    assert!(frames >= 90, "{frames} frames");
+    assert_eq!(
+        series["predicted_phase_probs"].as_array().map(Vec::len),
+        Some(frames)
+    );
+    assert_eq!(series["tip_m"].as_array().map(Vec::len), Some(frames));
+    let client = reqwest::Client::new();
+    let png = client
+        .get(server.at("api/episodes/recordings/0/frames/3?eye=right&format=png"))
+        .bearer_auth(&users.viewer)
+        .send()
+        .await?;
+    assert_eq!(png.headers()["content-type"], "image/png");
+    let image = image::load_from_memory(&png.bytes().await?)?;
+    assert_eq!((image.width(), image.height()), (128, 96));
+    for (path, status) in [
+        ("api/episodes/recordings/0/frames/100000", 404),
+        ("api/episodes/recordings/9", 404),
+        ("api/episodes/nothing/0", 404),
+        ("api/episodes/recordings/x", 400),
+        ("api/episodes/recordings/0/frames/0?eye=middle", 400),
+    ] {
+        let response = client
+            .get(server.at(path))
+            .bearer_auth(&users.viewer)
+            .send()
+            .await?;
+        assert_eq!(response.status(), status, "{path}");
+        let body: Value = response.json().await?;
+        assert!(body["message"].is_string(), "{path}: {body}");
+    }
+    let download = client
+        .get(server.at("api/episodes/recordings/0/download"))
+        .bearer_auth(&users.viewer)
+        .send()
+        .await?;
+    assert_eq!(download.status(), 200);
+    let bytes = download.bytes().await?;
+    assert!(
+        bytes.starts_with(b"PAR1") && bytes.len() > 10_000,
+        "a parquet file"
+    );
+
+    // A second roll-out, killed with SIGKILL mid-way after two batches were staged.
+    let second = create(&server, &users.operator).await?;
+    let recording = record_frames(&mut watch, &mut operator, &second.id, 75).await?;
+    let recorded = recording["recording"]["frames"].as_u64().unwrap_or(0);
+    server.kill().await?;
+    drop(operator);
+    let before = Dataset::open(&record)?;
+    assert_eq!(
+        before.episodes.len(),
+        1,
+        "the committed dataset reads after kill -9"
+    );
+    lerobot_loads(&record)?;
+
+    // The next start commits what was staged.
+    let server = SurgmoeServer::start_sim(&users, &flags).await?;
+    let after = Dataset::open(&record)?;
+    assert_eq!(after.episodes.len(), 2);
+    let (from, to) = after.episodes[1];
+    let kept = (to - from) as u64;
+    assert!(
+        kept >= 60 && kept + 30 >= recorded,
+        "kept {kept} of {recorded} frames: at most the last batch may be lost"
+    );
+    assert!(
+        after.meta.iter().any(|m| m.file > 0),
+        "more than one data file: {:?}",
+        after.meta
+    );
+    let list = get_json(&server, &users.viewer, "api/episodes").await?;
+    assert_eq!(list["episodes"][1]["outcome"], "interrupted", "{list}");
+    assert_eq!(
+        list["episodes"][1]["rollout_id"],
+        second.id.as_str(),
+        "{list}"
+    );
+    if let Some(report) = lerobot_loads(&record)? {
+        assert!(report.contains("2 episodes"), "{report}");
+    }
+    let codes = audit_codes(&users)?;
+    assert!(
+        codes.iter().any(|(_, code)| code == "episode_recovered"),
+        "{codes:?}"
+    );
+    Ok(())
+}

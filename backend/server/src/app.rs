@@ -39,6 +39,7 @@ pub struct AppState {
     audit: AuditTrail,
     hub: Option<Arc<Hub>>,
     models_dir: Option<PathBuf>,
+    episodes: crate::api::episodes::Catalog,
 }
 
 impl AppState {
@@ -66,6 +67,7 @@ impl AppState {
             audit,
             hub,
             models_dir: None,
+            episodes: crate::api::episodes::Catalog::default(),
         })
     }
 
@@ -95,6 +97,18 @@ impl AppState {
             state.models_dir = dir;
         }
         self
+    }
+
+    /// The datasets the episodes API serves (the recording first).
+    pub fn with_datasets(mut self: Arc<Self>, dirs: Vec<PathBuf>) -> Arc<AppState> {
+        if let Some(state) = Arc::get_mut(&mut self) {
+            state.episodes = crate::api::episodes::Catalog::new(dirs);
+        }
+        self
+    }
+
+    pub fn episodes(&self) -> &crate::api::episodes::Catalog {
+        &self.episodes
     }
 
     pub fn models_dir(&self) -> Option<&Path> {

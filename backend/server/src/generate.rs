@@ -27,6 +27,8 @@ pub const TASK: &str =
     "Grasp the bowel where the surgeon points, then retract it and hold the tension";
 const STAGING: &str = ".generate";
 const MANIFEST: &str = "manifest.json";
+/// Written last: a dataset with it is complete.
+const REPORT: &str = "meta/generation.json";
 /// Attempts per slot before generation gives up (the expert succeeds ~99 % of the time).
 const MAX_ATTEMPTS: u32 = 50;
 
@@ -308,7 +310,11 @@ pub fn generate(
     mut progress: impl FnMut(Progress) -> ControlFlow<()>,
 ) -> Result<GenerateSummary, GenerateError> {
     let viewpoint: Viewpoint = options.viewpoint.parse()?;
-    if out.join(INFO_FILE).exists() {
+    if out.join(REPORT).exists() {
+        return Err(GenerateError::AlreadyComplete(out.to_owned()));
+    }
+    if out.join(INFO_FILE).exists() && !out.join(STAGING).exists() {
+        // A dataset some other tool wrote: never touched.
         return Err(GenerateError::AlreadyComplete(out.to_owned()));
     }
     let staging = out.join(STAGING);
@@ -374,6 +380,15 @@ pub fn generate(
         }
     }
 
+    // Assembly, one staged episode in memory at a time. An assembly that was interrupted starts
+    // over from the staged episodes (they are removed only once the report is written).
+    for partial in ["data", "meta"] {
+        let dir = out.join(partial);
+        if dir.exists() {
+            fs::remove_dir_all(&dir).map_err(io(&dir))?;
+        }
+    }
+    let _ = fs::remove_dir_all(out.join(surgmoe_models::dataset::STAGING_DIR));
     let mut writer = DatasetWriter::create(out, FPS, TASK)?;
     for slot in 0..options.episodes {
         writer.add_episode(&read_stage(&stage_path(&staging, slot, "bin"))?)?;
@@ -394,7 +409,7 @@ pub fn generate(
         slots,
     };
     let root = writer.finish()?;
-    let report = root.join("meta/generation.json");
+    let report = root.join(REPORT);
     let text =
         serde_json::to_vec_pretty(&summary).map_err(|e| GenerateError::Encode(e.to_string()))?;
     write_atomically(&report, &text)?;

@@ -36,11 +36,12 @@ use surgmoe_shared::message::{
     DeadmanStatus, LoopTiming, PolicyTelemetry, Prediction, RobotState, Role, RolloutUpdate,
     SafetyFault, SafetyState, ServerMessage, SupervisorEventNotice, Telemetry, WireMessage as _,
 };
-use surgmoe_shared::rest::{RolloutStatus, StartRolloutRequest, StereoSourceKind};
+use surgmoe_shared::rest::{RolloutState, RolloutStatus, StartRolloutRequest, StereoSourceKind};
 use tokio::sync::{broadcast, oneshot, watch};
 
 use crate::audit::{AuditKind, AuditTrail};
 use crate::auth::Caller;
+use crate::recording::{EpisodeNotes, RecordedFrame, Recorder};
 use crate::rollouts::{NewRollout, Registry, RolloutRecord};
 
 /// Telemetry rate: the frame rate of the phantom and of the paper's policy.
@@ -236,6 +237,7 @@ pub struct Hub {
     policy_rate: Mutex<RateMeter>,
     pub metrics: Metrics,
     audit: AuditTrail,
+    recorder: Option<Arc<Recorder>>,
 }
 
 fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -247,7 +249,12 @@ fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 
 impl Hub {
     /// Takes over a started runtime and spawns the hub's tasks (needs a tokio runtime).
-    pub fn start(runtime: LiveRuntime, setup: LiveSetup, audit: AuditTrail) -> Arc<Hub> {
+    pub fn start(
+        runtime: LiveRuntime,
+        setup: LiveSetup,
+        audit: AuditTrail,
+        recorder: Option<Arc<Recorder>>,
+    ) -> Arc<Hub> {
         let clock = runtime.clock();
         let now_unix_ms = SystemTime::now()
             .duration_since(UNIX_EPOCH)
@@ -274,7 +281,11 @@ impl Hub {
             policy_rate: Mutex::new(RateMeter::default()),
             metrics: Metrics::default(),
             audit,
+            recorder: recorder.clone(),
         });
+        if let Some(recorder) = recorder {
+            tokio::spawn(Arc::clone(&hub).record_frames(recorder, outputs.clone()));
+        }
         tokio::spawn(Arc::clone(&hub).follow_events(events));
         tokio::spawn(Arc::clone(&hub).publish_telemetry());
         tokio::spawn(Arc::clone(&hub).publish_predictions(outputs));
@@ -290,10 +301,107 @@ impl Hub {
         *self.snapshots.borrow()
     }
 
-    /// Stops the loop and joins its threads; the arm holds.
+    /// Stops the loop and joins its threads; the arm holds. The episode being recorded is
+    /// committed.
     pub fn shutdown(&self) {
         if let Some(runtime) = lock(&self.runtime).take() {
             runtime.shutdown();
+        }
+        if let Some(recorder) = &self.recorder {
+            let number = self.snapshot().rollout_number;
+            recorder.shutdown(self.episode_notes(number));
+        }
+    }
+
+    pub fn recorder(&self) -> Option<&Arc<Recorder>> {
+        self.recorder.as_ref()
+    }
+
+    /// What the registry knows of roll-out `number`, for its episode's notes.
+    fn episode_notes(&self, number: u64) -> EpisodeNotes {
+        let registry = lock(&self.registry);
+        let Some(record) = registry.by_number(number) else {
+            return EpisodeNotes::default();
+        };
+        EpisodeNotes {
+            rollout_id: Some(record.status.id.clone()),
+            policy: Some(record.status.policy.clone()),
+            started_at_ms: record.status.approved_at_ms,
+            ended_at_ms: record.status.ended_at_ms,
+            end_state: record
+                .status
+                .state
+                .is_terminal()
+                .then(|| format!("{:?}", record.status.state).to_lowercase()),
+            end_reason: record.status.end_reason.clone(),
+            events: record
+                .events
+                .iter()
+                .filter_map(|e| serde_json::to_value(e).ok())
+                .collect(),
+            ..EpisodeNotes::default()
+        }
+    }
+
+    /// Hands every encoded frame of an approved roll-out to the recorder, from its first
+    /// approval (running or held) until it ends.
+    async fn record_frames(
+        self: Arc<Self>,
+        recorder: Arc<Recorder>,
+        outputs: watch::Receiver<Option<PolicyOutput>>,
+    ) {
+        let mut frames = self.frames.subscribe();
+        let mut recording: Option<u64> = None;
+        let mut events_seen = 0u64;
+        while frames.changed().await.is_ok() {
+            let Some(encoded) = frames.borrow_and_update().clone() else {
+                continue;
+            };
+            let snapshot = self.snapshot();
+            if let Some(number) = recording
+                && (number != snapshot.rollout_number || snapshot.rollout.is_terminal())
+            {
+                // The registry learns of the end from the event broadcast; give it a moment.
+                tokio::time::sleep(Duration::from_millis(50)).await;
+                recorder.end(self.episode_notes(number));
+                recording = None;
+            }
+            let active = matches!(snapshot.rollout, RolloutState::Running | RolloutState::Held);
+            if recording.is_none() && active {
+                let number = snapshot.rollout_number;
+                let index = recorder.begin(self.episode_notes(number));
+                let mut registry = lock(&self.registry);
+                if let Some(record) = registry.by_number_mut(number) {
+                    record.status.episode_index = index;
+                    events_seen = record.events.len() as u64 + record.events_dropped;
+                }
+                recording = Some(number);
+            }
+            let Some(number) = recording else {
+                continue;
+            };
+            let events_now = lock(&self.registry)
+                .by_number(number)
+                .map_or(events_seen, |r| r.events.len() as u64 + r.events_dropped);
+            let output = *outputs.borrow();
+            let output = output.filter(|o| o.ok);
+            let status = &snapshot.status;
+            recorder.frame(RecordedFrame {
+                stereo: encoded.bytes.clone(),
+                tip_camera_m: status.tip_camera_m,
+                gripper_closed: status.gripper_closed,
+                policy_action: output.map_or([0.0; 4], |o| {
+                    let d = o.delta_camera_m.map(|v| v as f32);
+                    [d[0], d[1], d[2], f32::from(u8::from(o.close))]
+                }),
+                chunk: output.map_or_else(Vec::new, |o| o.chunk.deltas().to_vec()),
+                gripper_prob: output.map_or(0.0, |o| o.gripper_prob),
+                gripper_close: output.is_some_and(|o| o.close),
+                phase_probs: output.and_then(|o| o.phase_probs).unwrap_or_default(),
+                rollout_state: snapshot.rollout as u8,
+                events: u32::try_from(events_now.saturating_sub(events_seen)).unwrap_or(u32::MAX),
+            });
+            events_seen = events_now;
         }
     }
 
@@ -789,6 +897,7 @@ impl Hub {
                 late_max_us: snapshot.jitter.max_us,
                 frame_age_ms,
             }),
+            recording: self.recorder.as_ref().map(|r| r.status()),
         }
     }
 

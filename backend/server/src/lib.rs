@@ -13,6 +13,7 @@ pub mod audit;
 pub mod auth;
 pub mod generate;
 pub mod hub;
+pub mod recording;
 pub mod rollouts;
 pub mod serve;
 pub mod tls;

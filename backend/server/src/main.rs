@@ -41,7 +41,7 @@ enum LogFormat {
 enum Command {
     /// Serve the OR console, the REST API and the WebSockets, with the live loop on the phantom
     /// (--sim) or a UR5e (--robot).
-    Serve(commands::serve::ServeArgs),
+    Serve(Box<commands::serve::ServeArgs>),
     /// Read the audit log.
     Audit {
         /// The server's data directory (its audit.sqlite), or the log file itself.

@@ -84,6 +84,10 @@ impl Registry {
         self.records.iter().find(|r| r.status.id == id)
     }
 
+    pub fn by_number(&self, number: u64) -> Option<&RolloutRecord> {
+        self.records.iter().rev().find(|r| r.number == number)
+    }
+
     pub fn by_number_mut(&mut self, number: u64) -> Option<&mut RolloutRecord> {
         self.records.iter_mut().rev().find(|r| r.number == number)
     }

@@ -43,6 +43,8 @@ pub enum ServeError {
     Tls(#[from] crate::tls::TlsError),
     #[error("cannot create the data directory {path}: {source}")]
     DataDir { path: PathBuf, source: io::Error },
+    #[error(transparent)]
+    Recording(#[from] crate::recording::RecordError),
 }
 
 /// What `surgmoe serve` was asked to do.
@@ -59,6 +61,12 @@ pub struct ServeOptions {
     pub models_dir: Option<PathBuf>,
     /// Serve HTTPS and WSS with this certificate; plain HTTP without.
     pub tls: Option<crate::tls::TlsFiles>,
+    /// Where roll-outs are recorded (a LeRobot v3.0 dataset); `None`: not recorded.
+    pub record_dir: Option<PathBuf>,
+    /// Size at which the recording's data files are split, MB.
+    pub record_file_mb: u64,
+    /// Further datasets the episodes API serves.
+    pub datasets: Vec<PathBuf>,
 }
 
 /// The live loop a server runs: the started runtime and what it is.
@@ -165,9 +173,39 @@ impl Server {
                 ))
             ),
         );
-        let hub = live.map(|live| crate::hub::Hub::start(live.runtime, live.setup, trail.clone()));
+        let recorder = match (&options.record_dir, &live) {
+            (Some(dir), Some(live)) => {
+                let (recorder, recovered) = crate::recording::Recorder::open(
+                    dir,
+                    options.record_file_mb,
+                    live.runtime.requests(),
+                )?;
+                for episode in recovered {
+                    trail.note(
+                        crate::audit::AuditKind::Server,
+                        "episode_recovered",
+                        None,
+                        None,
+                        None,
+                        &format!(
+                            "episode {} ({} frames) committed from what a crash left staged",
+                            episode.episode_index, episode.frames
+                        ),
+                    );
+                }
+                Some(std::sync::Arc::new(recorder))
+            }
+            _ => None,
+        };
+        let hub = live
+            .map(|live| crate::hub::Hub::start(live.runtime, live.setup, trail.clone(), recorder));
+        let mut datasets = options.datasets.clone();
+        if let Some(dir) = &options.record_dir {
+            datasets.insert(0, dir.clone());
+        }
         let state = AppState::with_parts(&options.static_dir, config, trail, hub)
-            .with_models_dir(options.models_dir.clone());
+            .with_models_dir(options.models_dir.clone())
+            .with_datasets(datasets);
         Ok(Server {
             listener,
             tls,
@@ -274,6 +312,9 @@ mod tests {
                 data_dir: None,
                 models_dir: None,
                 tls: None,
+                record_dir: None,
+                record_file_mb: 100,
+                datasets: Vec::new(),
             },
             None,
         )
@@ -288,6 +329,9 @@ mod tests {
                 data_dir: None,
                 models_dir: None,
                 tls: None,
+                record_dir: None,
+                record_file_mb: 100,
+                datasets: Vec::new(),
             },
             None,
         )
@@ -304,6 +348,9 @@ mod tests {
                 data_dir: None,
                 models_dir: None,
                 tls: None,
+                record_dir: None,
+                record_file_mb: 100,
+                datasets: Vec::new(),
             },
             None,
         )

@@ -238,6 +238,9 @@ mod tests {
                 data_dir: None,
                 models_dir: None,
                 tls: Some(files.clone()),
+                record_dir: None,
+                record_file_mb: 100,
+                datasets: Vec::new(),
             },
             Some(live),
         )

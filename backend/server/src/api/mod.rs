@@ -18,6 +18,7 @@ use utoipa_axum::routes;
 
 use crate::app::{AppState, Caller};
 
+pub mod episodes;
 pub mod metrics;
 pub mod models;
 pub mod rollouts;
@@ -38,7 +39,8 @@ pub const BEARER: &str = "bearer";
     modifiers(&BearerAuth),
     tags(
         (name = "server", description = "health and identity"),
-        (name = "rollouts", description = "create, approve, stop, abort and read roll-outs")
+        (name = "rollouts", description = "create, approve, stop, abort and read roll-outs"),
+        (name = "episodes", description = "recorded roll-outs and datasets: metadata, frames, series, download")
     )
 )]
 struct ApiDoc;
@@ -69,6 +71,7 @@ pub(crate) fn router() -> (axum::Router<Arc<AppState>>, utoipa::openapi::OpenApi
         .routes(routes!(whoami))
         .merge(rollouts::router())
         .merge(models::router())
+        .merge(episodes::router())
         .split_for_parts();
     // Served under /api: the document says so, so a client can use the paths as they are.
     document.servers = Some(vec![utoipa::openapi::Server::new("/api")]);
@@ -116,8 +119,12 @@ mod tests {
                 } else {
                     "get"
                 };
-                let url = line.split_whitespace().find(|w| w.starts_with("http://"))?;
+                let url = line
+                    .split_whitespace()
+                    .map(|w| w.trim_start_matches(['\'', '"']))
+                    .find(|w| w.starts_with("http://"))?;
                 let path = url.split_once("/api").map(|(_, p)| p)?;
+                let path = path.split(['?', '\'', '"']).next()?;
                 Some((method.to_owned(), path.to_owned()))
             })
             .collect()
@@ -137,14 +144,18 @@ mod tests {
                     continue;
                 }
                 operations += 1;
-                let concrete = path.replace("{rollout_id}", "r-000001");
+                let concrete = path
+                    .replace("{rollout_id}", "r-000001")
+                    .replace("{dataset}", "recordings")
+                    .replace("{index}", "0")
+                    .replace("{frame}", "12");
                 assert!(
                     examples.iter().any(|(m, p)| m == method && *p == concrete),
                     "docs/api.md has no curl example of {method} /api{path}"
                 );
             }
         }
-        assert!(operations >= 9, "only {operations} operations");
+        assert!(operations >= 14, "only {operations} operations");
         assert!(examples.iter().any(|(_, p)| p == "/openapi.json"));
     }
 }

@@ -76,6 +76,16 @@ pub(crate) struct ServeArgs {
     /// The calibration directory (trocar.json, hand_eye.json; `surgmoe calibrate` writes them).
     #[arg(long)]
     pub(crate) calibration: Option<PathBuf>,
+    /// Record every roll-out as an episode of the LeRobot v3.0 dataset in this directory
+    /// (created, or appended to; an episode a crash left staged is committed at start).
+    #[arg(long)]
+    pub(crate) record_dir: Option<PathBuf>,
+    /// Size at which the recording's data files are split, MB [default: 100, as LeRobot].
+    #[arg(long)]
+    pub(crate) record_file_mb: Option<u64>,
+    /// A dataset the review API serves besides the recording (repeatable).
+    #[arg(long = "dataset")]
+    pub(crate) datasets: Vec<PathBuf>,
 }
 
 /// The flags with the config's `[serve]` table under them and the defaults under both.
@@ -96,6 +106,9 @@ pub(crate) struct ServeSettingsResolved {
     pub(crate) camera: Option<String>,
     pub(crate) camera_right: Option<String>,
     pub(crate) calibration: Option<PathBuf>,
+    pub(crate) record_dir: Option<PathBuf>,
+    pub(crate) record_file_mb: u64,
+    pub(crate) datasets: Vec<PathBuf>,
 }
 
 pub(crate) fn resolve_settings(
@@ -154,7 +167,18 @@ pub(crate) fn resolve_settings(
             .calibration
             .clone()
             .or_else(|| file.calibration.clone()),
+        record_dir: args.record_dir.clone().or_else(|| file.record_dir.clone()),
+        record_file_mb: args.record_file_mb.or(file.record_file_mb).unwrap_or(100),
+        datasets: if args.datasets.is_empty() {
+            file.datasets.clone().unwrap_or_default()
+        } else {
+            args.datasets.clone()
+        },
     };
+    anyhow::ensure!(
+        resolved.record_file_mb >= 1,
+        "--record-file-mb must be at least 1"
+    );
     anyhow::ensure!(
         !(resolved.sim && resolved.robot.is_some()),
         "--sim and --robot exclude each other (check the config's [serve] table too)"
@@ -190,6 +214,9 @@ pub(crate) fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         data_dir: settings.data_dir.clone(),
         models_dir: Some(settings.models_dir.clone()),
         tls: settings.tls.clone(),
+        record_dir: settings.record_dir.clone(),
+        record_file_mb: settings.record_file_mb,
+        datasets: settings.datasets.clone(),
     };
     tokio.block_on(async move {
         let described = live

@@ -1,0 +1,491 @@
+//! `/api/episodes`: the recorded roll-outs (`--record-dir`) and the datasets the server was
+//! given (`--dataset`), for the review page and for other tools: list, one episode's metadata,
+//! one frame as JPEG or PNG, the per-frame series as JSON, and the episode as a parquet file.
+//!
+//! Datasets are opened on first use and reopened when their `meta/info.json` changes (the
+//! recorder commits an episode); everything that reads files runs on the blocking pool.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::SystemTime;
+
+use axum::Json;
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{Path as UrlPath, Query, State};
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::Deserialize;
+use surgmoe_models::dataset::{Dataset, INFO_FILE};
+use surgmoe_shared::message::{ErrorCode, SupervisorEventNotice};
+use surgmoe_shared::rest::{
+    ApiError, EpisodeDetail, EpisodeList, EpisodeOutcome, EpisodeSeries, EpisodeSummary,
+};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use crate::app::{ApiFailure, AppState, Caller};
+use crate::recording::{EpisodeNotes, POLICY_GRIPPER, POLICY_PHASE_PROBS, SUPERVISOR, notes_path};
+
+pub(crate) fn router() -> OpenApiRouter<Arc<AppState>> {
+    OpenApiRouter::new()
+        .routes(routes!(list))
+        .routes(routes!(detail))
+        .routes(routes!(frame))
+        .routes(routes!(series))
+        .routes(routes!(download))
+}
+
+/// A dataset as opened, and the `info.json` time it was opened at.
+type Opened = (Option<SystemTime>, Arc<Dataset>);
+
+/// The datasets the API serves, by name, and the ones it has opened.
+#[derive(Debug, Default)]
+pub struct Catalog {
+    dirs: Vec<(String, PathBuf)>,
+    open: Mutex<BTreeMap<String, Opened>>,
+}
+
+fn changed_at(dir: &Path) -> Option<SystemTime> {
+    std::fs::metadata(dir.join(INFO_FILE))
+        .and_then(|m| m.modified())
+        .ok()
+}
+
+fn not_found(message: &str) -> ApiFailure {
+    ApiFailure::new(StatusCode::NOT_FOUND, ErrorCode::NotFound, message)
+}
+
+fn internal(message: &str) -> ApiFailure {
+    ApiFailure::new(
+        StatusCode::INTERNAL_SERVER_ERROR,
+        ErrorCode::Internal,
+        message,
+    )
+}
+
+impl Catalog {
+    /// Names are the directories' names (`-2`, `-3`… when two are alike).
+    pub fn new(dirs: Vec<PathBuf>) -> Catalog {
+        let mut named: Vec<(String, PathBuf)> = Vec::new();
+        for dir in dirs {
+            let base = dir.file_name().map_or_else(
+                || "dataset".to_owned(),
+                |n| n.to_string_lossy().into_owned(),
+            );
+            let mut name = base.clone();
+            let mut n = 2;
+            while named.iter().any(|(taken, _)| *taken == name) {
+                name = format!("{base}-{n}");
+                n += 1;
+            }
+            named.push((name, dir));
+        }
+        Catalog {
+            dirs: named,
+            open: Mutex::new(BTreeMap::new()),
+        }
+    }
+
+    fn dir_of(&self, name: &str) -> Option<&Path> {
+        self.dirs
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, d)| d.as_path())
+    }
+
+    /// The dataset, opened (or reopened after a change). `Ok(None)`: it holds no episode yet.
+    fn dataset(&self, name: &str) -> Result<Option<Arc<Dataset>>, ApiFailure> {
+        let dir = self
+            .dir_of(name)
+            .ok_or_else(|| not_found(&format!("no dataset {name:?}")))?;
+        let stamp = changed_at(dir);
+        if stamp.is_none() {
+            return Ok(None);
+        }
+        let mut open = self
+            .open
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some((seen, dataset)) = open.get(name)
+            && *seen == stamp
+        {
+            return Ok(Some(dataset.clone()));
+        }
+        let dataset =
+            Arc::new(Dataset::open(dir).map_err(|e| internal(&format!("dataset {name:?}: {e}")))?);
+        open.insert(name.to_owned(), (stamp, dataset.clone()));
+        Ok(Some(dataset))
+    }
+
+    fn episode(&self, name: &str, index: u64) -> Result<(Arc<Dataset>, usize), ApiFailure> {
+        let dataset = self
+            .dataset(name)?
+            .ok_or_else(|| not_found(&format!("dataset {name:?} holds no episode yet")))?;
+        let index = usize::try_from(index)
+            .ok()
+            .filter(|i| *i < dataset.episodes.len())
+            .ok_or_else(|| {
+                not_found(&format!(
+                    "dataset {name:?} has {} episodes; there is no episode {index}",
+                    dataset.episodes.len()
+                ))
+            })?;
+        Ok((dataset, index))
+    }
+
+    fn summaries(&self) -> Result<Vec<EpisodeSummary>, ApiFailure> {
+        let mut out = Vec::new();
+        for (name, dir) in &self.dirs {
+            let Some(dataset) = self.dataset(name)? else {
+                continue;
+            };
+            for index in 0..dataset.episodes.len() {
+                out.push(summary(name, dir, &dataset, index).0);
+            }
+        }
+        Ok(out)
+    }
+}
+
+fn read_notes(dir: &Path, index: usize) -> Option<EpisodeNotes> {
+    let bytes = std::fs::read(notes_path(dir, index as u64)).ok()?;
+    serde_json::from_slice(&bytes).ok()
+}
+
+fn summary(
+    name: &str,
+    dir: &Path,
+    dataset: &Dataset,
+    index: usize,
+) -> (EpisodeSummary, Option<EpisodeNotes>) {
+    let (from, to) = dataset.episodes[index];
+    let fps = f64::from(dataset.info.fps.max(1));
+    let notes = read_notes(dir, index);
+    let outcome = match &notes {
+        None => EpisodeOutcome::Demonstration,
+        Some(n) if n.recovered || n.end_state.is_none() => EpisodeOutcome::Interrupted,
+        Some(n) => match n.end_state.as_deref() {
+            Some("aborted") => EpisodeOutcome::Aborted,
+            Some("faulted") => EpisodeOutcome::Faulted,
+            _ => EpisodeOutcome::Completed,
+        },
+    };
+    let summary = EpisodeSummary {
+        id: format!("{name}/{index}"),
+        dataset: name.to_owned(),
+        index: index as u64,
+        frames: (to - from) as u64,
+        fps,
+        duration_s: (to - from) as f64 / fps,
+        rollout_id: notes.as_ref().and_then(|n| n.rollout_id.clone()),
+        policy: notes.as_ref().and_then(|n| n.policy.clone()),
+        started_at_ms: notes.as_ref().and_then(|n| n.started_at_ms),
+        outcome,
+        has_predictions: dataset.info.features.contains_key(POLICY_PHASE_PROBS),
+    };
+    (summary, notes)
+}
+
+/// A path segment that must be a whole number.
+fn number(text: &str, what: &str) -> Result<u64, ApiFailure> {
+    text.parse().map_err(|_| {
+        ApiFailure::new(
+            StatusCode::BAD_REQUEST,
+            ErrorCode::InvalidRequest,
+            &format!("the {what} must be a whole number, not {text:?}"),
+        )
+    })
+}
+
+async fn blocking<T: Send + 'static>(
+    work: impl FnOnce() -> Result<T, ApiFailure> + Send + 'static,
+) -> Result<T, ApiFailure> {
+    tokio::task::spawn_blocking(work)
+        .await
+        .map_err(|e| internal(&format!("the reader failed: {e}")))?
+}
+
+/// Every episode of every dataset the server serves, the recording first.
+#[utoipa::path(get, path = "/episodes", tag = "episodes", security(("bearer" = [])),
+    responses(
+        (status = 200, description = "the episodes", body = EpisodeList),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 500, description = "a dataset cannot be read", body = ApiError),
+    ))]
+async fn list(
+    State(state): State<Arc<AppState>>,
+    _caller: Caller,
+) -> Result<Json<EpisodeList>, ApiFailure> {
+    let episodes = blocking(move || state.episodes().summaries()).await?;
+    Ok(Json(EpisodeList { episodes }))
+}
+
+/// One episode: its summary, image size and format, features and the supervisor's events.
+#[utoipa::path(get, path = "/episodes/{dataset}/{index}", tag = "episodes",
+    security(("bearer" = [])),
+    params(("dataset" = String, Path, description = "the dataset's name"),
+           ("index" = u64, Path, description = "the episode's index in it")),
+    responses(
+        (status = 200, description = "the episode", body = EpisodeDetail),
+        (status = 400, description = "a malformed index", body = ApiError),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 404, description = "no such dataset or episode", body = ApiError),
+        (status = 500, description = "the dataset cannot be read", body = ApiError),
+    ))]
+async fn detail(
+    State(state): State<Arc<AppState>>,
+    _caller: Caller,
+    UrlPath((name, index)): UrlPath<(String, String)>,
+) -> Result<Json<EpisodeDetail>, ApiFailure> {
+    let index = number(&index, "episode index")?;
+    blocking(move || {
+        let catalog = state.episodes();
+        let (dataset, index) = catalog.episode(&name, index)?;
+        let dir = catalog
+            .dir_of(&name)
+            .ok_or_else(|| not_found(&format!("no dataset {name:?}")))?;
+        let (summary, notes) = summary(&name, dir, &dataset, index);
+        let (height, width) = dataset.image_size().unwrap_or((0, 0));
+        let first = dataset.episodes[index].0;
+        let (left, _) = dataset
+            .image_bytes(first)
+            .map_err(|e| internal(&e.to_string()))?;
+        let notes = notes.unwrap_or_default();
+        Ok(Json(EpisodeDetail {
+            summary,
+            width: width as u32,
+            height: height as u32,
+            image_format: image_format(&left).to_owned(),
+            features: dataset.info.features.keys().cloned().collect(),
+            end_reason: notes.end_reason,
+            events: notes
+                .events
+                .into_iter()
+                .filter_map(|e| serde_json::from_value::<SupervisorEventNotice>(e).ok())
+                .collect(),
+            frames_dropped: notes.frames_dropped,
+        }))
+    })
+    .await
+}
+
+fn image_format(bytes: &[u8]) -> &'static str {
+    if bytes.starts_with(&[0xFF, 0xD8]) {
+        "jpeg"
+    } else {
+        "png"
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+enum Eye {
+    Left,
+    Right,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+enum ImageKind {
+    Jpeg,
+    Png,
+}
+
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+struct FrameQuery {
+    /// `left` (default) or `right`.
+    eye: Option<Eye>,
+    /// `jpeg` or `png`; default: as stored.
+    format: Option<ImageKind>,
+}
+
+/// One eye of one frame, as JPEG or PNG.
+#[utoipa::path(get, path = "/episodes/{dataset}/{index}/frames/{frame}", tag = "episodes",
+    security(("bearer" = [])),
+    params(("dataset" = String, Path, description = "the dataset's name"),
+           ("index" = u64, Path, description = "the episode's index in it"),
+           ("frame" = u64, Path, description = "the frame's index in the episode"),
+           FrameQuery),
+    responses(
+        (status = 200, description = "the image",
+            content((Vec<u8> = "image/jpeg"), (Vec<u8> = "image/png"))),
+        (status = 400, description = "a bad eye or format", body = ApiError),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 404, description = "no such dataset, episode or frame", body = ApiError),
+        (status = 500, description = "the dataset cannot be read", body = ApiError),
+    ))]
+async fn frame(
+    State(state): State<Arc<AppState>>,
+    _caller: Caller,
+    UrlPath((name, index, frame)): UrlPath<(String, String, String)>,
+    query: Result<Query<FrameQuery>, QueryRejection>,
+) -> Result<Response, ApiFailure> {
+    let bad = |message: &str| {
+        ApiFailure::new(StatusCode::BAD_REQUEST, ErrorCode::InvalidRequest, message)
+    };
+    let index = number(&index, "episode index")?;
+    let frame = number(&frame, "frame index")?;
+    let Query(query) = query.map_err(|e| {
+        bad(&format!(
+            "{} (eye: left or right; format: jpeg or png)",
+            e.body_text()
+        ))
+    })?;
+    let right = query.eye == Some(Eye::Right);
+    let wanted = query.format.map(|f| match f {
+        ImageKind::Jpeg => "jpeg",
+        ImageKind::Png => "png",
+    });
+    let (bytes, format) = blocking(move || {
+        let (dataset, index) = state.episodes().episode(&name, index)?;
+        let (from, to) = dataset.episodes[index];
+        let at = usize::try_from(frame)
+            .ok()
+            .filter(|f| *f < to - from)
+            .ok_or_else(|| {
+                not_found(&format!(
+                    "episode {index} has {} frames; there is no frame {frame}",
+                    to - from
+                ))
+            })?;
+        let (left, right_bytes) = dataset
+            .image_bytes(from + at)
+            .map_err(|e| internal(&e.to_string()))?;
+        let stored = if right { right_bytes } else { left };
+        let have = image_format(&stored);
+        match wanted {
+            None => Ok((stored, have)),
+            Some(w) if w == have => Ok((stored, have)),
+            Some(w) => {
+                let image = image::load_from_memory(&stored)
+                    .map_err(|e| internal(&format!("frame {frame}: {e}")))?
+                    .to_rgb8();
+                let mut out = std::io::Cursor::new(Vec::new());
+                let (format, name) = if w == "png" {
+                    (image::ImageFormat::Png, "png")
+                } else {
+                    (image::ImageFormat::Jpeg, "jpeg")
+                };
+                image
+                    .write_to(&mut out, format)
+                    .map_err(|e| internal(&format!("frame {frame}: {e}")))?;
+                Ok((out.into_inner(), name))
+            }
+        }
+    })
+    .await?;
+    let content_type = if format == "jpeg" {
+        "image/jpeg"
+    } else {
+        "image/png"
+    };
+    Ok(([(header::CONTENT_TYPE, content_type)], bytes).into_response())
+}
+
+/// Per-frame tip, gripper, action, labelled phase and (recordings) the policy's predictions.
+#[utoipa::path(get, path = "/episodes/{dataset}/{index}/series", tag = "episodes",
+    security(("bearer" = [])),
+    params(("dataset" = String, Path, description = "the dataset's name"),
+           ("index" = u64, Path, description = "the episode's index in it")),
+    responses(
+        (status = 200, description = "the series", body = EpisodeSeries),
+        (status = 400, description = "a malformed index", body = ApiError),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 404, description = "no such dataset or episode", body = ApiError),
+        (status = 500, description = "the dataset cannot be read", body = ApiError),
+    ))]
+async fn series(
+    State(state): State<Arc<AppState>>,
+    _caller: Caller,
+    UrlPath((name, index)): UrlPath<(String, String)>,
+) -> Result<Json<EpisodeSeries>, ApiFailure> {
+    let index = number(&index, "episode index")?;
+    blocking(move || {
+        let (dataset, index) = state.episodes().episode(&name, index)?;
+        let (from, to) = dataset.episodes[index];
+        let fps = f64::from(dataset.info.fps.max(1));
+        let extra = |feature: &str| {
+            dataset
+                .extra(index, feature)
+                .map_err(|e| internal(&e.to_string()))
+        };
+        let phase_probs = extra(POLICY_PHASE_PROBS)?.map(|rows| {
+            rows.iter()
+                .map(|r| std::array::from_fn(|i| r.get(i).copied().unwrap_or(0.0)))
+                .collect()
+        });
+        let gripper = extra(POLICY_GRIPPER)?.map(|rows| {
+            rows.iter()
+                .map(|r| r.first().copied().unwrap_or(0.0))
+                .collect()
+        });
+        let events = extra(SUPERVISOR)?.map(|rows| {
+            rows.iter()
+                .map(|r| r.get(1).copied().unwrap_or(0.0).max(0.0) as u32)
+                .collect()
+        });
+        Ok(Json(EpisodeSeries {
+            fps,
+            timestamp_s: (0..to - from).map(|t| (t as f64 / fps) as f32).collect(),
+            tip_m: dataset.states[from..to]
+                .iter()
+                .map(|s| [s[0], s[1], s[2]])
+                .collect(),
+            gripper_closed: dataset.states[from..to]
+                .iter()
+                .map(|s| s[3] > 0.5)
+                .collect(),
+            action: dataset.actions[from..to].to_vec(),
+            phase: dataset.phases[from..to].to_vec(),
+            predicted_phase_probs: phase_probs,
+            predicted_gripper_prob: gripper,
+            supervisor_events: events,
+        }))
+    })
+    .await
+}
+
+/// The episode's rows, every column, as one parquet file (the data file's schema).
+#[utoipa::path(get, path = "/episodes/{dataset}/{index}/download", tag = "episodes",
+    security(("bearer" = [])),
+    params(("dataset" = String, Path, description = "the dataset's name"),
+           ("index" = u64, Path, description = "the episode's index in it")),
+    responses(
+        (status = 200, description = "the episode", content_type = "application/vnd.apache.parquet"),
+        (status = 400, description = "a malformed index", body = ApiError),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 404, description = "no such dataset or episode", body = ApiError),
+        (status = 500, description = "the dataset cannot be read", body = ApiError),
+    ))]
+async fn download(
+    State(state): State<Arc<AppState>>,
+    _caller: Caller,
+    UrlPath((name, index)): UrlPath<(String, String)>,
+) -> Result<Response, ApiFailure> {
+    let index = number(&index, "episode index")?;
+    let (bytes, file_name) = blocking(move || {
+        let (dataset, index) = state.episodes().episode(&name, index)?;
+        let bytes = dataset
+            .write_episode(index, Vec::new())
+            .map_err(|e| internal(&e.to_string()))?;
+        Ok((bytes, format!("{name}-episode-{index:06}.parquet")))
+    })
+    .await?;
+    Ok((
+        [
+            (
+                header::CONTENT_TYPE,
+                "application/vnd.apache.parquet".to_owned(),
+            ),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"{file_name}\""),
+            ),
+        ],
+        bytes,
+    )
+        .into_response())
+}
