@@ -779,5 +779,81 @@ async fn roll_outs_are_recorded_and_a_killed_server_loses_at_most_the_last_batch
         codes.iter().any(|(_, code)| code == "episode_recovered"),
         "{codes:?}"
     );
+
+    // A recording is training data as it is.
+    let trained = users.data_dir().join("trained");
+    let output = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
+        .args(["train", "--preset", "tiny", "--steps", "2", "--batch", "2"])
+        .args(["--validate-every", "2", "--checkpoint-every", "2", "--dataset"])
+        .arg(&record)
+        .arg("--out")
+        .arg(&trained)
+        .output()?;
+    ensure!(
+        output.status.success(),
+        "train on the recording: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    Ok(())
+}
+
+#[tokio::test]
+async fn a_stalled_viewer_drops_frames_and_slows_neither_the_loop_nor_other_viewers()
+-> anyhow::Result<()> {
+    let users = TestUsers::create()?;
+    let server = SurgmoeServer::start_sim(&users, &[]).await?;
+    // A viewer that never reads, behind a 4 KiB receive window: its socket stalls at once.
+    let addr: std::net::SocketAddr = server
+        .url
+        .trim_start_matches("http://")
+        .trim_end_matches('/')
+        .parse()?;
+    let socket = tokio::net::TcpSocket::new_v4()?;
+    socket.set_recv_buffer_size(4096)?;
+    let stream = socket.connect(addr).await?;
+    let mut request = server.ws_url("ws/stream").into_client_request()?;
+    request.headers_mut().insert(
+        "authorization",
+        HeaderValue::from_str(&format!("Bearer {}", users.viewer))?,
+    );
+    let (stalled, _) = tokio_tungstenite::client_async(request, stream).await?;
+
+    let mut healthy = Watcher::open(&server, &users.viewer).await?;
+    let first = healthy.telemetry_until("telemetry", |_| true).await?;
+    let (frames_before, started) = (healthy.frames, Instant::now());
+    let span = Duration::from_secs(8);
+    let seen = healthy.telemetry_for(span).await?;
+    let elapsed = started.elapsed().as_secs_f64();
+    let fps = (healthy.frames - frames_before) as f64 / elapsed;
+    // 30 fps nominal; the bound is loose for a loaded 2-core CI machine.
+    assert!(fps >= 15.0, "the healthy viewer got {fps:.1} frames/s");
+    let cycles = |t: &Value| t["timing"]["cycles"].as_u64().unwrap_or(0);
+    let last = seen.last().context("telemetry during the stall")?;
+    let rate = (cycles(last) - cycles(&first)) as f64 / elapsed;
+    // The phantom's servo period is its frame period.
+    assert!(rate > 20.0, "the servo loop ran {rate:.0} cycles/s (30 nominal)");
+
+    let metrics = reqwest::Client::new()
+        .get(server.at("metrics"))
+        .bearer_auth(&users.viewer)
+        .send()
+        .await?
+        .text()
+        .await?;
+    let per_client = |name: &str| -> Vec<u64> {
+        metrics
+            .lines()
+            .filter(|l| l.starts_with(name) && l.contains("role=\"viewer\""))
+            .filter_map(|l| l.rsplit(' ').next()?.parse().ok())
+            .collect()
+    };
+    let behind = per_client("surgmoe_stream_client_frames_behind");
+    let sent = per_client("surgmoe_stream_client_frames_sent_total");
+    assert_eq!(behind.len(), 2, "{metrics}");
+    assert!(
+        behind.iter().any(|b| *b > 100) && sent.iter().any(|s| *s > 100),
+        "one viewer stalled far behind while the other kept up: behind {behind:?}, sent {sent:?}"
+    );
+    drop(stalled);
     Ok(())
 }

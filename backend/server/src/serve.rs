@@ -5,6 +5,7 @@ use std::io;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
+use axum::serve::ListenerExt as _;
 use tokio::net::TcpListener;
 
 use crate::app::{AppState, router};
@@ -45,6 +46,22 @@ pub enum ServeError {
     DataDir { path: PathBuf, source: io::Error },
     #[error(transparent)]
     Recording(#[from] crate::recording::RecordError),
+}
+
+/// The kernel's send buffer per connection. Linux grows it to megabytes for a reader that
+/// stalls, which would hold seconds of video before the hub's newest-frame-wins could drop any;
+/// bounded, a slow viewer falls behind in frames the hub skips, not in stale frames queued.
+pub const SEND_BUFFER_BYTES: usize = 256 * 1024;
+
+/// Socket options of an accepted connection: no Nagle delay (deadman heartbeats and their
+/// answers are small) and a bounded send buffer.
+pub fn tune_connection(tcp: &tokio::net::TcpStream) {
+    if let Err(error) = tcp.set_nodelay(true) {
+        tracing::debug!(%error, "cannot set TCP_NODELAY");
+    }
+    if let Err(error) = socket2::SockRef::from(tcp).set_send_buffer_size(SEND_BUFFER_BYTES) {
+        tracing::debug!(%error, "cannot bound the send buffer");
+    }
 }
 
 /// What `surgmoe serve` was asked to do.
@@ -244,7 +261,7 @@ impl Server {
                     .await
                     .map_err(ServeError::Run)
             }
-            None => axum::serve(listener, router(state))
+            None => axum::serve(listener.tap_io(|tcp| tune_connection(tcp)), router(state))
                 .with_graceful_shutdown(shutdown)
                 .await
                 .map_err(ServeError::Run),

@@ -113,6 +113,7 @@ impl TlsListener {
                         continue;
                     }
                 };
+                crate::serve::tune_connection(&tcp);
                 let (acceptor, tx) = (acceptor.clone(), tx.clone());
                 tokio::spawn(async move {
                     match tokio::time::timeout(HANDSHAKE_TIMEOUT, acceptor.accept(tcp)).await {
