@@ -163,6 +163,27 @@ fn render_live(out: &mut String, hub: &crate::hub::Hub) {
             "surgmoe_supervisor_events_total{{cause=\"{cause}\"}} {count}"
         );
     }
+    if let Some(recorder) = hub.recorder() {
+        let status = recorder.status();
+        counter(
+            out,
+            "surgmoe_recording_episodes_total",
+            "episodes committed to the recording",
+            status.episodes,
+        );
+        counter(
+            out,
+            "surgmoe_recording_frames_dropped_total",
+            "frames the recorder could not keep up with",
+            status.frames_dropped,
+        );
+        gauge(
+            out,
+            "surgmoe_recording_write_failed",
+            "1 after a recording write failed (the roll-out was faulted)",
+            &[(String::new(), f64::from(u8::from(status.error.is_some())))],
+        );
+    }
     render_clients(out, &hub.metrics);
 }
 

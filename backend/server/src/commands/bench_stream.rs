@@ -100,6 +100,9 @@ async fn run(
         .arg(&config_path)
         .arg("--static-dir")
         .arg(static_dir)
+        // Recorded, as every roll-out of the product is.
+        .arg("--record-dir")
+        .arg(dir.path().join("recordings"))
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .kill_on_drop(true)
@@ -281,6 +284,8 @@ async fn run(
             "servo_cycles": delta("surgmoe_servo_cycles_total"),
             "servo_deadline_misses": delta("surgmoe_servo_deadline_misses_total"),
             "servo_lateness_max_s": metric(&metrics_after, "surgmoe_servo_lateness_max_seconds"),
+            "recorded_episodes": metric(&metrics_after, "surgmoe_recording_episodes_total"),
+            "recorder_frames_dropped": metric(&metrics_after, "surgmoe_recording_frames_dropped_total"),
             "server_cpu_core_share": cpu / wall,
             "server_cpu_machine_share": cpu / wall / cores as f64,
             "cores": cores,

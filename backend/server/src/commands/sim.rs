@@ -170,6 +170,19 @@ pub fn bench(resolution: &str, frames: usize) -> anyhow::Result<()> {
         1e3 / stereo_rate,
         renderer.adapter_name()
     );
+    // A new roll-out builds its world on the servo thread: how long that takes, worst case.
+    let mut build_ms: Vec<f64> = (0..50)
+        .map(|trial| {
+            let started = Instant::now();
+            World::new(EpisodeSpec::evaluation(Condition::Id, trial, 1))
+                .map(|_| started.elapsed().as_secs_f64() * 1e3)
+        })
+        .collect::<Result<_, _>>()?;
+    build_ms.sort_by(f64::total_cmp);
+    println!(
+        "a new episode's world: median {:.2} ms, max {:.2} ms (50 trials)",
+        build_ms[25], build_ms[49]
+    );
     Ok(())
 }
 
