@@ -1,14 +1,17 @@
-//! The console's root component: header with connection indicator and server version.
+//! The console's root: the header (connection indicator, server version, who is signed in, page
+//! links), the token prompt, and the page for the path (`/`, `/supervise`, `/review`).
 
 use std::cell::Cell;
 use std::rc::Rc;
 use std::time::Duration;
 
-use gloo_net::http::Request;
 use leptos::prelude::*;
 use leptos::task::spawn_local;
 use surgmoe_shared::PROTOCOL_VERSION;
-use surgmoe_shared::rest::HealthResponse;
+use surgmoe_shared::rest::{HealthResponse, WhoAmIResponse};
+
+use crate::api;
+use crate::live::{LiveView, Page};
 
 /// How often the console asks the server whether it is alive.
 const HEALTH_POLL: Duration = Duration::from_secs(2);
@@ -38,20 +41,6 @@ impl Connection {
     }
 }
 
-async fn fetch_health() -> Result<HealthResponse, String> {
-    let response = Request::get("/api/health")
-        .send()
-        .await
-        .map_err(|e| format!("server unreachable: {e}"))?;
-    if !response.ok() {
-        return Err(format!("server answered {}", response.status()));
-    }
-    response
-        .json::<HealthResponse>()
-        .await
-        .map_err(|e| format!("unexpected health answer: {e}"))
-}
-
 #[component]
 pub fn App() -> impl IntoView {
     let (connection, set_connection) = signal(Connection::Connecting);
@@ -75,7 +64,7 @@ pub fn App() -> impl IntoView {
         in_flight_since.set(Some(now));
         let in_flight_since = Rc::clone(&in_flight_since);
         spawn_local(async move {
-            let result = fetch_health().await;
+            let result = api::health().await;
             in_flight_since.set(None);
             match result {
                 Ok(health) => {
@@ -99,10 +88,61 @@ pub fn App() -> impl IntoView {
         _ => None,
     };
 
+    // Who is signed in: the stored token, checked against the server.
+    let (session, set_session) = signal(None::<(String, WhoAmIResponse)>);
+    let (sign_in_error, set_sign_in_error) = signal(None::<String>);
+    let check = move |token: String| {
+        spawn_local(async move {
+            match api::whoami(&token).await {
+                Ok(me) => {
+                    api::store_token(Some(&token));
+                    set_sign_in_error.set(None);
+                    set_session.set(Some((token, me)));
+                }
+                Err(reason) => {
+                    api::store_token(None);
+                    set_sign_in_error.set(Some(reason));
+                }
+            }
+        });
+    };
+    if let Some(token) = api::stored_token() {
+        check(token);
+    }
+    let token_input = NodeRef::<leptos::html::Input>::new();
+    let submit = move |event: leptos::ev::SubmitEvent| {
+        event.prevent_default();
+        if let Some(input) = token_input.get() {
+            check(input.value());
+        }
+    };
+    let sign_out = move |_| {
+        api::store_token(None);
+        set_session.set(None);
+    };
+    let path = web_sys::window()
+        .and_then(|w| w.location().pathname().ok())
+        .unwrap_or_else(|| "/".to_owned());
+    let page = match path.trim_end_matches('/') {
+        "/supervise" => "supervise",
+        "/review" => "review",
+        _ => "console",
+    };
+
     view! {
         <header class="topbar">
             <h1>"surgmoe"</h1>
-            <span class="subtitle">"OR console"</span>
+            <nav class="pages">
+                <a href="/" class:current=page == "console">"Console"</a>
+                <a href="/supervise" class:current=page == "supervise">"Supervise"</a>
+                <a href="/review" class:current=page == "review">"Review"</a>
+            </nav>
+            <span id="user" class="user">
+                {move || session.get().map(|(_, me)| view! {
+                    <span>{format!("{} · {:?}", me.user, me.role).to_lowercase()}</span>
+                    <button class="link" on:click=sign_out>"sign out"</button>
+                })}
+            </span>
             <span
                 id="connection"
                 class=move || format!("indicator {}", connection.get().label())
@@ -123,7 +163,22 @@ pub fn App() -> impl IntoView {
         </header>
         <main>
             {move || protocol_warning().map(|text| view! { <p class="warning" role="alert">{text}</p> })}
-            <p class="placeholder">"No roll-out. The live view appears here when one starts."</p>
+            {move || match session.get() {
+                None => view! {
+                    <form id="sign-in" class="sign-in" on:submit=submit>
+                        <label for="token-input">"Access token"</label>
+                        <input id="token-input" type="password" autocomplete="off" node_ref=token_input
+                            placeholder="smt_… (surgmoe users add prints it)"/>
+                        <button id="token-submit" class="big" type="submit">"Sign in"</button>
+                        {move || sign_in_error.get().map(|e| view! { <p class="notice" role="alert">{e}</p> })}
+                    </form>
+                }.into_any(),
+                Some((token, me)) => match page {
+                    "supervise" => view! { <LiveView page=Page::Supervise role=me.role token=token/> }.into_any(),
+                    "review" => view! { <crate::review::Review token=token/> }.into_any(),
+                    _ => view! { <LiveView page=Page::Operator role=me.role token=token/> }.into_any(),
+                },
+            }}
         </main>
     }
 }

@@ -1,7 +1,16 @@
-//! The surgmoe OR console. Browser-only: see `scripts/build-frontend`.
+//! The surgmoe OR console. Browser-only (see `scripts/build-frontend`), except the deadman's
+//! logic, which builds everywhere so its tests run natively.
+
+pub mod deadman;
 
 #[cfg(target_arch = "wasm32")]
+mod api;
+#[cfg(target_arch = "wasm32")]
 mod app;
+#[cfg(target_arch = "wasm32")]
+mod live;
+#[cfg(target_arch = "wasm32")]
+mod review;
 
 /// Entry point called by the wasm-bindgen glue when `static/index.html` loads the module.
 #[cfg(target_arch = "wasm32")]

@@ -16,6 +16,10 @@ pub struct HealthResponse {
     pub protocol_version: u32,
     /// Seconds since the server started.
     pub uptime_s: f64,
+    /// The stereo source its live loop runs on (what a new roll-out must ask for); absent when it
+    /// runs no rig.
+    #[serde(default)]
+    pub source: Option<StereoSourceKind>,
 }
 
 /// `GET /api/whoami`: who the bearer token belongs to.
@@ -286,6 +290,7 @@ mod tests {
             version: "0.1.0".to_owned(),
             protocol_version: 1,
             uptime_s: 3.25,
+            source: Some(StereoSourceKind::Sim),
         });
         round_trip(&StartRolloutRequest {
             source: StereoSourceKind::Sim,

@@ -65,3 +65,353 @@ async fn console_shows_the_server_version_and_loses_the_connection_when_the_serv
     browser.close().await?;
     outcome
 }
+
+mod live {
+    use std::time::{Duration, Instant};
+
+    use anyhow::{Context as _, ensure};
+    use fantoccini::actions::{InputSource as _, MOUSE_BUTTON_LEFT, MouseActions, PointerAction};
+    use fantoccini::{Client, Locator};
+    use futures_util::StreamExt as _;
+    use serde_json::Value;
+    use surgmoe_e2e::{ChromeDriver, SurgmoeServer, TestUsers, repo_root};
+    use tokio_tungstenite::tungstenite::Message;
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest as _;
+    use tokio_tungstenite::tungstenite::http::HeaderValue;
+
+    use super::UI_TIMEOUT;
+
+    /// The newest telemetry, read on a fresh `/ws/stream` connection.
+    async fn telemetry(server: &SurgmoeServer, token: &str) -> anyhow::Result<Value> {
+        let mut request = server.ws_url("ws/stream").into_client_request()?;
+        request.headers_mut().insert(
+            "authorization",
+            HeaderValue::from_str(&format!("Bearer {token}"))?,
+        );
+        let (mut ws, _) = tokio_tungstenite::connect_async(request).await?;
+        let deadline = Instant::now() + UI_TIMEOUT;
+        while Instant::now() < deadline {
+            if let Some(Ok(Message::Text(text))) = ws.next().await {
+                let value: Value = serde_json::from_str(text.as_str())?;
+                if value["type"] == "telemetry" {
+                    return Ok(value);
+                }
+            }
+        }
+        anyhow::bail!("no telemetry")
+    }
+
+    fn tip(telemetry: &Value) -> [f64; 3] {
+        std::array::from_fn(|i| {
+            telemetry["robot"]["tip_position_m"][i]
+                .as_f64()
+                .unwrap_or(0.0)
+        })
+    }
+
+    async fn sign_in(browser: &Client, url: &str, token: &str) -> anyhow::Result<()> {
+        browser.goto(url).await?;
+        let input = browser
+            .wait()
+            .at_most(UI_TIMEOUT)
+            .for_element(Locator::Css("#token-input"))
+            .await?;
+        input.send_keys(token).await?;
+        browser
+            .find(Locator::Css("#token-submit"))
+            .await?
+            .click()
+            .await?;
+        browser
+            .wait()
+            .at_most(UI_TIMEOUT)
+            .for_element(Locator::Css("#rollout-state"))
+            .await?;
+        Ok(())
+    }
+
+    /// Waits until the roll-out state the page shows is `text`.
+    async fn shows_state(browser: &Client, text: &str) -> anyhow::Result<()> {
+        let deadline = Instant::now() + UI_TIMEOUT;
+        loop {
+            let shown = browser
+                .find(Locator::Css("#rollout-state"))
+                .await?
+                .text()
+                .await?;
+            if shown.eq_ignore_ascii_case(text) {
+                return Ok(());
+            }
+            ensure!(
+                Instant::now() < deadline,
+                "the page shows {shown:?}, not {text:?}"
+            );
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    async fn screenshots(browser: &Client, page: &str) -> anyhow::Result<()> {
+        let dir = repo_root().join("target/e2e-screenshots");
+        std::fs::create_dir_all(&dir)?;
+        for (w, h) in [(1920, 1080), (1280, 800)] {
+            browser.set_window_size(w, h).await?;
+            tokio::time::sleep(Duration::from_millis(400)).await;
+            std::fs::write(
+                dir.join(format!("{page}-{w}x{h}.png")),
+                browser.screenshot().await?,
+            )?;
+        }
+        browser.set_window_size(1280, 800).await?;
+        Ok(())
+    }
+
+    async fn press(browser: &Client) -> anyhow::Result<()> {
+        let deadman = browser.find(Locator::Css("#deadman")).await?;
+        let actions = MouseActions::new("mouse".into())
+            .then(PointerAction::MoveToElement {
+                element: deadman,
+                duration: None,
+                x: 0.0,
+                y: 0.0,
+            })
+            .then(PointerAction::Down {
+                button: MOUSE_BUTTON_LEFT,
+            });
+        browser.perform_actions(actions).await?;
+        Ok(())
+    }
+
+    async fn release(browser: &Client) -> anyhow::Result<()> {
+        let actions = MouseActions::new("mouse".into()).then(PointerAction::Up {
+            button: MOUSE_BUTTON_LEFT,
+        });
+        browser.perform_actions(actions).await?;
+        Ok(())
+    }
+
+    #[tokio::test]
+    async fn the_operator_approves_holds_the_deadman_to_move_and_every_release_holds()
+    -> anyhow::Result<()> {
+        let users = TestUsers::create()?;
+        let server = SurgmoeServer::start_sim(&users, &[]).await?;
+        let driver = ChromeDriver::start().await?;
+        let profile = tempfile::tempdir()?;
+        let browser = driver.browser(profile.path()).await?;
+        let outcome = async {
+            sign_in(&browser, &server.url, &users.operator).await?;
+            shows_state(&browser, "no roll-out").await?;
+            browser
+                .find(Locator::Css("#create-rollout"))
+                .await?
+                .click()
+                .await?;
+            shows_state(&browser, "awaiting approval").await?;
+            let approve = browser
+                .wait()
+                .at_most(UI_TIMEOUT)
+                .for_element(Locator::Css("#approve"))
+                .await?;
+            let prompt = browser
+                .find(Locator::Css(".approve-prompt"))
+                .await?
+                .text()
+                .await?;
+            ensure!(
+                prompt.contains("start"),
+                "the prompt says what waits: {prompt}"
+            );
+            approve.click().await?;
+            shows_state(&browser, "held").await?;
+            let lease = browser.find(Locator::Css("#lease")).await?.text().await?;
+            ensure!(lease.contains("holds the control lease"), "{lease}");
+            let before = tip(&telemetry(&server, &users.viewer).await?);
+
+            // Press and hold: the arm moves, and the control shows the server's state.
+            tokio::time::sleep(Duration::from_millis(300)).await;
+            press(&browser).await?;
+            shows_state(&browser, "running").await?;
+            browser
+                .wait()
+                .at_most(UI_TIMEOUT)
+                .for_element(Locator::Css("#deadman.held"))
+                .await?;
+            let deadline = Instant::now() + UI_TIMEOUT;
+            loop {
+                let moved = tip(&telemetry(&server, &users.viewer).await?);
+                let distance: f64 = (0..3)
+                    .map(|i| (moved[i] - before[i]).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                if distance > 0.001 {
+                    break;
+                }
+                ensure!(Instant::now() < deadline, "the tip moved only {distance} m");
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+            screenshots(&browser, "console-running").await?;
+
+            // Releasing the pointer holds.
+            release(&browser).await?;
+            shows_state(&browser, "held").await?;
+
+            // The window losing focus releases a held deadman.
+            tokio::time::sleep(Duration::from_millis(300)).await;
+            press(&browser).await?;
+            shows_state(&browser, "running").await?;
+            browser
+                .execute("window.dispatchEvent(new Event('blur'));", vec![])
+                .await?;
+            shows_state(&browser, "held").await?;
+            release(&browser).await?;
+
+            // Abort is one press (Escape works too).
+            browser.find(Locator::Css("#abort")).await?.click().await?;
+            shows_state(&browser, "aborted").await?;
+            anyhow::Ok(())
+        }
+        .await;
+        browser.close().await?;
+        outcome
+    }
+
+    #[tokio::test]
+    async fn review_lists_episodes_and_steps_a_cursor_through_one() -> anyhow::Result<()> {
+        let users = TestUsers::create()?;
+        let dataset = users.data_dir().join("synth");
+        let made = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
+            .args(["dataset", "synth", "--episodes", "2", "--out"])
+            .arg(&dataset)
+            .output()?;
+        ensure!(
+            made.status.success(),
+            "{}",
+            String::from_utf8_lossy(&made.stderr)
+        );
+        let dataset_arg = dataset.to_string_lossy().into_owned();
+        let server = SurgmoeServer::start_sim(&users, &["--dataset", &dataset_arg]).await?;
+        let driver = ChromeDriver::start().await?;
+        let profile = tempfile::tempdir()?;
+        let browser = driver.browser(profile.path()).await?;
+        let outcome = async {
+            browser.goto(&server.at("review")).await?;
+            let input = browser
+                .wait()
+                .at_most(UI_TIMEOUT)
+                .for_element(Locator::Css("#token-input"))
+                .await?;
+            input.send_keys(&users.viewer).await?;
+            browser
+                .find(Locator::Css("#token-submit"))
+                .await?
+                .click()
+                .await?;
+            let row = browser
+                .wait()
+                .at_most(UI_TIMEOUT)
+                .for_element(Locator::Css("#episodes tbody tr"))
+                .await?;
+            ensure!(
+                row.text().await?.contains("synth/0"),
+                "{}",
+                row.text().await?
+            );
+            row.click().await?;
+            let info = browser
+                .wait()
+                .at_most(UI_TIMEOUT)
+                .for_element(Locator::Css("#cursor-info"))
+                .await?;
+            let deadline = Instant::now() + UI_TIMEOUT;
+            while !info.text().await?.starts_with("frame 0") {
+                ensure!(Instant::now() < deadline, "cursor: {}", info.text().await?);
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            browser
+                .execute(
+                    "window.dispatchEvent(new KeyboardEvent('keydown', {key: 'ArrowRight'}));",
+                    vec![],
+                )
+                .await?;
+            while !info.text().await?.starts_with("frame 1") {
+                ensure!(Instant::now() < deadline, "cursor: {}", info.text().await?);
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            // The frame is shown, and the address links to it.
+            loop {
+                let src = browser
+                    .find(Locator::Css("#review-left"))
+                    .await?
+                    .attr("src")
+                    .await?
+                    .unwrap_or_default();
+                if src.starts_with("blob:") {
+                    break;
+                }
+                ensure!(Instant::now() < deadline, "the left frame is {src:?}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            let url = browser.current_url().await?;
+            ensure!(url.as_str().ends_with("episode=synth/0&t=1"), "{url}");
+            screenshots(&browser, "review").await?;
+            anyhow::Ok(())
+        }
+        .await;
+        browser.close().await?;
+        outcome
+    }
+
+    #[tokio::test]
+    async fn supervise_has_no_approve_or_deadman_and_its_abort_ends_the_roll_out()
+    -> anyhow::Result<()> {
+        let users = TestUsers::create()?;
+        let server = SurgmoeServer::start_sim(&users, &[]).await?;
+        let driver = ChromeDriver::start().await?;
+        let profile = tempfile::tempdir()?;
+        let browser = driver.browser(profile.path()).await?;
+        let outcome = async {
+            let created = reqwest::Client::new()
+                .post(server.at("api/rollouts"))
+                .bearer_auth(&users.operator)
+                .json(&serde_json::json!({"source":"sim"}))
+                .send()
+                .await?;
+            ensure!(created.status() == 201, "{}", created.status());
+            sign_in(&browser, &server.at("supervise"), &users.supervisor).await?;
+            shows_state(&browser, "awaiting approval").await?;
+            for absent in ["#approve", "#deadman", "#create-rollout"] {
+                ensure!(
+                    browser.find(Locator::Css(absent)).await.is_err(),
+                    "{absent} is on the supervision page"
+                );
+            }
+            // The stream draws: wait until the canvas has the frames' size.
+            let deadline = Instant::now() + UI_TIMEOUT;
+            loop {
+                let width = browser
+                    .execute("return document.getElementById('stereo').width;", vec![])
+                    .await?;
+                if width.as_u64() == Some(256) {
+                    break;
+                }
+                ensure!(Instant::now() < deadline, "the stereo canvas is {width}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            screenshots(&browser, "supervise").await?;
+            browser.find(Locator::Css("#abort")).await?.click().await?;
+            shows_state(&browser, "aborted").await?;
+            let status = reqwest::Client::new()
+                .get(server.at("api/rollouts/r-000001"))
+                .bearer_auth(&users.viewer)
+                .send()
+                .await?
+                .json::<Value>()
+                .await?;
+            ensure!(status["state"] == "aborted", "{status}");
+            anyhow::Ok(())
+        }
+        .await
+        .context("supervise");
+        browser.close().await?;
+        outcome
+    }
+}

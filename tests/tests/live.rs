@@ -784,7 +784,13 @@ async fn roll_outs_are_recorded_and_a_killed_server_loses_at_most_the_last_batch
     let trained = users.data_dir().join("trained");
     let output = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
         .args(["train", "--preset", "tiny", "--steps", "2", "--batch", "2"])
-        .args(["--validate-every", "2", "--checkpoint-every", "2", "--dataset"])
+        .args([
+            "--validate-every",
+            "2",
+            "--checkpoint-every",
+            "2",
+            "--dataset",
+        ])
         .arg(&record)
         .arg("--out")
         .arg(&trained)
@@ -831,7 +837,10 @@ async fn a_stalled_viewer_drops_frames_and_slows_neither_the_loop_nor_other_view
     let last = seen.last().context("telemetry during the stall")?;
     let rate = (cycles(last) - cycles(&first)) as f64 / elapsed;
     // The phantom's servo period is its frame period.
-    assert!(rate > 20.0, "the servo loop ran {rate:.0} cycles/s (30 nominal)");
+    assert!(
+        rate > 20.0,
+        "the servo loop ran {rate:.0} cycles/s (30 nominal)"
+    );
 
     let metrics = reqwest::Client::new()
         .get(server.at("metrics"))

@@ -87,6 +87,7 @@ async fn health(State(state): State<Arc<AppState>>) -> Json<HealthResponse> {
         version: crate::VERSION.to_owned(),
         protocol_version: PROTOCOL_VERSION,
         uptime_s: state.uptime_s(),
+        source: state.hub().map(|hub| hub.setup().source),
     })
 }
 

@@ -1,0 +1,191 @@
+//! Every call the console makes: the REST API (shared-crate types in and out) and the two
+//! WebSockets. The token lives in the browser's local storage; it is sent as a bearer header on
+//! REST and as the `bearer.<token>` subprotocol on WebSockets (browsers cannot set headers there).
+
+use gloo_net::http::{Request, Response};
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+use surgmoe_shared::rest::{
+    ApiError, EndRolloutRequest, HealthResponse, RolloutStatus, StartRolloutRequest, WhoAmIResponse,
+};
+use wasm_bindgen::JsCast as _;
+use wasm_bindgen::prelude::*;
+
+const TOKEN_KEY: &str = "surgmoe.token";
+
+fn storage() -> Option<web_sys::Storage> {
+    web_sys::window()?.local_storage().ok()?
+}
+
+pub fn stored_token() -> Option<String> {
+    storage()?
+        .get_item(TOKEN_KEY)
+        .ok()?
+        .filter(|t| !t.trim().is_empty())
+}
+
+pub fn store_token(token: Option<&str>) {
+    if let Some(storage) = storage() {
+        let _ = match token {
+            Some(token) => storage.set_item(TOKEN_KEY, token.trim()),
+            None => storage.remove_item(TOKEN_KEY),
+        };
+    }
+}
+
+async fn answer<T: DeserializeOwned>(response: Response) -> Result<T, String> {
+    if response.ok() {
+        return response
+            .json::<T>()
+            .await
+            .map_err(|e| format!("unexpected answer: {e}"));
+    }
+    let status = response.status();
+    match response.json::<ApiError>().await {
+        Ok(error) => Err(error.message),
+        Err(_) => Err(format!("the server answered {status}")),
+    }
+}
+
+async fn get<T: DeserializeOwned>(path: &str, token: &str) -> Result<T, String> {
+    let response = Request::get(path)
+        .header("Authorization", &format!("Bearer {token}"))
+        .send()
+        .await
+        .map_err(|e| format!("server unreachable: {e}"))?;
+    answer(response).await
+}
+
+async fn post<B: Serialize, T: DeserializeOwned>(
+    path: &str,
+    token: &str,
+    body: Option<&B>,
+) -> Result<T, String> {
+    let request = Request::post(path).header("Authorization", &format!("Bearer {token}"));
+    let request = match body {
+        Some(body) => request.json(body).map_err(|e| e.to_string())?,
+        None => request.build().map_err(|e| e.to_string())?,
+    };
+    let response = request
+        .send()
+        .await
+        .map_err(|e| format!("server unreachable: {e}"))?;
+    answer(response).await
+}
+
+pub async fn health() -> Result<HealthResponse, String> {
+    let response = Request::get("/api/health")
+        .send()
+        .await
+        .map_err(|e| format!("server unreachable: {e}"))?;
+    answer(response).await
+}
+
+pub async fn whoami(token: &str) -> Result<WhoAmIResponse, String> {
+    get("/api/whoami", token).await
+}
+
+pub async fn create_rollout(
+    token: &str,
+    request: &StartRolloutRequest,
+) -> Result<RolloutStatus, String> {
+    post("/api/rollouts", token, Some(request)).await
+}
+
+pub async fn stop_rollout(token: &str, id: &str, reason: &str) -> Result<RolloutStatus, String> {
+    let body = EndRolloutRequest {
+        reason: reason.to_owned(),
+    };
+    post(&format!("/api/rollouts/{id}/stop"), token, Some(&body)).await
+}
+
+pub async fn abort_rollout(token: &str, id: &str, reason: &str) -> Result<RolloutStatus, String> {
+    let body = EndRolloutRequest {
+        reason: reason.to_owned(),
+    };
+    post(&format!("/api/rollouts/{id}/abort"), token, Some(&body)).await
+}
+
+/// `ws://` or `wss://` of this page's server.
+fn ws_url(path: &str) -> Result<String, String> {
+    let location = web_sys::window().ok_or("no window")?.location();
+    let scheme = match location.protocol().map_err(|_| "no protocol")?.as_str() {
+        "https:" => "wss",
+        _ => "ws",
+    };
+    let host = location.host().map_err(|_| "no host")?;
+    Ok(format!("{scheme}://{host}{path}"))
+}
+
+/// What a socket delivers.
+pub enum Incoming {
+    Text(String),
+    Binary(Vec<u8>),
+    Closed { reason: String },
+}
+
+/// An open WebSocket and the callbacks keeping it alive; dropping it closes the socket.
+pub struct Socket {
+    ws: web_sys::WebSocket,
+    _on_message: Closure<dyn FnMut(web_sys::MessageEvent)>,
+    _on_close: Closure<dyn FnMut(web_sys::CloseEvent)>,
+}
+
+impl Socket {
+    /// Opens `path` (`/ws/stream` or `/ws/control`) with the token as a subprotocol.
+    pub fn open(
+        path: &str,
+        token: &str,
+        on: impl Fn(Incoming) + 'static,
+    ) -> Result<Socket, String> {
+        let protocols = js_sys::Array::of2(
+            &JsValue::from_str("surgmoe.v1"),
+            &JsValue::from_str(&format!("bearer.{token}")),
+        );
+        let ws = web_sys::WebSocket::new_with_str_sequence(&ws_url(path)?, &protocols)
+            .map_err(|e| format!("cannot open {path}: {e:?}"))?;
+        ws.set_binary_type(web_sys::BinaryType::Arraybuffer);
+        let on = std::rc::Rc::new(on);
+        let on_text = std::rc::Rc::clone(&on);
+        let on_message = Closure::<dyn FnMut(web_sys::MessageEvent)>::new(
+            move |event: web_sys::MessageEvent| {
+                let data = event.data();
+                if let Some(text) = data.as_string() {
+                    on_text(Incoming::Text(text));
+                } else if let Ok(buffer) = data.dyn_into::<js_sys::ArrayBuffer>() {
+                    on_text(Incoming::Binary(js_sys::Uint8Array::new(&buffer).to_vec()));
+                }
+            },
+        );
+        let on_close =
+            Closure::<dyn FnMut(web_sys::CloseEvent)>::new(move |event: web_sys::CloseEvent| {
+                on(Incoming::Closed {
+                    reason: event.reason(),
+                });
+            });
+        ws.set_onmessage(Some(on_message.as_ref().unchecked_ref()));
+        ws.set_onclose(Some(on_close.as_ref().unchecked_ref()));
+        Ok(Socket {
+            ws,
+            _on_message: on_message,
+            _on_close: on_close,
+        })
+    }
+
+    /// Sends a text message; false when the socket is not open.
+    pub fn send(&self, text: &str) -> bool {
+        self.ws.ready_state() == web_sys::WebSocket::OPEN && self.ws.send_with_str(text).is_ok()
+    }
+
+    pub fn is_open(&self) -> bool {
+        self.ws.ready_state() == web_sys::WebSocket::OPEN
+    }
+}
+
+impl Drop for Socket {
+    fn drop(&mut self) {
+        self.ws.set_onmessage(None);
+        self.ws.set_onclose(None);
+        let _ = self.ws.close();
+    }
+}

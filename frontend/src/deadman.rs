@@ -1,0 +1,203 @@
+//! The deadman control's logic, without the browser: what counts as pressed, what every release
+//! path does, the heartbeat it sends, and what the control shows. Built on every target so its
+//! tests run natively; the page only feeds it events (STYLE §4).
+//!
+//! Pressed means a pointer is down on the control or the deadman key is held. A pointer up or
+//! cancel, the key's release, the window losing focus, the page being hidden and the control
+//! socket closing all release it; the server additionally needs a new press edge after every
+//! stop (three-position semantics), so a press that began before a release never moves the arm.
+//! What the control shows follows the server's deadman state, not only the local press.
+
+use surgmoe_shared::message::{Deadman, DeadmanStatus};
+
+/// Heartbeat period while the page is open (the protocol's ceiling is 100 ms; the server's
+/// supervisor holds after 150 ms of silence).
+pub const HEARTBEAT_MS: u32 = 50;
+
+/// Telemetry older than this makes the server's deadman state unknown (the live view greys).
+pub const STALE_AFTER_MS: f64 = 500.0;
+
+/// Everything that can press or release the control.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Input {
+    PointerDown,
+    PointerUp,
+    PointerCancel,
+    KeyDown,
+    KeyUp,
+    /// The window lost focus.
+    Blur,
+    /// The page was hidden (another tab, a minimised window, a locked screen).
+    Hidden,
+    /// The control socket closed.
+    SocketClosed,
+}
+
+/// The local press and the heartbeat counter.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct DeadmanControl {
+    pointer: bool,
+    key: bool,
+    seq: u64,
+}
+
+impl DeadmanControl {
+    /// Applies an input; answers whether the press changed.
+    pub fn apply(&mut self, input: Input) -> bool {
+        let before = self.pressed();
+        match input {
+            Input::PointerDown => self.pointer = true,
+            Input::PointerUp | Input::PointerCancel => self.pointer = false,
+            Input::KeyDown => self.key = true,
+            Input::KeyUp => self.key = false,
+            Input::Blur | Input::Hidden | Input::SocketClosed => {
+                self.pointer = false;
+                self.key = false;
+            }
+        }
+        before != self.pressed()
+    }
+
+    pub fn pressed(&self) -> bool {
+        self.pointer || self.key
+    }
+
+    /// The next heartbeat (its sequence number always advances).
+    pub fn heartbeat(&mut self) -> Deadman {
+        self.seq += 1;
+        Deadman {
+            seq: self.seq,
+            held: self.pressed(),
+        }
+    }
+}
+
+/// What the control shows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Shown {
+    /// The server holds the deadman as pressed with fresh heartbeats.
+    Held,
+    /// Pressed here, not (yet) held at the server: a press without a new edge, or in flight.
+    Pressing,
+    /// Not held.
+    NotHeld,
+    /// No fresh word from the server: nothing shown can be trusted.
+    Stale,
+}
+
+impl Shown {
+    pub fn of(
+        pressed: bool,
+        server: Option<&DeadmanStatus>,
+        telemetry_age_ms: Option<f64>,
+    ) -> Shown {
+        let fresh = telemetry_age_ms.is_some_and(|age| age <= STALE_AFTER_MS);
+        match server {
+            _ if !fresh => Shown::Stale,
+            None => Shown::Stale,
+            Some(status) if status.held && status.fresh => Shown::Held,
+            Some(_) if pressed => Shown::Pressing,
+            Some(_) => Shown::NotHeld,
+        }
+    }
+
+    /// CSS class and text of the control.
+    pub fn class(self) -> &'static str {
+        match self {
+            Shown::Held => "held",
+            Shown::Pressing => "pressing",
+            Shown::NotHeld => "not-held",
+            Shown::Stale => "stale",
+        }
+    }
+
+    pub fn label(self) -> &'static str {
+        match self {
+            Shown::Held => "HELD: the arm may move",
+            Shown::Pressing => "pressed, waiting for the server",
+            Shown::NotHeld => "not held: press and hold to move",
+            Shown::Stale => "no fresh state from the server",
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn status(held: bool, fresh: bool) -> DeadmanStatus {
+        DeadmanStatus {
+            held,
+            fresh,
+            last_seq: 1,
+            age_ms: Some(10.0),
+        }
+    }
+
+    #[test]
+    fn every_release_path_releases_a_pointer_and_a_key_press() {
+        for release in [Input::Blur, Input::Hidden, Input::SocketClosed] {
+            let mut control = DeadmanControl::default();
+            control.apply(Input::PointerDown);
+            control.apply(Input::KeyDown);
+            assert!(control.apply(release), "{release:?} changes the press");
+            assert!(!control.pressed(), "{release:?} releases");
+        }
+        let mut control = DeadmanControl::default();
+        control.apply(Input::PointerDown);
+        control.apply(Input::PointerCancel);
+        assert!(!control.pressed(), "a cancelled pointer releases");
+        control.apply(Input::KeyDown);
+        control.apply(Input::KeyUp);
+        assert!(!control.pressed(), "the key's release releases");
+    }
+
+    #[test]
+    fn the_key_and_the_pointer_each_hold_it() {
+        let mut control = DeadmanControl::default();
+        control.apply(Input::PointerDown);
+        control.apply(Input::KeyDown);
+        control.apply(Input::PointerUp);
+        assert!(control.pressed(), "the key still holds it");
+        control.apply(Input::KeyUp);
+        assert!(!control.pressed());
+    }
+
+    #[test]
+    fn heartbeats_carry_the_press_and_always_advance() {
+        let mut control = DeadmanControl::default();
+        let first = control.heartbeat();
+        control.apply(Input::PointerDown);
+        let second = control.heartbeat();
+        assert!(!first.held && second.held);
+        assert!(second.seq > first.seq);
+    }
+
+    #[test]
+    fn the_control_shows_the_servers_state_not_the_local_press() {
+        let fresh = Some(20.0);
+        assert_eq!(
+            Shown::of(true, Some(&status(true, true)), fresh),
+            Shown::Held
+        );
+        assert_eq!(
+            Shown::of(true, Some(&status(false, true)), fresh),
+            Shown::Pressing,
+            "pressed here is not held there"
+        );
+        assert_eq!(
+            Shown::of(false, Some(&status(true, true)), fresh),
+            Shown::Held
+        );
+        assert_eq!(
+            Shown::of(false, Some(&status(true, false)), fresh),
+            Shown::NotHeld
+        );
+        assert_eq!(
+            Shown::of(true, Some(&status(true, true)), Some(900.0)),
+            Shown::Stale,
+            "old telemetry is not trusted"
+        );
+        assert_eq!(Shown::of(true, None, fresh), Shown::Stale);
+    }
+}
