@@ -2,6 +2,8 @@
 //! over its frames, its labelled phases and (recordings) the phases the policy predicted.
 //! Deep links: `/review?episode=DATASET/INDEX&t=FRAME`; ← and → step the cursor.
 
+use std::rc::Rc;
+
 use leptos::ev;
 use leptos::prelude::*;
 use leptos::task::spawn_local;
@@ -176,13 +178,44 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
         }
     });
     on_cleanup(move || keys.remove());
+    let phasenet = RwSignal::new(PhaseNetRun::default());
+    let worker = StoredValue::new_local(None::<Rc<RunningWorker>>);
+    on_cleanup(move || {
+        worker.try_update_value(|w| {
+            if let Some(w) = w.take() {
+                w.worker.terminate();
+            }
+        });
+    });
+    let run_phasenet = {
+        let (token, id) = (token.clone(), id.clone());
+        move |_| {
+            let frames = len();
+            if frames == 0 || phasenet.get_untracked().status == RunStatus::Running {
+                return;
+            }
+            phasenet.set(PhaseNetRun {
+                status: RunStatus::Running,
+                probs: vec![None; frames],
+                ..PhaseNetRun::default()
+            });
+            match start_worker(&token, &id, frames, phasenet) {
+                Ok(running) => worker.set_value(Some(running)),
+                Err(e) => phasenet.update(|p| p.status = RunStatus::Failed(e)),
+            }
+        }
+    };
     let band = NodeRef::<leptos::html::Canvas>::new();
     Effect::new(move |_| {
         let (Some(Ok(s)), Some(canvas)) = (series.get(), band.get()) else {
             return;
         };
         let at = cursor.get();
-        draw_band(&canvas, &s, at);
+        phasenet.with(|p| draw_band(&canvas, &s, &p.probs, at));
+    });
+    let analysis = Memo::new(move |_| {
+        let s = series.get().and_then(Result::ok)?;
+        phasenet.with(|p| (p.status == RunStatus::Done).then(|| analyse(&s, &p.probs)))
     });
     let at_cursor = move || {
         let s = series.get().and_then(Result::ok)?;
@@ -229,15 +262,33 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
                             if let Some(v) = value { cursor.set(v); }
                         }/>
                     <p id="cursor-info" class="cursor-info">{move || at_cursor().unwrap_or_default()}</p>
-                    <canvas id="phase-band" node_ref=band width="1200" height="60"></canvas>
-                    <p class="legend-text">"top: the labeller's phases · bottom: the policy's predicted phases (recordings)"</p>
+                    <canvas id="phase-band" node_ref=band width="1200" height="90"></canvas>
+                    <p class="legend-text">"rows: the labeller's phases · the policy's predicted phases (recordings) · PhaseNet in this browser"</p>
+                    <div class="phasenet">
+                        <button id="run-phasenet" on:click=run_phasenet.clone()
+                            disabled=move || phasenet.get().status == RunStatus::Running>"Run PhaseNet in the browser"</button>
+                        <span id="phasenet-status">{move || phasenet.get().describe()}</span>
+                    </div>
+                    <p id="phasenet-at-cursor" class="cursor-info">{move || {
+                        let t = cursor.get();
+                        phasenet.with(|p| p.probs.get(t).copied().flatten()).map(|probs| {
+                            Phase::ALL.iter().map(|ph| format!("{} {:.0}%", ph.name(), probs[usize::from(ph.id())] * 100.0))
+                                .collect::<Vec<_>>().join(" · ")
+                        }).map(|text| format!("PhaseNet at the cursor: {text}")).unwrap_or_default()
+                    }}</p>
+                    {move || analysis.get().map(|a| view! { <Analysis analysis=a cursor=cursor/> })}
                 }.into_any(),
             }}
         </section>
     }
 }
 
-fn draw_band(canvas: &web_sys::HtmlCanvasElement, series: &EpisodeSeries, cursor: usize) {
+fn draw_band(
+    canvas: &web_sys::HtmlCanvasElement,
+    series: &EpisodeSeries,
+    phasenet: &[Option<[f32; 5]>],
+    cursor: usize,
+) {
     let Some(ctx) = canvas
         .get_context("2d")
         .ok()
@@ -251,17 +302,357 @@ fn draw_band(canvas: &web_sys::HtmlCanvasElement, series: &EpisodeSeries, cursor
     ctx.fill_rect(0.0, 0.0, w, h);
     let n = series.phase.len().max(1) as f64;
     let step = w / n;
+    let row = h / 3.0;
     for (t, phase) in series.phase.iter().enumerate() {
         ctx.set_fill_style_str(phase_colour(*phase));
-        ctx.fill_rect(t as f64 * step, 2.0, step.max(1.0), h / 2.0 - 4.0);
+        ctx.fill_rect(t as f64 * step, 2.0, step.max(1.0), row - 4.0);
     }
     if let Some(predicted) = &series.predicted_phase_probs {
-        for (t, row) in predicted.iter().enumerate() {
-            let phase = Phase::argmax(row).map_or(0, Phase::id);
+        for (t, probs) in predicted.iter().enumerate() {
+            let phase = Phase::argmax(probs).map_or(0, Phase::id);
             ctx.set_fill_style_str(phase_colour(phase));
-            ctx.fill_rect(t as f64 * step, h / 2.0 + 2.0, step.max(1.0), h / 2.0 - 4.0);
+            ctx.fill_rect(t as f64 * step, row + 2.0, step.max(1.0), row - 4.0);
+        }
+    }
+    for (t, probs) in phasenet.iter().enumerate() {
+        if let Some(probs) = probs {
+            let phase = Phase::argmax(probs).map_or(0, Phase::id);
+            ctx.set_fill_style_str(phase_colour(phase));
+            ctx.fill_rect(t as f64 * step, 2.0 * row + 2.0, step.max(1.0), row - 4.0);
         }
     }
     ctx.set_fill_style_str("#ffffff");
     ctx.fill_rect(cursor as f64 * step, 0.0, 2.0, h);
+}
+
+#[derive(Debug, Clone, PartialEq, Default)]
+enum RunStatus {
+    #[default]
+    NotRun,
+    Running,
+    Done,
+    Failed(String),
+}
+
+/// PhaseNet's run over the episode: per-frame probabilities as they arrive.
+#[derive(Debug, Clone, PartialEq, Default)]
+struct PhaseNetRun {
+    status: RunStatus,
+    probs: Vec<Option<[f32; 5]>>,
+    done: usize,
+    /// Inference time in the worker, milliseconds, over `done` frames.
+    inference_ms: f64,
+}
+
+impl PhaseNetRun {
+    fn describe(&self) -> String {
+        let rate = if self.inference_ms > 0.0 {
+            format!(
+                ", {:.0} frames/s in the worker",
+                self.done as f64 * 1e3 / self.inference_ms
+            )
+        } else {
+            String::new()
+        };
+        match &self.status {
+            RunStatus::NotRun => "PhaseNet has not run on this episode".to_owned(),
+            RunStatus::Running => format!(
+                "PhaseNet: {} of {} frames{rate}",
+                self.done,
+                self.probs.len()
+            ),
+            RunStatus::Done => format!("PhaseNet: {} frames{rate}", self.done),
+            RunStatus::Failed(e) => format!("PhaseNet failed: {e}"),
+        }
+    }
+}
+
+/// The worker and the callback that keeps it answering.
+struct RunningWorker {
+    worker: web_sys::Worker,
+    _on_message: wasm_bindgen::closure::Closure<dyn FnMut(web_sys::MessageEvent)>,
+}
+
+/// Frames per message to the worker.
+const CHUNK: usize = 16;
+
+fn js_object(entries: &[(&str, &wasm_bindgen::JsValue)]) -> js_sys::Object {
+    let object = js_sys::Object::new();
+    for (key, value) in entries {
+        let _ = js_sys::Reflect::set(&object, &(*key).into(), value);
+    }
+    object
+}
+
+async fn fetch_bytes(path: &str, token: &str) -> Result<Vec<u8>, String> {
+    let response = gloo_net::http::Request::get(path)
+        .header("Authorization", &format!("Bearer {token}"))
+        .send()
+        .await
+        .map_err(|e| e.to_string())?;
+    if !response.ok() {
+        return Err(
+            match response.json::<surgmoe_shared::rest::ApiError>().await {
+                Ok(error) => error.message,
+                Err(_) => format!("{path}: {}", response.status()),
+            },
+        );
+    }
+    response.binary().await.map_err(|e| e.to_string())
+}
+
+fn buffer(bytes: &[u8]) -> wasm_bindgen::JsValue {
+    js_sys::Uint8Array::from(bytes).buffer().into()
+}
+
+/// Starts the worker: loads PhaseNet, then feeds it the episode's frames a chunk at a time.
+fn start_worker(
+    token: &str,
+    episode: &str,
+    frames: usize,
+    run: RwSignal<PhaseNetRun>,
+) -> Result<Rc<RunningWorker>, String> {
+    let options = web_sys::WorkerOptions::new();
+    options.set_type(web_sys::WorkerType::Module);
+    let worker = web_sys::Worker::new_with_options("/review-worker.js", &options)
+        .map_err(|e| format!("cannot start the worker: {e:?}"))?;
+    let (token, episode) = (token.to_owned(), episode.to_owned());
+    // Sends chunk k; the worker's "done" for it asks for the next.
+    let send_chunk: Rc<dyn Fn(usize)> = {
+        let worker = worker.clone();
+        let (token, episode) = (token.clone(), episode.clone());
+        Rc::new(move |chunk: usize| {
+            let (worker, token, episode) = (worker.clone(), token.clone(), episode.clone());
+            spawn_local(async move {
+                let first = chunk * CHUNK;
+                let list = js_sys::Array::new();
+                for frame in first..(first + CHUNK).min(frames) {
+                    let fetch = |eye: &'static str| {
+                        let path =
+                            format!("/api/episodes/{episode}/frames/{frame}?eye={eye}&format=jpeg");
+                        let token = token.clone();
+                        async move { fetch_bytes(&path, &token).await }
+                    };
+                    match (fetch("left").await, fetch("right").await) {
+                        (Ok(left), Ok(right)) => {
+                            list.push(&js_object(&[
+                                ("left", &buffer(&left)),
+                                ("right", &buffer(&right)),
+                            ]));
+                        }
+                        (Err(e), _) | (_, Err(e)) => {
+                            let _ = run.try_update(|r| r.status = RunStatus::Failed(e));
+                            return;
+                        }
+                    }
+                }
+                let message = js_object(&[
+                    ("type", &"run".into()),
+                    ("first", &(first as f64).into()),
+                    ("frames", &list),
+                ]);
+                let _ = worker.post_message(&message);
+            });
+        })
+    };
+    let next_chunk = Rc::new(std::cell::Cell::new(0usize));
+    let on_message = {
+        let send_chunk = Rc::clone(&send_chunk);
+        wasm_bindgen::closure::Closure::<dyn FnMut(web_sys::MessageEvent)>::new(
+            move |event: web_sys::MessageEvent| {
+                let data = event.data();
+                let get = |key: &str| js_sys::Reflect::get(&data, &key.into()).ok();
+                let kind = get("type").and_then(|v| v.as_string()).unwrap_or_default();
+                match kind.as_str() {
+                    "loaded" => send_chunk(0),
+                    "result" => {
+                        let index = get("index").and_then(|v| v.as_f64()).unwrap_or(-1.0);
+                        let probs: Vec<f32> = get("probs")
+                            .map(|v| {
+                                js_sys::Array::from(&v)
+                                    .iter()
+                                    .filter_map(|x| x.as_f64())
+                                    .map(|x| x as f32)
+                                    .collect()
+                            })
+                            .unwrap_or_default();
+                        if index >= 0.0 && probs.len() == 5 {
+                            let _ = run.try_update(|r| {
+                                if let Some(slot) = r.probs.get_mut(index as usize) {
+                                    *slot =
+                                        Some([probs[0], probs[1], probs[2], probs[3], probs[4]]);
+                                    r.done += 1;
+                                }
+                            });
+                        }
+                    }
+                    "done" => {
+                        let ms = get("ms").and_then(|v| v.as_f64()).unwrap_or(0.0);
+                        let finished = run
+                            .try_update(|r| {
+                                r.inference_ms += ms;
+                                if r.done >= r.probs.len() {
+                                    r.status = RunStatus::Done;
+                                }
+                                r.status == RunStatus::Done
+                            })
+                            .unwrap_or(true);
+                        if !finished {
+                            next_chunk.set(next_chunk.get() + 1);
+                            send_chunk(next_chunk.get());
+                        }
+                    }
+                    "error" => {
+                        let message = get("message")
+                            .and_then(|v| v.as_string())
+                            .unwrap_or_default();
+                        let _ = run.try_update(|r| r.status = RunStatus::Failed(message));
+                    }
+                    _ => {}
+                }
+            },
+        )
+    };
+    use wasm_bindgen::JsCast as _;
+    worker.set_onmessage(Some(on_message.as_ref().unchecked_ref()));
+    {
+        let worker = worker.clone();
+        spawn_local(async move {
+            let config = fetch_bytes("/api/models/phasenet/config", &token).await;
+            let weights = fetch_bytes("/api/models/phasenet/weights", &token).await;
+            match (config, weights) {
+                (Ok(config), Ok(weights)) => {
+                    let message = js_object(&[
+                        ("type", &"load".into()),
+                        ("config", &buffer(&config)),
+                        ("weights", &buffer(&weights)),
+                    ]);
+                    let _ = worker.post_message(&message);
+                }
+                (Err(e), _) | (_, Err(e)) => {
+                    let _ = run.try_update(|r| r.status = RunStatus::Failed(e));
+                }
+            }
+        });
+    }
+    Ok(Rc::new(RunningWorker {
+        worker,
+        _on_message: on_message,
+    }))
+}
+
+/// The episode's confusion matrix (labels × PhaseNet), utilisation (mean predicted distribution
+/// per labelled phase: the policy's gate for recordings, PhaseNet otherwise) and the segments where
+/// PhaseNet and the labels disagree.
+#[derive(Debug, Clone, PartialEq)]
+struct EpisodeAnalysis {
+    confusion: [[u32; 5]; 5],
+    accuracy: f64,
+    utilisation: [[f32; 5]; 5],
+    utilisation_of: &'static str,
+    disagreements: Vec<(usize, usize, u8, u8)>,
+}
+
+fn analyse(series: &EpisodeSeries, phasenet: &[Option<[f32; 5]>]) -> EpisodeAnalysis {
+    let mut confusion = [[0u32; 5]; 5];
+    let predicted: Vec<Option<u8>> = phasenet
+        .iter()
+        .map(|p| p.as_ref().and_then(Phase::argmax).map(Phase::id))
+        .collect();
+    for (label, guess) in series.phase.iter().zip(&predicted) {
+        if let Some(guess) = guess {
+            confusion[usize::from(*label).min(4)][usize::from(*guess).min(4)] += 1;
+        }
+    }
+    let total: u32 = confusion.iter().flatten().sum();
+    let right: u32 = (0..5).map(|i| confusion[i][i]).sum();
+    let (rows, utilisation_of): (Vec<[f32; 5]>, &'static str) = match &series.predicted_phase_probs
+    {
+        Some(gate) => (gate.clone(), "the policy's gate"),
+        None => (
+            phasenet.iter().map(|p| p.unwrap_or([0.0; 5])).collect(),
+            "PhaseNet",
+        ),
+    };
+    let mut utilisation = [[0f32; 5]; 5];
+    let mut counts = [0f32; 5];
+    for (label, row) in series.phase.iter().zip(&rows) {
+        let l = usize::from(*label).min(4);
+        counts[l] += 1.0;
+        for e in 0..5 {
+            utilisation[l][e] += row[e];
+        }
+    }
+    for l in 0..5 {
+        if counts[l] > 0.0 {
+            utilisation[l].iter_mut().for_each(|v| *v /= counts[l]);
+        }
+    }
+    let mut disagreements = Vec::new();
+    let mut t = 0;
+    while t < series.phase.len() {
+        match predicted.get(t).copied().flatten() {
+            Some(guess) if guess != series.phase[t] => {
+                let start = t;
+                while t < series.phase.len()
+                    && predicted.get(t).copied().flatten() == Some(guess)
+                    && series.phase[t] == series.phase[start]
+                {
+                    t += 1;
+                }
+                disagreements.push((start, t - 1, series.phase[start], guess));
+            }
+            _ => t += 1,
+        }
+    }
+    EpisodeAnalysis {
+        confusion,
+        accuracy: if total > 0 {
+            f64::from(right) / f64::from(total)
+        } else {
+            0.0
+        },
+        utilisation,
+        utilisation_of,
+        disagreements,
+    }
+}
+
+#[component]
+fn Analysis(analysis: EpisodeAnalysis, cursor: RwSignal<usize>) -> impl IntoView {
+    let names = Phase::ALL.map(Phase::name);
+    view! {
+        <div class="analysis">
+            <div>
+                <h3>{format!("Confusion: labels × PhaseNet (accuracy {:.1} %)", analysis.accuracy * 100.0)}</h3>
+                <table id="confusion" class="matrix">
+                    <thead><tr><th>"label \\ PhaseNet"</th>{names.iter().map(|n| view! { <th>{*n}</th> }).collect_view()}</tr></thead>
+                    <tbody>{analysis.confusion.iter().enumerate().map(|(l, row)| view! {
+                        <tr><th>{names[l]}</th>{row.iter().enumerate().map(|(p, n)| view! { <td class:diag=l == p>{*n}</td> }).collect_view()}</tr>
+                    }).collect_view()}</tbody>
+                </table>
+            </div>
+            <div>
+                <h3>{format!("Utilisation: mean distribution of {} per labelled phase", analysis.utilisation_of)}</h3>
+                <table id="utilisation" class="matrix">
+                    <thead><tr><th>"label \\ expert"</th>{names.iter().map(|n| view! { <th>{*n}</th> }).collect_view()}</tr></thead>
+                    <tbody>{analysis.utilisation.iter().enumerate().map(|(l, row)| view! {
+                        <tr><th>{names[l]}</th>{row.iter().map(|v| view! {
+                            <td style=format!("background: rgba(88, 166, 255, {:.2})", v)>{format!("{:.2}", v)}</td>
+                        }).collect_view()}</tr>
+                    }).collect_view()}</tbody>
+                </table>
+            </div>
+            <div>
+                <h3>{format!("Where PhaseNet and the labels disagree ({} segments)", analysis.disagreements.len())}</h3>
+                <ul id="disagreements" class="disagreements">
+                    {analysis.disagreements.iter().map(|&(a, b, label, guess)| view! {
+                        <li><button class="link" on:click=move |_| cursor.set(a)>
+                            {format!("frames {a}–{b}: label {}, PhaseNet {}", names[usize::from(label).min(4)], names[usize::from(guess).min(4)])}
+                        </button></li>
+                    }).collect_view()}
+                </ul>
+            </div>
+        </div>
+    }
 }

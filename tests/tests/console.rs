@@ -288,7 +288,35 @@ mod live {
             String::from_utf8_lossy(&made.stderr)
         );
         let dataset_arg = dataset.to_string_lossy().into_owned();
-        let server = SurgmoeServer::start_sim(&users, &["--dataset", &dataset_arg]).await?;
+        // A PhaseNet for the browser to run (a few steps: the test is about the browser).
+        let models = users.data_dir().join("models");
+        let trained = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
+            .args([
+                "phasenet",
+                "train",
+                "--steps",
+                "3",
+                "--batch",
+                "4",
+                "--validate-every",
+                "3",
+            ])
+            .arg("--dataset")
+            .arg(&dataset)
+            .arg("--out")
+            .arg(models.join("phasenet"))
+            .output()?;
+        ensure!(
+            trained.status.success(),
+            "{}",
+            String::from_utf8_lossy(&trained.stderr)
+        );
+        let models_arg = models.to_string_lossy().into_owned();
+        let server = SurgmoeServer::start_sim(
+            &users,
+            &["--dataset", &dataset_arg, "--models-dir", &models_arg],
+        )
+        .await?;
         let driver = ChromeDriver::start().await?;
         let profile = tempfile::tempdir()?;
         let browser = driver.browser(profile.path()).await?;
@@ -352,6 +380,51 @@ mod live {
             }
             let url = browser.current_url().await?;
             ensure!(url.as_str().ends_with("episode=synth/0&t=1"), "{url}");
+
+            // PhaseNet in the worker over every frame, then the episode's analysis.
+            browser.find(Locator::Css("#run-phasenet")).await?.click().await?;
+            let status = browser.find(Locator::Css("#phasenet-status")).await?;
+            let frames = row.text().await?.split_whitespace().nth(2).unwrap_or("").to_owned();
+            let deadline = Instant::now() + UI_TIMEOUT * 2;
+            loop {
+                let text = status.text().await?;
+                ensure!(!text.contains("failed"), "{text}");
+                if text.starts_with(&format!("PhaseNet: {frames} frames")) {
+                    // A figure for people (docs/performance.md), not an assertion.
+                    eprintln!("review: {text}");
+                    break;
+                }
+                ensure!(Instant::now() < deadline, "PhaseNet: {text}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            let confusion = browser.find(Locator::Css("#confusion")).await?.text().await?;
+            ensure!(confusion.contains("Maintain Tension"), "{confusion}");
+            let cells: u64 = browser
+                .execute(
+                    "return [...document.querySelectorAll('#confusion td')].reduce((s, td) => s + Number(td.textContent), 0);",
+                    vec![],
+                )
+                .await?
+                .as_u64()
+                .unwrap_or(0);
+            ensure!(cells.to_string() == frames, "the confusion matrix counts {cells} of {frames} frames");
+            let probs = browser.find(Locator::Css("#phasenet-at-cursor")).await?.text().await?;
+            ensure!(probs.contains("PhaseNet at the cursor"), "{probs}");
+            if let Ok(segment) = browser.find(Locator::Css("#disagreements button")).await {
+                let label = segment.text().await?;
+                segment.click().await?;
+                let first = label
+                    .trim_start_matches("frames ")
+                    .split('–')
+                    .next()
+                    .unwrap_or_default()
+                    .to_owned();
+                let deadline = Instant::now() + UI_TIMEOUT;
+                while !info.text().await?.starts_with(&format!("frame {first} ")) {
+                    ensure!(Instant::now() < deadline, "{label}: {}", info.text().await?);
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                }
+            }
             screenshots(&browser, "review").await?;
             anyhow::Ok(())
         }

@@ -149,7 +149,8 @@ mod tests {
                     .replace("{rollout_id}", "r-000001")
                     .replace("{dataset}", "recordings")
                     .replace("{index}", "0")
-                    .replace("{frame}", "12");
+                    .replace("{frame}", "12")
+                    .replace("{file}", "weights");
                 assert!(
                     examples.iter().any(|(m, p)| m == method && *p == concrete),
                     "docs/api.md has no curl example of {method} /api{path}"

@@ -13,7 +13,58 @@ use utoipa_axum::routes;
 use crate::app::{ApiFailure, AppState, Caller};
 
 pub(crate) fn router() -> OpenApiRouter<Arc<AppState>> {
-    OpenApiRouter::new().routes(routes!(list))
+    OpenApiRouter::new()
+        .routes(routes!(list))
+        .routes(routes!(phasenet))
+}
+
+/// Where the review page's PhaseNet lives: `<models dir>/phasenet/`.
+pub const PHASENET_DIR: &str = "phasenet";
+
+/// A file of the review page's PhaseNet (`config`: phasenet.json, `weights`:
+/// phasenet.safetensors), from `<models dir>/phasenet/` (`surgmoe phasenet train --out` writes
+/// both). The browser runs it; the server only hands out the bytes.
+#[utoipa::path(get, path = "/models/phasenet/{file}", tag = "server", security(("bearer" = [])),
+    params(("file" = String, Path, description = "`config` or `weights`")),
+    responses(
+        (status = 200, description = "the file", content_type = "application/octet-stream"),
+        (status = 400, description = "neither config nor weights", body = ApiError),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 404, description = "no PhaseNet in the models directory", body = ApiError),
+    ))]
+async fn phasenet(
+    State(state): State<Arc<AppState>>,
+    _caller: Caller,
+    axum::extract::Path(file): axum::extract::Path<String>,
+) -> Result<axum::response::Response, ApiFailure> {
+    use axum::http::{StatusCode, header};
+    use axum::response::IntoResponse as _;
+    use surgmoe_shared::message::ErrorCode;
+    let name = match file.as_str() {
+        "config" => surgmoe_models::train::PHASENET_CONFIG,
+        "weights" => surgmoe_models::train::PHASENET_WEIGHTS,
+        _ => {
+            return Err(ApiFailure::new(
+                StatusCode::BAD_REQUEST,
+                ErrorCode::InvalidRequest,
+                "the file is `config` or `weights`",
+            ));
+        }
+    };
+    let missing = || {
+        ApiFailure::new(
+            StatusCode::NOT_FOUND,
+            ErrorCode::NotFound,
+            "no PhaseNet in the models directory (surgmoe phasenet train --out <models dir>/phasenet)",
+        )
+    };
+    let path = state
+        .models_dir()
+        .ok_or_else(missing)?
+        .join(PHASENET_DIR)
+        .join(name);
+    let bytes = tokio::fs::read(&path).await.map_err(|_| missing())?;
+    Ok(([(header::CONTENT_TYPE, "application/octet-stream")], bytes).into_response())
 }
 
 /// The checkpoints directly under `dir`, by name; unreadable entries are skipped.
