@@ -75,14 +75,17 @@ struct Store {
     telemetry: Option<Telemetry>,
     telemetry_at_ms: Option<f64>,
     prediction: Option<Prediction>,
-    /// (time, predicted phase) samples, newest last.
-    timeline: VecDeque<(f64, u8)>,
+    /// (time, predicted phase, labelled phase) samples, newest last.
+    timeline: VecDeque<(f64, Option<u8>, Option<u8>)>,
     /// (time, event code) of approvals, holds, faults and aborts.
     markers: VecDeque<(f64, String)>,
     stream_open: bool,
     stream_since_ms: Option<f64>,
     control: ControlState,
     notice: Option<String>,
+    /// (time, frames shown) a second ago, and the rate since.
+    rate_mark: Option<(f64, u64)>,
+    shown_per_s: Option<u64>,
 }
 
 /// The operator's control connection.
@@ -116,7 +119,10 @@ struct Summary {
     recording: Option<RecordingTelemetry>,
     missed_deadlines: Option<u64>,
     control: ControlState,
-    frames_shown: u64,
+    /// Frames drawn per second on this screen over the last second, and frames skipped so far
+    /// (one arrived while the previous was still being decoded).
+    client_fps: Option<u64>,
+    frames_received: u64,
     frames_skipped: u64,
     notice: Option<String>,
 }
@@ -160,7 +166,8 @@ fn summarize(store: &Store) -> Summary {
             .and_then(|t| t.timing.as_ref())
             .map(|t| t.missed_deadlines),
         control: store.control.clone(),
-        frames_shown: store.frames_shown / 30,
+        client_fps: store.shown_per_s,
+        frames_received: store.frames_received,
         frames_skipped: store.frames_skipped,
         notice: store.notice.clone(),
     }
@@ -175,13 +182,19 @@ fn on_stream_message(store: &Shared, incoming: Incoming) {
             Ok(ServerMessage::Telemetry(telemetry)) => {
                 let mut s = store.borrow_mut();
                 let now = now_ms();
-                if let Some(phase) = telemetry.policy.as_ref().and_then(|p| p.phase) {
-                    s.timeline.push_back((now, phase.id()));
+                let predicted = telemetry
+                    .policy
+                    .as_ref()
+                    .and_then(|p| p.phase)
+                    .map(Phase::id);
+                let labelled = telemetry.labelled_phase.map(Phase::id);
+                if predicted.is_some() || labelled.is_some() {
+                    s.timeline.push_back((now, predicted, labelled));
                 }
                 while s
                     .timeline
                     .front()
-                    .is_some_and(|(t, _)| now - t > TIMELINE_S * 1e3)
+                    .is_some_and(|(t, _, _)| now - t > TIMELINE_S * 1e3)
                 {
                     s.timeline.pop_front();
                 }
@@ -396,17 +409,24 @@ fn draw_timeline(canvas: &web_sys::HtmlCanvasElement, store: &Store) {
     ctx.fill_rect(0.0, 0.0, w, h);
     let now = now_ms();
     let x_of = |t: f64| w - (now - t) / (TIMELINE_S * 1e3) * w;
-    let samples: Vec<&(f64, u8)> = store.timeline.iter().collect();
+    // Top: the phase the gate predicts; beneath it, the labeller's.
+    let samples: Vec<&(f64, Option<u8>, Option<u8>)> = store.timeline.iter().collect();
+    let band = |x0: f64, x1: f64, predicted: Option<u8>, labelled: Option<u8>| {
+        if let Some(p) = predicted {
+            ctx.set_fill_style_str(phase_colour(p));
+            ctx.fill_rect(x0, 3.0, (x1 - x0).max(1.0), h * 0.42);
+        }
+        if let Some(l) = labelled {
+            ctx.set_fill_style_str(phase_colour(l));
+            ctx.fill_rect(x0, h * 0.5, (x1 - x0).max(1.0), h * 0.22);
+        }
+    };
     for pair in samples.windows(2) {
         let (a, b) = (pair[0], pair[1]);
-        ctx.set_fill_style_str(phase_colour(a.1));
-        let (x0, x1) = (x_of(a.0), x_of(b.0));
-        ctx.fill_rect(x0, 4.0, (x1 - x0).max(1.0), h * 0.55);
+        band(x_of(a.0), x_of(b.0), a.1, a.2);
     }
     if let Some(last) = samples.last() {
-        ctx.set_fill_style_str(phase_colour(last.1));
-        let x0 = x_of(last.0);
-        ctx.fill_rect(x0, 4.0, (w - x0).max(1.0), h * 0.55);
+        band(x_of(last.0), w, last.1, last.2);
     }
     for (t, code) in &store.markers {
         let colour = match code.as_str() {
@@ -578,6 +598,21 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         let last_retry = Rc::new(std::cell::Cell::new(0.0f64));
         set_interval_with_handle(
             move || {
+                {
+                    let mut s = store.borrow_mut();
+                    let now = now_ms();
+                    match s.rate_mark {
+                        Some((at, shown)) if now - at >= 1000.0 => {
+                            s.shown_per_s = Some(
+                                ((s.frames_shown - shown) as f64 * 1000.0 / (now - at)).round()
+                                    as u64,
+                            );
+                            s.rate_mark = Some((now, s.frames_shown));
+                        }
+                        None => s.rate_mark = Some((now, s.frames_shown)),
+                        _ => {}
+                    }
+                }
                 let next = summarize(&store.borrow());
                 if summary.get_untracked() != next {
                     summary.set(next);
@@ -826,7 +861,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     </p>
                 </Show>
                 <div class="timeline">
-                    <canvas id="timeline" node_ref=timeline_ref width="1200" height="48"></canvas>
+                    <canvas id="timeline" node_ref=timeline_ref width="1200" height="56"></canvas>
                     <div class="legend">
                         {Phase::ALL.into_iter().map(|p| view! {
                             <span><i style=format!("background:{}", phase_colour(p.id()))></i>{p.name()}</span>
@@ -834,6 +869,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                         <span><i class="marker approved"></i>"approved"</span>
                         <span><i class="marker hold"></i>"hold"</span>
                         <span><i class="marker fault"></i>"fault / abort"</span>
+                        <span class="legend-note">"top: predicted by the gate · beneath: the motion labeller"</span>
                     </div>
                 </div>
             </section>
@@ -928,6 +964,9 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     None => "not recording".to_owned(),
                 }}</span>
                 <span>{move || summary.get().missed_deadlines.map_or(String::new(), |m| format!("missed deadlines {m}"))}</span>
+                <span id="status-client" data-fps=move || summary.get().client_fps.unwrap_or(0) data-skipped=move || summary.get().frames_skipped data-received=move || summary.get().frames_received>
+                    {move || { let s = summary.get(); format!("screen {} fps · {} skipped", s.client_fps.unwrap_or(0), s.frames_skipped) }}
+                </span>
             </footer>
         </div>
     }

@@ -166,6 +166,8 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
             .and_then(Result::ok)
             .map_or(0, |s| s.phase.len())
     };
+    let playing = RwSignal::new(false);
+    let speed = RwSignal::new(1.0f64);
     let keys = window_event_listener(ev::keydown, move |event: web_sys::KeyboardEvent| {
         let n = len();
         if n == 0 {
@@ -174,10 +176,44 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
         match event.key().as_str() {
             "ArrowRight" => cursor.update(|c| *c = (*c + 1).min(n - 1)),
             "ArrowLeft" => cursor.update(|c| *c = c.saturating_sub(1)),
+            " " => {
+                event.prevent_default();
+                playing.update(|p| *p = !*p);
+            }
             _ => {}
         }
     });
-    on_cleanup(move || keys.remove());
+    // Playback: the cursor advances at the episode's rate times the speed.
+    let fps = move || series.get().and_then(Result::ok).map_or(30.0, |s| s.fps);
+    let carry = StoredValue::new(0.0f64);
+    let player = set_interval_with_handle(
+        move || {
+            if !playing.get_untracked() {
+                return;
+            }
+            let n = len();
+            let step = carry.get_value() + fps() * speed.get_untracked() * 0.04;
+            let whole = step.floor();
+            carry.set_value(step - whole);
+            if whole >= 1.0 {
+                let next = cursor.get_untracked() + whole as usize;
+                if next + 1 >= n {
+                    cursor.set(n.saturating_sub(1));
+                    playing.set(false);
+                } else {
+                    cursor.set(next);
+                }
+            }
+        },
+        std::time::Duration::from_millis(40),
+    )
+    .ok();
+    on_cleanup(move || {
+        keys.remove();
+        if let Some(p) = player {
+            p.clear();
+        }
+    });
     let phasenet = RwSignal::new(PhaseNetRun::default());
     let worker = StoredValue::new_local(None::<Rc<RunningWorker>>);
     on_cleanup(move || {
@@ -206,12 +242,16 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
         }
     };
     let band = NodeRef::<leptos::html::Canvas>::new();
+    let plot = NodeRef::<leptos::html::Canvas>::new();
     Effect::new(move |_| {
         let (Some(Ok(s)), Some(canvas)) = (series.get(), band.get()) else {
             return;
         };
         let at = cursor.get();
         phasenet.with(|p| draw_band(&canvas, &s, &p.probs, at));
+        if let Some(canvas) = plot.get() {
+            draw_tip(&canvas, &s, at);
+        }
     });
     let analysis = Memo::new(move |_| {
         let s = series.get().and_then(Result::ok)?;
@@ -261,7 +301,26 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
                                 .and_then(|i| i.value().parse().ok());
                             if let Some(v) = value { cursor.set(v); }
                         }/>
+                    <div class="player">
+                        <button id="play" on:click=move |_| playing.update(|p| *p = !*p)>
+                            {move || if playing.get() { "Pause (Space)" } else { "Play (Space)" }}
+                        </button>
+                        <label>"speed "
+                            <select id="speed" on:change=move |event| {
+                                let value = event.target()
+                                    .and_then(|t| t.dyn_into::<web_sys::HtmlSelectElement>().ok())
+                                    .and_then(|s| s.value().parse().ok());
+                                if let Some(v) = value { speed.set(v); }
+                            }>
+                                {[0.25, 0.5, 1.0, 2.0, 4.0].map(|v| view! {
+                                    <option value=v.to_string() selected=v == 1.0>{format!("{v}×")}</option>
+                                }).collect_view()}
+                            </select>
+                        </label>
+                    </div>
                     <p id="cursor-info" class="cursor-info">{move || at_cursor().unwrap_or_default()}</p>
+                    <canvas id="tip-plot" node_ref=plot width="1200" height="140"></canvas>
+                    <p class="legend-text">"the tip in the camera frame (x red, y green, z blue, each scaled to its range) · the gripper closed (grey band)"</p>
                     <canvas id="phase-band" node_ref=band width="1200" height="90"></canvas>
                     <p class="legend-text">"rows: the labeller's phases · the policy's predicted phases (recordings) · PhaseNet in this browser"</p>
                     <div class="phasenet">
@@ -655,4 +714,52 @@ fn Analysis(analysis: EpisodeAnalysis, cursor: RwSignal<usize>) -> impl IntoView
             </div>
         </div>
     }
+}
+
+fn draw_tip(canvas: &web_sys::HtmlCanvasElement, series: &EpisodeSeries, cursor: usize) {
+    let Some(ctx) = canvas
+        .get_context("2d")
+        .ok()
+        .flatten()
+        .and_then(|c| c.dyn_into::<web_sys::CanvasRenderingContext2d>().ok())
+    else {
+        return;
+    };
+    let (w, h) = (f64::from(canvas.width()), f64::from(canvas.height()));
+    ctx.set_fill_style_str("#0b0f14");
+    ctx.fill_rect(0.0, 0.0, w, h);
+    let n = series.tip_m.len();
+    if n == 0 {
+        return;
+    }
+    let step = w / n as f64;
+    ctx.set_fill_style_str("rgba(139, 152, 165, 0.25)");
+    for (t, closed) in series.gripper_closed.iter().enumerate() {
+        if *closed {
+            ctx.fill_rect(t as f64 * step, 0.0, step.max(1.0), h);
+        }
+    }
+    for (axis, colour) in [(0, "#f85149"), (1, "#3fb950"), (2, "#58a6ff")] {
+        let values: Vec<f64> = series.tip_m.iter().map(|p| f64::from(p[axis])).collect();
+        let (lo, hi) = values
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+                (a.min(*v), b.max(*v))
+            });
+        let span = (hi - lo).max(1e-6);
+        ctx.set_stroke_style_str(colour);
+        ctx.set_line_width(2.0);
+        ctx.begin_path();
+        for (t, v) in values.iter().enumerate() {
+            let (x, y) = (t as f64 * step, h - 6.0 - (v - lo) / span * (h - 12.0));
+            if t == 0 {
+                ctx.move_to(x, y);
+            } else {
+                ctx.line_to(x, y);
+            }
+        }
+        ctx.stroke();
+    }
+    ctx.set_fill_style_str("#ffffff");
+    ctx.fill_rect(cursor as f64 * step, 0.0, 2.0, h);
 }

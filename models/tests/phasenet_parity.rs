@@ -1,7 +1,8 @@
-//! PhaseNet gives the same probabilities in the browser (wasm32, headless Chromium via
-//! `scripts/test-wasm`) as natively: both runs compare against the same committed fixture
-//! (tolerance 1e-4). Regenerate natively with `SURGMOE_WRITE_FIXTURE=1 cargo test -p
-//! surgmoe-models --test phasenet_parity`.
+//! PhaseNet's probabilities on hashed weights and images stay those of the committed fixture
+//! (tolerance 1e-4): a change to the network shows here. The browser gives the native ones on the
+//! module the review page ships (tests/tests/console.rs, `phasenet_in_the_browser_matches_native`).
+//! Regenerate with `SURGMOE_WRITE_FIXTURE=1 cargo test -p surgmoe-models --test
+//! phasenet_parity`.
 #![allow(clippy::unwrap_used, reason = "test code")]
 
 use candle_core::{Device, Tensor};
@@ -9,9 +10,6 @@ use image::RgbImage;
 use surgmoe_models::hashinit::{hash_tensor, hash_uniform};
 use surgmoe_models::params::Builder;
 use surgmoe_models::phasenet::{PhaseNet, PhaseNetConfig};
-
-#[cfg(target_arch = "wasm32")]
-wasm_bindgen_test::wasm_bindgen_test_configure!(run_in_browser);
 
 const FIXTURE: &str = include_str!("fixtures/phasenet_probs.json");
 
@@ -55,11 +53,9 @@ fn probabilities() -> Vec<[f32; 5]> {
         .collect()
 }
 
-#[cfg_attr(target_arch = "wasm32", wasm_bindgen_test::wasm_bindgen_test)]
-#[cfg_attr(not(target_arch = "wasm32"), test)]
-fn phasenet_matches_the_fixture_on_every_target() {
+#[test]
+fn phasenet_matches_the_fixture() {
     let ours = probabilities();
-    #[cfg(not(target_arch = "wasm32"))]
     if std::env::var_os("SURGMOE_WRITE_FIXTURE").is_some() {
         let path = concat!(
             env!("CARGO_MANIFEST_DIR"),

@@ -150,6 +150,10 @@ pub struct Telemetry {
     /// The recorder; absent when the server records nothing (no `--record-dir`).
     #[serde(default)]
     pub recording: Option<RecordingTelemetry>,
+    /// The motion labeller's phase for the roll-out so far (frame by frame, so it lags a phase
+    /// change by its debounce); absent without a roll-out.
+    #[serde(default)]
+    pub labelled_phase: Option<crate::Phase>,
 }
 
 /// What the recorder is doing.
@@ -710,6 +714,7 @@ mod tests {
                 episodes: 3,
                 error: None,
             }),
+            labelled_phase: Some(crate::Phase::Retract),
         }
     }
 

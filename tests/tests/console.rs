@@ -488,3 +488,91 @@ mod live {
         outcome
     }
 }
+
+/// The review worker's module (the wasm-release build the page ships) gives PhaseNet's native
+/// probabilities, on hashed weights and images (tolerance 1e-4).
+#[tokio::test]
+async fn phasenet_in_the_browser_matches_native() -> anyhow::Result<()> {
+    use candle_core::{Device, Tensor};
+    use surgmoe_models::hashinit::{hash_tensor, hash_uniform};
+    use surgmoe_models::params::Builder;
+    use surgmoe_models::phasenet::{PhaseNet, PhaseNetConfig};
+
+    let config = PhaseNetConfig::default();
+    let (_, shapes) = PhaseNet::init(&config, 0, &Device::Cpu)?;
+    let tensors: std::collections::HashMap<String, Tensor> = shapes
+        .tensors()
+        .into_iter()
+        .map(|(name, t)| {
+            let values = hash_tensor(&name, t.dims());
+            Ok((name, Tensor::from_vec(values, t.dims(), &Device::Cpu)?))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let dir = tempfile::tempdir()?;
+    let weights_path = dir.path().join("phasenet.safetensors");
+    candle_core::safetensors::save(&tensors, &weights_path)?;
+    let mut builder = Builder::load(tensors, &Device::Cpu);
+    let net = PhaseNet::build(&config, &mut builder)?;
+    builder.finish().map_err(|p| anyhow::anyhow!("{p:?}"))?;
+    let (w, h) = (128u32, 96u32);
+    let image = |name: &str| {
+        let u = hash_uniform(name, (w * h * 3) as usize);
+        image::RgbImage::from_fn(w, h, |x, y| {
+            let i = ((y * w + x) * 3) as usize;
+            image::Rgb([
+                (u[i] * 255.0) as u8,
+                (u[i + 1] * 255.0) as u8,
+                (u[i + 2] * 255.0) as u8,
+            ])
+        })
+    };
+    let (left, right) = (image("left.0"), image("right.0"));
+    let native = net.predict(&left, &right)?;
+    let hex = |bytes: &[u8]| bytes.iter().map(|b| format!("{b:02x}")).collect::<String>();
+    let rgba = |img: &image::RgbImage| -> Vec<u8> {
+        img.pixels().flat_map(|p| [p[0], p[1], p[2], 255]).collect()
+    };
+    let args = vec![
+        serde_json::json!(hex(serde_json::to_string(&config)?.as_bytes())),
+        serde_json::json!(hex(&std::fs::read(&weights_path)?)),
+        serde_json::json!(hex(&rgba(&left))),
+        serde_json::json!(hex(&rgba(&right))),
+        serde_json::json!(w),
+        serde_json::json!(h),
+    ];
+    let server = SurgmoeServer::start().await?;
+    let driver = ChromeDriver::start().await?;
+    let profile = tempfile::tempdir()?;
+    let browser = driver.browser(profile.path()).await?;
+    let outcome = async {
+        browser.goto(&server.url).await?;
+        let answer = browser
+            .execute_async(
+                r#"const [config, weights, left, right, w, h, done] = arguments;
+                const bytes = (hex) => Uint8Array.from(hex.match(/../g), (b) => parseInt(b, 16));
+                import("/pkg/worker/surgmoe_review_worker.js").then(async (m) => {
+                    await m.default();
+                    const runner = new m.PhaseNetRunner(bytes(config), bytes(weights));
+                    done(Array.from(runner.predict_rgba(bytes(left), bytes(right), w, h)));
+                }).catch((e) => done(String(e)));"#,
+                args,
+            )
+            .await?;
+        let browser_probs: Vec<f32> = serde_json::from_value(answer.clone())
+            .map_err(|_| anyhow::anyhow!("the module answered {answer}"))?;
+        anyhow::ensure!(browser_probs.len() == 5, "{answer}");
+        let err = native
+            .iter()
+            .zip(&browser_probs)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        anyhow::ensure!(
+            err <= 1e-4,
+            "native {native:?}, browser {browser_probs:?}: {err}"
+        );
+        anyhow::Ok(())
+    }
+    .await;
+    browser.close().await?;
+    outcome
+}

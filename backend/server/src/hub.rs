@@ -43,6 +43,7 @@ use crate::audit::{AuditKind, AuditTrail};
 use crate::auth::Caller;
 use crate::recording::{EpisodeNotes, RecordedFrame, Recorder};
 use crate::rollouts::{NewRollout, Registry, RolloutRecord};
+use surgmoe_sim::labels::{LabellerParams, LiveLabeller};
 
 /// Telemetry rate: the frame rate of the phantom and of the paper's policy.
 pub const TELEMETRY_PERIOD: Duration = Duration::from_millis(33);
@@ -238,6 +239,8 @@ pub struct Hub {
     pub metrics: Metrics,
     audit: AuditTrail,
     recorder: Option<Arc<Recorder>>,
+    /// The motion labeller over the current roll-out's frames: (roll-out number, labeller, label).
+    live_label: Mutex<(u64, LiveLabeller, Option<surgmoe_shared::Phase>)>,
 }
 
 fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -282,6 +285,7 @@ impl Hub {
             metrics: Metrics::default(),
             audit,
             recorder: recorder.clone(),
+            live_label: Mutex::new((0, LiveLabeller::new(LabellerParams::default()), None)),
         });
         if let Some(recorder) = recorder {
             tokio::spawn(Arc::clone(&hub).record_frames(recorder, outputs.clone()));
@@ -852,6 +856,7 @@ impl Hub {
                 status
             })
         };
+        let labelled_phase = rollout.as_ref().and(lock(&self.live_label).2);
         let frame_age_ms = self
             .stereo
             .borrow()
@@ -898,6 +903,7 @@ impl Hub {
                 frame_age_ms,
             }),
             recording: self.recorder.as_ref().map(|r| r.status()),
+            labelled_phase,
         }
     }
 
@@ -989,6 +995,7 @@ impl Hub {
                     .fetch_add(frame.index - last - 1, Ordering::Relaxed);
             }
             last_index = Some(frame.index);
+            self.label_frame();
             let timestamp_us = (self.epoch_ms * 1e3 + frame.at.as_secs_f64() * 1e6).max(0.0) as u64;
             let encoded =
                 tokio::task::spawn_blocking(move || encode_stereo(&frame, timestamp_us)).await;
@@ -1006,6 +1013,26 @@ impl Hub {
                 }
             }
         }
+    }
+}
+
+impl Hub {
+    /// Feeds the live labeller the frame's tip and gripper (a new roll-out starts it afresh).
+    fn label_frame(&self) {
+        let snapshot = self.snapshot();
+        let mut live = lock(&self.live_label);
+        if live.0 != snapshot.rollout_number {
+            *live = (
+                snapshot.rollout_number,
+                LiveLabeller::new(LabellerParams::default()),
+                None,
+            );
+        }
+        if snapshot.rollout_number == 0 || snapshot.rollout.is_terminal() {
+            return;
+        }
+        let status = &snapshot.status;
+        live.2 = Some(live.1.push(status.tip_camera_m, status.gripper_closed));
     }
 }
 

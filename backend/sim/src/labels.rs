@@ -86,6 +86,76 @@ pub fn label_episode(
     labels
 }
 
+/// The same rules one frame at a time, for a live display: a change of the moving state is known
+/// only once it has lasted `debounce` frames (the offline labeller dates it back to its first
+/// frame), so the live label lags the offline one by up to `debounce - 1` frames at each change
+/// and agrees with it everywhere else.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LiveLabeller {
+    params: LabellerParams,
+    last_tip: Option<[f64; 3]>,
+    moving: bool,
+    /// Consecutive frames whose speed disagrees with `moving`.
+    run: usize,
+    /// The current motion began with the jaws closed: a retraction, not the approach's tail.
+    moving_closed: bool,
+    started: bool,
+    retracted: bool,
+}
+
+impl LiveLabeller {
+    pub fn new(params: LabellerParams) -> Self {
+        LiveLabeller {
+            params,
+            last_tip: None,
+            moving: false,
+            run: 0,
+            moving_closed: false,
+            started: false,
+            retracted: false,
+        }
+    }
+
+    /// The label of the next frame.
+    pub fn push(&mut self, tip: [f64; 3], gripper_closed: bool) -> Phase {
+        let speed = self.last_tip.map_or(0.0, |last| {
+            (0..3)
+                .map(|i| (tip[i] - last[i]).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        });
+        self.last_tip = Some(tip);
+        // Written so that a NaN speed counts as not moving.
+        let candidate = speed > self.params.moving_m_per_frame;
+        if candidate == self.moving {
+            self.run = 0;
+        } else {
+            self.run += 1;
+            if self.run >= self.params.debounce.max(1) {
+                self.moving = candidate;
+                self.moving_closed = candidate && gripper_closed;
+                self.run = 0;
+            }
+        }
+        if !gripper_closed {
+            self.started |= self.moving;
+            if self.started {
+                Phase::ApproachGrasp
+            } else {
+                Phase::Idle
+            }
+        } else if self.moving && self.moving_closed {
+            self.retracted = true;
+            Phase::Retract
+        } else if self.retracted {
+            Phase::MaintainTension
+        } else {
+            // Closed and still, or the approach's motion not yet seen to stop.
+            Phase::Hold
+        }
+    }
+}
+
 /// Frame counts per (reference phase, label) pair, rows: reference, in `Phase::ALL` order.
 pub type Confusion = [[u64; 5]; 5];
 
@@ -177,5 +247,41 @@ mod tests {
             "{:?}",
             &labels[45..55]
         );
+    }
+
+    #[test]
+    fn the_live_labeller_agrees_with_the_offline_one_but_for_its_debounce_lag() {
+        // Still, approach, grasp and hold, retract, hold the tension.
+        let mut tips = Vec::new();
+        let mut closed = Vec::new();
+        let mut at = [0.0, 0.0, 0.1];
+        for (frames, step, grip) in [
+            (10, 0.0, false),
+            (20, 0.002, false),
+            (10, 0.0, true),
+            (20, 0.002, true),
+            (15, 0.0, true),
+        ] {
+            for _ in 0..frames {
+                at[0] += step;
+                tips.push(at);
+                closed.push(grip);
+            }
+        }
+        let params = LabellerParams::default();
+        let offline = label_episode(&tips, &closed, params);
+        let mut live = LiveLabeller::new(params);
+        let online: Vec<Phase> = tips
+            .iter()
+            .zip(&closed)
+            .map(|(t, c)| live.push(*t, *c))
+            .collect();
+        let differ: Vec<usize> = (0..tips.len())
+            .filter(|&t| offline[t] != online[t])
+            .collect();
+        // Three changes of the moving state, each late by debounce - 1 frames.
+        assert_eq!(differ.len(), 3 * (params.debounce - 1), "{differ:?}");
+        assert_eq!(online.last(), Some(&Phase::MaintainTension));
+        assert!(online.contains(&Phase::Hold) && online.contains(&Phase::Retract));
     }
 }

@@ -1,0 +1,203 @@
+//! `cargo bench -p surgmoe-e2e --bench console` (after `cargo build --release -p surgmoe-server
+//! --bins` and `scripts/build-frontend`): the console in headless Chromium against a live
+//! `surgmoe serve --sim` (2×256×192, `SURGMOE_BENCH_POLICY`, default `expert`) for
+//! `SURGMOE_BENCH_SECONDS` (default 60): frames the page received and drew per second and frames
+//! it skipped, against the frames the server encoded; then PhaseNet over a synthetic episode in the
+//! review page's worker. Prints one JSON object; asserts nothing.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Context as _, ensure};
+use fantoccini::{Client, Locator};
+use surgmoe_e2e::{ChromeDriver, SurgmoeServer, TestUsers};
+
+const UI_TIMEOUT: Duration = Duration::from_secs(60);
+
+async fn attr(browser: &Client, name: &str) -> anyhow::Result<u64> {
+    let element = browser.find(Locator::Css("#status-client")).await?;
+    Ok(element
+        .attr(name)
+        .await?
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0))
+}
+
+async fn metric(server: &SurgmoeServer, token: &str, name: &str) -> anyhow::Result<f64> {
+    let text = reqwest::Client::new()
+        .get(server.at("metrics"))
+        .bearer_auth(token)
+        .send()
+        .await?
+        .text()
+        .await?;
+    text.lines()
+        .find_map(|l| l.strip_prefix(&format!("{name} "))?.parse().ok())
+        .with_context(|| format!("no {name}"))
+}
+
+async fn sign_in(browser: &Client, url: &str, token: &str) -> anyhow::Result<()> {
+    browser.goto(url).await?;
+    let input = browser
+        .wait()
+        .at_most(UI_TIMEOUT)
+        .for_element(Locator::Css("#token-input"))
+        .await?;
+    input.send_keys(token).await?;
+    browser
+        .find(Locator::Css("#token-submit"))
+        .await?
+        .click()
+        .await?;
+    Ok(())
+}
+
+async fn run() -> anyhow::Result<serde_json::Value> {
+    let seconds: u64 = std::env::var("SURGMOE_BENCH_SECONDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(60);
+    let policy = std::env::var("SURGMOE_BENCH_POLICY").unwrap_or_else(|_| "expert".to_owned());
+    let users = TestUsers::create()?;
+    let dataset = users.data_dir().join("synth");
+    let made = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
+        .args(["dataset", "synth", "--episodes", "1", "--out"])
+        .arg(&dataset)
+        .output()?;
+    ensure!(
+        made.status.success(),
+        "{}",
+        String::from_utf8_lossy(&made.stderr)
+    );
+    let models = users.data_dir().join("models");
+    let trained = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
+        .args([
+            "phasenet",
+            "train",
+            "--steps",
+            "3",
+            "--batch",
+            "4",
+            "--validate-every",
+            "3",
+        ])
+        .arg("--dataset")
+        .arg(&dataset)
+        .arg("--out")
+        .arg(models.join("phasenet"))
+        .output()?;
+    ensure!(
+        trained.status.success(),
+        "{}",
+        String::from_utf8_lossy(&trained.stderr)
+    );
+    let (dataset_arg, models_arg) = (
+        dataset.to_string_lossy().into_owned(),
+        models.to_string_lossy().into_owned(),
+    );
+    let server = SurgmoeServer::start_with(&[
+        "--static-dir",
+        &surgmoe_e2e::repo_root().join("static").to_string_lossy(),
+        "--sim",
+        "--policy",
+        &policy,
+        "--view-size",
+        "256x192",
+        "--config",
+        &users.config.to_string_lossy(),
+        "--dataset",
+        &dataset_arg,
+        "--models-dir",
+        &models_arg,
+    ])
+    .await?;
+    let driver = ChromeDriver::start().await?;
+    let profile = tempfile::tempdir()?;
+    let browser = driver.browser(profile.path()).await?;
+    let outcome = async {
+        sign_in(&browser, &server.at("supervise"), &users.viewer).await?;
+        let started = Instant::now();
+        while attr(&browser, "data-fps").await? == 0 {
+            ensure!(started.elapsed() < UI_TIMEOUT, "the page draws no frames");
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        let (received0, skipped0) = (
+            attr(&browser, "data-received").await?,
+            attr(&browser, "data-skipped").await?,
+        );
+        let encoded0 = metric(
+            &server,
+            &users.viewer,
+            "surgmoe_stream_frames_encoded_total",
+        )
+        .await?;
+        let t0 = Instant::now();
+        tokio::time::sleep(Duration::from_secs(seconds)).await;
+        let wall = t0.elapsed().as_secs_f64();
+        let (received1, skipped1) = (
+            attr(&browser, "data-received").await?,
+            attr(&browser, "data-skipped").await?,
+        );
+        let encoded1 = metric(
+            &server,
+            &users.viewer,
+            "surgmoe_stream_frames_encoded_total",
+        )
+        .await?;
+        let received = (received1 - received0) as f64;
+        let skipped = skipped1 - skipped0;
+
+        sign_in(
+            &browser,
+            &server.at("review?episode=synth/0&t=0"),
+            &users.viewer,
+        )
+        .await?;
+        let run = browser
+            .wait()
+            .at_most(UI_TIMEOUT)
+            .for_element(Locator::Css("#run-phasenet"))
+            .await?;
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        run.click().await?;
+        let status = browser.find(Locator::Css("#phasenet-status")).await?;
+        let started = Instant::now();
+        let phasenet = loop {
+            let text = status.text().await?;
+            if text.contains("frames/s in the worker") && !text.contains(" of ") {
+                break text;
+            }
+            ensure!(
+                started.elapsed() < UI_TIMEOUT && !text.contains("failed"),
+                "{text}"
+            );
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        };
+        let phasenet_fps: f64 = phasenet
+            .split(", ")
+            .nth(1)
+            .and_then(|t| t.split_whitespace().next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0.0);
+        anyhow::Ok(serde_json::json!({
+            "policy": policy,
+            "eyes": "2x256x192",
+            "seconds": wall,
+            "server_frames_encoded_per_s": (encoded1 - encoded0) / wall,
+            "page_frames_received_per_s": received / wall,
+            "page_frames_drawn_per_s": (received - skipped as f64) / wall,
+            "page_frames_skipped": skipped,
+            "phasenet": phasenet,
+            "phasenet_frames_per_s_in_worker": phasenet_fps,
+        }))
+    }
+    .await;
+    browser.close().await?;
+    outcome
+}
+
+fn main() -> anyhow::Result<()> {
+    let report = tokio::runtime::Runtime::new()?.block_on(run())?;
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
