@@ -13,13 +13,25 @@ use surgmoe_e2e::{ChromeDriver, SurgmoeServer, TestUsers};
 
 const UI_TIMEOUT: Duration = Duration::from_secs(60);
 
+/// A `data-` attribute of the status bar's screen counter (0 until the page shows it).
 async fn attr(browser: &Client, name: &str) -> anyhow::Result<u64> {
-    let element = browser.find(Locator::Css("#status-client")).await?;
-    Ok(element
-        .attr(name)
-        .await?
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(0))
+    let value = browser
+        .execute(
+            "const e = document.getElementById('status-client'); return e ? e.getAttribute(arguments[0]) : null;",
+            vec![serde_json::json!(name)],
+        )
+        .await?;
+    Ok(value.as_str().and_then(|v| v.parse().ok()).unwrap_or(0))
+}
+
+async fn text_of(browser: &Client, id: &str) -> anyhow::Result<String> {
+    let value = browser
+        .execute(
+            "const e = document.getElementById(arguments[0]); return e ? e.textContent : '';",
+            vec![serde_json::json!(id)],
+        )
+        .await?;
+    Ok(value.as_str().unwrap_or_default().to_owned())
 }
 
 async fn metric(server: &SurgmoeServer, token: &str, name: &str) -> anyhow::Result<f64> {
@@ -60,7 +72,7 @@ async fn run() -> anyhow::Result<serde_json::Value> {
     let users = TestUsers::create()?;
     let dataset = users.data_dir().join("synth");
     let made = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
-        .args(["dataset", "synth", "--episodes", "1", "--out"])
+        .args(["dataset", "synth", "--episodes", "2", "--out"])
         .arg(&dataset)
         .output()?;
     ensure!(
@@ -147,12 +159,10 @@ async fn run() -> anyhow::Result<serde_json::Value> {
         let received = (received1 - received0) as f64;
         let skipped = skipped1 - skipped0;
 
-        sign_in(
-            &browser,
-            &server.at("review?episode=synth/0&t=0"),
-            &users.viewer,
-        )
-        .await?;
+        // Signed in already (the token is kept in the browser).
+        browser
+            .goto(&server.at("review?episode=synth/0&t=0"))
+            .await?;
         let run = browser
             .wait()
             .at_most(UI_TIMEOUT)
@@ -160,10 +170,9 @@ async fn run() -> anyhow::Result<serde_json::Value> {
             .await?;
         tokio::time::sleep(Duration::from_millis(500)).await;
         run.click().await?;
-        let status = browser.find(Locator::Css("#phasenet-status")).await?;
         let started = Instant::now();
         let phasenet = loop {
-            let text = status.text().await?;
+            let text = text_of(&browser, "phasenet-status").await?;
             if text.contains("frames/s in the worker") && !text.contains(" of ") {
                 break text;
             }
