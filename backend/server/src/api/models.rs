@@ -21,11 +21,19 @@ pub(crate) fn router() -> OpenApiRouter<Arc<AppState>> {
 /// Where the review page's PhaseNet lives: `<models dir>/phasenet/`.
 pub const PHASENET_DIR: &str = "phasenet";
 
+/// The files of a PhaseNet, as the path names them (for the document; the handler checks).
+#[derive(Debug, Clone, Copy, serde::Serialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+enum PhaseNetFile {
+    Config,
+    Weights,
+}
+
 /// A file of the review page's PhaseNet (`config`: phasenet.json, `weights`:
 /// phasenet.safetensors), from `<models dir>/phasenet/` (`surgmoe phasenet train --out` writes
 /// both). The browser runs it; the server only hands out the bytes.
 #[utoipa::path(get, path = "/models/phasenet/{file}", tag = "server", security(("bearer" = [])),
-    params(("file" = String, Path, description = "`config` or `weights`")),
+    params(("file" = inline(PhaseNetFile), Path, description = "`config` or `weights`")),
     responses(
         (status = 200, description = "the file", content_type = "application/octet-stream"),
         (status = 400, description = "neither config nor weights", body = ApiError),
@@ -40,9 +48,9 @@ async fn phasenet(
     use axum::http::{StatusCode, header};
     use axum::response::IntoResponse as _;
     use surgmoe_shared::message::ErrorCode;
-    let name = match file.as_str() {
-        "config" => surgmoe_models::train::PHASENET_CONFIG,
-        "weights" => surgmoe_models::train::PHASENET_WEIGHTS,
+    let file = match file.as_str() {
+        "config" => PhaseNetFile::Config,
+        "weights" => PhaseNetFile::Weights,
         _ => {
             return Err(ApiFailure::new(
                 StatusCode::BAD_REQUEST,
@@ -50,6 +58,10 @@ async fn phasenet(
                 "the file is `config` or `weights`",
             ));
         }
+    };
+    let name = match file {
+        PhaseNetFile::Config => surgmoe_models::train::PHASENET_CONFIG,
+        PhaseNetFile::Weights => surgmoe_models::train::PHASENET_WEIGHTS,
     };
     let missing = || {
         ApiFailure::new(
