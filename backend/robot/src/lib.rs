@@ -14,6 +14,7 @@ pub mod registers;
 pub mod rtde;
 pub mod rtde_arm;
 pub mod urscript;
+pub mod urscript_vm;
 pub mod ursim;
 
 /// TCP port of the UR controller's RTDE interface.
