@@ -83,6 +83,8 @@ struct Store {
     stream_since_ms: Option<f64>,
     control: ControlState,
     notice: Option<String>,
+    /// The supervisor's words for the phase that waits for approval (its `phase_gate` event).
+    gate_message: Option<String>,
     /// (time, frames shown) a second ago, and the rate since.
     rate_mark: Option<(f64, u64)>,
     shown_per_s: Option<u64>,
@@ -125,6 +127,7 @@ struct Summary {
     frames_received: u64,
     frames_skipped: u64,
     notice: Option<String>,
+    gate_message: Option<String>,
 }
 
 fn summarize(store: &Store) -> Summary {
@@ -170,6 +173,7 @@ fn summarize(store: &Store) -> Summary {
         frames_received: store.frames_received,
         frames_skipped: store.frames_skipped,
         notice: store.notice.clone(),
+        gate_message: store.gate_message.clone(),
     }
 }
 
@@ -207,6 +211,9 @@ fn on_stream_message(store: &Shared, incoming: Incoming) {
             Ok(ServerMessage::SupervisorEvent(event)) => {
                 let mut s = store.borrow_mut();
                 let now = now_ms();
+                if event.code == "phase_gate" {
+                    s.gate_message = Some(event.message.clone());
+                }
                 if matches!(
                     event.code.as_str(),
                     "approved" | "aborted" | "stopped" | "finished"
@@ -834,11 +841,15 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
             if rollout.approved_at_ms.is_none() {
                 format!("Approve the start of {}", rollout.id)
             } else {
-                let next = s
-                    .policy
-                    .and_then(|p| p.phase)
-                    .map_or("the next phase", Phase::name);
-                format!("Approve the transition to {next}")
+                // The supervisor names the gated phase ("Retract needs the operator's approval").
+                let next = s.gate_message.unwrap_or_else(|| {
+                    let phase = s
+                        .policy
+                        .and_then(|p| p.phase)
+                        .map_or("the next phase", Phase::name);
+                    format!("{phase} needs the operator's approval")
+                });
+                format!("Approve the transition: {next}")
             }
         })
     };
@@ -895,7 +906,11 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                         on:contextmenu=|event: web_sys::MouseEvent| event.prevent_default()
                     >
                         <span class="deadman-title">"DEADMAN"</span>
-                        <span class="deadman-state">{move || deadman_shown().label()}</span>
+                        <span class="deadman-state">{move || match deadman_shown() {
+                            // Held is not permission: the roll-out's state may still block motion.
+                            Shown::Held if !summary.get().motion_permitted => "HELD: motion blocked by the roll-out's state",
+                            shown => shown.label(),
+                        }}</span>
                         <span class="deadman-hint">"press and hold, or hold Space"</span>
                     </button>
                 })}

@@ -264,6 +264,41 @@ mod live {
             shows_state(&browser, "held").await?;
             release(&browser).await?;
 
+            // Held long enough, the expert reaches the gated phase: the roll-out waits again and
+            // the prompt names the phase (the supervisor's default gates Retract).
+            tokio::time::sleep(Duration::from_millis(300)).await;
+            press(&browser).await?;
+            shows_state(&browser, "running").await?;
+            let deadline = Instant::now() + UI_TIMEOUT * 3;
+            loop {
+                let shown = browser
+                    .find(Locator::Css("#rollout-state"))
+                    .await?
+                    .text()
+                    .await?;
+                if shown.eq_ignore_ascii_case("awaiting approval") {
+                    break;
+                }
+                ensure!(
+                    Instant::now() < deadline,
+                    "no phase gate: the page shows {shown:?}"
+                );
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+            let prompt = browser
+                .wait()
+                .at_most(UI_TIMEOUT)
+                .for_element(Locator::Css(".approve-prompt"))
+                .await?
+                .text()
+                .await?;
+            ensure!(
+                prompt.contains("Retract"),
+                "the prompt names the gated phase: {prompt}"
+            );
+            screenshots(&browser, "console-phase-gate").await?;
+            release(&browser).await?;
+
             // Abort is one press (Escape works too).
             browser.find(Locator::Css("#abort")).await?.click().await?;
             shows_state(&browser, "aborted").await?;
