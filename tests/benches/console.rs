@@ -70,38 +70,7 @@ async fn run() -> anyhow::Result<serde_json::Value> {
         .unwrap_or(60);
     let policy = std::env::var("SURGMOE_BENCH_POLICY").unwrap_or_else(|_| "expert".to_owned());
     let users = TestUsers::create()?;
-    let dataset = users.data_dir().join("synth");
-    let made = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
-        .args(["dataset", "synth", "--episodes", "2", "--out"])
-        .arg(&dataset)
-        .output()?;
-    ensure!(
-        made.status.success(),
-        "{}",
-        String::from_utf8_lossy(&made.stderr)
-    );
-    let models = users.data_dir().join("models");
-    let trained = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
-        .args([
-            "phasenet",
-            "train",
-            "--steps",
-            "3",
-            "--batch",
-            "4",
-            "--validate-every",
-            "3",
-        ])
-        .arg("--dataset")
-        .arg(&dataset)
-        .arg("--out")
-        .arg(models.join("phasenet"))
-        .output()?;
-    ensure!(
-        trained.status.success(),
-        "{}",
-        String::from_utf8_lossy(&trained.stderr)
-    );
+    let (dataset, models) = surgmoe_e2e::review_fixtures(&users.data_dir())?;
     let (dataset_arg, models_arg) = (
         dataset.to_string_lossy().into_owned(),
         models.to_string_lossy().into_owned(),

@@ -263,3 +263,45 @@ impl SurgmoeServer {
         self.child.id()
     }
 }
+
+/// What the review page needs to work on: a two-episode synthetic dataset (`surgmoe dataset
+/// synth`) and a PhaseNet trained on it for a few steps (`surgmoe phasenet train`), under `dir`.
+/// Returns (dataset directory, models directory holding `phasenet/`).
+pub fn review_fixtures(dir: &Path) -> anyhow::Result<(PathBuf, PathBuf)> {
+    let run = |args: &[&str]| -> anyhow::Result<()> {
+        let output = std::process::Command::new(surgmoe_binary()?)
+            .args(args)
+            .output()
+            .context("cannot run surgmoe")?;
+        ensure!(
+            output.status.success(),
+            "surgmoe {}: {}",
+            args.join(" "),
+            String::from_utf8_lossy(&output.stderr)
+        );
+        Ok(())
+    };
+    let dataset = dir.join("synth");
+    let models = dir.join("models");
+    let (d, p) = (
+        dataset.to_string_lossy().into_owned(),
+        models.join("phasenet").to_string_lossy().into_owned(),
+    );
+    run(&["dataset", "synth", "--episodes", "2", "--out", &d])?;
+    // A few steps: the browser tests are about the browser, not PhaseNet's accuracy.
+    run(&[
+        "phasenet",
+        "train",
+        "--steps",
+        "3",
+        "--batch",
+        "4",
+        "--validate-every",
+        "3",
+        "--dataset",
+        &d,
+        "--out",
+        &p,
+    ])?;
+    Ok((dataset, models))
+}

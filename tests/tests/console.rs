@@ -312,40 +312,8 @@ mod live {
     #[tokio::test]
     async fn review_lists_episodes_and_steps_a_cursor_through_one() -> anyhow::Result<()> {
         let users = TestUsers::create()?;
-        let dataset = users.data_dir().join("synth");
-        let made = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
-            .args(["dataset", "synth", "--episodes", "2", "--out"])
-            .arg(&dataset)
-            .output()?;
-        ensure!(
-            made.status.success(),
-            "{}",
-            String::from_utf8_lossy(&made.stderr)
-        );
+        let (dataset, models) = surgmoe_e2e::review_fixtures(&users.data_dir())?;
         let dataset_arg = dataset.to_string_lossy().into_owned();
-        // A PhaseNet for the browser to run (a few steps: the test is about the browser).
-        let models = users.data_dir().join("models");
-        let trained = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
-            .args([
-                "phasenet",
-                "train",
-                "--steps",
-                "3",
-                "--batch",
-                "4",
-                "--validate-every",
-                "3",
-            ])
-            .arg("--dataset")
-            .arg(&dataset)
-            .arg("--out")
-            .arg(models.join("phasenet"))
-            .output()?;
-        ensure!(
-            trained.status.success(),
-            "{}",
-            String::from_utf8_lossy(&trained.stderr)
-        );
         let models_arg = models.to_string_lossy().into_owned();
         let server = SurgmoeServer::start_sim(
             &users,
