@@ -47,13 +47,30 @@ async fn answer<T: DeserializeOwned>(response: Response) -> Result<T, String> {
     }
 }
 
-async fn get<T: DeserializeOwned>(path: &str, token: &str) -> Result<T, String> {
-    let response = Request::get(path)
+async fn send_get(path: &str, token: &str) -> Result<Response, String> {
+    Request::get(path)
         .header("Authorization", &format!("Bearer {token}"))
         .send()
         .await
-        .map_err(|e| format!("server unreachable: {e}"))?;
-    answer(response).await
+        .map_err(|e| format!("server unreachable: {e}"))
+}
+
+/// A JSON resource, or the server's error message.
+pub async fn get<T: DeserializeOwned>(path: &str, token: &str) -> Result<T, String> {
+    answer(send_get(path, token).await?).await
+}
+
+/// A binary resource (a frame, PhaseNet's weights), or the server's error message.
+pub async fn get_bytes(path: &str, token: &str) -> Result<Vec<u8>, String> {
+    let response = send_get(path, token).await?;
+    if response.ok() {
+        return response.binary().await.map_err(|e| e.to_string());
+    }
+    let status = response.status();
+    match response.json::<ApiError>().await {
+        Ok(error) => Err(error.message),
+        Err(_) => Err(format!("{path}: the server answered {status}")),
+    }
 }
 
 async fn post<B: Serialize, T: DeserializeOwned>(

@@ -293,7 +293,8 @@ async fn decode_pair(bytes: &[u8]) -> Option<(web_sys::ImageBitmap, web_sys::Ima
     ))
 }
 
-fn context(canvas: &web_sys::HtmlCanvasElement) -> Option<web_sys::CanvasRenderingContext2d> {
+/// The 2-D context of a canvas.
+pub fn context(canvas: &web_sys::HtmlCanvasElement) -> Option<web_sys::CanvasRenderingContext2d> {
     canvas.get_context("2d").ok()??.dyn_into().ok()
 }
 

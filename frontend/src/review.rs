@@ -11,7 +11,8 @@ use surgmoe_shared::Phase;
 use surgmoe_shared::rest::{EpisodeList, EpisodeOutcome, EpisodeSeries, EpisodeSummary};
 use wasm_bindgen::JsCast as _;
 
-use crate::live::phase_colour;
+use crate::api;
+use crate::live::{context, phase_colour};
 
 fn query(name: &str) -> Option<String> {
     let search = web_sys::window()?.location().search().ok()?;
@@ -28,30 +29,10 @@ fn set_query(episode: &str, frame: usize) {
     }
 }
 
-async fn fetch_json<T: serde::de::DeserializeOwned>(path: &str, token: &str) -> Result<T, String> {
-    let response = gloo_net::http::Request::get(path)
-        .header("Authorization", &format!("Bearer {token}"))
-        .send()
-        .await
-        .map_err(|e| e.to_string())?;
-    if !response.ok() {
-        return Err(format!("{path}: the server answered {}", response.status()));
-    }
-    response.json::<T>().await.map_err(|e| e.to_string())
-}
-
 /// A frame's image as an object URL (an `<img>` cannot send the bearer header itself).
 async fn frame_url(token: &str, episode: &str, frame: usize, eye: &str) -> Option<String> {
     let path = format!("/api/episodes/{episode}/frames/{frame}?eye={eye}");
-    let response = gloo_net::http::Request::get(&path)
-        .header("Authorization", &format!("Bearer {token}"))
-        .send()
-        .await
-        .ok()?;
-    if !response.ok() {
-        return None;
-    }
-    let bytes = response.binary().await.ok()?;
+    let bytes = api::get_bytes(&path, token).await.ok()?;
     let parts = js_sys::Array::of1(&js_sys::Uint8Array::from(bytes.as_slice()));
     let blob = web_sys::Blob::new_with_u8_array_sequence(&parts).ok()?;
     web_sys::Url::create_object_url_with_blob(&blob).ok()
@@ -74,7 +55,7 @@ pub fn Review(token: String) -> impl IntoView {
     {
         let token = token.clone();
         spawn_local(async move {
-            let list = fetch_json::<EpisodeList>("/api/episodes", &token)
+            let list = api::get::<EpisodeList>("/api/episodes", &token)
                 .await
                 .map(|l| l.episodes);
             episodes.set(Some(list));
@@ -133,7 +114,7 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
         let (token, id) = (token.clone(), id.clone());
         spawn_local(async move {
             let result =
-                fetch_json::<EpisodeSeries>(&format!("/api/episodes/{id}/series"), &token).await;
+                api::get::<EpisodeSeries>(&format!("/api/episodes/{id}/series"), &token).await;
             if let Ok(s) = &result {
                 cursor.update(|c| *c = (*c).min(s.phase.len().saturating_sub(1)));
             }
@@ -348,12 +329,7 @@ fn draw_band(
     phasenet: &[Option<[f32; 5]>],
     cursor: usize,
 ) {
-    let Some(ctx) = canvas
-        .get_context("2d")
-        .ok()
-        .flatten()
-        .and_then(|c| c.dyn_into::<web_sys::CanvasRenderingContext2d>().ok())
-    else {
+    let Some(ctx) = context(canvas) else {
         return;
     };
     let (w, h) = (f64::from(canvas.width()), f64::from(canvas.height()));
@@ -443,23 +419,6 @@ fn js_object(entries: &[(&str, &wasm_bindgen::JsValue)]) -> js_sys::Object {
     object
 }
 
-async fn fetch_bytes(path: &str, token: &str) -> Result<Vec<u8>, String> {
-    let response = gloo_net::http::Request::get(path)
-        .header("Authorization", &format!("Bearer {token}"))
-        .send()
-        .await
-        .map_err(|e| e.to_string())?;
-    if !response.ok() {
-        return Err(
-            match response.json::<surgmoe_shared::rest::ApiError>().await {
-                Ok(error) => error.message,
-                Err(_) => format!("{path}: {}", response.status()),
-            },
-        );
-    }
-    response.binary().await.map_err(|e| e.to_string())
-}
-
 fn buffer(bytes: &[u8]) -> wasm_bindgen::JsValue {
     js_sys::Uint8Array::from(bytes).buffer().into()
 }
@@ -490,7 +449,7 @@ fn start_worker(
                         let path =
                             format!("/api/episodes/{episode}/frames/{frame}?eye={eye}&format=jpeg");
                         let token = token.clone();
-                        async move { fetch_bytes(&path, &token).await }
+                        async move { api::get_bytes(&path, &token).await }
                     };
                     match (fetch("left").await, fetch("right").await) {
                         (Ok(left), Ok(right)) => {
@@ -577,8 +536,8 @@ fn start_worker(
     {
         let worker = worker.clone();
         spawn_local(async move {
-            let config = fetch_bytes("/api/models/phasenet/config", &token).await;
-            let weights = fetch_bytes("/api/models/phasenet/weights", &token).await;
+            let config = api::get_bytes("/api/models/phasenet/config", &token).await;
+            let weights = api::get_bytes("/api/models/phasenet/weights", &token).await;
             match (config, weights) {
                 (Ok(config), Ok(weights)) => {
                     let message = js_object(&[
@@ -717,12 +676,7 @@ fn Analysis(analysis: EpisodeAnalysis, cursor: RwSignal<usize>) -> impl IntoView
 }
 
 fn draw_tip(canvas: &web_sys::HtmlCanvasElement, series: &EpisodeSeries, cursor: usize) {
-    let Some(ctx) = canvas
-        .get_context("2d")
-        .ok()
-        .flatten()
-        .and_then(|c| c.dyn_into::<web_sys::CanvasRenderingContext2d>().ok())
-    else {
+    let Some(ctx) = context(canvas) else {
         return;
     };
     let (w, h) = (f64::from(canvas.width()), f64::from(canvas.height()));

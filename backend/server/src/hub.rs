@@ -362,13 +362,15 @@ impl Hub {
                 continue;
             };
             let snapshot = self.snapshot();
-            if let Some(number) = recording
-                && (number != snapshot.rollout_number || snapshot.rollout.is_terminal())
-            {
-                // The registry learns of the end from the event broadcast; give it a moment.
-                tokio::time::sleep(Duration::from_millis(50)).await;
-                recorder.end(self.episode_notes(number));
-                recording = None;
+            if let Some(number) = recording {
+                if number != snapshot.rollout_number {
+                    // A new roll-out without the old one's end seen (its event was lost).
+                    recorder.end(self.episode_notes(number));
+                    recording = None;
+                } else if snapshot.rollout.is_terminal() {
+                    // The end's event commits the episode (`on_event`), with its reason.
+                    recording = None;
+                }
             }
             let active = matches!(snapshot.rollout, RolloutState::Running | RolloutState::Held);
             if recording.is_none() && active {
@@ -765,6 +767,12 @@ impl Hub {
         );
         let update = registry.apply(number, notice.clone(), approved_start);
         drop(registry);
+        if event.to.is_terminal()
+            && let Some(recorder) = &self.recorder
+        {
+            // Now the registry has the end: the episode is committed with it.
+            recorder.end(self.episode_notes(number));
+        }
         let (kind, role) = match &event.cause {
             Cause::Fault { .. } => (AuditKind::Fault, None),
             Cause::Approved { by, .. } | Cause::Aborted { by, .. } => {
