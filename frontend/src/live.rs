@@ -899,7 +899,14 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     </Show>
                     <button
                         id="deadman"
-                        class=move || format!("big deadman {}", deadman_shown().class())
+                        class=move || {
+                            // Held while the roll-out blocks motion is not shown as "go".
+                            let shown = match deadman_shown() {
+                                Shown::Held if !summary.get().motion_permitted => Shown::Pressing,
+                                shown => shown,
+                            };
+                            format!("big deadman {}", shown.class())
+                        }
                         on:pointerdown=deadman_down
                         on:pointerup=move |_| up(Input::PointerUp)
                         on:pointercancel=move |_| cancel(Input::PointerCancel)
