@@ -481,6 +481,7 @@ fn mode_name(mode: RobotMode) -> &'static str {
         RobotMode::Holding => "holding",
         RobotMode::ProtectiveStop => "PROTECTIVE STOP",
         RobotMode::EmergencyStop => "EMERGENCY STOP",
+        RobotMode::Fault => "ARM FAULT",
     }
 }
 
@@ -973,7 +974,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                 </span>
                 <span id="status-age">{move || summary.get().telemetry_age_ms.map_or("telemetry —".to_owned(), |a| format!("telemetry {a} ms old"))}</span>
                 <span>{move || summary.get().policy.map_or("policy —".to_owned(), |p| format!("latency {:.0} ms · {:.0} Hz", p.latency_ms, p.rate_hz))}</span>
-                <span id="status-robot" class:bad=move || matches!(summary.get().mode, Some(RobotMode::ProtectiveStop | RobotMode::EmergencyStop | RobotMode::Disconnected))>
+                <span id="status-robot" class:bad=move || matches!(summary.get().mode, Some(RobotMode::ProtectiveStop | RobotMode::EmergencyStop | RobotMode::Fault | RobotMode::Disconnected))>
                     {move || summary.get().mode.map_or("robot —", mode_name)}
                 </span>
                 <span id="status-safety" class:ok=move || summary.get().motion_permitted>

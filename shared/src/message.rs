@@ -79,6 +79,9 @@ pub enum RobotMode {
     ProtectiveStop,
     /// Emergency stop pressed.
     EmergencyStop,
+    /// The servo program or the driver latched a stop (heartbeat or command stall, a refused
+    /// target, a dead link, the program stopped); cleared only by an explicit acknowledge.
+    Fault,
 }
 
 /// Joints, instrument tip and gripper of the robot at one instant.

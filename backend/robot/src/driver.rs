@@ -7,7 +7,8 @@
 use nalgebra::Isometry3;
 use surgmoe_shared::message::RobotMode;
 
-use crate::kinematics::{DhParameters, ELBOW_LIMIT, JOINT_LIMIT, Joints};
+use crate::kinematics::{DhParameters, Joints, MAX_JOINT_SPEED_RAD_S, joint_limit};
+use crate::registers::SafetyMode;
 
 /// What a driver reports each cycle.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -20,6 +21,41 @@ pub struct ArmState {
     pub flange_base: Isometry3<f64>,
     pub gripper_closed: bool,
     pub mode: RobotMode,
+}
+
+/// A stop the arm's program or driver latched. Motion stays refused until the driver's user
+/// acknowledges it, even after the cause is gone.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum ArmFault {
+    #[error("the controller's safety system is in {mode:?}")]
+    Safety { mode: SafetyMode },
+    #[error("the servo program stopped the arm: the heartbeat stalled")]
+    WatchdogStop,
+    #[error(
+        "the servo program refused a target (joint {joint}): not finite, outside the limits or too far from the last one"
+    )]
+    RejectedTarget { joint: i32 },
+    #[error("the servo program stopped the arm: no new target while servoing")]
+    StaleCommand,
+    #[error("no package from the controller for {waited_ms} ms: the link is dead")]
+    LinkLost { waited_ms: u64 },
+    #[error("the servo program stopped echoing the heartbeat")]
+    ProgramUnresponsive,
+    #[error("the servo program stopped running")]
+    ProgramStopped,
+    #[error("the driver reconnected to the controller")]
+    Reconnected,
+}
+
+impl ArmFault {
+    /// The robot mode this fault reports as.
+    pub fn robot_mode(self) -> RobotMode {
+        match self {
+            ArmFault::Safety { mode } if mode.is_emergency_stop() => RobotMode::EmergencyStop,
+            ArmFault::Safety { .. } => RobotMode::ProtectiveStop,
+            _ => RobotMode::Fault,
+        }
+    }
 }
 
 /// Why a driver refused a command. Nothing moved.
@@ -39,6 +75,8 @@ pub enum DriverError {
     Disconnected,
     #[error("the servo program is not running on the controller")]
     ProgramNotRunning,
+    #[error("{fault}; acknowledge it before commanding motion")]
+    Faulted { fault: ArmFault },
 }
 
 /// One interface for the simulated arm and the real UR5e.
@@ -59,7 +97,7 @@ pub fn check_joint_target(target: &Joints) -> Result<(), DriverError> {
         return Err(DriverError::NonFiniteTarget { joints: *target });
     }
     for (joint, angle_rad) in target.iter().enumerate() {
-        let limit_rad = if joint == 2 { ELBOW_LIMIT } else { JOINT_LIMIT };
+        let limit_rad = joint_limit(joint);
         if angle_rad.abs() > limit_rad {
             return Err(DriverError::OutsideJointLimits {
                 joint,
@@ -98,7 +136,7 @@ impl SimArm {
             arm,
             period_s: 1.0 / 125.0,
             tracking_time_constant_s: 0.02,
-            max_joint_speed_rad_s: std::f64::consts::PI,
+            max_joint_speed_rad_s: MAX_JOINT_SPEED_RAD_S,
             time_s: 0.0,
             joints,
             joint_speeds: [0.0; 6],
@@ -146,7 +184,7 @@ impl SimArm {
 
     fn check_can_move(&self) -> Result<(), DriverError> {
         match self.mode {
-            RobotMode::ProtectiveStop | RobotMode::EmergencyStop => {
+            RobotMode::ProtectiveStop | RobotMode::EmergencyStop | RobotMode::Fault => {
                 Err(DriverError::Stopped { mode: self.mode })
             }
             RobotMode::Disconnected => Err(DriverError::Disconnected),

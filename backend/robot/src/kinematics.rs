@@ -37,6 +37,13 @@ pub const UR5E: DhParameters = DhParameters {
 /// Joint position limits of the UR5e: ±2π on every joint; the elbow cannot physically pass ±π.
 pub const JOINT_LIMIT: f64 = TAU;
 pub const ELBOW_LIMIT: f64 = PI;
+/// The UR5e's hardware joint speed limit, rad/s (every joint).
+pub const MAX_JOINT_SPEED_RAD_S: f64 = PI;
+
+/// Joint `joint`'s position limit, radians (±).
+pub fn joint_limit(joint: usize) -> f64 {
+    if joint == 2 { ELBOW_LIMIT } else { JOINT_LIMIT }
+}
 
 /// The three binary choices that separate the (up to) eight IK solutions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -292,7 +299,7 @@ pub fn unwrap_within_limits(joints: &Joints, reference: &Joints) -> Result<Joint
     let mut out = [0.0; 6];
     for i in 0..6 {
         let angle = unwrap_near(joints[i], reference[i]);
-        let limit = if i == 2 { ELBOW_LIMIT } else { JOINT_LIMIT };
+        let limit = joint_limit(i);
         if angle.abs() > limit + 1e-12 {
             return Err(i);
         }

@@ -123,7 +123,7 @@ impl RcmLimits {
             max_shaft_angle_rad: 50f64.to_radians(),
             max_tip_speed_m_s: 0.05,
             max_joint_speed_rad_s: 45f64.to_radians(),
-            max_joint_step_rad: 0.02,
+            max_joint_step_rad: MAX_JOINT_STEP_RAD,
             workspace_camera,
             wrist_margin: 0.15,
             shoulder_margin_m: 0.05,
@@ -133,6 +133,11 @@ impl RcmLimits {
         }
     }
 }
+
+/// Largest joint change in one control cycle: the RCM controller never commands more, and the
+/// servo program on the controller refuses (latches a stop on) any target further than this
+/// from its last one, so a caller bug cannot become a sweep. One definition for both.
+pub const MAX_JOINT_STEP_RAD: f64 = 0.02;
 
 /// The longest cycle a step may span, s: a longer `dt` would loosen every speed limit (the
 /// phantom's frame is 1/30 s, RTDE's 2 ms).

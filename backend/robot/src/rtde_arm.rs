@@ -5,12 +5,18 @@
 //! A stop does not wait for the next output package: [`ArmDriver::stop`] wakes the task, which
 //! writes the hold at once.
 //! So the heartbeat advances only while this process reads and writes; a hung process or a dropped
-//! socket stalls it and the robot-side program stops the arm (`rtde_set_watchdog` on the real
-//! controller, the emulator's watchdog here). When several packages are queued only the newest is
-//! used (stale ones are counted and dropped). A protective or emergency stop, and a reconnection,
-//! latch in the driver: motion is refused until [`RtdeArm::acknowledge_stop`], even after the
-//! controller has cleared the stop. [`RtdeArm::reconnect`] retries with exponential backoff and
-//! never resumes motion by itself.
+//! socket stalls it and the robot-side program stops the arm (its own cycle counter, and
+//! `rtde_set_watchdog` on the controller). Every new target advances a counter the program checks
+//! too, so a hung planner behind a live RTDE task also stops the arm. When several packages are
+//! queued only the newest is used (stale ones are counted and dropped).
+//!
+//! Faults latch ([`ArmFault`]): a stop the program latched (watchdog, rejected target, stale
+//! command), every safety mode that is not normal or reduced, a dead link (no package within
+//! [`LINK_TIMEOUT`]: a half-open connection), a program that stops echoing the heartbeat or stops
+//! running, and a reconnection. The state then reports the fault, motion and the grasper are
+//! refused, and only [`RtdeArm::acknowledge_fault`] clears it, once the cause is gone; `stop()`
+//! never does. [`RtdeArm::reconnect`] retries with exponential backoff and never resumes motion
+//! by itself.
 
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -22,13 +28,20 @@ use tokio::net::TcpStream;
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
 
-use crate::driver::{ArmDriver, ArmState, DriverError, check_joint_target};
+use crate::driver::{ArmDriver, ArmFault, ArmState, DriverError, check_joint_target};
 use crate::kinematics::{DhParameters, Joints, UR5E};
-use crate::registers::{self, Command, ProgramState};
+use crate::registers::{self, Command, ProgramState, RUNTIME_PLAYING, SafetyMode};
 use crate::rtde::{self, Recipe, Reply, Request, RtdeError, Value};
 
+/// A package must arrive within this: two controller periods (2 ms each) plus a margin for the
+/// control PC's scheduler. Past it the link is dead (a half-open connection) and the driver
+/// faults.
+pub const LINK_TIMEOUT: Duration = Duration::from_millis(2 * 2 + 46);
+/// Heartbeats the program's echo may lag behind the last one sent before the driver faults.
+const MAX_ECHO_LAG: i32 = 25;
+
 /// Output fields the driver reads every cycle.
-const OUTPUTS: [&str; 10] = [
+const OUTPUTS: [&str; 11] = [
     "timestamp",
     "actual_q",
     "actual_qd",
@@ -36,13 +49,11 @@ const OUTPUTS: [&str; 10] = [
     "safety_mode",
     "output_int_register_24",
     "output_int_register_25",
+    "output_int_register_26",
     "actual_digital_output_bits",
     "runtime_state",
     "actual_TCP_force",
 ];
-
-/// `runtime_state` of a playing program.
-const RUNTIME_PLAYING: u32 = 2;
 
 /// Input fields the driver writes every cycle.
 fn input_fields() -> Vec<String> {
@@ -50,15 +61,11 @@ fn input_fields() -> Vec<String> {
         format!("input_int_register_{}", registers::HEARTBEAT),
         format!("input_int_register_{}", registers::COMMAND),
         format!("input_int_register_{}", registers::GRIPPER),
+        format!("input_int_register_{}", registers::TARGET_COUNTER),
     ];
     names.extend((0..6).map(|i| format!("input_double_register_{}", registers::JOINT_TARGET + i)));
     names
 }
-
-const SAFETY_MODE_NORMAL: i32 = 1;
-const SAFETY_MODE_PROTECTIVE_STOP: i32 = 3;
-const SAFETY_MODE_SYSTEM_EMERGENCY_STOP: i32 = 6;
-const SAFETY_MODE_ROBOT_EMERGENCY_STOP: i32 = 7;
 
 /// Why the driver could not connect.
 #[derive(Debug, thiserror::Error)]
@@ -110,19 +117,40 @@ pub enum RtdeConnectError {
     NotReconnectable,
 }
 
+/// Why a fault could not be acknowledged. The fault stays latched.
+#[derive(Debug, thiserror::Error)]
+pub enum AcknowledgeError {
+    #[error("the cause is still present: {0}")]
+    StillPresent(ArmFault),
+    #[error("the arm is not connected")]
+    Disconnected,
+    #[error("the servo program could not be restarted")]
+    Restart(#[source] RtdeConnectError),
+    #[error("the servo program did not report holding in time")]
+    Timeout,
+}
+
 /// What the driver wants the program to do.
 #[derive(Debug, Clone, Copy)]
 struct Desired {
     command: Command,
     target: Joints,
     gripper_closed: bool,
+    /// Advanced with every new target (the program's command-freshness deadman).
+    target_counter: i32,
+}
+
+/// The command and the latch, under one lock: a servo call checks the latch and writes the
+/// target atomically, so a fault found between the two cannot let a target through.
+#[derive(Debug, Clone, Copy)]
+struct Control {
+    desired: Desired,
+    fault: Option<ArmFault>,
 }
 
 #[derive(Debug)]
 struct Shared {
-    desired: Mutex<Desired>,
-    /// A protective or emergency stop was seen and not yet reset by the driver's user.
-    stop_latched: Mutex<bool>,
+    control: Mutex<Control>,
     /// Test hook for the heartbeat watchdog: when set, input packages stop going out.
     heartbeat_frozen: std::sync::atomic::AtomicBool,
     stale_packages: std::sync::atomic::AtomicU64,
@@ -132,16 +160,26 @@ struct Shared {
 }
 
 impl Shared {
-    fn desired(&self) -> MutexGuard<'_, Desired> {
-        self.desired
+    fn control(&self) -> MutexGuard<'_, Control> {
+        self.control
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
-    fn latched(&self) -> MutexGuard<'_, bool> {
-        self.stop_latched
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    /// Latches `fault` and holds; while a fault is latched the first one stays (and an
+    /// acknowledgement in progress keeps its command).
+    fn latch(&self, fault: ArmFault, joints: &Joints) {
+        let mut control = self.control();
+        if control.fault.is_none() {
+            tracing::warn!(%fault, "arm fault latched");
+            control.fault = Some(fault);
+            control.desired.command = Command::Hold;
+            control.desired.target = *joints;
+        }
+    }
+
+    fn fault(&self) -> Option<ArmFault> {
+        self.control().fault
     }
 }
 
@@ -157,6 +195,10 @@ pub struct RtdeState {
     pub runtime_state: u32,
     /// `actual_TCP_force`: force (N) and torque (N m) at the tool centre point, base frame.
     pub tcp_force: [f64; 6],
+    /// The joint a rejected target failed on (−1 none).
+    pub rejected_joint: i32,
+    /// The latched fault, if any.
+    pub fault: Option<ArmFault>,
     /// Output packages received.
     pub packages: u64,
 }
@@ -215,20 +257,37 @@ impl RtdeArm {
             parameters: *parameters,
             timeout,
         });
-        let started = tokio::time::timeout(timeout, async {
-            while arm.rtde_state().runtime_state != RUNTIME_PLAYING {
-                if arm.task.is_finished() {
+        if arm.wait_until_holding(timeout).await {
+            // The controller may report the program it replaced stopping: that is ours starting.
+            let mut control = arm.shared.control();
+            if control.fault == Some(ArmFault::ProgramStopped) {
+                control.fault = None;
+            }
+            drop(control);
+            Ok(arm)
+        } else {
+            Err(RtdeConnectError::ProgramNotStarted)
+        }
+    }
+
+    /// Waits until the program plays and has armed (it reports Holding).
+    async fn wait_until_holding(&mut self, timeout: Duration) -> bool {
+        tokio::time::timeout(timeout, async {
+            loop {
+                let state = self.rtde_state();
+                if state.runtime_state == RUNTIME_PLAYING
+                    && state.program == Some(ProgramState::Holding)
+                {
+                    return true;
+                }
+                if self.task.is_finished() {
                     return false;
                 }
-                arm.next_state().await;
+                self.next_state().await;
             }
-            true
         })
-        .await;
-        match started {
-            Ok(true) => Ok(arm),
-            _ => Err(RtdeConnectError::ProgramNotStarted),
-        }
+        .await
+        .unwrap_or(false)
     }
 
     /// Connects, negotiates the recipes (v2, 500 Hz) and starts the cycle. Motion needs our
@@ -311,16 +370,21 @@ impl RtdeArm {
             program: None,
             runtime_state: 0,
             tcp_force: [0.0; 6],
+            rejected_joint: -1,
+            fault: None,
             packages: 0,
         };
         let (state_tx, state_rx) = watch::channel(initial);
         let shared = Arc::new(Shared {
-            desired: Mutex::new(Desired {
-                command: Command::Hold,
-                target: [0.0; 6],
-                gripper_closed: false,
+            control: Mutex::new(Control {
+                desired: Desired {
+                    command: Command::Hold,
+                    target: [0.0; 6],
+                    gripper_closed: false,
+                    target_counter: 0,
+                },
+                fault: None,
             }),
-            stop_latched: Mutex::new(false),
             heartbeat_frozen: std::sync::atomic::AtomicBool::new(false),
             stale_packages: std::sync::atomic::AtomicU64::new(0),
             stop_now: tokio::sync::Notify::new(),
@@ -368,7 +432,9 @@ impl RtdeArm {
             .await
             {
                 Ok(fresh) => {
-                    *fresh.shared.latched() = true;
+                    fresh
+                        .shared
+                        .latch(ArmFault::Reconnected, &fresh.state().joints);
                     // Replacing self drops the old connection's task.
                     *self = fresh;
                     return Ok(());
@@ -400,21 +466,54 @@ impl RtdeArm {
             .load(std::sync::atomic::Ordering::Relaxed)
     }
 
-    /// Acknowledges a protective stop (once the controller has cleared it) or a reconnection;
-    /// the arm then holds until the next servo command.
-    pub fn acknowledge_stop(&mut self) -> Result<(), DriverError> {
-        let state = self.rtde_state();
-        if state.safety_mode != SAFETY_MODE_NORMAL {
-            return Err(DriverError::Stopped {
-                mode: state.arm.mode,
-            });
+    /// The latched fault, if any.
+    pub fn fault(&self) -> Option<ArmFault> {
+        self.shared.fault()
+    }
+
+    /// Clears a latched fault once its cause is gone: the safety system must be normal (or
+    /// reduced); a program the controller paused or stopped is sent again (the controller
+    /// resumes a paused program where it was, which is never what a stop should lead to); a
+    /// stop the program latched is acknowledged through its command register. The arm then
+    /// holds until the next servo command.
+    pub async fn acknowledge_fault(&mut self) -> Result<(), AcknowledgeError> {
+        let timeout = self.endpoint.map_or(Duration::from_secs(5), |e| e.timeout);
+        if self.is_disconnected() {
+            return Err(AcknowledgeError::Disconnected);
         }
-        let mut desired = self.shared.desired();
-        desired.command = Command::Hold;
-        desired.target = state.arm.joints;
-        drop(desired);
-        *self.shared.latched() = false;
+        let state = self.rtde_state();
+        let mode = SafetyMode::from_register(state.safety_mode);
+        if !mode.allows_motion() {
+            return Err(AcknowledgeError::StillPresent(ArmFault::Safety { mode }));
+        }
+        self.set_command(Command::Hold, &state.arm.joints);
+        if state.runtime_state != RUNTIME_PLAYING {
+            let endpoint = self.endpoint.ok_or(AcknowledgeError::Restart(
+                RtdeConnectError::NotReconnectable,
+            ))?;
+            let program = crate::urscript::render(&endpoint.parameters)
+                .map_err(|e| AcknowledgeError::Restart(e.into()))?;
+            upload_program(endpoint.secondary, &program, timeout)
+                .await
+                .map_err(AcknowledgeError::Restart)?;
+        } else if state.program.is_some_and(ProgramState::is_latched_stop) {
+            self.set_command(Command::Acknowledge, &state.arm.joints);
+        }
+        let held = self.wait_until_holding(timeout).await;
+        let joints = self.rtde_state().arm.joints;
+        self.set_command(Command::Hold, &joints);
+        if !held {
+            return Err(AcknowledgeError::Timeout);
+        }
+        self.shared.control().fault = None;
+        tracing::info!("arm fault acknowledged");
         Ok(())
+    }
+
+    fn set_command(&self, command: Command, joints: &Joints) {
+        let mut control = self.shared.control();
+        control.desired.command = command;
+        control.desired.target = *joints;
     }
 
     /// Fault injection for tests and drills: stops sending heartbeats (and commands) while the
@@ -425,25 +524,15 @@ impl RtdeArm {
             .store(true, std::sync::atomic::Ordering::Relaxed);
     }
 
-    fn check_can_move(&self) -> Result<(), DriverError> {
-        let state = self.rtde_state();
+    /// Everything but the latch, which the caller checks under the command lock.
+    fn check_link(&self, state: &RtdeState) -> Result<(), DriverError> {
         if state.arm.mode == RobotMode::Disconnected || self.task.is_finished() {
             return Err(DriverError::Disconnected);
         }
         if state.runtime_state != RUNTIME_PLAYING {
             return Err(DriverError::ProgramNotRunning);
         }
-        if *self.shared.latched() {
-            return Err(DriverError::Stopped {
-                mode: RobotMode::ProtectiveStop,
-            });
-        }
-        match state.arm.mode {
-            RobotMode::ProtectiveStop | RobotMode::EmergencyStop => Err(DriverError::Stopped {
-                mode: state.arm.mode,
-            }),
-            _ => Ok(()),
-        }
+        Ok(())
     }
 }
 
@@ -460,27 +549,37 @@ impl ArmDriver for RtdeArm {
     }
 
     fn servo(&mut self, target: &Joints) -> Result<(), DriverError> {
-        self.check_can_move()?;
         check_joint_target(target)?;
-        let mut desired = self.shared.desired();
-        desired.command = Command::Servo;
-        desired.target = *target;
+        let state = self.rtde_state();
+        let mut control = self.shared.control();
+        if let Some(fault) = control.fault {
+            return Err(DriverError::Faulted { fault });
+        }
+        self.check_link(&state)?;
+        control.desired.command = Command::Servo;
+        control.desired.target = *target;
+        control.desired.target_counter = control.desired.target_counter.wrapping_add(1);
         Ok(())
     }
 
     fn set_gripper(&mut self, closed: bool) -> Result<(), DriverError> {
-        self.check_can_move()?;
-        self.shared.desired().gripper_closed = closed;
+        let state = self.rtde_state();
+        let mut control = self.shared.control();
+        if let Some(fault) = control.fault {
+            return Err(DriverError::Faulted { fault });
+        }
+        self.check_link(&state)?;
+        control.desired.gripper_closed = closed;
         Ok(())
     }
 
     fn stop(&mut self) {
         let joints = self.rtde_state().arm.joints;
-        let mut desired = self.shared.desired();
-        let was_moving = desired.command != Command::Hold;
-        desired.command = Command::Hold;
-        desired.target = joints;
-        drop(desired);
+        let mut control = self.shared.control();
+        let was_moving = control.desired.command == Command::Servo;
+        control.desired.command = Command::Hold;
+        control.desired.target = joints;
+        drop(control);
         if was_moving {
             self.shared.stop_now.notify_one();
         }
@@ -579,16 +678,42 @@ async fn read_reply(
 }
 
 fn robot_mode(safety_mode: i32, program: Option<ProgramState>, speeds: &Joints) -> RobotMode {
-    match safety_mode {
-        SAFETY_MODE_PROTECTIVE_STOP => RobotMode::ProtectiveStop,
-        SAFETY_MODE_SYSTEM_EMERGENCY_STOP | SAFETY_MODE_ROBOT_EMERGENCY_STOP => {
-            RobotMode::EmergencyStop
-        }
-        _ if program == Some(ProgramState::Servoing) && speeds.iter().any(|v| v.abs() > 1e-9) => {
-            RobotMode::Moving
-        }
-        _ if program == Some(ProgramState::Holding) => RobotMode::Idle,
+    let mode = SafetyMode::from_register(safety_mode);
+    if mode.is_emergency_stop() {
+        return RobotMode::EmergencyStop;
+    }
+    if !mode.allows_motion() {
+        return RobotMode::ProtectiveStop;
+    }
+    match program {
+        Some(ProgramState::Servoing) if speeds.iter().any(|v| v.abs() > 1e-9) => RobotMode::Moving,
+        Some(ProgramState::Holding) => RobotMode::Idle,
+        Some(state) if state.is_latched_stop() => RobotMode::Fault,
         _ => RobotMode::Holding,
+    }
+}
+
+/// What one package says is wrong, if anything. `fresh_program`: the program has reported a
+/// state of its own since this connection began (before that its registers may be an earlier
+/// run's); `was_playing`: the program played on an earlier package.
+fn package_fault(state: &RtdeState, fresh_program: bool, was_playing: bool) -> Option<ArmFault> {
+    let mode = SafetyMode::from_register(state.safety_mode);
+    if !mode.allows_motion() {
+        return Some(ArmFault::Safety { mode });
+    }
+    if was_playing && state.runtime_state != RUNTIME_PLAYING {
+        return Some(ArmFault::ProgramStopped);
+    }
+    if !fresh_program {
+        return None;
+    }
+    match state.program {
+        Some(ProgramState::WatchdogStop) => Some(ArmFault::WatchdogStop),
+        Some(ProgramState::RejectedTarget) => Some(ArmFault::RejectedTarget {
+            joint: state.rejected_joint,
+        }),
+        Some(ProgramState::StaleCommand) => Some(ArmFault::StaleCommand),
+        _ => None,
     }
 }
 
@@ -605,6 +730,11 @@ async fn run_cycle(
     let mut chunk = vec![0u8; 8192];
     let mut heartbeat: i32 = 0;
     let mut packages = 0u64;
+    let mut fresh_program = false;
+    let mut was_playing = false;
+    // The echo has followed this driver's heartbeat (before that it may hold an earlier
+    // driver's); losing it afterwards is a fault.
+    let mut echo_synced = false;
     let result: Result<(), Box<dyn std::error::Error + Send + Sync>> = async {
         loop {
             // The newest complete data package in the buffer; older ones are stale.
@@ -623,23 +753,56 @@ async fn run_cycle(
             if let Some(payload) = newest {
                 let values = outputs.unpack(&payload)?;
                 packages += 1;
-                let state =
+                let mut state =
                     decode_state(&values, &arm, packages).ok_or("unexpected output types")?;
-                if matches!(
-                    state.arm.mode,
-                    RobotMode::ProtectiveStop | RobotMode::EmergencyStop
+                let playing = state.runtime_state == RUNTIME_PLAYING;
+                if !playing {
+                    fresh_program = false;
+                    echo_synced = false;
+                } else if matches!(
+                    state.program,
+                    Some(ProgramState::Starting | ProgramState::Holding | ProgramState::Servoing)
                 ) {
-                    *shared.latched() = true;
-                    let mut desired = shared.desired();
-                    desired.command = Command::Hold;
-                    desired.target = state.arm.joints;
+                    fresh_program = true;
+                }
+                let echo_follows =
+                    (0..=MAX_ECHO_LAG).contains(&heartbeat.wrapping_sub(state.heartbeat_echo));
+                let fault = package_fault(&state, fresh_program, was_playing)
+                    .or((echo_synced && !echo_follows).then_some(ArmFault::ProgramUnresponsive));
+                echo_synced |= playing && echo_follows;
+                was_playing = playing;
+                if let Some(fault) = fault {
+                    shared.latch(fault, &state.arm.joints);
+                }
+                state.fault = shared.fault();
+                if let Some(fault) = state.fault {
+                    state.arm.mode = fault.robot_mode();
                 }
                 state_tx.send_replace(state);
                 write_inputs(&mut stream, &inputs, &shared, &mut heartbeat).await?;
             }
             // `read` is cancel-safe: a stop that wins the race loses no received bytes.
             let n = tokio::select! {
-                read = stream.read(&mut chunk) => read?,
+                read = tokio::time::timeout(LINK_TIMEOUT, stream.read(&mut chunk)) => match read {
+                    Ok(read) => read?,
+                    Err(_) => {
+                        // A half-open link: the socket is open and nothing arrives.
+                        let joints = state_tx.borrow().arm.joints;
+                        shared.latch(
+                            ArmFault::LinkLost {
+                                waited_ms: LINK_TIMEOUT.as_millis() as u64,
+                            },
+                            &joints,
+                        );
+                        state_tx.send_modify(|state| {
+                            state.fault = shared.fault();
+                            if let Some(fault) = state.fault {
+                                state.arm.mode = fault.robot_mode();
+                            }
+                        });
+                        continue;
+                    }
+                },
                 () = shared.stop_now.notified() => {
                     write_inputs(&mut stream, &inputs, &shared, &mut heartbeat).await?;
                     continue;
@@ -674,11 +837,12 @@ async fn write_inputs(
         return Ok(());
     }
     *heartbeat = heartbeat.wrapping_add(1);
-    let desired = *shared.desired();
+    let desired = shared.control().desired;
     let mut values = vec![
         Value::Int32(*heartbeat),
         Value::Int32(desired.command as i32),
         Value::Int32(i32::from(desired.gripper_closed)),
+        Value::Int32(desired.target_counter),
     ];
     values.extend(desired.target.iter().map(|q| Value::Double(*q)));
     stream
@@ -696,6 +860,7 @@ fn decode_state(values: &[Value], arm: &DhParameters, packages: u64) -> Option<R
         Value::Int32(safety_mode),
         Value::Int32(heartbeat_echo),
         Value::Int32(program),
+        Value::Int32(rejected_joint),
         Value::Uint64(digital_outputs),
         Value::Uint32(runtime_state),
         Value::Vector6d(tcp_force),
@@ -719,6 +884,8 @@ fn decode_state(values: &[Value], arm: &DhParameters, packages: u64) -> Option<R
         program,
         runtime_state: *runtime_state,
         tcp_force: *tcp_force,
+        rejected_joint: *rejected_joint,
+        fault: None,
         packages,
     })
 }

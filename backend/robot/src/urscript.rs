@@ -1,5 +1,8 @@
 //! Our URScript servo program (`urscript/surgmoe_servo.script`), rendered with the driver's
-//! parameters. It implements the register protocol of [`crate::registers`] on the robot.
+//! parameters. It implements the register protocol of [`crate::registers`] on the robot; the
+//! emulator executes this text ([`crate::urscript_vm`]), so its tests exercise the program itself.
+
+use crate::rcm::MAX_JOINT_STEP_RAD;
 
 /// The program's text with `{{...}}` placeholders.
 pub const TEMPLATE: &str = include_str!("../urscript/surgmoe_servo.script");
@@ -14,9 +17,11 @@ pub struct ServoParameters {
     pub lookahead_time_s: f64,
     /// servoj proportional gain (100–2000).
     pub gain: f64,
-    /// Largest joint change per 2 ms cycle, radians.
+    /// A target further than this from the last one (any joint) is refused and latches a stop,
+    /// radians; at most [`MAX_JOINT_STEP_RAD`], the RCM controller's own limit.
     pub max_step_rad: f64,
-    /// Cycles without a heartbeat change before the program stops the arm.
+    /// Cycles without a heartbeat change (or, while servoing, without a new target) before the
+    /// program stops the arm.
     pub watchdog_cycles: u32,
 }
 
@@ -25,7 +30,7 @@ impl Default for ServoParameters {
         ServoParameters {
             lookahead_time_s: 0.1,
             gain: 300.0,
-            max_step_rad: std::f64::consts::PI * 0.002,
+            max_step_rad: MAX_JOINT_STEP_RAD,
             watchdog_cycles: 10,
         }
     }
@@ -38,9 +43,9 @@ pub enum ScriptError {
     Lookahead(f64),
     #[error("servoj gain {0} is outside 100..=2000")]
     Gain(f64),
-    #[error("the per-cycle joint step {0} rad must be positive and at most π·0.002")]
+    #[error("the per-cycle joint step {0} rad must be positive and at most {MAX_JOINT_STEP_RAD}")]
     Step(f64),
-    #[error("the watchdog must allow at least one cycle")]
+    #[error("the watchdog must allow 1 to 1000 cycles")]
     Watchdog,
 }
 
@@ -59,10 +64,10 @@ pub fn render(parameters: &ServoParameters) -> Result<String, ScriptError> {
     if !(100.0..=2000.0).contains(&gain) {
         return Err(ScriptError::Gain(gain));
     }
-    if !(max_step_rad > 0.0 && max_step_rad <= std::f64::consts::PI * 0.002 + 1e-12) {
+    if !(max_step_rad > 0.0 && max_step_rad <= MAX_JOINT_STEP_RAD) {
         return Err(ScriptError::Step(max_step_rad));
     }
-    if watchdog_cycles == 0 {
+    if !(1..=1000).contains(&watchdog_cycles) {
         return Err(ScriptError::Watchdog);
     }
     Ok(TEMPLATE
@@ -72,63 +77,39 @@ pub fn render(parameters: &ServoParameters) -> Result<String, ScriptError> {
         .replace("{{GAIN}}", &format!("{gain:.1}")))
 }
 
-/// Checks a received program is ours and complete: our header, every placeholder filled, the
-/// RTDE watchdog armed, the register layout of [`crate::registers`], and a closing `end`.
-pub fn is_complete_program(text: &str) -> bool {
-    let trimmed = text.trim_end();
-    trimmed.starts_with(PROGRAM_HEADER)
-        && trimmed.ends_with("\nend")
-        && !trimmed.contains("{{")
-        && trimmed.contains("rtde_set_watchdog(\"input_int_register_24\"")
-        && trimmed.contains("HEARTBEAT = 24")
-        && trimmed.contains("COMMAND = 25")
-        && trimmed.contains("TARGET = 24")
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::registers;
 
     #[test]
-    fn renders_a_complete_program_with_every_placeholder_filled() {
+    fn renders_a_program_the_controller_can_load_with_every_placeholder_filled() {
         let program = render(&ServoParameters::default()).unwrap();
-        assert!(is_complete_program(&program), "{program}");
+        assert!(!program.contains("{{"), "{program}");
         assert!(program.contains("LOOKAHEAD_TIME = 0.1000"));
-        assert!(program.contains("GAIN = 300.0"));
-        assert!(program.contains("servoj(q, 0, 0, 0.002, LOOKAHEAD_TIME, GAIN)"));
         assert!(program.contains("WATCHDOG_CYCLES = 10"));
+        crate::urscript_vm::Program::load(&program).unwrap();
         assert!(
-            !is_complete_program(TEMPLATE),
+            crate::urscript_vm::Program::load(TEMPLATE).is_err(),
             "the raw template has placeholders"
         );
-        assert!(
-            !is_complete_program(&program[..program.len() / 2]),
-            "truncated"
-        );
-        assert!(!is_complete_program("def other():\n  sync()\nend"));
     }
 
     #[test]
-    fn the_program_uses_the_register_layout_of_the_driver() {
+    fn the_program_names_the_register_layout_of_the_driver() {
+        // Behaviour is tested by executing the program (ursim); this pins the numbers.
         let program = render(&ServoParameters::default()).unwrap();
-        assert!(program.contains(&format!("HEARTBEAT = {}", registers::HEARTBEAT)));
-        assert!(program.contains(&format!("COMMAND = {}", registers::COMMAND)));
-        assert!(program.contains(&format!("GRIPPER = {}", registers::GRIPPER)));
-        assert!(program.contains(&format!("TARGET = {}", registers::JOINT_TARGET)));
-        assert!(program.contains(&format!(
-            "write_output_integer_register({}, beat)",
-            registers::HEARTBEAT_ECHO
-        )));
-        for state in [
-            registers::ProgramState::WatchdogStop,
-            registers::ProgramState::RejectedTarget,
+        for (name, register) in [
+            ("HEARTBEAT", registers::HEARTBEAT),
+            ("COMMAND", registers::COMMAND),
+            ("GRIPPER", registers::GRIPPER),
+            ("COUNTER", registers::TARGET_COUNTER),
+            ("TARGET", registers::JOINT_TARGET),
         ] {
-            assert!(program.contains(&format!(
-                "write_output_integer_register({}, {})",
-                registers::PROGRAM_STATE,
-                state as i32
-            )));
+            assert!(
+                program.contains(&format!("  {name} = {register}\n")),
+                "{name}"
+            );
         }
     }
 
@@ -160,5 +141,12 @@ mod tests {
             }),
             Err(ScriptError::Watchdog)
         );
+        assert!(matches!(
+            render(&ServoParameters {
+                max_step_rad: MAX_JOINT_STEP_RAD * 1.5,
+                ..base
+            }),
+            Err(ScriptError::Step(_))
+        ));
     }
 }

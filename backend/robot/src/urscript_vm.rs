@@ -68,8 +68,11 @@ impl Value {
 pub enum Called {
     /// The call returned; the thread goes on.
     Value(Value),
-    /// The call returned and ends the thread's cycle (`sync`, `servoj`, `stopj`, …).
+    /// The call returned and ends the thread's cycle (`sync`, `servoj`, …).
     EndOfCycle(Value),
+    /// The call has not finished (a `stopj` still decelerating): the thread's cycle ends and
+    /// the same call runs again, with the same arguments, next cycle.
+    Blocked,
 }
 
 /// The robot side of the program: registers, motion, I/O.
@@ -1068,6 +1071,11 @@ impl Program {
                         self.threads[t].stack.push(v);
                         return Ok(Step::EndOfCycle);
                     }
+                    Ok(Called::Blocked) => {
+                        self.threads[t].stack.extend(args);
+                        self.threads[t].pc -= 1;
+                        return Ok(Step::EndOfCycle);
+                    }
                     Err(message) => return Err(VmError::at(line, message)),
                 }
             }
@@ -1324,38 +1332,43 @@ mod tests {
             joints: vec![0.0, -1.57, 1.2, -1.2, -1.57, 0.3],
             ..Fake::default()
         };
-        // Servo with a fresh heartbeat every cycle: targets are followed, clamped per cycle.
-        fake.ints.insert(25, 1);
-        for (i, q) in [0.0, -1.57, 1.2, -1.2, -1.57, 1.3].iter().enumerate() {
-            fake.floats.insert(24 + i as i64, *q);
-        }
-        for beat in 1..=5 {
+        // Armed by a fresh heartbeat and a Hold.
+        for beat in 1..=2 {
             fake.ints.insert(24, beat);
             vm.cycle(&mut fake).unwrap();
         }
+        assert_eq!(fake.out_ints.get(&25), Some(&0), "armed, holding");
+        // Servo with a fresh heartbeat and target counter every cycle: targets are followed.
+        fake.ints.insert(25, 1);
+        for beat in 3..=7 {
+            fake.ints.insert(24, beat);
+            fake.ints.insert(27, beat);
+            for (i, q) in [0.0, -1.57, 1.2, -1.2, -1.57, 0.3 + 0.001 * beat as f64]
+                .iter()
+                .enumerate()
+            {
+                fake.floats.insert(24 + i as i64, *q);
+            }
+            vm.cycle(&mut fake).unwrap();
+        }
         assert_eq!(fake.out_ints.get(&25), Some(&1), "servoing");
-        assert_eq!(fake.out_ints.get(&24), Some(&5), "the heartbeat is echoed");
-        let moved = fake.joints[5] - 0.3;
-        assert!(
-            moved > 0.0 && moved <= 5.0 * parameters.max_step_rad + 1e-12,
-            "{moved}"
-        );
+        assert_eq!(fake.out_ints.get(&24), Some(&7), "the heartbeat is echoed");
+        assert!((fake.joints[5] - 0.307).abs() < 1e-12, "{:?}", fake.joints);
         // The heartbeat stalls: after the watchdog's cycles the program stops and latches.
         for _ in 0..parameters.watchdog_cycles + 3 {
             vm.cycle(&mut fake).unwrap();
         }
         assert_eq!(fake.out_ints.get(&25), Some(&2), "watchdog stop");
         assert!(fake.calls.iter().any(|c| c == "stopj"));
-        // Hold clears the latch; a NaN target is refused and latched.
-        fake.ints.insert(25, 0);
+        // An acknowledge clears the latch; a NaN target is refused and latched.
+        fake.ints.insert(25, 2);
         fake.ints.insert(24, 100);
         vm.cycle(&mut fake).unwrap();
         assert_eq!(fake.out_ints.get(&25), Some(&0));
         fake.ints.insert(25, 1);
         fake.floats.insert(26, f64::NAN);
         fake.ints.insert(24, 101);
-        vm.cycle(&mut fake).unwrap();
-        fake.ints.insert(24, 102);
+        fake.ints.insert(27, 101);
         vm.cycle(&mut fake).unwrap();
         assert_eq!(fake.out_ints.get(&25), Some(&3), "a NaN target is rejected");
     }

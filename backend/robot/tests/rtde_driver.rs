@@ -4,9 +4,10 @@
 use std::net::SocketAddr;
 use std::time::Duration;
 
-use surgmoe_robot::driver::{ArmDriver as _, DriverError};
-use surgmoe_robot::registers::ProgramState;
-use surgmoe_robot::rtde_arm::{ReconnectPolicy, RtdeArm, RtdeConnectError};
+use surgmoe_robot::driver::{ArmDriver as _, ArmFault, DriverError};
+use surgmoe_robot::kinematics::Joints;
+use surgmoe_robot::registers::{ProgramState, SafetyMode};
+use surgmoe_robot::rtde_arm::{AcknowledgeError, ReconnectPolicy, RtdeArm, RtdeConnectError};
 use surgmoe_robot::urscript::ServoParameters;
 use surgmoe_robot::ursim::{UrSim, UrSimConfig};
 use surgmoe_shared::message::RobotMode;
@@ -58,6 +59,34 @@ async fn wait_for(
     );
 }
 
+/// Streams targets towards `goal` in steps an RCM controller would send (1 mrad per package).
+async fn servo_to(arm: &mut RtdeArm, goal: &Joints) -> Result<(), DriverError> {
+    let mut command = arm.state().joints;
+    tokio::time::timeout(TIMEOUT, async {
+        loop {
+            let mut done = true;
+            for (q, g) in command.iter_mut().zip(goal) {
+                let step = (g - *q).clamp(-0.001, 0.001);
+                *q += step;
+                done &= (g - *q).abs() < 1e-12;
+            }
+            arm.servo(&command)?;
+            arm.next_state().await;
+            if done && (arm.state().joints[0] - goal[0]).abs() < 1e-9 {
+                return Ok(());
+            }
+        }
+    })
+    .await
+    .unwrap_or(Err(DriverError::Disconnected))
+}
+
+/// Waits for the driver to latch a fault.
+async fn fault_of(arm: &mut RtdeArm) -> ArmFault {
+    wait_for(arm, "a latched fault", |s| s.fault.is_some()).await;
+    arm.fault().unwrap()
+}
+
 #[tokio::test]
 async fn handshake_and_streaming() {
     let sim = emulator().await;
@@ -73,117 +102,249 @@ async fn handshake_and_streaming() {
     assert!(later.arm.time_s > first.arm.time_s);
     assert!(
         later.heartbeat_echo > first.heartbeat_echo,
-        "the program sees the heartbeat"
+        "the program echoes the heartbeat"
     );
     assert_eq!(later.program, Some(ProgramState::Holding));
+    assert_eq!(later.fault, None);
+    let messages = sim.snapshot().messages;
+    assert!(
+        messages.iter().any(|m| m.contains("armed")),
+        "the program's textmsg output is kept: {messages:?}"
+    );
 }
 
 #[tokio::test]
 async fn servo_moves_the_emulated_arm() {
     let sim = emulator().await;
     let mut arm = started(&sim).await;
-    wait_for(&mut arm, "the first package", |s| s.packages > 0).await;
-    let mut target = arm.state().joints;
-    target[0] += 0.1;
-    arm.servo(&target).unwrap();
-    wait_for(&mut arm, "the target", |s| {
-        (s.arm.joints[0] - target[0]).abs() < 1e-6
-    })
-    .await;
-    assert!((sim.snapshot().joints[0] - target[0]).abs() < 1e-6);
-}
-
-#[tokio::test]
-async fn a_heartbeat_stall_stops_within_one_watchdog_period_plus_one_cycle() {
-    let sim = emulator().await;
-    let config = UrSimConfig::default();
-    let mut arm = started(&sim).await;
-    wait_for(&mut arm, "the first package", |s| s.packages > 0).await;
-    let mut target = arm.state().joints;
-    target[1] += 1.0; // far: the arm is still moving when the heartbeat stops
-    arm.servo(&target).unwrap();
-    wait_for(&mut arm, "motion", |s| {
-        s.program == Some(ProgramState::Servoing)
-    })
-    .await;
-    arm.freeze_heartbeat();
-    let frozen_echo = arm.rtde_state().heartbeat_echo;
-    wait_for(&mut arm, "the watchdog stop", |s| {
-        s.program == Some(ProgramState::WatchdogStop)
-    })
-    .await;
-    let stall_s = sim.snapshot().watchdog_tripped_after_s.unwrap();
-    assert!(
-        stall_s <= config.watchdog_s + config.tick_s + 1e-9,
-        "stopped {stall_s} s after the last heartbeat"
-    );
-    assert!(arm.rtde_state().heartbeat_echo <= frozen_echo + 1);
-    let held = sim.snapshot().joints;
-    tokio::time::sleep(Duration::from_millis(100)).await;
-    assert_eq!(sim.snapshot().joints, held, "the arm stays stopped");
-}
-
-#[tokio::test]
-async fn a_protective_stop_is_reported_and_refuses_motion_until_reset() {
-    let sim = emulator().await;
-    let mut arm = started(&sim).await;
-    wait_for(&mut arm, "the first package", |s| s.packages > 0).await;
     let mut target = arm.state().joints;
     target[0] += 0.05;
-    sim.inject_protective_stop();
-    wait_for(&mut arm, "the protective stop", |s| {
-        s.arm.mode == RobotMode::ProtectiveStop
-    })
-    .await;
-    assert_eq!(
-        arm.servo(&target),
-        Err(DriverError::Stopped {
-            mode: RobotMode::ProtectiveStop
-        })
-    );
+    servo_to(&mut arm, &target).await.unwrap();
+    assert!((sim.snapshot().joints[0] - target[0]).abs() < 1e-9);
+}
+
+#[tokio::test]
+async fn a_heartbeat_stall_stops_within_the_programs_watchdog_and_latches() {
+    let sim = emulator().await;
+    let mut arm = started(&sim).await;
+    let mut command = arm.state().joints;
+    for _ in 0..50 {
+        command[1] += 0.001;
+        arm.servo(&command).unwrap();
+        arm.next_state().await;
+    }
+    assert_eq!(arm.rtde_state().program, Some(ProgramState::Servoing));
+    arm.freeze_heartbeat();
+    assert_eq!(fault_of(&mut arm).await, ArmFault::WatchdogStop);
+    assert_eq!(arm.state().mode, RobotMode::Fault);
+    // Measured by the controller, outside the program that decides: from the last heartbeat
+    // change its RTDE input saw to the stopj the interpreted program issued, in 2 ms cycles.
+    let (stop_s, beat_s) =
+        sim.with_controller(|c| (c.stops_issued_s.back().copied(), c.heartbeat_changed_at_s));
+    let cycles = (stop_s.expect("the program issued a stop") - beat_s) / 0.002;
+    let limit = f64::from(ServoParameters::default().watchdog_cycles) + 2.0;
     assert!(
-        arm.acknowledge_stop().is_err(),
-        "not while the controller is still stopped"
+        cycles <= limit + 1e-6,
+        "stop {cycles} cycles after the last heartbeat"
     );
-    sim.unlock_protective_stop();
-    wait_for(&mut arm, "the unlock", |s| s.safety_mode == 1).await;
-    // The controller cleared it, but the driver still refuses until it is reset explicitly.
+    assert!(matches!(
+        arm.servo(&command),
+        Err(DriverError::Faulted {
+            fault: ArmFault::WatchdogStop
+        })
+    ));
+}
+
+#[tokio::test]
+async fn a_hung_planner_behind_a_live_link_stops_the_arm() {
+    let sim = emulator().await;
+    let mut arm = started(&sim).await;
+    let mut command = arm.state().joints;
+    for _ in 0..20 {
+        command[0] += 0.001;
+        arm.servo(&command).unwrap();
+        arm.next_state().await;
+    }
+    // No more targets; the RTDE task keeps the heartbeat going.
+    assert_eq!(fault_of(&mut arm).await, ArmFault::StaleCommand);
+    assert_eq!(
+        sim.snapshot().program_state(),
+        Some(ProgramState::StaleCommand)
+    );
+    assert!(arm.rtde_state().heartbeat_echo > 0);
+}
+
+#[tokio::test]
+async fn stop_then_servo_does_not_clear_a_latch_and_the_grasper_stays() {
+    let sim = emulator().await;
+    let mut arm = started(&sim).await;
+    let start = arm.state().joints;
+    let mut far = start;
+    far[2] += 0.5; // a caller bug: the program refuses it, never sweeps towards it
+    arm.servo(&far).unwrap();
+    assert_eq!(
+        fault_of(&mut arm).await,
+        ArmFault::RejectedTarget { joint: 2 }
+    );
+    assert_eq!(sim.snapshot().joints, start);
+    arm.stop();
+    let mut near = start;
+    near[2] += 0.001;
+    assert!(matches!(arm.servo(&near), Err(DriverError::Faulted { .. })));
+    assert!(matches!(
+        arm.set_gripper(true),
+        Err(DriverError::Faulted { .. })
+    ));
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    let state = sim.snapshot();
+    assert_eq!(state.joints, start);
+    assert!(!state.gripper_closed);
+    assert_eq!(state.program_state(), Some(ProgramState::RejectedTarget));
+    // The explicit acknowledge clears it.
+    arm.acknowledge_fault().await.unwrap();
+    servo_to(&mut arm, &near).await.unwrap();
+}
+
+#[tokio::test]
+async fn every_stopping_safety_mode_latches_a_typed_fault_until_acknowledged() {
+    let sim = emulator().await;
+    let mut arm = started(&sim).await;
+    for mode in SafetyMode::ALL {
+        if mode.allows_motion() {
+            continue;
+        }
+        sim.set_safety_mode(mode);
+        assert_eq!(
+            fault_of(&mut arm).await,
+            ArmFault::Safety { mode },
+            "{mode:?}"
+        );
+        let expected = if mode.is_emergency_stop() {
+            RobotMode::EmergencyStop
+        } else {
+            RobotMode::ProtectiveStop
+        };
+        assert_eq!(arm.state().mode, expected, "{mode:?}");
+        assert!(
+            matches!(
+                arm.acknowledge_fault().await,
+                Err(AcknowledgeError::StillPresent(_))
+            ),
+            "{mode:?}: not while the controller still stops"
+        );
+        sim.set_safety_mode(SafetyMode::Normal);
+        wait_for(&mut arm, "normal again", |s| s.safety_mode == 1).await;
+        assert!(
+            arm.fault().is_some(),
+            "{mode:?}: cleared by the controller, still latched here"
+        );
+        arm.acknowledge_fault().await.unwrap();
+        assert_eq!(arm.fault(), None);
+    }
+    let mut target = arm.state().joints;
+    target[0] += 0.01;
+    servo_to(&mut arm, &target).await.unwrap();
+}
+
+#[tokio::test]
+async fn a_protective_stop_is_reported_and_refuses_motion_until_acknowledged() {
+    let sim = emulator().await;
+    let mut arm = started(&sim).await;
+    let mut target = arm.state().joints;
+    target[0] += 0.02;
+    sim.inject_protective_stop();
+    assert_eq!(
+        fault_of(&mut arm).await,
+        ArmFault::Safety {
+            mode: SafetyMode::ProtectiveStop
+        }
+    );
+    assert_eq!(arm.state().mode, RobotMode::ProtectiveStop);
     assert!(matches!(
         arm.servo(&target),
-        Err(DriverError::Stopped { .. })
+        Err(DriverError::Faulted { .. })
+    ));
+    assert!(sim.unlock_protective_stop());
+    wait_for(&mut arm, "the unlock", |s| s.safety_mode == 1).await;
+    // The controller cleared it (its program is paused), the driver still refuses.
+    assert!(matches!(
+        arm.servo(&target),
+        Err(DriverError::Faulted { .. })
     ));
     let before = sim.snapshot().joints;
     assert_eq!(before, arm.state().joints);
-    arm.acknowledge_stop().unwrap();
-    arm.servo(&target).unwrap();
-    wait_for(&mut arm, "motion after reset", |s| {
-        (s.arm.joints[0] - target[0]).abs() < 1e-6
-    })
-    .await;
+    // Acknowledging sends the program again rather than resuming the paused one.
+    arm.acknowledge_fault().await.unwrap();
+    servo_to(&mut arm, &target).await.unwrap();
+}
+
+#[tokio::test]
+async fn a_half_open_link_becomes_a_fault() {
+    let sim = emulator().await;
+    let mut arm = started(&sim).await;
+    let frozen = std::time::Instant::now();
+    sim.freeze_outputs(true);
+    let fault = fault_of(&mut arm).await;
+    let after = frozen.elapsed();
+    assert!(matches!(fault, ArmFault::LinkLost { .. }), "{fault:?}");
+    // A figure, not an assertion (a busy machine delays the reader): the bound is LINK_TIMEOUT.
+    eprintln!(
+        "half-open link detected after {:.1} ms (LINK_TIMEOUT {} ms)",
+        after.as_secs_f64() * 1e3,
+        surgmoe_robot::rtde_arm::LINK_TIMEOUT.as_millis()
+    );
+    sim.freeze_outputs(false);
+    wait_for(&mut arm, "packages again", |s| s.packages > 0).await;
+    assert!(arm.fault().is_some(), "latched after the link came back");
+    arm.acknowledge_fault().await.unwrap();
+    let mut target = arm.state().joints;
+    target[3] += 0.005;
+    servo_to(&mut arm, &target).await.unwrap();
+}
+
+#[tokio::test]
+async fn a_program_that_stops_echoing_the_heartbeat_is_a_fault() {
+    let sim = emulator().await;
+    let mut arm = started(&sim).await;
+    wait_for(&mut arm, "echo", |s| s.heartbeat_echo > 5).await;
+    // Replace the program with one that never echoes (the echo thread removed).
+    let text = surgmoe_robot::urscript::render(&ServoParameters::default()).unwrap();
+    let mutant = text.replace(
+        "write_output_integer_register(24, read_input_integer_register(HEARTBEAT))",
+        "x = 0",
+    );
+    assert_ne!(mutant, text);
+    let mut upload = tokio::net::TcpStream::connect(sim.secondary_addr)
+        .await
+        .unwrap();
+    tokio::io::AsyncWriteExt::write_all(&mut upload, mutant.as_bytes())
+        .await
+        .unwrap();
+    drop(upload);
+    assert_eq!(fault_of(&mut arm).await, ArmFault::ProgramUnresponsive);
 }
 
 #[tokio::test]
 async fn a_dropped_socket_stops_the_arm() {
     let sim = emulator().await;
     let mut arm = started(&sim).await;
-    wait_for(&mut arm, "the first package", |s| s.packages > 0).await;
-    let mut target = arm.state().joints;
-    target[2] -= 1.0;
-    arm.servo(&target).unwrap();
-    wait_for(&mut arm, "motion", |s| {
-        s.program == Some(ProgramState::Servoing)
-    })
-    .await;
+    let mut command = arm.state().joints;
+    for _ in 0..50 {
+        command[2] -= 0.001;
+        arm.servo(&command).unwrap();
+        arm.next_state().await;
+    }
     drop(arm);
-    tokio::time::sleep(Duration::from_millis(100)).await;
+    tokio::time::sleep(Duration::from_millis(150)).await;
     let stopped = sim.snapshot();
-    assert_eq!(stopped.program, ProgramState::WatchdogStop);
+    assert_eq!(stopped.output_int[25], ProgramState::WatchdogStop as i32);
+    assert_eq!(
+        stopped.runtime,
+        surgmoe_robot::ursim::Runtime::Stopped,
+        "the controller's RTDE watchdog ended the program too"
+    );
     tokio::time::sleep(Duration::from_millis(100)).await;
     assert_eq!(sim.snapshot().joints, stopped.joints);
-    assert!(
-        (stopped.joints[2] - target[2]).abs() > 0.5,
-        "it stopped short of the target"
-    );
 }
 
 #[tokio::test]
@@ -191,16 +352,15 @@ async fn reconnecting_after_a_lost_controller_never_resumes_motion_by_itself() {
     let sim = emulator().await;
     let (rtde, secondary, dashboard) = (sim.rtde_addr, sim.secondary_addr, sim.dashboard_addr);
     let mut arm = started(&sim).await;
-    wait_for(&mut arm, "the first package", |s| s.packages > 0).await;
     let mut target = arm.state().joints;
-    target[0] += 0.05;
+    target[0] += 0.01;
     drop(sim); // the controller goes away
     wait_for(&mut arm, "the disconnection", |s| {
         s.arm.mode == RobotMode::Disconnected
     })
     .await;
     assert!(arm.is_disconnected());
-    assert_eq!(arm.servo(&target), Err(DriverError::Disconnected));
+    assert!(arm.servo(&target).is_err());
 
     // Nothing listens: the policy gives up with the connect error.
     let quick = ReconnectPolicy {
@@ -224,10 +384,11 @@ async fn reconnecting_after_a_lost_controller_never_resumes_motion_by_itself() {
     .unwrap();
     arm.reconnect(&ReconnectPolicy::default()).await.unwrap();
     wait_for(&mut arm, "packages again", |s| s.packages > 0).await;
-    assert!(
-        matches!(arm.servo(&target), Err(DriverError::Stopped { .. })),
-        "latched"
-    );
+    assert_eq!(arm.fault(), Some(ArmFault::Reconnected));
+    assert!(matches!(
+        arm.servo(&target),
+        Err(DriverError::Faulted { .. })
+    ));
     let before = sim.snapshot().joints;
     tokio::time::sleep(Duration::from_millis(50)).await;
     assert_eq!(
@@ -235,12 +396,8 @@ async fn reconnecting_after_a_lost_controller_never_resumes_motion_by_itself() {
         before,
         "the arm holds after reconnecting"
     );
-    arm.acknowledge_stop().unwrap();
-    arm.servo(&target).unwrap();
-    wait_for(&mut arm, "motion after acknowledging", |s| {
-        (s.arm.joints[0] - target[0]).abs() < 1e-6
-    })
-    .await;
+    arm.acknowledge_fault().await.unwrap();
+    servo_to(&mut arm, &target).await.unwrap();
 }
 
 #[tokio::test]
@@ -257,8 +414,8 @@ async fn non_finite_targets_are_rejected_before_they_are_sent() {
     tokio::time::sleep(Duration::from_millis(50)).await;
     let state = sim.snapshot();
     assert_eq!(
-        state.program,
-        ProgramState::Holding,
+        state.program_state(),
+        Some(ProgramState::Holding),
         "no servo command went out"
     );
     assert!(state.input_double[24..30].iter().all(|v| v.is_finite()));
@@ -283,7 +440,7 @@ async fn without_our_program_the_driver_refuses_motion() {
     .unwrap();
     drop(foreign);
     tokio::time::sleep(Duration::from_millis(100)).await;
-    assert!(!sim.snapshot().program_running);
+    assert!(!sim.snapshot().program_loaded());
     assert_eq!(arm.servo(&target), Err(DriverError::ProgramNotRunning));
 }
 

@@ -34,7 +34,7 @@ use crate::phantom::{PhantomRig, frame_period};
 use crate::policy::{PolicyError, PolicySource, PolicyStage};
 use crate::rig::{Rig as _, RigError};
 use crate::stats::{fisher_exact, mcnemar_exact, wilson95};
-use crate::supervisor::{Command, State, SupervisorConfig};
+use crate::supervisor::{Cause, Command, State, SupervisorConfig};
 
 /// A trial that has not finished after this long has failed, seconds of simulated time.
 pub const MAX_TRIAL_S: f64 = 30.0;
@@ -284,6 +284,17 @@ impl TrialRunner {
             let report = servo.cycle(rig, Some(&output), Some(frame.at), now);
             if let Some(refusal) = &report.refused {
                 last_refusal = Some(refusal.to_string());
+            } else if report
+                .decision
+                .event
+                .as_ref()
+                .is_some_and(|e| matches!(e.cause, Cause::CommandRefused { .. }))
+            {
+                last_refusal = Some(format!(
+                    "the policy's step of {:.2} mm is over the {:.2} mm limit",
+                    output.step_m() * 1e3,
+                    self.supervisor.max_policy_step_m * 1e3
+                ));
             }
             frames += 1;
             let Some(world) = rig.world() else { break };

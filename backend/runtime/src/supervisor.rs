@@ -207,6 +207,8 @@ pub enum Fault {
     DriverDisconnected,
     ProtectiveStop,
     EmergencyStop,
+    /// The arm's servo program or driver latched a stop.
+    ArmFault,
     RecordingFailed,
 }
 
@@ -221,6 +223,7 @@ impl Fault {
             Fault::DriverDisconnected => "driver_disconnected",
             Fault::ProtectiveStop => "protective_stop",
             Fault::EmergencyStop => "emergency_stop",
+            Fault::ArmFault => "arm_fault",
             Fault::RecordingFailed => "recording_failed",
         }
     }
@@ -245,6 +248,9 @@ impl Fault {
             Fault::DriverDisconnected => "the arm driver is disconnected".into(),
             Fault::ProtectiveStop => "the robot is in a protective stop".into(),
             Fault::EmergencyStop => "the robot is in an emergency stop".into(),
+            Fault::ArmFault => {
+                "the arm's servo program or driver latched a stop (see the rig's fault)".into()
+            }
             Fault::RecordingFailed => "the episode recorder cannot write (disk full?)".into(),
         }
     }
@@ -687,6 +693,7 @@ impl Supervisor {
             RobotMode::Disconnected => return Some(Fault::DriverDisconnected),
             RobotMode::ProtectiveStop => return Some(Fault::ProtectiveStop),
             RobotMode::EmergencyStop => return Some(Fault::EmergencyStop),
+            RobotMode::Fault => return Some(Fault::ArmFault),
             RobotMode::Idle | RobotMode::Moving | RobotMode::Holding => {}
         }
         if !within(obs.rcm_error_m, self.config.max_rcm_error_m) {
@@ -1334,7 +1341,12 @@ mod tests {
     }
 
     #[test]
-    fn protective_and_emergency_stops_fault() {
+    fn protective_and_emergency_stops_and_latched_arm_faults_fault() {
+        assert_fault(
+            Bench::running(),
+            |o| o.robot_mode = RobotMode::Fault,
+            "arm_fault",
+        );
         assert_fault(
             Bench::running(),
             |o| o.robot_mode = RobotMode::ProtectiveStop,
