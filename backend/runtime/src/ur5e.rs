@@ -58,6 +58,10 @@ fn default_tool_length() -> f64 {
     0.35
 }
 
+/// Tool lengths a laparoscopic grasper on this flange can have, m: a typo (35 for 0.35, or
+/// millimetres) would put the computed tip, and every RCM limit with it, somewhere else.
+pub const TOOL_LENGTH_RANGE_M: std::ops::RangeInclusive<f64> = 0.1..=0.6;
+
 /// The set-up calibration of a UR5e rig.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Calibration {
@@ -95,12 +99,18 @@ impl Calibration {
         if !finite(&trocar.point)
             || !finite(&hand_eye.translation)
             || !finite(&hand_eye.rotation_xyzw)
-            || !setup.tool_length_m.is_finite()
-            || setup.tool_length_m <= 0.0
         {
             return Err(RigError::Calibration(format!(
-                "{} holds a non-finite or non-positive value",
+                "{} holds a non-finite value",
                 dir.display()
+            )));
+        }
+        if !TOOL_LENGTH_RANGE_M.contains(&setup.tool_length_m) {
+            return Err(RigError::Calibration(format!(
+                "setup.json tool_length_m {} m is outside {:.1}..={:.1} m",
+                setup.tool_length_m,
+                TOOL_LENGTH_RANGE_M.start(),
+                TOOL_LENGTH_RANGE_M.end()
             )));
         }
         let [x, y, z, w] = hand_eye.rotation_xyzw;
@@ -294,5 +304,49 @@ impl Rig for Ur5eRig {
 
     fn shutdown(&mut self) {
         self.arm.stop();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write_calibration(dir: &Path, setup: Option<&str>) {
+        std::fs::write(dir.join("trocar.json"), r#"{"point": [-0.4, -0.1, 0.2]}"#).unwrap();
+        std::fs::write(
+            dir.join("hand_eye.json"),
+            r#"{"translation": [-0.3, -0.2, 0.5], "rotation_xyzw": [1.0, 0.0, 0.0, 0.0]}"#,
+        )
+        .unwrap();
+        if let Some(setup) = setup {
+            std::fs::write(dir.join("setup.json"), setup).unwrap();
+        }
+    }
+
+    #[test]
+    fn a_tool_length_outside_the_graspers_range_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        write_calibration(dir.path(), None);
+        assert_eq!(
+            Calibration::load(dir.path()).unwrap().tool_length_m,
+            default_tool_length()
+        );
+        for (length, ok) in [
+            (0.35, true),
+            (0.6, true),
+            (35.0, false),
+            (0.0, false),
+            (-0.3, false),
+        ] {
+            write_calibration(
+                dir.path(),
+                Some(&format!(r#"{{"tool_length_m": {length}}}"#)),
+            );
+            let loaded = Calibration::load(dir.path());
+            assert_eq!(loaded.is_ok(), ok, "{length}: {loaded:?}");
+            if let Err(error) = loaded {
+                assert!(error.to_string().contains("tool_length_m"), "{error}");
+            }
+        }
     }
 }

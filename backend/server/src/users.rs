@@ -56,7 +56,7 @@ pub struct UserRecord {
 }
 
 /// The server's config file. Unknown keys are refused, so a typo is an error, not a default.
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ServerConfig {
     /// What `surgmoe serve` runs; each key is a flag's name (`--data-dir` is `data_dir`), and a
@@ -68,7 +68,7 @@ pub struct ServerConfig {
 }
 
 /// The `[serve]` table of the config file: the flags of `surgmoe serve`.
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ServeSettings {
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -109,6 +109,8 @@ pub struct ServeSettings {
     pub record_file_mb: Option<u64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub datasets: Option<Vec<PathBuf>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_tool_force_n: Option<f64>,
 }
 
 impl ServeSettings {

@@ -9,6 +9,7 @@ use surgmoe_runtime::capture::{GstCamera, StereoLayout};
 use surgmoe_runtime::live::{LiveOptions, LiveRuntime};
 use surgmoe_runtime::phantom::{LiveEpisodes, PhantomRig};
 use surgmoe_runtime::rig::Rig;
+use surgmoe_runtime::supervisor::SupervisorConfig;
 use surgmoe_runtime::ur5e::{Calibration, Ur5eRig};
 use surgmoe_server::hub::LiveSetup;
 use surgmoe_server::serve::Live;
@@ -86,6 +87,10 @@ pub(crate) struct ServeArgs {
     /// A dataset the review API serves besides the recording (repeatable).
     #[arg(long = "dataset")]
     pub(crate) datasets: Vec<PathBuf>,
+    /// The tissue-tension limit: a force at the tool over this holds the arm (the controller's
+    /// `actual_TCP_force` on the UR5e, the grasp force in the phantom), N [default: 3].
+    #[arg(long)]
+    pub(crate) max_tool_force_n: Option<f64>,
 }
 
 /// The flags with the config's `[serve]` table under them and the defaults under both.
@@ -108,6 +113,7 @@ pub(crate) struct ServeSettingsResolved {
     pub(crate) calibration: Option<PathBuf>,
     pub(crate) record_dir: Option<PathBuf>,
     pub(crate) record_file_mb: u64,
+    pub(crate) max_tool_force_n: f64,
     pub(crate) datasets: Vec<PathBuf>,
 }
 
@@ -169,6 +175,10 @@ pub(crate) fn resolve_settings(
             .or_else(|| file.calibration.clone()),
         record_dir: args.record_dir.clone().or_else(|| file.record_dir.clone()),
         record_file_mb: args.record_file_mb.or(file.record_file_mb).unwrap_or(100),
+        max_tool_force_n: args
+            .max_tool_force_n
+            .or(file.max_tool_force_n)
+            .unwrap_or(SupervisorConfig::default().max_tool_force_n),
         datasets: if args.datasets.is_empty() {
             file.datasets.clone().unwrap_or_default()
         } else {
@@ -178,6 +188,10 @@ pub(crate) fn resolve_settings(
     anyhow::ensure!(
         resolved.record_file_mb >= 1,
         "--record-file-mb must be at least 1"
+    );
+    anyhow::ensure!(
+        resolved.max_tool_force_n.is_finite() && resolved.max_tool_force_n > 0.0,
+        "--max-tool-force-n must be a positive number of newtons"
     );
     anyhow::ensure!(
         !(resolved.sim && resolved.robot.is_some()),
@@ -265,7 +279,7 @@ fn phantom_live(args: &ServeSettingsResolved) -> anyhow::Result<Live> {
     )?;
     let left_eye = rig.left_eye();
     let (policy, policy_kind, policy_path) = describe(&stage, &args.policy);
-    let runtime = LiveRuntime::start(Box::new(rig), stage, &LiveOptions::default())?;
+    let runtime = LiveRuntime::start(Box::new(rig), stage, &live_options(args))?;
     Ok(Live {
         runtime,
         setup: LiveSetup {
@@ -301,7 +315,7 @@ fn robot_live(
     let camera = GstCamera::open(&layout, width, height)?;
     let rig = Ur5eRig::new(arm, &calibration, Box::new(camera))?;
     let (policy, policy_kind, policy_path) = describe(&stage, &args.policy);
-    let runtime = LiveRuntime::start(Box::new(rig), stage, &LiveOptions::default())?;
+    let runtime = LiveRuntime::start(Box::new(rig), stage, &live_options(args))?;
     Ok(Live {
         runtime,
         setup: LiveSetup {
@@ -312,6 +326,17 @@ fn robot_live(
             left_eye: None,
         },
     })
+}
+
+/// The live loop's options from the settings.
+fn live_options(args: &ServeSettingsResolved) -> LiveOptions {
+    LiveOptions {
+        supervisor: SupervisorConfig {
+            max_tool_force_n: args.max_tool_force_n,
+            ..SupervisorConfig::default()
+        },
+        ..LiveOptions::default()
+    }
 }
 
 #[cfg(test)]
@@ -367,5 +392,30 @@ mod tests {
         let error = resolve_settings(&args(&["--robot", "10.0.0.2"]), &ServeSettings::default())
             .unwrap_err();
         assert!(error.to_string().contains("--camera"), "{error}");
+    }
+
+    #[test]
+    fn the_tissue_tension_limit_reaches_the_supervisor() {
+        let resolved = resolve_settings(
+            &args(&["--max-tool-force-n", "1.5"]),
+            &ServeSettings::default(),
+        )
+        .unwrap();
+        assert_eq!(live_options(&resolved).supervisor.max_tool_force_n, 1.5);
+        let default = resolve_settings(&args(&[]), &ServeSettings::default()).unwrap();
+        assert_eq!(
+            live_options(&default).supervisor.max_tool_force_n,
+            SupervisorConfig::default().max_tool_force_n
+        );
+        for bad in ["0", "-2.0", "NaN"] {
+            assert!(
+                resolve_settings(
+                    &args(&[&format!("--max-tool-force-n={bad}")]),
+                    &ServeSettings::default()
+                )
+                .is_err(),
+                "{bad}"
+            );
+        }
     }
 }
