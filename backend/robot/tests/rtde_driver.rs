@@ -143,6 +143,9 @@ async fn a_heartbeat_stall_stops_within_the_programs_watchdog_and_latches() {
         sim.with_controller(|c| (c.stops_issued_s.back().copied(), c.heartbeat_changed_at_s));
     let cycles = (stop_s.expect("the program issued a stop") - beat_s) / 0.002;
     let limit = f64::from(ServoParameters::default().watchdog_cycles) + 2.0;
+    eprintln!(
+        "heartbeat stall: stop issued {cycles:.0} controller cycles after the last heartbeat"
+    );
     assert!(
         cycles <= limit + 1e-6,
         "stop {cycles} cycles after the last heartbeat"
