@@ -1,12 +1,13 @@
-//! An interpreter for the URScript subset our servo program uses, so the controller emulator can
-//! run `urscript/surgmoe_servo.script` itself instead of a copy of its behaviour (issue I §1).
+//! An interpreter for the URScript subset our servo program uses: the controller emulator
+//! (`ursim::controller`) runs `urscript/surgmoe_servo.script` itself, not a copy of its behaviour.
 //!
 //! The subset: `def` and `thread` definitions, `run`/`join`, assignment (also to a list element),
 //! `if`/`elif`/`else`, `while`, `return`, arithmetic, comparisons (IEEE semantics, so `x != x` is
 //! the NaN test), `and`/`or`/`not`, lists and indexing, numbers, booleans and strings. Builtins the
 //! VM computes itself: `norm`, `sqrt`, `floor`, `fabs`;
 //! everything else (`read_input_integer_register`, `servoj`, `stopj`, `sync`, …) goes to the
-//! [`ScriptHost`], which says whether the call ends the thread's cycle. Anything outside the
+//! [`ScriptHost`], which says whether the call returns, ends the thread's cycle or blocks (runs
+//! again next cycle, as a decelerating `stopj` does). Anything outside the
 //! subset is a [`VmError`] naming the line, at load time where possible.
 //!
 //! The program is compiled to a small stack machine; each thread keeps its own program counter and
