@@ -275,6 +275,18 @@ pub(crate) struct TrainArgs {
     /// Continue from OUT/checkpoints/last.
     #[arg(long)]
     pub(crate) resume: bool,
+    /// Loss weight α: L1 on the mixture action [default: the preset's, 1].
+    #[arg(long)]
+    pub(crate) alpha: Option<f64>,
+    /// Loss weight γ: cross-entropy of the gate against the phase label (MoE-ACT) [default: 1].
+    #[arg(long)]
+    pub(crate) gamma: Option<f64>,
+    /// Loss weight δ: binary cross-entropy of the gripper probability [default: 1].
+    #[arg(long)]
+    pub(crate) delta: Option<f64>,
+    /// Loss weight β: KL of the CVAE posterior [default: 10, as LeRobot's ACT].
+    #[arg(long)]
+    pub(crate) beta: Option<f64>,
 }
 
 #[derive(Debug, Subcommand)]

@@ -169,13 +169,38 @@ pub fn bench_infer(
 }
 
 /// "128x96" -> (128, 96).
+/// `--alpha`, `--gamma`, `--delta`, `--beta` over the preset's loss weights.
+fn set_loss_weights(
+    weights: &mut surgmoe_models::config::LossWeights,
+    [alpha, gamma, delta, beta]: [Option<f64>; 4],
+) -> anyhow::Result<()> {
+    for (name, value, slot) in [
+        ("--alpha", alpha, &mut weights.action_l1),
+        ("--gamma", gamma, &mut weights.phase_ce),
+        ("--delta", delta, &mut weights.gripper_bce),
+        ("--beta", beta, &mut weights.kl),
+    ] {
+        if let Some(value) = value {
+            anyhow::ensure!(
+                value.is_finite() && value >= 0.0,
+                "{name} must be a non-negative number, not {value}"
+            );
+            *slot = value;
+        }
+    }
+    Ok(())
+}
+
+/// Largest image side a command accepts (a typo must not become a 40 GB allocation).
+pub const MAX_SIDE: u32 = 4096;
+
 pub fn parse_resolution(text: &str) -> anyhow::Result<(u32, u32)> {
     let parsed = text
         .split_once('x')
         .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)));
     match parsed {
-        Some((w, h)) if w >= 32 && h >= 32 => Ok((w, h)),
-        _ => anyhow::bail!("resolution {text:?} is not WxH with both sides at least 32"),
+        Some((w, h)) if (32..=MAX_SIDE).contains(&w) && (32..=MAX_SIDE).contains(&h) => Ok((w, h)),
+        _ => anyhow::bail!("resolution {text:?} is not WxH with both sides in 32..={MAX_SIDE}"),
     }
 }
 
@@ -222,8 +247,14 @@ pub fn dataset_info(dir: &Path) -> anyhow::Result<()> {
 
 pub fn train(args: &crate::TrainArgs) -> anyhow::Result<()> {
     use surgmoe_models::train::{TrainOptions, train as run};
+    let mut config = preset_config(&args.preset, args.act)?;
+    // The weights go into the run's config.json (and so into every checkpoint it writes).
+    set_loss_weights(
+        &mut config.loss_weights,
+        [args.alpha, args.gamma, args.delta, args.beta],
+    )?;
     let options = TrainOptions {
-        config: preset_config(&args.preset, args.act)?,
+        config,
         dataset: args.dataset.clone(),
         out: args.out.clone(),
         steps: args.steps,
@@ -296,4 +327,33 @@ pub fn train_phasenet(options: &surgmoe_models::train::PhaseNetTrainOptions) -> 
     )?;
     println!("{}", serde_json::to_string_pretty(&summary)?);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn loss_weights_come_from_the_flags_and_bad_ones_are_refused() {
+        let mut weights = surgmoe_models::config::LossWeights::default();
+        let kl = weights.kl;
+        set_loss_weights(&mut weights, [Some(2.0), None, Some(0.5), None]).unwrap();
+        assert_eq!(
+            (weights.action_l1, weights.gripper_bce, weights.kl),
+            (2.0, 0.5, kl)
+        );
+        for bad in [-1.0, f64::NAN, f64::INFINITY] {
+            assert!(set_loss_weights(&mut weights, [None, None, None, Some(bad)]).is_err());
+        }
+        assert_eq!(weights.kl, kl, "a refused flag changes nothing");
+    }
+
+    #[test]
+    fn resolutions_are_bounded_on_both_sides() {
+        assert_eq!(parse_resolution("320x240").unwrap(), (320, 240));
+        assert_eq!(parse_resolution("4096x32").unwrap(), (4096, 32));
+        for bad in ["31x240", "320x4097", "100000x100000", "320", "x240", "-1x5"] {
+            assert!(parse_resolution(bad).is_err(), "{bad}");
+        }
+    }
 }
