@@ -204,8 +204,15 @@ impl ModelConfig {
                 self.dim_model
             ));
         }
-        if self.chunk_size == 0 || self.latent_dim == 0 || self.action_dim == 0 {
-            return fail("chunk_size, latent_dim and action_dim must be positive".into());
+        if self.chunk_size == 0 || self.latent_dim == 0 {
+            return fail("chunk_size and latent_dim must be positive".into());
+        }
+        if self.action_dim != 3 {
+            // The policy predicts camera-frame tip deltas (x, y, z); the gripper is its own head.
+            return fail(format!(
+                "action_dim {} is not 3 (the camera-frame tip delta)",
+                self.action_dim
+            ));
         }
         if self.n_encoder_layers == 0 || self.n_decoder_layers == 0 {
             return fail("at least one encoder and one decoder layer are needed".into());
@@ -289,5 +296,11 @@ mod tests {
         let mut config = ModelConfig::preset(Preset::Tiny, Variant::MoeAct);
         config.image_height = 16;
         assert!(config.validate().is_err());
+        for dims in [0, 2, 4] {
+            let mut config = ModelConfig::preset(Preset::Tiny, Variant::Act);
+            config.action_dim = dims;
+            let error = config.validate().unwrap_err();
+            assert!(error.to_string().contains("action_dim"), "{error}");
+        }
     }
 }

@@ -226,7 +226,12 @@ pub fn dataset_info(dir: &Path) -> anyhow::Result<()> {
     }
     let (h, w) = ds.image_size().unwrap_or((0, 0));
     // Decoding the first and the last frame checks that the embedded images are really there.
-    for i in [0, ds.len().saturating_sub(1)] {
+    let ends = if ds.is_empty() {
+        vec![]
+    } else {
+        vec![0, ds.len() - 1]
+    };
+    for i in ends {
         let (left, right) = ds.images(i)?;
         if left.dimensions() != (w as u32, h as u32) || right.dimensions() != left.dimensions() {
             anyhow::bail!(
