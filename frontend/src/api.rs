@@ -40,10 +40,15 @@ async fn answer<T: DeserializeOwned>(response: Response) -> Result<T, String> {
             .await
             .map_err(|e| format!("unexpected answer: {e}"));
     }
+    Err(failure(response).await)
+}
+
+/// The server's error message of a failed answer.
+async fn failure(response: Response) -> String {
     let status = response.status();
     match response.json::<ApiError>().await {
-        Ok(error) => Err(error.message),
-        Err(_) => Err(format!("the server answered {status}")),
+        Ok(error) => error.message,
+        Err(_) => format!("the server answered {status}"),
     }
 }
 
@@ -121,6 +126,25 @@ pub async fn abort_rollout(token: &str, id: &str, reason: &str) -> Result<Rollou
         reason: reason.to_owned(),
     };
     post(&format!("/api/rollouts/{id}/abort"), token, Some(&body)).await
+}
+
+/// Clears a stop the arm latched (`204 No Content` on success).
+pub async fn acknowledge_arm_fault(token: &str, reason: &str) -> Result<(), String> {
+    let body = EndRolloutRequest {
+        reason: reason.to_owned(),
+    };
+    let response = Request::post("/api/rig/acknowledge")
+        .header("Authorization", &format!("Bearer {token}"))
+        .json(&body)
+        .map_err(|e| e.to_string())?
+        .send()
+        .await
+        .map_err(|e| format!("server unreachable: {e}"))?;
+    if response.ok() {
+        Ok(())
+    } else {
+        Err(failure(response).await)
+    }
 }
 
 /// `ws://` or `wss://` of this page's server.

@@ -473,6 +473,14 @@ fn state_class(state: Option<RolloutState>) -> &'static str {
     }
 }
 
+/// The arm latched a stop that only an acknowledge clears.
+fn arm_stopped(mode: Option<RobotMode>) -> bool {
+    matches!(
+        mode,
+        Some(RobotMode::Fault | RobotMode::ProtectiveStop | RobotMode::EmergencyStop)
+    )
+}
+
 fn mode_name(mode: RobotMode) -> &'static str {
     match mode {
         RobotMode::Disconnected => "disconnected",
@@ -816,6 +824,18 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
             });
         }
     };
+    let acknowledge = {
+        let token = token.clone();
+        move |_| {
+            let store = store_sv.get_value();
+            let token = token.clone();
+            spawn_local(async move {
+                let result =
+                    api::acknowledge_arm_fault(&token, "acknowledged at the console").await;
+                store.borrow_mut().notice = result.err();
+            });
+        }
+    };
 
     let deadman_down = move |event: web_sys::PointerEvent| {
         event.prevent_default();
@@ -946,6 +966,9 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                             disabled=move || state().is_some_and(|s| !s.is_terminal())>"New roll-out"</button>
                         <button id="stop-rollout" on:click=stop.clone()
                             disabled=move || state().is_none_or(RolloutState::is_terminal)>"Stop"</button>
+                        <button id="acknowledge-fault" on:click=acknowledge.clone()
+                            title="Clear a stop the arm latched, once its cause is gone; nothing moves"
+                            disabled=move || !(arm_stopped(summary.get().mode) && state().is_none_or(RolloutState::is_terminal))>"Acknowledge arm fault"</button>
                     </div>
                     <p id="lease" class="lease">{move || match summary.get().control {
                         ControlState::Holding(session) => format!("this console holds the control lease ({session})"),

@@ -545,6 +545,30 @@ async fn websockets_refuse_missing_and_wrong_tokens_and_rest_refuses_wrong_roles
     }
     let response = client.get(server.at("api/rollouts")).send().await?;
     assert_eq!(response.status(), 401);
+    // Acknowledging an arm fault is the operator's, needs a reason, and never during a roll-out.
+    let acknowledge = |token: &str, body: Value| {
+        client
+            .post(server.at("api/rig/acknowledge"))
+            .bearer_auth(token)
+            .json(&body)
+            .send()
+    };
+    for token in [&users.viewer, &users.supervisor] {
+        let response = acknowledge(token, json!({"reason": "clear"})).await?;
+        assert_eq!(response.status(), 403);
+    }
+    let response = acknowledge(&users.operator, json!({"reason": " "})).await?;
+    assert_eq!(response.status(), 400);
+    let response = acknowledge(&users.operator, json!({"reason": "nothing latched"})).await?;
+    assert_eq!(response.status(), 204);
+    create(&server, &users.operator).await?;
+    let response = acknowledge(&users.operator, json!({"reason": "mid roll-out"})).await?;
+    assert_eq!(response.status(), 409);
+    let codes = audit_codes(&users)?;
+    assert!(
+        codes.contains(&("action".to_owned(), "arm_fault_acknowledged".to_owned())),
+        "{codes:?}"
+    );
     let response = client.get(server.at("metrics")).send().await?;
     assert_eq!(response.status(), 401);
     let metrics = client

@@ -134,6 +134,10 @@ pub enum Request {
     NewRollout {
         reply: Option<oneshot::Sender<Result<u64, Refusal>>>,
     },
+    /// The operator's acknowledge of a stop the arm latched (only between roll-outs).
+    AcknowledgeArmFault {
+        reply: Option<oneshot::Sender<Result<(), Refusal>>>,
+    },
     /// The recorder's health (a write failure faults the roll-out).
     RecordingOk(bool),
 }
@@ -194,6 +198,25 @@ impl ServoThread {
                         state: state.rollout_state(),
                         action: "start a new roll-out",
                         needed: "the current one to have ended",
+                    })
+                };
+                if let Some(reply) = reply {
+                    let _ = reply.send(result);
+                }
+            }
+            Request::AcknowledgeArmFault { reply } => {
+                let state = self.servo.state();
+                let result = if state.is_terminal() || state == State::Idle {
+                    self.rig
+                        .acknowledge_fault()
+                        .map_err(|error| Refusal::AcknowledgeFailed {
+                            detail: error.to_string(),
+                        })
+                } else {
+                    Err(Refusal::InvalidState {
+                        state: state.rollout_state(),
+                        action: "acknowledge an arm fault",
+                        needed: "no roll-out in progress",
                     })
                 };
                 if let Some(reply) = reply {
@@ -593,6 +616,18 @@ impl LiveRuntime {
         let (reply, answer) = oneshot::channel();
         self.requests
             .try_send(Request::NewRollout { reply: Some(reply) })
+            .map_err(|_| CommandError::Busy)?;
+        answer
+            .blocking_recv()
+            .map_err(|_| CommandError::Stopped)?
+            .map_err(CommandError::Refused)
+    }
+
+    /// Acknowledges a stop the arm latched (blocking; for tests and the CLI).
+    pub fn acknowledge_arm_fault_blocking(&self) -> Result<(), CommandError> {
+        let (reply, answer) = oneshot::channel();
+        self.requests
+            .try_send(Request::AcknowledgeArmFault { reply: Some(reply) })
             .map_err(|_| CommandError::Busy)?;
         answer
             .blocking_recv()

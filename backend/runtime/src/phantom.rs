@@ -110,6 +110,11 @@ impl Rig for PhantomRig {
         }
     }
 
+    fn acknowledge_fault(&mut self) -> Result<(), RigError> {
+        self.world.robot.arm.reset_protective_stop();
+        Ok(())
+    }
+
     fn servo(&mut self, order: ServoOrder) -> ServoReport {
         let report = match order {
             ServoOrder::Move {

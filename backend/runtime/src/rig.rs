@@ -146,6 +146,12 @@ pub trait Rig: Send {
         let _ = number;
         Ok(())
     }
+    /// Clears a stop the arm latched (a protective stop, the driver's faults), once its cause is
+    /// gone: the explicit acknowledge that is the only way out of a latched stop. Called only
+    /// between roll-outs; the arm holds afterwards.
+    fn acknowledge_fault(&mut self) -> Result<(), RigError> {
+        Ok(())
+    }
     /// Releases the arm for good at the end of a run (stops servoing).
     fn shutdown(&mut self) {}
 }

@@ -468,6 +468,8 @@ pub enum Refusal {
     StaleHeartbeat { seq: u64, last: u64 },
     #[error("the rig cannot start a new episode: {detail}")]
     RigUnavailable { detail: String },
+    #[error("the arm's fault is not cleared: {detail}")]
+    AcknowledgeFailed { detail: String },
 }
 
 /// What an accepted command does, computed before anything is changed.

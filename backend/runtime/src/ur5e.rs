@@ -181,6 +181,8 @@ impl Calibration {
 #[derive(Debug)]
 pub struct Ur5eRig {
     arm: RtdeArm,
+    /// The runtime the driver's task runs on (the acknowledge awaits it).
+    tokio: tokio::runtime::Handle,
     controller: RcmController,
     camera: Option<Box<dyn Camera>>,
     gripper_closed: bool,
@@ -191,6 +193,7 @@ impl Ur5eRig {
     /// the arm's current joints, which must already put the shaft through the trocar.
     pub fn new(
         arm: RtdeArm,
+        tokio: tokio::runtime::Handle,
         calibration: &Calibration,
         camera: Box<dyn Camera>,
     ) -> Result<Ur5eRig, RigError> {
@@ -201,6 +204,7 @@ impl Ur5eRig {
         Ok(Ur5eRig {
             gripper_closed: state.gripper_closed,
             arm,
+            tokio,
             controller,
             camera: Some(camera),
         })
@@ -283,6 +287,22 @@ impl Rig for Ur5eRig {
 
     fn hold_now(&mut self) {
         self.arm.stop();
+    }
+
+    fn acknowledge_fault(&mut self) -> Result<(), RigError> {
+        if self.arm.fault().is_none() {
+            return Ok(());
+        }
+        self.tokio
+            .block_on(self.arm.acknowledge_fault())
+            .map_err(|e| RigError::Arm(e.to_string()))?;
+        // A stop may have ended away from the last command: start the RCM controller afresh
+        // from where the arm is (its shaft must still pass through the trocar).
+        let state = self.arm.state();
+        self.controller = RcmController::new(*self.controller.setup(), &state.joints)
+            .map_err(|e| RigError::Calibration(format!("after the acknowledge: {e}")))?;
+        self.gripper_closed = state.gripper_closed;
+        Ok(())
     }
 
     fn capture(&mut self, index: u64, at: Stamp) -> Result<Option<Frame>, RigError> {

@@ -12,7 +12,7 @@ use common::{
     emulator_and_calibration, phantom, replay_dataset, rtde_rig, tiny_policy, tiny_stage,
 };
 use surgmoe_runtime::capture::{GstCamera, StereoLayout};
-use surgmoe_runtime::live::{LiveOptions, LiveRuntime, Snapshot};
+use surgmoe_runtime::live::{CommandError, LiveOptions, LiveRuntime, Snapshot};
 use surgmoe_runtime::policy::PolicyStage;
 use surgmoe_runtime::replay::ReplayCamera;
 use surgmoe_runtime::rig::ServoOrder;
@@ -436,4 +436,64 @@ fn the_ur5e_force_signal_holds_the_arm_over_the_tissue_limit() {
     operator.set(Some(DeadmanPosition::Released));
     operator.set(Some(DeadmanPosition::Pressed));
     wait_for(&runtime, "motion again", |s| s.gate == Gate::Move);
+}
+
+#[test]
+fn a_latched_arm_fault_faults_every_rollout_until_the_operator_acknowledges_it() {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (sim, calibration) = emulator_and_calibration(&rt, dir.path());
+    let root = replay_dataset(dir.path());
+    let camera = surgmoe_runtime::replay::ReplayCamera::open(&root, 0, true).unwrap();
+    let rig = rtde_rig(&rt, &sim, &calibration, Box::new(camera));
+    let stage = PolicyStage::from_policy(tiny_policy([0.0; 3], [0.0; 3]), "tiny").unwrap();
+    let runtime =
+        LiveRuntime::start(Box::new(rig), stage, &options(SupervisorConfig::default())).unwrap();
+    let operator = Operator::start(&runtime);
+    start_and_approve(&runtime, &operator);
+    wait_for(&runtime, "motion", |s| s.gate == Gate::Move);
+    assert!(
+        matches!(
+            runtime.acknowledge_arm_fault_blocking(),
+            Err(CommandError::Refused(
+                surgmoe_runtime::supervisor::Refusal::InvalidState { .. }
+            ))
+        ),
+        "not while a roll-out runs"
+    );
+
+    sim.inject_protective_stop();
+    let faulted = wait_for(&runtime, "the protective stop", |s| {
+        s.rollout == RolloutState::Faulted
+    });
+    assert!(
+        matches!(
+            faulted.state,
+            surgmoe_runtime::supervisor::State::Faulted {
+                fault: surgmoe_runtime::supervisor::Fault::ProtectiveStop,
+                ..
+            }
+        ),
+        "{:?}",
+        faulted.state
+    );
+    // The controller clears it; the driver's latch does not, so the next roll-out faults too.
+    assert!(sim.unlock_protective_stop());
+    let second = runtime.new_rollout_blocking().unwrap();
+    runtime
+        .command_blocking(Command::Start)
+        .expect("a fresh roll-out starts");
+    wait_for(&runtime, "the latched fault again", |s| {
+        s.rollout_number == second && s.rollout == RolloutState::Faulted
+    });
+    let held = sim.snapshot().joints;
+
+    runtime.acknowledge_arm_fault_blocking().unwrap();
+    std::thread::sleep(Duration::from_millis(50));
+    assert_eq!(sim.snapshot().joints, held, "acknowledging moves nothing");
+    let third = runtime.new_rollout_blocking().unwrap();
+    start_and_approve(&runtime, &operator);
+    wait_for(&runtime, "motion after the acknowledge", |s| {
+        s.rollout_number == third && s.gate == Gate::Move && s.rollout == RolloutState::Running
+    });
 }

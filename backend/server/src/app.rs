@@ -225,6 +225,9 @@ impl From<HubError> for ApiFailure {
                 Refusal::RigUnavailable { .. } => {
                     (StatusCode::SERVICE_UNAVAILABLE, ErrorCode::Internal)
                 }
+                Refusal::AcknowledgeFailed { .. } => {
+                    (StatusCode::CONFLICT, ErrorCode::InvalidState)
+                }
             },
         };
         ApiFailure::new(status, code, &message)

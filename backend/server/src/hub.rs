@@ -501,6 +501,16 @@ impl Hub {
         })
     }
 
+    /// Clears a stop the arm latched (between roll-outs; the cause must be gone).
+    pub async fn acknowledge_arm_fault(&self) -> Result<(), CommandError> {
+        let (reply, answer) = oneshot::channel();
+        self.queue(Request::AcknowledgeArmFault { reply: Some(reply) })?;
+        answer
+            .await
+            .map_err(|_| CommandError::Stopped)?
+            .map_err(CommandError::Refused)
+    }
+
     /// Sends a command and waits for the supervisor's answer.
     pub async fn command(&self, command: Command) -> Result<Option<SupervisorEvent>, CommandError> {
         let (reply, answer) = oneshot::channel();

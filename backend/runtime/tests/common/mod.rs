@@ -203,7 +203,7 @@ pub fn rtde_rig(
         assert!(started.elapsed() < WAIT, "no RTDE package");
         std::thread::sleep(Duration::from_millis(2));
     }
-    Ur5eRig::new(arm, calibration, camera).unwrap()
+    Ur5eRig::new(arm, rt.handle().clone(), calibration, camera).unwrap()
 }
 
 /// A 12-frame episode written as a LeRobot dataset, to be replayed as the camera.

@@ -21,6 +21,7 @@ use crate::app::{AppState, Caller};
 pub mod episodes;
 pub mod metrics;
 pub mod models;
+pub mod rig;
 pub mod rollouts;
 
 /// The name of the bearer-token security scheme in the document.
@@ -40,7 +41,8 @@ pub const BEARER: &str = "bearer";
     tags(
         (name = "server", description = "health and identity"),
         (name = "rollouts", description = "create, approve, stop, abort and read roll-outs"),
-        (name = "episodes", description = "recorded roll-outs and datasets: metadata, frames, series, download")
+        (name = "episodes", description = "recorded roll-outs and datasets: metadata, frames, series, download"),
+        (name = "rig", description = "the arm: acknowledge a stop it latched")
     )
 )]
 struct ApiDoc;
@@ -72,6 +74,7 @@ pub(crate) fn router() -> (axum::Router<Arc<AppState>>, utoipa::openapi::OpenApi
         .merge(rollouts::router())
         .merge(models::router())
         .merge(episodes::router())
+        .merge(rig::router())
         .split_for_parts();
     // Served under /api: the document says so, so a client can use the paths as they are.
     document.servers = Some(vec![utoipa::openapi::Server::new("/api")]);

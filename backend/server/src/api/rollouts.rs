@@ -36,7 +36,13 @@ pub(crate) fn router() -> OpenApiRouter<Arc<AppState>> {
         .routes(routes!(stop))
 }
 
-fn action(state: &AppState, caller: &Caller, code: &str, rollout_id: Option<&str>, detail: &str) {
+pub(crate) fn action(
+    state: &AppState,
+    caller: &Caller,
+    code: &str,
+    rollout_id: Option<&str>,
+    detail: &str,
+) {
     state.audit().note(
         AuditKind::Action,
         code,
@@ -47,7 +53,7 @@ fn action(state: &AppState, caller: &Caller, code: &str, rollout_id: Option<&str
     );
 }
 
-fn refused(
+pub(crate) fn refused(
     state: &AppState,
     caller: &Caller,
     rollout_id: Option<&str>,
@@ -91,7 +97,7 @@ fn reason_of(
     .map_err(|f| refused(state, caller, Some(rollout_id), f))
 }
 
-fn check_reason(reason: &str) -> Result<(), ApiFailure> {
+pub(crate) fn check_reason(reason: &str) -> Result<(), ApiFailure> {
     if reason.trim().is_empty() || reason.chars().count() > MAX_REASON_CHARS {
         return Err(ApiFailure::new(
             StatusCode::BAD_REQUEST,

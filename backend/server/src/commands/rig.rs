@@ -280,7 +280,12 @@ pub fn bench_deadman(rig_name: &str, trials: usize) -> anyhow::Result<()> {
                 64,
                 64,
             )?;
-            let rig = Ur5eRig::new(arm, &Calibration::reference(), Box::new(camera))?;
+            let rig = Ur5eRig::new(
+                arm,
+                tokio.handle().clone(),
+                &Calibration::reference(),
+                Box::new(camera),
+            )?;
             let result = deadman_trials(Box::new(rig), stage, trials, Some(&sim));
             drop(tokio);
             result
@@ -443,7 +448,7 @@ pub fn rig_check(args: &RigCheckArgs) -> anyhow::Result<()> {
         }
     }
     let fps = f64::from(frames) / started.elapsed().as_secs_f64();
-    let rig = Ur5eRig::new(arm, &calibration, Box::new(camera))?;
+    let rig = Ur5eRig::new(arm, tokio.handle().clone(), &calibration, Box::new(camera))?;
     let status = rig.status();
     let rtde_state = rig.arm().rtde_state();
     if let (Some(path), Some(frame)) = (&args.save, &first)

@@ -313,7 +313,7 @@ fn robot_live(
     let (arm, _) = start_arm(robot, args.secondary_port, tokio)?;
     let layout = StereoLayout::from_args(camera, args.camera_right.as_deref());
     let camera = GstCamera::open(&layout, width, height)?;
-    let rig = Ur5eRig::new(arm, &calibration, Box::new(camera))?;
+    let rig = Ur5eRig::new(arm, tokio.handle().clone(), &calibration, Box::new(camera))?;
     let (policy, policy_kind, policy_path) = describe(&stage, &args.policy);
     let runtime = LiveRuntime::start(Box::new(rig), stage, &live_options(args))?;
     Ok(Live {
