@@ -736,6 +736,26 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn an_ik_solution_that_misses_the_target_is_refused_not_commanded() {
+        // An arm that is not quite the UR geometry the closed-form IK assumes (0.5 mm offset at
+        // the wrist): every solution misses, and forward kinematics of the commanded joints
+        // catches it before anything is commanded.
+        let (c, q) = controller();
+        let tip = c.setup().tip_base(&q) + Vector3::new(0.0001, 0.0, 0.0);
+        let mut setup = *c.setup();
+        setup.arm.a[3] = 0.0005;
+        assert!(setup.rcm_error_m(&q) < setup.limits.max_rcm_error_m);
+        let mut skewed = RcmController { setup, ..c.clone() };
+        assert_refused(
+            &mut skewed,
+            &q,
+            tip,
+            DT,
+            |e| matches!(e, RcmError::IkMismatch { error_m } if *error_m > IK_TOLERANCE_M),
+        );
+    }
+
+    #[test]
     fn every_limit_refuses_with_its_typed_error() {
         let (mut c, q) = controller();
         let setup = *c.setup();
