@@ -157,8 +157,6 @@ pub enum HoldCause {
     DeadmanReleased,
     DeadmanOverPressed,
     HeartbeatLost,
-    /// The tool force is over the tissue-tension limit.
-    ForceOverLimit,
 }
 
 impl HoldCause {
@@ -168,7 +166,6 @@ impl HoldCause {
             HoldCause::DeadmanReleased => "deadman_released",
             HoldCause::DeadmanOverPressed => "deadman_over_pressed",
             HoldCause::HeartbeatLost => "heartbeat_lost",
-            HoldCause::ForceOverLimit => "force_over_limit",
         }
     }
 }
@@ -209,6 +206,11 @@ pub enum Fault {
     EmergencyStop,
     /// The arm's servo program or driver latched a stop.
     ArmFault,
+    /// The tool force is over the tissue-tension limit (or not finite).
+    ToolForce {
+        force_n: f64,
+        limit_n: f64,
+    },
     RecordingFailed,
 }
 
@@ -224,6 +226,7 @@ impl Fault {
             Fault::ProtectiveStop => "protective_stop",
             Fault::EmergencyStop => "emergency_stop",
             Fault::ArmFault => "arm_fault",
+            Fault::ToolForce { .. } => "tool_force",
             Fault::RecordingFailed => "recording_failed",
         }
     }
@@ -248,6 +251,11 @@ impl Fault {
             Fault::DriverDisconnected => "the arm driver is disconnected".into(),
             Fault::ProtectiveStop => "the robot is in a protective stop".into(),
             Fault::EmergencyStop => "the robot is in an emergency stop".into(),
+            Fault::ToolForce { force_n, limit_n } => {
+                format!(
+                    "the tool force {force_n:.2} N is over the tissue-tension limit {limit_n:.2} N"
+                )
+            }
             Fault::ArmFault => {
                 "the arm's servo program or driver latched a stop (see the rig's fault)".into()
             }
@@ -353,7 +361,6 @@ impl Cause {
                 HoldCause::DeadmanReleased => "the deadman was released".into(),
                 HoldCause::DeadmanOverPressed => "the deadman was squeezed past enabling".into(),
                 HoldCause::HeartbeatLost => "the deadman's heartbeats stopped".into(),
-                HoldCause::ForceOverLimit => "the tool force is over the tension limit".into(),
             },
             Cause::Fault { fault } => fault.message(),
             Cause::Aborted { by, reason } => format!("{} aborted: {reason}", role_name(*by)),
@@ -704,6 +711,14 @@ impl Supervisor {
                 limit_mm: self.config.max_rcm_error_m * 1e3,
             });
         }
+        if let Some(force_n) = obs.tool_force_n
+            && !within(force_n, self.config.max_tool_force_n)
+        {
+            return Some(Fault::ToolForce {
+                force_n,
+                limit_n: self.config.max_tool_force_n,
+            });
+        }
         let camera_age = age_ms(obs.frame_at);
         if camera_age > self.config.camera_stall_ms as f64 {
             return Some(Fault::CameraStall {
@@ -770,14 +785,10 @@ impl Supervisor {
             return self.go(to, Cause::PhaseGate { phase }, now);
         }
         let timeout = self.config.heartbeat_timeout();
-        let force_over = obs
-            .tool_force_n
-            .is_some_and(|f| !within(f, self.config.max_tool_force_n));
         let hold_cause = if !self.deadman.fresh(now, timeout) {
             Some(HoldCause::HeartbeatLost)
         } else {
             match self.deadman.position {
-                Some(DeadmanPosition::Pressed) if force_over => Some(HoldCause::ForceOverLimit),
                 Some(DeadmanPosition::Pressed) => None,
                 Some(DeadmanPosition::OverPressed) => Some(HoldCause::DeadmanOverPressed),
                 Some(DeadmanPosition::Released) | None => Some(HoldCause::DeadmanReleased),
@@ -1244,19 +1255,20 @@ mod tests {
     }
 
     #[test]
-    fn force_over_the_tissue_limit_holds_until_it_drops_and_a_new_press() {
+    fn force_over_the_tissue_limit_faults() {
         let mut b = Bench::running();
-        b.obs.tool_force_n = Some(3.5);
-        let d = b.cycle(Some(DeadmanPosition::Pressed));
-        b.assert_holds(&d, RolloutState::Held);
-        b.obs.tool_force_n = Some(f64::NAN);
-        let d = b.cycle(Some(DeadmanPosition::Pressed));
-        b.assert_holds(&d, RolloutState::Held);
-        b.obs.tool_force_n = Some(1.0);
-        let d = b.cycle(Some(DeadmanPosition::Pressed));
-        b.assert_holds(&d, RolloutState::Held);
-        b.cycle(Some(DeadmanPosition::Released));
+        b.obs.tool_force_n = Some(2.9);
         assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+        assert_fault(
+            Bench::running(),
+            |o| o.tool_force_n = Some(3.5),
+            "tool_force",
+        );
+        assert_fault(
+            Bench::running(),
+            |o| o.tool_force_n = Some(f64::NAN),
+            "tool_force",
+        );
     }
 
     #[test]
@@ -1526,7 +1538,7 @@ mod tests {
                     } else {
                         0.0001
                     },
-                    tool_force_n: Some(if rng.below(50) == 0 { 5.0 } else { 1.0 }),
+                    tool_force_n: Some(if bad && rng.below(5) == 0 { 5.0 } else { 1.0 }),
                     last_command_refused: rng.below(25) == 0,
                     recording_ok: !(bad && rng.below(5) == 0),
                 };

@@ -399,7 +399,7 @@ fn a_camera_that_stops_faults_as_a_camera_stall_and_a_lost_controller_as_a_disco
 }
 
 #[test]
-fn the_ur5e_force_signal_holds_the_arm_over_the_tissue_limit() {
+fn the_ur5e_force_signal_faults_the_rollout_over_the_tissue_limit() {
     let rt = tokio::runtime::Runtime::new().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let (sim, calibration) = emulator_and_calibration(&rt, dir.path());
@@ -412,30 +412,31 @@ fn the_ur5e_force_signal_holds_the_arm_over_the_tissue_limit() {
     let operator = Operator::start(&runtime);
     start_and_approve(&runtime, &operator);
     wait_for(&runtime, "motion", |s| s.gate == Gate::Move);
-    // The tissue pulls 4 N on the grasper (limit 3 N): the controller reports it, the arm holds.
+    // The tissue pulls 4 N on the grasper (limit 3 N): the controller reports it, the roll-out
+    // faults and the arm stops where it is.
     sim.set_tcp_force([0.0, 2.4, 3.2, 0.0, 0.0, 0.0]);
-    let held = wait_for(&runtime, "the force hold", |s| {
-        s.rollout == RolloutState::Held
+    let faulted = wait_for(&runtime, "the force fault", |s| {
+        s.rollout == RolloutState::Faulted
     });
-    assert!(
-        matches!(
-            held.state,
-            surgmoe_runtime::supervisor::State::Held {
-                cause: surgmoe_runtime::supervisor::HoldCause::ForceOverLimit,
-                ..
-            }
-        ),
-        "{:?}",
-        held.state
-    );
-    assert!((held.status.tool_force_n.unwrap() - 4.0).abs() < 1e-9);
-    // The pull eases: still held until a new press edge.
+    match faulted.state {
+        surgmoe_runtime::supervisor::State::Faulted {
+            fault: surgmoe_runtime::supervisor::Fault::ToolForce { force_n, limit_n },
+            ..
+        } => {
+            assert!((force_n - 4.0).abs() < 1e-9, "{force_n}");
+            assert_eq!(limit_n, 3.0);
+        }
+        other => panic!("expected a tool-force fault, got {other:?}"),
+    }
+    assert!((faulted.status.tool_force_n.unwrap() - 4.0).abs() < 1e-9);
+    // The pull eases: the roll-out stays faulted, nothing moves.
     sim.set_tcp_force([0.0; 6]);
-    std::thread::sleep(Duration::from_millis(100));
-    assert_eq!(runtime.snapshots().borrow().gate, Gate::Hold);
     operator.set(Some(DeadmanPosition::Released));
     operator.set(Some(DeadmanPosition::Pressed));
-    wait_for(&runtime, "motion again", |s| s.gate == Gate::Move);
+    std::thread::sleep(Duration::from_millis(100));
+    let now = runtime.snapshots().borrow().clone();
+    assert_eq!(now.gate, Gate::Hold);
+    assert_eq!(now.rollout, RolloutState::Faulted);
 }
 
 #[test]
