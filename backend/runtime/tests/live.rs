@@ -434,7 +434,7 @@ fn the_ur5e_force_signal_faults_the_rollout_over_the_tissue_limit() {
     operator.set(Some(DeadmanPosition::Released));
     operator.set(Some(DeadmanPosition::Pressed));
     std::thread::sleep(Duration::from_millis(100));
-    let now = runtime.snapshots().borrow().clone();
+    let now = *runtime.snapshots().borrow();
     assert_eq!(now.gate, Gate::Hold);
     assert_eq!(now.rollout, RolloutState::Faulted);
 }
