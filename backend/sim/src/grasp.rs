@@ -70,6 +70,18 @@ pub struct Grasper {
     overloaded: u32,
 }
 
+#[cfg(test)]
+impl Attachment {
+    /// A grasp of `particle` at `arc_position_m`, for tests of what judges grasps.
+    pub(crate) fn at_arc(particle: usize, arc_position_m: f64) -> Attachment {
+        Attachment {
+            particle,
+            arc_position_m,
+            held: [None; 3],
+        }
+    }
+}
+
 impl Grasper {
     /// A grasper whose constraints carry `tag` (distinct per grasper and from the tissue's).
     pub fn new(params: GraspParams, tag: u32) -> Self {

@@ -1,7 +1,9 @@
 //! Per-episode success of each sub-task, judged from the simulated state (definitions in
 //! `docs/sim.md`):
 //!
-//! - **reaching**: the open jaws came within [`REACH_TOLERANCE_M`] of the target grasp point;
+//! - **reaching**: the open jaws came within [`REACH_TOLERANCE_M`] of the target grasp point, or
+//!   closed on the bowel within the grasp's tolerance of it (a grasp on target has reached it,
+//!   however it approached: the sub-tasks are cumulative, as in the paper's tables);
 //! - **grasping**: the robot held the bowel within [`GRASP_ARC_TOLERANCE_M`] (arc length) of the
 //!   target for at least [`GRASP_HOLD_S`] without interruption;
 //! - **retracting**: with both graspers holding and the robot's first grasp kept, the segment
@@ -79,6 +81,7 @@ impl SuccessMonitor {
             (a.arc_position_m - world.spec.target_arc_m).abs() <= GRASP_ARC_TOLERANCE_M
         });
         if on_target {
+            self.reached = true;
             self.grasp_held_s += dt;
             if self.grasp_held_s >= GRASP_HOLD_S - 1e-9 {
                 self.grasped = true;
@@ -123,5 +126,29 @@ impl SuccessMonitor {
             maintaining,
             end_to_end: reaching && grasping && retracting && maintaining,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grasp::Attachment;
+    use crate::scene::{Condition, EpisodeSpec};
+
+    #[test]
+    fn a_grasp_on_the_target_counts_as_reaching_it() {
+        let mut world = World::new(EpisodeSpec::evaluation(Condition::Id, 0, 7)).unwrap();
+        let mut monitor = SuccessMonitor::new();
+        monitor.observe(&world);
+        assert!(!monitor.verdict(world.dt()).reaching, "the start is far away");
+        // Jaws closed 8 mm (arc) from the target: within the grasp's tolerance, outside reach's.
+        let arc = world.spec.target_arc_m + 0.008;
+        world.robot.grasper.attached = Some(Attachment::at_arc(0, arc));
+        for _ in 0..30 {
+            monitor.observe(&world);
+        }
+        let verdict = monitor.verdict(world.dt());
+        assert!(verdict.grasping, "{verdict:?}");
+        assert!(verdict.reaching, "{verdict:?}");
     }
 }
