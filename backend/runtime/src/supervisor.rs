@@ -47,8 +47,12 @@ pub struct SupervisorConfig {
     pub refusal_streak: u32,
     /// Measured distance of the shaft from the trocar above this is a fault, m.
     pub max_rcm_error_m: f64,
-    /// Tool (tissue-tension) force above this holds the arm, N.
+    /// Tool (tissue-tension) force above this (or not finite) holds the arm at once, N; for
+    /// `force_fault_cycles` cycles in a row it faults the roll-out.
     pub max_tool_force_n: f64,
+    /// Consecutive servo cycles over the force limit that fault the roll-out (a contact spike
+    /// as the jaws close is not tissue tension; a sustained pull is).
+    pub force_fault_cycles: u32,
     /// Largest tip displacement one policy step may ask for, m (the output-limit check).
     pub max_policy_step_m: f64,
     /// Phases whose entry needs the operator's approval, in phase id order.
@@ -66,6 +70,7 @@ impl Default for SupervisorConfig {
             camera_stall_ms: 250,
             inference_stall_ms: 500,
             refusal_streak: 5,
+            force_fault_cycles: 3,
             max_rcm_error_m: 0.003,
             max_tool_force_n: 3.0,
             max_policy_step_m: 0.003,
@@ -157,6 +162,8 @@ pub enum HoldCause {
     DeadmanReleased,
     DeadmanOverPressed,
     HeartbeatLost,
+    /// The tool force is over the tissue-tension limit (a fault if it stays there).
+    ForceOverLimit,
 }
 
 impl HoldCause {
@@ -166,6 +173,7 @@ impl HoldCause {
             HoldCause::DeadmanReleased => "deadman_released",
             HoldCause::DeadmanOverPressed => "deadman_over_pressed",
             HoldCause::HeartbeatLost => "heartbeat_lost",
+            HoldCause::ForceOverLimit => "force_over_limit",
         }
     }
 }
@@ -361,6 +369,7 @@ impl Cause {
                 HoldCause::DeadmanReleased => "the deadman was released".into(),
                 HoldCause::DeadmanOverPressed => "the deadman was squeezed past enabling".into(),
                 HoldCause::HeartbeatLost => "the deadman's heartbeats stopped".into(),
+                HoldCause::ForceOverLimit => "the tool force is over the tension limit".into(),
             },
             Cause::Fault { fault } => fault.message(),
             Cause::Aborted { by, reason } => format!("{} aborted: {reason}", role_name(*by)),
@@ -499,6 +508,8 @@ pub struct Supervisor {
     /// The phase estimate and for how many consecutive cycles it has been the same.
     phase_run: Option<(Phase, u32)>,
     refusals_in_a_row: u32,
+    /// Consecutive cycles with the tool force over its limit.
+    force_over_cycles: u32,
     created_at: Stamp,
 }
 
@@ -511,6 +522,7 @@ impl Supervisor {
             passed_gates: [false; NUM_PHASES],
             phase_run: None,
             refusals_in_a_row: 0,
+            force_over_cycles: 0,
             created_at: now,
         }
     }
@@ -712,7 +724,7 @@ impl Supervisor {
             });
         }
         if let Some(force_n) = obs.tool_force_n
-            && !within(force_n, self.config.max_tool_force_n)
+            && self.force_over_cycles >= self.config.force_fault_cycles.max(1)
         {
             return Some(Fault::ToolForce {
                 force_n,
@@ -763,6 +775,14 @@ impl Supervisor {
         if obs.last_command_refused {
             self.refusals_in_a_row += 1;
         }
+        let force_over = obs
+            .tool_force_n
+            .is_some_and(|f| !within(f, self.config.max_tool_force_n));
+        self.force_over_cycles = if force_over {
+            self.force_over_cycles + 1
+        } else {
+            0
+        };
         if obs.fresh_policy_output {
             self.track_phase(obs.phase);
         }
@@ -789,6 +809,7 @@ impl Supervisor {
             Some(HoldCause::HeartbeatLost)
         } else {
             match self.deadman.position {
+                Some(DeadmanPosition::Pressed) if force_over => Some(HoldCause::ForceOverLimit),
                 Some(DeadmanPosition::Pressed) => None,
                 Some(DeadmanPosition::OverPressed) => Some(HoldCause::DeadmanOverPressed),
                 Some(DeadmanPosition::Released) | None => Some(HoldCause::DeadmanReleased),
@@ -1255,20 +1276,30 @@ mod tests {
     }
 
     #[test]
-    fn force_over_the_tissue_limit_faults() {
+    fn force_over_the_tissue_limit_holds_at_once_and_faults_when_it_stays() {
         let mut b = Bench::running();
         b.obs.tool_force_n = Some(2.9);
         assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
-        assert_fault(
-            Bench::running(),
-            |o| o.tool_force_n = Some(3.5),
-            "tool_force",
-        );
-        assert_fault(
-            Bench::running(),
-            |o| o.tool_force_n = Some(f64::NAN),
-            "tool_force",
-        );
+        // A spike: held that very cycle; it drops, and a new press edge moves again.
+        b.obs.tool_force_n = Some(3.5);
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        b.assert_holds(&d, RolloutState::Held);
+        b.obs.tool_force_n = Some(1.0);
+        b.cycle(Some(DeadmanPosition::Released));
+        assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+        // Over the limit (or not finite) for force_fault_cycles cycles in a row: a fault.
+        for bad in [3.5, f64::NAN] {
+            let mut b = Bench::running();
+            b.obs.tool_force_n = Some(bad);
+            let cycles = SupervisorConfig::default().force_fault_cycles;
+            for _ in 1..cycles {
+                let d = b.cycle(Some(DeadmanPosition::Pressed));
+                b.assert_holds(&d, RolloutState::Held);
+            }
+            let d = b.cycle(Some(DeadmanPosition::Pressed));
+            b.assert_holds(&d, RolloutState::Faulted);
+            assert_eq!(d.event.expect("an event").cause.code(), "tool_force");
+        }
     }
 
     #[test]

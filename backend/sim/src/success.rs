@@ -140,7 +140,10 @@ mod tests {
         let mut world = World::new(EpisodeSpec::evaluation(Condition::Id, 0, 7)).unwrap();
         let mut monitor = SuccessMonitor::new();
         monitor.observe(&world);
-        assert!(!monitor.verdict(world.dt()).reaching, "the start is far away");
+        assert!(
+            !monitor.verdict(world.dt()).reaching,
+            "the start is far away"
+        );
         // Jaws closed 8 mm (arc) from the target: within the grasp's tolerance, outside reach's.
         let arc = world.spec.target_arc_m + 0.008;
         world.robot.grasper.attached = Some(Attachment::at_arc(0, arc));
