@@ -148,11 +148,58 @@ fn stats_tensors(
     Ok(map)
 }
 
-fn processor_json(name: &str, step: &str, state_file: &str) -> serde_json::Value {
-    serde_json::json!({
-        "name": name,
-        "steps": [{ "registry_name": step, "config": { "eps": 1e-8, "norm_map": { "VISUAL": "MEAN_STD", "ACTION": "MEAN_STD" } }, "state_file": state_file }]
-    })
+/// LeRobot's ACT processor pipelines (`make_act_pre_post_processors` in LeRobot 0.4.4, as its
+/// `save_pretrained` writes them), so `PolicyProcessorPipeline.from_pretrained` loads ours:
+/// the preprocessor renames nothing, adds the batch dimension, moves to the device and
+/// normalises (step 3, whose state file holds the statistics); the postprocessor un-normalises
+/// the action (step 0) and moves it back.
+fn processor_json(config: &ModelConfig, preprocessor: bool) -> serde_json::Value {
+    let image = serde_json::json!({
+        "type": "VISUAL",
+        "shape": [3, config.image_height, config.image_width]
+    });
+    let action = serde_json::json!({ "type": "ACTION", "shape": [config.action_dim + 1] });
+    let norm_map =
+        serde_json::json!({ "VISUAL": "MEAN_STD", "STATE": "MEAN_STD", "ACTION": "MEAN_STD" });
+    let device = serde_json::json!({
+        "registry_name": "device_processor",
+        "config": { "device": "cpu", "float_dtype": null }
+    });
+    if preprocessor {
+        serde_json::json!({
+            "name": "policy_preprocessor",
+            "steps": [
+                { "registry_name": "rename_observations_processor", "config": { "rename_map": {} } },
+                { "registry_name": "to_batch_processor", "config": {} },
+                device,
+                {
+                    "registry_name": "normalizer_processor",
+                    "config": {
+                        "eps": 1e-8,
+                        "features": {
+                            "observation.images.left": image,
+                            "observation.images.right": image,
+                            "action": action
+                        },
+                        "norm_map": norm_map
+                    },
+                    "state_file": PREPROCESSOR_STATS_FILE
+                }
+            ]
+        })
+    } else {
+        serde_json::json!({
+            "name": "policy_postprocessor",
+            "steps": [
+                {
+                    "registry_name": "unnormalizer_processor",
+                    "config": { "eps": 1e-8, "features": { "action": action }, "norm_map": norm_map },
+                    "state_file": POSTPROCESSOR_STATS_FILE
+                },
+                device
+            ]
+        })
+    }
 }
 
 /// Writes a checkpoint directory (created if needed); files are replaced atomically.
@@ -180,21 +227,11 @@ pub fn save(
         &dir.join(POSTPROCESSOR_STATS_FILE),
         &stats_tensors(config, stats, false, &device)?,
     )?;
-    for (file, name, step, state) in [
-        (
-            "policy_preprocessor.json",
-            "policy_preprocessor",
-            "normalizer_processor",
-            PREPROCESSOR_STATS_FILE,
-        ),
-        (
-            "policy_postprocessor.json",
-            "policy_postprocessor",
-            "unnormalizer_processor",
-            POSTPROCESSOR_STATS_FILE,
-        ),
+    for (file, preprocessor) in [
+        ("policy_preprocessor.json", true),
+        ("policy_postprocessor.json", false),
     ] {
-        let text = serde_json::to_vec_pretty(&processor_json(name, step, state))
+        let text = serde_json::to_vec_pretty(&processor_json(config, preprocessor))
             .map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
         write_atomic(&dir.join(file), &text)?;
     }

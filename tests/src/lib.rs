@@ -36,6 +36,19 @@ pub fn repo_root() -> PathBuf {
         .map_or_else(|| PathBuf::from(".."), Path::to_path_buf)
 }
 
+/// LeRobot's Python, when its virtualenv is installed (`$SURGMOE_LEROBOT_PYTHON`, or
+/// `~/.cache/surgmoe/lerobot-venv`): dev machines have it; CI does not (PyTorch with CUDA from
+/// PyPI is 8 GB), and the checks that need it say so on stderr instead.
+pub fn lerobot_python() -> Option<PathBuf> {
+    std::env::var_os("SURGMOE_LEROBOT_PYTHON")
+        .map(PathBuf::from)
+        .or_else(|| {
+            let home = std::env::var_os("HOME")?;
+            Some(PathBuf::from(home).join(".cache/surgmoe/lerobot-venv/bin/python"))
+        })
+        .filter(|p| p.is_file())
+}
+
 /// The `surgmoe` binary of this build: `$SURGMOE_BIN`, or the one next to the test executable's
 /// directory (`target/<profile>/surgmoe`), which `cargo test --workspace` builds.
 pub fn surgmoe_binary() -> anyhow::Result<PathBuf> {

@@ -634,14 +634,7 @@ async fn get_json(server: &SurgmoeServer, token: &str, path: &str) -> anyhow::Re
 
 /// LeRobot's own loader, when its virtualenv is installed (dev machines; CI has no PyTorch).
 fn lerobot_loads(dir: &std::path::Path) -> anyhow::Result<Option<String>> {
-    let python = std::env::var_os("SURGMOE_LEROBOT_PYTHON")
-        .map(std::path::PathBuf::from)
-        .or_else(|| {
-            let home = std::env::var_os("HOME")?;
-            Some(std::path::PathBuf::from(home).join(".cache/surgmoe/lerobot-venv/bin/python"))
-        })
-        .filter(|p| p.is_file());
-    let Some(python) = python else {
+    let Some(python) = surgmoe_e2e::lerobot_python() else {
         eprintln!("LeRobot is not installed here: only surgmoe's reader checks the recording");
         return Ok(None);
     };
