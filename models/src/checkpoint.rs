@@ -14,7 +14,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 
 use crate::act::ActModel;
 use crate::config::{ModelConfig, Variant};
@@ -109,13 +109,54 @@ fn save_tensors(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<()> {
     std::fs::rename(&tmp, path).map_err(|e| ModelError::io(path, e))
 }
 
-/// Reads a safetensors file; any IO or format problem names the file.
+/// Reads a safetensors file; any IO or format problem names the file. Half-precision tensors
+/// (a shipped checkpoint stored as f16 or bf16) are converted to f32, the precision the model
+/// computes in.
 pub fn read_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
     let bytes = std::fs::read(path).map_err(|e| ModelError::io(path, e))?;
-    candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| ModelError::CorruptTensors {
-        path: path.to_owned(),
-        reason: e.to_string(),
-    })
+    let tensors = candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| {
+        ModelError::CorruptTensors {
+            path: path.to_owned(),
+            reason: e.to_string(),
+        }
+    })?;
+    tensors
+        .into_iter()
+        .map(|(name, tensor)| {
+            let tensor = match tensor.dtype() {
+                DType::F16 | DType::BF16 => tensor.to_dtype(DType::F32)?,
+                _ => tensor,
+            };
+            Ok((name, tensor))
+        })
+        .collect()
+}
+
+/// Copies checkpoint `src` to `dst` with `model.safetensors` stored as f16 (half the size; the
+/// loader converts back). The normaliser files stay f32.
+pub fn write_half(src: &Path, dst: &Path) -> Result<()> {
+    std::fs::create_dir_all(dst).map_err(|e| ModelError::io(dst, e))?;
+    for entry in std::fs::read_dir(src).map_err(|e| ModelError::io(src, e))? {
+        let entry = entry.map_err(|e| ModelError::io(src, e))?;
+        let name = entry.file_name();
+        let from = entry.path();
+        if !from.is_file() || name == MODEL_FILE {
+            continue;
+        }
+        std::fs::copy(&from, dst.join(&name)).map_err(|e| ModelError::io(&from, e))?;
+    }
+    let tensors = read_tensors(&src.join(MODEL_FILE), &Device::Cpu)?
+        .into_iter()
+        .map(|(name, tensor)| {
+            let tensor = if tensor.dtype() == DType::F32 {
+                tensor.to_dtype(DType::F16)?
+            } else {
+                tensor
+            };
+            Ok((name, tensor))
+        })
+        .collect::<Result<HashMap<_, _>>>()?;
+    save_tensors(&dst.join(MODEL_FILE), &tensors)
 }
 
 fn stats_tensors(
@@ -367,6 +408,45 @@ mod tests {
                 .actions;
             assert_eq!(a.to_vec3::<f32>().unwrap(), b.to_vec3::<f32>().unwrap());
         }
+    }
+
+    #[test]
+    fn a_half_precision_copy_is_half_the_size_and_predicts_within_f16_rounding() {
+        let (dir, config, model) = saved(Variant::MoeAct);
+        let half = tempfile::tempdir().unwrap();
+        write_half(dir.path(), half.path()).unwrap();
+        let size = |d: &Path| std::fs::metadata(d.join(MODEL_FILE)).unwrap().len() as f64;
+        let ratio = size(half.path()) / size(dir.path());
+        assert!((0.45..0.6).contains(&ratio), "{ratio}");
+        let stored =
+            candle_core::safetensors::load(half.path().join(MODEL_FILE), &Device::Cpu).unwrap();
+        assert!(stored.values().all(|t| t.dtype() == DType::F16));
+        let loaded = load(half.path(), &Device::Cpu).unwrap();
+        assert_eq!(loaded.config, config);
+        let x = Tensor::randn(
+            0f32,
+            1.0,
+            (1, 3, config.image_height, config.image_width),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let run = |m: &ActModel| {
+            m.forward(&x, &x, None, &mut Mode::inference())
+                .unwrap()
+                .head
+                .actions
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let (a, b) = (run(&model), run(&loaded.model));
+        let scale = a.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let worst = a
+            .iter()
+            .zip(&b)
+            .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+        assert!(worst <= 0.02 * scale, "worst {worst} of scale {scale}");
     }
 
     fn rewrite_model(dir: &Path, edit: impl FnOnce(&mut HashMap<String, Tensor>)) {

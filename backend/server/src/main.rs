@@ -241,6 +241,14 @@ enum ModelsCommand {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Copy a checkpoint with its weights stored as f16 (half the size, for shipping; loading
+    /// converts back to f32).
+    Half {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Debug, clap::Args)]
@@ -449,6 +457,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 action_std,
                 out,
             } => commands::models::init(&preset, act, seed, action_std, &out),
+            ModelsCommand::Half { checkpoint, out } => {
+                surgmoe_models::checkpoint::write_half(&checkpoint, &out)?;
+                println!("wrote {} (f16 weights)", out.display());
+                Ok(())
+            }
         },
         Command::Train(args) => commands::models::train(&args),
         Command::Phasenet { command } => match command {
