@@ -140,7 +140,11 @@ pub fn write_half(src: &Path, dst: &Path) -> Result<()> {
         let entry = entry.map_err(|e| ModelError::io(src, e))?;
         let name = entry.file_name();
         let from = entry.path();
-        if !from.is_file() || name == MODEL_FILE {
+        if !from.is_file()
+            || name == MODEL_FILE
+            || name == "policy_preprocessor.json"
+            || name == "policy_postprocessor.json"
+        {
             continue;
         }
         std::fs::copy(&from, dst.join(&name)).map_err(|e| ModelError::io(&from, e))?;
@@ -156,7 +160,21 @@ pub fn write_half(src: &Path, dst: &Path) -> Result<()> {
             Ok((name, tensor))
         })
         .collect::<Result<HashMap<_, _>>>()?;
-    save_tensors(&dst.join(MODEL_FILE), &tensors)
+    save_tensors(&dst.join(MODEL_FILE), &tensors)?;
+    // The processor files as this version writes them (older checkpoints lack what LeRobot needs).
+    write_processor_files(dst, &read_config(src)?)
+}
+
+fn write_processor_files(dir: &Path, config: &ModelConfig) -> Result<()> {
+    for (file, preprocessor) in [
+        ("policy_preprocessor.json", true),
+        ("policy_postprocessor.json", false),
+    ] {
+        let text = serde_json::to_vec_pretty(&processor_json(config, preprocessor))
+            .map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
+        write_atomic(&dir.join(file), &text)?;
+    }
+    Ok(())
 }
 
 fn stats_tensors(
@@ -268,15 +286,7 @@ pub fn save(
         &dir.join(POSTPROCESSOR_STATS_FILE),
         &stats_tensors(config, stats, false, &device)?,
     )?;
-    for (file, preprocessor) in [
-        ("policy_preprocessor.json", true),
-        ("policy_postprocessor.json", false),
-    ] {
-        let text = serde_json::to_vec_pretty(&processor_json(config, preprocessor))
-            .map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
-        write_atomic(&dir.join(file), &text)?;
-    }
-    Ok(())
+    write_processor_files(dir, config)
 }
 
 pub fn read_config(dir: &Path) -> Result<ModelConfig> {
