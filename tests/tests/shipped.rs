@@ -44,6 +44,11 @@ fn the_shipped_moe_act_matches_its_sums_and_reproduces_its_first_trials() -> any
         6,
         "every file of the checkpoint is summed"
     );
+    assert_eq!(
+        verify_sums(&root.join("models/pretrained/phasenet"))?,
+        2,
+        "PhaseNet's config and weights are summed"
+    );
 
     let shipped = root.join("docs/results/moe-act-small-id");
     let command = std::fs::read_to_string(shipped.join("command.txt"))?;
