@@ -391,48 +391,8 @@ mod tests {
         (dir, config, model)
     }
 
-    #[test]
-    fn round_trip_gives_the_same_predictions() {
-        for variant in [Variant::MoeAct, Variant::Act] {
-            let (dir, config, model) = saved(variant);
-            let loaded = load(dir.path(), &Device::Cpu).unwrap();
-            assert_eq!(loaded.config, config);
-            assert_eq!(loaded.stats.std, vec![0.5, 1.5, 2.0]);
-            let x = Tensor::randn(
-                0f32,
-                1.0,
-                (1, 3, config.image_height, config.image_width),
-                &Device::Cpu,
-            )
-            .unwrap();
-            let a = model
-                .forward(&x, &x, None, &mut Mode::inference())
-                .unwrap()
-                .head
-                .actions;
-            let b = loaded
-                .model
-                .forward(&x, &x, None, &mut Mode::inference())
-                .unwrap()
-                .head
-                .actions;
-            assert_eq!(a.to_vec3::<f32>().unwrap(), b.to_vec3::<f32>().unwrap());
-        }
-    }
-
-    #[test]
-    fn a_half_precision_copy_is_half_the_size_and_predicts_within_f16_rounding() {
-        let (dir, config, model) = saved(Variant::MoeAct);
-        let half = tempfile::tempdir().unwrap();
-        write_half(dir.path(), half.path()).unwrap();
-        let size = |d: &Path| std::fs::metadata(d.join(MODEL_FILE)).unwrap().len() as f64;
-        let ratio = size(half.path()) / size(dir.path());
-        assert!((0.45..0.6).contains(&ratio), "{ratio}");
-        let stored =
-            candle_core::safetensors::load(half.path().join(MODEL_FILE), &Device::Cpu).unwrap();
-        assert!(stored.values().all(|t| t.dtype() == DType::F16));
-        let loaded = load(half.path(), &Device::Cpu).unwrap();
-        assert_eq!(loaded.config, config);
+    /// Both models' action chunks for one random stereo input, flattened.
+    fn predictions(config: &ModelConfig, a: &ActModel, b: &ActModel) -> (Vec<f32>, Vec<f32>) {
         let x = Tensor::randn(
             0f32,
             1.0,
@@ -450,7 +410,35 @@ mod tests {
                 .to_vec1::<f32>()
                 .unwrap()
         };
-        let (a, b) = (run(&model), run(&loaded.model));
+        (run(a), run(b))
+    }
+
+    #[test]
+    fn round_trip_gives_the_same_predictions() {
+        for variant in [Variant::MoeAct, Variant::Act] {
+            let (dir, config, model) = saved(variant);
+            let loaded = load(dir.path(), &Device::Cpu).unwrap();
+            assert_eq!(loaded.config, config);
+            assert_eq!(loaded.stats.std, vec![0.5, 1.5, 2.0]);
+            let (a, b) = predictions(&config, &model, &loaded.model);
+            assert_eq!(a, b);
+        }
+    }
+
+    #[test]
+    fn a_half_precision_copy_is_half_the_size_and_predicts_within_f16_rounding() {
+        let (dir, config, model) = saved(Variant::MoeAct);
+        let half = tempfile::tempdir().unwrap();
+        write_half(dir.path(), half.path()).unwrap();
+        let size = |d: &Path| std::fs::metadata(d.join(MODEL_FILE)).unwrap().len() as f64;
+        let ratio = size(half.path()) / size(dir.path());
+        assert!((0.45..0.6).contains(&ratio), "{ratio}");
+        let stored =
+            candle_core::safetensors::load(half.path().join(MODEL_FILE), &Device::Cpu).unwrap();
+        assert!(stored.values().all(|t| t.dtype() == DType::F16));
+        let loaded = load(half.path(), &Device::Cpu).unwrap();
+        assert_eq!(loaded.config, config);
+        let (a, b) = predictions(&config, &model, &loaded.model);
         let scale = a.iter().fold(0f32, |m, v| m.max(v.abs()));
         let worst = a
             .iter()

@@ -398,8 +398,17 @@ fn a_camera_that_stops_faults_as_a_camera_stall_and_a_lost_controller_as_a_disco
     );
 }
 
-#[test]
-fn the_ur5e_force_signal_faults_the_rollout_over_the_tissue_limit() {
+/// The UR5e rig on the emulator with a looping replayed camera and a still policy, its roll-out
+/// approved and moving. The runtime and the temporary directory must outlive the test's use.
+struct MovingRtdeRig {
+    sim: surgmoe_robot::ursim::UrSim,
+    runtime: LiveRuntime,
+    operator: Operator,
+    _rt: tokio::runtime::Runtime,
+    _dir: tempfile::TempDir,
+}
+
+fn moving_rtde_rig() -> MovingRtdeRig {
     let rt = tokio::runtime::Runtime::new().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let (sim, calibration) = emulator_and_calibration(&rt, dir.path());
@@ -412,6 +421,25 @@ fn the_ur5e_force_signal_faults_the_rollout_over_the_tissue_limit() {
     let operator = Operator::start(&runtime);
     start_and_approve(&runtime, &operator);
     wait_for(&runtime, "motion", |s| s.gate == Gate::Move);
+    MovingRtdeRig {
+        sim,
+        runtime,
+        operator,
+        _rt: rt,
+        _dir: dir,
+    }
+}
+
+#[test]
+fn the_ur5e_force_signal_faults_the_rollout_over_the_tissue_limit() {
+    // Named bindings keep the emulator's runtime and directory alive (`..` would drop them).
+    let MovingRtdeRig {
+        sim,
+        runtime,
+        operator,
+        _rt,
+        _dir,
+    } = moving_rtde_rig();
     // The tissue pulls 4 N on the grasper (limit 3 N): the controller reports it, the roll-out
     // faults and the arm stops where it is.
     sim.set_tcp_force([0.0, 2.4, 3.2, 0.0, 0.0, 0.0]);
@@ -441,18 +469,14 @@ fn the_ur5e_force_signal_faults_the_rollout_over_the_tissue_limit() {
 
 #[test]
 fn a_latched_arm_fault_faults_every_rollout_until_the_operator_acknowledges_it() {
-    let rt = tokio::runtime::Runtime::new().unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let (sim, calibration) = emulator_and_calibration(&rt, dir.path());
-    let root = replay_dataset(dir.path());
-    let camera = surgmoe_runtime::replay::ReplayCamera::open(&root, 0, true).unwrap();
-    let rig = rtde_rig(&rt, &sim, &calibration, Box::new(camera));
-    let stage = PolicyStage::from_policy(tiny_policy([0.0; 3], [0.0; 3]), "tiny").unwrap();
-    let runtime =
-        LiveRuntime::start(Box::new(rig), stage, &options(SupervisorConfig::default())).unwrap();
-    let operator = Operator::start(&runtime);
-    start_and_approve(&runtime, &operator);
-    wait_for(&runtime, "motion", |s| s.gate == Gate::Move);
+    // Named bindings keep the emulator's runtime and directory alive (`..` would drop them).
+    let MovingRtdeRig {
+        sim,
+        runtime,
+        operator,
+        _rt,
+        _dir,
+    } = moving_rtde_rig();
     assert!(
         matches!(
             runtime.acknowledge_arm_fault_blocking(),
