@@ -372,6 +372,13 @@ enum BenchCommand {
         #[arg(long, default_value = "static", env = "SURGMOE_STATIC_DIR")]
         static_dir: PathBuf,
     },
+    /// The RTDE driver against the emulator running the servo program (in-process, real
+    /// sockets): packages per second received, stale packages dropped, the controller's cycles
+    /// per second, while servoing a slow sweep. Prints JSON.
+    Rtde {
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+    },
     /// Deadman release -> hold command at the driver, over many trials.
     Deadman {
         /// phantom, or rtde (the UR controller emulator in-process, over real sockets).
@@ -508,6 +515,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 commands::rig::bench_loop(&policy, duration_s)
             }
             BenchCommand::Deadman { rig, trials } => commands::rig::bench_deadman(&rig, trials),
+            BenchCommand::Rtde { seconds } => commands::rig::bench_rtde(seconds),
             BenchCommand::Stream {
                 viewers,
                 duration_s,

@@ -240,6 +240,57 @@ pub fn bench_loop(policy: &str, duration_s: f64) -> anyhow::Result<()> {
 }
 
 /// `surgmoe bench deadman`: release → hold at the driver, `trials` times.
+/// `surgmoe bench rtde`: what the driver receives from the emulator executing our program while
+/// it streams a slow joint sweep (a bench figure; a busy machine lowers it).
+pub fn bench_rtde(seconds: f64) -> anyhow::Result<()> {
+    use surgmoe_robot::driver::ArmDriver as _;
+    anyhow::ensure!(
+        seconds.is_finite() && (0.5..=3600.0).contains(&seconds),
+        "--seconds must be 0.5 to 3600"
+    );
+    let tokio = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
+    let any = SocketAddr::from(([127, 0, 0, 1], 0));
+    let sim = tokio.block_on(UrSim::start(UrSimConfig {
+        rtde_bind: any,
+        secondary_bind: any,
+        dashboard_bind: any,
+        ..UrSimConfig::default()
+    }))?;
+    let mut arm = tokio.block_on(RtdeArm::start(
+        sim.rtde_addr,
+        sim.secondary_addr,
+        &ServoParameters::default(),
+        Duration::from_secs(5),
+    ))?;
+    let start = arm.rtde_state();
+    let (time0, stale0) = (start.arm.time_s, arm.stale_packages());
+    let mut target = start.arm.joints;
+    let began = Instant::now();
+    let mut servo_calls = 0u64;
+    while began.elapsed().as_secs_f64() < seconds {
+        // 0.5 mrad per package on the base joint: well inside every limit.
+        target[0] += 0.0005 * if (servo_calls / 2000) % 2 == 0 { 1.0 } else { -1.0 };
+        arm.servo(&target)
+            .map_err(|e| anyhow::anyhow!("the driver refused the sweep: {e}"))?;
+        servo_calls += 1;
+        tokio.block_on(arm.next_state());
+    }
+    let wall_s = began.elapsed().as_secs_f64();
+    let end = arm.rtde_state();
+    arm.stop();
+    let report = serde_json::json!({
+        "seconds": wall_s,
+        "packages_per_s": (end.packages - start.packages) as f64 / wall_s,
+        "stale_packages": arm.stale_packages() - stale0,
+        "controller_cycles_per_s": (end.arm.time_s - time0) / 0.002 / wall_s,
+        "servo_calls": servo_calls,
+        "fault": end.fault.map(|f| f.to_string()),
+        "nominal_hz": 500,
+    });
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
 pub fn bench_deadman(rig_name: &str, trials: usize) -> anyhow::Result<()> {
     let stage = preset_policy("tiny", 0.0)?;
     match rig_name {
