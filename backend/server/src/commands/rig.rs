@@ -269,7 +269,12 @@ pub fn bench_rtde(seconds: f64) -> anyhow::Result<()> {
     let mut servo_calls = 0u64;
     while began.elapsed().as_secs_f64() < seconds {
         // 0.5 mrad per package on the base joint: well inside every limit.
-        target[0] += 0.0005 * if (servo_calls / 2000) % 2 == 0 { 1.0 } else { -1.0 };
+        target[0] += 0.0005
+            * if (servo_calls / 2000).is_multiple_of(2) {
+                1.0
+            } else {
+                -1.0
+            };
         arm.servo(&target)
             .map_err(|e| anyhow::anyhow!("the driver refused the sweep: {e}"))?;
         servo_calls += 1;
