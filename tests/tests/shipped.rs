@@ -45,6 +45,11 @@ fn the_shipped_moe_act_matches_its_sums_and_reproduces_its_first_trials() -> any
         "every file of the checkpoint is summed"
     );
     assert_eq!(
+        verify_sums(&root.join("models/pretrained/act-small"))?,
+        6,
+        "every file of the ACT checkpoint is summed"
+    );
+    assert_eq!(
         verify_sums(&root.join("models/pretrained/phasenet"))?,
         2,
         "PhaseNet's config and weights are summed"
@@ -59,7 +64,7 @@ fn the_shipped_moe_act_matches_its_sums_and_reproduces_its_first_trials() -> any
         "{command}"
     );
     let recorded = trials(&shipped.join("trials.jsonl"))?;
-    ensure!(recorded.len() == 20, "{} trials shipped", recorded.len());
+    ensure!(recorded.len() == 40, "{} trials shipped", recorded.len());
 
     // The same command with fewer trials gives the same first trials.
     let out = tempfile::tempdir()?;
