@@ -12,7 +12,7 @@ use surgmoe_shared::rest::{ApiError, EndRolloutRequest};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use crate::api::rollouts::{action, check_reason, refused};
+use crate::api::rollouts::{action, reason_of, refused};
 use crate::app::{ApiFailure, ApiJson, AppState, Caller};
 use crate::auth::require;
 use crate::hub::HubError;
@@ -45,12 +45,7 @@ async fn acknowledge(
         &[Role::Operator],
         "acknowledge an arm fault",
     )?;
-    let reason = body
-        .and_then(|ApiJson(request)| {
-            check_reason(&request.reason)?;
-            Ok(request.reason)
-        })
-        .map_err(|f| refused(&state, &caller, None, f))?;
+    let reason = reason_of(&state, &caller, None, body)?;
     let hub = state.live()?;
     hub.acknowledge_arm_fault()
         .await

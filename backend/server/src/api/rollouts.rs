@@ -84,20 +84,20 @@ pub(crate) const fn code_name(code: ErrorCode) -> &'static str {
 }
 
 /// The checked reason of a stop or abort body; a refusal is audited.
-fn reason_of(
+pub(crate) fn reason_of(
     state: &AppState,
     caller: &Caller,
-    rollout_id: &str,
+    rollout_id: Option<&str>,
     body: Result<ApiJson<EndRolloutRequest>, ApiFailure>,
 ) -> Result<String, ApiFailure> {
     body.and_then(|ApiJson(request)| {
         check_reason(&request.reason)?;
         Ok(request.reason)
     })
-    .map_err(|f| refused(state, caller, Some(rollout_id), f))
+    .map_err(|f| refused(state, caller, rollout_id, f))
 }
 
-pub(crate) fn check_reason(reason: &str) -> Result<(), ApiFailure> {
+fn check_reason(reason: &str) -> Result<(), ApiFailure> {
     if reason.trim().is_empty() || reason.chars().count() > MAX_REASON_CHARS {
         return Err(ApiFailure::new(
             StatusCode::BAD_REQUEST,
@@ -278,7 +278,7 @@ async fn abort(
         &[Role::Operator, Role::Supervisor],
         "abort a roll-out",
     )?;
-    let reason = reason_of(&state, &caller, &rollout_id, body)?;
+    let reason = reason_of(&state, &caller, Some(&rollout_id), body)?;
     let hub = state.live()?;
     let status = hub
         .abort(&rollout_id, &caller, &reason)
@@ -310,7 +310,7 @@ async fn stop(
     body: Result<ApiJson<EndRolloutRequest>, ApiFailure>,
 ) -> Result<Json<RolloutStatus>, ApiFailure> {
     require(&state, &caller, &[Role::Operator], "stop a roll-out")?;
-    let reason = reason_of(&state, &caller, &rollout_id, body)?;
+    let reason = reason_of(&state, &caller, Some(&rollout_id), body)?;
     let hub = state.live()?;
     let status = hub
         .stop(&rollout_id, &reason)
