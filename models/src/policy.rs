@@ -40,14 +40,19 @@ pub struct Policy {
 /// u8 HWC RGB -> f32 (1, 3, H, W) in [0, 1], as LeRobot's `prepare_observation_for_inference`.
 pub fn image_tensor(image: &RgbImage, device: &Device) -> Result<Tensor> {
     let (w, h) = (image.width() as usize, image.height() as usize);
-    let raw = image.as_raw();
+    Ok(Tensor::from_vec(image_chw(image), (1, 3, h, w), device)?)
+}
+
+/// An RGB image as channel-major floats in [0, 1] (the layout of [`image_tensor`]).
+pub fn image_chw(image: &RgbImage) -> Vec<f32> {
+    let (w, h) = (image.width() as usize, image.height() as usize);
     let mut chw = vec![0f32; 3 * h * w];
-    for (i, px) in raw.chunks_exact(3).enumerate() {
+    for (i, px) in image.as_raw().chunks_exact(3).enumerate() {
         for c in 0..3 {
             chw[c * h * w + i] = f32::from(px[c]) / 255.0;
         }
     }
-    Ok(Tensor::from_vec(chw, (1, 3, h, w), device)?)
+    chw
 }
 
 /// Reads a PNG or JPEG as RGB, naming the file on failure.

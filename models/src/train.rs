@@ -23,7 +23,7 @@ use crate::layers::Mode;
 use crate::loss::chunk_loss;
 use crate::params::{Builder, ParamStore};
 use crate::plot;
-use crate::policy::image_tensor;
+use crate::policy::image_chw;
 use crate::rng::Rng;
 #[cfg(test)]
 use image::RgbImage;
@@ -47,10 +47,102 @@ pub struct TrainOptions {
     /// Frames per validation pass (evenly spaced over the held-out episodes).
     pub validation_frames: usize,
     pub resume: bool,
+    /// Image augmentation of the training batches (never of validation).
+    pub augment: Augment,
 }
 
-/// One step's numbers, for the progress display.
-#[derive(Debug, Clone, Serialize)]
+/// Image augmentation applied to training batches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Augment {
+    /// The images as recorded (the shipped `small` models were trained so).
+    #[default]
+    None,
+    /// Per sample, the same for both eyes (one light source lights both): brightness
+    /// log-uniform in [0.25, 1.5], per-channel gain in [0.9, 1.1], contrast in [0.7, 1.3],
+    /// saturation in [0.6, 1.4]; then sensor noise (sigma up to 0.02) drawn per eye; clamped to
+    /// [0, 1]. Geometry is left alone: the actions are camera-frame deltas and a shifted or
+    /// flipped image would need a changed action.
+    Photometric,
+}
+
+impl Augment {
+    pub fn name(self) -> &'static str {
+        match self {
+            Augment::None => "none",
+            Augment::Photometric => "photometric",
+        }
+    }
+}
+
+impl std::str::FromStr for Augment {
+    type Err = String;
+    fn from_str(text: &str) -> std::result::Result<Self, String> {
+        match text {
+            "none" => Ok(Augment::None),
+            "photometric" => Ok(Augment::Photometric),
+            other => Err(format!(
+                "unknown augmentation {other:?} (none, photometric)"
+            )),
+        }
+    }
+}
+
+/// One sample's photometric transform (see [`Augment::Photometric`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Photometric {
+    gain: [f32; 3],
+    contrast: f32,
+    saturation: f32,
+    noise_sigma: f32,
+}
+
+impl Photometric {
+    fn draw(rng: &mut Rng) -> Self {
+        let brightness = rng.uniform_range(0.25f64.ln(), 1.5f64.ln()).exp();
+        let mut gain = [0f32; 3];
+        for g in &mut gain {
+            *g = (brightness * rng.uniform_range(0.9, 1.1)) as f32;
+        }
+        Photometric {
+            gain,
+            contrast: rng.uniform_range(0.7, 1.3) as f32,
+            saturation: rng.uniform_range(0.6, 1.4) as f32,
+            noise_sigma: rng.uniform_range(0.0, 0.02) as f32,
+        }
+    }
+
+    /// Transforms a (3, H, W) image in [0, 1] in place.
+    fn apply(&self, chw: &mut [f32], noise: &mut Rng) {
+        let hw = chw.len() / 3;
+        if hw == 0 {
+            return;
+        }
+        for (c, g) in self.gain.iter().enumerate() {
+            for v in &mut chw[c * hw..(c + 1) * hw] {
+                *v *= g;
+            }
+        }
+        let mean = chw.iter().sum::<f32>() / chw.len() as f32;
+        for v in chw.iter_mut() {
+            *v = (*v - mean) * self.contrast + mean;
+        }
+        for i in 0..hw {
+            let (r, g, b) = (chw[i], chw[hw + i], chw[2 * hw + i]);
+            let grey = 0.299 * r + 0.587 * g + 0.114 * b;
+            for c in 0..3 {
+                let v = &mut chw[c * hw + i];
+                *v = grey + (*v - grey) * self.saturation;
+            }
+        }
+        for v in chw.iter_mut() {
+            *v = (*v + noise.normal() as f32 * self.noise_sigma).clamp(0.0, 1.0);
+        }
+    }
+}
+
+/// One step's numbers, for the progress display and `OUT/train_log.jsonl`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct StepReport {
     pub step: usize,
     pub total: f32,
@@ -85,6 +177,9 @@ struct TrainingState {
     train_episodes: Vec<usize>,
     validation_episodes: Vec<usize>,
     rng_state: u64,
+    /// Older runs have none recorded: they were trained without.
+    #[serde(default)]
+    augment: Augment,
 }
 
 /// AdamW with two parameter groups, its moments saved for `--resume`.
@@ -285,6 +380,7 @@ fn make_batch(
     frames: &[usize],
     model: &ActModel,
     stats: &ActionStats,
+    mut augment: Option<&mut Rng>,
 ) -> Result<Batch> {
     let config = model.config();
     let (k, dims) = (config.chunk_size, config.action_dim);
@@ -294,8 +390,15 @@ fn make_batch(
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for &t in frames {
         let (l, r) = ds.images(t)?;
-        lefts.push(image_tensor(&l, &dev)?);
-        rights.push(image_tensor(&r, &dev)?);
+        let (h, w) = (l.height() as usize, l.width() as usize);
+        let (mut l, mut r) = (image_chw(&l), image_chw(&r));
+        if let Some(rng) = augment.as_deref_mut() {
+            let transform = Photometric::draw(rng);
+            transform.apply(&mut l, rng);
+            transform.apply(&mut r, rng);
+        }
+        lefts.push(Tensor::from_vec(l, (1, 3, h, w), &dev)?);
+        rights.push(Tensor::from_vec(r, (1, 3, h, w), &dev)?);
         let (a, g, p, m) = chunk_target(ds, t, k, stats);
         actions.extend(a);
         gripper.extend(g);
@@ -313,6 +416,115 @@ fn make_batch(
             is_pad: Tensor::from_vec(pad, (b, k), &dev)?,
         },
     })
+}
+
+/// `OUT/train_log.jsonl`: every step's [`StepReport`], one JSON line each. On resume the lines
+/// past the checkpoint's step (written after it, before an interruption) are dropped, so the log
+/// matches the run that continues.
+struct StepLog {
+    path: PathBuf,
+    writer: std::io::BufWriter<std::fs::File>,
+}
+
+impl StepLog {
+    const FILE: &'static str = "train_log.jsonl";
+
+    fn open(out: &Path, keep_through: usize) -> Result<Self> {
+        std::fs::create_dir_all(out).map_err(|e| ModelError::io(out, e))?;
+        let path = out.join(Self::FILE);
+        let kept: Vec<StepReport> = read_step_log(&path)?
+            .into_iter()
+            .filter(|r| r.step <= keep_through)
+            .collect();
+        let mut text = String::new();
+        for r in &kept {
+            text.push_str(
+                &serde_json::to_string(r).map_err(|e| ModelError::InvalidInput(e.to_string()))?,
+            );
+            text.push('\n');
+        }
+        std::fs::write(&path, text).map_err(|e| ModelError::io(&path, e))?;
+        let file = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .map_err(|e| ModelError::io(&path, e))?;
+        Ok(StepLog {
+            path,
+            writer: std::io::BufWriter::new(file),
+        })
+    }
+
+    fn append(&mut self, report: &StepReport) -> Result<()> {
+        use std::io::Write;
+        let line =
+            serde_json::to_string(report).map_err(|e| ModelError::InvalidInput(e.to_string()))?;
+        writeln!(self.writer, "{line}").map_err(|e| ModelError::io(&self.path, e))
+    }
+
+    fn flush(&mut self) -> Result<()> {
+        use std::io::Write;
+        self.writer
+            .flush()
+            .map_err(|e| ModelError::io(&self.path, e))
+    }
+}
+
+impl Drop for StepLog {
+    fn drop(&mut self) {
+        // Best effort on an early return; the normal path flushes at every checkpoint.
+        let _ = std::io::Write::flush(&mut self.writer);
+    }
+}
+
+/// Reads a run's `train_log.jsonl` (empty when there is none). A torn last line (an interrupted
+/// write) is dropped; any other bad line is an error naming it.
+pub fn read_step_log(path: &Path) -> Result<Vec<StepReport>> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(ModelError::io(path, e)),
+    };
+    let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
+    let mut out = Vec::with_capacity(lines.len());
+    for (i, line) in lines.iter().enumerate() {
+        match serde_json::from_str::<StepReport>(line) {
+            Ok(r) => out.push(r),
+            Err(_) if i + 1 == lines.len() && !text.ends_with('\n') => {}
+            Err(e) => {
+                return Err(ModelError::BadConfigFile {
+                    path: path.to_owned(),
+                    reason: format!("line {}: {e}", i + 1),
+                });
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// A run's validation reports (`OUT/validation/step-*.json`), in step order.
+pub fn read_validation_reports(out: &Path) -> Result<Vec<ValidationReport>> {
+    let dir = out.join("validation");
+    let entries = std::fs::read_dir(&dir).map_err(|e| ModelError::io(&dir, e))?;
+    let mut reports = Vec::new();
+    for entry in entries {
+        let path = entry.map_err(|e| ModelError::io(&dir, e))?.path();
+        let is_report = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n.starts_with("step-") && n.ends_with(".json"));
+        if !is_report {
+            continue;
+        }
+        let text = std::fs::read_to_string(&path).map_err(|e| ModelError::io(&path, e))?;
+        let report: ValidationReport =
+            serde_json::from_str(&text).map_err(|e| ModelError::BadConfigFile {
+                path: path.clone(),
+                reason: e.to_string(),
+            })?;
+        reports.push(report);
+    }
+    reports.sort_by_key(|r| r.step);
+    Ok(reports)
 }
 
 /// Runs the validation metrics on an inference snapshot.
@@ -335,7 +547,7 @@ pub fn validate(
     let mut used = [0u64; 5];
     let mut has_gate = false;
     for batch in chosen.chunks(16) {
-        let b = make_batch(ds, batch, model, stats)?;
+        let b = make_batch(ds, batch, model, stats, None)?;
         let out = model
             .forward(&b.left, &b.right, None, &mut Mode::inference())?
             .head;
@@ -399,7 +611,10 @@ fn write_validation(out: &Path, report: &ValidationReport) -> Result<()> {
     if let (Some(confusion), Some(shares)) = (&report.confusion, &report.expert_utilisation) {
         for (name, img) in [
             ("confusion", plot::confusion_png(confusion)),
-            ("experts", plot::utilisation_png(shares)),
+            (
+                "experts",
+                plot::utilisation_png(shares, &plot::row_shares(confusion)),
+            ),
         ] {
             let path = dir.join(format!("{name}-{:06}.png", report.step));
             img.save(&path).map_err(|e| ModelError::Image {
@@ -490,6 +705,13 @@ pub fn train(
             &dir.join("training_state")
                 .join("optimizer_state.safetensors"),
         )?;
+        if state.augment != options.augment {
+            return Err(ModelError::InvalidInput(format!(
+                "the run in {} was trained with --augment {}; resume it with the same",
+                options.out.display(),
+                state.augment.name()
+            )));
+        }
         rng = Rng::from_state(state.rng_state);
         config = loaded.config;
         (loaded.model, loaded.store, state, loaded.stats, optimizer)
@@ -513,6 +735,7 @@ pub fn train(
             train_episodes: train_eps,
             validation_episodes: val_eps,
             rng_state: 0,
+            augment: options.augment,
         };
         (model, store, state, stats, optimizer)
     };
@@ -523,11 +746,16 @@ pub fn train(
     let mut checkpoint_dir = options.out.clone();
     let window = Instant::now();
     let start_step = state.step;
+    let mut step_log = StepLog::open(&options.out, start_step)?;
     while state.step < options.steps {
         let frames: Vec<usize> = (0..options.batch)
             .map(|_| train_frames[rng.below(train_frames.len())])
             .collect();
-        let batch = make_batch(&ds, &frames, &model, &stats)?;
+        // Drawn from the main stream only when augmenting, so a run without augmentation
+        // samples exactly what it did before the option existed.
+        let mut augment_rng =
+            (options.augment == Augment::Photometric).then(|| Rng::new(rng.next_u64()));
+        let batch = make_batch(&ds, &frames, &model, &stats, augment_rng.as_mut())?;
         let mut mode = Mode::training(rng.next_u64());
         let out = model.forward(&batch.left, &batch.right, Some(&batch.target), &mut mode)?;
         let losses = chunk_loss(&out, &batch.target, &config.loss_weights)?;
@@ -537,7 +765,7 @@ pub fn train(
         let total = losses.total.to_scalar::<f32>()?;
         first_loss.get_or_insert(total);
         last_loss = Some(total);
-        on_step(&StepReport {
+        let report = StepReport {
             step: state.step,
             total,
             action_l1: losses.action_l1,
@@ -547,7 +775,9 @@ pub fn train(
             grad_norm,
             steps_per_s: (state.step - start_step) as f64
                 / window.elapsed().as_secs_f64().max(1e-9),
-        });
+        };
+        step_log.append(&report)?;
+        on_step(&report);
         let finished = state.step == options.steps;
         if finished || (options.validate_every > 0 && state.step % options.validate_every == 0) {
             let snapshot = ActModel::snapshot(&config, &store)?;
@@ -566,6 +796,7 @@ pub fn train(
         if finished || (options.checkpoint_every > 0 && state.step % options.checkpoint_every == 0)
         {
             state.rng_state = rng.state();
+            step_log.flush()?;
             checkpoint_dir = save_checkpoint(
                 &options.out,
                 state.step,
@@ -757,6 +988,7 @@ mod tests {
             checkpoint_every: 3,
             validation_frames: 16,
             resume: false,
+            augment: Augment::None,
         }
     }
 
@@ -832,6 +1064,103 @@ mod tests {
             final_weights(&resumed, 6),
             "resume diverged"
         );
+        // The step log has every step once, as the straight run's does.
+        let log = read_step_log(&resumed.join("train_log.jsonl")).unwrap();
+        assert_eq!(
+            log.iter().map(|r| r.step).collect::<Vec<_>>(),
+            (1..=6).collect::<Vec<_>>()
+        );
+        let straight_log = read_step_log(&straight.join("train_log.jsonl")).unwrap();
+        let totals = |l: &[StepReport]| l.iter().map(|r| r.total).collect::<Vec<_>>();
+        assert_eq!(totals(&log), totals(&straight_log));
+    }
+
+    #[test]
+    fn a_torn_step_log_line_is_dropped_and_lines_past_the_checkpoint_are_rewritten() {
+        let dir = tempfile::tempdir().unwrap();
+        let ds = dataset(dir.path());
+        let out = dir.path().join("run");
+        train(&options(&ds, &out, 3), |_| {}, |_| {}).unwrap();
+        // An interrupted run wrote steps 4 and 5 (and half of 6) after the step-3 checkpoint.
+        let path = out.join("train_log.jsonl");
+        let mut text = std::fs::read_to_string(&path).unwrap();
+        let line = text.lines().last().unwrap().to_owned();
+        for step in [4, 5] {
+            text.push_str(&line.replace("\"step\":3", &format!("\"step\":{step}")));
+            text.push('\n');
+        }
+        text.push_str("{\"step\":6,\"tot");
+        std::fs::write(&path, &text).unwrap();
+        assert_eq!(read_step_log(&path).unwrap().len(), 5);
+        let mut opts = options(&ds, &out, 4);
+        opts.resume = true;
+        train(&opts, |_| {}, |_| {}).unwrap();
+        let steps: Vec<usize> = read_step_log(&path)
+            .unwrap()
+            .iter()
+            .map(|r| r.step)
+            .collect();
+        assert_eq!(steps, vec![1, 2, 3, 4]);
+        // A bad line in the middle is an error naming its line.
+        std::fs::write(&path, "{}\n{\"step\":2}\n").unwrap();
+        let err = read_step_log(&path).unwrap_err().to_string();
+        assert!(err.contains("line 1"), "{err}");
+    }
+
+    #[test]
+    fn augmentation_changes_the_run_and_a_resume_must_keep_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let ds = dataset(dir.path());
+        let plain = dir.path().join("plain");
+        train(&options(&ds, &plain, 3), |_| {}, |_| {}).unwrap();
+        let augmented = dir.path().join("aug");
+        let mut opts = options(&ds, &augmented, 3);
+        opts.augment = Augment::Photometric;
+        train(&opts, |_| {}, |_| {}).unwrap();
+        assert_ne!(final_weights(&plain, 3), final_weights(&augmented, 3));
+        // Augmented runs are deterministic too.
+        let again = dir.path().join("aug2");
+        opts.out = again.clone();
+        train(&opts, |_| {}, |_| {}).unwrap();
+        assert_eq!(final_weights(&augmented, 3), final_weights(&again, 3));
+        let mut resume = options(&ds, &augmented, 4);
+        resume.resume = true;
+        let err = train(&resume, |_| {}, |_| {}).unwrap_err().to_string();
+        assert!(err.contains("--augment photometric"), "{err}");
+    }
+
+    #[test]
+    fn the_photometric_transform_is_bounded_and_treats_both_eyes_alike() {
+        let identity = Photometric {
+            gain: [1.0; 3],
+            contrast: 1.0,
+            saturation: 1.0,
+            noise_sigma: 0.0,
+        };
+        let image: Vec<f32> = (0..3 * 64).map(|i| (i % 17) as f32 / 16.0).collect();
+        let mut same = image.clone();
+        identity.apply(&mut same, &mut Rng::new(1));
+        for (a, b) in same.iter().zip(&image) {
+            assert!((a - b).abs() < 1e-5);
+        }
+        let mut rng = Rng::new(3);
+        let mut darkest = f32::MAX;
+        for _ in 0..200 {
+            let mut t = Photometric::draw(&mut rng);
+            assert!(t.gain.iter().all(|g| (0.2..=1.7).contains(g)), "{t:?}");
+            t.noise_sigma = 0.0;
+            let (mut left, mut right) = (image.clone(), image.clone());
+            t.apply(&mut left, &mut rng);
+            t.apply(&mut right, &mut rng);
+            assert_eq!(left, right, "the eyes got different transforms");
+            assert!(left.iter().all(|v| (0.0..=1.0).contains(v)));
+            darkest = darkest.min(left.iter().sum::<f32>() / left.len() as f32);
+        }
+        // Some draws darken the image to about a quarter (the low end of the brightness range).
+        let mean = image.iter().sum::<f32>() / image.len() as f32;
+        assert!(darkest < 0.4 * mean, "{darkest} vs {mean}");
+        assert_eq!("photometric".parse::<Augment>(), Ok(Augment::Photometric));
+        assert!("flip".parse::<Augment>().is_err());
     }
 
     #[test]

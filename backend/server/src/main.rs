@@ -133,6 +133,11 @@ enum Command {
     /// Evaluate a policy in the phantom with the paper's protocol (headless closed loop);
     /// `eval merge` combines shards, `eval compare` tests two runs against each other.
     Eval(commands::eval::EvalArgs),
+    /// Figures from training runs and evaluations: `plot training`, `plot scaling`, `plot gate`.
+    Plot {
+        #[command(subcommand)]
+        command: commands::plot::PlotCommand,
+    },
     /// The UR5e rig: `rig check` is the pre-flight (connection, servo program, calibration
     /// against the start pose, camera frames), without motion.
     Rig {
@@ -295,6 +300,10 @@ pub(crate) struct TrainArgs {
     /// Loss weight β: KL of the CVAE posterior [default: 10, as LeRobot's ACT].
     #[arg(long)]
     pub(crate) beta: Option<f64>,
+    /// Image augmentation of training batches: none, or photometric (brightness, colour,
+    /// contrast, saturation, noise; both eyes alike). A resume must keep the run's.
+    #[arg(long, default_value = "none")]
+    pub(crate) augment: surgmoe_models::train::Augment,
 }
 
 #[derive(Debug, Subcommand)]
@@ -539,6 +548,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             truth_labels,
         ),
         Command::Eval(args) => commands::eval::eval(args),
+        Command::Plot { command } => commands::plot::plot(&command),
         Command::Rig {
             command: RigCommand::Check(args),
         } => commands::rig::rig_check(&args),

@@ -171,6 +171,59 @@ fn synth_dataset_then_train_then_infer_with_the_trained_checkpoint() {
             .trim(),
         "000003"
     );
+    assert_eq!(
+        std::fs::read_to_string(run.join("train_log.jsonl"))
+            .unwrap()
+            .lines()
+            .count(),
+        3
+    );
+
+    // The run's figures redraw from what it wrote.
+    let figures = dir.path().join("figures");
+    let figures_s = figures.to_string_lossy().into_owned();
+    let run_s = run.to_string_lossy().into_owned();
+    stdout(&surgmoe(&[
+        "plot",
+        "training",
+        "--run",
+        &format!("tiny={run_s}"),
+        "--out-dir",
+        &figures_s,
+    ]));
+    stdout(&surgmoe(&[
+        "plot",
+        "gate",
+        "--validation",
+        &run.join("validation/step-000003.json").to_string_lossy(),
+        "--out-dir",
+        &figures_s,
+    ]));
+    for name in [
+        "training-action-l1.png",
+        "training-phase-accuracy.png",
+        "training-gripper.png",
+        "training-loss.png",
+        "confusion.png",
+        "experts.png",
+    ] {
+        let img = image::open(figures.join(name)).unwrap();
+        assert!(img.width() >= 200, "{name}");
+    }
+    let output = surgmoe(&["plot", "training", "--run", &run_s, "--out-dir", &figures_s]);
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("expected LABEL=VALUE"));
+    let output = surgmoe(&[
+        "train",
+        "--dataset",
+        &ds_s,
+        "--out",
+        &run_s,
+        "--augment",
+        "flip",
+    ]);
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("none, photometric"));
 
     let (left, right) = (dir.path().join("l.png"), dir.path().join("r.png"));
     write_png(&left, 64, 48, 2);

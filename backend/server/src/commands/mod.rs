@@ -3,6 +3,7 @@
 //! * [`models`]: `models info|init`, `infer`, `train`, `phasenet train`, `dataset`, `bench infer`.
 //! * [`sim`]: `generate`, `sim render|bench|expert`.
 //! * [`eval`]: `eval`, `eval merge`, `eval compare`.
+//! * [`plot`]: `plot training|scaling|gate` (the figures of docs/results.md).
 //! * [`rig`]: `rig check`, `bench loop`, `bench deadman` (the live loop on a rig).
 //! * [`serve`]: `serve` (console, API and the live loop); [`audit`]: `audit`.
 //! * [`bench_stream`]: `bench stream` (many viewers on a live server, measured from outside).
@@ -11,6 +12,7 @@ pub mod audit;
 pub mod bench_stream;
 pub mod eval;
 pub mod models;
+pub mod plot;
 pub mod rig;
 pub mod serve;
 pub mod sim;

@@ -275,6 +275,7 @@ pub fn train(args: &crate::TrainArgs) -> anyhow::Result<()> {
         checkpoint_every: args.checkpoint_every,
         validation_frames: args.validation_frames,
         resume: args.resume,
+        augment: args.augment,
     };
     let steps = args.steps;
     let summary = run(
