@@ -271,7 +271,37 @@ impl ActModel {
         mode: &mut Mode,
     ) -> Result<ModelOutput> {
         self.check_images(left, right)?;
-        let batch = left.dims()[0];
+        // Both eyes go through the shared backbone as one batch.
+        let eyes = Tensor::cat(&[left, right], 0)?;
+        let features = self.backbone.forward(&eyes, mode.training)?;
+        self.forward_features(&features, target, mode)
+    }
+
+    /// The backbone's feature maps of both eyes for inference: (2B, C, h, w), the left eyes
+    /// first (what [`ActModel::forward_features`] takes).
+    pub fn image_features(&self, left: &Tensor, right: &Tensor) -> Result<Tensor> {
+        self.check_images(left, right)?;
+        let eyes = Tensor::cat(&[left, right], 0)?;
+        self.backbone.forward(&eyes, false)
+    }
+
+    /// The model after the backbone, from both eyes' feature maps (2B, C, h, w), the left eyes
+    /// first: [`ActModel::forward`] minus the backbone, so saliency can ablate the features.
+    pub fn forward_features(
+        &self,
+        features: &Tensor,
+        target: Option<&ChunkTarget>,
+        mode: &mut Mode,
+    ) -> Result<ModelOutput> {
+        let (eyes, c, h, w) = features.dims4()?;
+        let expected_tokens = self.image_pos.dims()[1];
+        if eyes % 2 != 0 || eyes == 0 || 2 * h * w != expected_tokens {
+            return Err(ModelError::InvalidInput(format!(
+                "feature maps of shape {:?}: expected (2B, C, h, w) with 2hw = {expected_tokens}",
+                features.dims()
+            )));
+        }
+        let batch = eyes / 2;
         let d = self.config.dim_model;
         let l = self.config.latent_dim;
         let posterior = match target {
@@ -284,13 +314,9 @@ impl ActModel {
                     Tensor::from_vec(mode.rng.normal_vec(batch * l, 1.0), (batch, l), mu.device())?;
                 (mu + (log_var * 0.5)?.exp()?.mul(&noise)?)?
             }
-            None => Tensor::zeros((batch, l), DType::F32, left.device())?,
+            None => Tensor::zeros((batch, l), DType::F32, features.device())?,
         };
         let latent = self.latent_proj.forward(&z)?.unsqueeze(1)?;
-        // Both eyes go through the shared backbone as one batch.
-        let eyes = Tensor::cat(&[left, right], 0)?;
-        let features = self.backbone.forward(&eyes, mode.training)?;
-        let (_, c, h, w) = features.dims4()?;
         let tokens = features.reshape((2 * batch, c, h * w))?.transpose(1, 2)?;
         let tokens = self.img_proj.forward(&tokens.contiguous()?)?;
         let left_tokens = tokens.narrow(0, 0, batch)?;
@@ -302,7 +328,7 @@ impl ActModel {
         }
         let k = self.config.chunk_size;
         let query_pos = self.decoder_pos.unsqueeze(0)?;
-        let mut x = Tensor::zeros((batch, k, d), DType::F32, left.device())?;
+        let mut x = Tensor::zeros((batch, k, d), DType::F32, features.device())?;
         for (i, layer) in self.decoder.iter().enumerate() {
             x = if i == 0 && !mode.training {
                 layer.forward_from_zeros(batch, k, &memory, &query_pos, &memory_pos)?

@@ -22,6 +22,7 @@ pub mod phasenet;
 pub mod plot;
 pub mod policy;
 pub mod position;
+pub mod saliency;
 pub use surgmoe_shared::rng;
 #[cfg(not(target_arch = "wasm32"))]
 pub mod synthetic;

@@ -64,7 +64,7 @@ fn the_shipped_moe_act_matches_its_sums_and_reproduces_its_first_trials() -> any
         "{command}"
     );
     let recorded = trials(&shipped.join("trials.jsonl"))?;
-    ensure!(recorded.len() == 40, "{} trials shipped", recorded.len());
+    ensure!(recorded.len() == 100, "{} trials shipped", recorded.len());
 
     // The same command with fewer trials gives the same first trials.
     let out = tempfile::tempdir()?;

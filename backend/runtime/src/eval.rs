@@ -997,4 +997,18 @@ mod tests {
         );
         assert!(s.rates().iter().all(|(_, r)| r.conditional_rate <= 1.0));
     }
+
+    #[test]
+    fn trials_read_back_exactly_so_a_resume_rewrites_them_unchanged() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("trials.jsonl");
+        let mut record = trial(0, [true; 5]);
+        // A value the default float parser reads one unit in the last place off.
+        record.max_rcm_error_mm = 4.606097620533834e-08;
+        let line = serde_json::to_string(&record).unwrap();
+        std::fs::write(&path, format!("{line}\n")).unwrap();
+        let back = read_trials(&path).unwrap();
+        assert_eq!(back, vec![record]);
+        assert_eq!(serde_json::to_string(&back[0]).unwrap(), line);
+    }
 }

@@ -133,6 +133,8 @@ enum Command {
     /// Evaluate a policy in the phantom with the paper's protocol (headless closed loop);
     /// `eval merge` combines shards, `eval compare` tests two runs against each other.
     Eval(commands::eval::EvalArgs),
+    /// AblationCAM saliency overlays (the paper's fig. 9) for frames of an episode.
+    Saliency(commands::saliency::SaliencyArgs),
     /// Figures from training runs and evaluations: `plot training`, `plot scaling`, `plot gate`.
     Plot {
         #[command(subcommand)]
@@ -549,6 +551,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         ),
         Command::Eval(args) => commands::eval::eval(args),
         Command::Plot { command } => commands::plot::plot(&command),
+        Command::Saliency(args) => commands::saliency::saliency(&args),
         Command::Rig {
             command: RigCommand::Check(args),
         } => commands::rig::rig_check(&args),

@@ -210,6 +210,39 @@ fn synth_dataset_then_train_then_infer_with_the_trained_checkpoint() {
         let img = image::open(figures.join(name)).unwrap();
         assert!(img.width() >= 200, "{name}");
     }
+    // Saliency overlays for one episode, into the dataset where /review finds them.
+    let listing = stdout(&surgmoe(&[
+        "saliency",
+        "--checkpoint",
+        &checkpoint,
+        "--dataset",
+        &ds_s,
+        "--episode",
+        "1",
+    ]));
+    let index_path = ds.join("meta/surgmoe/saliency/episode-000001/saliency.json");
+    assert!(listing.contains("saliency.json"), "{listing}");
+    let index: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&index_path).unwrap()).unwrap();
+    let frames = index["frames"].as_array().unwrap();
+    assert!(!frames.is_empty());
+    for f in frames {
+        let png = index_path.with_file_name(f["image"].as_str().unwrap());
+        assert!(image::open(png).unwrap().width() > 64);
+        assert!(f["gate_phase"].is_string(), "MoE-ACT has a gate: {f}");
+    }
+    let output = surgmoe(&[
+        "saliency",
+        "--checkpoint",
+        &checkpoint,
+        "--dataset",
+        &ds_s,
+        "--episode",
+        "9",
+    ]);
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("there is no episode 9"));
+
     let output = surgmoe(&["plot", "training", "--run", &run_s, "--out-dir", &figures_s]);
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("expected LABEL=VALUE"));
