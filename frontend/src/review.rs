@@ -1,5 +1,6 @@
 //! `/review`: the recorded roll-outs and datasets the server serves, and one episode with a cursor
-//! over its frames, its labelled phases and (recordings) the phases the policy predicted.
+//! over its frames, its labelled phases and (recordings) the phases the policy predicted, and the
+//! AblationCAM overlays `surgmoe saliency` made for it, when there are any.
 //! Deep links: `/review?episode=DATASET/INDEX&t=FRAME`; ← and → step the cursor.
 
 use std::rc::Rc;
@@ -8,7 +9,9 @@ use leptos::ev;
 use leptos::prelude::*;
 use leptos::task::spawn_local;
 use surgmoe_shared::Phase;
-use surgmoe_shared::rest::{EpisodeList, EpisodeOutcome, EpisodeSeries, EpisodeSummary};
+use surgmoe_shared::rest::{
+    EpisodeList, EpisodeOutcome, EpisodeSaliency, EpisodeSeries, EpisodeSummary,
+};
 use wasm_bindgen::JsCast as _;
 
 use crate::api;
@@ -31,8 +34,16 @@ fn set_query(episode: &str, frame: usize) {
 
 /// A frame's image as an object URL (an `<img>` cannot send the bearer header itself).
 async fn frame_url(token: &str, episode: &str, frame: usize, eye: &str) -> Option<String> {
-    let path = format!("/api/episodes/{episode}/frames/{frame}?eye={eye}");
-    let bytes = api::get_bytes(&path, token).await.ok()?;
+    image_url(
+        token,
+        &format!("/api/episodes/{episode}/frames/{frame}?eye={eye}"),
+    )
+    .await
+}
+
+/// An authenticated image as an object URL.
+async fn image_url(token: &str, path: &str) -> Option<String> {
+    let bytes = api::get_bytes(path, token).await.ok()?;
     let parts = js_sys::Array::of1(&js_sys::Uint8Array::from(bytes.as_slice()));
     let blob = web_sys::Blob::new_with_u8_array_sequence(&parts).ok()?;
     web_sys::Url::create_object_url_with_blob(&blob).ok()
@@ -317,6 +328,7 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
                         }).map(|text| format!("PhaseNet at the cursor: {text}")).unwrap_or_default()
                     }}</p>
                     {move || analysis.get().map(|a| view! { <Analysis analysis=a cursor=cursor/> })}
+                    <Saliency id=id.clone() token=token.clone() cursor=cursor/>
                 }.into_any(),
             }}
         </section>
@@ -716,4 +728,88 @@ fn draw_tip(canvas: &web_sys::HtmlCanvasElement, series: &EpisodeSeries, cursor:
     }
     ctx.set_fill_style_str("#ffffff");
     ctx.fill_rect(cursor as f64 * step, 0.0, 2.0, h);
+}
+
+/// The episode's AblationCAM overlays (`surgmoe saliency`): one button per overlaid frame, which
+/// moves the cursor there and shows that overlay. Nothing at all when there are none.
+#[component]
+fn Saliency(id: String, token: String, cursor: RwSignal<usize>) -> impl IntoView {
+    let list = RwSignal::new(None::<Result<EpisodeSaliency, String>>);
+    let shown = RwSignal::new(None::<(u64, String)>);
+    let show = {
+        let (token, id) = (token.clone(), id.clone());
+        move |frame: u64| {
+            let (token, id) = (token.clone(), id.clone());
+            spawn_local(async move {
+                let url = image_url(&token, &format!("/api/episodes/{id}/saliency/{frame}")).await;
+                if let Some(url) = url {
+                    if let Some((_, old)) = shown.get_untracked() {
+                        let _ = web_sys::Url::revoke_object_url(&old);
+                    }
+                    shown.set(Some((frame, url)));
+                }
+            });
+        }
+    };
+    {
+        let (token, id, show) = (token.clone(), id.clone(), show.clone());
+        spawn_local(async move {
+            let result =
+                api::get::<EpisodeSaliency>(&format!("/api/episodes/{id}/saliency"), &token).await;
+            if let Some(first) = result.as_ref().ok().and_then(|l| l.frames.first()) {
+                show(first.frame);
+            }
+            list.set(Some(result));
+        });
+    }
+    on_cleanup(move || {
+        if let Some((_, url)) = shown.get_untracked() {
+            let _ = web_sys::Url::revoke_object_url(&url);
+        }
+    });
+    move || match list.get() {
+        None => ().into_any(),
+        Some(Err(e)) => {
+            view! { <p class="notice" role="alert">{format!("saliency: {e}")}</p> }.into_any()
+        }
+        Some(Ok(l)) if l.frames.is_empty() => ().into_any(),
+        Some(Ok(l)) => {
+            let buttons = l
+                .frames
+                .iter()
+                .map(|f| {
+                    let frame = f.frame;
+                    let show = show.clone();
+                    let label = format!(
+                        "frame {frame} · {}{}",
+                        f.label_phase,
+                        f.gate_phase
+                            .as_ref()
+                            .map(|g| format!(" (gate: {g})"))
+                            .unwrap_or_default()
+                    );
+                    view! {
+                        <button class:current=move || shown.get().is_some_and(|(at, _)| at == frame)
+                            on:click=move |_| {
+                                cursor.set(usize::try_from(frame).unwrap_or(0));
+                                show(frame);
+                            }>{label}</button>
+                    }
+                })
+                .collect_view();
+            view! {
+                <section id="saliency" class="saliency">
+                    <h3>"Saliency (AblationCAM)"</h3>
+                    <p class="legend-text">{format!(
+                        "where the policy's predicted motion depends on the image, both eyes (blue: not at all, red: most) · {}",
+                        l.checkpoint.clone().unwrap_or_default()
+                    )}</p>
+                    <div class="saliency-frames">{buttons}</div>
+                    <img id="saliency-image" alt="saliency overlay"
+                        src=move || shown.get().map(|(_, url)| url).unwrap_or_default()/>
+                </section>
+            }
+            .into_any()
+        }
+    }
 }

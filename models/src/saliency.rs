@@ -7,12 +7,53 @@
 //! ReLU(sum_k w_k A_k) over the feature grid (stride 32: 4 x 3 cells at 128 x 96), upsampled
 //! for display. All C ablations run as one batch through the transformer.
 
+use std::path::{Path, PathBuf};
+
 use candle_core::{DType, Device, Tensor};
 use image::{Rgb, RgbImage};
+use serde::{Deserialize, Serialize};
 
 use crate::act::ActModel;
 use crate::error::{ModelError, Result};
 use crate::layers::Mode;
+
+/// The index file of a saliency directory.
+pub const INDEX_FILE: &str = "saliency.json";
+
+/// `saliency.json`: what was computed, for which frames.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct SaliencyIndex {
+    pub checkpoint: String,
+    pub episode: usize,
+    /// Feature grid (rows, columns) of the maps.
+    pub grid: (usize, usize),
+    pub frames: Vec<SaliencyFrame>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct SaliencyFrame {
+    /// Frame index within the episode.
+    pub frame: usize,
+    /// The dataset's phase label of the frame.
+    pub label_phase: String,
+    /// The gate's most probable phase (MoE-ACT only).
+    pub gate_phase: Option<String>,
+    pub gate_probs: Option<[f32; 5]>,
+    /// Norm of the predicted chunk (the score AblationCAM explains).
+    pub score: f32,
+    /// The overlay, relative to the index.
+    pub image: String,
+    /// The maps (row-major over `grid`), both eyes.
+    pub left: Vec<f32>,
+    pub right: Vec<f32>,
+}
+
+/// The directory `surgmoe saliency` writes to by default for an episode of a dataset.
+pub fn default_dir(dataset: &Path, episode: usize) -> PathBuf {
+    dataset
+        .join("meta/surgmoe/saliency")
+        .join(format!("episode-{episode:06}"))
+}
 
 /// One frame's saliency.
 #[derive(Debug, Clone, PartialEq)]

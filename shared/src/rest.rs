@@ -227,6 +227,28 @@ pub struct EpisodeDetail {
     pub frames_dropped: u64,
 }
 
+/// `GET /api/episodes/{dataset}/{index}/saliency`: the AblationCAM overlays `surgmoe saliency`
+/// wrote for the episode (none: an empty list).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct EpisodeSaliency {
+    /// The checkpoint explained.
+    pub checkpoint: Option<String>,
+    pub frames: Vec<SaliencyFrameSummary>,
+}
+
+/// One overlay: `GET /api/episodes/{dataset}/{index}/saliency/{frame}` is its PNG.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct SaliencyFrameSummary {
+    /// Frame index within the episode.
+    pub frame: u64,
+    /// The dataset's phase label of the frame.
+    pub label_phase: String,
+    /// The gate's most probable phase (MoE-ACT only).
+    pub gate_phase: Option<String>,
+}
+
 /// `GET /api/episodes/{dataset}/{index}/series`: one value per frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]

@@ -316,5 +316,21 @@ pub fn review_fixtures(dir: &Path) -> anyhow::Result<(PathBuf, PathBuf)> {
         "--out",
         &p,
     ])?;
+    // Saliency overlays of two frames of episode 0 by the shipped MoE-ACT, for /review.
+    let checkpoint = repo_root()
+        .join("models/pretrained/moe-act-small")
+        .to_string_lossy()
+        .into_owned();
+    run(&[
+        "saliency",
+        "--checkpoint",
+        &checkpoint,
+        "--dataset",
+        &d,
+        "--episode",
+        "0",
+        "--frames",
+        "2,5",
+    ])?;
     Ok((dataset, models))
 }

@@ -428,6 +428,28 @@ mod live {
                     tokio::time::sleep(Duration::from_millis(100)).await;
                 }
             }
+            // The saliency overlays: the first is shown; a button moves the cursor to its frame.
+            let overlay = browser
+                .wait()
+                .at_most(UI_TIMEOUT)
+                .for_element(Locator::Css("#saliency-image"))
+                .await?;
+            let deadline = Instant::now() + UI_TIMEOUT;
+            while !overlay.attr("src").await?.unwrap_or_default().starts_with("blob:") {
+                ensure!(Instant::now() < deadline, "no saliency overlay shown");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            let buttons = browser.find_all(Locator::Css("#saliency button")).await?;
+            ensure!(buttons.len() == 2, "{} saliency buttons", buttons.len());
+            ensure!(buttons[1].text().await?.starts_with("frame 5"), "{}", buttons[1].text().await?);
+            buttons[1].click().await?;
+            while !info.text().await?.starts_with("frame 5 ") {
+                ensure!(Instant::now() < deadline, "cursor: {}", info.text().await?);
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            browser
+                .execute("document.getElementById('saliency').scrollIntoView();", vec![])
+                .await?;
             screenshots(&browser, "review").await?;
             anyhow::Ok(())
         }

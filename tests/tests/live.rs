@@ -750,6 +750,61 @@ async fn roll_outs_are_recorded_and_a_killed_server_loses_at_most_the_last_batch
         "a parquet file"
     );
 
+    // Saliency overlays of the recording, made offline, served to the review page.
+    let saliency = |path: &str| {
+        client
+            .get(server.at(path))
+            .bearer_auth(&users.viewer)
+            .send()
+    };
+    let none: Value = saliency("api/episodes/recordings/0/saliency")
+        .await?
+        .json()
+        .await?;
+    assert_eq!(none["frames"], json!([]), "{none}");
+    let output = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
+        .arg("saliency")
+        .arg("--checkpoint")
+        .arg(surgmoe_e2e::repo_root().join("models/pretrained/moe-act-small"))
+        .arg("--dataset")
+        .arg(&record)
+        .args(["--episode", "0", "--frames", "0,3"])
+        .output()?;
+    ensure!(
+        output.status.success(),
+        "saliency: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let listed: Value = saliency("api/episodes/recordings/0/saliency")
+        .await?
+        .json()
+        .await?;
+    let frames_listed: Vec<u64> = listed["frames"]
+        .as_array()
+        .map(|f| f.iter().filter_map(|f| f["frame"].as_u64()).collect())
+        .unwrap_or_default();
+    assert_eq!(frames_listed, vec![0, 3], "{listed}");
+    assert!(listed["frames"][1]["gate_phase"].is_string(), "{listed}");
+    let overlay = saliency("api/episodes/recordings/0/saliency/3").await?;
+    assert_eq!(overlay.headers()["content-type"], "image/png");
+    let overlay = image::load_from_memory(&overlay.bytes().await?)?;
+    assert!(overlay.width() > 2 * 128, "both eyes, upscaled");
+    let missing = saliency("api/episodes/recordings/0/saliency/2").await?;
+    assert_eq!(missing.status(), 404);
+    // A corrupt index is a clear server error, not a panic or an empty list.
+    let index = record.join("meta/surgmoe/saliency/episode-000000/saliency.json");
+    std::fs::write(&index, b"{not json")?;
+    let corrupt = saliency("api/episodes/recordings/0/saliency").await?;
+    assert_eq!(corrupt.status(), 500);
+    let body: Value = corrupt.json().await?;
+    assert!(
+        body["message"]
+            .as_str()
+            .is_some_and(|m| m.contains("not a saliency index")),
+        "{body}"
+    );
+    std::fs::remove_dir_all(index.parent().unwrap_or(&index))?;
+
     // A second roll-out, killed with SIGKILL mid-way after two batches were staged.
     let second = create(&server, &users.operator).await?;
     let recording = record_frames(&mut watch, &mut operator, &second.id, 75).await?;

@@ -1,6 +1,7 @@
 //! `/api/episodes`: the recorded roll-outs (`--record-dir`) and the datasets the server was
 //! given (`--dataset`), for the review page and for other tools: list, one episode's metadata,
-//! one frame as JPEG or PNG, the per-frame series as JSON, and the episode as a parquet file.
+//! one frame as JPEG or PNG, the per-frame series as JSON, the episode as a parquet file, and the
+//! saliency overlays `surgmoe saliency` wrote for it.
 //!
 //! Datasets are opened on first use and reopened when their `meta/info.json` changes (the
 //! recorder commits an episode); everything that reads files runs on the blocking pool.
@@ -17,9 +18,11 @@ use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::Deserialize;
 use surgmoe_models::dataset::{Dataset, INFO_FILE};
+use surgmoe_models::saliency::{INDEX_FILE, SaliencyIndex, default_dir as saliency_dir};
 use surgmoe_shared::message::{ErrorCode, SupervisorEventNotice};
 use surgmoe_shared::rest::{
-    ApiError, EpisodeDetail, EpisodeList, EpisodeOutcome, EpisodeSeries, EpisodeSummary,
+    ApiError, EpisodeDetail, EpisodeList, EpisodeOutcome, EpisodeSaliency, EpisodeSeries,
+    EpisodeSummary, SaliencyFrameSummary,
 };
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
@@ -34,6 +37,8 @@ pub(crate) fn router() -> OpenApiRouter<Arc<AppState>> {
         .routes(routes!(frame))
         .routes(routes!(series))
         .routes(routes!(download))
+        .routes(routes!(saliency_list))
+        .routes(routes!(saliency_image))
 }
 
 /// A dataset as opened, and the `info.json` time it was opened at.
@@ -446,6 +451,114 @@ async fn series(
         }))
     })
     .await
+}
+
+/// The episode's saliency index; `Ok(None)` when `surgmoe saliency` has not run for it.
+fn read_saliency(dir: &Path, index: usize) -> Result<Option<SaliencyIndex>, ApiFailure> {
+    let path = saliency_dir(dir, index).join(INDEX_FILE);
+    let bytes = match std::fs::read(&path) {
+        Ok(bytes) => bytes,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(internal(&format!("{}: {e}", path.display()))),
+    };
+    serde_json::from_slice(&bytes)
+        .map(Some)
+        .map_err(|e| internal(&format!("{} is not a saliency index: {e}", path.display())))
+}
+
+/// The AblationCAM overlays made for the episode (`surgmoe saliency`); an empty list when none.
+#[utoipa::path(get, path = "/episodes/{dataset}/{index}/saliency", tag = "episodes",
+    security(("bearer" = [])),
+    params(("dataset" = String, Path, description = "the dataset's name"),
+           ("index" = u64, Path, description = "the episode's index in it")),
+    responses(
+        (status = 200, description = "the overlays' frames", body = EpisodeSaliency),
+        (status = 400, description = "a malformed index", body = ApiError),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 404, description = "no such dataset or episode", body = ApiError),
+        (status = 500, description = "the saliency index cannot be read", body = ApiError),
+    ))]
+async fn saliency_list(
+    State(state): State<Arc<AppState>>,
+    _caller: Caller,
+    UrlPath((name, index)): UrlPath<(String, String)>,
+) -> Result<Json<EpisodeSaliency>, ApiFailure> {
+    let index = number(&index, "episode index")?;
+    blocking(move || {
+        let catalog = state.episodes();
+        let (_, index) = catalog.episode(&name, index)?;
+        let dir = catalog
+            .dir_of(&name)
+            .ok_or_else(|| not_found(&format!("no dataset {name:?}")))?;
+        let Some(found) = read_saliency(dir, index)? else {
+            return Ok(Json(EpisodeSaliency::default()));
+        };
+        Ok(Json(EpisodeSaliency {
+            checkpoint: Some(found.checkpoint),
+            frames: found
+                .frames
+                .into_iter()
+                .map(|f| SaliencyFrameSummary {
+                    frame: f.frame as u64,
+                    label_phase: f.label_phase,
+                    gate_phase: f.gate_phase,
+                })
+                .collect(),
+        }))
+    })
+    .await
+}
+
+/// One frame's AblationCAM overlay (both eyes side by side), PNG.
+#[utoipa::path(get, path = "/episodes/{dataset}/{index}/saliency/{frame}", tag = "episodes",
+    security(("bearer" = [])),
+    params(("dataset" = String, Path, description = "the dataset's name"),
+           ("index" = u64, Path, description = "the episode's index in it"),
+           ("frame" = u64, Path, description = "a frame listed by the saliency index")),
+    responses(
+        (status = 200, description = "the overlay", content_type = "image/png"),
+        (status = 400, description = "a malformed index or frame", body = ApiError),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 404, description = "no such dataset, episode or overlay", body = ApiError),
+        (status = 500, description = "the saliency files cannot be read", body = ApiError),
+    ))]
+async fn saliency_image(
+    State(state): State<Arc<AppState>>,
+    _caller: Caller,
+    UrlPath((name, index, frame)): UrlPath<(String, String, String)>,
+) -> Result<Response, ApiFailure> {
+    let index = number(&index, "episode index")?;
+    let frame = number(&frame, "frame index")?;
+    let bytes = blocking(move || {
+        let catalog = state.episodes();
+        let (_, index) = catalog.episode(&name, index)?;
+        let dir = catalog
+            .dir_of(&name)
+            .ok_or_else(|| not_found(&format!("no dataset {name:?}")))?;
+        let found = read_saliency(dir, index)?
+            .ok_or_else(|| not_found(&format!("episode {index} has no saliency overlays")))?;
+        let entry = found
+            .frames
+            .iter()
+            .find(|f| f.frame as u64 == frame)
+            .ok_or_else(|| {
+                not_found(&format!("episode {index} has no overlay of frame {frame}"))
+            })?;
+        // The index names a file beside it, never a path elsewhere.
+        let plain = Path::new(&entry.image)
+            .file_name()
+            .is_some_and(|n| n == entry.image.as_str());
+        if !plain || !entry.image.ends_with(".png") {
+            return Err(internal(&format!(
+                "the saliency index names {:?}, not a PNG beside it",
+                entry.image
+            )));
+        }
+        let path = saliency_dir(dir, index).join(&entry.image);
+        std::fs::read(&path).map_err(|e| internal(&format!("{}: {e}", path.display())))
+    })
+    .await?;
+    Ok(([(header::CONTENT_TYPE, "image/png")], bytes).into_response())
 }
 
 /// The episode's rows, every column, as one parquet file (the data file's schema).

@@ -1,13 +1,15 @@
 //! `surgmoe saliency`: AblationCAM overlays (`surgmoe_models::saliency`) for frames of a recorded
 //! or generated episode, one PNG per frame and an index, `saliency.json`, that `/review` reads.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context as _, bail};
-use serde::{Deserialize, Serialize};
 use surgmoe_models::checkpoint;
 use surgmoe_models::dataset::Dataset;
-use surgmoe_models::saliency::{ablation_cam, frame_tensors, stereo_overlay};
+use surgmoe_models::saliency::{
+    INDEX_FILE, SaliencyFrame, SaliencyIndex, ablation_cam, default_dir, frame_tensors,
+    stereo_overlay,
+};
 use surgmoe_shared::Phase;
 
 #[derive(Debug, clap::Args)]
@@ -32,41 +34,6 @@ pub(crate) struct SaliencyArgs {
     /// Upscaling of the overlays (the phantom's frames are 128 x 96).
     #[arg(long, default_value_t = 3)]
     pub(crate) scale: u32,
-}
-
-/// `saliency.json`: what was computed, for which frames.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct SaliencyIndex {
-    pub checkpoint: String,
-    pub episode: usize,
-    /// Feature grid (rows, columns) of the maps.
-    pub grid: (usize, usize),
-    pub frames: Vec<SaliencyFrame>,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct SaliencyFrame {
-    /// Frame index within the episode.
-    pub frame: usize,
-    /// The dataset's phase label of the frame.
-    pub label_phase: String,
-    /// The gate's most probable phase (MoE-ACT only).
-    pub gate_phase: Option<String>,
-    pub gate_probs: Option<[f32; 5]>,
-    /// Norm of the predicted chunk (the score AblationCAM explains).
-    pub score: f32,
-    /// The overlay, relative to the index.
-    pub image: String,
-    /// The maps (row-major over `grid`), both eyes.
-    pub left: Vec<f32>,
-    pub right: Vec<f32>,
-}
-
-/// The directory `surgmoe saliency` writes to by default for an episode of a dataset.
-pub fn default_dir(dataset: &Path, episode: usize) -> PathBuf {
-    dataset
-        .join("meta/surgmoe/saliency")
-        .join(format!("episode-{episode:06}"))
 }
 
 fn phase_name(id: u8) -> String {
@@ -161,7 +128,7 @@ pub(crate) fn saliency(args: &SaliencyArgs) -> anyhow::Result<()> {
             right: map.right,
         });
     }
-    let path = out.join("saliency.json");
+    let path = out.join(INDEX_FILE);
     std::fs::write(&path, serde_json::to_vec_pretty(&index)?)
         .with_context(|| format!("writing {}", path.display()))?;
     println!("wrote {}", path.display());
