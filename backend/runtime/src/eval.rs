@@ -30,9 +30,10 @@ use surgmoe_sim::truth::TruePhase;
 
 use crate::clock::Stamp;
 use crate::engine::{ServoStage, VirtualOperator};
+use crate::frame::Frame;
 use crate::phantom::{PhantomRig, frame_period};
-use crate::policy::{PolicyError, PolicySource, PolicyStage};
-use crate::rig::{Rig as _, RigError};
+use crate::policy::{PolicyError, PolicyOutput, PolicySource, PolicyStage};
+use crate::rig::{Rig as _, RigError, RigStatus};
 use crate::stats::{fisher_exact, mcnemar_exact, wilson95};
 use crate::supervisor::{Cause, Command, State, SupervisorConfig};
 
@@ -188,6 +189,18 @@ pub struct TrialRecord {
     pub last_refusal: Option<String>,
 }
 
+/// One cycle of a trial, as `surgmoe eval record` keeps it: the frame the policy saw, what it
+/// answered, the rig after the cycle, and the roll-out's state.
+#[derive(Debug)]
+pub struct TrialFrame<'a> {
+    pub frame: &'a Frame,
+    pub output: &'a PolicyOutput,
+    pub status: RigStatus,
+    pub rollout_state: RolloutState,
+    /// Supervisor events this cycle (0 or 1).
+    pub events: u32,
+}
+
 /// Everything a worker reuses between trials.
 #[derive(Debug)]
 pub struct TrialRunner {
@@ -222,6 +235,17 @@ impl TrialRunner {
         seed: u64,
         trial: usize,
     ) -> Result<TrialRecord, EvalError> {
+        self.run_observed(condition, seed, trial, &mut |_| {})
+    }
+
+    /// [`TrialRunner::run`], showing `observe` every cycle (the trial is the same either way).
+    pub fn run_observed(
+        &mut self,
+        condition: Condition,
+        seed: u64,
+        trial: usize,
+        observe: &mut dyn FnMut(&TrialFrame<'_>),
+    ) -> Result<TrialRecord, EvalError> {
         let spec = EpisodeSpec::evaluation(condition, trial, seed);
         let expert_seed = spec.seed;
         if self.source == PolicySource::Expert {
@@ -233,7 +257,7 @@ impl TrialRunner {
         let share_world = self.source == PolicySource::Expert;
         let mut rig = PhantomRig::new(spec, self.renderer.take(), share_world)
             .map_err(|source| EvalError::Rig { trial, source })?;
-        let result = self.episode(&mut rig, condition, seed, trial);
+        let result = self.episode(&mut rig, condition, seed, trial, observe);
         self.renderer = rig.into_renderer();
         result
     }
@@ -244,6 +268,7 @@ impl TrialRunner {
         condition: Condition,
         seed: u64,
         trial: usize,
+        observe: &mut dyn FnMut(&TrialFrame<'_>),
     ) -> Result<TrialRecord, EvalError> {
         let period = frame_period();
         let dt = period.as_secs_f64();
@@ -282,6 +307,13 @@ impl TrialRunner {
                 estimated += 1;
             }
             let report = servo.cycle(rig, Some(&output), Some(frame.at), now);
+            observe(&TrialFrame {
+                frame: &frame,
+                output: &output,
+                status: rig.status(),
+                rollout_state: servo.state().rollout_state(),
+                events: u32::from(report.decision.event.is_some()),
+            });
             if let Some(refusal) = &report.refused {
                 last_refusal = Some(refusal.to_string());
             } else if report

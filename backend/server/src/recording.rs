@@ -87,7 +87,8 @@ pub struct RecordedFrame {
 }
 
 impl RecordedFrame {
-    fn extras(&self) -> Vec<f32> {
+    /// The extra columns' values, in [`extra_features`]' order (non-finite values as 0).
+    pub fn extras(&self) -> Vec<f32> {
         let mut out = Vec::with_capacity(4 + MAX_CHUNK * 3 + 1 + 2 + NUM_PHASES + 2);
         out.extend(self.policy_action);
         for j in 0..MAX_CHUNK {
@@ -274,7 +275,7 @@ impl Recorder {
 }
 
 /// The motion labeller's phases for a recorded episode's states.
-fn labels(states: &[[f32; 4]]) -> Vec<u8> {
+pub fn labels(states: &[[f32; 4]]) -> Vec<u8> {
     let tips: Vec<[f64; 3]> = states
         .iter()
         .map(|s| [f64::from(s[0]), f64::from(s[1]), f64::from(s[2])])
@@ -286,7 +287,8 @@ fn labels(states: &[[f32; 4]]) -> Vec<u8> {
         .collect()
 }
 
-fn write_notes(path: &Path, notes: &EpisodeNotes) -> std::io::Result<()> {
+/// Writes an episode's notes atomically.
+pub fn write_notes(path: &Path, notes: &EpisodeNotes) -> std::io::Result<()> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir)?;
     }
@@ -402,7 +404,7 @@ fn write_loop(
 }
 
 /// The tip's displacement from `from` to `to` and the gripper state it led to.
-fn executed(from: &[f32; 4], to: &[f32; 4]) -> [f32; 4] {
+pub fn executed(from: &[f32; 4], to: &[f32; 4]) -> [f32; 4] {
     [to[0] - from[0], to[1] - from[1], to[2] - from[2], to[3]]
 }
 

@@ -177,6 +177,52 @@ fn a_checkpoints_trials_do_not_depend_on_the_thread_count() {
         "long enough to mean something: {one:?}"
     );
     assert_eq!(one, two);
+
+    // The same trial kept as a recording: every frame, the policy's outputs, the outcome.
+    let recorded = dir.path().join("recorded");
+    let record = |trials: &str| {
+        surgmoe(&[
+            "eval",
+            "record",
+            "--policy",
+            checkpoint.to_str().unwrap(),
+            "--trials",
+            trials,
+            "--out",
+            recorded.to_str().unwrap(),
+        ])
+    };
+    let text = stdout(&record("0"));
+    assert!(text.contains("episode 0: trial 0"), "{text}");
+    let dataset = surgmoe_models::dataset::Dataset::open(&recorded).unwrap();
+    assert_eq!(dataset.episodes.len(), 1);
+    let (from, to) = dataset.episodes[0];
+    assert_eq!((to - from) as u64, one[0]["frames"].as_u64().unwrap());
+    assert!(dataset.info.features.contains_key("policy.phase_probs"));
+    let notes: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(recorded.join("meta/surgmoe/episode-000000.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(
+        notes["end_reason"]
+            .as_str()
+            .unwrap()
+            .starts_with("eval trial 0 (id, seed 7)"),
+        "{notes}"
+    );
+    assert_eq!(notes["end_state"], one[0]["end_state"]);
+    // A second call appends; a bad trial list is refused and adds nothing.
+    stdout(&record("0"));
+    let output = record("0,x");
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("\"x\" is not a trial number"));
+    assert_eq!(
+        surgmoe_models::dataset::Dataset::open(&recorded)
+            .unwrap()
+            .episodes
+            .len(),
+        2
+    );
 }
 
 #[test]

@@ -1,5 +1,5 @@
-//! `surgmoe eval`, `surgmoe eval merge`, `surgmoe eval compare`: the evaluation protocol
-//! (`surgmoe_runtime::eval`) on the command line.
+//! `surgmoe eval`, `surgmoe eval merge`, `surgmoe eval compare`, `surgmoe eval record`: the
+//! evaluation protocol (`surgmoe_runtime::eval`) on the command line.
 
 use std::io::IsTerminal as _;
 use std::path::{Path, PathBuf};
@@ -59,6 +59,25 @@ pub(crate) enum EvalCommand {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Rerun chosen trials (they are deterministic) and keep them as episodes of a LeRobot
+    /// dataset in the server's recording format, for `/review` (`surgmoe serve --dataset DIR`)
+    /// and `surgmoe saliency`. Appends to an existing dataset.
+    Record {
+        /// A checkpoint directory (the expert renders no images, so it cannot be recorded).
+        #[arg(long)]
+        policy: PathBuf,
+        #[arg(long, default_value = "id")]
+        condition: String,
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        /// Trial numbers, comma-separated (e.g. failures picked from a run's trials.jsonl).
+        #[arg(long)]
+        trials: String,
+        #[arg(long, default_value = "retract")]
+        approval_phases: String,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Compare two evaluations: Fisher's exact and McNemar's paired p-values per sub-task.
     Compare {
         a: PathBuf,
@@ -73,6 +92,14 @@ pub(crate) fn eval(args: EvalArgs) -> anyhow::Result<()> {
     match args.command {
         Some(EvalCommand::Merge { dirs, out }) => merge(&dirs, &out),
         Some(EvalCommand::Compare { a, b, json }) => compare(&a, &b, json),
+        Some(EvalCommand::Record {
+            policy,
+            condition,
+            seed,
+            trials,
+            approval_phases,
+            out,
+        }) => record(&policy, &condition, seed, &trials, &approval_phases, &out),
         None => run(&args.run),
     }
 }
@@ -151,6 +178,171 @@ fn run(args: &EvalRunArgs) -> anyhow::Result<()> {
             options.jobs
         );
     }
+    Ok(())
+}
+
+fn jpeg(image: &image::RgbImage) -> anyhow::Result<Vec<u8>> {
+    let mut bytes = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 90).encode_image(image)?;
+    Ok(bytes)
+}
+
+fn record(
+    policy: &Path,
+    condition: &str,
+    seed: u64,
+    trials: &str,
+    approval_phases: &str,
+    out: &Path,
+) -> anyhow::Result<()> {
+    use surgmoe_models::dataset::{DatasetWriter, EncodedFrame, WriterOptions};
+    use surgmoe_runtime::eval::{TrialFrame, TrialRunner};
+    use surgmoe_server::recording::{
+        EpisodeNotes, RecordedFrame, TASK, executed, extra_features, labels, notes_path,
+        write_notes,
+    };
+
+    anyhow::ensure!(
+        checkpoint_exists(policy),
+        "{} is not a checkpoint directory (config.json and model.safetensors)",
+        policy.display()
+    );
+    let condition_parsed: Condition = condition.parse()?;
+    let trials: Vec<usize> = trials
+        .split(',')
+        .map(|t| {
+            t.trim()
+                .parse()
+                .with_context(|| format!("--trials: {t:?} is not a trial number"))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let supervisor = SupervisorConfig {
+        approval_phases: parse_gates(approval_phases).map_err(anyhow::Error::msg)?,
+        ..SupervisorConfig::default()
+    };
+    let source = PolicySource::Checkpoint(policy.to_owned());
+    let mut runner = TrialRunner::new(&source, supervisor)?;
+    let mut options = WriterOptions::new(30, TASK);
+    options.extras = extra_features();
+    options.image_stats_every = 10;
+    let mut relabel = |states: &[[f32; 4]]| labels(states);
+    let (mut writer, _) = DatasetWriter::open(out, options, &mut relabel)
+        .with_context(|| format!("opening the dataset {}", out.display()))?;
+    for trial in trials {
+        let index = writer.begin_episode()?;
+        let mut states: Vec<[f32; 4]> = Vec::new();
+        let mut held: Option<EncodedFrame> = None;
+        let mut failure: Option<anyhow::Error> = None;
+        let mut keep = |f: &TrialFrame<'_>| -> anyhow::Result<()> {
+            let (Some(left), Some(right)) = (&f.frame.left, &f.frame.right) else {
+                anyhow::bail!("the trial's frames have no images");
+            };
+            let output = Some(f.output).filter(|o| o.ok);
+            let recorded = RecordedFrame {
+                stereo: bytes::Bytes::new(),
+                tip_camera_m: f.status.tip_camera_m,
+                gripper_closed: f.status.gripper_closed,
+                policy_action: output.map_or([0.0; 4], |o| {
+                    let d = o.delta_camera_m.map(|v| v as f32);
+                    [d[0], d[1], d[2], f32::from(u8::from(o.close))]
+                }),
+                chunk: output.map_or_else(Vec::new, |o| o.chunk.deltas().to_vec()),
+                gripper_prob: output.map_or(0.0, |o| o.gripper_prob),
+                gripper_close: output.is_some_and(|o| o.close),
+                phase_probs: output.and_then(|o| o.phase_probs).unwrap_or_default(),
+                rollout_state: f.rollout_state as u8,
+                events: f.events,
+            };
+            let tip = f.status.tip_camera_m.map(|v| v as f32);
+            let state = [
+                tip[0],
+                tip[1],
+                tip[2],
+                f32::from(u8::from(f.status.gripper_closed)),
+            ];
+            anyhow::ensure!(
+                state.iter().all(|v| v.is_finite()),
+                "the rig reported a non-finite tip"
+            );
+            let current = EncodedFrame {
+                left: jpeg(left)?,
+                right: jpeg(right)?,
+                size: left.dimensions(),
+                action: [0.0, 0.0, 0.0, state[3]],
+                state,
+                phase: 0,
+                extras: recorded.extras(),
+            };
+            if let Some(mut previous) = held.take() {
+                previous.action = executed(&previous.state, &current.state);
+                writer.push_encoded(previous)?;
+            }
+            states.push(state);
+            held = Some(current);
+            Ok(())
+        };
+        let result = runner.run_observed(condition_parsed, seed, trial, &mut |f| {
+            if failure.is_none()
+                && let Err(e) = keep(f)
+            {
+                failure = Some(e);
+            }
+        });
+        let outcome = match (result, failure) {
+            (Ok(outcome), None) => outcome,
+            (Err(e), _) => {
+                writer.discard_episode()?;
+                return Err(e).with_context(|| format!("trial {trial}"));
+            }
+            (Ok(_), Some(e)) => {
+                writer.discard_episode()?;
+                return Err(e.context(format!("recording trial {trial}")));
+            }
+        };
+        if let Some(last) = held.take() {
+            writer.push_encoded(last)?;
+        }
+        let committed = writer.end_episode(Some(&labels(&states)))?;
+        debug_assert_eq!(committed, index);
+        let verdict = if outcome.success.end_to_end {
+            "success".to_owned()
+        } else {
+            let s = &outcome.success;
+            let failed_at = [
+                (s.reaching, "reaching"),
+                (s.grasping, "grasping"),
+                (s.retracting, "retracting"),
+                (s.maintaining, "maintaining tension"),
+            ]
+            .iter()
+            .find(|(ok, _)| !ok)
+            .map_or("end to end", |(_, name)| name);
+            format!("failed at {failed_at}")
+        };
+        let notes = EpisodeNotes {
+            episode_index: committed as u64,
+            rollout_id: Some(format!("eval:{condition}:seed{seed}:trial{trial}")),
+            policy: Some(policy.display().to_string()),
+            end_state: Some(
+                serde_json::to_value(outcome.end_state)?
+                    .as_str()
+                    .unwrap_or("completed")
+                    .to_owned(),
+            ),
+            end_reason: Some(format!(
+                "eval trial {trial} ({condition}, seed {seed}): {verdict}, {} after {:.1} s",
+                outcome.end_cause, outcome.duration_s
+            )),
+            ..EpisodeNotes::default()
+        };
+        let path = notes_path(out, committed as u64);
+        write_notes(&path, &notes).with_context(|| format!("writing {}", path.display()))?;
+        println!(
+            "episode {committed}: trial {trial}, {verdict} ({}, {} frames)",
+            outcome.end_cause, outcome.frames
+        );
+    }
+    writer.finish()?;
     Ok(())
 }
 
