@@ -62,6 +62,8 @@ pub struct ActModel {
     head: Head,
     /// (1, 2*h*w, D) image-token embeddings for both eyes (they are identical per eye, as in LeRobot).
     image_pos: Tensor,
+    /// (2, D): added to the left and the right eye's tokens (`config.eye_embedding`).
+    eye_embed: Option<Tensor>,
     /// Per-channel image statistics, the deviation with LeRobot's 1e-8 added.
     image_mean: Vec<f32>,
     image_std: Vec<f32>,
@@ -152,6 +154,11 @@ impl ActModel {
             None
         };
         let head = Head::new(b, config)?;
+        let eye_embed = if config.eye_embedding {
+            Some(b.param("model.eye_embed", &[2, d], Init::StandardNormal)?)
+        } else {
+            None
+        };
         let (h, w) = config.feature_map_size();
         let eye = position::sine_2d(h, w, d, &device)?;
         let image_pos = Tensor::cat(&[&eye, &eye], 0)?.unsqueeze(0)?;
@@ -171,6 +178,7 @@ impl ActModel {
             vae,
             head,
             image_pos,
+            eye_embed,
             image_mean,
             image_std,
         })
@@ -319,8 +327,12 @@ impl ActModel {
         let latent = self.latent_proj.forward(&z)?.unsqueeze(1)?;
         let tokens = features.reshape((2 * batch, c, h * w))?.transpose(1, 2)?;
         let tokens = self.img_proj.forward(&tokens.contiguous()?)?;
-        let left_tokens = tokens.narrow(0, 0, batch)?;
-        let right_tokens = tokens.narrow(0, batch, batch)?;
+        let mut left_tokens = tokens.narrow(0, 0, batch)?;
+        let mut right_tokens = tokens.narrow(0, batch, batch)?;
+        if let Some(eyes) = &self.eye_embed {
+            left_tokens = left_tokens.broadcast_add(&eyes.narrow(0, 0, 1)?)?;
+            right_tokens = right_tokens.broadcast_add(&eyes.narrow(0, 1, 1)?)?;
+        }
         let mut memory = Tensor::cat(&[&latent, &left_tokens, &right_tokens], 1)?;
         let memory_pos = Tensor::cat(&[&self.latent_pos.unsqueeze(0)?, &self.image_pos], 1)?;
         for layer in &self.encoder {
@@ -426,6 +438,40 @@ mod tests {
             .actions;
         let diff = crate::max_abs_diff(&a, &b);
         assert!(diff < 1e-5, "{diff}");
+    }
+
+    #[test]
+    fn the_eye_embedding_tells_the_eyes_apart() {
+        let mut config = ModelConfig::preset(Preset::Tiny, Variant::MoeAct);
+        config.eye_embedding = true;
+        let (model, store) = ActModel::init(&config, 9, &Device::Cpu).unwrap();
+        assert_eq!(
+            store.params()["model.eye_embed"].dims(),
+            &[2, config.dim_model]
+        );
+        let left = images(&config, 1, 3);
+        let right = images(&config, 1, 4);
+        let predict = |a: &Tensor, b: &Tensor| {
+            model
+                .forward(a, b, None, &mut Mode::inference())
+                .unwrap()
+                .head
+                .actions
+        };
+        let diff = crate::max_abs_diff(&predict(&left, &right), &predict(&right, &left));
+        assert!(diff > 1e-4, "swapping the eyes changed nothing: {diff}");
+        // Off, the parameter does not exist and the config keeps LeRobot's keys.
+        let plain = ModelConfig::preset(Preset::Tiny, Variant::MoeAct);
+        let (_, store) = ActModel::init(&plain, 9, &Device::Cpu).unwrap();
+        assert!(!store.params().contains_key("model.eye_embed"));
+        assert!(
+            !serde_json::to_string(&plain)
+                .unwrap()
+                .contains("eye_embedding")
+        );
+        let back: ModelConfig =
+            serde_json::from_str(&serde_json::to_string(&config).unwrap()).unwrap();
+        assert!(back.eye_embedding);
     }
 
     #[test]

@@ -131,6 +131,12 @@ pub struct ModelConfig {
     pub phase_names: Vec<String>,
     pub image_normalization: ImageNormalization,
     pub loss_weights: LossWeights,
+    /// A learned embedding per eye added to its image tokens (`model.eye_embed`, 2 x dim_model),
+    /// so the model can tell the eyes apart and use disparity. LeRobot's ACT has none (it is
+    /// invariant to swapping the cameras), nor do the shipped models; absent from their
+    /// config.json, which keeps it LeRobot's.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub eye_embedding: bool,
 }
 
 impl ModelConfig {
@@ -156,6 +162,7 @@ impl ModelConfig {
             phase_names,
             image_normalization: ImageNormalization::imagenet(),
             loss_weights: LossWeights::default(),
+            eye_embedding: false,
         };
         match preset {
             Preset::Paper => base,

@@ -705,6 +705,17 @@ pub fn train(
             &dir.join("training_state")
                 .join("optimizer_state.safetensors"),
         )?;
+        if loaded.config.eye_embedding != options.config.eye_embedding {
+            return Err(ModelError::InvalidInput(format!(
+                "the run in {} was trained {} the per-eye embedding; resume it the same way",
+                options.out.display(),
+                if loaded.config.eye_embedding {
+                    "with"
+                } else {
+                    "without"
+                }
+            )));
+        }
         if state.augment != options.augment {
             return Err(ModelError::InvalidInput(format!(
                 "the run in {} was trained with --augment {}; resume it with the same",
@@ -1127,6 +1138,23 @@ mod tests {
         resume.resume = true;
         let err = train(&resume, |_| {}, |_| {}).unwrap_err().to_string();
         assert!(err.contains("--augment photometric"), "{err}");
+    }
+
+    #[test]
+    fn a_run_with_the_eye_embedding_saves_it_and_a_resume_must_keep_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let ds = dataset(dir.path());
+        let out = dir.path().join("eyes");
+        let mut opts = options(&ds, &out, 3);
+        opts.config.eye_embedding = true;
+        let summary = train(&opts, |_| {}, |_| {}).unwrap();
+        let loaded = checkpoint::load(&summary.checkpoint, &Device::Cpu).unwrap();
+        assert!(loaded.config.eye_embedding);
+        assert!(loaded.store.params().contains_key("model.eye_embed"));
+        let mut resume = options(&ds, &out, 4);
+        resume.resume = true;
+        let err = train(&resume, |_| {}, |_| {}).unwrap_err().to_string();
+        assert!(err.contains("with the per-eye embedding"), "{err}");
     }
 
     #[test]

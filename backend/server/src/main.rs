@@ -306,6 +306,10 @@ pub(crate) struct TrainArgs {
     /// contrast, saturation, noise; both eyes alike). A resume must keep the run's.
     #[arg(long, default_value = "none")]
     pub(crate) augment: surgmoe_models::train::Augment,
+    /// Add a learned per-eye embedding to the image tokens (the model can then use disparity;
+    /// LeRobot's ACT has none). Goes into the run's config.json.
+    #[arg(long)]
+    pub(crate) eye_embedding: bool,
 }
 
 #[derive(Debug, Subcommand)]

@@ -258,6 +258,7 @@ pub fn train(args: &crate::TrainArgs) -> anyhow::Result<()> {
         &mut config.loss_weights,
         [args.alpha, args.gamma, args.delta, args.beta],
     )?;
+    config.eye_embedding = args.eye_embedding;
     let options = TrainOptions {
         config,
         dataset: args.dataset.clone(),
