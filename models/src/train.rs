@@ -31,7 +31,8 @@ use image::RgbImage;
 #[derive(Debug, Clone)]
 pub struct TrainOptions {
     pub config: ModelConfig,
-    pub dataset: PathBuf,
+    /// One dataset, or several trained on as one (same frame rate, image size and features).
+    pub datasets: Vec<PathBuf>,
     pub out: PathBuf,
     pub steps: usize,
     pub batch: usize,
@@ -180,6 +181,10 @@ struct TrainingState {
     /// Older runs have none recorded: they were trained without.
     #[serde(default)]
     augment: Augment,
+    /// The datasets trained on, in order (the episode split indexes their union). Older runs
+    /// recorded none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    datasets: Vec<String>,
 }
 
 /// AdamW with two parameter groups, its moments saved for `--resume`.
@@ -667,7 +672,18 @@ pub fn train(
     mut on_validation: impl FnMut(&ValidationReport),
 ) -> Result<TrainSummary> {
     let started = Instant::now();
-    let ds = Dataset::open(&options.dataset)?;
+    let ds = Dataset::concat(
+        options
+            .datasets
+            .iter()
+            .map(|d| Dataset::open(d))
+            .collect::<Result<Vec<_>>>()?,
+    )?;
+    let dataset_names: Vec<String> = options
+        .datasets
+        .iter()
+        .map(|d| d.display().to_string())
+        .collect();
     let mut config = options.config.clone();
     if let Some((h, w)) = ds.image_size() {
         // The model takes the dataset's resolution (LeRobot does not resize either).
@@ -716,6 +732,14 @@ pub fn train(
                 }
             )));
         }
+        if !state.datasets.is_empty() && state.datasets.len() != dataset_names.len() {
+            return Err(ModelError::InvalidInput(format!(
+                "the run in {} was trained on {} dataset(s) ({}); resume it with the same --dataset list",
+                options.out.display(),
+                state.datasets.len(),
+                state.datasets.join(", ")
+            )));
+        }
         if state.augment != options.augment {
             return Err(ModelError::InvalidInput(format!(
                 "the run in {} was trained with --augment {}; resume it with the same",
@@ -747,6 +771,11 @@ pub fn train(
             validation_episodes: val_eps,
             rng_state: 0,
             augment: options.augment,
+            datasets: if dataset_names.len() > 1 {
+                dataset_names.clone()
+            } else {
+                Vec::new()
+            },
         };
         (model, store, state, stats, optimizer)
     };
@@ -984,7 +1013,7 @@ mod tests {
     fn options(ds: &Path, out: &Path, steps: usize) -> TrainOptions {
         TrainOptions {
             config: ModelConfig::preset(Preset::Tiny, Variant::MoeAct),
-            dataset: ds.to_owned(),
+            datasets: vec![ds.to_owned()],
             out: out.to_owned(),
             steps,
             batch: 2,
@@ -1155,6 +1184,48 @@ mod tests {
         resume.resume = true;
         let err = train(&resume, |_| {}, |_| {}).unwrap_err().to_string();
         assert!(err.contains("with the per-eye embedding"), "{err}");
+    }
+
+    #[test]
+    fn several_datasets_train_as_one_and_a_resume_must_name_them_all() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = dataset(dir.path());
+        let b = dir.path().join("ds-b");
+        crate::synthetic::write_dataset(&b, 3, 11, (64, 48), |_| {}).unwrap();
+        let both =
+            Dataset::concat(vec![Dataset::open(&a).unwrap(), Dataset::open(&b).unwrap()]).unwrap();
+        let (one, other) = (Dataset::open(&a).unwrap(), Dataset::open(&b).unwrap());
+        assert_eq!(
+            both.episodes.len(),
+            one.episodes.len() + other.episodes.len()
+        );
+        assert_eq!(both.len(), one.len() + other.len());
+        // The second dataset's first frame, read through the union.
+        let first_of_b = one.len();
+        assert_eq!(both.images(first_of_b).unwrap(), other.images(0).unwrap());
+        assert_eq!(both.episode_of[first_of_b], one.episodes.len());
+        assert_eq!(both.phases[first_of_b..], other.phases[..]);
+        // Different image sizes cannot be combined.
+        let small = dir.path().join("ds-small");
+        crate::synthetic::write_dataset(&small, 2, 3, (32, 24), |_| {}).unwrap();
+        let err = Dataset::concat(vec![
+            Dataset::open(&a).unwrap(),
+            Dataset::open(&small).unwrap(),
+        ])
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("differ in image size"), "{err}");
+
+        let out = dir.path().join("run");
+        let mut opts = options(&a, &out, 3);
+        opts.datasets.push(b.clone());
+        train(&opts, |_| {}, |_| {}).unwrap();
+        let mut resume = options(&a, &out, 4);
+        resume.resume = true;
+        let err = train(&resume, |_| {}, |_| {}).unwrap_err().to_string();
+        assert!(err.contains("trained on 2 dataset(s)"), "{err}");
+        resume.datasets.push(b);
+        train(&resume, |_| {}, |_| {}).unwrap();
     }
 
     #[test]

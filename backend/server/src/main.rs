@@ -264,8 +264,10 @@ pub(crate) struct TrainArgs {
     pub(crate) preset: String,
     #[arg(long)]
     pub(crate) act: bool,
-    #[arg(long)]
-    pub(crate) dataset: PathBuf,
+    /// A LeRobot dataset; repeat to train on several as one (e.g. the fixed- and the
+    /// random-viewpoint sets).
+    #[arg(long, required = true)]
+    pub(crate) dataset: Vec<PathBuf>,
     #[arg(long)]
     pub(crate) out: PathBuf,
     #[arg(long, default_value_t = 2000)]

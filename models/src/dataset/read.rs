@@ -433,6 +433,82 @@ impl Dataset {
         self.phases.is_empty()
     }
 
+    /// Several datasets as one, for training on their union (the paper's random-viewpoint model
+    /// on the 120 fixed + 50 random-viewpoint sets): episodes, frames and files follow each other
+    /// in the order given. They must share the frame rate, the image size and the features.
+    /// `root` and `meta` paths stay the first dataset's and its statistics are pooled; reading
+    /// frames, images and extras works across all of them.
+    pub fn concat(parts: Vec<Dataset>) -> Result<Dataset> {
+        let mut parts = parts.into_iter();
+        let Some(mut all) = parts.next() else {
+            return Err(ModelError::InvalidInput("no dataset to combine".into()));
+        };
+        for part in parts {
+            let differs = |what: &str, a: String, b: String| {
+                ModelError::InvalidInput(format!(
+                    "{} and {} differ in {what} ({a} vs {b}); they cannot be trained on together",
+                    all.root.display(),
+                    part.root.display()
+                ))
+            };
+            if part.info.fps != all.info.fps {
+                return Err(differs(
+                    "frame rate",
+                    all.info.fps.to_string(),
+                    part.info.fps.to_string(),
+                ));
+            }
+            if part.image_size() != all.image_size() {
+                return Err(differs(
+                    "image size",
+                    format!("{:?}", all.image_size()),
+                    format!("{:?}", part.image_size()),
+                ));
+            }
+            let keys = |d: &Dataset| {
+                d.info
+                    .features
+                    .keys()
+                    .cloned()
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            if part.info.features.keys().ne(all.info.features.keys()) {
+                return Err(differs("features", keys(&all), keys(&part)));
+            }
+            let frames = all.phases.len();
+            let episodes = all.episodes.len();
+            let files = u32::try_from(all.files.len())
+                .map_err(|_| ModelError::InvalidInput("too many data files".into()))?;
+            all.episodes
+                .extend(part.episodes.iter().map(|(a, b)| (a + frames, b + frames)));
+            all.meta.extend(part.meta.iter().map(|m| EpisodeMeta {
+                index: m.index + episodes,
+                from: m.from + frames,
+                to: m.to + frames,
+                ..*m
+            }));
+            all.actions.extend(&part.actions);
+            all.states.extend(&part.states);
+            all.phases.extend(&part.phases);
+            all.episode_of
+                .extend(part.episode_of.iter().map(|e| e + episodes));
+            all.location
+                .extend(part.location.iter().map(|(f, row)| (f + files, *row)));
+            for (name, stats) in &part.stats {
+                let pooled = match all.stats.get(name) {
+                    Some(mine) => pool_stats(mine, stats),
+                    None => stats.clone(),
+                };
+                all.stats.insert(name.clone(), pooled);
+            }
+            all.files.extend(part.files);
+            all.info.total_episodes += part.info.total_episodes;
+            all.info.total_frames += part.info.total_frames;
+        }
+        Ok(all)
+    }
+
     /// Frame `i`'s two images as stored (PNG or JPEG bytes).
     pub fn image_bytes(&self, i: usize) -> Result<(Vec<u8>, Vec<u8>)> {
         let &(f, row) = self.location.get(i).ok_or_else(|| {
@@ -611,6 +687,40 @@ impl Dataset {
     }
 }
 
+/// The statistics of two sets of samples together (count-weighted mean, pooled variance).
+fn pool_stats(a: &FeatureStats, b: &FeatureStats) -> FeatureStats {
+    let (na, nb) = (a.count as f64, b.count as f64);
+    let n = (na + nb).max(1.0);
+    let mut out = FeatureStats {
+        count: a.count + b.count,
+        ..FeatureStats::default()
+    };
+    for i in 0..a.mean.len().min(b.mean.len()) {
+        let mean = (a.mean[i] * na + b.mean[i] * nb) / n;
+        let second = |s: &FeatureStats, j: usize| {
+            s.std.get(j).map_or(0.0, |d| d * d) + s.mean[j] * s.mean[j]
+        };
+        let var = ((second(a, i) * na + second(b, i) * nb) / n - mean * mean).max(0.0);
+        out.mean.push(mean);
+        out.std.push(var.sqrt());
+        out.min.push(
+            a.min
+                .get(i)
+                .copied()
+                .unwrap_or(f64::INFINITY)
+                .min(b.min.get(i).copied().unwrap_or(f64::INFINITY)),
+        );
+        out.max.push(
+            a.max
+                .get(i)
+                .copied()
+                .unwrap_or(f64::NEG_INFINITY)
+                .max(b.max.get(i).copied().unwrap_or(f64::NEG_INFINITY)),
+        );
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::super::tests::frames;
@@ -678,5 +788,29 @@ mod tests {
         let ds = Dataset::open(&root).unwrap();
         assert!(ds.images(4).is_err());
         assert!(ds.extra(1, "phase").is_err());
+    }
+
+    #[test]
+    fn pooled_statistics_are_those_of_all_the_samples() {
+        // {1, 3} and {5}: mean 3, variance (4 + 0 + 4) / 3.
+        let a = FeatureStats {
+            mean: vec![2.0],
+            std: vec![1.0],
+            min: vec![1.0],
+            max: vec![3.0],
+            count: 2,
+        };
+        let b = FeatureStats {
+            mean: vec![5.0],
+            std: vec![0.0],
+            min: vec![5.0],
+            max: vec![5.0],
+            count: 1,
+        };
+        let p = pool_stats(&a, &b);
+        assert_eq!(p.count, 3);
+        assert!((p.mean[0] - 3.0).abs() < 1e-12);
+        assert!((p.std[0] - (8.0f64 / 3.0).sqrt()).abs() < 1e-12);
+        assert_eq!((p.min[0], p.max[0]), (1.0, 5.0));
     }
 }

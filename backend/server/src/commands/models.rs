@@ -261,7 +261,7 @@ pub fn train(args: &crate::TrainArgs) -> anyhow::Result<()> {
     config.eye_embedding = args.eye_embedding;
     let options = TrainOptions {
         config,
-        dataset: args.dataset.clone(),
+        datasets: args.dataset.clone(),
         out: args.out.clone(),
         steps: args.steps,
         batch: args.batch,
