@@ -76,7 +76,12 @@ impl ActModel {
         let d = config.dim_model;
         let k = config.chunk_size;
         let device = b.device().clone();
-        let backbone = Backbone::new(b, "model.backbone", config.backbone_widths)?;
+        let backbone = Backbone::new(
+            b,
+            "model.backbone",
+            config.backbone_widths,
+            config.train_batch_norm,
+        )?;
         let c4 = backbone.out_channels();
         // A 1x1 conv is a linear map over channels; stored with torch's conv shape.
         let proj_w = b.param(

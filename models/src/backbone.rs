@@ -1,10 +1,16 @@
-//! ResNet-18 with frozen batch norm, returning the layer4 feature map (LeRobot's
+//! ResNet-18 with batch norm, returning the layer4 feature map (LeRobot's
 //! `IntermediateLayerGetter(return_layers={"layer4": ...})`; no avgpool, no fc).
 //!
-//! Frozen BN is `y = x * s + (b - mean * s)` with `s = w / sqrt(var + eps)`; it is folded into the
-//! convolution before it (weights scaled per output channel, BN shift as the conv bias). In training
-//! the fold is recomputed every forward pass so gradients reach the conv weights; a model built for
-//! inference caches the folded weights and runs the im2col convolution of `fastconv`.
+//! Frozen BN (LeRobot's default, meant for pretrained statistics) is `y = x * s + (b - mean * s)`
+//! with `s = w / sqrt(var + eps)`; it is folded into the convolution before it (weights scaled per
+//! output channel, BN shift as the conv bias). In training the fold is recomputed every forward
+//! pass so gradients reach the conv weights; a model built for inference caches the folded weights
+//! and runs the im2col convolution of `fastconv`.
+//!
+//! Trained BN (`ModelConfig::train_batch_norm`, for a backbone trained from scratch): in training
+//! each layer normalises with its batch's statistics (over batch and space, both eyes together),
+//! learns `weight` and `bias`, and keeps running statistics (momentum 0.1, unbiased variance, as
+//! torch); for inference the running statistics are folded into the convolutions as above.
 
 use crate::fastconv::Epilogue;
 use candle_core::Tensor;
@@ -54,9 +60,59 @@ enum FoldedWeight {
     Winograd(Tensor),
 }
 
+/// Batch norm trained with batch statistics (training builders only).
+#[derive(Debug, Clone)]
+struct TrainedNorm {
+    gamma: Tensor,
+    beta: Tensor,
+    running_mean: candle_core::Var,
+    running_var: candle_core::Var,
+}
+
+/// torch's default BN momentum.
+const BATCH_NORM_MOMENTUM: f64 = 0.1;
+
+impl TrainedNorm {
+    /// Normalises `y` (N, C, H, W) with its own per-channel statistics and updates the running
+    /// ones.
+    fn forward_batch(&self, y: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = y.dims4()?;
+        let mean_of = |t: &Tensor| -> Result<Tensor> {
+            Ok(t.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?)
+        };
+        let mean = mean_of(y)?;
+        let centred = y.broadcast_sub(&mean)?;
+        let var = mean_of(&centred.sqr()?)?;
+        let normalised = centred.broadcast_div(&(&var + BATCH_NORM_EPS)?.sqrt()?)?;
+        let out = normalised
+            .broadcast_mul(&self.gamma.reshape((1, c, 1, 1))?)?
+            .broadcast_add(&self.beta.reshape((1, c, 1, 1))?)?;
+        let count = (n * h * w) as f64;
+        let unbiased = (var.detach().flatten_all()? * (count / (count - 1.0).max(1.0)))?;
+        let m = BATCH_NORM_MOMENTUM;
+        let new_mean =
+            ((self.running_mean.as_tensor() * (1.0 - m))? + (mean.detach().flatten_all()? * m)?)?;
+        let new_var = ((self.running_var.as_tensor() * (1.0 - m))? + (unbiased * m)?)?;
+        self.running_mean.set(&new_mean)?;
+        self.running_var.set(&new_var)?;
+        Ok(out)
+    }
+
+    /// The fold of the current weights and running statistics: (scale, shift) per channel.
+    fn fold(&self) -> Result<(Tensor, Tensor)> {
+        let scale = self
+            .gamma
+            .broadcast_div(&(self.running_var.as_tensor() + BATCH_NORM_EPS)?.sqrt()?)?;
+        let shift = (&self.beta - self.running_mean.as_tensor().mul(&scale)?)?;
+        Ok((scale, shift))
+    }
+}
+
 #[derive(Debug, Clone)]
 struct ConvBn {
     weight: Tensor,
+    /// Trained batch norm in a training builder; `None`: the norm is the fixed fold below.
+    trained: Option<TrainedNorm>,
     /// Per-output-channel BN scale, shaped (C, 1, 1, 1) for the weight fold.
     scale: Tensor,
     /// Per-output-channel BN shift, shaped (1, C, 1, 1).
@@ -78,6 +134,7 @@ impl ConvBn {
         (in_c, out_c, kernel): (usize, usize, usize),
         stride: usize,
         padding: usize,
+        train_norm: bool,
     ) -> Result<Self> {
         let weight = b.param(
             &format!("{conv}.weight"),
@@ -86,10 +143,34 @@ impl ConvBn {
                 fan_out: out_c * kernel * kernel,
             },
         )?;
-        let gamma = b.frozen(&format!("{bn}.weight"), &[out_c], Init::Constant(1.0))?;
-        let beta = b.frozen(&format!("{bn}.bias"), &[out_c], Init::Constant(0.0))?;
-        let mean = b.frozen(&format!("{bn}.running_mean"), &[out_c], Init::Constant(0.0))?;
-        let var = b.frozen(&format!("{bn}.running_var"), &[out_c], Init::Constant(1.0))?;
+        // Inference builders only read the four tensors, whichever way they were trained.
+        let (gamma, beta, mean, var, trained) = if train_norm && !b.is_inference() {
+            let gamma = b.param(&format!("{bn}.weight"), &[out_c], Init::Constant(1.0))?;
+            let beta = b.param(&format!("{bn}.bias"), &[out_c], Init::Constant(0.0))?;
+            let running_mean =
+                b.running(&format!("{bn}.running_mean"), &[out_c], Init::Constant(0.0))?;
+            let running_var =
+                b.running(&format!("{bn}.running_var"), &[out_c], Init::Constant(1.0))?;
+            let (mean, var) = (
+                running_mean.as_tensor().clone(),
+                running_var.as_tensor().clone(),
+            );
+            let norm = TrainedNorm {
+                gamma: gamma.clone(),
+                beta: beta.clone(),
+                running_mean,
+                running_var,
+            };
+            (gamma, beta, mean, var, Some(norm))
+        } else {
+            (
+                b.frozen(&format!("{bn}.weight"), &[out_c], Init::Constant(1.0))?,
+                b.frozen(&format!("{bn}.bias"), &[out_c], Init::Constant(0.0))?,
+                b.frozen(&format!("{bn}.running_mean"), &[out_c], Init::Constant(0.0))?,
+                b.frozen(&format!("{bn}.running_var"), &[out_c], Init::Constant(1.0))?,
+                None,
+            )
+        };
         let scale = gamma.broadcast_div(&(var + BATCH_NORM_EPS)?.sqrt()?)?;
         let shift = (beta - mean.mul(&scale)?)?;
         let scale = scale.reshape((out_c, 1, 1, 1))?;
@@ -107,6 +188,7 @@ impl ConvBn {
         };
         Ok(Self {
             weight,
+            trained,
             scale,
             shift,
             stride,
@@ -144,11 +226,27 @@ impl ConvBn {
         }
     }
 
-    /// The differentiable path (training, and models not built for inference).
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let weight = self.weight.broadcast_mul(&self.scale)?;
-        let y = crate::layers::conv2d_train(x, &weight, self.stride, self.padding)?;
-        Ok(y.broadcast_add(&self.shift)?)
+    /// The differentiable path (training, and models not built for inference). A trained norm
+    /// uses the batch's statistics in training and the running ones otherwise.
+    fn forward(&self, x: &Tensor, training: bool) -> Result<Tensor> {
+        match &self.trained {
+            Some(norm) if training => {
+                let y = crate::layers::conv2d_train(x, &self.weight, self.stride, self.padding)?;
+                norm.forward_batch(&y)
+            }
+            Some(norm) => {
+                let (scale, shift) = norm.fold()?;
+                let c = scale.dims1()?;
+                let weight = self.weight.broadcast_mul(&scale.reshape((c, 1, 1, 1))?)?;
+                let y = crate::layers::conv2d_train(x, &weight, self.stride, self.padding)?;
+                Ok(y.broadcast_add(&shift.reshape((1, c, 1, 1))?)?)
+            }
+            None => {
+                let weight = self.weight.broadcast_mul(&self.scale)?;
+                let y = crate::layers::conv2d_train(x, &weight, self.stride, self.padding)?;
+                Ok(y.broadcast_add(&self.shift)?)
+            }
+        }
     }
 }
 
@@ -160,7 +258,13 @@ struct BasicBlock {
 }
 
 impl BasicBlock {
-    fn new(b: &mut Builder, name: &str, in_c: usize, out_c: usize, stride: usize) -> Result<Self> {
+    fn new(
+        b: &mut Builder,
+        name: &str,
+        (in_c, out_c): (usize, usize),
+        stride: usize,
+        train_norm: bool,
+    ) -> Result<Self> {
         let conv1 = ConvBn::new(
             b,
             &format!("{name}.conv1"),
@@ -168,6 +272,7 @@ impl BasicBlock {
             (in_c, out_c, 3),
             stride,
             1,
+            train_norm,
         )?;
         let conv2 = ConvBn::new(
             b,
@@ -176,6 +281,7 @@ impl BasicBlock {
             (out_c, out_c, 3),
             1,
             1,
+            train_norm,
         )?;
         let downsample = if stride != 1 || in_c != out_c {
             Some(ConvBn::new(
@@ -185,6 +291,7 @@ impl BasicBlock {
                 (in_c, out_c, 1),
                 stride,
                 0,
+                train_norm,
             )?)
         } else {
             None
@@ -196,11 +303,11 @@ impl BasicBlock {
         })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.conv1.forward(x)?.relu()?;
-        let y = self.conv2.forward(&y)?;
+    fn forward(&self, x: &Tensor, training: bool) -> Result<Tensor> {
+        let y = self.conv1.forward(x, training)?.relu()?;
+        let y = self.conv2.forward(&y, training)?;
         let shortcut = match &self.downsample {
-            Some(down) => down.forward(x)?,
+            Some(down) => down.forward(x, training)?,
             None => x.clone(),
         };
         Ok((y + shortcut)?.relu()?)
@@ -240,8 +347,9 @@ pub struct Backbone {
 }
 
 impl Backbone {
-    /// `name` is the prefix, e.g. `model.backbone`.
-    pub fn new(b: &mut Builder, name: &str, widths: [usize; 4]) -> Result<Self> {
+    /// `name` is the prefix, e.g. `model.backbone`; `train_norm` trains the batch norm (see the
+    /// module's notes) instead of keeping it frozen.
+    pub fn new(b: &mut Builder, name: &str, widths: [usize; 4], train_norm: bool) -> Result<Self> {
         let stem = ConvBn::new(
             b,
             &format!("{name}.conv1"),
@@ -249,6 +357,7 @@ impl Backbone {
             (3, widths[0], 7),
             2,
             3,
+            train_norm,
         )?;
         let mut blocks = Vec::with_capacity(8);
         let mut in_c = widths[0];
@@ -257,16 +366,16 @@ impl Backbone {
             blocks.push(BasicBlock::new(
                 b,
                 &format!("{name}.layer{}.0", stage + 1),
-                in_c,
-                out_c,
+                (in_c, out_c),
                 stride,
+                train_norm,
             )?);
             blocks.push(BasicBlock::new(
                 b,
                 &format!("{name}.layer{}.1", stage + 1),
-                out_c,
-                out_c,
+                (out_c, out_c),
                 1,
+                train_norm,
             )?);
             in_c = out_c;
         }
@@ -286,7 +395,7 @@ impl Backbone {
         if !training && let Some(features) = self.forward_nhwc(images)? {
             return Ok(features);
         }
-        let x = self.stem.forward(images)?.relu()?;
+        let x = self.stem.forward(images, training)?.relu()?;
         // 3x3/2 max pool with padding 1: zero padding equals torch's -inf padding after a ReLU.
         let mut x = if training {
             max_pool_3x3_s2_differentiable(&x)?
@@ -296,7 +405,7 @@ impl Backbone {
                 .max_pool2d_with_stride(3, 2)?
         };
         for block in &self.blocks {
-            x = block.forward(&x)?;
+            x = block.forward(&x, training)?;
         }
         Ok(x)
     }
@@ -364,10 +473,10 @@ mod tests {
     fn feature_map_shape_and_fold_equals_unfolded() {
         let dev = Device::Cpu;
         let mut b = Builder::init(1, &dev);
-        let trainable = Backbone::new(&mut b, "model.backbone", [4, 8, 8, 16]).unwrap();
+        let trainable = Backbone::new(&mut b, "model.backbone", [4, 8, 8, 16], false).unwrap();
         let store = b.finish().unwrap();
         let mut b = Builder::load(store.tensors(), &dev).for_inference();
-        let net = Backbone::new(&mut b, "model.backbone", [4, 8, 8, 16]).unwrap();
+        let net = Backbone::new(&mut b, "model.backbone", [4, 8, 8, 16], false).unwrap();
         // 4 stages x 2 blocks x 2 convs + stem + 3 downsamples = 20 convs, each with 4 BN tensors.
         assert_eq!(store.buffers().len(), 20 * 4);
         assert!(
@@ -388,5 +497,65 @@ mod tests {
         let scale = crate::max_abs(&y_train);
         assert!(diff <= 1e-5 * scale.max(1.0), "{diff} of {scale}");
         assert_eq!(y_train.dtype(), DType::F32);
+    }
+
+    #[test]
+    fn a_trained_norm_uses_batch_statistics_keeps_running_ones_and_folds_them_for_inference() {
+        let dev = Device::Cpu;
+        let mut b = Builder::init(1, &dev);
+        let net = Backbone::new(&mut b, "model.backbone", [4, 8, 8, 16], true).unwrap();
+        let store = b.finish().unwrap();
+        // The norm's weight and bias are trained; its statistics are buffers.
+        assert!(store.params().contains_key("model.backbone.bn1.weight"));
+        assert!(
+            store
+                .params()
+                .contains_key("model.backbone.layer3.1.bn2.bias")
+        );
+        assert_eq!(store.buffers().len(), 20 * 2);
+        // The stem's normalised output has zero mean and unit variance per channel in training.
+        let x = Tensor::randn(0f32, 1.0, (4, 3, 64, 48), &dev)
+            .unwrap()
+            .affine(3.0, 2.0)
+            .unwrap();
+        let y = net.stem.forward(&x, true).unwrap();
+        let mean = y
+            .mean_keepdim(0)
+            .unwrap()
+            .mean_keepdim(2)
+            .unwrap()
+            .mean_keepdim(3)
+            .unwrap();
+        assert!(crate::max_abs(&mean) < 1e-4, "{mean}");
+        let var = y
+            .sqr()
+            .unwrap()
+            .mean_keepdim(0)
+            .unwrap()
+            .mean_keepdim(2)
+            .unwrap()
+            .mean_keepdim(3)
+            .unwrap();
+        assert!((crate::max_abs(&(var - 1.0).unwrap())) < 1e-3);
+        // The running statistics moved a tenth of the way to the batch's, in the stored buffer.
+        let running: Vec<f32> = store.buffers()["model.backbone.bn1.running_mean"]
+            .to_vec1()
+            .unwrap();
+        assert!(running.iter().any(|m| m.abs() > 1e-3), "{running:?}");
+        // Gradients reach the norm's weight.
+        let var_gamma = &store.params()["model.backbone.bn1.weight"];
+        let out = net.forward(&x, true).unwrap();
+        let grads = out.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(grads.get(var_gamma.as_tensor()).is_some());
+        // An inference build of the stored tensors (the fold of the running statistics) equals
+        // the training build's non-training path.
+        let mut b = Builder::load(store.tensors(), &dev).for_inference();
+        let inference = Backbone::new(&mut b, "model.backbone", [4, 8, 8, 16], true).unwrap();
+        let (a, c) = (
+            inference.forward(&x, false).unwrap(),
+            net.forward(&x, false).unwrap(),
+        );
+        let diff = crate::max_abs_diff(&a, &c);
+        assert!(diff <= 1e-4 * crate::max_abs(&c).max(1.0), "{diff}");
     }
 }

@@ -137,6 +137,11 @@ pub struct ModelConfig {
     /// config.json, which keeps it LeRobot's.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub eye_embedding: bool,
+    /// Train the backbone's batch norm (batch statistics in training, running statistics folded
+    /// for inference) instead of keeping it frozen at its initial values. Frozen is LeRobot's
+    /// choice for a pretrained backbone; ours is trained from scratch. Absent when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub train_batch_norm: bool,
 }
 
 impl ModelConfig {
@@ -163,6 +168,7 @@ impl ModelConfig {
             image_normalization: ImageNormalization::imagenet(),
             loss_weights: LossWeights::default(),
             eye_embedding: false,
+            train_batch_norm: false,
         };
         match preset {
             Preset::Paper => base,

@@ -229,6 +229,18 @@ impl Builder {
         Ok(tensor)
     }
 
+    /// A stored statistic that training updates itself, not the optimiser (batch norm's running
+    /// mean and variance when the norm is trained): a buffer sharing its storage with the
+    /// returned `Var`, so `Var::set` changes what the checkpoint saves.
+    pub fn running(&mut self, name: &str, shape: &[usize], init: Init) -> Result<Var> {
+        let tensor = self.create(name, shape, init)?;
+        let var = Var::from_tensor(&tensor)?;
+        self.store
+            .buffers
+            .insert(name.to_owned(), var.as_tensor().clone());
+        Ok(var)
+    }
+
     /// A buffer whose value is computed, stored in the checkpoint, and checked on load.
     pub fn computed_buffer(&mut self, name: &str, value: Tensor) -> Result<Tensor> {
         if let Source::Load {

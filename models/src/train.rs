@@ -721,16 +721,25 @@ pub fn train(
             &dir.join("training_state")
                 .join("optimizer_state.safetensors"),
         )?;
-        if loaded.config.eye_embedding != options.config.eye_embedding {
-            return Err(ModelError::InvalidInput(format!(
-                "the run in {} was trained {} the per-eye embedding; resume it the same way",
-                options.out.display(),
-                if loaded.config.eye_embedding {
-                    "with"
-                } else {
-                    "without"
-                }
-            )));
+        for (name, theirs, ours) in [
+            (
+                "the per-eye embedding",
+                loaded.config.eye_embedding,
+                options.config.eye_embedding,
+            ),
+            (
+                "trained batch norm",
+                loaded.config.train_batch_norm,
+                options.config.train_batch_norm,
+            ),
+        ] {
+            if theirs != ours {
+                return Err(ModelError::InvalidInput(format!(
+                    "the run in {} was trained {} {name}; resume it the same way",
+                    options.out.display(),
+                    if theirs { "with" } else { "without" }
+                )));
+            }
         }
         if !state.datasets.is_empty() && state.datasets.len() != dataset_names.len() {
             return Err(ModelError::InvalidInput(format!(
@@ -1184,6 +1193,44 @@ mod tests {
         resume.resume = true;
         let err = train(&resume, |_| {}, |_| {}).unwrap_err().to_string();
         assert!(err.contains("with the per-eye embedding"), "{err}");
+    }
+
+    #[test]
+    fn trained_batch_norm_keeps_its_statistics_in_the_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let ds = dataset(dir.path());
+        let out = dir.path().join("bn");
+        let mut opts = options(&ds, &out, 3);
+        opts.config.train_batch_norm = true;
+        let summary = train(&opts, |_| {}, |_| {}).unwrap();
+        let weights = final_weights(&out, 3);
+        let mean = &weights["model.backbone.bn1.running_mean"];
+        assert!(
+            mean.iter().any(|m| m.abs() > 1e-4),
+            "running mean unchanged: {mean:?}"
+        );
+        let gamma = &weights["model.backbone.layer1.0.bn1.weight"];
+        assert!(
+            gamma.iter().any(|g| (g - 1.0).abs() > 1e-6),
+            "the norm's weight was not trained"
+        );
+        // The checkpoint loads for inference and predicts finite actions.
+        let loaded = checkpoint::load(&summary.checkpoint, &Device::Cpu).unwrap();
+        assert!(loaded.config.train_batch_norm);
+        assert!(summary.validation.unwrap().action_l1.is_finite());
+        let mut resume = options(&ds, &out, 4);
+        resume.resume = true;
+        let err = train(&resume, |_| {}, |_| {}).unwrap_err().to_string();
+        assert!(err.contains("with trained batch norm"), "{err}");
+        // Frozen (the default) leaves the norm at its initial values.
+        let frozen = dir.path().join("frozen");
+        train(&options(&ds, &frozen, 3), |_| {}, |_| {}).unwrap();
+        let weights = final_weights(&frozen, 3);
+        assert!(
+            weights["model.backbone.bn1.running_mean"]
+                .iter()
+                .all(|m| *m == 0.0)
+        );
     }
 
     #[test]

@@ -312,6 +312,10 @@ pub(crate) struct TrainArgs {
     /// LeRobot's ACT has none). Goes into the run's config.json.
     #[arg(long)]
     pub(crate) eye_embedding: bool,
+    /// Train the backbone's batch norm (batch statistics, running statistics for inference)
+    /// instead of keeping it frozen. Goes into the run's config.json.
+    #[arg(long)]
+    pub(crate) train_batch_norm: bool,
 }
 
 #[derive(Debug, Subcommand)]

@@ -259,6 +259,7 @@ pub fn train(args: &crate::TrainArgs) -> anyhow::Result<()> {
         [args.alpha, args.gamma, args.delta, args.beta],
     )?;
     config.eye_embedding = args.eye_embedding;
+    config.train_batch_norm = args.train_batch_norm;
     let options = TrainOptions {
         config,
         datasets: args.dataset.clone(),
