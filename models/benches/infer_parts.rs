@@ -39,10 +39,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (h, w) = (config.image_height, config.image_width);
     let eyes = Tensor::randn(0f32, 1.0, (2, 3, h, w), &dev)?;
     let mut b = Builder::init(0, &dev);
-    let _ = Backbone::new(&mut b, "model.backbone", config.backbone_widths)?;
+    let _ = Backbone::new(
+        &mut b,
+        "model.backbone",
+        config.backbone_widths,
+        config.train_batch_norm,
+    )?;
     let store = b.finish().map_err(|p| format!("{p:?}"))?;
     let mut b = Builder::load(store.tensors(), &dev).for_inference();
-    let backbone = Backbone::new(&mut b, "model.backbone", config.backbone_widths)?;
+    let backbone = Backbone::new(
+        &mut b,
+        "model.backbone",
+        config.backbone_widths,
+        config.train_batch_norm,
+    )?;
     let (p50, p99) = time_ms(iterations, || {
         backbone
             .forward(&eyes, false)
