@@ -165,6 +165,116 @@ pub fn write_half(src: &Path, dst: &Path) -> Result<()> {
     write_processor_files(dst, &read_config(src)?)
 }
 
+/// LeRobot's ACT builds torchvision's ResNet-18, so only these backbone widths export.
+const RESNET18_WIDTHS: [usize; 4] = [64, 128, 256, 512];
+
+/// LeRobot 0.4.4's `ACTConfig` for an ACT checkpoint of ours, as `save_pretrained` writes it.
+fn lerobot_act_config(config: &ModelConfig) -> serde_json::Value {
+    let image = serde_json::json!({
+        "type": "VISUAL",
+        "shape": [3, config.image_height, config.image_width]
+    });
+    serde_json::json!({
+        "type": "act",
+        "n_obs_steps": 1,
+        "input_features": {
+            "observation.images.left": image,
+            "observation.images.right": image
+        },
+        "output_features": {
+            "action": { "type": "ACTION", "shape": [config.action_dim + 1] }
+        },
+        "device": "cpu",
+        "use_amp": false,
+        "use_peft": false,
+        "push_to_hub": false,
+        "repo_id": null,
+        "private": null,
+        "tags": null,
+        "license": null,
+        "pretrained_path": null,
+        "chunk_size": config.chunk_size,
+        "n_action_steps": config.chunk_size,
+        "normalization_mapping": { "VISUAL": "MEAN_STD", "STATE": "MEAN_STD", "ACTION": "MEAN_STD" },
+        "vision_backbone": "resnet18",
+        "pretrained_backbone_weights": null,
+        "replace_final_stride_with_dilation": false,
+        "pre_norm": false,
+        "dim_model": config.dim_model,
+        "n_heads": config.n_heads,
+        "dim_feedforward": config.dim_feedforward,
+        "feedforward_activation": "relu",
+        "n_encoder_layers": config.n_encoder_layers,
+        "n_decoder_layers": config.n_decoder_layers,
+        "use_vae": config.use_vae,
+        "latent_dim": config.latent_dim,
+        "n_vae_encoder_layers": config.n_vae_encoder_layers,
+        "temporal_ensemble_coeff": null,
+        "dropout": config.dropout,
+        "kl_weight": config.loss_weights.kl,
+        "optimizer_lr": 1e-5,
+        "optimizer_weight_decay": 1e-4,
+        "optimizer_lr_backbone": 1e-5
+    })
+}
+
+/// Writes the ACT checkpoint `src` as a LeRobot ACT checkpoint in `dst`, for
+/// `ACTPolicy.from_pretrained`: LeRobot's `config.json`, the weights with our split head joined
+/// into its one `action_head` (D -> 4: dx, dy, dz and the gripper logit, which LeRobot's
+/// postprocessor passes through unchanged: mean 0, std 1), and our processor files (already
+/// LeRobot's). Refused for what LeRobot cannot build: a MoE-ACT, a backbone other than
+/// ResNet-18's widths (only the `paper` preset's), a per-eye embedding.
+pub fn export_lerobot_act(src: &Path, dst: &Path) -> Result<()> {
+    let config = read_config(src)?;
+    if config.variant != Variant::Act {
+        return Err(ModelError::InvalidInput(
+            "LeRobot has no mixture-of-experts policy: only an ACT checkpoint (surgmoe train --act) exports".into(),
+        ));
+    }
+    if config.backbone_widths != RESNET18_WIDTHS {
+        return Err(ModelError::InvalidInput(format!(
+            "LeRobot's ACT builds torchvision's ResNet-18 ({RESNET18_WIDTHS:?} channels); this checkpoint's backbone has {:?} (the paper preset's widths export, the small and tiny presets' do not)",
+            config.backbone_widths
+        )));
+    }
+    if config.eye_embedding {
+        return Err(ModelError::InvalidInput(
+            "LeRobot's ACT has no per-eye embedding; this checkpoint was trained with one".into(),
+        ));
+    }
+    let model_path = src.join(MODEL_FILE);
+    let mut tensors = read_tensors(&model_path, &Device::Cpu)?;
+    for part in ["weight", "bias"] {
+        let take = |tensors: &mut HashMap<String, Tensor>, name: String| {
+            tensors
+                .remove(&name)
+                .ok_or_else(|| ModelError::TensorMismatch {
+                    path: model_path.clone(),
+                    problems: vec![crate::error::TensorProblem::Missing {
+                        name,
+                        expected: Vec::new(),
+                    }],
+                })
+        };
+        let action = take(&mut tensors, format!("model.action_head.{part}"))?;
+        let gripper = take(&mut tensors, format!("model.gripper_head.{part}"))?;
+        tensors.insert(
+            format!("model.action_head.{part}"),
+            Tensor::cat(&[&action, &gripper], 0)?,
+        );
+    }
+    std::fs::create_dir_all(dst).map_err(|e| ModelError::io(dst, e))?;
+    let json = serde_json::to_vec_pretty(&lerobot_act_config(&config))
+        .map_err(|e| ModelError::InvalidConfig(e.to_string()))?;
+    write_atomic(&dst.join(CONFIG_FILE), &json)?;
+    save_tensors(&dst.join(MODEL_FILE), &tensors)?;
+    for file in [PREPROCESSOR_STATS_FILE, POSTPROCESSOR_STATS_FILE] {
+        let bytes = std::fs::read(src.join(file)).map_err(|e| ModelError::io(src.join(file), e))?;
+        write_atomic(&dst.join(file), &bytes)?;
+    }
+    write_processor_files(dst, &config)
+}
+
 fn write_processor_files(dir: &Path, config: &ModelConfig) -> Result<()> {
     for (file, preprocessor) in [
         ("policy_preprocessor.json", true),
@@ -389,6 +499,79 @@ mod tests {
         };
         save(dir.path(), &config, &store, &stats).unwrap();
         (dir, config, model)
+    }
+
+    /// An ACT with ResNet-18's widths and a small transformer (LeRobot can build it).
+    pub(crate) fn exportable_act() -> ModelConfig {
+        ModelConfig {
+            dim_model: 32,
+            n_heads: 4,
+            dim_feedforward: 64,
+            n_encoder_layers: 2,
+            n_decoder_layers: 1,
+            n_vae_encoder_layers: 1,
+            latent_dim: 8,
+            chunk_size: 6,
+            image_height: 64,
+            image_width: 96,
+            ..ModelConfig::preset(Preset::Paper, Variant::Act)
+        }
+    }
+
+    #[test]
+    fn an_act_checkpoint_exports_in_lerobots_layout_and_imports_back_unchanged() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = exportable_act();
+        let (_, store) = ActModel::init(&config, 4, &Device::Cpu).unwrap();
+        let src = dir.path().join("ours");
+        save(&src, &config, &store, &ActionStats::identity(3)).unwrap();
+        let dst = dir.path().join("lerobot");
+        export_lerobot_act(&src, &dst).unwrap();
+        let json: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dst.join(CONFIG_FILE)).unwrap()).unwrap();
+        assert_eq!(json["type"], "act");
+        assert_eq!(
+            json["output_features"]["action"]["shape"],
+            serde_json::json!([4])
+        );
+        assert_eq!(json["vision_backbone"], "resnet18");
+        let exported = read_tensors(&dst.join(MODEL_FILE), &Device::Cpu).unwrap();
+        assert_eq!(exported["model.action_head.weight"].dims(), &[4, 32]);
+        assert!(!exported.contains_key("model.gripper_head.weight"));
+        // LeRobot's layout read back by our importer is the checkpoint we exported.
+        let back = import_act_tensors(exported).unwrap();
+        let original = read_tensors(&src.join(MODEL_FILE), &Device::Cpu).unwrap();
+        assert_eq!(back.len(), original.len());
+        for (name, tensor) in &original {
+            assert_eq!(crate::max_abs_diff(tensor, &back[name]), 0.0, "{name}");
+        }
+        for file in [
+            PREPROCESSOR_STATS_FILE,
+            POSTPROCESSOR_STATS_FILE,
+            "policy_preprocessor.json",
+        ] {
+            assert!(dst.join(file).is_file(), "{file}");
+        }
+        // What LeRobot cannot build is refused, naming why.
+        for (variant, preset, why) in [
+            (
+                Variant::MoeAct,
+                Preset::Paper,
+                "no mixture-of-experts policy",
+            ),
+            (Variant::Act, Preset::Tiny, "torchvision's ResNet-18"),
+        ] {
+            let config = ModelConfig::preset(preset, variant);
+            let (_, store) = ActModel::init(&config, 4, &Device::Cpu).unwrap();
+            let src = dir
+                .path()
+                .join(format!("{}-{}", variant.name(), preset.name()));
+            save(&src, &config, &store, &ActionStats::identity(3)).unwrap();
+            let err = export_lerobot_act(&src, &dir.path().join("refused"))
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(why), "{err}");
+        }
     }
 
     /// Both models' action chunks for one random stereo input, flattened.

@@ -256,6 +256,15 @@ enum ModelsCommand {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Write an ACT checkpoint as LeRobot's `ACTPolicy.from_pretrained` reads one (its
+    /// config.json, the head joined into one action_head of dx, dy, dz and the gripper logit).
+    /// Only ACT with ResNet-18's widths (the paper preset) can be built by LeRobot.
+    ExportLerobot {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Debug, clap::Args)]
@@ -488,6 +497,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             ModelsCommand::Half { checkpoint, out } => {
                 surgmoe_models::checkpoint::write_half(&checkpoint, &out)?;
                 println!("wrote {} (f16 weights)", out.display());
+                Ok(())
+            }
+            ModelsCommand::ExportLerobot { checkpoint, out } => {
+                surgmoe_models::checkpoint::export_lerobot_act(&checkpoint, &out)?;
+                println!(
+                    "wrote {} (LeRobot ACT: config.json, model.safetensors, processors)",
+                    out.display()
+                );
                 Ok(())
             }
         },
