@@ -913,6 +913,22 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                 <div class="rollout-id">
                     {move || summary.get().rollout.map(|r| r.id).unwrap_or_default()}
                 </div>
+                // Starting, stopping and acknowledging come first, so they are on screen at
+                // 1280 x 800 without scrolling; the phase bars below them are for reading.
+                {operator.then(|| view! {
+                    <div class="rollout-controls">
+                        <button id="create-rollout" on:click=create.clone()
+                            disabled=move || state().is_some_and(|s| !s.is_terminal())>"New roll-out"</button>
+                        <button id="stop-rollout" on:click=stop.clone()
+                            disabled=move || state().is_none_or(RolloutState::is_terminal)>"Stop"</button>
+                        <button id="acknowledge-fault" on:click=acknowledge.clone()
+                            title="Clear a stop the arm latched, once its cause is gone; nothing moves"
+                            disabled=move || !(arm_stopped(summary.get().mode) && state().is_none_or(RolloutState::is_terminal))>"Acknowledge fault"</button>
+                    </div>
+                })}
+                <Show when=move || summary.get().notice.is_some()>
+                    <p class="notice" role="alert">{move || summary.get().notice.unwrap_or_default()}</p>
+                </Show>
                 {operator.then(|| view! {
                     <Show when=move || approve_prompt().is_some()>
                         <p class="approve-prompt">{move || approve_prompt().unwrap_or_default()}</p>
@@ -961,15 +977,6 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     }).collect_view()}
                 </div>
                 {operator.then(|| view! {
-                    <div class="rollout-controls">
-                        <button id="create-rollout" on:click=create.clone()
-                            disabled=move || state().is_some_and(|s| !s.is_terminal())>"New roll-out"</button>
-                        <button id="stop-rollout" on:click=stop.clone()
-                            disabled=move || state().is_none_or(RolloutState::is_terminal)>"Stop"</button>
-                        <button id="acknowledge-fault" on:click=acknowledge.clone()
-                            title="Clear a stop the arm latched, once its cause is gone; nothing moves"
-                            disabled=move || !(arm_stopped(summary.get().mode) && state().is_none_or(RolloutState::is_terminal))>"Acknowledge arm fault"</button>
-                    </div>
                     <p id="lease" class="lease">{move || match summary.get().control {
                         ControlState::Holding(session) => format!("this console holds the control lease ({session})"),
                         ControlState::LeaseHeld(message) => format!("control refused: {message}"),
@@ -984,9 +991,6 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                         None => "no console holds the control lease".to_owned(),
                     }}</p>
                 })}
-                <Show when=move || summary.get().notice.is_some()>
-                    <p class="notice" role="alert">{move || summary.get().notice.unwrap_or_default()}</p>
-                </Show>
             </aside>
             <footer class="statusbar">
                 <span id="status-connection" class:bad=move || !summary.get().stream_open>
