@@ -54,24 +54,27 @@ const PHASE_ABBREVIATIONS: [&str; 5] = ["Idle", "Appr", "Hold", "Retr", "Tens"];
 const INK: [u8; 3] = [30, 30, 40];
 const GRID: [u8; 3] = [225, 225, 230];
 
-/// Draws ASCII `text` (anything else as '?') with its top-left corner at (x, y).
-pub fn text(img: &mut RgbImage, text: &str, x: i64, y: i64, scale: u32, colour: [u8; 3]) {
-    let s = i64::from(scale);
-    for (i, ch) in text.chars().enumerate() {
+/// The set pixels of `text` in the 8x8 font: (glyph index, row, column).
+fn glyph_pixels(text: &str) -> impl Iterator<Item = (i64, i64, i64)> + '_ {
+    text.chars().enumerate().flat_map(|(i, ch)| {
         let glyph = font8x8::legacy::BASIC_LEGACY[if ch.is_ascii() {
             ch as usize
         } else {
             b'?' as usize
         }];
-        for (row, bits) in glyph.iter().enumerate() {
-            for col in 0..8i64 {
-                if bits & (1 << col) != 0 {
-                    let px = x + (i as i64 * 8 + col) * s;
-                    let py = y + row as i64 * s;
-                    fill_signed(img, px, py, s, s, colour);
-                }
-            }
-        }
+        (0..8usize).flat_map(move |row| {
+            (0..8i64)
+                .filter(move |col| glyph[row] & (1 << col) != 0)
+                .map(move |col| (i as i64, row as i64, col))
+        })
+    })
+}
+
+/// Draws ASCII `text` (anything else as '?') with its top-left corner at (x, y).
+pub fn text(img: &mut RgbImage, text: &str, x: i64, y: i64, scale: u32, colour: [u8; 3]) {
+    let s = i64::from(scale);
+    for (i, row, col) in glyph_pixels(text) {
+        fill_signed(img, x + (i * 8 + col) * s, y + row * s, s, s, colour);
     }
 }
 
@@ -79,21 +82,8 @@ pub fn text(img: &mut RgbImage, text: &str, x: i64, y: i64, scale: u32, colour: 
 /// corner at (x, y).
 fn text_vertical(img: &mut RgbImage, text: &str, x: i64, y: i64, scale: u32, colour: [u8; 3]) {
     let s = i64::from(scale);
-    for (i, ch) in text.chars().enumerate() {
-        let glyph = font8x8::legacy::BASIC_LEGACY[if ch.is_ascii() {
-            ch as usize
-        } else {
-            b'?' as usize
-        }];
-        for (row, bits) in glyph.iter().enumerate() {
-            for col in 0..8i64 {
-                if bits & (1 << col) != 0 {
-                    let px = x + row as i64 * s;
-                    let py = y - (i as i64 * 8 + col + 1) * s;
-                    fill_signed(img, px, py, s, s, colour);
-                }
-            }
-        }
+    for (i, row, col) in glyph_pixels(text) {
+        fill_signed(img, x + row * s, y - (i * 8 + col + 1) * s, s, s, colour);
     }
 }
 

@@ -390,23 +390,13 @@ impl Hub {
                 .by_number(number)
                 .map_or(events_seen, |r| r.events.len() as u64 + r.events_dropped);
             let output = *outputs.borrow();
-            let output = output.filter(|o| o.ok);
-            let status = &snapshot.status;
-            recorder.frame(RecordedFrame {
-                stereo: encoded.bytes.clone(),
-                tip_camera_m: status.tip_camera_m,
-                gripper_closed: status.gripper_closed,
-                policy_action: output.map_or([0.0; 4], |o| {
-                    let d = o.delta_camera_m.map(|v| v as f32);
-                    [d[0], d[1], d[2], f32::from(u8::from(o.close))]
-                }),
-                chunk: output.map_or_else(Vec::new, |o| o.chunk.deltas().to_vec()),
-                gripper_prob: output.map_or(0.0, |o| o.gripper_prob),
-                gripper_close: output.is_some_and(|o| o.close),
-                phase_probs: output.and_then(|o| o.phase_probs).unwrap_or_default(),
-                rollout_state: snapshot.rollout as u8,
-                events: u32::try_from(events_now.saturating_sub(events_seen)).unwrap_or(u32::MAX),
-            });
+            recorder.frame(RecordedFrame::of_cycle(
+                encoded.bytes.clone(),
+                &snapshot.status,
+                output.as_ref(),
+                snapshot.rollout as u8,
+                u32::try_from(events_now.saturating_sub(events_seen)).unwrap_or(u32::MAX),
+            ));
             events_seen = events_now;
         }
     }

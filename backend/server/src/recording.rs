@@ -87,6 +87,34 @@ pub struct RecordedFrame {
 }
 
 impl RecordedFrame {
+    /// A frame of the loop: the stereo bytes, the rig after the cycle, the policy's output (a
+    /// failed one counts as none), the roll-out's state and the supervisor events since the last
+    /// frame.
+    pub fn of_cycle(
+        stereo: Bytes,
+        status: &surgmoe_runtime::rig::RigStatus,
+        output: Option<&surgmoe_runtime::policy::PolicyOutput>,
+        rollout_state: u8,
+        events: u32,
+    ) -> RecordedFrame {
+        let output = output.filter(|o| o.ok);
+        RecordedFrame {
+            stereo,
+            tip_camera_m: status.tip_camera_m,
+            gripper_closed: status.gripper_closed,
+            policy_action: output.map_or([0.0; 4], |o| {
+                let d = o.delta_camera_m.map(|v| v as f32);
+                [d[0], d[1], d[2], f32::from(u8::from(o.close))]
+            }),
+            chunk: output.map_or_else(Vec::new, |o| o.chunk.deltas().to_vec()),
+            gripper_prob: output.map_or(0.0, |o| o.gripper_prob),
+            gripper_close: output.is_some_and(|o| o.close),
+            phase_probs: output.and_then(|o| o.phase_probs).unwrap_or_default(),
+            rollout_state,
+            events,
+        }
+    }
+
     /// The extra columns' values, in [`extra_features`]' order (non-finite values as 0).
     pub fn extras(&self) -> Vec<f32> {
         let mut out = Vec::with_capacity(4 + MAX_CHUNK * 3 + 1 + 2 + NUM_PHASES + 2);

@@ -237,22 +237,14 @@ fn record(
             let (Some(left), Some(right)) = (&f.frame.left, &f.frame.right) else {
                 anyhow::bail!("the trial's frames have no images");
             };
-            let output = Some(f.output).filter(|o| o.ok);
-            let recorded = RecordedFrame {
-                stereo: bytes::Bytes::new(),
-                tip_camera_m: f.status.tip_camera_m,
-                gripper_closed: f.status.gripper_closed,
-                policy_action: output.map_or([0.0; 4], |o| {
-                    let d = o.delta_camera_m.map(|v| v as f32);
-                    [d[0], d[1], d[2], f32::from(u8::from(o.close))]
-                }),
-                chunk: output.map_or_else(Vec::new, |o| o.chunk.deltas().to_vec()),
-                gripper_prob: output.map_or(0.0, |o| o.gripper_prob),
-                gripper_close: output.is_some_and(|o| o.close),
-                phase_probs: output.and_then(|o| o.phase_probs).unwrap_or_default(),
-                rollout_state: f.rollout_state as u8,
-                events: f.events,
-            };
+            // The images go in as JPEGs below; the stream's stereo bytes are not needed.
+            let recorded = RecordedFrame::of_cycle(
+                bytes::Bytes::new(),
+                &f.status,
+                Some(f.output),
+                f.rollout_state as u8,
+                f.events,
+            );
             let tip = f.status.tip_camera_m.map(|v| v as f32);
             let state = [
                 tip[0],
