@@ -282,3 +282,42 @@ fn synth_dataset_then_train_then_infer_with_the_trained_checkpoint() {
         "{stderr}"
     );
 }
+
+#[test]
+fn the_data_scaling_figure_draws_from_eval_summaries_and_names_a_missing_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let shipped = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../docs/results/moe-act-small-id"
+    );
+    let out = dir.path().join("scaling.png");
+    let text = stdout(&surgmoe(&[
+        "plot",
+        "scaling",
+        "--point",
+        &format!("1={shipped}"),
+        "--reference",
+        "paper=0.25:0.45,0.5:0.6,1:0.85",
+        "--out",
+        &out.to_string_lossy(),
+    ]));
+    assert!(text.contains("1: 67/100 end to end"), "{text}");
+    assert_eq!(image::open(&out).unwrap().width(), 640);
+    let missing = dir.path().join("nothing");
+    let output = surgmoe(&[
+        "plot",
+        "scaling",
+        "--point",
+        &format!("0.5={}", missing.display()),
+        "--out",
+        &out.to_string_lossy(),
+    ]);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("summary.json") && stderr.contains("finished eval directory"),
+        "{stderr}"
+    );
+    let output = surgmoe(&["plot", "scaling", "--point", "2=x", "--out", "y.png"]);
+    assert!(String::from_utf8_lossy(&output.stderr).contains("must be in (0, 1]"));
+}
