@@ -181,6 +181,10 @@ pub struct TrialRecord {
     /// Share of frames whose phase estimate (the gate's argmax, the labeller's for ACT) equals the
     /// true phase.
     pub phase_gate_accuracy: Option<f64>,
+    /// Frames by true phase (rows) and estimated phase (columns); absent in runs recorded before
+    /// it was kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub phase_confusion: Option<[[u32; 5]; 5]>,
     pub policy_steps: u64,
     /// Policy steps per second of wall time (the only wall-clock figure; not in the summary).
     pub inference_hz: f64,
@@ -279,6 +283,7 @@ impl TrialRunner {
         let mut truth = TruePhase::new(ExpertParams::default());
         let mut times = StageTimes::default();
         let (mut agree, mut estimated) = (0usize, 0usize);
+        let mut confusion = [[0u32; 5]; 5];
         let mut policy_wall_s = 0.0;
         let max_frames = (MAX_TRIAL_S / dt) as usize;
         // Starting a fresh roll-out cannot be refused.
@@ -303,6 +308,7 @@ impl TrialRunner {
             if let (Some(estimate), Some(true_phase)) = (output.phase, true_phase) {
                 estimated += 1;
                 agree += usize::from(estimate == true_phase);
+                confusion[usize::from(true_phase.id())][usize::from(estimate.id())] += 1;
             } else if true_phase.is_some() {
                 estimated += 1;
             }
@@ -394,6 +400,11 @@ impl TrialRunner {
             holds: stats.hold_events,
             approvals: operator.approvals,
             phase_gate_accuracy: (estimated > 0).then(|| agree as f64 / estimated as f64),
+            phase_confusion: confusion
+                .iter()
+                .flatten()
+                .any(|&n| n > 0)
+                .then_some(confusion),
             policy_steps,
             inference_hz: if policy_wall_s > 0.0 {
                 policy_steps as f64 / policy_wall_s
@@ -652,6 +663,10 @@ pub struct Summary {
     pub end_to_end: Rate,
     /// Mean share of frames whose phase estimate matched the true phase.
     pub phase_gate_accuracy: Option<f64>,
+    /// The trials' phase confusion summed (rows: true phase, columns: the estimate), over the
+    /// trials that kept one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub phase_confusion: Option<[[u64; 5]; 5]>,
     pub mean_max_rcm_error_mm: f64,
     pub refusals: u64,
     pub holds: u64,
@@ -724,6 +739,15 @@ impl Summary {
             .iter()
             .filter_map(|t| t.phase_gate_accuracy)
             .collect();
+        let mut confusion: Option<[[u64; 5]; 5]> = None;
+        for matrix in sorted.iter().filter_map(|t| t.phase_confusion) {
+            let sum = confusion.get_or_insert([[0; 5]; 5]);
+            for (row, counts) in sum.iter_mut().zip(matrix) {
+                for (cell, n) in row.iter_mut().zip(counts) {
+                    *cell += u64::from(n);
+                }
+            }
+        }
         let mut end_causes = BTreeMap::new();
         for t in &sorted {
             *end_causes.entry(t.end_cause.clone()).or_insert(0) += 1;
@@ -741,6 +765,7 @@ impl Summary {
             end_to_end: rate(4),
             phase_gate_accuracy: (!accuracies.is_empty())
                 .then(|| accuracies.iter().sum::<f64>() / accuracies.len() as f64),
+            phase_confusion: confusion,
             mean_max_rcm_error_mm: sorted.iter().map(|t| t.max_rcm_error_mm).sum::<f64>()
                 / n.max(1) as f64,
             refusals: sorted.iter().map(|t| t.refusals).sum(),
@@ -987,6 +1012,7 @@ mod tests {
             holds: 0,
             approvals: 1,
             phase_gate_accuracy: None,
+            phase_confusion: None,
             policy_steps: 10,
             inference_hz: 1.0,
             last_refusal: None,
@@ -1028,6 +1054,38 @@ mod tests {
             (1, 1)
         );
         assert!(s.rates().iter().all(|(_, r)| r.conditional_rate <= 1.0));
+    }
+
+    #[test]
+    fn the_summary_sums_the_trials_phase_confusion_and_omits_it_when_none_kept_one() {
+        let spec = RunSpec {
+            policy: "p".into(),
+            policy_digest: "d".into(),
+            condition: "id".into(),
+            seed: 7,
+            trials: 3,
+            shard: Shard::WHOLE,
+            supervisor: SupervisorConfig::default(),
+        };
+        let mut a = trial(0, [true; 5]);
+        let mut m = [[0u32; 5]; 5];
+        m[0][0] = 10;
+        m[3][4] = 2;
+        a.phase_confusion = Some(m);
+        let mut b = trial(1, [true; 5]);
+        m[3][4] = 5;
+        b.phase_confusion = Some(m);
+        let old = trial(2, [true; 5]);
+        let s = Summary::of(&spec, &[a, b, old.clone()]);
+        let sum = s.phase_confusion.unwrap();
+        assert_eq!((sum[0][0], sum[3][4], sum[1][1]), (20, 7, 0));
+        let none = Summary::of(&spec, &[old]);
+        assert!(none.phase_confusion.is_none());
+        assert!(
+            !serde_json::to_string(&none)
+                .unwrap()
+                .contains("phase_confusion")
+        );
     }
 
     #[test]

@@ -46,6 +46,22 @@ fn the_expert_through_the_loop_succeeds_and_resume_and_merge_reproduce_one_run()
     }
     let lines = std::fs::read_to_string(whole.join("trials.jsonl")).unwrap();
     assert_eq!(lines.lines().count(), 20);
+    // The phase estimate against the true phase, summed over the trials: mostly diagonal.
+    let confusion: Vec<Vec<u64>> = serde_json::from_value(s["phase_confusion"].clone()).unwrap();
+    let total: u64 = confusion.iter().flatten().sum();
+    let diagonal: u64 = (0..5).map(|i| confusion[i][i]).sum();
+    assert!(total > 20 * 100, "{confusion:?}");
+    assert!(diagonal as f64 > 0.9 * total as f64, "{confusion:?}");
+    let figures = dir.path().join("figures");
+    stdout(&surgmoe(&[
+        "plot",
+        "gate",
+        "--eval",
+        whole.to_str().unwrap(),
+        "--out-dir",
+        figures.to_str().unwrap(),
+    ]));
+    assert!(figures.join("confusion.png").is_file() && figures.join("experts.png").is_file());
 
     // Interrupted after 7 trials with a torn eighth line, then resumed.
     let resumed = dir.path().join("resumed");

@@ -39,10 +39,14 @@ pub(crate) enum PlotCommand {
         out: PathBuf,
     },
     /// The gate's confusion matrix and expert utilisation (the paper's figs. 6 and 7) from a
-    /// validation report (RUN/validation/step-N.json).
+    /// validation report (RUN/validation/step-N.json), or the closed loop's from an evaluation
+    /// (its summary.json: the phase estimate on every frame against the true phase).
     Gate {
+        #[arg(long, required_unless_present = "eval", conflicts_with = "eval")]
+        validation: Option<PathBuf>,
+        /// An evaluation directory (`surgmoe eval --out`).
         #[arg(long)]
-        validation: PathBuf,
+        eval: Option<PathBuf>,
         /// Writes confusion.png and experts.png here.
         #[arg(long)]
         out_dir: PathBuf,
@@ -60,8 +64,13 @@ pub(crate) fn plot(command: &PlotCommand) -> anyhow::Result<()> {
         } => scaling(points, label, reference, out),
         PlotCommand::Gate {
             validation,
+            eval,
             out_dir,
-        } => gate(validation, out_dir),
+        } => match (validation, eval) {
+            (Some(validation), _) => gate(validation, out_dir),
+            (None, Some(eval)) => closed_loop_gate(eval, out_dir),
+            (None, None) => bail!("plot gate needs --validation FILE or --eval DIR"),
+        },
     }
 }
 
@@ -325,6 +334,33 @@ fn gate(validation: &Path, out_dir: &Path) -> anyhow::Result<()> {
     )?;
     save(
         &plot::utilisation_png(shares, &plot::row_shares(confusion)),
+        &out_dir.join("experts.png"),
+    )
+}
+
+/// The closed loop's confusion of the phase estimate (the gate's argmax for MoE-ACT, the
+/// labeller's for ACT) against the true phase, and how often each phase was estimated.
+fn closed_loop_gate(eval: &Path, out_dir: &Path) -> anyhow::Result<()> {
+    let summary = read_summary(eval)?;
+    let Some(confusion) = summary.phase_confusion else {
+        bail!(
+            "{} has no phase confusion (its trials were run before it was kept; run them again)",
+            eval.join("summary.json").display()
+        );
+    };
+    let total: u64 = confusion.iter().flatten().sum();
+    let mut estimated = [0.0; 5];
+    for row in &confusion {
+        for (share, n) in estimated.iter_mut().zip(row) {
+            *share += *n as f64 / (total as f64).max(1.0);
+        }
+    }
+    save(
+        &plot::confusion_png(&confusion),
+        &out_dir.join("confusion.png"),
+    )?;
+    save(
+        &plot::utilisation_png(&estimated, &plot::row_shares(&confusion)),
         &out_dir.join("experts.png"),
     )
 }
