@@ -265,10 +265,11 @@ mod live {
             release(&browser).await?;
 
             // Held long enough, the expert reaches the gated phase: the roll-out waits again and
-            // the prompt names the phase (the supervisor's default gates Retract).
+            // the prompt names the phase (the supervisor's default gates Retract). On a loaded
+            // machine the earlier holds can already have carried it there, so the press may find
+            // it waiting rather than running.
             tokio::time::sleep(Duration::from_millis(300)).await;
             press(&browser).await?;
-            shows_state(&browser, "running").await?;
             let deadline = Instant::now() + UI_TIMEOUT * 3;
             loop {
                 let shown = browser
