@@ -513,7 +513,21 @@ fn a_latched_arm_fault_faults_every_rollout_until_the_operator_acknowledges_it()
     });
     let held = sim.snapshot().joints;
 
-    runtime.acknowledge_arm_fault_blocking().unwrap();
+    // The driver learns that the stop was cleared from the controller's next output packages; an
+    // acknowledge before that is refused as the operator's would be ("the cause is still
+    // present"), and pressing again once it has arrived succeeds.
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        match runtime.acknowledge_arm_fault_blocking() {
+            Ok(()) => break,
+            Err(CommandError::Refused(
+                surgmoe_runtime::supervisor::Refusal::AcknowledgeFailed { detail },
+            )) if detail.contains("still present") && Instant::now() < deadline => {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            Err(other) => panic!("acknowledge: {other:?}"),
+        }
+    }
     std::thread::sleep(Duration::from_millis(50));
     assert_eq!(sim.snapshot().joints, held, "acknowledging moves nothing");
     let third = runtime.new_rollout_blocking().unwrap();
