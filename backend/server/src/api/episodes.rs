@@ -139,6 +139,19 @@ impl Catalog {
         Ok((dataset, index))
     }
 
+    /// [`Catalog::episode`] and the directory of its dataset.
+    fn episode_in(
+        &self,
+        name: &str,
+        index: u64,
+    ) -> Result<(Arc<Dataset>, usize, &Path), ApiFailure> {
+        let (dataset, index) = self.episode(name, index)?;
+        let dir = self
+            .dir_of(name)
+            .ok_or_else(|| not_found(&format!("no dataset {name:?}")))?;
+        Ok((dataset, index, dir))
+    }
+
     fn summaries(&self) -> Result<Vec<EpisodeSummary>, ApiFailure> {
         let mut out = Vec::new();
         for (name, dir) in &self.dirs {
@@ -246,10 +259,7 @@ async fn detail(
     let index = number(&index, "episode index")?;
     blocking(move || {
         let catalog = state.episodes();
-        let (dataset, index) = catalog.episode(&name, index)?;
-        let dir = catalog
-            .dir_of(&name)
-            .ok_or_else(|| not_found(&format!("no dataset {name:?}")))?;
+        let (dataset, index, dir) = catalog.episode_in(&name, index)?;
         let (summary, notes) = summary(&name, dir, &dataset, index);
         let (height, width) = dataset.image_size().unwrap_or((0, 0));
         let first = dataset.episodes[index].0;
@@ -486,10 +496,7 @@ async fn saliency_list(
     let index = number(&index, "episode index")?;
     blocking(move || {
         let catalog = state.episodes();
-        let (_, index) = catalog.episode(&name, index)?;
-        let dir = catalog
-            .dir_of(&name)
-            .ok_or_else(|| not_found(&format!("no dataset {name:?}")))?;
+        let (_, index, dir) = catalog.episode_in(&name, index)?;
         let Some(found) = read_saliency(dir, index)? else {
             return Ok(Json(EpisodeSaliency::default()));
         };
@@ -531,10 +538,7 @@ async fn saliency_image(
     let frame = number(&frame, "frame index")?;
     let bytes = blocking(move || {
         let catalog = state.episodes();
-        let (_, index) = catalog.episode(&name, index)?;
-        let dir = catalog
-            .dir_of(&name)
-            .ok_or_else(|| not_found(&format!("no dataset {name:?}")))?;
+        let (_, index, dir) = catalog.episode_in(&name, index)?;
         let found = read_saliency(dir, index)?
             .ok_or_else(|| not_found(&format!("episode {index} has no saliency overlays")))?;
         let entry = found
