@@ -1,5 +1,6 @@
 //! The reader: per-frame numbers in memory, images (and extra columns) read one row group at a
-//! time from whichever data file holds them, with a small cache for sequential access.
+//! time from whichever data file holds them, with a cache of recently read row groups bounded in
+//! bytes.
 
 use std::collections::VecDeque;
 use std::fs::File;
@@ -274,8 +275,51 @@ type Images = Arc<Vec<(Vec<u8>, Vec<u8>)>>;
 /// (data file, row group).
 type GroupKey = (usize, usize);
 
-/// Row groups of images kept for the next frames (sequential reads hit it).
-const IMAGE_CACHE_GROUPS: usize = 4;
+/// Bytes of decoded row groups a dataset keeps (least recently used out first). Sized so that
+/// training's random access over the paper's 120 + 50 episodes at 128 × 96 (2.6 GB of images)
+/// reads each row group once; a dataset written before row groups were split holds all its
+/// images in one group, which must then stay cached rather than be read again for every frame
+/// of another group.
+pub const IMAGE_CACHE_BYTES: usize = 4 << 30;
+
+/// Row groups of images, least recently used first, their stored bytes within a budget (the
+/// group read last is kept even when it alone is over it).
+#[derive(Debug)]
+struct ImageCache {
+    budget: usize,
+    bytes: usize,
+    groups: VecDeque<(GroupKey, Images, usize)>,
+}
+
+impl ImageCache {
+    fn new(budget: usize) -> Self {
+        Self {
+            budget,
+            bytes: 0,
+            groups: VecDeque::new(),
+        }
+    }
+
+    /// The group, now the most recently used.
+    fn get(&mut self, key: GroupKey) -> Option<Images> {
+        let at = self.groups.iter().position(|(k, _, _)| *k == key)?;
+        let entry = self.groups.remove(at)?;
+        let images = entry.1.clone();
+        self.groups.push_back(entry);
+        Some(images)
+    }
+
+    fn insert(&mut self, key: GroupKey, images: Images) {
+        let size = images.iter().map(|(l, r)| l.len() + r.len()).sum::<usize>();
+        self.bytes += size;
+        self.groups.push_back((key, images, size));
+        while self.bytes > self.budget && self.groups.len() > 1 {
+            if let Some((_, _, evicted)) = self.groups.pop_front() {
+                self.bytes -= evicted;
+            }
+        }
+    }
+}
 
 /// A dataset: per-frame columns in memory, images read on demand.
 #[derive(Debug)]
@@ -294,7 +338,7 @@ pub struct Dataset {
     files: Vec<DataFile>,
     /// (data file, row in it) per frame.
     location: Vec<(u32, u32)>,
-    cache: Mutex<VecDeque<((usize, usize), Images)>>,
+    cache: Mutex<ImageCache>,
 }
 
 use std::collections::BTreeMap;
@@ -406,7 +450,7 @@ impl Dataset {
             stats,
             files,
             location: Vec::with_capacity(rows.len()),
-            cache: Mutex::new(VecDeque::new()),
+            cache: Mutex::new(ImageCache::new(IMAGE_CACHE_BYTES)),
         };
         for (_, _, a, s, p, f, r) in rows {
             dataset.actions.push(a);
@@ -517,16 +561,11 @@ impl Dataset {
         let file = &self.files[f as usize];
         let (group, offset) = file.group_of(row as usize);
         let key = (f as usize, group);
-        let cached = {
-            let cache = self
-                .cache
-                .lock()
-                .unwrap_or_else(std::sync::PoisonError::into_inner);
-            cache
-                .iter()
-                .find(|(k, _)| *k == key)
-                .map(|(_, v)| v.clone())
-        };
+        let cached = self
+            .cache
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .get(key);
         let images = match cached {
             Some(images) => images,
             None => {
@@ -537,14 +576,10 @@ impl Dataset {
                     pairs.extend(left.into_iter().zip(right));
                 }
                 let images = Arc::new(pairs);
-                let mut cache = self
-                    .cache
+                self.cache
                     .lock()
-                    .unwrap_or_else(std::sync::PoisonError::into_inner);
-                if cache.len() >= IMAGE_CACHE_GROUPS {
-                    cache.pop_front();
-                }
-                cache.push_back((key, images.clone()));
+                    .unwrap_or_else(std::sync::PoisonError::into_inner)
+                    .insert(key, images.clone());
                 images
             }
         };
@@ -726,6 +761,31 @@ mod tests {
     use super::super::tests::frames;
     use super::super::{DatasetWriter, EPISODES_FILE, INFO_FILE, data_file};
     use super::*;
+
+    fn group(frames: usize, bytes: usize) -> Images {
+        Arc::new(vec![(vec![0; bytes / 2], vec![0; bytes / 2]); frames])
+    }
+
+    #[test]
+    fn the_image_cache_keeps_what_is_used_within_its_budget() {
+        let mut cache = ImageCache::new(1000);
+        cache.insert((0, 0), group(1, 600));
+        cache.insert((0, 1), group(1, 300));
+        // A hit makes the group the most recently used, so the next one evicts the other.
+        assert!(cache.get((0, 0)).is_some());
+        cache.insert((0, 2), group(1, 300));
+        assert!(cache.get((0, 1)).is_none());
+        assert!(cache.get((0, 0)).is_some() && cache.get((0, 2)).is_some());
+        assert_eq!(cache.bytes, 900);
+        // A group over the whole budget is kept alone: the frame asked for is in it.
+        cache.insert((1, 0), group(2, 1000));
+        assert_eq!(cache.groups.len(), 1);
+        assert_eq!(cache.bytes, 2000);
+        assert!(cache.get((1, 0)).is_some());
+        cache.insert((1, 1), group(1, 10));
+        assert!(cache.get((1, 0)).is_none());
+        assert_eq!(cache.bytes, 10);
+    }
 
     #[test]
     fn broken_directories_name_the_file() {
