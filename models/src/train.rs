@@ -247,7 +247,11 @@ impl AdamW {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            let g = (g * scale)?;
+            // candle does not detach a variable's own gradient: where the variable enters an op
+            // directly beside a tracked tensor (a convolution's weight over the previous layer's
+            // activations) the gradient still points at the whole step's graph, and moments built
+            // from it would keep every step's graph alive (trained batch norm grew ~130 MB/step).
+            let g = (g.detach() * scale)?;
             let m = match self.m.get(name) {
                 Some(m) => ((m * Self::BETA1)? + (&g * (1.0 - Self::BETA1))?)?,
                 None => (&g * (1.0 - Self::BETA1))?,
@@ -1012,11 +1016,30 @@ pub fn train_phasenet(
 mod tests {
     use super::*;
     use crate::config::{Preset, Variant};
+    use crate::params::Init;
 
     fn dataset(dir: &Path) -> PathBuf {
         let root = dir.join("ds");
         crate::synthetic::write_dataset(&root, 4, 7, (64, 48), |_| {}).unwrap();
         root
+    }
+
+    #[test]
+    fn optimiser_moments_keep_no_graph_of_the_step() {
+        let mut b = Builder::init(1, &Device::Cpu);
+        let w = b.param("model.w", &[2, 2], Init::StandardNormal).unwrap();
+        let a = b.param("model.a", &[2, 2], Init::StandardNormal).unwrap();
+        let store = b.finish().unwrap();
+        let mut adam = AdamW::new(&store, 1e-3, 1e-3, 0.0);
+        // `w` enters the product directly beside a tracked tensor, so candle's gradient of `w`
+        // is itself tracked.
+        let loss = w.mul(&(&a * 2.0).unwrap()).unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        assert!(grads.get(&w).unwrap().track_op());
+        adam.step(&grads, 10.0).unwrap();
+        for moment in adam.m.values().chain(adam.v.values()) {
+            assert!(!moment.track_op(), "a moment keeps the step's graph");
+        }
     }
 
     fn options(ds: &Path, out: &Path, steps: usize) -> TrainOptions {
