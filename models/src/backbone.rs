@@ -76,25 +76,23 @@ impl TrainedNorm {
     /// Normalises `y` (N, C, H, W) with its own per-channel statistics and updates the running
     /// ones.
     fn forward_batch(&self, y: &Tensor) -> Result<Tensor> {
-        let (n, c, h, w) = y.dims4()?;
-        let mean_of = |t: &Tensor| -> Result<Tensor> {
-            Ok(t.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?)
-        };
-        let mean = mean_of(y)?;
-        let centred = y.broadcast_sub(&mean)?;
-        let var = mean_of(&centred.sqr()?)?;
-        let normalised = centred.broadcast_div(&(&var + BATCH_NORM_EPS)?.sqrt()?)?;
-        let out = normalised
-            .broadcast_mul(&self.gamma.reshape((1, c, 1, 1))?)?
-            .broadcast_add(&self.beta.reshape((1, c, 1, 1))?)?;
-        let count = (n * h * w) as f64;
-        let unbiased = (var.detach().flatten_all()? * (count / (count - 1.0).max(1.0)))?;
+        let (out, stats) =
+            crate::batchnorm::batch_norm_train(y, &self.gamma, &self.beta, BATCH_NORM_EPS)?;
+        let count = stats.count as f64;
+        let unbiased = count / (count - 1.0).max(1.0);
         let m = BATCH_NORM_MOMENTUM;
-        let new_mean =
-            ((self.running_mean.as_tensor() * (1.0 - m))? + (mean.detach().flatten_all()? * m)?)?;
-        let new_var = ((self.running_var.as_tensor() * (1.0 - m))? + (unbiased * m)?)?;
-        self.running_mean.set(&new_mean)?;
-        self.running_var.set(&new_var)?;
+        let update = |running: &candle_core::Var, batch: &[f32], factor: f64| -> Result<()> {
+            let old = running.as_tensor().to_vec1::<f32>()?;
+            let new: Vec<f32> = old
+                .iter()
+                .zip(batch)
+                .map(|(&r, &b)| ((1.0 - m) * f64::from(r) + m * factor * f64::from(b)) as f32)
+                .collect();
+            running.set(&Tensor::from_vec(new, old.len(), running.device())?)?;
+            Ok(())
+        };
+        update(&self.running_mean, &stats.mean, 1.0)?;
+        update(&self.running_var, &stats.variance, unbiased)?;
         Ok(out)
     }
 

@@ -5,6 +5,7 @@ use surgmoe_shared::{NUM_PHASES, Phase};
 
 pub mod act;
 pub mod backbone;
+pub mod batchnorm;
 pub mod checkpoint;
 pub mod config;
 #[cfg(not(target_arch = "wasm32"))]
