@@ -248,9 +248,10 @@ mod live {
                 ensure!(Instant::now() < deadline, "the tip moved only {distance} m");
                 tokio::time::sleep(Duration::from_millis(200)).await;
             }
-            screenshots(&browser, "console-running").await?;
 
-            // Releasing the pointer holds.
+            // Releasing the pointer holds. (Released at once: every moment spent running here
+            // carries the expert towards the Retract gate, which the checks below must not find
+            // yet; the pictures of a running console are taken on the last hold.)
             release(&browser).await?;
             shows_state(&browser, "held").await?;
 
@@ -270,6 +271,7 @@ mod live {
             // it waiting rather than running.
             tokio::time::sleep(Duration::from_millis(300)).await;
             press(&browser).await?;
+            screenshots(&browser, "console-running").await?;
             let deadline = Instant::now() + UI_TIMEOUT * 3;
             loop {
                 let shown = browser
@@ -284,6 +286,14 @@ mod live {
                     Instant::now() < deadline,
                     "no phase gate: the page shows {shown:?}"
                 );
+                if shown.eq_ignore_ascii_case("held") {
+                    // A starved browser's heartbeats can arrive late (the screenshots above
+                    // block its page for a while); the supervisor then holds until the deadman is
+                    // pressed afresh, and the operator presses again.
+                    release(&browser).await?;
+                    tokio::time::sleep(Duration::from_millis(300)).await;
+                    press(&browser).await?;
+                }
                 tokio::time::sleep(Duration::from_millis(200)).await;
             }
             let prompt = browser
