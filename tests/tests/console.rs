@@ -142,10 +142,15 @@ mod live {
             if shown.eq_ignore_ascii_case(text) {
                 return Ok(());
             }
-            ensure!(
-                Instant::now() < deadline,
-                "the page shows {shown:?}, not {text:?}"
-            );
+            if Instant::now() >= deadline {
+                // The status bar's safety field names a fault's cause, for whoever reads the
+                // failure.
+                let safety = match browser.find(Locator::Css("#status-safety")).await {
+                    Ok(safety) => safety.text().await.unwrap_or_default(),
+                    Err(_) => String::new(),
+                };
+                anyhow::bail!("the page shows {shown:?}, not {text:?} ({safety})");
+            }
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
     }
