@@ -34,7 +34,7 @@ use crate::frame::Frame;
 use crate::phantom::{PhantomRig, frame_period};
 use crate::policy::{PolicyError, PolicyOutput, PolicySource, PolicyStage};
 use crate::rig::{Rig as _, RigError, RigStatus};
-use crate::stats::{fisher_exact, mcnemar_exact, wilson95};
+use crate::stats::{fisher_exact, holm, mcnemar_exact, wilson95};
 use crate::supervisor::{Cause, Command, State, SupervisorConfig};
 
 /// A trial that has not finished after this long has failed, seconds of simulated time.
@@ -964,6 +964,43 @@ pub fn compare(a: &Path, b: &Path) -> Result<Vec<SubtaskComparison>, EvalError> 
     Ok(out)
 }
 
+/// One pair's end-to-end p-values, raw and with Holm's correction across the pairs compared
+/// together (`surgmoe eval compare A1 B1 A2 B2 …`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EndToEndHolm {
+    pub fisher_p: f64,
+    pub fisher_holm: f64,
+    pub mcnemar_p: Option<f64>,
+    /// Adjusted across the pairs that have paired trials; absent where this one has none.
+    pub mcnemar_holm: Option<f64>,
+}
+
+/// Holm's correction of the end-to-end tests across several comparisons (one per condition),
+/// in their order.
+pub fn holm_end_to_end(comparisons: &[Vec<SubtaskComparison>]) -> Vec<EndToEndHolm> {
+    let end_to_end: Vec<(f64, Option<f64>)> = comparisons
+        .iter()
+        .map(|rows| {
+            rows.iter()
+                .find(|r| r.subtask == "end_to_end")
+                .map_or((1.0, None), |r| (r.fisher_p, r.mcnemar_p))
+        })
+        .collect();
+    let fisher = holm(&end_to_end.iter().map(|(f, _)| *f).collect::<Vec<_>>());
+    let paired: Vec<f64> = end_to_end.iter().filter_map(|(_, m)| *m).collect();
+    let mut mcnemar = holm(&paired).into_iter();
+    end_to_end
+        .into_iter()
+        .zip(fisher)
+        .map(|((fisher_p, mcnemar_p), fisher_holm)| EndToEndHolm {
+            fisher_p,
+            fisher_holm,
+            mcnemar_p,
+            mcnemar_holm: mcnemar_p.and_then(|_| mcnemar.next()),
+        })
+        .collect()
+}
+
 /// Which phases the supervisor gates, parsed from names (`retract,hold`) or `none`.
 pub fn parse_gates(text: &str) -> Result<[bool; surgmoe_shared::NUM_PHASES], String> {
     let mut gates = [false; surgmoe_shared::NUM_PHASES];
@@ -988,6 +1025,39 @@ pub fn parse_gates(text: &str) -> Result<[bool; surgmoe_shared::NUM_PHASES], Str
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn end_to_end(fisher_p: f64, mcnemar_p: Option<f64>) -> Vec<SubtaskComparison> {
+        vec![SubtaskComparison {
+            subtask: "end_to_end",
+            a_successes: 0,
+            a_trials: 0,
+            b_successes: 0,
+            b_trials: 0,
+            fisher_p,
+            paired: 0,
+            a_only: 0,
+            b_only: 0,
+            mcnemar_p,
+        }]
+    }
+
+    #[test]
+    fn holm_adjusts_the_end_to_end_tests_across_the_pairs() {
+        let rows = holm_end_to_end(&[
+            end_to_end(0.01, Some(0.02)),
+            end_to_end(0.04, None),
+            end_to_end(0.03, Some(0.5)),
+        ]);
+        let fisher: Vec<f64> = rows.iter().map(|r| r.fisher_holm).collect();
+        assert!((fisher[0] - 0.03).abs() < 1e-12, "{fisher:?}");
+        assert!((fisher[1] - 0.06).abs() < 1e-12, "{fisher:?}");
+        assert!((fisher[2] - 0.06).abs() < 1e-12, "{fisher:?}");
+        // McNemar over the two pairs that have paired trials only.
+        assert!((rows[0].mcnemar_holm.unwrap() - 0.04).abs() < 1e-12);
+        assert_eq!(rows[1].mcnemar_holm, None);
+        assert!((rows[2].mcnemar_holm.unwrap() - 0.5).abs() < 1e-12);
+        assert_eq!(rows[1].fisher_p, 0.04);
+    }
 
     fn trial(index: usize, flags: [bool; 5]) -> TrialRecord {
         TrialRecord {

@@ -1,6 +1,7 @@
 //! The statistics of the evaluation protocol: Wilson score intervals for success rates, Fisher's
-//! exact test for two independent samples, and McNemar's exact test for paired trials (two
-//! policies on the same episodes).
+//! exact test for two independent samples, McNemar's exact test for paired trials (two
+//! policies on the same episodes), and Holm's correction for a family of such tests (the same
+//! comparison across several conditions).
 
 /// z for a two-sided 95 % interval.
 const Z95: f64 = 1.959_963_984_540_054;
@@ -66,9 +67,40 @@ pub fn mcnemar_exact(a_only: usize, b_only: usize) -> f64 {
     (2.0 * tail).min(1.0)
 }
 
+/// Holm's step-down adjustment of a family of p-values, in the order given: the k-th smallest
+/// of m is multiplied by (m - k + 1), each adjusted value is at least the one before it in
+/// that order, and none exceeds 1. Rejecting where the adjusted value is below alpha controls the
+/// family-wise error rate at alpha.
+pub fn holm(p_values: &[f64]) -> Vec<f64> {
+    let m = p_values.len();
+    let mut order: Vec<usize> = (0..m).collect();
+    order.sort_by(|&i, &j| p_values[i].total_cmp(&p_values[j]));
+    let mut adjusted = vec![1.0; m];
+    let mut running = 0.0_f64;
+    for (rank, &i) in order.iter().enumerate() {
+        let scaled = (p_values[i] * (m - rank) as f64).min(1.0);
+        running = running.max(scaled);
+        adjusted[i] = running;
+    }
+    adjusted
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn holm_matches_a_worked_example() {
+        // Sorted 0.005, 0.01, 0.03, 0.04 times 4, 3, 2, 1, then made non-decreasing.
+        let adjusted = holm(&[0.01, 0.04, 0.03, 0.005]);
+        let expected = [0.03, 0.06, 0.06, 0.02];
+        for (a, e) in adjusted.iter().zip(expected) {
+            assert!((a - e).abs() < 1e-12, "{adjusted:?}");
+        }
+        assert_eq!(holm(&[0.6, 0.9]), vec![1.0, 1.0]);
+        assert_eq!(holm(&[0.2]), vec![0.2]);
+        assert!(holm(&[]).is_empty());
+    }
 
     #[test]
     fn wilson_matches_published_values() {

@@ -142,6 +142,24 @@ fn the_expert_through_the_loop_succeeds_and_resume_and_merge_reproduce_one_run()
         "{text}"
     );
     assert!(text.contains("\"mcnemar_p\": 1.0"), "{text}");
+    assert!(
+        !text.contains("Holm across"),
+        "one pair has no family: {text}"
+    );
+
+    // Two pairs (as two conditions would be) add Holm's correction of the end-to-end tests;
+    // an odd number of directories is not a list of pairs.
+    let (w, m) = (whole.to_str().unwrap(), merged.to_str().unwrap());
+    let text = stdout(&surgmoe(&["eval", "compare", w, m, m, w, "--json"]));
+    assert!(text.contains("Holm across the 2 pairs"), "{text}");
+    assert!(text.contains("\"fisher_holm\": 1.0"), "{text}");
+    let output = surgmoe(&["eval", "compare", w, m, w]);
+    assert!(!output.status.success());
+    assert!(
+        String::from_utf8_lossy(&output.stderr).contains("pairs of evaluation directories"),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
 }
 
 #[test]

@@ -8,8 +8,8 @@ use std::time::Instant;
 use anyhow::Context as _;
 use indicatif::{ProgressBar, ProgressStyle};
 use surgmoe_runtime::eval::{
-    EvalOptions, Shard, Summary, compare as compare_runs, merge as merge_runs, parse_gates,
-    run_eval,
+    EvalOptions, Shard, Summary, compare as compare_runs, holm_end_to_end, merge as merge_runs,
+    parse_gates, run_eval,
 };
 use surgmoe_runtime::policy::{PolicySource, checkpoint_exists};
 use surgmoe_runtime::supervisor::SupervisorConfig;
@@ -79,9 +79,12 @@ pub(crate) enum EvalCommand {
         out: PathBuf,
     },
     /// Compare two evaluations: Fisher's exact and McNemar's paired p-values per sub-task.
+    /// Given several pairs (`A1 B1 A2 B2 …`, e.g. one per out-of-distribution condition), also
+    /// Holm's correction of the end-to-end p-values across the pairs.
     Compare {
-        a: PathBuf,
-        b: PathBuf,
+        /// Evaluation directories, A then B for each pair.
+        #[arg(required = true, num_args = 2.., value_name = "A B")]
+        runs: Vec<PathBuf>,
         /// Also print the comparison as JSON.
         #[arg(long)]
         json: bool,
@@ -91,7 +94,7 @@ pub(crate) enum EvalCommand {
 pub(crate) fn eval(args: EvalArgs) -> anyhow::Result<()> {
     match args.command {
         Some(EvalCommand::Merge { dirs, out }) => merge(&dirs, &out),
-        Some(EvalCommand::Compare { a, b, json }) => compare(&a, &b, json),
+        Some(EvalCommand::Compare { runs, json }) => compare(&runs, json),
         Some(EvalCommand::Record {
             policy,
             condition,
@@ -344,29 +347,79 @@ fn merge(dirs: &[PathBuf], out: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn compare(a: &Path, b: &Path, json: bool) -> anyhow::Result<()> {
-    let rows = compare_runs(a, b)?;
-    println!("A = {}\nB = {}\n", a.display(), b.display());
-    println!(
-        "| sub-task | A | B | Fisher p | paired | only A | only B | McNemar p |\n|---|---:|---:|---:|---:|---:|---:|---:|"
+fn compare(runs: &[PathBuf], json: bool) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        runs.len().is_multiple_of(2),
+        "surgmoe eval compare takes pairs of evaluation directories (A B [A B …]); {} given",
+        runs.len()
     );
-    for r in &rows {
+    let mut compared = Vec::new();
+    for pair in runs.chunks_exact(2) {
+        let (a, b) = (&pair[0], &pair[1]);
+        let rows = compare_runs(a, b)?;
+        println!("A = {}\nB = {}\n", a.display(), b.display());
         println!(
-            "| {} | {}/{} | {}/{} | {:.4} | {} | {} | {} | {} |",
-            r.subtask,
-            r.a_successes,
-            r.a_trials,
-            r.b_successes,
-            r.b_trials,
-            r.fisher_p,
-            r.paired,
-            r.a_only,
-            r.b_only,
-            r.mcnemar_p.map_or("–".to_owned(), |p| format!("{p:.4}"))
+            "| sub-task | A | B | Fisher p | paired | only A | only B | McNemar p |\n|---|---:|---:|---:|---:|---:|---:|---:|"
         );
+        for r in &rows {
+            println!(
+                "| {} | {}/{} | {}/{} | {:.4} | {} | {} | {} | {} |",
+                r.subtask,
+                r.a_successes,
+                r.a_trials,
+                r.b_successes,
+                r.b_trials,
+                r.fisher_p,
+                r.paired,
+                r.a_only,
+                r.b_only,
+                r.mcnemar_p.map_or("–".to_owned(), |p| format!("{p:.4}"))
+            );
+        }
+        println!();
+        compared.push((a, b, rows));
+    }
+    let holm_rows = (compared.len() > 1).then(|| {
+        holm_end_to_end(
+            &compared
+                .iter()
+                .map(|(_, _, rows)| rows.clone())
+                .collect::<Vec<_>>(),
+        )
+    });
+    if let Some(holm_rows) = &holm_rows {
+        println!(
+            "Holm across the {} pairs, end to end:\n\n| A | B | Fisher p | Holm | McNemar p | Holm |\n|---|---|---:|---:|---:|---:|",
+            holm_rows.len()
+        );
+        let shown = |p: Option<f64>| p.map_or("–".to_owned(), |p| format!("{p:.4}"));
+        for ((a, b, _), h) in compared.iter().zip(holm_rows) {
+            println!(
+                "| {} | {} | {:.4} | {:.4} | {} | {} |",
+                a.display(),
+                b.display(),
+                h.fisher_p,
+                h.fisher_holm,
+                shown(h.mcnemar_p),
+                shown(h.mcnemar_holm)
+            );
+        }
     }
     if json {
-        println!("{}", serde_json::to_string_pretty(&rows)?);
+        let value = serde_json::json!({
+            "pairs": compared
+                .iter()
+                .map(|(a, b, rows)| serde_json::json!({ "a": a, "b": b, "subtasks": rows }))
+                .collect::<Vec<_>>(),
+            "holm_end_to_end": holm_rows.map(|rows| {
+                compared
+                    .iter()
+                    .zip(rows)
+                    .map(|((a, b, _), h)| serde_json::json!({ "a": a, "b": b, "p": h }))
+                    .collect::<Vec<_>>()
+            }),
+        });
+        println!("{}", serde_json::to_string_pretty(&value)?);
     }
     Ok(())
 }
