@@ -363,17 +363,17 @@ fn compare(runs: &[PathBuf], json: bool) -> anyhow::Result<()> {
         );
         for r in &rows {
             println!(
-                "| {} | {}/{} | {}/{} | {:.4} | {} | {} | {} | {} |",
+                "| {} | {}/{} | {}/{} | {} | {} | {} | {} | {} |",
                 r.subtask,
                 r.a_successes,
                 r.a_trials,
                 r.b_successes,
                 r.b_trials,
-                r.fisher_p,
+                shown_p(r.fisher_p),
                 r.paired,
                 r.a_only,
                 r.b_only,
-                r.mcnemar_p.map_or("–".to_owned(), |p| format!("{p:.4}"))
+                r.mcnemar_p.map_or("–".to_owned(), shown_p)
             );
         }
         println!();
@@ -392,14 +392,14 @@ fn compare(runs: &[PathBuf], json: bool) -> anyhow::Result<()> {
             "Holm across the {} pairs, end to end:\n\n| A | B | Fisher p | Holm | McNemar p | Holm |\n|---|---|---:|---:|---:|---:|",
             holm_rows.len()
         );
-        let shown = |p: Option<f64>| p.map_or("–".to_owned(), |p| format!("{p:.4}"));
+        let shown = |p: Option<f64>| p.map_or("–".to_owned(), shown_p);
         for ((a, b, _), h) in compared.iter().zip(holm_rows) {
             println!(
-                "| {} | {} | {:.4} | {:.4} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} |",
                 a.display(),
                 b.display(),
-                h.fisher_p,
-                h.fisher_holm,
+                shown_p(h.fisher_p),
+                shown_p(h.fisher_holm),
                 shown(h.mcnemar_p),
                 shown(h.mcnemar_holm)
             );
@@ -422,4 +422,26 @@ fn compare(runs: &[PathBuf], json: bool) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&value)?);
     }
     Ok(())
+}
+
+/// A p-value for a table: four decimals, or two significant digits below 1e-4 (where four
+/// decimals would print a p of 3e-6 as 0).
+fn shown_p(p: f64) -> String {
+    if p < 1e-4 {
+        format!("{p:.1e}")
+    } else {
+        format!("{p:.4}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::shown_p;
+
+    #[test]
+    fn small_p_values_keep_their_digits() {
+        assert_eq!(shown_p(0.0012), "0.0012");
+        assert_eq!(shown_p(1.0), "1.0000");
+        assert_eq!(shown_p(3.2e-6), "3.2e-6");
+    }
 }
