@@ -353,9 +353,9 @@ fn compare(runs: &[PathBuf], json: bool) -> anyhow::Result<()> {
         "surgmoe eval compare takes pairs of evaluation directories (A B [A B …]); {} given",
         runs.len()
     );
-    let mut compared = Vec::new();
-    for pair in runs.chunks_exact(2) {
-        let (a, b) = (&pair[0], &pair[1]);
+    let pairs: Vec<(&PathBuf, &PathBuf)> = runs.chunks_exact(2).map(|p| (&p[0], &p[1])).collect();
+    let mut comparisons = Vec::with_capacity(pairs.len());
+    for &(a, b) in &pairs {
         let rows = compare_runs(a, b)?;
         println!("A = {}\nB = {}\n", a.display(), b.display());
         println!(
@@ -377,23 +377,16 @@ fn compare(runs: &[PathBuf], json: bool) -> anyhow::Result<()> {
             );
         }
         println!();
-        compared.push((a, b, rows));
+        comparisons.push(rows);
     }
-    let holm_rows = (compared.len() > 1).then(|| {
-        holm_end_to_end(
-            &compared
-                .iter()
-                .map(|(_, _, rows)| rows.clone())
-                .collect::<Vec<_>>(),
-        )
-    });
+    let holm_rows = (pairs.len() > 1).then(|| holm_end_to_end(&comparisons));
     if let Some(holm_rows) = &holm_rows {
         println!(
             "Holm across the {} pairs, end to end:\n\n| A | B | Fisher p | Holm | McNemar p | Holm |\n|---|---|---:|---:|---:|---:|",
             holm_rows.len()
         );
         let shown = |p: Option<f64>| p.map_or("–".to_owned(), shown_p);
-        for ((a, b, _), h) in compared.iter().zip(holm_rows) {
+        for ((a, b), h) in pairs.iter().zip(holm_rows) {
             println!(
                 "| {} | {} | {} | {} | {} | {} |",
                 a.display(),
@@ -407,15 +400,16 @@ fn compare(runs: &[PathBuf], json: bool) -> anyhow::Result<()> {
     }
     if json {
         let value = serde_json::json!({
-            "pairs": compared
+            "pairs": pairs
                 .iter()
-                .map(|(a, b, rows)| serde_json::json!({ "a": a, "b": b, "subtasks": rows }))
+                .zip(&comparisons)
+                .map(|((a, b), rows)| serde_json::json!({ "a": a, "b": b, "subtasks": rows }))
                 .collect::<Vec<_>>(),
             "holm_end_to_end": holm_rows.map(|rows| {
-                compared
+                pairs
                     .iter()
                     .zip(rows)
-                    .map(|((a, b, _), h)| serde_json::json!({ "a": a, "b": b, "p": h }))
+                    .map(|((a, b), h)| serde_json::json!({ "a": a, "b": b, "p": h }))
                     .collect::<Vec<_>>()
             }),
         });
