@@ -1,5 +1,5 @@
 //! The shipped checkpoints are what their checksums say, load, and reproduce the first trials of
-//! their shipped evaluation (the evaluation is deterministic: same seed, same trials).
+//! their shipped evaluations (the evaluation is deterministic: same seed, same trials).
 
 use std::path::Path;
 
@@ -35,6 +35,21 @@ fn trials(path: &Path) -> anyhow::Result<Vec<Value>> {
     Ok(rows)
 }
 
+/// `surgmoe eval verify RUN --trials N` in the repository; its output, or its report as the error.
+fn verify(root: &Path, run: &str, trials: usize) -> anyhow::Result<String> {
+    let output = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
+        .current_dir(root)
+        .args(["eval", "verify", run, "--trials", &trials.to_string()])
+        .output()?;
+    let stdout = String::from_utf8_lossy(&output.stdout).into_owned();
+    ensure!(
+        output.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    Ok(stdout)
+}
+
 #[test]
 fn the_shipped_moe_act_matches_its_sums_and_reproduces_its_first_trials() -> anyhow::Result<()> {
     let root = surgmoe_e2e::repo_root();
@@ -66,49 +81,11 @@ fn the_shipped_moe_act_matches_its_sums_and_reproduces_its_first_trials() -> any
     let recorded = trials(&shipped.join("trials.jsonl"))?;
     ensure!(recorded.len() == 100, "{} trials shipped", recorded.len());
 
-    // The same command with fewer trials gives the same first trials.
-    let out = tempfile::tempdir()?;
-    let output = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
-        .current_dir(&root)
-        .args([
-            "eval",
-            "--policy",
-            "models/pretrained/moe-act-small",
-            "--condition",
-            "id",
-            "--trials",
-            "2",
-            "--seed",
-            "7",
-            "--out",
-        ])
-        .arg(out.path())
-        .output()?;
-    ensure!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    let again = trials(&out.path().join("trials.jsonl"))?;
-    ensure!(again.len() == 2);
-    for (new, old) in again.iter().zip(&recorded) {
-        for field in [
-            "trial",
-            "combination",
-            "success",
-            "frames",
-            "end_cause",
-            "end_state",
-        ] {
-            assert_eq!(new[field], old[field], "trial {}: {field}", old["trial"]);
-        }
-        for stage in ["reaching", "grasping", "retracting", "maintaining"] {
-            let (a, b) = (&new["time_to_s"][stage], &old["time_to_s"][stage]);
-            match (a.as_f64(), b.as_f64()) {
-                (Some(a), Some(b)) => assert!((a - b).abs() < 1e-6, "{stage}: {a} vs {b}"),
-                _ => assert_eq!(a, b, "{stage}"),
-            }
-        }
-    }
+    // The first trials rerun with today's code give every field the run recorded (the
+    // evaluation is deterministic), for the shipped ACT as well.
+    let text = verify(&root, "docs/results/moe-act-small-id", 2)?;
+    assert!(text.contains("trials 0, 1 reproduce"), "{text}");
+    let text = verify(&root, "docs/results/act-small-id", 1)?;
+    assert!(text.contains("trials 0 reproduce"), "{text}");
     Ok(())
 }

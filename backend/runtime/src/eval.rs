@@ -78,6 +78,8 @@ pub enum EvalError {
     Merge(String),
     #[error("--trials must be at least 1")]
     NoTrials,
+    #[error("cannot verify {dir}: {reason}")]
+    Verify { dir: PathBuf, reason: String },
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> EvalError + '_ {
@@ -903,6 +905,246 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Summary, EvalError> {
     Ok(summary)
 }
 
+/// A field of a rerun trial that is not what the run recorded.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Difference {
+    pub trial: usize,
+    pub field: &'static str,
+    pub recorded: String,
+    pub rerun: String,
+}
+
+/// What `surgmoe eval verify DIR` found: the run it checked, the trials it reran and every field
+/// that differs (none when the run reproduces).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Verification {
+    pub spec: RunSpec,
+    pub trials: Vec<usize>,
+    pub differences: Vec<Difference>,
+}
+
+/// Floats of a rerun equal the recorded ones to this relative tolerance: runs written before
+/// `float_roundtrip` can be one unit off in the last digit.
+const VERIFY_RELATIVE_TOLERANCE: f64 = 1e-9;
+
+fn same_float(a: f64, b: f64) -> bool {
+    a == b || (a - b).abs() <= VERIFY_RELATIVE_TOLERANCE * a.abs().max(b.abs()).max(1.0)
+}
+
+fn same_optional_float(a: Option<f64>, b: Option<f64>) -> bool {
+    match (a, b) {
+        (Some(a), Some(b)) => same_float(a, b),
+        (a, b) => a == b,
+    }
+}
+
+/// The fields in which `rerun` differs from `recorded`. Everything a trial records is compared
+/// except the wall-clock inference rate, and the phase confusion where the run predates it.
+pub fn trial_differences(recorded: &TrialRecord, rerun: &TrialRecord) -> Vec<Difference> {
+    let mut out = Vec::new();
+    let mut check = |field: &'static str, same: bool, a: String, b: String| {
+        if !same {
+            out.push(Difference {
+                trial: recorded.trial,
+                field,
+                recorded: a,
+                rerun: b,
+            });
+        }
+    };
+    let (a, b) = (recorded, rerun);
+    check(
+        "condition",
+        a.condition == b.condition,
+        a.condition.clone(),
+        b.condition.clone(),
+    );
+    check(
+        "seed",
+        a.seed == b.seed,
+        a.seed.to_string(),
+        b.seed.to_string(),
+    );
+    check(
+        "combination",
+        a.combination == b.combination,
+        a.combination.to_string(),
+        b.combination.to_string(),
+    );
+    for (stage, (x, y)) in [
+        "success.reaching",
+        "success.grasping",
+        "success.retracting",
+        "success.maintaining",
+        "success.end_to_end",
+    ]
+    .into_iter()
+    .zip(
+        stage_flags(&a.success)
+            .into_iter()
+            .zip(stage_flags(&b.success)),
+    ) {
+        check(stage, x == y, x.to_string(), y.to_string());
+    }
+    let times = |t: &StageTimes| [t.reaching, t.grasping, t.retracting, t.maintaining];
+    for ((stage, x), y) in [
+        "time_to_s.reaching",
+        "time_to_s.grasping",
+        "time_to_s.retracting",
+        "time_to_s.maintaining",
+    ]
+    .into_iter()
+    .zip(times(&a.time_to_s))
+    .zip(times(&b.time_to_s))
+    {
+        check(
+            stage,
+            same_optional_float(x, y),
+            format!("{x:?}"),
+            format!("{y:?}"),
+        );
+    }
+    check(
+        "frames",
+        a.frames == b.frames,
+        a.frames.to_string(),
+        b.frames.to_string(),
+    );
+    check(
+        "duration_s",
+        same_float(a.duration_s, b.duration_s),
+        a.duration_s.to_string(),
+        b.duration_s.to_string(),
+    );
+    check(
+        "end_state",
+        a.end_state == b.end_state,
+        format!("{:?}", a.end_state),
+        format!("{:?}", b.end_state),
+    );
+    check(
+        "end_cause",
+        a.end_cause == b.end_cause,
+        a.end_cause.clone(),
+        b.end_cause.clone(),
+    );
+    check(
+        "max_rcm_error_mm",
+        same_float(a.max_rcm_error_mm, b.max_rcm_error_mm),
+        a.max_rcm_error_mm.to_string(),
+        b.max_rcm_error_mm.to_string(),
+    );
+    check(
+        "refusals",
+        a.refusals == b.refusals,
+        a.refusals.to_string(),
+        b.refusals.to_string(),
+    );
+    check(
+        "holds",
+        a.holds == b.holds,
+        a.holds.to_string(),
+        b.holds.to_string(),
+    );
+    check(
+        "approvals",
+        a.approvals == b.approvals,
+        a.approvals.to_string(),
+        b.approvals.to_string(),
+    );
+    check(
+        "phase_gate_accuracy",
+        same_optional_float(a.phase_gate_accuracy, b.phase_gate_accuracy),
+        format!("{:?}", a.phase_gate_accuracy),
+        format!("{:?}", b.phase_gate_accuracy),
+    );
+    if a.phase_confusion.is_some() {
+        check(
+            "phase_confusion",
+            a.phase_confusion == b.phase_confusion,
+            format!("{:?}", a.phase_confusion),
+            format!("{:?}", b.phase_confusion),
+        );
+    }
+    check(
+        "policy_steps",
+        a.policy_steps == b.policy_steps,
+        a.policy_steps.to_string(),
+        b.policy_steps.to_string(),
+    );
+    check(
+        "last_refusal",
+        a.last_refusal == b.last_refusal,
+        format!("{:?}", a.last_refusal),
+        format!("{:?}", b.last_refusal),
+    );
+    out
+}
+
+/// `surgmoe eval verify DIR`: reruns the first `trials` recorded trials of the evaluation in
+/// `dir` with its condition, seed and supervisor, and reports every field that differs. The
+/// policy is the run's own (`policy`, when given, replaces its path); it must be the checkpoint
+/// the run was made with, byte for byte (its digest), or nothing is rerun.
+pub fn verify(
+    dir: &Path,
+    policy: Option<PolicySource>,
+    trials: usize,
+) -> Result<Verification, EvalError> {
+    let refuse = |reason: String| EvalError::Verify {
+        dir: dir.to_owned(),
+        reason,
+    };
+    if trials == 0 {
+        return Err(EvalError::NoTrials);
+    }
+    let spec = read_run(dir)?
+        .ok_or_else(|| refuse("it has no run.json (not an evaluation directory)".into()))?;
+    let source = policy.unwrap_or_else(|| PolicySource::parse(&spec.policy));
+    if let PolicySource::Checkpoint(path) = &source
+        && !crate::policy::checkpoint_exists(path)
+    {
+        return Err(refuse(format!(
+            "its policy {} is not a checkpoint here; pass --policy with the checkpoint it was made with",
+            path.display()
+        )));
+    }
+    let digest = policy_digest(&source)?;
+    if digest != spec.policy_digest {
+        return Err(refuse(format!(
+            "{} is another policy ({digest}) than the run's ({})",
+            source.name(),
+            spec.policy_digest
+        )));
+    }
+    let condition: Condition = spec
+        .condition
+        .parse()
+        .map_err(|e| refuse(format!("run.json: {e}")))?;
+    let mut recorded = read_trials(&dir.join("trials.jsonl"))?;
+    recorded.sort_by_key(|t| t.trial);
+    recorded.truncate(trials);
+    if recorded.is_empty() {
+        return Err(refuse("it has no trials".into()));
+    }
+    let mut runner = TrialRunner::new(&source, spec.supervisor)?;
+    let mut differences = Vec::new();
+    for old in &recorded {
+        if old.condition != spec.condition || old.seed != spec.seed {
+            return Err(refuse(format!(
+                "trial {} was recorded with condition {} seed {}, the run says {} seed {}",
+                old.trial, old.condition, old.seed, spec.condition, spec.seed
+            )));
+        }
+        let new = runner.run(condition, spec.seed, old.trial)?;
+        differences.extend(trial_differences(old, &new));
+    }
+    Ok(Verification {
+        trials: recorded.iter().map(|t| t.trial).collect(),
+        spec,
+        differences,
+    })
+}
+
 /// One sub-task compared between two runs.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SubtaskComparison {
@@ -1170,5 +1412,106 @@ mod tests {
         let back = read_trials(&path).unwrap();
         assert_eq!(back, vec![record]);
         assert_eq!(serde_json::to_string(&back[0]).unwrap(), line);
+    }
+
+    #[test]
+    fn a_rerun_trial_differs_only_where_its_outcome_does() {
+        let recorded = trial(3, [true, true, false, false, false]);
+        let mut rerun = recorded.clone();
+        rerun.inference_hz = 99.0;
+        rerun.max_rcm_error_mm += 1e-12;
+        assert!(
+            trial_differences(&recorded, &rerun).is_empty(),
+            "the wall-clock rate and a last-digit float are not differences"
+        );
+        rerun.success.retracting = true;
+        rerun.end_cause = "abort".into();
+        rerun.phase_confusion = Some([[1; 5]; 5]);
+        let fields: Vec<&str> = trial_differences(&recorded, &rerun)
+            .iter()
+            .map(|d| d.field)
+            .collect();
+        assert_eq!(
+            fields,
+            ["success.retracting", "end_cause"],
+            "a run without the confusion matrix is not checked on it"
+        );
+        let mut kept = recorded.clone();
+        kept.phase_confusion = Some([[0; 5]; 5]);
+        assert_eq!(
+            trial_differences(&kept, &rerun)
+                .iter()
+                .map(|d| d.field)
+                .collect::<Vec<_>>(),
+            ["success.retracting", "end_cause", "phase_confusion"]
+        );
+    }
+
+    fn expert_run(out: &Path, trials: usize) {
+        let options = EvalOptions {
+            policy: PolicySource::Expert,
+            condition: Condition::Id,
+            trials,
+            seed: 7,
+            out: out.to_owned(),
+            shard: Shard::WHOLE,
+            jobs: 1,
+            supervisor: SupervisorConfig::default(),
+        };
+        run_eval(&options, |_| {}).unwrap();
+    }
+
+    #[test]
+    fn verify_reruns_the_first_trials_and_names_what_differs() {
+        let dir = tempfile::tempdir().unwrap();
+        expert_run(dir.path(), 3);
+        let checked = verify(dir.path(), None, 2).unwrap();
+        assert_eq!(checked.trials, [0, 1]);
+        assert!(checked.differences.is_empty(), "{:?}", checked.differences);
+
+        // A recorded outcome the loop does not give is found.
+        let path = dir.path().join("trials.jsonl");
+        let mut trials = read_trials(&path).unwrap();
+        trials[1].frames += 1;
+        let lines: String = trials
+            .iter()
+            .map(|t| serde_json::to_string(t).unwrap() + "\n")
+            .collect();
+        std::fs::write(&path, lines).unwrap();
+        let checked = verify(dir.path(), None, 5).unwrap();
+        assert_eq!(checked.trials, [0, 1, 2], "at most the trials recorded");
+        assert_eq!(checked.differences.len(), 1, "{:?}", checked.differences);
+        assert_eq!(
+            (checked.differences[0].trial, checked.differences[0].field),
+            (1, "frames")
+        );
+    }
+
+    #[test]
+    fn verify_refuses_another_policy_and_a_directory_that_is_no_run() {
+        let dir = tempfile::tempdir().unwrap();
+        let empty = verify(dir.path(), None, 1).unwrap_err().to_string();
+        assert!(empty.contains("no run.json"), "{empty}");
+        expert_run(dir.path(), 1);
+        let run = dir.path().join("run.json");
+        let text = std::fs::read_to_string(&run).unwrap();
+        std::fs::write(
+            &run,
+            text.replace(
+                "\"policy_digest\": \"expert\"",
+                "\"policy_digest\": \"fnv1a64:0000000000000000\"",
+            ),
+        )
+        .unwrap();
+        let other = verify(dir.path(), None, 1).unwrap_err().to_string();
+        assert!(other.contains("another policy"), "{other}");
+        let missing = verify(
+            dir.path(),
+            Some(PolicySource::Checkpoint(dir.path().join("nowhere"))),
+            1,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(missing.contains("not a checkpoint here"), "{missing}");
     }
 }

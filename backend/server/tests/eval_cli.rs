@@ -1,5 +1,6 @@
 //! `surgmoe eval` through the real binary: the expert reproduces `sim expert` through the loop,
-//! resume and shard merge give the summary of one uninterrupted run, a checkpoint's trials do not
+//! resume and shard merge give the summary of one uninterrupted run, `eval verify` finds a
+//! recorded trial the loop does not give, a checkpoint's trials do not
 //! depend on the thread count, and bad input is one clear line.
 #![allow(
     clippy::unwrap_used,
@@ -128,6 +129,37 @@ fn the_expert_through_the_loop_succeeds_and_resume_and_merge_reproduce_one_run()
     for (a, b) in short_lines.lines().zip(lines.lines()) {
         assert_eq!(strip(a), strip(b));
     }
+
+    // `eval verify` reruns recorded trials; an outcome the loop does not give fails it, named.
+    let (w, sh) = (whole.to_str().unwrap(), short.to_str().unwrap());
+    let text = stdout(&surgmoe(&["eval", "verify", w, sh, "--trials", "3"]));
+    assert_eq!(
+        text.matches("trials 0, 1, 2 reproduce").count(),
+        2,
+        "{text}"
+    );
+    let tampered: String = short_lines
+        .lines()
+        .enumerate()
+        .map(|(i, l)| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            if i == 2 {
+                v["end_cause"] = "operator_abort".into();
+            }
+            format!("{v}\n")
+        })
+        .collect();
+    std::fs::write(short.join("trials.jsonl"), tampered).unwrap();
+    let output = surgmoe(&["eval", "verify", w, sh, "--trials", "3"]);
+    assert!(!output.status.success());
+    let text = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        text.contains("trial 2 end_cause: recorded operator_abort"),
+        "{text}"
+    );
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("1 of 2 runs do not reproduce"), "{stderr}");
+    assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
 
     // Compare prints both tests; a run against itself is not different.
     let text = stdout(&surgmoe(&[
@@ -285,6 +317,23 @@ fn bad_eval_input_is_one_clear_line() {
         assert!(!output.status.success(), "{full:?}");
         let stderr = String::from_utf8_lossy(&output.stderr);
         assert!(stderr.contains(expected), "{full:?}: {stderr}");
+        assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+    }
+    // `eval verify` of what is no evaluation, or one checkpoint for several runs.
+    let nowhere = dir.path().join("nowhere");
+    std::fs::create_dir(&nowhere).unwrap();
+    let n = nowhere.to_str().unwrap();
+    for (args, expected) in [
+        (vec!["eval", "verify", n], "no run.json"),
+        (
+            vec!["eval", "verify", n, n, "--policy", "/no/such/checkpoint"],
+            "give one directory",
+        ),
+    ] {
+        let output = surgmoe(&args);
+        assert!(!output.status.success(), "{args:?}");
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(stderr.contains(expected), "{args:?}: {stderr}");
         assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
     }
     // A directory of another run is refused, not overwritten.

@@ -1,5 +1,5 @@
-//! `surgmoe eval`, `surgmoe eval merge`, `surgmoe eval compare`, `surgmoe eval record`: the
-//! evaluation protocol (`surgmoe_runtime::eval`) on the command line.
+//! `surgmoe eval`, `surgmoe eval merge`, `surgmoe eval compare`, `surgmoe eval record`,
+//! `surgmoe eval verify`: the evaluation protocol (`surgmoe_runtime::eval`) on the command line.
 
 use std::io::IsTerminal as _;
 use std::path::{Path, PathBuf};
@@ -9,7 +9,7 @@ use anyhow::Context as _;
 use indicatif::{ProgressBar, ProgressStyle};
 use surgmoe_runtime::eval::{
     EvalOptions, Shard, Summary, compare as compare_runs, holm_end_to_end, merge as merge_runs,
-    parse_gates, run_eval,
+    parse_gates, run_eval, verify as verify_run,
 };
 use surgmoe_runtime::policy::{PolicySource, checkpoint_exists};
 use surgmoe_runtime::supervisor::SupervisorConfig;
@@ -78,6 +78,20 @@ pub(crate) enum EvalCommand {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Rerun the first trials of recorded evaluations (they are deterministic) and report every
+    /// field that is not what the run recorded; fails when any differs. The policy must be the
+    /// checkpoint the run was made with (its digest in run.json).
+    Verify {
+        /// Evaluation directories (each with run.json and trials.jsonl).
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// How many of each run's first trials to rerun.
+        #[arg(long, default_value_t = 2)]
+        trials: usize,
+        /// The checkpoint, where it is no longer at the path run.json names (one directory only).
+        #[arg(long)]
+        policy: Option<PathBuf>,
+    },
     /// Compare two evaluations: Fisher's exact and McNemar's paired p-values per sub-task.
     /// Given several pairs (`A1 B1 A2 B2 …`, e.g. one per out-of-distribution condition), also
     /// Holm's correction of the end-to-end p-values across the pairs.
@@ -95,6 +109,11 @@ pub(crate) fn eval(args: EvalArgs) -> anyhow::Result<()> {
     match args.command {
         Some(EvalCommand::Merge { dirs, out }) => merge(&dirs, &out),
         Some(EvalCommand::Compare { runs, json }) => compare(&runs, json),
+        Some(EvalCommand::Verify {
+            dirs,
+            trials,
+            policy,
+        }) => verify(&dirs, trials, policy),
         Some(EvalCommand::Record {
             policy,
             condition,
@@ -105,6 +124,80 @@ pub(crate) fn eval(args: EvalArgs) -> anyhow::Result<()> {
         }) => record(&policy, &condition, seed, &trials, &approval_phases, &out),
         None => run(&args.run),
     }
+}
+
+fn verify(dirs: &[PathBuf], trials: usize, policy: Option<PathBuf>) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        policy.is_none() || dirs.len() == 1,
+        "--policy replaces one run's checkpoint; give one directory with it"
+    );
+    let policy = policy.map(PolicySource::Checkpoint);
+    let mut failed = Vec::new();
+    let mut unverified = Vec::new();
+    for dir in dirs {
+        let checked = match verify_run(dir, policy.clone(), trials) {
+            Ok(checked) => checked,
+            // One directory: its error is the answer. Several: the others are still checked.
+            Err(e) if dirs.len() == 1 => return Err(e.into()),
+            Err(e) => {
+                println!("{}: not rerun: {e}", dir.display());
+                unverified.push(dir.display().to_string());
+                continue;
+            }
+        };
+        let listed = checked
+            .trials
+            .iter()
+            .map(ToString::to_string)
+            .collect::<Vec<_>>()
+            .join(", ");
+        if checked.differences.is_empty() {
+            println!(
+                "{}: trials {listed} reproduce ({}, {}, seed {})",
+                dir.display(),
+                checked.spec.policy,
+                checked.spec.condition,
+                checked.spec.seed
+            );
+        } else {
+            println!(
+                "{}: {} differences in trials {listed}",
+                dir.display(),
+                checked.differences.len()
+            );
+            for d in &checked.differences {
+                println!(
+                    "  trial {} {}: recorded {}, rerun {}",
+                    d.trial, d.field, d.recorded, d.rerun
+                );
+            }
+            failed.push(dir.display().to_string());
+        }
+    }
+    anyhow::ensure!(
+        unverified.is_empty(),
+        "{} of {} runs could not be rerun ({}){}",
+        unverified.len(),
+        dirs.len(),
+        unverified.join(", "),
+        if failed.is_empty() {
+            String::new()
+        } else {
+            format!(
+                " and {} do not reproduce ({})",
+                failed.len(),
+                failed.join(", ")
+            )
+        }
+    );
+    anyhow::ensure!(
+        failed.is_empty(),
+        "{} of {} runs do not reproduce: {}",
+        failed.len(),
+        dirs.len(),
+        failed.join(", ")
+    );
+    Ok(())
 }
 
 fn run(args: &EvalRunArgs) -> anyhow::Result<()> {
