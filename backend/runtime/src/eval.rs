@@ -938,147 +938,95 @@ fn same_optional_float(a: Option<f64>, b: Option<f64>) -> bool {
     }
 }
 
+/// Collects the fields in which two records of one trial differ.
+struct Differences {
+    trial: usize,
+    found: Vec<Difference>,
+}
+
+impl Differences {
+    fn push(&mut self, field: &'static str, recorded: String, rerun: String) {
+        self.found.push(Difference {
+            trial: self.trial,
+            field,
+            recorded,
+            rerun,
+        });
+    }
+
+    fn exact<T: PartialEq + std::fmt::Debug>(&mut self, field: &'static str, a: &T, b: &T) {
+        // Debug without the quotes of a string, so a message reads `recorded time_limit`.
+        let show = |v: &T| format!("{v:?}").trim_matches('"').to_owned();
+        if a != b {
+            self.push(field, show(a), show(b));
+        }
+    }
+
+    fn close(&mut self, field: &'static str, a: Option<f64>, b: Option<f64>) {
+        if !same_optional_float(a, b) {
+            self.push(field, format!("{a:?}"), format!("{b:?}"));
+        }
+    }
+}
+
 /// The fields in which `rerun` differs from `recorded`. Everything a trial records is compared
 /// except the wall-clock inference rate, and the phase confusion where the run predates it.
 pub fn trial_differences(recorded: &TrialRecord, rerun: &TrialRecord) -> Vec<Difference> {
-    let mut out = Vec::new();
-    let mut check = |field: &'static str, same: bool, a: String, b: String| {
-        if !same {
-            out.push(Difference {
-                trial: recorded.trial,
-                field,
-                recorded: a,
-                rerun: b,
-            });
-        }
-    };
     let (a, b) = (recorded, rerun);
-    check(
-        "condition",
-        a.condition == b.condition,
-        a.condition.clone(),
-        b.condition.clone(),
-    );
-    check(
-        "seed",
-        a.seed == b.seed,
-        a.seed.to_string(),
-        b.seed.to_string(),
-    );
-    check(
-        "combination",
-        a.combination == b.combination,
-        a.combination.to_string(),
-        b.combination.to_string(),
-    );
-    for (stage, (x, y)) in [
+    let mut d = Differences {
+        trial: a.trial,
+        found: Vec::new(),
+    };
+    d.exact("condition", &a.condition, &b.condition);
+    d.exact("seed", &a.seed, &b.seed);
+    d.exact("combination", &a.combination, &b.combination);
+    let stages = [
         "success.reaching",
         "success.grasping",
         "success.retracting",
         "success.maintaining",
         "success.end_to_end",
-    ]
-    .into_iter()
-    .zip(
-        stage_flags(&a.success)
-            .into_iter()
-            .zip(stage_flags(&b.success)),
-    ) {
-        check(stage, x == y, x.to_string(), y.to_string());
+    ];
+    let (flags_a, flags_b) = (stage_flags(&a.success), stage_flags(&b.success));
+    for (i, field) in stages.into_iter().enumerate() {
+        d.exact(field, &flags_a[i], &flags_b[i]);
     }
-    let times = |t: &StageTimes| [t.reaching, t.grasping, t.retracting, t.maintaining];
-    for ((stage, x), y) in [
+    let times = [
         "time_to_s.reaching",
         "time_to_s.grasping",
         "time_to_s.retracting",
         "time_to_s.maintaining",
-    ]
-    .into_iter()
-    .zip(times(&a.time_to_s))
-    .zip(times(&b.time_to_s))
-    {
-        check(
-            stage,
-            same_optional_float(x, y),
-            format!("{x:?}"),
-            format!("{y:?}"),
+    ];
+    for (i, field) in times.into_iter().enumerate() {
+        d.close(
+            field,
+            stage_time(&a.time_to_s, i),
+            stage_time(&b.time_to_s, i),
         );
     }
-    check(
-        "frames",
-        a.frames == b.frames,
-        a.frames.to_string(),
-        b.frames.to_string(),
-    );
-    check(
-        "duration_s",
-        same_float(a.duration_s, b.duration_s),
-        a.duration_s.to_string(),
-        b.duration_s.to_string(),
-    );
-    check(
-        "end_state",
-        a.end_state == b.end_state,
-        format!("{:?}", a.end_state),
-        format!("{:?}", b.end_state),
-    );
-    check(
-        "end_cause",
-        a.end_cause == b.end_cause,
-        a.end_cause.clone(),
-        b.end_cause.clone(),
-    );
-    check(
+    d.exact("frames", &a.frames, &b.frames);
+    d.close("duration_s", Some(a.duration_s), Some(b.duration_s));
+    d.exact("end_state", &a.end_state, &b.end_state);
+    d.exact("end_cause", &a.end_cause, &b.end_cause);
+    d.close(
         "max_rcm_error_mm",
-        same_float(a.max_rcm_error_mm, b.max_rcm_error_mm),
-        a.max_rcm_error_mm.to_string(),
-        b.max_rcm_error_mm.to_string(),
+        Some(a.max_rcm_error_mm),
+        Some(b.max_rcm_error_mm),
     );
-    check(
-        "refusals",
-        a.refusals == b.refusals,
-        a.refusals.to_string(),
-        b.refusals.to_string(),
-    );
-    check(
-        "holds",
-        a.holds == b.holds,
-        a.holds.to_string(),
-        b.holds.to_string(),
-    );
-    check(
-        "approvals",
-        a.approvals == b.approvals,
-        a.approvals.to_string(),
-        b.approvals.to_string(),
-    );
-    check(
+    d.exact("refusals", &a.refusals, &b.refusals);
+    d.exact("holds", &a.holds, &b.holds);
+    d.exact("approvals", &a.approvals, &b.approvals);
+    d.close(
         "phase_gate_accuracy",
-        same_optional_float(a.phase_gate_accuracy, b.phase_gate_accuracy),
-        format!("{:?}", a.phase_gate_accuracy),
-        format!("{:?}", b.phase_gate_accuracy),
+        a.phase_gate_accuracy,
+        b.phase_gate_accuracy,
     );
     if a.phase_confusion.is_some() {
-        check(
-            "phase_confusion",
-            a.phase_confusion == b.phase_confusion,
-            format!("{:?}", a.phase_confusion),
-            format!("{:?}", b.phase_confusion),
-        );
+        d.exact("phase_confusion", &a.phase_confusion, &b.phase_confusion);
     }
-    check(
-        "policy_steps",
-        a.policy_steps == b.policy_steps,
-        a.policy_steps.to_string(),
-        b.policy_steps.to_string(),
-    );
-    check(
-        "last_refusal",
-        a.last_refusal == b.last_refusal,
-        format!("{:?}", a.last_refusal),
-        format!("{:?}", b.last_refusal),
-    );
-    out
+    d.exact("policy_steps", &a.policy_steps, &b.policy_steps);
+    d.exact("last_refusal", &a.last_refusal, &b.last_refusal);
+    d.found
 }
 
 /// `surgmoe eval verify DIR`: reruns the first `trials` recorded trials of the evaluation in
