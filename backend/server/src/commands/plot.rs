@@ -26,11 +26,14 @@ pub(crate) enum PlotCommand {
     /// (the paper's fig. 5).
     Scaling {
         /// FRACTION=EVAL_DIR (a `surgmoe eval --out` directory), once per point.
-        #[arg(long = "point", required = true)]
+        #[arg(long = "point", required_unless_present = "series")]
         points: Vec<String>,
         /// The series' name in the legend.
         #[arg(long, default_value = "MoE-ACT (phantom)")]
         label: String,
+        /// Another measured series: LABEL=F:EVAL_DIR,F:EVAL_DIR (e.g. ACT on the same shares).
+        #[arg(long)]
+        series: Vec<String>,
         /// A reference series without intervals: LABEL=F:R,F:R (fraction: success rate), e.g.
         /// the paper's "paper MoE-ACT=0.25:0.45,0.5:0.6,1:0.85".
         #[arg(long)]
@@ -59,9 +62,10 @@ pub(crate) fn plot(command: &PlotCommand) -> anyhow::Result<()> {
         PlotCommand::Scaling {
             points,
             label,
+            series,
             reference,
             out,
-        } => scaling(points, label, reference, out),
+        } => scaling(&measured_series(points, label, series)?, reference, out),
         PlotCommand::Gate {
             validation,
             eval,
@@ -250,42 +254,74 @@ fn fraction(text: &str, flag: &str) -> anyhow::Result<f64> {
     Ok(value)
 }
 
-fn scaling(
+/// The measured series of the scaling figure: `--label` with its `--point`s, then each
+/// `--series LABEL=F:DIR,F:DIR` as points `F=DIR`.
+fn measured_series(
     points: &[String],
     label: &str,
+    series: &[String],
+) -> anyhow::Result<Vec<(String, Vec<String>)>> {
+    let mut measured = Vec::new();
+    if !points.is_empty() {
+        measured.push((label.to_owned(), points.to_vec()));
+    }
+    for text in series {
+        let (name, values) = labelled(text, "series")?;
+        let points = values
+            .split(',')
+            .map(|pair| match pair.split_once(':') {
+                Some((share, dir)) => Ok(format!("{share}={dir}")),
+                None => {
+                    bail!("--series {text:?}: expected FRACTION:EVAL_DIR pairs separated by commas")
+                }
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        measured.push((name.to_owned(), points));
+    }
+    Ok(measured)
+}
+
+/// The data-scaling figure: measured series (a name and its FRACTION=EVAL_DIR points, drawn with
+/// their Wilson intervals), then the reference series without intervals.
+fn scaling(
+    measured_series: &[(String, Vec<String>)],
     references: &[String],
     out: &Path,
 ) -> anyhow::Result<()> {
-    let mut measured = Vec::new();
-    for text in points {
-        let (share, dir) = labelled(text, "point")?;
-        let share = fraction(share, "point")?;
-        let summary = read_summary(Path::new(dir))?;
-        let e2e = &summary.end_to_end;
-        println!(
-            "{share}: {}/{} end to end ({:.0} %, Wilson 95 % {:.0}-{:.0} %) from {dir}",
-            e2e.successes,
-            e2e.trials,
-            e2e.rate * 100.0,
-            e2e.wilson95[0] * 100.0,
-            e2e.wilson95[1] * 100.0
-        );
-        measured.push((share, e2e.rate, (e2e.wilson95[0], e2e.wilson95[1])));
+    let mut series = Vec::new();
+    for (name, points) in measured_series {
+        let mut measured = Vec::new();
+        for text in points {
+            let (share, dir) = labelled(text, "point")?;
+            let share = fraction(share, "point")?;
+            let summary = read_summary(Path::new(dir))?;
+            let e2e = &summary.end_to_end;
+            println!(
+                "{name} {share}: {}/{} end to end ({:.0} %, Wilson 95 % {:.0}-{:.0} %) from {dir}",
+                e2e.successes,
+                e2e.trials,
+                e2e.rate * 100.0,
+                e2e.wilson95[0] * 100.0,
+                e2e.wilson95[1] * 100.0
+            );
+            measured.push((share, e2e.rate, (e2e.wilson95[0], e2e.wilson95[1])));
+        }
+        measured.sort_by(|a, b| a.0.total_cmp(&b.0));
+        series.push(Series {
+            name: name.clone(),
+            colour: PALETTE[series.len() % PALETTE.len()],
+            points: measured
+                .iter()
+                .map(|m| (m.0 * 100.0, m.1 * 100.0))
+                .collect(),
+            intervals: measured
+                .iter()
+                .map(|m| (m.2.0 * 100.0, m.2.1 * 100.0))
+                .collect(),
+            markers: true,
+        });
     }
-    measured.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let mut series = vec![Series {
-        name: label.to_owned(),
-        colour: PALETTE[0],
-        points: measured
-            .iter()
-            .map(|m| (m.0 * 100.0, m.1 * 100.0))
-            .collect(),
-        intervals: measured
-            .iter()
-            .map(|m| (m.2.0 * 100.0, m.2.1 * 100.0))
-            .collect(),
-        markers: true,
-    }];
+    let first_reference = series.len();
     for (i, text) in references.iter().enumerate() {
         let (name, values) = labelled(text, "reference")?;
         let mut points = Vec::new();
@@ -300,7 +336,7 @@ fn scaling(
         points.sort_by(|a, b| a.0.total_cmp(&b.0));
         series.push(Series {
             name: name.to_owned(),
-            colour: PALETTE[(i + 1) % PALETTE.len()],
+            colour: PALETTE[(first_reference + i) % PALETTE.len()],
             points,
             intervals: Vec::new(),
             markers: true,
