@@ -32,7 +32,7 @@ use crate::clock::Stamp;
 use crate::engine::{ServoStage, VirtualOperator};
 use crate::frame::Frame;
 use crate::phantom::{PhantomRig, frame_period};
-use crate::policy::{PolicyError, PolicyOutput, PolicySource, PolicyStage};
+use crate::policy::{ENSEMBLE_COEFF, PolicyError, PolicyOutput, PolicySource, PolicyStage};
 use crate::rig::{Rig as _, RigError, RigStatus};
 use crate::stats::{fisher_exact, holm, mcnemar_exact, wilson95};
 use crate::supervisor::{Cause, Command, State, SupervisorConfig};
@@ -128,6 +128,18 @@ pub struct RunSpec {
     pub trials: usize,
     pub shard: Shard,
     pub supervisor: SupervisorConfig,
+    /// The temporal ensembling coefficient (runs recorded before it was an option used the
+    /// default).
+    #[serde(default = "default_ensemble_coeff")]
+    pub ensemble_coeff: f64,
+}
+
+fn default_ensemble_coeff() -> f64 {
+    ENSEMBLE_COEFF
+}
+
+fn is_default_ensemble_coeff(coeff: &f64) -> bool {
+    *coeff == ENSEMBLE_COEFF
 }
 
 impl RunSpec {
@@ -137,17 +149,19 @@ impl RunSpec {
             && self.seed == other.seed
             && self.shard == other.shard
             && self.supervisor == other.supervisor
+            && self.ensemble_coeff == other.ensemble_coeff
     }
 
     fn describe(&self) -> String {
         format!(
-            "policy {} ({}), condition {}, seed {}, shard {}/{}",
+            "policy {} ({}), condition {}, seed {}, shard {}/{}, ensembling coefficient {}",
             self.policy,
             self.policy_digest,
             self.condition,
             self.seed,
             self.shard.index,
-            self.shard.count
+            self.shard.count,
+            self.ensemble_coeff
         )
     }
 }
@@ -232,6 +246,12 @@ impl TrialRunner {
             renderer,
             supervisor,
         })
+    }
+
+    /// The runner with temporal ensembling coefficient `coeff` instead of [`ENSEMBLE_COEFF`].
+    pub fn with_ensemble_coeff(mut self, coeff: f64) -> Result<TrialRunner, EvalError> {
+        self.stage.set_ensemble_coeff(coeff)?;
+        Ok(self)
     }
 
     /// Runs trial `trial` of `condition` with `seed`.
@@ -509,6 +529,8 @@ pub struct EvalOptions {
     pub shard: Shard,
     pub jobs: usize,
     pub supervisor: SupervisorConfig,
+    /// Temporal ensembling coefficient ([`ENSEMBLE_COEFF`] unless studying it).
+    pub ensemble_coeff: f64,
 }
 
 /// Progress of a run, for the caller's progress bar.
@@ -538,6 +560,7 @@ pub fn run_eval(
         trials: options.trials,
         shard: options.shard,
         supervisor: options.supervisor,
+        ensemble_coeff: options.ensemble_coeff,
     };
     if let Some(existing) = read_run(dir)?
         && !existing.same_run(&spec)
@@ -547,6 +570,12 @@ pub fn run_eval(
             existing: existing.describe(),
         });
     }
+    // One worker's runner is made before run.json is written, so a policy that cannot load or a
+    // coefficient out of range leaves the directory as it was.
+    let first_runner = Mutex::new(Some(
+        TrialRunner::new(&options.policy, options.supervisor)?
+            .with_ensemble_coeff(options.ensemble_coeff)?,
+    ));
     let run_bytes = serde_json::to_vec_pretty(&spec).unwrap_or_default();
     write_atomically(&dir.join("run.json"), &run_bytes)?;
     let trials_path = dir.join("trials.jsonl");
@@ -575,7 +604,13 @@ pub fn run_eval(
     std::thread::scope(|scope| {
         for _ in 0..jobs {
             scope.spawn(|| {
-                let mut runner = match TrialRunner::new(&options.policy, options.supervisor) {
+                let made = first_runner.lock().ok().and_then(|mut r| r.take());
+                let runner = match made {
+                    Some(runner) => Ok(runner),
+                    None => TrialRunner::new(&options.policy, options.supervisor)
+                        .and_then(|r| r.with_ensemble_coeff(options.ensemble_coeff)),
+                };
+                let mut runner = match runner {
                     Ok(r) => r,
                     Err(e) => {
                         if let Ok(mut s) = shared.lock() {
@@ -658,6 +693,12 @@ pub struct Summary {
     pub condition: String,
     pub seed: u64,
     pub trials: usize,
+    /// The temporal ensembling coefficient, written only where it is not the default.
+    #[serde(
+        default = "default_ensemble_coeff",
+        skip_serializing_if = "is_default_ensemble_coeff"
+    )]
+    pub ensemble_coeff: f64,
     pub reaching: Rate,
     pub grasping: Rate,
     pub retracting: Rate,
@@ -760,6 +801,7 @@ impl Summary {
             condition: spec.condition.clone(),
             seed: spec.seed,
             trials: n,
+            ensemble_coeff: spec.ensemble_coeff,
             reaching: rate(0),
             grasping: rate(1),
             retracting: rate(2),
@@ -788,8 +830,13 @@ impl Summary {
 
     /// The Markdown table of `summary.md`.
     pub fn markdown(&self) -> String {
+        let ensembling = if is_default_ensemble_coeff(&self.ensemble_coeff) {
+            String::new()
+        } else {
+            format!(", ensembling coefficient {}", self.ensemble_coeff)
+        };
         let mut out = format!(
-            "# Evaluation: {} on `{}` (seed {}, {} trials)\n\n| sub-task | successes | rate | Wilson 95 % | cumulative | conditional | mean time (s) |\n|---|---:|---:|---|---:|---:|---:|\n",
+            "# Evaluation: {} on `{}` (seed {}, {} trials{ensembling})\n\n| sub-task | successes | rate | Wilson 95 % | cumulative | conditional | mean time (s) |\n|---|---:|---:|---|---:|---:|---:|\n",
             self.policy, self.condition, self.seed, self.trials
         );
         for (name, r) in self.rates() {
@@ -852,7 +899,8 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Summary, EvalError> {
                     && first.condition == run.condition
                     && first.seed == run.seed
                     && first.trials == run.trials
-                    && first.supervisor == run.supervisor;
+                    && first.supervisor == run.supervisor
+                    && first.ensemble_coeff == run.ensemble_coeff;
                 if !same {
                     return Err(EvalError::Merge(format!(
                         "{} is another evaluation ({}) than the first ({})",
@@ -1074,7 +1122,8 @@ pub fn verify(
     if recorded.is_empty() {
         return Err(refuse("it has no trials".into()));
     }
-    let mut runner = TrialRunner::new(&source, spec.supervisor)?;
+    let mut runner =
+        TrialRunner::new(&source, spec.supervisor)?.with_ensemble_coeff(spec.ensemble_coeff)?;
     let mut differences = Vec::new();
     for old in &recorded {
         if old.condition != spec.condition || old.seed != spec.seed {
@@ -1289,6 +1338,7 @@ mod tests {
             trials: 4,
             shard: Shard::WHOLE,
             supervisor: SupervisorConfig::default(),
+            ensemble_coeff: ENSEMBLE_COEFF,
         };
         let trials = [
             trial(0, [true, true, true, true, true]),
@@ -1326,6 +1376,7 @@ mod tests {
             trials: 3,
             shard: Shard::WHOLE,
             supervisor: SupervisorConfig::default(),
+            ensemble_coeff: ENSEMBLE_COEFF,
         };
         let mut a = trial(0, [true; 5]);
         let mut m = [[0u32; 5]; 5];
@@ -1395,8 +1446,8 @@ mod tests {
         );
     }
 
-    fn expert_run(out: &Path, trials: usize) {
-        let options = EvalOptions {
+    fn expert_options(out: &Path, trials: usize) -> EvalOptions {
+        EvalOptions {
             policy: PolicySource::Expert,
             condition: Condition::Id,
             trials,
@@ -1405,8 +1456,46 @@ mod tests {
             shard: Shard::WHOLE,
             jobs: 1,
             supervisor: SupervisorConfig::default(),
-        };
+            ensemble_coeff: ENSEMBLE_COEFF,
+        }
+    }
+
+    fn expert_run(out: &Path, trials: usize) {
+        run_eval(&expert_options(out, trials), |_| {}).unwrap();
+    }
+
+    #[test]
+    fn the_ensembling_coefficient_is_part_of_the_run_and_checked() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut options = expert_options(dir.path(), 1);
+        options.ensemble_coeff = 0.1;
         run_eval(&options, |_| {}).unwrap();
+        let spec = read_run(dir.path()).unwrap().unwrap();
+        assert_eq!(spec.ensemble_coeff, 0.1);
+        // Resuming with another coefficient is another run; verify reruns with the recorded one.
+        options.ensemble_coeff = ENSEMBLE_COEFF;
+        let other = run_eval(&options, |_| {}).unwrap_err().to_string();
+        assert!(other.contains("ensembling coefficient 0.1"), "{other}");
+        assert!(verify(dir.path(), None, 1).unwrap().differences.is_empty());
+        // A run.json from before the option reads as the default.
+        let path = dir.path().join("run.json");
+        let mut json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        json.as_object_mut().unwrap().remove("ensemble_coeff");
+        std::fs::write(&path, json.to_string()).unwrap();
+        assert_eq!(
+            read_run(dir.path()).unwrap().unwrap().ensemble_coeff,
+            ENSEMBLE_COEFF
+        );
+        let bad = tempfile::tempdir().unwrap();
+        let mut options = expert_options(bad.path(), 1);
+        options.ensemble_coeff = 2.0;
+        let error = run_eval(&options, |_| {}).unwrap_err().to_string();
+        assert!(error.contains("not within [-1, 1]"), "{error}");
+        assert!(
+            !bad.path().join("run.json").exists(),
+            "a refused run leaves its directory as it was"
+        );
     }
 
     #[test]

@@ -31,6 +31,10 @@ pub const MAX_CHUNK: usize = 100;
 /// ACT's temporal ensembling coefficient (w_i = exp(-c i), oldest prediction first).
 pub const ENSEMBLE_COEFF: f64 = 0.01;
 
+/// The coefficients [`PolicyStage::set_ensemble_coeff`] accepts: beyond ±1 one end of a 30-step
+/// chunk outweighs the other by more than e^29, the same as using one prediction alone.
+pub const ENSEMBLE_COEFF_RANGE: std::ops::RangeInclusive<f64> = -1.0..=1.0;
+
 /// Gripper hysteresis: close above `close_above`, open below `open_below`, else keep.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GripperHysteresis {
@@ -255,6 +259,8 @@ pub enum PolicyError {
     ChunkTooLong { chunk: usize, max: usize },
     #[error("the scripted expert needs the phantom's state; this rig has none (use a checkpoint)")]
     ExpertNeedsPhantom,
+    #[error("the temporal ensembling coefficient {0} is not within [-1, 1]")]
+    EnsembleCoeff(f64),
 }
 
 /// A learned policy with its ensembling state.
@@ -313,6 +319,23 @@ impl PolicyStage {
             labeller: MotionLabeller::default(),
             name: name.to_owned(),
         })))
+    }
+
+    /// Sets the temporal ensembling coefficient (default [`ENSEMBLE_COEFF`]; negative weighs the
+    /// newest predictions more) and forgets the running ensemble. The expert has none to set.
+    pub fn set_ensemble_coeff(&mut self, coeff: f64) -> Result<(), PolicyError> {
+        if !ENSEMBLE_COEFF_RANGE.contains(&coeff) {
+            return Err(PolicyError::EnsembleCoeff(coeff));
+        }
+        if let PolicyStage::Checkpoint(c) = self {
+            let chunk = c.policy.config().chunk_size;
+            c.ensembler =
+                TemporalEnsembler::new(coeff, chunk).map_err(|source| PolicyError::Load {
+                    path: PathBuf::from(&c.name),
+                    source,
+                })?;
+        }
+        Ok(())
     }
 
     /// Per-eye image size the policy needs, (width, height); `None` for the expert (no images).

@@ -310,6 +310,10 @@ fn bad_eval_input_is_one_clear_line() {
             vec!["--policy", "expert", "--approval-phases", "lunch"],
             "unknown phase",
         ),
+        (
+            vec!["--policy", "expert", "--ensemble-coeff", "2"],
+            "not within [-1, 1]",
+        ),
     ] {
         let mut full = vec!["eval", "--out", out.to_str().unwrap()];
         full.extend(args);
@@ -319,6 +323,21 @@ fn bad_eval_input_is_one_clear_line() {
         assert!(stderr.contains(expected), "{full:?}: {stderr}");
         assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
     }
+    // A negative ensembling coefficient (the newest predictions first) is a run of its own.
+    let newest = dir.path().join("newest");
+    let text = eval(
+        &newest,
+        &[
+            "--policy",
+            "expert",
+            "--trials",
+            "1",
+            "--ensemble-coeff",
+            "-0.1",
+        ],
+    );
+    assert!(text.contains("ensembling coefficient -0.1"), "{text}");
+    assert_eq!(summary(&newest)["ensemble_coeff"], -0.1);
     // `eval verify` of what is no evaluation, or one checkpoint for several runs.
     let nowhere = dir.path().join("nowhere");
     std::fs::create_dir(&nowhere).unwrap();

@@ -301,7 +301,10 @@ fn the_data_scaling_figure_draws_from_eval_summaries_and_names_a_missing_one() {
         "--out",
         &out.to_string_lossy(),
     ]));
-    assert!(text.contains("MoE-ACT (phantom) 1: 67/100 end to end"), "{text}");
+    assert!(
+        text.contains("MoE-ACT (phantom) 1: 67/100 end to end"),
+        "{text}"
+    );
     assert_eq!(image::open(&out).unwrap().width(), 640);
     // A second measured series (ACT on the same shares) beside the first.
     let act = shipped.replace("moe-act-small-id", "act-small-id");
@@ -315,7 +318,10 @@ fn the_data_scaling_figure_draws_from_eval_summaries_and_names_a_missing_one() {
         "--out",
         &out.to_string_lossy(),
     ]));
-    assert!(text.contains("ACT (phantom) 1: 41/100 end to end"), "{text}");
+    assert!(
+        text.contains("ACT (phantom) 1: 41/100 end to end"),
+        "{text}"
+    );
     let output = surgmoe(&[
         "plot",
         "scaling",

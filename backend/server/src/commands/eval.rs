@@ -11,7 +11,7 @@ use surgmoe_runtime::eval::{
     EvalOptions, Shard, Summary, compare as compare_runs, holm_end_to_end, merge as merge_runs,
     parse_gates, run_eval, verify as verify_run,
 };
-use surgmoe_runtime::policy::{PolicySource, checkpoint_exists};
+use surgmoe_runtime::policy::{ENSEMBLE_COEFF, PolicySource, checkpoint_exists};
 use surgmoe_runtime::supervisor::SupervisorConfig;
 use surgmoe_sim::scene::Condition;
 
@@ -48,6 +48,10 @@ pub(crate) struct EvalRunArgs {
     /// Phases whose entry needs approval (comma-separated keys, or none).
     #[arg(long, default_value = "retract")]
     pub(crate) approval_phases: String,
+    /// Temporal ensembling coefficient c (w_i = exp(-c i), i = 0 the oldest prediction; within
+    /// [-1, 1], negative favours the newest). Part of the run's identity in run.json.
+    #[arg(long, default_value_t = ENSEMBLE_COEFF, allow_negative_numbers = true)]
+    pub(crate) ensemble_coeff: f64,
 }
 
 #[derive(Debug, clap::Subcommand)]
@@ -75,6 +79,9 @@ pub(crate) enum EvalCommand {
         trials: String,
         #[arg(long, default_value = "retract")]
         approval_phases: String,
+        /// The temporal ensembling coefficient the trials were evaluated with.
+        #[arg(long, default_value_t = ENSEMBLE_COEFF, allow_negative_numbers = true)]
+        ensemble_coeff: f64,
         #[arg(long)]
         out: PathBuf,
     },
@@ -120,8 +127,17 @@ pub(crate) fn eval(args: EvalArgs) -> anyhow::Result<()> {
             seed,
             trials,
             approval_phases,
+            ensemble_coeff,
             out,
-        }) => record(&policy, &condition, seed, &trials, &approval_phases, &out),
+        }) => record(
+            &policy,
+            &condition,
+            seed,
+            &trials,
+            &approval_phases,
+            ensemble_coeff,
+            &out,
+        ),
         None => run(&args.run),
     }
 }
@@ -226,6 +242,7 @@ fn run(args: &EvalRunArgs) -> anyhow::Result<()> {
         shard: Shard::parse(&args.shard)?,
         jobs: args.jobs.max(1),
         supervisor,
+        ensemble_coeff: args.ensemble_coeff,
     };
     let bar = std::io::stderr().is_terminal().then(|| {
         let bar = ProgressBar::new(0);
@@ -289,6 +306,7 @@ fn record(
     seed: u64,
     trials: &str,
     approval_phases: &str,
+    ensemble_coeff: f64,
     out: &Path,
 ) -> anyhow::Result<()> {
     use surgmoe_models::dataset::{DatasetWriter, EncodedFrame, WriterOptions};
@@ -317,7 +335,7 @@ fn record(
         ..SupervisorConfig::default()
     };
     let source = PolicySource::Checkpoint(policy.to_owned());
-    let mut runner = TrialRunner::new(&source, supervisor)?;
+    let mut runner = TrialRunner::new(&source, supervisor)?.with_ensemble_coeff(ensemble_coeff)?;
     let mut options = WriterOptions::new(30, TASK);
     options.extras = extra_features();
     options.image_stats_every = 10;
