@@ -130,28 +130,65 @@ mod live {
         Ok(())
     }
 
+    /// The roll-out state the page shows.
+    async fn shown_state(browser: &Client) -> anyhow::Result<String> {
+        Ok(browser
+            .find(Locator::Css("#rollout-state"))
+            .await?
+            .text()
+            .await?)
+    }
+
+    /// The status bar's safety field: it names a fault's cause, for whoever reads a failure.
+    async fn shown_safety(browser: &Client) -> String {
+        match browser.find(Locator::Css("#status-safety")).await {
+            Ok(safety) => safety.text().await.unwrap_or_default(),
+            Err(_) => String::new(),
+        }
+    }
+
     /// Waits until the roll-out state the page shows is `text`.
     async fn shows_state(browser: &Client, text: &str) -> anyhow::Result<()> {
         let deadline = Instant::now() + UI_TIMEOUT;
         loop {
-            let shown = browser
-                .find(Locator::Css("#rollout-state"))
-                .await?
-                .text()
-                .await?;
+            let shown = shown_state(browser).await?;
             if shown.eq_ignore_ascii_case(text) {
                 return Ok(());
             }
             if Instant::now() >= deadline {
-                // The status bar's safety field names a fault's cause, for whoever reads the
-                // failure.
-                let safety = match browser.find(Locator::Css("#status-safety")).await {
-                    Ok(safety) => safety.text().await.unwrap_or_default(),
-                    Err(_) => String::new(),
-                };
+                let safety = shown_safety(browser).await;
                 anyhow::bail!("the page shows {shown:?}, not {text:?} ({safety})");
             }
             tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    /// Presses the deadman until the roll-out runs. A starved browser's heartbeat can reach the
+    /// server late; the supervisor then holds until the deadman is pressed afresh (the deadman
+    /// rule), so the test, like the operator, releases and presses again. Anything but held or
+    /// running is an error.
+    async fn press_to_run(browser: &Client) -> anyhow::Result<()> {
+        let deadline = Instant::now() + UI_TIMEOUT;
+        loop {
+            press(browser).await?;
+            let pressed = Instant::now();
+            let shown = loop {
+                let shown = shown_state(browser).await?;
+                if shown.eq_ignore_ascii_case("running") {
+                    return Ok(());
+                }
+                if !shown.eq_ignore_ascii_case("held") || pressed.elapsed() > Duration::from_secs(2)
+                {
+                    break shown;
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            };
+            if !shown.eq_ignore_ascii_case("held") || Instant::now() >= deadline {
+                let safety = shown_safety(browser).await;
+                anyhow::bail!("the page shows {shown:?}, not \"running\" ({safety})");
+            }
+            release(browser).await?;
+            tokio::time::sleep(Duration::from_millis(300)).await;
         }
     }
 
@@ -198,7 +235,15 @@ mod live {
     async fn the_operator_approves_holds_the_deadman_to_move_and_every_release_holds()
     -> anyhow::Result<()> {
         let users = TestUsers::create()?;
-        let server = SurgmoeServer::start_sim(&users, &[]).await?;
+        // The phantom's stall limits relaxed (`--sim` allows it): with the suite's other servers
+        // and browsers on 2 cores, a render can come later than the rig's 250 ms, which faults
+        // the roll-out as it should (the supervisor's tests check that); this test is about the
+        // console's approve, deadman and hold.
+        let server = SurgmoeServer::start_sim(
+            &users,
+            &["--camera-stall-ms", "1000", "--inference-stall-ms", "2000"],
+        )
+        .await?;
         let driver = ChromeDriver::start().await?;
         let profile = tempfile::tempdir()?;
         let browser = driver.browser(profile.path()).await?;
@@ -233,8 +278,7 @@ mod live {
 
             // Press and hold: the arm moves, and the control shows the server's state.
             tokio::time::sleep(Duration::from_millis(300)).await;
-            press(&browser).await?;
-            shows_state(&browser, "running").await?;
+            press_to_run(&browser).await?;
             browser
                 .wait()
                 .at_most(UI_TIMEOUT)
@@ -251,6 +295,12 @@ mod live {
                     break;
                 }
                 ensure!(Instant::now() < deadline, "the tip moved only {distance} m");
+                if shown_state(&browser).await?.eq_ignore_ascii_case("held") {
+                    // A late heartbeat held it (see press_to_run): press afresh.
+                    release(&browser).await?;
+                    tokio::time::sleep(Duration::from_millis(300)).await;
+                    press_to_run(&browser).await?;
+                }
                 tokio::time::sleep(Duration::from_millis(200)).await;
             }
 
@@ -262,8 +312,7 @@ mod live {
 
             // The window losing focus releases a held deadman.
             tokio::time::sleep(Duration::from_millis(300)).await;
-            press(&browser).await?;
-            shows_state(&browser, "running").await?;
+            press_to_run(&browser).await?;
             browser
                 .execute("window.dispatchEvent(new Event('blur'));", vec![])
                 .await?;

@@ -67,8 +67,8 @@ impl Default for SupervisorConfig {
         approval_phases[usize::from(Phase::Retract.id())] = true;
         SupervisorConfig {
             heartbeat_timeout_ms: 150,
-            camera_stall_ms: 250,
-            inference_stall_ms: 500,
+            camera_stall_ms: Self::DEFAULT_CAMERA_STALL_MS,
+            inference_stall_ms: Self::DEFAULT_INFERENCE_STALL_MS,
             refusal_streak: 5,
             force_fault_cycles: 3,
             max_rcm_error_m: 0.003,
@@ -81,6 +81,11 @@ impl Default for SupervisorConfig {
 }
 
 impl SupervisorConfig {
+    /// The default camera-stall limit, ms (more than 7 frames at 30 fps).
+    pub const DEFAULT_CAMERA_STALL_MS: u64 = 250;
+    /// The default inference-stall limit, ms.
+    pub const DEFAULT_INFERENCE_STALL_MS: u64 = 500;
+
     fn heartbeat_timeout(&self) -> Duration {
         Duration::from_millis(self.heartbeat_timeout_ms)
     }

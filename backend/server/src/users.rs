@@ -111,6 +111,10 @@ pub struct ServeSettings {
     pub datasets: Option<Vec<PathBuf>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_tool_force_n: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_stall_ms: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inference_stall_ms: Option<u64>,
 }
 
 impl ServeSettings {

@@ -91,7 +91,61 @@ pub(crate) struct ServeArgs {
     /// `actual_TCP_force` on the UR5e, the grasp force in the phantom), N [default: 3].
     #[arg(long)]
     pub(crate) max_tool_force_n: Option<f64>,
+    /// No new camera frame for this long faults the roll-out, ms [default: 250]. Lower anywhere;
+    /// higher (up to 1000) only with --sim, for the phantom on a machine too busy to render it
+    /// in time.
+    #[arg(long)]
+    pub(crate) camera_stall_ms: Option<u64>,
+    /// No new policy output for this long faults the roll-out, ms [default: 500]. Lower anywhere;
+    /// higher (up to 2000) only with --sim.
+    #[arg(long)]
+    pub(crate) inference_stall_ms: Option<u64>,
 }
+
+/// A stall limit's bounds: `floor` anywhere, at most the supervisor's default on a real arm and
+/// at most `sim_ceiling` in the phantom.
+struct StallLimit {
+    flag: &'static str,
+    floor: u64,
+    default: u64,
+    sim_ceiling: u64,
+}
+
+impl StallLimit {
+    fn check(&self, value: u64, sim: bool) -> anyhow::Result<u64> {
+        let ceiling = if sim { self.sim_ceiling } else { self.default };
+        anyhow::ensure!(
+            value >= self.floor,
+            "{} must be at least {} ms",
+            self.flag,
+            self.floor
+        );
+        anyhow::ensure!(
+            value <= ceiling,
+            "{} must be at most {ceiling} ms{}",
+            self.flag,
+            if sim {
+                ""
+            } else {
+                " (only the phantom, --sim, may relax it beyond the default)"
+            }
+        );
+        Ok(value)
+    }
+}
+
+const CAMERA_STALL: StallLimit = StallLimit {
+    flag: "--camera-stall-ms",
+    floor: 50,
+    default: SupervisorConfig::DEFAULT_CAMERA_STALL_MS,
+    sim_ceiling: 1000,
+};
+const INFERENCE_STALL: StallLimit = StallLimit {
+    flag: "--inference-stall-ms",
+    floor: 100,
+    default: SupervisorConfig::DEFAULT_INFERENCE_STALL_MS,
+    sim_ceiling: 2000,
+};
 
 /// The flags with the config's `[serve]` table under them and the defaults under both.
 #[derive(Debug, Clone, PartialEq)]
@@ -114,6 +168,8 @@ pub(crate) struct ServeSettingsResolved {
     pub(crate) record_dir: Option<PathBuf>,
     pub(crate) record_file_mb: u64,
     pub(crate) max_tool_force_n: f64,
+    pub(crate) camera_stall_ms: u64,
+    pub(crate) inference_stall_ms: u64,
     pub(crate) datasets: Vec<PathBuf>,
 }
 
@@ -179,6 +235,14 @@ pub(crate) fn resolve_settings(
             .max_tool_force_n
             .or(file.max_tool_force_n)
             .unwrap_or(SupervisorConfig::default().max_tool_force_n),
+        camera_stall_ms: args
+            .camera_stall_ms
+            .or(file.camera_stall_ms)
+            .unwrap_or(CAMERA_STALL.default),
+        inference_stall_ms: args
+            .inference_stall_ms
+            .or(file.inference_stall_ms)
+            .unwrap_or(INFERENCE_STALL.default),
         datasets: if args.datasets.is_empty() {
             file.datasets.clone().unwrap_or_default()
         } else {
@@ -193,6 +257,8 @@ pub(crate) fn resolve_settings(
         resolved.max_tool_force_n.is_finite() && resolved.max_tool_force_n > 0.0,
         "--max-tool-force-n must be a positive number of newtons"
     );
+    CAMERA_STALL.check(resolved.camera_stall_ms, resolved.sim)?;
+    INFERENCE_STALL.check(resolved.inference_stall_ms, resolved.sim)?;
     anyhow::ensure!(
         !(resolved.sim && resolved.robot.is_some()),
         "--sim and --robot exclude each other (check the config's [serve] table too)"
@@ -333,6 +399,8 @@ fn live_options(args: &ServeSettingsResolved) -> LiveOptions {
     LiveOptions {
         supervisor: SupervisorConfig {
             max_tool_force_n: args.max_tool_force_n,
+            camera_stall_ms: args.camera_stall_ms,
+            inference_stall_ms: args.inference_stall_ms,
             ..SupervisorConfig::default()
         },
         ..LiveOptions::default()
@@ -417,5 +485,72 @@ mod tests {
                 "{bad}"
             );
         }
+    }
+
+    #[test]
+    fn stall_limits_reach_the_supervisor_and_only_the_phantom_may_relax_them() {
+        let sim = ServeSettings {
+            sim: Some(true),
+            ..ServeSettings::default()
+        };
+        let relaxed = resolve_settings(
+            &args(&["--camera-stall-ms", "1000", "--inference-stall-ms", "2000"]),
+            &sim,
+        )
+        .unwrap();
+        let supervisor = live_options(&relaxed).supervisor;
+        assert_eq!(supervisor.camera_stall_ms, 1000);
+        assert_eq!(supervisor.inference_stall_ms, 2000);
+        let default = live_options(&resolve_settings(&args(&[]), &sim).unwrap()).supervisor;
+        assert_eq!(
+            default.camera_stall_ms,
+            SupervisorConfig::default().camera_stall_ms
+        );
+        assert_eq!(
+            default.inference_stall_ms,
+            SupervisorConfig::default().inference_stall_ms
+        );
+        // Tightening is allowed on the arm; relaxing is not.
+        let robot = [
+            "--robot",
+            "10.0.0.2",
+            "--camera",
+            "videotestsrc",
+            "--calibration",
+            "c",
+        ];
+        let tight = [&robot[..], &["--camera-stall-ms", "100"]].concat();
+        let tight = resolve_settings(&args(&tight), &ServeSettings::default()).unwrap();
+        assert_eq!(live_options(&tight).supervisor.camera_stall_ms, 100);
+        for flag in ["--camera-stall-ms=251", "--inference-stall-ms=501"] {
+            let error = resolve_settings(
+                &args(&[&robot[..], &[flag]].concat()),
+                &ServeSettings::default(),
+            )
+            .unwrap_err();
+            assert!(error.to_string().contains("--sim"), "{flag}: {error}");
+        }
+        for flag in [
+            "--camera-stall-ms=49",
+            "--camera-stall-ms=1001",
+            "--inference-stall-ms=99",
+            "--inference-stall-ms=2001",
+        ] {
+            assert!(resolve_settings(&args(&[flag]), &sim).is_err(), "{flag}");
+        }
+        // The config's [serve] table sets them too, and is checked the same way.
+        let file = ServeSettings {
+            camera_stall_ms: Some(600),
+            ..ServeSettings::default()
+        };
+        assert!(resolve_settings(&args(&[]), &file).is_err());
+        let file = ServeSettings {
+            sim: Some(true),
+            ..file
+        };
+        assert_eq!(
+            resolve_settings(&args(&[]), &file).unwrap().camera_stall_ms,
+            600
+        );
     }
 }
