@@ -143,13 +143,19 @@ fn is_default_ensemble_coeff(coeff: &f64) -> bool {
 }
 
 impl RunSpec {
-    fn same_run(&self, other: &RunSpec) -> bool {
+    /// The same policy, condition, seed, supervisor and ensembling: trials of the two are
+    /// interchangeable.
+    fn same_evaluation(&self, other: &RunSpec) -> bool {
         self.policy_digest == other.policy_digest
             && self.condition == other.condition
             && self.seed == other.seed
-            && self.shard == other.shard
             && self.supervisor == other.supervisor
             && self.ensemble_coeff == other.ensemble_coeff
+    }
+
+    /// The same evaluation and shard: a resume may append to it.
+    fn same_run(&self, other: &RunSpec) -> bool {
+        self.same_evaluation(other) && self.shard == other.shard
     }
 
     fn describe(&self) -> String {
@@ -895,13 +901,7 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Summary, EvalError> {
         match &spec {
             None => spec = Some(run.clone()),
             Some(first) => {
-                let same = first.policy_digest == run.policy_digest
-                    && first.condition == run.condition
-                    && first.seed == run.seed
-                    && first.trials == run.trials
-                    && first.supervisor == run.supervisor
-                    && first.ensemble_coeff == run.ensemble_coeff;
-                if !same {
+                if !(first.same_evaluation(&run) && first.trials == run.trials) {
                     return Err(EvalError::Merge(format!(
                         "{} is another evaluation ({}) than the first ({})",
                         dir.display(),

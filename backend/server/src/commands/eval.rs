@@ -190,29 +190,22 @@ fn verify(dirs: &[PathBuf], trials: usize, policy: Option<PathBuf>) -> anyhow::R
             failed.push(dir.display().to_string());
         }
     }
-    anyhow::ensure!(
-        unverified.is_empty(),
-        "{} of {} runs could not be rerun ({}){}",
-        unverified.len(),
-        dirs.len(),
-        unverified.join(", "),
-        if failed.is_empty() {
-            String::new()
-        } else {
-            format!(
-                " and {} do not reproduce ({})",
-                failed.len(),
-                failed.join(", ")
-            )
-        }
-    );
-    anyhow::ensure!(
-        failed.is_empty(),
-        "{} of {} runs do not reproduce: {}",
-        failed.len(),
-        dirs.len(),
-        failed.join(", ")
-    );
+    let problems: Vec<String> = [
+        (&unverified, "could not be rerun"),
+        (&failed, "do not reproduce"),
+    ]
+    .into_iter()
+    .filter(|(runs, _)| !runs.is_empty())
+    .map(|(runs, what)| {
+        format!(
+            "{} of {} runs {what} ({})",
+            runs.len(),
+            dirs.len(),
+            runs.join(", ")
+        )
+    })
+    .collect();
+    anyhow::ensure!(problems.is_empty(), "{}", problems.join("; "));
     Ok(())
 }
 
