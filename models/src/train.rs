@@ -745,6 +745,14 @@ pub fn train(
                 )));
             }
         }
+        if loaded.config.chunk_size != options.config.chunk_size {
+            return Err(ModelError::InvalidInput(format!(
+                "the run in {} predicts chunks of {} steps; resume it with --chunk-size {}",
+                options.out.display(),
+                loaded.config.chunk_size,
+                loaded.config.chunk_size
+            )));
+        }
         if !state.datasets.is_empty() && state.datasets.len() != dataset_names.len() {
             return Err(ModelError::InvalidInput(format!(
                 "the run in {} was trained on {} dataset(s) ({}); resume it with the same --dataset list",
@@ -1216,6 +1224,28 @@ mod tests {
         resume.resume = true;
         let err = train(&resume, |_| {}, |_| {}).unwrap_err().to_string();
         assert!(err.contains("with the per-eye embedding"), "{err}");
+    }
+
+    #[test]
+    fn a_run_with_another_chunk_size_predicts_such_chunks_and_a_resume_must_keep_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let ds = dataset(dir.path());
+        let out = dir.path().join("chunk");
+        let mut opts = options(&ds, &out, 3);
+        let preset_chunk = opts.config.chunk_size;
+        opts.config.chunk_size = preset_chunk + 2;
+        let summary = train(&opts, |_| {}, |_| {}).unwrap();
+        let loaded = checkpoint::load(&summary.checkpoint, &Device::Cpu).unwrap();
+        assert_eq!(loaded.config.chunk_size, preset_chunk + 2);
+        let mut resume = options(&ds, &out, 4);
+        resume.resume = true;
+        let err = train(&resume, |_| {}, |_| {}).unwrap_err().to_string();
+        assert!(
+            err.contains(&format!("--chunk-size {}", preset_chunk + 2)),
+            "{err}"
+        );
+        resume.config.chunk_size = preset_chunk + 2;
+        train(&resume, |_| {}, |_| {}).unwrap();
     }
 
     #[test]

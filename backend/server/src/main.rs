@@ -325,6 +325,10 @@ pub(crate) struct TrainArgs {
     /// instead of keeping it frozen. Goes into the run's config.json.
     #[arg(long)]
     pub(crate) train_batch_norm: bool,
+    /// Steps per predicted action chunk [default: the preset's, 30 for small]; at most the
+    /// runtime's 100. Goes into the run's config.json; a resume must keep the run's.
+    #[arg(long)]
+    pub(crate) chunk_size: Option<usize>,
 }
 
 #[derive(Debug, Subcommand)]

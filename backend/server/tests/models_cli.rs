@@ -257,6 +257,25 @@ fn synth_dataset_then_train_then_infer_with_the_trained_checkpoint() {
     ]);
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("none, photometric"));
+    // A chunk the runtime cannot execute is refused before anything is written.
+    let chunked = dir.path().join("chunked");
+    for chunk in ["0", "101"] {
+        let output = surgmoe(&[
+            "train",
+            "--preset",
+            "tiny",
+            "--dataset",
+            &ds_s,
+            "--out",
+            &chunked.to_string_lossy(),
+            "--chunk-size",
+            chunk,
+        ]);
+        assert!(!output.status.success());
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(stderr.contains("outside 1..=100"), "{stderr}");
+        assert!(!chunked.exists());
+    }
 
     let (left, right) = (dir.path().join("l.png"), dir.path().join("r.png"));
     write_png(&left, 64, 48, 2);

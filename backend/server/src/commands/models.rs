@@ -260,6 +260,14 @@ pub fn train(args: &crate::TrainArgs) -> anyhow::Result<()> {
     )?;
     config.eye_embedding = args.eye_embedding;
     config.train_batch_norm = args.train_batch_norm;
+    if let Some(chunk_size) = args.chunk_size {
+        let max = surgmoe_runtime::policy::MAX_CHUNK;
+        anyhow::ensure!(
+            (1..=max).contains(&chunk_size),
+            "--chunk-size {chunk_size} is outside 1..={max} (the runtime executes chunks of at most {max} steps)"
+        );
+        config.chunk_size = chunk_size;
+    }
     let options = TrainOptions {
         config,
         datasets: args.dataset.clone(),
