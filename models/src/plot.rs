@@ -338,6 +338,79 @@ fn data_range(values: impl Iterator<Item = f64>) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
+/// Where the legend goes: the plot corner (top right, top left, bottom right, bottom left, the
+/// first on a tie) whose legend box covers the fewest samples of the drawn data (points,
+/// interval ends and points along each line). Returns the legend's text column and first row.
+fn legend_corner(
+    chart: &Chart,
+    to_px: &dyn Fn(f64, f64) -> (f64, f64),
+    (left, top, pw, ph): (f64, f64, f64, f64),
+    (width, height): (f64, f64),
+) -> (i64, i64) {
+    let mut samples = Vec::new();
+    for series in &chart.series {
+        let finite = |&(x, y): &(f64, f64)| x.is_finite() && y.is_finite();
+        samples.extend(
+            series
+                .points
+                .iter()
+                .filter(|p| finite(p))
+                .map(|&(x, y)| to_px(x, y)),
+        );
+        // Along the lines as drawn: a non-finite point breaks its line.
+        for pair in series.points.windows(2) {
+            if !(finite(&pair[0]) && finite(&pair[1])) {
+                continue;
+            }
+            let (a, b) = (to_px(pair[0].0, pair[0].1), to_px(pair[1].0, pair[1].1));
+            for k in 1..16 {
+                let t = f64::from(k) / 16.0;
+                samples.push((a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t));
+            }
+        }
+        for (i, &(lo, hi)) in series.intervals.iter().enumerate() {
+            if let Some(&(x, _)) = series.points.get(i)
+                && x.is_finite()
+                && lo.is_finite()
+                && hi.is_finite()
+            {
+                samples.push(to_px(x, lo));
+                samples.push(to_px(x, hi));
+            }
+        }
+    }
+    // Box corners (x0, y0) of the legend, 6 px inside the plot's edges.
+    let (x_right, x_left) = (left + pw - 6.0 - width, left + 10.0);
+    let (y_top, y_bottom) = (top + 3.0, top + ph - 6.0 - height);
+    let corners = [
+        (x_right, y_top),
+        (x_left, y_top),
+        (x_right, y_bottom),
+        (x_left, y_bottom),
+    ];
+    let covered = |(x0, y0): (f64, f64)| {
+        samples
+            .iter()
+            .filter(|(x, y)| {
+                *x >= x0 - 4.0
+                    && *x <= x0 + width + 4.0
+                    && *y >= y0 - 4.0
+                    && *y <= y0 + height + 4.0
+            })
+            .count()
+    };
+    let mut best = corners[0];
+    let mut best_count = covered(best);
+    for &corner in &corners[1..] {
+        let count = covered(corner);
+        if count < best_count {
+            (best, best_count) = (corner, count);
+        }
+    }
+    // The text column sits 4 px right of the box's left edge, the first row 3 px below its top.
+    (best.0 as i64 + 4, best.1 as i64 + 3)
+}
+
 /// Renders `chart` into a `width` x `height` image.
 pub fn line_chart_png(chart: &Chart, width: u32, height: u32) -> RgbImage {
     let mut img = RgbImage::from_pixel(width.max(200), height.max(150), Rgb([255, 255, 255]));
@@ -470,7 +543,7 @@ pub fn line_chart_png(chart: &Chart, width: u32, height: u32) -> RgbImage {
             previous = Some(p);
         }
     }
-    // Legend, top right inside the plot.
+    // Legend inside the plot, in the corner where it hides the least of the data.
     let legend_width = chart
         .series
         .iter()
@@ -478,9 +551,15 @@ pub fn line_chart_png(chart: &Chart, width: u32, height: u32) -> RgbImage {
         .max()
         .unwrap_or(0)
         + 28;
-    let lx = (left + pw) as i64 - legend_width - 6;
+    let legend_height = chart.series.len() as i64 * 14;
+    let (lx, top_y) = legend_corner(
+        chart,
+        &to_px,
+        (left, top, pw, ph),
+        (legend_width as f64 + 4.0, legend_height as f64),
+    );
     for (i, series) in chart.series.iter().enumerate() {
-        let ly = top as i64 + 6 + i as i64 * 14;
+        let ly = top_y + i as i64 * 14;
         fill_signed(
             &mut img,
             lx - 4,
@@ -559,5 +638,45 @@ mod tests {
         // The NaN breaks the line: nothing drawn halfway between the points' pixels.
         let mid = (76.0 + (400.0 - 16.0 - 76.0) * 0.5) as u32;
         assert_ne!(*img.get_pixel(mid, (34 + 300 - 48) / 2), Rgb(PALETTE[1]));
+    }
+
+    #[test]
+    fn the_legend_goes_to_the_corner_the_data_leaves_free() {
+        let chart = |points: Vec<(f64, f64)>| Chart {
+            title: "t".into(),
+            x_label: "x".into(),
+            y_label: "y".into(),
+            x_range: Some((0.0, 10.0)),
+            y_range: Some((0.0, 1.0)),
+            series: vec![Series {
+                name: "a long series name".into(),
+                colour: PALETTE[1],
+                points,
+                intervals: vec![],
+                markers: false,
+            }],
+        };
+        // The legend's colour swatch: 14 x 4 px, 4 px into the box, 5 px below its top; the box
+        // 10 px from the plot's left edge (76) or 6 px from its right (400 - 16) and 3 px below
+        // its top (34).
+        let swatch_top_left = (76 + 10 + 4 + 7, 34 + 3 + 3 + 3);
+        let box_width = text_width("a long series name", 1) + 28 + 4;
+        let swatch_top_right = (400 - 16 - 6 - box_width as u32 + 4 + 7, 34 + 3 + 3 + 3);
+        // Rising to the top right: the legend moves to the top left.
+        let rising = line_chart_png(&chart(vec![(0.0, 0.0), (10.0, 1.0)]), 400, 300);
+        assert_eq!(
+            *rising.get_pixel(swatch_top_left.0, swatch_top_left.1),
+            Rgb(PALETTE[1])
+        );
+        assert_ne!(
+            *rising.get_pixel(swatch_top_right.0, swatch_top_right.1),
+            Rgb(PALETTE[1])
+        );
+        // Falling from the top left: it stays top right, the first choice.
+        let falling = line_chart_png(&chart(vec![(0.0, 1.0), (10.0, 0.0)]), 400, 300);
+        assert_eq!(
+            *falling.get_pixel(swatch_top_right.0, swatch_top_right.1),
+            Rgb(PALETTE[1])
+        );
     }
 }
