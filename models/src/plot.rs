@@ -399,14 +399,11 @@ fn legend_corner(
             })
             .count()
     };
-    let mut best = corners[0];
-    let mut best_count = covered(best);
-    for &corner in &corners[1..] {
-        let count = covered(corner);
-        if count < best_count {
-            (best, best_count) = (corner, count);
-        }
-    }
+    // `min_by_key` keeps the first of equal minima: the order above breaks ties.
+    let best = corners
+        .into_iter()
+        .min_by_key(|&corner| covered(corner))
+        .unwrap_or(corners[0]);
     // The text column sits 4 px right of the box's left edge, the first row 3 px below its top.
     (best.0 as i64 + 4, best.1 as i64 + 3)
 }
