@@ -610,22 +610,27 @@ mod tests {
         assert_eq!(data_range([f64::NAN].into_iter()), (0.0, 1.0));
     }
 
-    #[test]
-    fn a_chart_draws_its_series_where_the_data_is() {
-        let chart = Chart {
+    /// A chart of one series over x 0..10, y 0..1, in `PALETTE[1]`.
+    fn one_series_chart(name: &str, points: Vec<(f64, f64)>, markers: bool) -> Chart {
+        Chart {
             title: "t".into(),
-            x_label: "step".into(),
-            y_label: "value".into(),
+            x_label: "x".into(),
+            y_label: "y".into(),
             x_range: Some((0.0, 10.0)),
             y_range: Some((0.0, 1.0)),
             series: vec![Series {
-                name: "a".into(),
+                name: name.into(),
                 colour: PALETTE[1],
-                points: vec![(0.0, 0.0), (5.0, f64::NAN), (10.0, 1.0)],
+                points,
                 intervals: vec![],
-                markers: true,
+                markers,
             }],
-        };
+        }
+    }
+
+    #[test]
+    fn a_chart_draws_its_series_where_the_data_is() {
+        let chart = one_series_chart("a", vec![(0.0, 0.0), (5.0, f64::NAN), (10.0, 1.0)], true);
         let img = line_chart_png(&chart, 400, 300);
         assert_eq!(img.dimensions(), (400, 300));
         // The last point's marker sits at the plot's top-right corner (x = 400 - 16, y = 34).
@@ -639,20 +644,7 @@ mod tests {
 
     #[test]
     fn the_legend_goes_to_the_corner_the_data_leaves_free() {
-        let chart = |points: Vec<(f64, f64)>| Chart {
-            title: "t".into(),
-            x_label: "x".into(),
-            y_label: "y".into(),
-            x_range: Some((0.0, 10.0)),
-            y_range: Some((0.0, 1.0)),
-            series: vec![Series {
-                name: "a long series name".into(),
-                colour: PALETTE[1],
-                points,
-                intervals: vec![],
-                markers: false,
-            }],
-        };
+        let chart = |points| one_series_chart("a long series name", points, false);
         // The legend's colour swatch: 14 x 4 px, 4 px into the box, 5 px below its top; the box
         // 10 px from the plot's left edge (76) or 6 px from its right (400 - 16) and 3 px below
         // its top (34).
