@@ -1,4 +1,4 @@
-//! `cargo bench -p surgmoe-e2e --bench console` (after `cargo build --release -p surgmoe-server
+//! `cargo bench -p surgmoe-e2e --bench console` (after `cargo build --release -p surgmoe-cli
 //! --bins` and `scripts/build-frontend`): the console in headless Chromium against a live
 //! `surgmoe serve --sim` (2×256×192, `SURGMOE_BENCH_POLICY`, default `expert`) for
 //! `SURGMOE_BENCH_SECONDS` (default 60): frames the page received and drew per second and frames

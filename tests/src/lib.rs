@@ -63,7 +63,7 @@ pub fn surgmoe_binary() -> anyhow::Result<PathBuf> {
     let binary = profile_dir.join(format!("surgmoe{}", std::env::consts::EXE_SUFFIX));
     ensure!(
         binary.is_file(),
-        "{} does not exist: build it with `cargo build -p surgmoe-server` (`cargo test --workspace` does)",
+        "{} does not exist: build it with `cargo build -p surgmoe-cli` (`cargo test --workspace` does)",
         binary.display()
     );
     Ok(binary)

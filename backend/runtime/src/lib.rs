@@ -12,12 +12,14 @@
 //!   recorded episode as the camera.
 //! * [`live`]: the same stages on named threads, paced by the monotonic clock.
 //! * [`eval`] and [`stats`]: the paper's evaluation protocol, resumable and shardable.
+//! * [`generate`]: the phantom's expert demonstrations written as LeRobot v3.0 datasets.
 
 pub mod capture;
 pub mod clock;
 pub mod engine;
 pub mod eval;
 pub mod frame;
+pub mod generate;
 pub mod live;
 pub mod phantom;
 pub mod policy;

@@ -1,27 +1,19 @@
-//! The HTTP application: REST API under `/api` and the console's static files.
+//! The HTTP application: the router over the REST API under `/api`, the WebSockets, `/metrics`
+//! and the console's static files. It is assembled here, above the routes, which import only the
+//! shared state (`state.rs`) and error (`error.rs`) modules.
 
-use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Instant;
 
-use axum::extract::rejection::JsonRejection;
-use axum::extract::{DefaultBodyLimit, FromRequest, OriginalUri, Request};
+use axum::extract::{DefaultBodyLimit, OriginalUri};
 use axum::http::{Method, StatusCode};
-use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Json, Router};
-use surgmoe_runtime::live::CommandError;
-use surgmoe_runtime::supervisor::Refusal;
 use surgmoe_shared::message::ErrorCode;
-use surgmoe_shared::rest::ApiError;
 use tower_http::services::{ServeDir, ServeFile};
 use tower_http::trace::TraceLayer;
 
-use crate::audit::AuditTrail;
-pub use crate::auth::Caller;
-use crate::auth::VerifiedTokens;
-use crate::hub::{Hub, HubError};
-use crate::users::ServerConfig;
+use crate::error::ApiFailure;
+use crate::state::AppState;
 
 /// Pages of the single-page console; each is answered with `index.html` and routed in the browser.
 pub const CONSOLE_PAGES: [&str; 3] = ["/", "/supervise", "/review"];
@@ -29,111 +21,9 @@ pub const CONSOLE_PAGES: [&str; 3] = ["/", "/supervise", "/review"];
 /// Largest request body the API reads (its bodies are a few hundred bytes).
 pub const BODY_LIMIT_BYTES: usize = 64 * 1024;
 
-/// State shared by all handlers: handles, not logic (STYLE §3).
-#[derive(Debug)]
-pub struct AppState {
-    started: Instant,
-    static_dir: PathBuf,
-    config: ServerConfig,
-    verified: VerifiedTokens,
-    audit: AuditTrail,
-    hub: Option<Arc<Hub>>,
-    models_dir: Option<PathBuf>,
-    episodes: crate::api::episodes::Catalog,
-}
-
-impl AppState {
-    /// No users: only `/api/health` and the console's files answer.
-    pub fn new(static_dir: impl Into<PathBuf>) -> Arc<AppState> {
-        AppState::with_config(static_dir, ServerConfig::default())
-    }
-
-    pub fn with_config(static_dir: impl Into<PathBuf>, config: ServerConfig) -> Arc<AppState> {
-        AppState::with_parts(static_dir, config, AuditTrail::new(None), None)
-    }
-
-    /// Everything: users, the audit log and the live loop's hub (`None`: no rig, console only).
-    pub fn with_parts(
-        static_dir: impl Into<PathBuf>,
-        config: ServerConfig,
-        audit: AuditTrail,
-        hub: Option<Arc<Hub>>,
-    ) -> Arc<AppState> {
-        Arc::new(AppState {
-            started: Instant::now(),
-            static_dir: static_dir.into(),
-            config,
-            verified: VerifiedTokens::default(),
-            audit,
-            hub,
-            models_dir: None,
-            episodes: crate::api::episodes::Catalog::default(),
-        })
-    }
-
-    pub fn uptime_s(&self) -> f64 {
-        self.started.elapsed().as_secs_f64()
-    }
-
-    pub fn static_dir(&self) -> &Path {
-        &self.static_dir
-    }
-
-    pub fn config(&self) -> &ServerConfig {
-        &self.config
-    }
-
-    pub(crate) fn verified(&self) -> &VerifiedTokens {
-        &self.verified
-    }
-
-    pub fn audit(&self) -> &AuditTrail {
-        &self.audit
-    }
-
-    /// Where `GET /api/models` looks for checkpoints.
-    pub fn with_models_dir(mut self: Arc<Self>, dir: Option<PathBuf>) -> Arc<AppState> {
-        if let Some(state) = Arc::get_mut(&mut self) {
-            state.models_dir = dir;
-        }
-        self
-    }
-
-    /// The datasets the episodes API serves (the recording first).
-    pub fn with_datasets(mut self: Arc<Self>, dirs: Vec<PathBuf>) -> Arc<AppState> {
-        if let Some(state) = Arc::get_mut(&mut self) {
-            state.episodes = crate::api::episodes::Catalog::new(dirs);
-        }
-        self
-    }
-
-    pub fn episodes(&self) -> &crate::api::episodes::Catalog {
-        &self.episodes
-    }
-
-    pub fn models_dir(&self) -> Option<&Path> {
-        self.models_dir.as_deref()
-    }
-
-    pub fn hub(&self) -> Option<&Arc<Hub>> {
-        self.hub.as_ref()
-    }
-
-    /// The live loop, or the error that says how to start one.
-    pub fn live(&self) -> Result<&Arc<Hub>, ApiFailure> {
-        self.hub.as_ref().ok_or_else(|| {
-            ApiFailure::new(
-                StatusCode::SERVICE_UNAVAILABLE,
-                ErrorCode::InvalidState,
-                "this server runs no rig; start it with `surgmoe serve --sim` or `--robot HOST`",
-            )
-        })
-    }
-}
-
 /// The whole HTTP application.
 pub fn router(state: Arc<AppState>) -> Router {
-    let index = state.static_dir.join("index.html");
+    let index = state.static_dir().join("index.html");
     let mut console = Router::new();
     for page in CONSOLE_PAGES {
         console = console.route_service(page, ServeFile::new(&index));
@@ -144,7 +34,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/ws/stream", get(crate::ws::stream::upgrade))
         .route("/ws/control", get(crate::ws::control::upgrade))
         .merge(console)
-        .fallback_service(ServeDir::new(&state.static_dir))
+        .fallback_service(ServeDir::new(state.static_dir()))
         .layer(DefaultBodyLimit::max(BODY_LIMIT_BYTES))
         .layer(TraceLayer::new_for_http())
         .with_state(state)
@@ -163,96 +53,6 @@ fn api_router() -> Router<Arc<AppState>> {
     .fallback(api_not_found)
 }
 
-/// An error answer of the REST API: a status and an [`ApiError`] body.
-#[derive(Debug)]
-pub struct ApiFailure {
-    pub status: StatusCode,
-    pub body: ApiError,
-}
-
-impl ApiFailure {
-    pub fn new(status: StatusCode, code: ErrorCode, message: &str) -> ApiFailure {
-        ApiFailure {
-            status,
-            body: ApiError {
-                code,
-                message: message.to_owned(),
-            },
-        }
-    }
-}
-
-impl IntoResponse for ApiFailure {
-    fn into_response(self) -> Response {
-        if self.status.is_server_error() {
-            tracing::error!(status = %self.status, message = %self.body.message, "request failed");
-        }
-        (self.status, Json(self.body)).into_response()
-    }
-}
-
-impl From<JsonRejection> for ApiFailure {
-    fn from(rejection: JsonRejection) -> Self {
-        let status = match &rejection {
-            JsonRejection::MissingJsonContentType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            JsonRejection::BytesRejection(_) => StatusCode::PAYLOAD_TOO_LARGE,
-            _ => StatusCode::BAD_REQUEST,
-        };
-        ApiFailure::new(status, ErrorCode::BadMessage, &rejection.body_text())
-    }
-}
-
-impl From<HubError> for ApiFailure {
-    fn from(error: HubError) -> Self {
-        let message = error.to_string();
-        let (status, code) = match &error {
-            HubError::NotFound { .. } => (StatusCode::NOT_FOUND, ErrorCode::NotFound),
-            HubError::InvalidRequest(_) => (StatusCode::BAD_REQUEST, ErrorCode::InvalidRequest),
-            HubError::InvalidState(_) => (StatusCode::CONFLICT, ErrorCode::InvalidState),
-            HubError::Conflict(_) => (StatusCode::CONFLICT, ErrorCode::InvalidRequest),
-            HubError::LeaseHeld { .. } => (StatusCode::CONFLICT, ErrorCode::LeaseHeld),
-            HubError::Command(CommandError::Busy) => {
-                (StatusCode::SERVICE_UNAVAILABLE, ErrorCode::Internal)
-            }
-            HubError::Command(CommandError::Stopped) => {
-                (StatusCode::SERVICE_UNAVAILABLE, ErrorCode::Internal)
-            }
-            HubError::Command(CommandError::Refused(refusal)) => match refusal {
-                Refusal::Forbidden { .. } => (StatusCode::FORBIDDEN, ErrorCode::Forbidden),
-                Refusal::InvalidState { .. } | Refusal::StaleHeartbeat { .. } => {
-                    (StatusCode::CONFLICT, ErrorCode::InvalidState)
-                }
-                Refusal::RigUnavailable { .. } => {
-                    (StatusCode::SERVICE_UNAVAILABLE, ErrorCode::Internal)
-                }
-                Refusal::AcknowledgeFailed { .. } => {
-                    (StatusCode::CONFLICT, ErrorCode::InvalidState)
-                }
-            },
-        };
-        ApiFailure::new(status, code, &message)
-    }
-}
-
-/// A JSON body whose rejections are [`ApiFailure`]s (the same error body as every other refusal).
-#[derive(Debug)]
-pub struct ApiJson<T>(pub T);
-
-impl<T, S> FromRequest<S> for ApiJson<T>
-where
-    Json<T>: FromRequest<S, Rejection = JsonRejection>,
-    S: Send + Sync,
-{
-    type Rejection = ApiFailure;
-
-    async fn from_request(request: Request, state: &S) -> Result<Self, ApiFailure> {
-        Json::<T>::from_request(request, state)
-            .await
-            .map(|Json(value)| ApiJson(value))
-            .map_err(ApiFailure::from)
-    }
-}
-
 async fn api_not_found(method: Method, OriginalUri(uri): OriginalUri) -> ApiFailure {
     ApiFailure::new(
         StatusCode::NOT_FOUND,
@@ -264,10 +64,12 @@ async fn api_not_found(method: Method, OriginalUri(uri): OriginalUri) -> ApiFail
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::users::ServerConfig;
     use axum::body::Body;
     use axum::http::{Request, header};
     use http_body_util::BodyExt as _;
     use surgmoe_shared::message::Role;
+    use surgmoe_shared::rest::ApiError;
     use surgmoe_shared::rest::{HealthResponse, WhoAmIResponse};
     use tower::ServiceExt as _;
 

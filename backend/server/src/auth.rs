@@ -1,4 +1,5 @@
-//! Who is calling: bearer tokens, roles, and the extractors that say who may call a handler.
+//! Who is calling: bearer tokens, roles and the tokens that verified. The checks that turn a
+//! request into a [`Caller`] (and audit every refusal) are in `access.rs`, above the state.
 //!
 //! A token travels as `Authorization: Bearer <token>` (REST and WebSocket clients that can set
 //! headers) or, from a browser, as a WebSocket subprotocol `bearer.<token>` offered beside
@@ -7,16 +8,10 @@
 //! the full price every time. Every refusal is audited.
 
 use std::collections::HashMap;
-use std::sync::{Arc, Mutex};
+use std::sync::Mutex;
 
-use axum::extract::FromRequestParts;
-use axum::http::request::Parts;
-use axum::http::{HeaderMap, StatusCode, header};
-use surgmoe_shared::message::{ErrorCode, Role};
-use surgmoe_shared::rest::ApiError;
-
-use crate::app::{ApiFailure, AppState};
-use crate::audit::AuditKind;
+use axum::http::{HeaderMap, header};
+use surgmoe_shared::message::Role;
 
 /// The WebSocket subprotocol of protocol v1; the server selects it when offered.
 pub const WS_PROTOCOL: &str = "surgmoe.v1";
@@ -47,7 +42,7 @@ pub struct VerifiedTokens {
 }
 
 impl VerifiedTokens {
-    fn get(&self, token: &str) -> Option<Caller> {
+    pub(crate) fn get(&self, token: &str) -> Option<Caller> {
         self.tokens
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
@@ -55,7 +50,7 @@ impl VerifiedTokens {
             .cloned()
     }
 
-    fn insert(&self, token: String, caller: Caller) {
+    pub(crate) fn insert(&self, token: String, caller: Caller) {
         let mut tokens = self
             .tokens
             .lock()
@@ -84,114 +79,6 @@ pub fn token_of(headers: &HeaderMap) -> Option<String> {
         .map(str::trim)
         .find_map(|p| p.strip_prefix(WS_TOKEN_PREFIX))
         .map(str::to_owned)
-}
-
-pub(crate) fn unauthorized(message: &str) -> ApiFailure {
-    ApiFailure::new(StatusCode::UNAUTHORIZED, ErrorCode::Unauthorized, message)
-}
-
-/// Authenticates the request's token; refusals are audited with the path.
-pub async fn authenticate(
-    state: &Arc<AppState>,
-    headers: &HeaderMap,
-    path: &str,
-) -> Result<Caller, ApiFailure> {
-    let Some(token) = token_of(headers) else {
-        state.audit().note(
-            AuditKind::Refusal,
-            "no_token",
-            None,
-            None,
-            None,
-            &format!("{path}: no token"),
-        );
-        return Err(unauthorized(
-            "send `Authorization: Bearer <token>` (browsers: the WebSocket subprotocol `bearer.<token>`); `surgmoe users add` issues one",
-        ));
-    };
-    if let Some(caller) = state.verified().get(&token) {
-        return Ok(caller);
-    }
-    let verifier = Arc::clone(state);
-    let checked = token.clone();
-    // argon2 is slow on purpose: verify off the async workers.
-    let user = tokio::task::spawn_blocking(move || {
-        verifier
-            .config()
-            .verify(&checked)
-            .map(|u| (u.name.clone(), u.role))
-    })
-    .await
-    .map_err(|_| ApiFailure {
-        status: StatusCode::INTERNAL_SERVER_ERROR,
-        body: ApiError {
-            code: ErrorCode::Internal,
-            message: "token verification failed".to_owned(),
-        },
-    })?;
-    match user {
-        Some((user, role)) => {
-            let caller = Caller { user, role };
-            state.audit().note(
-                AuditKind::Login,
-                "login",
-                None,
-                Some(&caller.user),
-                Some(role),
-                path,
-            );
-            state.verified().insert(token, caller.clone());
-            Ok(caller)
-        }
-        None => {
-            // The name part of a wrong token says who it claims to be, not who it is.
-            state.audit().note(
-                AuditKind::Refusal,
-                "bad_token",
-                None,
-                None,
-                None,
-                &format!("{path}: a token that does not verify"),
-            );
-            Err(unauthorized("the token is not valid"))
-        }
-    }
-}
-
-impl FromRequestParts<Arc<AppState>> for Caller {
-    type Rejection = ApiFailure;
-
-    async fn from_request_parts(
-        parts: &mut Parts,
-        state: &Arc<AppState>,
-    ) -> Result<Caller, ApiFailure> {
-        authenticate(state, &parts.headers, parts.uri.path()).await
-    }
-}
-
-/// Refuses `caller` unless its role is one of `allowed`; audited.
-pub fn require(
-    state: &AppState,
-    caller: &Caller,
-    allowed: &[Role],
-    action: &str,
-) -> Result<(), ApiFailure> {
-    if allowed.contains(&caller.role) {
-        return Ok(());
-    }
-    state.audit().note(
-        AuditKind::Refusal,
-        "forbidden",
-        None,
-        Some(&caller.user),
-        Some(caller.role),
-        &format!("a {} may not {action}", role_name(caller.role)),
-    );
-    Err(ApiFailure::new(
-        StatusCode::FORBIDDEN,
-        ErrorCode::Forbidden,
-        &format!("a {} may not {action}", role_name(caller.role)),
-    ))
 }
 
 #[cfg(test)]

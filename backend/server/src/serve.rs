@@ -8,7 +8,8 @@ use std::path::{Path, PathBuf};
 use axum::serve::ListenerExt as _;
 use tokio::net::TcpListener;
 
-use crate::app::{AppState, router};
+use crate::app::router;
+use crate::state::AppState;
 
 /// The files `scripts/build-frontend` produces; without them the console cannot load.
 pub const FRONTEND_FILES: [&str; 3] = [
@@ -46,22 +47,6 @@ pub enum ServeError {
     DataDir { path: PathBuf, source: io::Error },
     #[error(transparent)]
     Recording(#[from] crate::recording::RecordError),
-}
-
-/// The kernel's send buffer per connection. Linux grows it to megabytes for a reader that
-/// stalls, which would hold seconds of video before the hub's newest-frame-wins could drop any;
-/// bounded, a slow viewer falls behind in frames the hub skips, not in stale frames queued.
-pub const SEND_BUFFER_BYTES: usize = 256 * 1024;
-
-/// Socket options of an accepted connection: no Nagle delay (deadman heartbeats and their
-/// answers are small) and a bounded send buffer.
-pub fn tune_connection(tcp: &tokio::net::TcpStream) {
-    if let Err(error) = tcp.set_nodelay(true) {
-        tracing::debug!(%error, "cannot set TCP_NODELAY");
-    }
-    if let Err(error) = socket2::SockRef::from(tcp).set_send_buffer_size(SEND_BUFFER_BYTES) {
-        tracing::debug!(%error, "cannot bound the send buffer");
-    }
 }
 
 /// What `surgmoe serve` was asked to do.
@@ -261,10 +246,13 @@ impl Server {
                     .await
                     .map_err(ServeError::Run)
             }
-            None => axum::serve(listener.tap_io(|tcp| tune_connection(tcp)), router(state))
-                .with_graceful_shutdown(shutdown)
-                .await
-                .map_err(ServeError::Run),
+            None => axum::serve(
+                listener.tap_io(|tcp| crate::connection::tune_connection(tcp)),
+                router(state),
+            )
+            .with_graceful_shutdown(shutdown)
+            .await
+            .map_err(ServeError::Run),
         }
     }
 
@@ -374,5 +362,160 @@ mod tests {
         .await
         .unwrap_err();
         assert!(error.to_string().contains("nope.toml"), "{error}");
+    }
+}
+
+/// HTTPS and WSS through [`Server`] with a configured certificate (the TLS layer's own checks
+/// are in `tls.rs`).
+#[cfg(test)]
+mod tls_tests {
+    use std::net::SocketAddr;
+    use std::sync::Arc;
+    use std::time::Duration;
+
+    use tokio::net::TcpStream;
+
+    use super::*;
+    use crate::tls::{TlsFiles, provider};
+    use futures_util::StreamExt as _;
+    use surgmoe_runtime::live::{LiveOptions, LiveRuntime};
+    use surgmoe_runtime::phantom::{LiveEpisodes, PhantomRig};
+    use surgmoe_runtime::policy::{PolicySource, PolicyStage};
+    use surgmoe_shared::message::Role;
+    use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest as _;
+    use tokio_tungstenite::tungstenite::http::HeaderValue;
+
+    fn client_config(cert: &rcgen::Certificate) -> Arc<rustls::ClientConfig> {
+        let mut roots = rustls::RootCertStore::empty();
+        roots.add(cert.der().clone()).unwrap();
+        let provider = provider();
+        Arc::new(
+            rustls::ClientConfig::builder_with_provider(provider)
+                .with_safe_default_protocol_versions()
+                .unwrap()
+                .with_root_certificates(roots)
+                .with_no_client_auth(),
+        )
+    }
+
+    async fn connect(
+        addr: SocketAddr,
+        config: &Arc<rustls::ClientConfig>,
+    ) -> tokio_rustls::client::TlsStream<TcpStream> {
+        let tcp = TcpStream::connect(addr).await.unwrap();
+        tokio_rustls::TlsConnector::from(Arc::clone(config))
+            .connect("localhost".try_into().unwrap(), tcp)
+            .await
+            .unwrap()
+    }
+
+    #[tokio::test]
+    async fn https_and_wss_work_with_a_configured_certificate() {
+        let dir = fake_built_console();
+        let certified = rcgen::generate_simple_self_signed(vec!["localhost".to_owned()]).unwrap();
+        let files = TlsFiles {
+            cert: dir.path().join("cert.pem"),
+            key: dir.path().join("key.pem"),
+        };
+        std::fs::write(&files.cert, certified.cert.pem()).unwrap();
+        std::fs::write(&files.key, certified.signing_key.serialize_pem()).unwrap();
+        let mut config = crate::users::ServerConfig::default();
+        let token = config.add("vic", Role::Viewer).unwrap();
+        let config_path = dir.path().join("surgmoe.toml");
+        config.save(&config_path).unwrap();
+        // The phantom with the scripted expert: the stream has a live loop behind it.
+        let stage = PolicyStage::new(&PolicySource::Expert, 7).unwrap();
+        let rig = PhantomRig::live(
+            LiveEpisodes {
+                condition: surgmoe_sim::scene::Condition::Id,
+                seed: 0,
+            },
+            None,
+            true,
+        )
+        .unwrap();
+        let runtime = LiveRuntime::start(Box::new(rig), stage, &LiveOptions::default()).unwrap();
+        let live = Live {
+            runtime,
+            setup: crate::hub::LiveSetup {
+                source: surgmoe_shared::rest::StereoSourceKind::Sim,
+                policy: "expert".to_owned(),
+                policy_kind: "expert".to_owned(),
+                policy_path: None,
+                left_eye: None,
+            },
+        };
+        let server = Server::bind(
+            &ServeOptions {
+                bind: "127.0.0.1:0".parse().unwrap(),
+                static_dir: dir.path().to_owned(),
+                config: Some(config_path),
+                data_dir: None,
+                models_dir: None,
+                tls: Some(files.clone()),
+                record_dir: None,
+                record_file_mb: 100,
+                datasets: Vec::new(),
+            },
+            Some(live),
+        )
+        .await
+        .unwrap();
+        assert_eq!(server.scheme(), "https");
+        let addr = server.local_addr().unwrap();
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let serving = tokio::spawn(server.run(async {
+            let _ = stopped.await;
+        }));
+        let client = client_config(&certified.cert);
+
+        // HTTPS.
+        let mut tls = connect(addr, &client).await;
+        tls.write_all(b"GET /api/health HTTP/1.1\r\nhost: localhost\r\nconnection: close\r\n\r\n")
+            .await
+            .unwrap();
+        let mut response = String::new();
+        tls.read_to_string(&mut response).await.unwrap();
+        assert!(response.starts_with("HTTP/1.1 200"), "{response}");
+        assert!(response.contains("\"status\":\"ok\""), "{response}");
+
+        // WSS: the upgrade and the first message travel through TLS.
+        let tls = connect(addr, &client).await;
+        let mut request = "wss://localhost/ws/stream".into_client_request().unwrap();
+        request.headers_mut().insert(
+            "authorization",
+            HeaderValue::from_str(&format!("Bearer {token}")).unwrap(),
+        );
+        let (mut ws, _) = tokio_tungstenite::client_async(request, tls).await.unwrap();
+        let hello = ws.next().await.unwrap().unwrap();
+        assert!(
+            hello.to_text().unwrap().contains("\"type\":\"hello\""),
+            "{hello}"
+        );
+
+        // Plain HTTP to the TLS port gets no answer, and the server keeps serving.
+        let mut plain = TcpStream::connect(addr).await.unwrap();
+        plain
+            .write_all(b"GET /api/health HTTP/1.1\r\nhost: x\r\n\r\n")
+            .await
+            .unwrap();
+        let mut buf = [0u8; 64];
+        let read = tokio::time::timeout(Duration::from_secs(5), plain.read(&mut buf)).await;
+        assert!(
+            !matches!(read, Ok(Ok(n)) if buf[..n].starts_with(b"HTTP/1.1 200")),
+            "plain HTTP was answered"
+        );
+        let mut again = connect(addr, &client).await;
+        again
+            .write_all(b"GET /api/health HTTP/1.1\r\nhost: localhost\r\nconnection: close\r\n\r\n")
+            .await
+            .unwrap();
+        let mut response = String::new();
+        again.read_to_string(&mut response).await.unwrap();
+        assert!(response.starts_with("HTTP/1.1 200"), "{response}");
+        drop(ws);
+        let _ = stop.send(());
+        serving.await.unwrap().unwrap();
     }
 }

@@ -11,8 +11,10 @@ use axum::http::header;
 use axum::response::IntoResponse;
 use surgmoe_runtime::live::JITTER_BUCKETS_US;
 
-use crate::app::{ApiFailure, AppState, Caller};
+use crate::auth::Caller;
+use crate::error::ApiFailure;
 use crate::hub::{INFERENCE_BUCKETS_MS, Metrics};
+use crate::state::AppState;
 
 pub(crate) async fn metrics(
     State(state): State<Arc<AppState>>,

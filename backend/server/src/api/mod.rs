@@ -16,7 +16,8 @@ use utoipa::{Modify, OpenApi};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use crate::app::{AppState, Caller};
+use crate::auth::Caller;
+use crate::state::AppState;
 
 pub mod episodes;
 pub mod metrics;

@@ -10,7 +10,9 @@ use surgmoe_shared::rest::{ApiError, ModelInfo, ModelList};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use crate::app::{ApiFailure, AppState, Caller};
+use crate::auth::Caller;
+use crate::error::ApiFailure;
+use crate::state::AppState;
 
 pub(crate) fn router() -> OpenApiRouter<Arc<AppState>> {
     OpenApiRouter::new()

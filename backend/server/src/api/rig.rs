@@ -12,10 +12,12 @@ use surgmoe_shared::rest::{ApiError, EndRolloutRequest};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
+use crate::access::require;
 use crate::api::rollouts::{action, reason_of, refused};
-use crate::app::{ApiFailure, ApiJson, AppState, Caller};
-use crate::auth::require;
+use crate::auth::Caller;
+use crate::error::{ApiFailure, ApiJson};
 use crate::hub::HubError;
+use crate::state::AppState;
 
 pub(crate) fn router() -> OpenApiRouter<Arc<AppState>> {
     OpenApiRouter::new().routes(routes!(acknowledge))

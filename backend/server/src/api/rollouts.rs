@@ -18,9 +18,11 @@ use surgmoe_shared::rest::{
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use crate::app::{ApiFailure, ApiJson, AppState, Caller};
+use crate::access::require;
 use crate::audit::AuditKind;
-use crate::auth::require;
+use crate::auth::Caller;
+use crate::error::{ApiFailure, ApiJson};
+use crate::state::AppState;
 use surgmoe_shared::rest::ApiError;
 
 /// The longest reason an abort or a stop may give.

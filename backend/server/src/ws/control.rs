@@ -25,7 +25,7 @@ use surgmoe_shared::message::{
     Ack, ClientMessage, ErrorCode, ErrorNotice, Hello, Role, ServerMessage, WireMessage as _,
 };
 
-use crate::app::AppState;
+use crate::state::AppState;
 use crate::audit::AuditKind;
 use crate::auth::{Caller, WS_PROTOCOL, role_name};
 use crate::hub::{Channel, Hub, HubError, role_index};
@@ -332,7 +332,7 @@ fn answer(
             ServerMessage::Ack(Ack { request_id })
         }
         Err(error) => {
-            let failure = crate::app::ApiFailure::from(error);
+            let failure = crate::error::ApiFailure::from(error);
             audit.note(
                 AuditKind::Refusal,
                 crate::api::rollouts::code_name(failure.body.code),

@@ -9,9 +9,10 @@ use std::sync::Arc;
 use axum::http::HeaderMap;
 use axum::response::{IntoResponse, Response};
 
-use crate::app::AppState;
-use crate::auth::{Caller, authenticate};
+use crate::access::authenticate;
+use crate::auth::Caller;
 use crate::hub::Hub;
+use crate::state::AppState;
 
 /// The caller and the live loop of an upgrade request, or the refusal to answer it with.
 async fn admit(

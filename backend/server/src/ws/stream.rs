@@ -18,10 +18,10 @@ use futures_util::{SinkExt as _, StreamExt as _};
 use surgmoe_shared::message::{ErrorCode, ErrorNotice, Hello, ServerMessage, WireMessage as _};
 use tokio::sync::broadcast::error::RecvError;
 
-use crate::app::AppState;
 use crate::audit::AuditKind;
 use crate::auth::{Caller, WS_PROTOCOL};
 use crate::hub::{Channel, ClientCounters, Hub, role_index};
+use crate::state::AppState;
 
 /// `GET /ws/stream`: authenticate, then upgrade.
 pub(crate) async fn upgrade(

@@ -4,7 +4,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::Context as _;
-use surgmoe_server::generate::{GenerateOptions, LabelSource, Progress, generate, phase_names};
+use surgmoe_runtime::generate::{GenerateOptions, LabelSource, Progress, generate, phase_names};
 use surgmoe_sim::expert::{Expert, ExpertParams};
 use surgmoe_sim::labels::Confusion;
 use surgmoe_sim::render::{Renderer, occluded_fraction};

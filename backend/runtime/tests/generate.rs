@@ -5,7 +5,7 @@ use std::ops::ControlFlow;
 use std::path::Path;
 
 use surgmoe_models::dataset::Dataset;
-use surgmoe_server::generate::{GenerateError, GenerateOptions, LabelSource, generate};
+use surgmoe_runtime::generate::{GenerateError, GenerateOptions, LabelSource, generate};
 
 fn options(seed: u64) -> GenerateOptions {
     GenerateOptions {

@@ -312,7 +312,7 @@ pub(crate) fn serve(args: &ServeArgs) -> anyhow::Result<()> {
             }
             None => tracing::info!(%addr, "serving the console only (no --sim or --robot)"),
         }
-        server.run(crate::shutdown_signal()).await?;
+        server.run(crate::commands::shutdown_signal()).await?;
         tracing::info!("stopped");
         anyhow::Ok(())
     })

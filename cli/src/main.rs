@@ -6,8 +6,7 @@ use std::process::ExitCode;
 
 use anyhow::Context as _;
 use clap::{Parser, Subcommand};
-use surgmoe_robot::calibration::{HandEyeInput, TrocarInput};
-use surgmoe_robot::ursim::{UrSim, UrSimConfig};
+use surgmoe_robot::ursim::UrSimConfig;
 
 mod commands;
 
@@ -477,18 +476,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             rollout,
             since,
         } => commands::audit::audit(&data_dir, rollout, since.as_deref()),
-        Command::Users { command } => users(&command),
+        Command::Users { command } => commands::users::users(&command),
         Command::Ursim {
             bind,
             secondary_bind,
             dashboard_bind,
-        } => runtime.block_on(ursim(UrSimConfig {
+        } => runtime.block_on(commands::robot::ursim(UrSimConfig {
             rtde_bind: bind,
             secondary_bind,
             dashboard_bind,
             ..UrSimConfig::default()
         })),
-        Command::Calibrate { target } => calibrate(&target),
+        Command::Calibrate { target } => commands::robot::calibrate(&target),
         Command::Models { command } => match command {
             ModelsCommand::Info { preset, act } => commands::models::info(&preset, act),
             ModelsCommand::Init {
@@ -602,106 +601,5 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 json,
             } => commands::sim::expert(&condition, episodes, seed, json.as_deref()),
         },
-    }
-}
-
-fn users(command: &UsersCommand) -> anyhow::Result<()> {
-    use surgmoe_server::users::{ServerConfig, parse_role};
-    match command {
-        UsersCommand::Add { name, role, config } => {
-            let role = parse_role(role)?;
-            let mut file = ServerConfig::load(config)?;
-            let token = file.add(name, role)?;
-            file.save(config)?;
-            eprintln!(
-                "added {name} ({role:?}) to {}; the token is shown only now:",
-                config.display()
-            );
-            println!("{token}");
-        }
-        UsersCommand::List { config } => {
-            for user in ServerConfig::load(config)?.users {
-                println!("{}\t{:?}", user.name, user.role);
-            }
-        }
-        UsersCommand::Remove { name, config } => {
-            let mut file = ServerConfig::load(config)?;
-            file.remove(name)?;
-            file.save(config)?;
-            eprintln!("removed {name} from {}", config.display());
-        }
-    }
-    Ok(())
-}
-
-async fn ursim(config: UrSimConfig) -> anyhow::Result<()> {
-    let sim = UrSim::start(config).await?;
-    let state = sim.snapshot();
-    // One JSON line that scripts and conformance checks read to know where and what the arm is.
-    println!(
-        "{}",
-        serde_json::json!({
-            "rtde": sim.rtde_addr.to_string(),
-            "secondary": sim.secondary_addr.to_string(),
-            "dashboard": sim.dashboard_addr.to_string(),
-            "actual_q": state.joints,
-            "actual_TCP_pose": state.tcp_pose(),
-            "robot_mode": state.robot_mode,
-            "safety_mode": state.safety_mode,
-        })
-    );
-    tracing::info!(addr = %sim.rtde_addr, "UR controller emulator running");
-    shutdown_signal().await;
-    Ok(())
-}
-
-fn calibrate(target: &CalibrationTarget) -> anyhow::Result<()> {
-    let arm = surgmoe_robot::kinematics::UR5E;
-    let report = match target {
-        CalibrationTarget::Trocar { input } => {
-            let recording: TrocarInput = read_json(input)?;
-            serde_json::to_value(recording.solve(&arm)?)?
-        }
-        CalibrationTarget::HandEye { input } => {
-            let recording: HandEyeInput = read_json(input)?;
-            serde_json::to_value(recording.solve(&arm)?)?
-        }
-    };
-    println!("{}", serde_json::to_string_pretty(&report)?);
-    Ok(())
-}
-
-fn read_json<T: serde::de::DeserializeOwned>(path: &std::path::Path) -> anyhow::Result<T> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    serde_json::from_str(&text)
-        .with_context(|| format!("{} is not a valid recording", path.display()))
-}
-
-/// Resolves on Ctrl-C or SIGTERM.
-pub(crate) async fn shutdown_signal() {
-    let ctrl_c = async {
-        if let Err(error) = tokio::signal::ctrl_c().await {
-            tracing::error!(%error, "cannot listen for Ctrl-C");
-            std::future::pending::<()>().await;
-        }
-    };
-    #[cfg(unix)]
-    let terminate = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut signal) => {
-                signal.recv().await;
-            }
-            Err(error) => {
-                tracing::error!(%error, "cannot listen for SIGTERM");
-                std::future::pending::<()>().await;
-            }
-        }
-    };
-    #[cfg(not(unix))]
-    let terminate = std::future::pending::<()>();
-    tokio::select! {
-        () = ctrl_c => {}
-        () = terminate => {}
     }
 }

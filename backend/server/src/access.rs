@@ -1,0 +1,124 @@
+//! Who may call: [`authenticate`] turns a request's token into a [`Caller`] (argon2 on the
+//! blocking pool, verified tokens remembered), the [`Caller`] extractor does it for handlers, and
+//! [`require`] refuses a role that may not act. Every refusal is audited.
+
+use std::sync::Arc;
+
+use axum::extract::FromRequestParts;
+use axum::http::request::Parts;
+use axum::http::{HeaderMap, StatusCode};
+use surgmoe_shared::message::{ErrorCode, Role};
+use surgmoe_shared::rest::ApiError;
+
+use crate::audit::AuditKind;
+use crate::auth::{Caller, role_name, token_of};
+use crate::error::ApiFailure;
+use crate::state::AppState;
+
+pub(crate) fn unauthorized(message: &str) -> ApiFailure {
+    ApiFailure::new(StatusCode::UNAUTHORIZED, ErrorCode::Unauthorized, message)
+}
+
+/// Authenticates the request's token; refusals are audited with the path.
+pub async fn authenticate(
+    state: &Arc<AppState>,
+    headers: &HeaderMap,
+    path: &str,
+) -> Result<Caller, ApiFailure> {
+    let Some(token) = token_of(headers) else {
+        state.audit().note(
+            AuditKind::Refusal,
+            "no_token",
+            None,
+            None,
+            None,
+            &format!("{path}: no token"),
+        );
+        return Err(unauthorized(
+            "send `Authorization: Bearer <token>` (browsers: the WebSocket subprotocol `bearer.<token>`); `surgmoe users add` issues one",
+        ));
+    };
+    if let Some(caller) = state.verified().get(&token) {
+        return Ok(caller);
+    }
+    let verifier = Arc::clone(state);
+    let checked = token.clone();
+    // argon2 is slow on purpose: verify off the async workers.
+    let user = tokio::task::spawn_blocking(move || {
+        verifier
+            .config()
+            .verify(&checked)
+            .map(|u| (u.name.clone(), u.role))
+    })
+    .await
+    .map_err(|_| ApiFailure {
+        status: StatusCode::INTERNAL_SERVER_ERROR,
+        body: ApiError {
+            code: ErrorCode::Internal,
+            message: "token verification failed".to_owned(),
+        },
+    })?;
+    match user {
+        Some((user, role)) => {
+            let caller = Caller { user, role };
+            state.audit().note(
+                AuditKind::Login,
+                "login",
+                None,
+                Some(&caller.user),
+                Some(role),
+                path,
+            );
+            state.verified().insert(token, caller.clone());
+            Ok(caller)
+        }
+        None => {
+            // The name part of a wrong token says who it claims to be, not who it is.
+            state.audit().note(
+                AuditKind::Refusal,
+                "bad_token",
+                None,
+                None,
+                None,
+                &format!("{path}: a token that does not verify"),
+            );
+            Err(unauthorized("the token is not valid"))
+        }
+    }
+}
+
+impl FromRequestParts<Arc<AppState>> for Caller {
+    type Rejection = ApiFailure;
+
+    async fn from_request_parts(
+        parts: &mut Parts,
+        state: &Arc<AppState>,
+    ) -> Result<Caller, ApiFailure> {
+        authenticate(state, &parts.headers, parts.uri.path()).await
+    }
+}
+
+/// Refuses `caller` unless its role is one of `allowed`; audited.
+pub fn require(
+    state: &AppState,
+    caller: &Caller,
+    allowed: &[Role],
+    action: &str,
+) -> Result<(), ApiFailure> {
+    if allowed.contains(&caller.role) {
+        return Ok(());
+    }
+    state.audit().note(
+        AuditKind::Refusal,
+        "forbidden",
+        None,
+        Some(&caller.user),
+        Some(caller.role),
+        &format!("a {} may not {action}", role_name(caller.role)),
+    );
+    Err(ApiFailure::new(
+        StatusCode::FORBIDDEN,
+        ErrorCode::Forbidden,
+        &format!("a {} may not {action}", role_name(caller.role)),
+    ))
+}

@@ -1,0 +1,119 @@
+//! The state every handler shares: handles, not logic (STYLE §3). The users and their verified
+//! tokens, the audit trail, the live loop's hub (none: console only), the models directory and
+//! the episodes catalog. Routes import it; the router (`app.rs`) is assembled above them.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::http::StatusCode;
+use surgmoe_shared::message::ErrorCode;
+
+use crate::audit::AuditTrail;
+use crate::auth::VerifiedTokens;
+use crate::catalog::Catalog;
+use crate::error::ApiFailure;
+use crate::hub::Hub;
+use crate::users::ServerConfig;
+
+/// State shared by all handlers: handles, not logic (STYLE §3).
+#[derive(Debug)]
+pub struct AppState {
+    started: Instant,
+    static_dir: PathBuf,
+    config: ServerConfig,
+    verified: VerifiedTokens,
+    audit: AuditTrail,
+    hub: Option<Arc<Hub>>,
+    models_dir: Option<PathBuf>,
+    episodes: Catalog,
+}
+
+impl AppState {
+    /// No users: only `/api/health` and the console's files answer.
+    pub fn new(static_dir: impl Into<PathBuf>) -> Arc<AppState> {
+        AppState::with_config(static_dir, ServerConfig::default())
+    }
+
+    pub fn with_config(static_dir: impl Into<PathBuf>, config: ServerConfig) -> Arc<AppState> {
+        AppState::with_parts(static_dir, config, AuditTrail::new(None), None)
+    }
+
+    /// Everything: users, the audit log and the live loop's hub (`None`: no rig, console only).
+    pub fn with_parts(
+        static_dir: impl Into<PathBuf>,
+        config: ServerConfig,
+        audit: AuditTrail,
+        hub: Option<Arc<Hub>>,
+    ) -> Arc<AppState> {
+        Arc::new(AppState {
+            started: Instant::now(),
+            static_dir: static_dir.into(),
+            config,
+            verified: VerifiedTokens::default(),
+            audit,
+            hub,
+            models_dir: None,
+            episodes: Catalog::default(),
+        })
+    }
+
+    pub fn uptime_s(&self) -> f64 {
+        self.started.elapsed().as_secs_f64()
+    }
+
+    pub fn static_dir(&self) -> &Path {
+        &self.static_dir
+    }
+
+    pub fn config(&self) -> &ServerConfig {
+        &self.config
+    }
+
+    pub(crate) fn verified(&self) -> &VerifiedTokens {
+        &self.verified
+    }
+
+    pub fn audit(&self) -> &AuditTrail {
+        &self.audit
+    }
+
+    /// Where `GET /api/models` looks for checkpoints.
+    pub fn with_models_dir(mut self: Arc<Self>, dir: Option<PathBuf>) -> Arc<AppState> {
+        if let Some(state) = Arc::get_mut(&mut self) {
+            state.models_dir = dir;
+        }
+        self
+    }
+
+    /// The datasets the episodes API serves (the recording first).
+    pub fn with_datasets(mut self: Arc<Self>, dirs: Vec<PathBuf>) -> Arc<AppState> {
+        if let Some(state) = Arc::get_mut(&mut self) {
+            state.episodes = Catalog::new(dirs);
+        }
+        self
+    }
+
+    pub fn episodes(&self) -> &Catalog {
+        &self.episodes
+    }
+
+    pub fn models_dir(&self) -> Option<&Path> {
+        self.models_dir.as_deref()
+    }
+
+    pub fn hub(&self) -> Option<&Arc<Hub>> {
+        self.hub.as_ref()
+    }
+
+    /// The live loop, or the error that says how to start one.
+    pub fn live(&self) -> Result<&Arc<Hub>, ApiFailure> {
+        self.hub.as_ref().ok_or_else(|| {
+            ApiFailure::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                ErrorCode::InvalidState,
+                "this server runs no rig; start it with `surgmoe serve --sim` or `--robot HOST`",
+            )
+        })
+    }
+}
