@@ -307,7 +307,7 @@ fn the_data_scaling_figure_draws_from_eval_summaries_and_names_a_missing_one() {
     let dir = tempfile::tempdir().unwrap();
     let shipped = concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../../docs/results/moe-act-small-id"
+        "/../docs/results/moe-act-small-id"
     );
     let out = dir.path().join("scaling.png");
     let text = stdout(&surgmoe(&[
