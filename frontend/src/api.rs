@@ -121,11 +121,12 @@ pub async fn stop_rollout(token: &str, id: &str, reason: &str) -> Result<Rollout
     post(&format!("/api/rollouts/{id}/stop"), token, Some(&body)).await
 }
 
-pub async fn abort_rollout(token: &str, id: &str, reason: &str) -> Result<RolloutStatus, String> {
+/// Aborts whatever roll-out is live (`/api/rollouts/current/abort`); the answer is its status.
+pub async fn abort_current(token: &str, reason: &str) -> Result<RolloutStatus, String> {
     let body = EndRolloutRequest {
         reason: reason.to_owned(),
     };
-    post(&format!("/api/rollouts/{id}/abort"), token, Some(&body)).await
+    post("/api/rollouts/current/abort", token, Some(&body)).await
 }
 
 /// Clears a stop the arm latched (`204 No Content` on success).

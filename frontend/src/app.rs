@@ -51,7 +51,7 @@ pub fn App() -> impl IntoView {
     // buried under requests.
     let in_flight_since = Rc::new(Cell::new(None::<f64>));
     let poll = move || {
-        let now = js_sys::Date::now();
+        let now = monotonic_ms();
         if let Some(started) = in_flight_since.get() {
             if now - started > HEALTH_TIMEOUT_MS {
                 set_connection.set(Connection::Disconnected(format!(
@@ -181,4 +181,12 @@ pub fn App() -> impl IntoView {
             }}
         </main>
     }
+}
+
+/// The page's monotonic clock, milliseconds since the page loaded (`performance.now()`), for
+/// every age the console shows or acts on; the wall clock can jump.
+pub fn monotonic_ms() -> f64 {
+    web_sys::window()
+        .and_then(|w| w.performance())
+        .map_or_else(js_sys::Date::now, |p| p.now())
 }

@@ -7,8 +7,14 @@
 //! socket closing all release it; the server additionally needs a new press edge after every
 //! stop (three-position semantics), so a press that began before a release never moves the arm.
 //! What the control shows follows the server's deadman state, not only the local press.
+//!
+//! Key events are edges, not levels (STYLE §4, "Safety inputs are edges with provenance"): an
+//! auto-repeated keydown is never a press, and after the key is released by anything but its own
+//! keyup (a blur, a hidden page, a closed socket), it presses again only after a real keyup, so
+//! the OS's key repeat after a refocus cannot resume motion. Every change of the press is sent at
+//! once ([`DeadmanControl::apply`] says when); heartbeats go out between edges.
 
-use surgmoe_shared::message::{Deadman, DeadmanStatus};
+use surgmoe_shared::message::{Deadman, DeadmanSource, DeadmanStatus};
 
 /// Heartbeat period while the page is open (the protocol's ceiling is 100 ms; the server's
 /// supervisor holds after 150 ms of silence).
@@ -23,7 +29,10 @@ pub enum Input {
     PointerDown,
     PointerUp,
     PointerCancel,
-    KeyDown,
+    /// A keydown of the deadman key; `repeat` is the browser's `KeyboardEvent.repeat`.
+    KeyDown {
+        repeat: bool,
+    },
     KeyUp,
     /// The window lost focus.
     Blur,
@@ -38,20 +47,47 @@ pub enum Input {
 pub struct DeadmanControl {
     pointer: bool,
     key: bool,
+    /// The key was released by something other than its keyup and is still down: it must come
+    /// up before it can press again.
+    key_needs_keyup: bool,
     seq: u64,
 }
 
 impl DeadmanControl {
-    /// Applies an input; answers whether the press changed.
+    /// What the heartbeat says produced it: the key while the key holds it, else the pointer.
+    /// Both are two-position controls: the console never reports an over-press.
+    fn source(&self) -> DeadmanSource {
+        if self.key {
+            DeadmanSource::Key
+        } else {
+            DeadmanSource::Pointer
+        }
+    }
+}
+
+impl DeadmanControl {
+    /// Applies an input; answers whether the press changed (the page then sends a heartbeat at
+    /// once, so an edge never waits for the next tick).
     pub fn apply(&mut self, input: Input) -> bool {
         let before = self.pressed();
         match input {
             Input::PointerDown => self.pointer = true,
             Input::PointerUp | Input::PointerCancel => self.pointer = false,
-            Input::KeyDown => self.key = true,
-            Input::KeyUp => self.key = false,
+            Input::KeyDown { repeat: true } => {}
+            Input::KeyDown { repeat: false } => {
+                if !self.key_needs_keyup {
+                    self.key = true;
+                }
+            }
+            Input::KeyUp => {
+                self.key = false;
+                self.key_needs_keyup = false;
+            }
             Input::Blur | Input::Hidden | Input::SocketClosed => {
                 self.pointer = false;
+                if self.key {
+                    self.key_needs_keyup = true;
+                }
                 self.key = false;
             }
         }
@@ -65,10 +101,7 @@ impl DeadmanControl {
     /// The next heartbeat (its sequence number always advances).
     pub fn heartbeat(&mut self) -> Deadman {
         self.seq += 1;
-        Deadman {
-            seq: self.seq,
-            held: self.pressed(),
-        }
+        Deadman::two_position(self.seq, self.pressed(), self.source())
     }
 }
 
@@ -139,7 +172,7 @@ mod tests {
         for release in [Input::Blur, Input::Hidden, Input::SocketClosed] {
             let mut control = DeadmanControl::default();
             control.apply(Input::PointerDown);
-            control.apply(Input::KeyDown);
+            control.apply(Input::KeyDown { repeat: false });
             assert!(control.apply(release), "{release:?} changes the press");
             assert!(!control.pressed(), "{release:?} releases");
         }
@@ -147,16 +180,69 @@ mod tests {
         control.apply(Input::PointerDown);
         control.apply(Input::PointerCancel);
         assert!(!control.pressed(), "a cancelled pointer releases");
-        control.apply(Input::KeyDown);
+        control.apply(Input::KeyDown { repeat: false });
         control.apply(Input::KeyUp);
         assert!(!control.pressed(), "the key's release releases");
+    }
+
+    #[test]
+    fn a_repeated_keydown_is_never_a_press() {
+        let mut control = DeadmanControl::default();
+        assert!(!control.apply(Input::KeyDown { repeat: true }));
+        assert!(!control.pressed(), "a repeat without a press is nothing");
+        assert!(control.apply(Input::KeyDown { repeat: false }));
+        assert!(
+            !control.apply(Input::KeyDown { repeat: true }),
+            "repeats change nothing"
+        );
+        assert!(control.apply(Input::KeyUp));
+        assert!(!control.pressed());
+    }
+
+    #[test]
+    fn after_a_release_by_blur_the_key_presses_again_only_after_a_real_keyup() {
+        for release in [Input::Blur, Input::Hidden, Input::SocketClosed] {
+            let mut control = DeadmanControl::default();
+            control.apply(Input::KeyDown { repeat: false });
+            assert!(control.apply(release));
+            // The OS keeps repeating the still-held key after the refocus; some browsers even
+            // report a fresh keydown for it. Neither presses.
+            assert!(
+                !control.apply(Input::KeyDown { repeat: true }),
+                "{release:?}: repeat"
+            );
+            assert!(
+                !control.apply(Input::KeyDown { repeat: false }),
+                "{release:?}: keydown"
+            );
+            assert!(!control.pressed());
+            // A deliberate press: up, then down.
+            control.apply(Input::KeyUp);
+            assert!(
+                control.apply(Input::KeyDown { repeat: false }),
+                "{release:?}: re-armed"
+            );
+            assert!(control.pressed());
+        }
+    }
+
+    #[test]
+    fn every_change_of_the_press_is_reported_so_it_is_sent_at_once() {
+        let mut control = DeadmanControl::default();
+        assert!(control.apply(Input::PointerDown), "press edge");
+        assert!(
+            !control.apply(Input::KeyDown { repeat: false }),
+            "already pressed"
+        );
+        assert!(!control.apply(Input::PointerUp), "the key still holds it");
+        assert!(control.apply(Input::KeyUp), "release edge");
     }
 
     #[test]
     fn the_key_and_the_pointer_each_hold_it() {
         let mut control = DeadmanControl::default();
         control.apply(Input::PointerDown);
-        control.apply(Input::KeyDown);
+        control.apply(Input::KeyDown { repeat: false });
         control.apply(Input::PointerUp);
         assert!(control.pressed(), "the key still holds it");
         control.apply(Input::KeyUp);
@@ -171,6 +257,18 @@ mod tests {
         let second = control.heartbeat();
         assert!(!first.held && second.held);
         assert!(second.seq > first.seq);
+        assert_eq!(second.source, Some(DeadmanSource::Pointer));
+        control.apply(Input::PointerUp);
+        control.apply(Input::KeyDown { repeat: false });
+        let third = control.heartbeat();
+        assert_eq!(
+            (third.position, third.source),
+            (
+                Some(surgmoe_shared::message::EnablingPosition::Enabled),
+                Some(DeadmanSource::Key)
+            ),
+            "the console reports two positions and its source"
+        );
     }
 
     #[test]

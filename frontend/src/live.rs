@@ -54,8 +54,10 @@ pub fn phase_colour(phase: u8) -> &'static str {
     }
 }
 
+/// The page's monotonic clock, ms (`performance.now()`: the wall clock can jump, which would
+/// make old telemetry look fresh or fresh telemetry stale).
 fn now_ms() -> f64 {
-    js_sys::Date::now()
+    crate::app::monotonic_ms()
 }
 
 fn argmax(row: &[f32; NUM_PHASES]) -> u8 {
@@ -141,7 +143,11 @@ fn summarize(store: &Store) -> Summary {
             .filter(|_| store.stream_open)
             .map(|since| ((now - since) / 1000.0) as u64),
         telemetry_age_ms: age.map(|a| (a / 100.0).round() as u64 * 100),
-        stale: age.is_none_or(|a| a > STALE_AFTER_MS),
+        // Stale when telemetry stops arriving, and also when it arrives but the server says its
+        // servo loop has stopped publishing (a hung loop republished looks fresh on arrival).
+        stale: age.is_none_or(|a| a > STALE_AFTER_MS)
+            || t.and_then(|t| t.timing.as_ref())
+                .is_some_and(|t| t.loop_stale),
         rollout: t.and_then(|t| t.rollout.clone()),
         mode: t.map(|t| t.robot.mode),
         rcm_error_mm: t.map(|t| (t.robot.rcm_error_mm * 100.0).round() / 100.0),
@@ -691,9 +697,13 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
     }
 
     // The deadman's release paths that are not on the control itself.
+    // An edge goes out at once; heartbeats fill the time between edges.
     let press = move |input: Input| {
         control.with_value(|c| {
-            c.borrow_mut().apply(input);
+            let changed = c.borrow_mut().apply(input);
+            if changed {
+                send_heartbeat_now(sockets, c);
+            }
         });
     };
     let listeners = if operator {
@@ -714,10 +724,12 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     return;
                 }
                 if event.key() == "Escape" {
-                    abort_now(sockets, store_sv, &abort_token, summary);
+                    abort_now(sockets, store_sv, &abort_token);
                 } else if event.code() == "Space" {
                     event.prevent_default();
-                    p3(Input::KeyDown);
+                    p3(Input::KeyDown {
+                        repeat: event.repeat(),
+                    });
                 }
             }),
             window_event_listener(ev::keyup, move |event: web_sys::KeyboardEvent| {
@@ -732,7 +744,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
             ev::keydown,
             move |event: web_sys::KeyboardEvent| {
                 if event.key() == "Escape" && !typing(&event) {
-                    abort_now(sockets, store_sv, &token, summary);
+                    abort_now(sockets, store_sv, &token);
                 }
             },
         )]
@@ -765,6 +777,14 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         let Some(rollout) = summary.get_untracked().rollout else {
             return;
         };
+        // The approval names the request it approves, as the server issued it: a click that
+        // arrives late can never approve a later gate.
+        let Some(pending) = rollout.pending_approval else {
+            store_sv.with_value(|s| {
+                s.borrow_mut().notice = Some("nothing awaits approval".into());
+            });
+            return;
+        };
         let id = next_request.with_value(|n| {
             let id = n.get();
             n.set(id + 1);
@@ -773,6 +793,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         let message = ClientMessage::Approve(Approve {
             request_id: id,
             rollout_id: rollout.id,
+            approval_id: pending.approval_id,
         });
         let sent = sockets.with_value(|s| {
             s.borrow()
@@ -787,7 +808,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         }
     };
     let abort_token = token.clone();
-    let abort_click = move |_| abort_now(sockets, store_sv, &abort_token, summary);
+    let abort_click = move |_| abort_now(sockets, store_sv, &abort_token);
     let create = {
         let token = token.clone();
         move |_| {
@@ -860,7 +881,12 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         let s = summary.get();
         let rollout = s.rollout?;
         (rollout.state == RolloutState::AwaitingApproval).then(|| {
-            if rollout.approved_at_ms.is_none() {
+            if let Some(phase) = rollout.pending_approval.and_then(|p| p.phase) {
+                format!(
+                    "Approve the transition: {} needs the operator's approval",
+                    phase.name()
+                )
+            } else if rollout.approved_at_ms.is_none() {
                 format!("Approve the start of {}", rollout.id)
             } else {
                 // The supervisor names the gated phase ("Retract needs the operator's approval").
@@ -890,7 +916,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                 <canvas id="stereo" node_ref=stereo_ref width="512" height="192"></canvas>
                 <Show when=move || summary.get().stale>
                     <p id="stale-banner" class="stale-banner" role="alert">
-                        "Telemetry is older than 0.5 s: the view is not live"
+                        "Not live: telemetry is older than 0.5 s, or the servo loop has stopped"
                     </p>
                 </Show>
                 <div class="timeline">
@@ -1033,37 +1059,67 @@ fn typing(event: &web_sys::KeyboardEvent) -> bool {
 
 type Sockets = Rc<RefCell<(Option<Socket>, Option<Socket>)>>;
 
-/// Abort at once: over the control socket when it is open, else over REST.
+/// Sends a heartbeat now (an edge of the deadman), when the control socket is open.
+fn send_heartbeat_now(
+    sockets: StoredValue<Sockets, LocalStorage>,
+    control: &Rc<RefCell<DeadmanControl>>,
+) {
+    let Some(sockets) = sockets.try_get_value() else {
+        return;
+    };
+    let sockets = sockets.borrow();
+    if let Some(socket) = sockets.1.as_ref().filter(|s| s.is_open()) {
+        let beat = control.borrow_mut().heartbeat();
+        socket.send(&ClientMessage::Deadman(beat).encode());
+    }
+}
+
+/// Abort at once over both paths: the control socket (when open) and REST's
+/// `/api/rollouts/current/abort` (a socket the server no longer reads must not swallow it). The
+/// console says "abort acknowledged" only when the server answers that the roll-out has ended.
 fn abort_now(
     sockets: StoredValue<Sockets, LocalStorage>,
     store: StoredValue<Shared, LocalStorage>,
     token: &str,
-    summary: RwSignal<Summary>,
 ) {
     let (Some(sockets), Some(store)) = (sockets.try_get_value(), store.try_get_value()) else {
         return;
     };
-    let rollout = summary.get_untracked().rollout;
     let message = ClientMessage::Abort(Abort {
         request_id: 0,
-        rollout_id: rollout.as_ref().map(|r| r.id.clone()),
-        reason: "aborted at the console".into(),
+        // No id: the server aborts whatever is live, so a stale id cannot refuse it.
+        rollout_id: None,
+        reason: ABORT_REASON.into(),
     });
-    let sent = sockets
-        .borrow()
-        .1
-        .as_ref()
-        .is_some_and(|s| s.send(&message.encode()));
-    if sent {
-        return;
+    if let Some(socket) = sockets.borrow().1.as_ref() {
+        socket.send(&message.encode());
     }
-    let Some(rollout) = rollout else {
-        store.borrow_mut().notice = Some("no roll-out to abort".into());
-        return;
-    };
+    store.borrow_mut().notice = Some("abort sent; waiting for the server".into());
     let token = token.to_owned();
     spawn_local(async move {
-        let result = api::abort_rollout(&token, &rollout.id, "aborted at the console").await;
-        store.borrow_mut().notice = result.err();
+        let result = api::abort_current(&token, ABORT_REASON).await;
+        store.borrow_mut().notice = Some(abort_notice(&result));
     });
+}
+
+/// The reason the console gives for an abort.
+const ABORT_REASON: &str = "aborted at the console";
+
+/// What the console says once the server has answered an abort.
+pub fn abort_notice(result: &Result<RolloutStatus, String>) -> String {
+    match result {
+        Ok(status) if status.state.is_terminal() => {
+            format!(
+                "abort acknowledged: roll-out {} is {}",
+                status.id,
+                state_name(status.state)
+            )
+        }
+        Ok(status) => format!(
+            "abort not confirmed: roll-out {} is still {}",
+            status.id,
+            state_name(status.state)
+        ),
+        Err(error) => format!("abort not confirmed: {error}"),
+    }
 }

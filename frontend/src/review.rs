@@ -9,9 +9,7 @@ use leptos::ev;
 use leptos::prelude::*;
 use leptos::task::spawn_local;
 use surgmoe_shared::Phase;
-use surgmoe_shared::rest::{
-    EpisodeList, EpisodeOutcome, EpisodeSaliency, EpisodeSeries, EpisodeSummary,
-};
+use surgmoe_shared::rest::{EpisodeList, EpisodeOutcome, EpisodeSaliency, EpisodeSeries};
 use wasm_bindgen::JsCast as _;
 
 use crate::api;
@@ -59,16 +57,30 @@ fn outcome_name(outcome: EpisodeOutcome) -> &'static str {
     }
 }
 
+/// Why the list is empty, as true for this server as the list itself.
+pub fn empty_text(list: &EpisodeList) -> String {
+    match (list.records_rollouts, list.datasets.len()) {
+        (true, _) => "No episodes yet: this server records every roll-out; an episode is listed \
+                      here when its roll-out ends."
+            .to_owned(),
+        (false, 0) => "No episodes: this server was started without --record-dir (roll-outs) or \
+                       --dataset DIR."
+            .to_owned(),
+        (false, _) => format!(
+            "No episodes: the datasets this server serves ({}) hold none.",
+            list.datasets.join(", ")
+        ),
+    }
+}
+
 #[component]
 pub fn Review(token: String) -> impl IntoView {
-    let episodes = RwSignal::new(None::<Result<Vec<EpisodeSummary>, String>>);
+    let episodes = RwSignal::new(None::<Result<EpisodeList, String>>);
     let selected = RwSignal::new(query("episode"));
     {
         let token = token.clone();
         spawn_local(async move {
-            let list = api::get::<EpisodeList>("/api/episodes", &token)
-                .await
-                .map(|l| l.episodes);
+            let list = api::get::<EpisodeList>("/api/episodes", &token).await;
             episodes.set(Some(list));
         });
     }
@@ -79,14 +91,23 @@ pub fn Review(token: String) -> impl IntoView {
                 {move || match episodes.get() {
                     None => view! { <p class="placeholder">"loading…"</p> }.into_any(),
                     Some(Err(e)) => view! { <p class="notice" role="alert">{e}</p> }.into_any(),
-                    Some(Ok(list)) if list.is_empty() => view! {
-                        <p class="placeholder">"No episodes: start the server with --record-dir (roll-outs) or --dataset DIR."</p>
+                    Some(Ok(list)) if list.episodes.is_empty() && list.recording.is_none() => view! {
+                        <p class="placeholder" id="episodes-empty">{empty_text(&list)}</p>
                     }.into_any(),
                     Some(Ok(list)) => view! {
                         <table id="episodes">
                             <thead><tr><th>"episode"</th><th>"roll-out"</th><th>"outcome"</th><th>"frames"</th><th>"s"</th></tr></thead>
                             <tbody>
-                            {list.into_iter().map(|e| {
+                            {list.recording.clone().map(|open| view! {
+                                <tr class="recording" id="episode-recording">
+                                    <td>{format!("{}/{}", open.dataset, open.index)}</td>
+                                    <td>{open.rollout_id.clone().unwrap_or_default()}</td>
+                                    <td>"recording…"</td>
+                                    <td>{open.frames}</td>
+                                    <td></td>
+                                </tr>
+                            })}
+                            {list.episodes.into_iter().map(|e| {
                                 let id = e.id.clone();
                                 let current = { let id = id.clone(); move || selected.get().as_deref() == Some(id.as_str()) };
                                 view! {
@@ -811,5 +832,28 @@ fn Saliency(id: String, token: String, cursor: RwSignal<usize>) -> impl IntoView
             }
             .into_any()
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn list(records_rollouts: bool, datasets: &[&str]) -> EpisodeList {
+        EpisodeList {
+            episodes: Vec::new(),
+            recording: None,
+            records_rollouts,
+            datasets: datasets.iter().map(|d| (*d).to_owned()).collect(),
+        }
+    }
+
+    #[test]
+    fn the_empty_list_says_what_this_server_serves() {
+        assert!(empty_text(&list(true, &["recordings"])).contains("records every roll-out"));
+        assert!(empty_text(&list(false, &[])).contains("started without --record-dir"));
+        let datasets = empty_text(&list(false, &["demos", "ex-vivo"]));
+        assert!(datasets.contains("demos, ex-vivo"), "{datasets}");
+        assert!(!datasets.contains("--record-dir"), "{datasets}");
     }
 }

@@ -203,8 +203,17 @@ pub struct LoopTiming {
     /// Lateness of cycle starts against their deadlines, microseconds (histogram bucket edge).
     pub late_p99_us: u64,
     pub late_max_us: u64,
-    /// Age of the newest stereo frame, milliseconds.
+    /// Age of the newest stereo frame against the servo loop's own clock, milliseconds: a
+    /// frozen image shows here even while telemetry flows.
     pub frame_age_ms: Option<f64>,
+    /// Age of the servo loop's newest snapshot when this telemetry was sent, milliseconds (the
+    /// loop's own stamps, not the arrival time).
+    #[serde(default)]
+    pub loop_age_ms: f64,
+    /// The servo loop has not published for longer than two of its periods (at least 20 ms): it
+    /// is hung or dead, and nothing this telemetry says about the arm is current.
+    #[serde(default)]
+    pub loop_stale: bool,
 }
 
 /// One output of the policy: a chunk of k future steps.
@@ -317,14 +326,85 @@ pub enum ServerMessage {
     Error(ErrorNotice),
 }
 
-/// Operator heartbeat of the deadman control, sent at least every 100 ms while the page is open.
+/// The three positions of an enabling device (IEC 60204-1 §10.9, IEC 60947-5-8): only the
+/// middle one enables; squeezing past it (a panic grip) stops like letting go.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EnablingPosition {
+    Released,
+    Enabled,
+    OverPressed,
+}
+
+/// What produced a deadman message. A browser's pointer and its deadman key have two positions
+/// only (`released`, `enabled`), and so does a foot switch at the console (it presents as a
+/// keyboard key, with the same repeat rules); only an enabling device bridged to the console
+/// reports `over_pressed`. A hardware enabling device on the robot's safety inputs is read by the
+/// rig every cycle, not sent over this socket.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DeadmanSource {
+    /// The on-screen control, held with a pointer (mouse, touch, pen).
+    Pointer,
+    /// The console's deadman key (Space).
+    Key,
+    /// A USB foot switch that presents as a keyboard key.
+    FootSwitch,
+    /// A three-position enabling device bridged to the console (it reports all three).
+    EnablingDevice,
+}
+
+impl DeadmanSource {
+    /// Whether this source can report an over-press (a third position).
+    pub const fn has_three_positions(self) -> bool {
+        match self {
+            DeadmanSource::Pointer | DeadmanSource::Key | DeadmanSource::FootSwitch => false,
+            DeadmanSource::EnablingDevice => true,
+        }
+    }
+}
+
+/// Operator heartbeat of the deadman control, sent on every change of its position and at least
+/// every 100 ms between changes while the page is open.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Deadman {
     /// Strictly increasing per connection; an old or repeated number is ignored.
     pub seq: u64,
-    /// The control is pressed (enabling position).
+    /// The control is in the enabling position (protocol v1). When `position` is sent as well,
+    /// the two must agree: `held` is true exactly when `position` is `enabled`.
     pub held: bool,
+    /// The enabling device's position; absent: `enabled` when `held`, else `released`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub position: Option<EnablingPosition>,
+    /// What produced it; absent: unknown (an older client).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<DeadmanSource>,
+}
+
+impl Deadman {
+    /// A heartbeat from a two-position source (the browser): `held` and its position agree.
+    pub fn two_position(seq: u64, held: bool, source: DeadmanSource) -> Deadman {
+        Deadman {
+            seq,
+            held,
+            position: Some(if held {
+                EnablingPosition::Enabled
+            } else {
+                EnablingPosition::Released
+            }),
+            source: Some(source),
+        }
+    }
+
+    /// The position this heartbeat reports (`held` alone for an older client).
+    pub fn reported_position(&self) -> EnablingPosition {
+        match self.position {
+            Some(position) => position,
+            None if self.held => EnablingPosition::Enabled,
+            None => EnablingPosition::Released,
+        }
+    }
 }
 
 /// Operator approves a roll-out that awaits approval.
@@ -333,6 +413,8 @@ pub struct Deadman {
 pub struct Approve {
     pub request_id: u64,
     pub rollout_id: String,
+    /// The request for approval being approved (`rollout.pending_approval.approval_id`).
+    pub approval_id: u32,
 }
 
 /// Operator or supervisor aborts a roll-out: the robot stops.
@@ -486,6 +568,30 @@ impl WireMessage for ClientMessage {
 
     fn validate(&self) -> Result<(), ProtocolError> {
         match self {
+            ClientMessage::Deadman(deadman)
+                if deadman
+                    .position
+                    .is_some_and(|p| (p == EnablingPosition::Enabled) != deadman.held) =>
+            {
+                Err(ProtocolError::InvalidValue {
+                    type_name: "deadman",
+                    detail: format!(
+                        "held is {} but position is {:?}; held must be true exactly when the position is enabled",
+                        deadman.held,
+                        deadman.reported_position()
+                    ),
+                })
+            }
+            ClientMessage::Deadman(Deadman {
+                position: Some(EnablingPosition::OverPressed),
+                source: Some(source),
+                ..
+            }) if !source.has_three_positions() => Err(ProtocolError::InvalidValue {
+                type_name: "deadman",
+                detail: format!(
+                    "a {source:?} control has two positions; it cannot be over-pressed"
+                ),
+            }),
             ClientMessage::Approve(approve) if approve.rollout_id.trim().is_empty() => {
                 Err(ProtocolError::InvalidValue {
                     type_name: "approve",
@@ -665,6 +771,7 @@ mod tests {
             end_reason: None,
             episode_index: Some(3),
             frames: 120,
+            pending_approval: None,
         }
     }
 
@@ -708,6 +815,8 @@ mod tests {
                 late_p99_us: 250,
                 late_max_us: 1200,
                 frame_age_ms: Some(12.0),
+                loop_age_ms: 1.5,
+                loop_stale: false,
             }),
             recording: Some(RecordingTelemetry {
                 active: true,
@@ -771,10 +880,20 @@ mod tests {
             ClientMessage::Deadman(Deadman {
                 seq: 42,
                 held: true,
+                position: None,
+                source: None,
+            }),
+            ClientMessage::Deadman(Deadman::two_position(43, false, DeadmanSource::Key)),
+            ClientMessage::Deadman(Deadman {
+                seq: 44,
+                held: false,
+                position: Some(EnablingPosition::OverPressed),
+                source: Some(DeadmanSource::EnablingDevice),
             }),
             ClientMessage::Approve(Approve {
                 request_id: 1,
                 rollout_id: "r-000001".to_owned(),
+                approval_id: 1,
             }),
             ClientMessage::Abort(Abort {
                 request_id: 2,
@@ -795,6 +914,7 @@ mod tests {
             seen.push(message.type_name());
         }
         seen.sort_unstable();
+        seen.dedup();
         let mut all = M::TYPES.to_vec();
         all.sort_unstable();
         assert_eq!(seen, all, "the tests cover every message type");
@@ -817,8 +937,59 @@ mod tests {
             message,
             Ok(ClientMessage::Deadman(Deadman {
                 seq: 42,
-                held: true
+                held: true,
+                position: None,
+                source: None,
             }))
+        );
+    }
+
+    #[test]
+    fn a_deadman_position_must_agree_with_held_and_its_source() {
+        let decode = |text: &str| ClientMessage::decode(text);
+        let ok = decode(
+            r#"{"v":1,"type":"deadman","seq":1,"held":true,"position":"enabled","source":"pointer"}"#,
+        );
+        assert!(
+            matches!(&ok, Ok(ClientMessage::Deadman(d)) if d.reported_position() == EnablingPosition::Enabled),
+            "{ok:?}"
+        );
+        for text in [
+            // held and position disagree
+            r#"{"v":1,"type":"deadman","seq":1,"held":true,"position":"released"}"#,
+            r#"{"v":1,"type":"deadman","seq":1,"held":false,"position":"enabled"}"#,
+            r#"{"v":1,"type":"deadman","seq":1,"held":true,"position":"over_pressed"}"#,
+            // a two-position control cannot be over-pressed
+            r#"{"v":1,"type":"deadman","seq":1,"held":false,"position":"over_pressed","source":"pointer"}"#,
+            r#"{"v":1,"type":"deadman","seq":1,"held":false,"position":"over_pressed","source":"key"}"#,
+            r#"{"v":1,"type":"deadman","seq":1,"held":false,"position":"over_pressed","source":"foot_switch"}"#,
+        ] {
+            assert!(
+                matches!(
+                    decode(text),
+                    Err(ProtocolError::InvalidValue {
+                        type_name: "deadman",
+                        ..
+                    })
+                ),
+                "{text}"
+            );
+        }
+        for text in [
+            r#"{"v":1,"type":"deadman","seq":1,"held":false,"position":"squeezed"}"#,
+            r#"{"v":1,"type":"deadman","seq":1,"held":false,"source":"telepathy"}"#,
+        ] {
+            assert!(
+                matches!(decode(text), Err(ProtocolError::InvalidMessage { .. })),
+                "{text}"
+            );
+        }
+        let over = decode(
+            r#"{"v":1,"type":"deadman","seq":2,"held":false,"position":"over_pressed","source":"enabling_device"}"#,
+        );
+        assert!(
+            matches!(&over, Ok(ClientMessage::Deadman(d)) if d.reported_position() == EnablingPosition::OverPressed),
+            "{over:?}"
         );
     }
 
@@ -909,7 +1080,9 @@ mod tests {
             );
         }
         assert!(matches!(
-            ClientMessage::decode(r#"{"v":1,"type":"approve","request_id":1,"rollout_id":" "}"#),
+            ClientMessage::decode(
+                r#"{"v":1,"type":"approve","request_id":1,"rollout_id":" ","approval_id":1}"#
+            ),
             Err(ProtocolError::InvalidValue { .. })
         ));
     }

@@ -123,6 +123,31 @@ pub struct RolloutStatus {
     pub episode_index: Option<u64>,
     /// Stereo frames processed so far.
     pub frames: u64,
+    /// What the roll-out waits for the operator to approve, while it awaits approval.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pending_approval: Option<PendingApproval>,
+}
+
+/// A request for the operator's approval: an approval must name it (`approval_id`), so a late
+/// or retried approval cannot approve a later gate or another roll-out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct PendingApproval {
+    /// 1 for the start, then one more for every gate of the roll-out.
+    pub approval_id: u32,
+    /// The phase whose entry waits; absent for the start.
+    #[cfg_attr(feature = "openapi", schema(value_type = Option<String>, example = "retract"))]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub phase: Option<crate::Phase>,
+}
+
+/// `POST /api/rollouts/{id}/approve`: the request for approval being approved.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct ApproveRequest {
+    /// The pending request's `approval_id` (`RolloutStatus.pending_approval`).
+    pub approval_id: u32,
 }
 
 /// `GET /api/rollouts`.
@@ -206,6 +231,28 @@ pub struct EpisodeSummary {
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct EpisodeList {
     pub episodes: Vec<EpisodeSummary>,
+    /// The episode being recorded now: it is listed in `episodes` once its roll-out ends.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recording: Option<OpenRecording>,
+    /// This server records every roll-out (`--record-dir`).
+    #[serde(default)]
+    pub records_rollouts: bool,
+    /// The names of the datasets it serves (the recording's first).
+    #[serde(default)]
+    pub datasets: Vec<String>,
+}
+
+/// An episode the recorder has open (its roll-out has not ended).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct OpenRecording {
+    /// The recording's dataset and the index the episode will have in it.
+    pub dataset: String,
+    pub index: u64,
+    /// Frames recorded so far.
+    pub frames: u64,
+    /// The roll-out being recorded.
+    pub rollout_id: Option<String>,
 }
 
 /// `GET /api/episodes/{dataset}/{index}`.
@@ -302,6 +349,10 @@ mod tests {
             end_reason: Some("operator stop".to_owned()),
             episode_index: None,
             frames: 0,
+            pending_approval: Some(PendingApproval {
+                approval_id: 2,
+                phase: Some(crate::Phase::Retract),
+            }),
         }
     }
 
@@ -358,6 +409,14 @@ mod tests {
                     outcome,
                     has_predictions: true,
                 }],
+                recording: Some(OpenRecording {
+                    dataset: "recordings".to_owned(),
+                    index: 5,
+                    frames: 120,
+                    rollout_id: Some("r-000003".to_owned()),
+                }),
+                records_rollouts: true,
+                datasets: vec!["recordings".to_owned(), "examples".to_owned()],
             });
         }
         round_trip(&ApiError {

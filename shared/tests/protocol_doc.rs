@@ -11,8 +11,8 @@ use std::collections::BTreeSet;
 use serde::de::DeserializeOwned;
 use surgmoe_shared::message::WireMessage;
 use surgmoe_shared::rest::{
-    ApiError, EndRolloutRequest, EpisodeList, HealthResponse, RolloutList, RolloutStatus,
-    StartRolloutRequest,
+    ApiError, ApproveRequest, EndRolloutRequest, EpisodeList, HealthResponse, RolloutList,
+    RolloutStatus, StartRolloutRequest,
 };
 use surgmoe_shared::{ClientMessage, ServerMessage};
 
@@ -72,6 +72,7 @@ fn every_example_decodes_and_every_type_has_one() {
                     "ApiError" => decode_rest::<ApiError>(name, text),
                     "StartRolloutRequest" => decode_rest::<StartRolloutRequest>(name, text),
                     "EndRolloutRequest" => decode_rest::<EndRolloutRequest>(name, text),
+                    "ApproveRequest" => decode_rest::<ApproveRequest>(name, text),
                     "RolloutStatus" => decode_rest::<RolloutStatus>(name, text),
                     "RolloutList" => decode_rest::<RolloutList>(name, text),
                     "EpisodeList" => decode_rest::<EpisodeList>(name, text),
@@ -91,5 +92,5 @@ fn every_example_decodes_and_every_type_has_one() {
         ClientMessage::TYPES.iter().copied().collect(),
         "every client message has an example"
     );
-    assert_eq!(rest_types.len(), 7, "every REST body has an example");
+    assert_eq!(rest_types.len(), 8, "every REST body has an example");
 }

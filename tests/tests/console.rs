@@ -223,6 +223,19 @@ mod live {
         Ok(())
     }
 
+    /// A synthetic Space key event on the window, as the page's listeners receive it.
+    async fn key(browser: &Client, kind: &str, repeat: bool) -> anyhow::Result<()> {
+        browser
+            .execute(
+                &format!(
+                    "window.dispatchEvent(new KeyboardEvent('{kind}', {{code: 'Space', key: ' ', repeat: {repeat}}}));"
+                ),
+                vec![],
+            )
+            .await?;
+        Ok(())
+    }
+
     async fn release(browser: &Client) -> anyhow::Result<()> {
         let actions = MouseActions::new("mouse".into()).then(PointerAction::Up {
             button: MOUSE_BUTTON_LEFT,
@@ -318,6 +331,43 @@ mod live {
                 .await?;
             shows_state(&browser, "held").await?;
             release(&browser).await?;
+
+            // Space: the OS's key repeat after a blur is never a press. Press Space (a real
+            // keydown), blur the window (a release), then the repeats a still-held key sends, and
+            // even a fresh keydown without a keyup: the deadman stays released. Checked after the
+            // server has counted heartbeats that followed them, not after a bare sleep.
+            tokio::time::sleep(Duration::from_millis(300)).await;
+            key(&browser, "keydown", false).await?;
+            browser
+                .execute("window.dispatchEvent(new Event('blur'));", vec![])
+                .await?;
+            for _ in 0..10 {
+                key(&browser, "keydown", true).await?;
+            }
+            key(&browser, "keydown", false).await?;
+            let after_repeats = telemetry(&server, &users.viewer).await?;
+            let seq_after = after_repeats["safety"]["deadman"]["last_seq"]
+                .as_u64()
+                .context("the deadman's last heartbeat")?;
+            let deadline = Instant::now() + UI_TIMEOUT;
+            let later = loop {
+                let later = telemetry(&server, &users.viewer).await?;
+                if later["safety"]["deadman"]["last_seq"].as_u64() > Some(seq_after + 3) {
+                    break later;
+                }
+                ensure!(Instant::now() < deadline, "no heartbeats after the repeats");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            };
+            ensure!(
+                later["safety"]["deadman"]["held"] == false,
+                "a repeated keydown pressed the deadman: {}",
+                later["safety"]
+            );
+            ensure!(
+                !shown_state(&browser).await?.eq_ignore_ascii_case("running"),
+                "a repeated keydown resumed motion"
+            );
+            key(&browser, "keyup", false).await?;
 
             // Held long enough, the expert reaches the gated phase: the roll-out waits again and
             // the prompt names the phase (the supervisor's default gates Retract). On a loaded

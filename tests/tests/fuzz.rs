@@ -10,7 +10,7 @@ use serde_json::{Value, json};
 use surgmoe_e2e::{SurgmoeServer, TestUsers};
 use surgmoe_shared::ClientMessage;
 use surgmoe_shared::message::WireMessage as _;
-use surgmoe_shared::rest::{ApiError, EndRolloutRequest, StartRolloutRequest};
+use surgmoe_shared::rest::{ApiError, ApproveRequest, EndRolloutRequest, StartRolloutRequest};
 use surgmoe_shared::rng::Rng;
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest as _;
@@ -22,7 +22,7 @@ const CASES: usize = 10_000;
 fn seeds() -> Vec<Value> {
     vec![
         json!({"v":1,"type":"deadman","seq":42,"held":true}),
-        json!({"v":1,"type":"approve","request_id":1,"rollout_id":"r-000001"}),
+        json!({"v":1,"type":"approve","request_id":1,"rollout_id":"r-000001","approval_id":1}),
         json!({"v":1,"type":"abort","request_id":2,"rollout_id":null,"reason":"bleeding"}),
         json!({"source":"sim","policy":"expert","max_duration_s":120.0,"note":"demo"}),
         json!({"reason":"tension reached"}),
@@ -148,7 +148,8 @@ async fn ten_thousand_bad_control_messages_are_each_refused_and_move_nothing() -
     assert_eq!(status["state"], "awaiting_approval", "{status}");
     assert!(status["approved_at_ms"].is_null(), "{status}");
     ws.send(Message::text(
-        json!({"v":1,"type":"approve","request_id":99,"rollout_id":"r-000001"}).to_string(),
+        json!({"v":1,"type":"approve","request_id":99,"rollout_id":"r-000001","approval_id":1})
+            .to_string(),
     ))
     .await?;
     let ack = loop {
@@ -181,7 +182,9 @@ async fn ten_thousand_bad_rest_bodies_are_each_a_4xx_api_error() -> anyhow::Resu
         // Bodies that are valid requests for that route are not bad input.
         let valid = match route {
             "api/rollouts" => serde_json::from_str::<StartRolloutRequest>(&body).is_ok(),
-            "api/rollouts/r-000001/approve" => false,
+            "api/rollouts/r-000001/approve" => {
+                serde_json::from_str::<ApproveRequest>(&body).is_ok()
+            }
             _ => serde_json::from_str::<EndRolloutRequest>(&body).is_ok(),
         };
         if valid {

@@ -148,7 +148,8 @@ fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
 /// An operator's `/ws/control`: heartbeats every 50 ms in the background (pressed or not, or
 /// none at all), requests in between.
 struct Operator {
-    held: Arc<Mutex<Option<bool>>>,
+    /// The enabling position the heartbeats report (`None`: they stop).
+    held: Arc<Mutex<Option<&'static str>>>,
     requests: tokio::sync::mpsc::UnboundedSender<Value>,
     replies: tokio::sync::mpsc::UnboundedReceiver<Value>,
     task: tokio::task::JoinHandle<()>,
@@ -163,7 +164,7 @@ impl Operator {
             hello["type"] == "hello" && hello["role"] == "operator",
             "{hello}"
         );
-        let held = Arc::new(Mutex::new(Some(false)));
+        let held = Arc::new(Mutex::new(Some("released")));
         let (requests, mut outgoing) = tokio::sync::mpsc::unbounded_channel::<Value>();
         let (replies_tx, replies) = tokio::sync::mpsc::unbounded_channel();
         let beat = Arc::clone(&held);
@@ -175,9 +176,11 @@ impl Operator {
                 tokio::select! {
                     _ = tick.tick() => {
                         let position = *beat.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-                        if let Some(held) = position {
+                        if let Some(position) = position {
                             seq += 1;
-                            let beat = json!({"v":1,"type":"deadman","seq":seq,"held":held});
+                            let held = position == "enabled";
+                            let beat = json!({"v":1,"type":"deadman","seq":seq,"held":held,
+                                              "position":position,"source":"enabling_device"});
                             if sink.send(Message::text(beat.to_string())).await.is_err() { break; }
                         }
                     }
@@ -206,12 +209,17 @@ impl Operator {
         })
     }
 
-    /// `Some(true)`: pressed; `Some(false)`: released; `None`: heartbeats stop.
+    /// `Some(true)`: pressed (enabled); `Some(false)`: released; `None`: heartbeats stop.
     fn set(&self, held: Option<bool>) {
+        self.set_position(held.map(|h| if h { "enabled" } else { "released" }));
+    }
+
+    /// The enabling device's position: `released`, `enabled` or `over_pressed`.
+    fn set_position(&self, position: Option<&'static str>) {
         *self
             .held
             .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner) = held;
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = position;
     }
 
     async fn request(&mut self, mut message: Value) -> anyhow::Result<Value> {
@@ -296,7 +304,7 @@ async fn approval_and_a_held_deadman_move_the_arm_release_holds_and_abort_ends_i
     assert_eq!(refusal["code"], "lease_held", "{refusal}");
 
     let ack = operator
-        .request(json!({"v":1,"type":"approve","rollout_id":rollout.id}))
+        .request(json!({"v":1,"type":"approve","rollout_id":rollout.id,"approval_id":1}))
         .await?;
     assert_eq!(ack["type"], "ack", "{ack}");
     let approved = watch
@@ -311,7 +319,7 @@ async fn approval_and_a_held_deadman_move_the_arm_release_holds_and_abort_ends_i
         for (i, message) in [
             json!({"v":1,"type":"deadman","seq":1,"held":false}),
             json!({"v":1,"type":"deadman","seq":2,"held":true}),
-            json!({"v":1,"type":"approve","request_id":7,"rollout_id":rollout.id}),
+            json!({"v":1,"type":"approve","request_id":7,"rollout_id":rollout.id,"approval_id":1}),
             json!({"v":1,"type":"deadman","seq":3,"held":true}),
         ]
         .into_iter()
@@ -441,23 +449,273 @@ async fn approval_and_a_held_deadman_move_the_arm_release_holds_and_abort_ends_i
     Ok(())
 }
 
-#[tokio::test]
-async fn lost_heartbeats_and_a_vanished_console_hold_the_arm_and_free_the_lease()
--> anyhow::Result<()> {
-    let users = TestUsers::create()?;
-    let server = SurgmoeServer::start_sim(&users, &[]).await?;
+/// A live server, a viewer's stream and a roll-out its operator has approved (it holds, waiting
+/// for a press edge).
+async fn approved_rollout(users: &TestUsers) -> anyhow::Result<(SurgmoeServer, Watcher, Operator)> {
+    let server = SurgmoeServer::start_sim(users, &[]).await?;
     let mut watch = Watcher::open(&server, &users.viewer).await?;
     let rollout = create(&server, &users.operator).await?;
     let mut operator = Operator::open(&server, &users.operator).await?;
     let ack = operator
-        .request(json!({"v":1,"type":"approve","rollout_id":rollout.id}))
+        .request(json!({"v":1,"type":"approve","rollout_id":rollout.id,"approval_id":1}))
         .await?;
+    ensure!(ack["type"] == "ack", "{ack}");
+    watch
+        .telemetry_until("the approved roll-out holding", |t| state(t) == "held")
+        .await?;
+    Ok((server, watch, operator))
+}
+
+/// The id of the server's newest roll-out.
+async fn server_rollout(server: &SurgmoeServer, users: &TestUsers) -> anyhow::Result<String> {
+    let list = get_json(server, &users.viewer, "api/rollouts").await?;
+    list["rollouts"]
+        .as_array()
+        .and_then(|r| r.last())
+        .and_then(|r| r["id"].as_str())
+        .map(str::to_owned)
+        .context("no roll-out")
+}
+
+async fn abort_over_rest(
+    server: &SurgmoeServer,
+    token: &str,
+    path: &str,
+) -> anyhow::Result<(u16, Value)> {
+    let response = reqwest::Client::new()
+        .post(server.at(path))
+        .bearer_auth(token)
+        .json(&json!({"reason":"e2e abort"}))
+        .send()
+        .await?;
+    Ok((response.status().as_u16(), response.json().await?))
+}
+
+#[tokio::test]
+async fn an_abort_is_never_refused_for_a_stale_id_a_flooded_socket_or_a_dead_console()
+-> anyhow::Result<()> {
+    let users = TestUsers::create()?;
+    let server = SurgmoeServer::start_sim(&users, &[]).await?;
+    let (code, _) =
+        abort_over_rest(&server, &users.supervisor, "api/rollouts/current/abort").await?;
+    assert_eq!(code, 409, "nothing to abort yet");
+
+    // The first roll-out, aborted by id, then again: the second abort answers its status.
+    let first = create(&server, &users.operator).await?;
+    let path = format!("api/rollouts/{}/abort", first.id);
+    let (code, body) = abort_over_rest(&server, &users.supervisor, &path).await?;
+    assert_eq!(
+        (code, body["state"].as_str()),
+        (200, Some("aborted")),
+        "{body}"
+    );
+    let (code, body) = abort_over_rest(&server, &users.supervisor, &path).await?;
+    assert_eq!(
+        (code, body["state"].as_str()),
+        (200, Some("aborted")),
+        "idempotent: {body}"
+    );
+
+    // A stale id aborts the live roll-out instead of refusing.
+    let second = create(&server, &users.operator).await?;
+    let (code, body) = abort_over_rest(&server, &users.supervisor, &path).await?;
+    assert_eq!(code, 200, "{body}");
+    assert_eq!(body["id"].as_str(), Some(second.id.as_str()), "{body}");
+    assert_eq!(body["state"], "aborted", "{body}");
+
+    // An operator's socket flooded with heartbeats: an abort over it without an id still wins.
+    let third = create(&server, &users.operator).await?;
+    let mut flood = connect(&server, "ws/control", Auth::Header(&users.operator)).await?;
+    let hello = next_json(&mut flood, &mut 0).await?;
+    assert_eq!(hello["type"], "hello", "{hello}");
+    for seq in 1..=2000u64 {
+        let beat = json!({"v":1,"type":"deadman","seq":seq,"held":true});
+        flood.send(Message::text(beat.to_string())).await?;
+    }
+    flood
+        .send(Message::text(
+            json!({"v":1,"type":"abort","request_id":7,"reason":"e2e flood"}).to_string(),
+        ))
+        .await?;
+    let ack = loop {
+        let reply = tokio::time::timeout(WAIT, next_json(&mut flood, &mut 0))
+            .await
+            .context("no answer to the abort")??;
+        if reply["request_id"] == json!(7) {
+            break reply;
+        }
+    };
     assert_eq!(ack["type"], "ack", "{ack}");
+    let status: Value = get_json(
+        &server,
+        &users.viewer,
+        &format!("api/rollouts/{}", third.id),
+    )
+    .await?;
+    assert_eq!(status["state"], "aborted", "{status}");
+
+    // The same console then hangs with its socket open (it neither reads nor sends): the REST
+    // path, which the console uses beside the socket, aborts.
+    let fourth = create(&server, &users.operator).await?;
+    let (code, body) =
+        abort_over_rest(&server, &users.operator, "api/rollouts/current/abort").await?;
+    assert_eq!(code, 200, "{body}");
+    assert_eq!(body["id"].as_str(), Some(fourth.id.as_str()), "{body}");
+    assert_eq!(body["state"], "aborted", "{body}");
+    let codes = audit_codes(&users)?;
+    assert!(
+        codes.iter().any(|(_, code)| code == "abort_redirected"),
+        "the stale id is audited: {codes:?}"
+    );
+    drop(flood);
+    Ok(())
+}
+
+async fn approve_over_rest(
+    server: &SurgmoeServer,
+    token: &str,
+    rollout_id: &str,
+    approval_id: u32,
+) -> anyhow::Result<(u16, Value)> {
+    let response = reqwest::Client::new()
+        .post(server.at(&format!("api/rollouts/{rollout_id}/approve")))
+        .bearer_auth(token)
+        .json(&json!({ "approval_id": approval_id }))
+        .send()
+        .await?;
+    Ok((response.status().as_u16(), response.json().await?))
+}
+
+#[tokio::test]
+async fn a_rest_approval_needs_the_control_lease_and_the_pending_approval_id() -> anyhow::Result<()>
+{
+    let users = TestUsers::create()?;
+    let server = SurgmoeServer::start_sim(&users, &[]).await?;
+    let rollout = create(&server, &users.operator).await?;
+    let pending = rollout
+        .pending_approval
+        .context("a new roll-out awaits approval")?;
+    assert_eq!(pending.approval_id, 1, "{rollout:?}");
+    // No console holds the lease: nobody's deadman could follow the approval.
+    let (code, body) = approve_over_rest(&server, &users.operator, &rollout.id, 1).await?;
+    assert_eq!(
+        (code, body["code"].as_str()),
+        (409, Some("lease_held")),
+        "{body}"
+    );
+    // Another operator's console holds it: only that operator may approve.
+    let operator = Operator::open(&server, &users.operator).await?;
+    let (code, body) = approve_over_rest(&server, &users.second_operator, &rollout.id, 1).await?;
+    assert_eq!(
+        (code, body["code"].as_str()),
+        (409, Some("lease_held")),
+        "{body}"
+    );
+    // The lease holder, naming another request than the pending one: refused.
+    let (code, body) = approve_over_rest(&server, &users.operator, &rollout.id, 2).await?;
+    assert_eq!(
+        (code, body["code"].as_str()),
+        (409, Some("invalid_state")),
+        "{body}"
+    );
+    assert!(
+        body["message"]
+            .as_str()
+            .is_some_and(|m| m.contains("awaits approval 1")),
+        "{body}"
+    );
+    let status = get_json(
+        &server,
+        &users.viewer,
+        &format!("api/rollouts/{}", rollout.id),
+    )
+    .await?;
+    assert_eq!(
+        status["state"], "awaiting_approval",
+        "nothing approved: {status}"
+    );
+    // The pending one: approved; a retry of it is answered and changes nothing.
+    let (code, body) = approve_over_rest(&server, &users.operator, &rollout.id, 1).await?;
+    assert_eq!(
+        (code, body["state"].as_str()),
+        (200, Some("held")),
+        "{body}"
+    );
+    let (code, body) = approve_over_rest(&server, &users.operator, &rollout.id, 1).await?;
+    assert_eq!(
+        (code, body["state"].as_str()),
+        (200, Some("held")),
+        "{body}"
+    );
+    drop(operator);
+    Ok(())
+}
+
+#[tokio::test]
+async fn an_over_pressed_enabling_device_holds_and_only_release_then_enable_moves_again()
+-> anyhow::Result<()> {
+    let users = TestUsers::create()?;
+    let (_server, mut watch, operator) = approved_rollout(&users).await?;
+    operator.set_position(Some("enabled"));
+    watch
+        .telemetry_until("motion", |t| t["safety"]["motion_permitted"] == true)
+        .await?;
+
+    // A panic grip squeezes past enabling: the arm holds like a release.
+    operator.set_position(Some("over_pressed"));
+    let squeezed = watch
+        .telemetry_until("the over-press hold", |t| state(t) == "held")
+        .await?;
+    assert_eq!(squeezed["safety"]["deadman"]["held"], false, "{squeezed}");
+
+    // Back from over-press to enabled is not a press edge: the server counts the enabled
+    // heartbeats and still holds.
+    operator.set_position(Some("enabled"));
+    let enabled = watch
+        .telemetry_until("enabled heartbeats", |t| {
+            t["safety"]["deadman"]["held"] == true
+        })
+        .await?;
+    let seq = enabled["safety"]["deadman"]["last_seq"]
+        .as_u64()
+        .context("last_seq")?;
+    let later = watch
+        .telemetry_until("four more heartbeats", |t| {
+            t["safety"]["deadman"]["last_seq"].as_u64() >= Some(seq + 4)
+        })
+        .await?;
+    assert_eq!(state(&later), "held", "{later}");
+    assert_eq!(later["safety"]["motion_permitted"], false, "{later}");
+
+    // Released, then enabled: a press edge, and the arm moves again.
+    operator.set_position(Some("released"));
+    watch
+        .telemetry_until("the release", |t| t["safety"]["deadman"]["held"] == false)
+        .await?;
+    operator.set_position(Some("enabled"));
+    watch
+        .telemetry_until("motion again", |t| t["safety"]["motion_permitted"] == true)
+        .await?;
+    operator.set(Some(false));
+    watch
+        .telemetry_until("the final hold", |t| state(t) == "held")
+        .await?;
+    let codes = audit_codes(&users)?;
+    assert!(
+        codes.iter().any(|(_, code)| code == "deadman_over_pressed"),
+        "the over-press is audited: {codes:?}"
+    );
+    Ok(())
+}
+
+#[tokio::test]
+async fn lost_heartbeats_and_a_vanished_console_hold_the_arm_and_free_the_lease()
+-> anyhow::Result<()> {
+    let users = TestUsers::create()?;
+    let (server, mut watch, operator) = approved_rollout(&users).await?;
+    let rollout_id = server_rollout(&server, &users).await?;
     // The approval needs a release → press edge after it: let released heartbeats reach the
     // supervisor first (a press right after the approval is, correctly, no edge).
-    watch
-        .telemetry_until("the approval", |t| state(t) == "held")
-        .await?;
     tokio::time::sleep(Duration::from_millis(150)).await;
     operator.set(Some(true));
     watch
@@ -502,7 +760,7 @@ async fn lost_heartbeats_and_a_vanished_console_hold_the_arm_and_free_the_lease(
         .telemetry_until("motion under the new operator", |t| state(t) == "running")
         .await?;
     let stop = reqwest::Client::new()
-        .post(server.at(&format!("api/rollouts/{}/stop", rollout.id)))
+        .post(server.at(&format!("api/rollouts/{rollout_id}/stop")))
         .bearer_auth(&users.second_operator)
         .json(&json!({"reason":"done"}))
         .send()
@@ -595,7 +853,7 @@ async fn record_frames(
 ) -> anyhow::Result<Value> {
     operator.set(Some(false));
     let ack = operator
-        .request(json!({"v":1,"type":"approve","rollout_id":rollout_id}))
+        .request(json!({"v":1,"type":"approve","rollout_id":rollout_id,"approval_id":1}))
         .await?;
     ensure!(ack["type"] == "ack", "{ack}");
     watch
@@ -668,6 +926,13 @@ async fn roll_outs_are_recorded_and_a_killed_server_loses_at_most_the_last_batch
     // A roll-out that ends normally: recorded, labelled and committed.
     let first = create(&server, &users.operator).await?;
     record_frames(&mut watch, &mut operator, &first.id, 90).await?;
+    // While it records, the episodes list says so (the review page shows "recording…").
+    let open = get_json(&server, &users.viewer, "api/episodes").await?;
+    assert_eq!(open["records_rollouts"], true, "{open}");
+    assert_eq!(open["recording"]["rollout_id"], first.id.as_str(), "{open}");
+    assert_eq!(open["recording"]["dataset"], "recordings", "{open}");
+    assert!(open["recording"]["frames"].as_u64() >= Some(90), "{open}");
+    assert_eq!(open["episodes"].as_array().map(Vec::len), Some(0), "{open}");
     operator.set(Some(false));
     let stop = reqwest::Client::new()
         .post(server.at(&format!("api/rollouts/{}/stop", first.id)))

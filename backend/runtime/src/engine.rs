@@ -230,9 +230,15 @@ pub struct VirtualOperator {
 
 impl VirtualOperator {
     pub fn act(&mut self, servo: &mut ServoStage, now: Stamp) {
-        if matches!(servo.state(), State::AwaitingApproval { .. })
+        if let State::AwaitingApproval { approval_id, .. } = servo.state()
             && servo
-                .command(&Command::Approve { by: Role::Operator }, now)
+                .command(
+                    &Command::Approve {
+                        by: Role::Operator,
+                        approval_id,
+                    },
+                    now,
+                )
                 .is_ok()
         {
             self.approvals += 1;

@@ -14,17 +14,21 @@
 //! period late is a missed deadline. Between cycles the servo thread waits on its request queue,
 //! so a release, an abort or a lost connection stops the arm as it arrives ([`Rig::hold_now`]),
 //! and the next cycle holds as well. The servo thread does not log.
+//!
+//! Abort has a path of its own, the [`AbortSwitch`]: a latch any thread sets, read at the top of
+//! every servo cycle and after every request the servo handles while it waits. It cannot be full,
+//! never queues behind heartbeats, and aborts whatever roll-out is live when the servo reads it.
 
 use std::io::Write as _;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
 use std::sync::mpsc::{SyncSender, TrySendError};
-use surgmoe_shared::message::DeadmanStatus;
+use surgmoe_shared::message::{DeadmanStatus, Role};
 use surgmoe_shared::rest::RolloutState;
 
 use tokio::sync::{broadcast, oneshot, watch};
@@ -98,6 +102,8 @@ pub struct Snapshot {
     pub rollout_number: u64,
     /// When the last stop ordered between cycles (a release, an abort) reached the rig.
     pub last_stop_at: Option<Stamp>,
+    /// The rig's servo period: a snapshot older than two of them means the loop is not running.
+    pub servo_period: Duration,
 }
 
 /// `DeadmanStatus` without the allocation-free-unfriendly parts (it is all `Copy`).
@@ -143,6 +149,74 @@ pub enum Request {
 }
 
 /// What the servo thread owns besides its loop variables.
+/// The abort's own path (STYLE §4, "Abort is a one-way latch with its own path"): a counter of
+/// abort requests that any thread increases and the servo thread compares with the last it acted
+/// on, at the top of every cycle and after every request it handles between cycles. Unlike the
+/// bounded request queue it cannot be full, so heartbeats flooding the queue, or a rig that is
+/// slow to drain it, never delay or refuse an abort; the servo aborts whatever roll-out is live
+/// when it reads the switch (an abort with nothing live changes nothing).
+#[derive(Debug, Default)]
+pub struct AbortSwitch {
+    requested: AtomicU64,
+    by: AtomicU8,
+    /// The newest request's reason. Writers hold the lock only to copy a string; the servo takes
+    /// it with `try_lock` and never waits for it (it falls back to [`AbortSwitch::FALLBACK_REASON`]).
+    reason: std::sync::Mutex<String>,
+}
+
+impl AbortSwitch {
+    /// The reason the servo records when a writer holds the reason at that instant.
+    pub const FALLBACK_REASON: &'static str = "abort requested";
+
+    /// Latches an abort; returns the request's number (1, 2, …).
+    pub fn request(&self, by: Role, reason: &str) -> u64 {
+        {
+            let mut slot = self
+                .reason
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            reason.clone_into(&mut slot);
+        }
+        self.by.store(role_code(by), Ordering::Release);
+        self.requested.fetch_add(1, Ordering::AcqRel) + 1
+    }
+
+    /// Abort requests so far.
+    pub fn requested(&self) -> u64 {
+        self.requested.load(Ordering::Acquire)
+    }
+
+    /// The newest request when it is newer than `seen`: (its number, who, why).
+    fn newer_than(&self, seen: u64) -> Option<(u64, Role, String)> {
+        let requested = self.requested.load(Ordering::Acquire);
+        if requested == seen {
+            return None;
+        }
+        let by = role_of(self.by.load(Ordering::Acquire));
+        let reason = self
+            .reason
+            .try_lock()
+            .map_or_else(|_| Self::FALLBACK_REASON.to_owned(), |slot| slot.clone());
+        Some((requested, by, reason))
+    }
+}
+
+const fn role_code(role: Role) -> u8 {
+    match role {
+        Role::Operator => 0,
+        Role::Supervisor => 1,
+        Role::Viewer => 2,
+    }
+}
+
+const fn role_of(code: u8) -> Role {
+    match code {
+        0 => Role::Operator,
+        1 => Role::Supervisor,
+        _ => Role::Viewer,
+    }
+}
+
 struct ServoThread {
     rig: Box<dyn Rig>,
     servo: ServoStage,
@@ -152,9 +226,48 @@ struct ServoThread {
     rollout_number: u64,
     /// When a stop last reached the rig outside the cycle (release, abort, heartbeat loss).
     last_stop_at: Option<Stamp>,
+    abort: Arc<AbortSwitch>,
+    /// The last abort request acted on.
+    aborts_seen: u64,
+    /// Whether the policy thread should predict: only while a roll-out is live (awaiting
+    /// approval, running or held), so an idle server costs little.
+    policy_active: Arc<AtomicBool>,
+    /// When the policy was last woken: outputs from before it (computed before a pause) are not
+    /// the policy's current word and are not passed to the supervisor.
+    policy_resumed_at: Stamp,
 }
 
 impl ServoThread {
+    /// Wakes or pauses the policy thread with the roll-out: it predicts while one is live.
+    fn pace_policy(&mut self, now: Stamp) {
+        let state = self.servo.state();
+        let live = !(state.is_terminal() || state == State::Idle);
+        let was = self.policy_active.swap(live, Ordering::AcqRel);
+        if live && !was {
+            self.policy_resumed_at = now;
+        }
+    }
+
+    /// Acts on an abort latched since the last look: whatever roll-out is live is aborted.
+    fn check_abort(&mut self, now: Stamp, clock: MonotonicClock) {
+        let Some((number, by, reason)) = self.abort.newer_than(self.aborts_seen) else {
+            return;
+        };
+        self.aborts_seen = number;
+        let state = self.servo.state();
+        if state.is_terminal() || state == State::Idle {
+            return;
+        }
+        self.handle(
+            Request::Command {
+                command: Command::Abort { by, reason },
+                reply: None,
+            },
+            now,
+            clock,
+        );
+    }
+
     fn handle(&mut self, request: Request, now: Stamp, clock: MonotonicClock) {
         match request {
             Request::Command { command, reply } => {
@@ -347,6 +460,7 @@ pub struct LiveRuntime {
     events: broadcast::Sender<RolloutEvent>,
     clock: MonotonicClock,
     stop: Arc<AtomicBool>,
+    abort: Arc<AbortSwitch>,
     threads: Vec<JoinHandle<()>>,
 }
 
@@ -363,6 +477,8 @@ impl LiveRuntime {
     ) -> Result<LiveRuntime, LiveError> {
         let clock = MonotonicClock::start();
         let stop = Arc::new(AtomicBool::new(false));
+        let abort = Arc::new(AbortSwitch::default());
+        let policy_active = Arc::new(AtomicBool::new(false));
         let policy_generation = Arc::new(AtomicU64::new(0));
         let (requests_tx, requests_rx) = std::sync::mpsc::sync_channel(REQUEST_QUEUE);
         let (frames_tx, frames_rx) = watch::channel::<Option<Arc<Frame>>>(None);
@@ -386,6 +502,7 @@ impl LiveRuntime {
             output: None,
             rollout_number: 1,
             last_stop_at: None,
+            servo_period: rig.servo_period(),
         };
         let (snapshots_tx, snapshots_rx) = watch::channel(initial);
         let mut threads = Vec::new();
@@ -410,10 +527,16 @@ impl LiveRuntime {
         {
             let stop = Arc::clone(&stop);
             let generation = Arc::clone(&policy_generation);
+            let active = Arc::clone(&policy_active);
             let mut frames = frames_rx.clone();
             threads.push(spawn("surgmoe-policy", move || {
                 let mut seen_generation = 0;
                 while !stop.load(Ordering::Relaxed) {
+                    if !active.load(Ordering::Acquire) {
+                        // No roll-out is live: nothing to predict for (the servo wakes us).
+                        std::thread::sleep(Duration::from_millis(5));
+                        continue;
+                    }
                     let wanted = generation.load(Ordering::Acquire);
                     if wanted != seen_generation {
                         policy.reset();
@@ -435,6 +558,8 @@ impl LiveRuntime {
             let events = events_tx.clone();
             let mut outputs = outputs_rx.clone();
             let frames = frames_rx.clone();
+            let abort = Arc::clone(&abort);
+            let policy_active = Arc::clone(&policy_active);
             threads.push(spawn("surgmoe-servo", move || {
                 let mut thread = ServoThread {
                     rig,
@@ -444,6 +569,10 @@ impl LiveRuntime {
                     policy_period,
                     rollout_number: 1,
                     last_stop_at: None,
+                    abort,
+                    aborts_seen: 0,
+                    policy_active,
+                    policy_resumed_at: now,
                 };
                 let period = thread.rig.servo_period();
                 let mut jitter = JitterHistogram::default();
@@ -455,10 +584,14 @@ impl LiveRuntime {
                     let started = Instant::now();
                     jitter.record(started.saturating_duration_since(deadline), period);
                     let now = clock.stamp(started);
+                    // The abort first: it must not wait behind the queue.
+                    thread.check_abort(now, clock);
                     while let Ok(request) = requests_rx.try_recv() {
                         thread.handle(request, now, clock);
                     }
-                    let latest = *outputs.borrow_and_update();
+                    thread.pace_policy(now);
+                    let resumed_at = thread.policy_resumed_at;
+                    let latest = (*outputs.borrow_and_update()).filter(|o| o.at >= resumed_at);
                     if let Some(frame) = frames.borrow().as_ref() {
                         frame_at = Some(frame.at);
                         frame_index = Some(frame.index);
@@ -512,6 +645,7 @@ impl LiveRuntime {
                         output: latest,
                         rollout_number: thread.rollout_number,
                         last_stop_at: thread.last_stop_at,
+                        servo_period: period,
                     });
                     deadline += period;
                     // The wait for the next cycle listens for requests: a release, an abort or a
@@ -528,6 +662,7 @@ impl LiveRuntime {
                         match requests_rx.recv_timeout(deadline - after) {
                             Ok(request) => {
                                 let at = clock.now();
+                                thread.check_abort(at, clock);
                                 thread.handle(request, at, clock);
                             }
                             Err(std::sync::mpsc::RecvTimeoutError::Timeout) => break,
@@ -551,8 +686,20 @@ impl LiveRuntime {
             events: events_tx,
             clock,
             stop,
+            abort,
             threads,
         })
+    }
+
+    /// The abort's own path; [`LiveRuntime::request_abort`] sets it.
+    pub fn abort_switch(&self) -> Arc<AbortSwitch> {
+        Arc::clone(&self.abort)
+    }
+
+    /// Aborts whatever roll-out is live at the servo's next look (within one servo cycle), however
+    /// full the request queue is; returns the request's number.
+    pub fn request_abort(&self, by: Role, reason: &str) -> u64 {
+        self.abort.request(by, reason)
     }
 
     pub fn clock(&self) -> MonotonicClock {

@@ -282,12 +282,31 @@ impl Fault {
 #[serde(rename_all = "snake_case", tag = "state")]
 pub enum State {
     Idle,
-    AwaitingApproval { since: Stamp, gate: ApprovalGate },
-    Running { since: Stamp },
-    Held { since: Stamp, cause: HoldCause },
-    Completed { at: Stamp },
-    Aborted { at: Stamp, by: Role },
-    Faulted { at: Stamp, fault: Fault },
+    /// `approval_id` names this request for approval (1 for the start, then one more for every
+    /// gate of the roll-out): an approval must name it, so it approves this gate and no later one.
+    AwaitingApproval {
+        since: Stamp,
+        gate: ApprovalGate,
+        approval_id: u32,
+    },
+    Running {
+        since: Stamp,
+    },
+    Held {
+        since: Stamp,
+        cause: HoldCause,
+    },
+    Completed {
+        at: Stamp,
+    },
+    Aborted {
+        at: Stamp,
+        by: Role,
+    },
+    Faulted {
+        at: Stamp,
+        fault: Fault,
+    },
 }
 
 impl State {
@@ -454,8 +473,10 @@ pub struct Observations {
 pub enum Command {
     /// Idle → AwaitingApproval.
     Start,
+    /// Approves the request for approval named `approval_id` (`State::AwaitingApproval`).
     Approve {
         by: Role,
+        approval_id: u32,
     },
     Abort {
         by: Role,
@@ -491,6 +512,16 @@ pub enum Refusal {
     RigUnavailable { detail: String },
     #[error("the arm's fault is not cleared: {detail}")]
     AcknowledgeFailed { detail: String },
+    /// The approval names another request than the one pending (a late or retried approval
+    /// must not approve a later gate).
+    #[error(
+        "approval {approval_id} is not the pending one: the roll-out awaits approval {pending_id} ({gate:?})"
+    )]
+    ApprovalMismatch {
+        approval_id: u32,
+        pending_id: u32,
+        gate: ApprovalGate,
+    },
 }
 
 /// What an accepted command does, computed before anything is changed.
@@ -499,6 +530,7 @@ struct Next {
     state: State,
     deadman: Deadman,
     passed_gates: [bool; NUM_PHASES],
+    approvals_granted: u32,
     event: Option<SupervisorEvent>,
 }
 
@@ -510,12 +542,17 @@ pub struct Supervisor {
     deadman: Deadman,
     /// Phase gates approved in this roll-out.
     passed_gates: [bool; NUM_PHASES],
+    /// Approvals granted in this roll-out: the next request for approval is this + 1.
+    approvals_granted: u32,
     /// The phase estimate and for how many consecutive cycles it has been the same.
     phase_run: Option<(Phase, u32)>,
     refusals_in_a_row: u32,
     /// Consecutive cycles with the tool force over its limit.
     force_over_cycles: u32,
-    created_at: Stamp,
+    /// Where the age of an input never seen (no frame, no policy output yet) counts from: the
+    /// supervisor's creation, then the roll-out's start (the policy only predicts while a
+    /// roll-out is live, so an idle wait before the start is not an inference stall).
+    inputs_since: Stamp,
 }
 
 impl Supervisor {
@@ -525,15 +562,32 @@ impl Supervisor {
             state: State::Idle,
             deadman: Deadman::new(),
             passed_gates: [false; NUM_PHASES],
+            approvals_granted: 0,
             phase_run: None,
             refusals_in_a_row: 0,
             force_over_cycles: 0,
-            created_at: now,
+            inputs_since: now,
         }
     }
 
     pub fn config(&self) -> &SupervisorConfig {
         &self.config
+    }
+
+    /// The request for approval pending now: its id and what it is for.
+    pub fn pending_approval(&self) -> Option<(u32, ApprovalGate)> {
+        match self.state {
+            State::AwaitingApproval {
+                gate, approval_id, ..
+            } => Some((approval_id, gate)),
+            _ => None,
+        }
+    }
+
+    /// The id an approval must name now: the pending request's, or the next one's.
+    pub fn next_approval_id(&self) -> u32 {
+        self.pending_approval()
+            .map_or(self.approvals_granted + 1, |(id, _)| id)
     }
 
     pub fn state(&self) -> State {
@@ -565,9 +619,13 @@ impl Supervisor {
         now: Stamp,
     ) -> Result<Option<SupervisorEvent>, Refusal> {
         let next = self.decide(command, now)?;
+        if matches!(command, Command::Start) {
+            self.inputs_since = now;
+        }
         self.state = next.state;
         self.deadman = next.deadman;
         self.passed_gates = next.passed_gates;
+        self.approvals_granted = next.approvals_granted;
         Ok(next.event)
     }
 
@@ -585,6 +643,7 @@ impl Supervisor {
             state,
             deadman,
             passed_gates: self.passed_gates,
+            approvals_granted: self.approvals_granted,
             event,
         }
     }
@@ -605,22 +664,40 @@ impl Supervisor {
                     let to = State::AwaitingApproval {
                         since: now,
                         gate: ApprovalGate::Start,
+                        approval_id: self.approvals_granted + 1,
                     };
                     let event = self.event(now, Cause::Started, &to);
                     Ok(self.next(to, disarmed, Some(event)))
                 }
                 _ => Err(invalid("start", "an idle roll-out")),
             },
-            Command::Approve { by } => {
+            Command::Approve { by, approval_id } => {
                 if *by != Role::Operator {
                     return Err(Refusal::Forbidden {
                         role: *by,
                         action: "approve",
                     });
                 }
-                let State::AwaitingApproval { gate, .. } = self.state else {
+                if *approval_id >= 1 && *approval_id <= self.approvals_granted {
+                    // A retry of an approval already granted: answered, and nothing changes
+                    // (it never approves the request that is pending now).
+                    return Ok(self.next(self.state, self.deadman, None));
+                }
+                let State::AwaitingApproval {
+                    gate,
+                    approval_id: pending_id,
+                    ..
+                } = self.state
+                else {
                     return Err(invalid("approve", "a roll-out awaiting approval"));
                 };
+                if *approval_id != pending_id {
+                    return Err(Refusal::ApprovalMismatch {
+                        approval_id: *approval_id,
+                        pending_id,
+                        gate,
+                    });
+                }
                 // Approval never moves the arm by itself: a fresh press edge must follow.
                 let to = State::Held {
                     since: now,
@@ -628,6 +705,7 @@ impl Supervisor {
                 };
                 let event = self.event(now, Cause::Approved { by: *by, gate }, &to);
                 let mut next = self.next(to, disarmed, Some(event));
+                next.approvals_granted = pending_id;
                 if let ApprovalGate::Phase(phase) = gate {
                     next.passed_gates[usize::from(phase.id())] = true;
                 }
@@ -714,7 +792,7 @@ impl Supervisor {
 
     fn fault(&self, obs: &Observations, now: Stamp) -> Option<Fault> {
         let age_ms =
-            |at: Option<Stamp>| now.since(at.unwrap_or(self.created_at)).as_secs_f64() * 1e3;
+            |at: Option<Stamp>| now.since(at.unwrap_or(self.inputs_since)).as_secs_f64() * 1e3;
         match obs.robot_mode {
             RobotMode::Disconnected => return Some(Fault::DriverDisconnected),
             RobotMode::ProtectiveStop => return Some(Fault::ProtectiveStop),
@@ -806,6 +884,7 @@ impl Supervisor {
             let to = State::AwaitingApproval {
                 since: now,
                 gate: ApprovalGate::Phase(phase),
+                approval_id: self.approvals_granted + 1,
             };
             return self.go(to, Cause::PhaseGate { phase }, now);
         }
@@ -979,6 +1058,14 @@ mod tests {
             self.sup.command(command, self.now)
         }
 
+        /// An approval of what the supervisor awaits now (or of the next request, when none).
+        fn approve(&self, by: Role) -> Command {
+            Command::Approve {
+                by,
+                approval_id: self.sup.next_approval_id(),
+            }
+        }
+
         fn deadman(&mut self, position: DeadmanPosition) {
             self.seq += 1;
             self.cmd(&Command::Deadman {
@@ -1009,8 +1096,7 @@ mod tests {
         fn enter_running(&mut self) {
             self.cmd(&Command::Start).expect("start");
             self.cycle(Some(DeadmanPosition::Released));
-            self.cmd(&Command::Approve { by: Role::Operator })
-                .expect("approve");
+            self.cmd(&self.approve(Role::Operator)).expect("approve");
             self.cycle(Some(DeadmanPosition::Released));
             let d = self.cycle(Some(DeadmanPosition::Pressed));
             assert_eq!(d.gate, Gate::Move, "{d:?}");
@@ -1040,13 +1126,104 @@ mod tests {
     }
 
     #[test]
+    fn inputs_never_seen_age_from_the_start_not_from_an_idle_wait() {
+        let mut b = Bench::new();
+        let mut never_seen = b.obs;
+        never_seen.policy_at = None;
+        never_seen.frame_at = None;
+        // Idle for a minute (the policy does not predict while idle), then started.
+        b.now = b.now.after(Duration::from_secs(60));
+        b.cmd(&Command::Start).unwrap();
+        b.now = b.now.after(CYCLE);
+        let d = b.sup.tick(&never_seen, b.now);
+        b.assert_holds(&d, RolloutState::AwaitingApproval);
+        // No output for longer than the bound after the start: that is a stall.
+        b.now = b.now.after(Duration::from_millis(600));
+        let d = b.sup.tick(&never_seen, b.now);
+        assert_eq!(d.state, RolloutState::Faulted, "{d:?}");
+    }
+
+    #[test]
+    fn an_approval_approves_only_the_request_it_names() {
+        let mut b = Bench::new();
+        b.cmd(&Command::Start).unwrap();
+        assert_eq!(
+            b.sup.pending_approval(),
+            Some((1, ApprovalGate::Start)),
+            "the start is request 1"
+        );
+        let before = b.sup.clone();
+        for wrong in [0, 2, 7] {
+            assert!(
+                matches!(
+                    b.cmd(&Command::Approve {
+                        by: Role::Operator,
+                        approval_id: wrong,
+                    }),
+                    Err(Refusal::ApprovalMismatch {
+                        pending_id: 1,
+                        gate: ApprovalGate::Start,
+                        ..
+                    })
+                ),
+                "approval {wrong}"
+            );
+        }
+        assert_eq!(b.sup.state(), before.state(), "a mismatch changes nothing");
+        let approved = b.cmd(&b.approve(Role::Operator)).unwrap();
+        assert!(approved.is_some());
+        // A retry of the same approval is answered and changes nothing.
+        let held = b.sup.state();
+        assert_eq!(
+            b.cmd(&Command::Approve {
+                by: Role::Operator,
+                approval_id: 1
+            }),
+            Ok(None)
+        );
+        assert_eq!(b.sup.state(), held);
+        assert_eq!(b.sup.next_approval_id(), 2, "the next gate is request 2");
+    }
+
+    #[test]
+    fn a_late_start_approval_does_not_approve_a_phase_gate() {
+        let mut b = Bench::running();
+        // Retract gates by default: the policy settles into it.
+        let mut waiting = None;
+        for _ in 0..20 {
+            b.obs.phase = Some(Phase::Retract);
+            b.obs.fresh_policy_output = true;
+            let d = b.cycle(Some(DeadmanPosition::Pressed));
+            if d.state == RolloutState::AwaitingApproval {
+                waiting = b.sup.pending_approval();
+                break;
+            }
+        }
+        assert_eq!(waiting, Some((2, ApprovalGate::Phase(Phase::Retract))));
+        // The start's approval, retried late (a slow network, a double click), arrives now.
+        assert_eq!(
+            b.cmd(&Command::Approve {
+                by: Role::Operator,
+                approval_id: 1
+            }),
+            Ok(None)
+        );
+        assert_eq!(
+            b.sup.state().rollout_state(),
+            RolloutState::AwaitingApproval
+        );
+        let approved = b.cmd(&b.approve(Role::Operator)).unwrap().unwrap();
+        assert_eq!(approved.to, RolloutState::Held);
+    }
+
+    #[test]
     fn approval_needs_a_fresh_press_edge_before_motion() {
         let mut b = Bench::new();
         b.cmd(&Command::Start).unwrap();
         b.cycle(Some(DeadmanPosition::Released));
         b.cycle(Some(DeadmanPosition::Pressed));
         // Pressed through the approval: no edge after it, so no motion.
-        b.cmd(&Command::Approve { by: Role::Operator }).unwrap();
+        b.cmd(&b.approve(Role::Operator)).unwrap();
         for _ in 0..5 {
             let d = b.cycle(Some(DeadmanPosition::Pressed));
             b.assert_holds(&d, RolloutState::Held);
@@ -1067,7 +1244,7 @@ mod tests {
         b.cmd(&Command::Start).unwrap();
         for role in [Role::Supervisor, Role::Viewer] {
             assert!(matches!(
-                b.cmd(&Command::Approve { by: role }),
+                b.cmd(&b.approve(role)),
                 Err(Refusal::Forbidden { .. })
             ));
         }
@@ -1099,7 +1276,7 @@ mod tests {
     fn a_refused_command_changes_nothing() {
         let mut b = Bench::running();
         let before = b.sup.clone();
-        assert!(b.cmd(&Command::Approve { by: Role::Operator }).is_err());
+        assert!(b.cmd(&b.approve(Role::Operator)).is_err());
         assert!(b.cmd(&Command::Start).is_err());
         assert!(matches!(
             b.cmd(&Command::Deadman {
@@ -1200,7 +1377,7 @@ mod tests {
             let d = b.cycle(Some(position));
             b.assert_holds(&d, RolloutState::Aborted);
         }
-        assert!(b.cmd(&Command::Approve { by: Role::Operator }).is_err());
+        assert!(b.cmd(&b.approve(Role::Operator)).is_err());
         assert!(b.cmd(&Command::Start).is_err());
     }
 
@@ -1229,7 +1406,7 @@ mod tests {
             let d = b.cycle(Some(DeadmanPosition::Pressed));
             b.assert_holds(&d, RolloutState::AwaitingApproval);
         }
-        b.cmd(&Command::Approve { by: Role::Operator }).unwrap();
+        b.cmd(&b.approve(Role::Operator)).unwrap();
         b.cycle(Some(DeadmanPosition::Released));
         assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
         // Once approved, the same phase does not gate again in this roll-out.
@@ -1337,7 +1514,7 @@ mod tests {
         b.cycle(Some(DeadmanPosition::Released));
         let d = b.cycle(Some(DeadmanPosition::Pressed));
         b.assert_holds(&d, RolloutState::Faulted);
-        assert!(b.cmd(&Command::Approve { by: Role::Operator }).is_err());
+        assert!(b.cmd(&b.approve(Role::Operator)).is_err());
     }
 
     #[test]
@@ -1464,17 +1641,22 @@ mod tests {
         b.assert_holds(&d, RolloutState::Completed);
     }
 
-    /// Random operators, heartbeats, clocks and observations, 200 000 cycles: whenever the gate
+    /// Random operators, heartbeats, clocks and observations, 1000 roll-outs: whenever the gate
     /// says Move, every condition of the module doc holds, checked here independently of the
     /// supervisor's own bookkeeping; and the gate is Move often enough that the check means
-    /// something.
+    /// something. The model covers every rule: approval, the deadman's position, freshness and
+    /// press edge, each fault (once seen while live, nothing moves again: the policy output's age,
+    /// the camera's, a failed output, the robot's mode, the RCM error, the recorder, a force over
+    /// the limit for 3 cycles, a streak of 5 refused commands), the force and output limits of
+    /// the cycle, and the Retract gate (3 fresh Retract estimates in a row need its approval).
+    /// Refusals, stale outputs and force come in bursts, so each rule is exercised.
     #[test]
     fn a_move_only_ever_happens_when_every_condition_holds() {
         let mut rng = surgmoe_shared::rng::Rng::new(2026);
         let config = SupervisorConfig::default();
         let timeout = Duration::from_millis(config.heartbeat_timeout_ms);
         let mut moves = 0;
-        for episode in 0..200 {
+        for episode in 0..1000 {
             let mut sup = Supervisor::new(config, Stamp::ZERO);
             let mut now = Stamp::ZERO;
             let mut seq = 0u64;
@@ -1484,6 +1666,14 @@ mod tests {
             let mut last_beat: Option<Stamp> = None;
             let mut edge_since_stop = false;
             let mut approved_start = false;
+            // The model of the faults, the refusal streak, the force count and the Retract gate.
+            let mut fault_seen = false;
+            let mut refused_in_a_row = 0u32;
+            let mut force_over_in_a_row = 0u32;
+            let mut retract_run = 0u32;
+            let mut retract_approved = false;
+            let (mut refuse_burst, mut force_burst, mut stale_burst) = (0u32, 0u32, 0u32);
+            let mut camera_burst = 0u32;
             for _ in 0..1000 {
                 now = now.after(Duration::from_millis(1 + rng.below(60) as u64));
                 let roll = rng.uniform();
@@ -1491,7 +1681,13 @@ mod tests {
                     Some(Command::Start)
                 } else if roll < 0.06 {
                     let by = [Role::Operator, Role::Supervisor, Role::Viewer][rng.below(3)];
-                    Some(Command::Approve { by })
+                    // Mostly the pending id; sometimes a retry of an earlier one or a later one.
+                    let approval_id = match rng.below(6) {
+                        0 => sup.next_approval_id().saturating_sub(1),
+                        1 => sup.next_approval_id() + 1,
+                        _ => sup.next_approval_id(),
+                    };
+                    Some(Command::Approve { by, approval_id })
                 } else if roll < 0.062 {
                     Some(Command::Abort {
                         by: [Role::Operator, Role::Supervisor, Role::Viewer][rng.below(3)],
@@ -1534,16 +1730,20 @@ mod tests {
                             position = None;
                             edge_since_stop = false;
                         }
+                        // A retried approval (no event) changes nothing.
+                        Command::Approve { .. } if event.is_none() => {}
                         Command::Approve { .. } => {
                             edge_since_stop = false;
-                            if matches!(
-                                before,
+                            match before {
                                 State::AwaitingApproval {
                                     gate: ApprovalGate::Start,
                                     ..
-                                }
-                            ) {
-                                approved_start = true;
+                                } => approved_start = true,
+                                State::AwaitingApproval {
+                                    gate: ApprovalGate::Phase(Phase::Retract),
+                                    ..
+                                } => retract_approved = true,
+                                _ => {}
                             }
                         }
                         Command::Start | Command::Abort { .. } | Command::Stop { .. } => {
@@ -1553,32 +1753,101 @@ mod tests {
                     let _ = event;
                 }
                 let bad = rng.below(400) == 0;
+                // Bursts: a run of refused commands, of force over the limit, of old outputs.
+                if refuse_burst == 0 && rng.below(150) == 0 {
+                    refuse_burst = 2 + rng.below(6) as u32;
+                }
+                if force_burst == 0 && rng.below(150) == 0 {
+                    force_burst = 1 + rng.below(4) as u32;
+                }
+                if stale_burst == 0 && rng.below(300) == 0 {
+                    stale_burst = 1 + rng.below(3) as u32;
+                }
+                if camera_burst == 0 && rng.below(200) == 0 {
+                    camera_burst = 1 + rng.below(3) as u32;
+                }
+                let camera_age_ms = if camera_burst > 0 {
+                    150 + rng.below(300) as u64
+                } else {
+                    0
+                };
+                camera_burst = camera_burst.saturating_sub(1);
+                // Now and then one fault alone, so that each one-cycle fault rule is exercised
+                // by itself (a tick where several are bad does not tell them apart).
+                let single = if rng.below(120) == 0 {
+                    1 + rng.below(5)
+                } else {
+                    0
+                };
+                let refused = refuse_burst > 0 || rng.below(25) == 0;
+                let force_over = force_burst > 0 || (bad && rng.below(5) == 0);
+                let policy_age_ms = if stale_burst > 0 {
+                    400 + rng.below(400) as u64
+                } else {
+                    rng.below(40) as u64
+                };
+                refuse_burst = refuse_burst.saturating_sub(1);
+                force_burst = force_burst.saturating_sub(1);
+                stale_burst = stale_burst.saturating_sub(1);
                 let obs = Observations {
                     frame_at: Some(if bad && rng.below(2) == 0 {
                         Stamp(now.0.saturating_sub(400_000_000))
                     } else {
-                        now
+                        Stamp(now.0.saturating_sub(camera_age_ms * 1_000_000))
                     }),
-                    policy_at: Some(now),
-                    policy_ok: !(bad && rng.below(3) == 0),
+                    policy_at: Some(Stamp(now.0.saturating_sub(policy_age_ms * 1_000_000))),
+                    policy_ok: !(single == 1 || bad && rng.below(3) == 0),
                     policy_step_m: if rng.below(30) == 0 { 0.01 } else { 0.001 },
                     phase: Some(Phase::ALL[rng.below(5)]),
                     fresh_policy_output: rng.below(2) == 0,
-                    robot_mode: if bad && rng.below(4) == 0 {
-                        RobotMode::ProtectiveStop
-                    } else {
-                        RobotMode::Moving
+                    robot_mode: match single {
+                        2 => RobotMode::ProtectiveStop,
+                        3 => RobotMode::EmergencyStop,
+                        4 => RobotMode::Fault,
+                        _ if bad && rng.below(4) == 0 => RobotMode::ProtectiveStop,
+                        _ => RobotMode::Moving,
                     },
                     rcm_error_m: if bad && rng.below(4) == 0 {
                         0.01
                     } else {
                         0.0001
                     },
-                    tool_force_n: Some(if bad && rng.below(5) == 0 { 5.0 } else { 1.0 }),
-                    last_command_refused: rng.below(25) == 0,
-                    recording_ok: !(bad && rng.below(5) == 0),
+                    tool_force_n: Some(if force_over { 5.0 } else { 1.0 }),
+                    last_command_refused: refused,
+                    recording_ok: !(single == 5 || bad && rng.below(5) == 0),
                 };
                 let state_before_tick = sup.state();
+                let live = !(state_before_tick.is_terminal() || state_before_tick == State::Idle);
+                if live {
+                    // The model's own reading of the observations: a fault once seen while live
+                    // ends the roll-out, so nothing may move after it.
+                    refused_in_a_row = if obs.last_command_refused {
+                        refused_in_a_row + 1
+                    } else {
+                        refused_in_a_row
+                    };
+                    force_over_in_a_row = if force_over {
+                        force_over_in_a_row + 1
+                    } else {
+                        0
+                    };
+                    let age = |at: Option<Stamp>| now.since(at.unwrap()).as_secs_f64() * 1e3;
+                    fault_seen |= !obs.policy_ok
+                        || !obs.recording_ok
+                        || obs.robot_mode != RobotMode::Moving
+                        || obs.rcm_error_m > config.max_rcm_error_m
+                        || age(obs.frame_at) > config.camera_stall_ms as f64
+                        || age(obs.policy_at) > config.inference_stall_ms as f64
+                        || force_over_in_a_row >= config.force_fault_cycles
+                        || refused_in_a_row >= config.refusal_streak;
+                    if obs.fresh_policy_output {
+                        retract_run = if obs.phase == Some(Phase::Retract) {
+                            retract_run + 1
+                        } else {
+                            0
+                        };
+                    }
+                }
                 let decision = sup.tick(&obs, now);
                 if decision.gate == Gate::Move {
                     moves += 1;
@@ -1611,6 +1880,20 @@ mod tests {
                         state_before_tick,
                         State::Running { .. } | State::Held { .. }
                     ));
+                    assert!(!fault_seen, "episode {episode}: moved after a fault");
+                    assert!(
+                        now.since(obs.policy_at.unwrap()).as_secs_f64() * 1e3
+                            <= config.inference_stall_ms as f64,
+                        "episode {episode}: moved on an old policy output"
+                    );
+                    assert!(!force_over, "episode {episode}: moved over the force limit");
+                    assert!(
+                        retract_run < config.phase_debounce.max(1) || retract_approved,
+                        "episode {episode}: moved into Retract without its approval"
+                    );
+                    if !obs.last_command_refused {
+                        refused_in_a_row = 0;
+                    }
                 }
                 if decision
                     .event
@@ -1642,10 +1925,7 @@ mod tests {
                 "started"
             )
         );
-        let approved = b
-            .cmd(&Command::Approve { by: Role::Operator })
-            .unwrap()
-            .unwrap();
+        let approved = b.cmd(&b.approve(Role::Operator)).unwrap().unwrap();
         assert_eq!(
             (approved.from, approved.to, approved.cause.code()),
             (

@@ -103,7 +103,11 @@ fn start_and_approve(runtime: &LiveRuntime, operator: &Operator) {
     runtime.command_blocking(Command::Start).unwrap();
     operator.set(Some(DeadmanPosition::Released));
     runtime
-        .command_blocking(Command::Approve { by: Role::Operator })
+        // The start is always the roll-out's first request for approval.
+        .command_blocking(Command::Approve {
+            by: Role::Operator,
+            approval_id: 1,
+        })
         .unwrap();
     operator.set(Some(DeadmanPosition::Released));
     operator.set(Some(DeadmanPosition::Pressed));
@@ -166,12 +170,7 @@ fn live_phantom_moves_when_pressed_and_a_release_stops_the_arm_before_the_next_c
 
 #[test]
 fn live_heartbeat_loss_holds_and_abort_ends_the_rollout() {
-    let runtime = LiveRuntime::start(
-        Box::new(phantom()),
-        tiny_stage([0.0003, 0.0, 0.0], [0.0; 3]),
-        &options(SupervisorConfig::default()),
-    )
-    .unwrap();
+    let runtime = moving_phantom();
     let mut events = runtime.events();
     let operator = Operator::start(&runtime);
     start_and_approve(&runtime, &operator);
@@ -215,6 +214,142 @@ fn live_heartbeat_loss_holds_and_abort_ends_the_rollout() {
     assert!(
         runtime.new_rollout_blocking().is_err(),
         "a live roll-out is not replaced"
+    );
+}
+
+/// The live loop on the phantom with a policy that moves the tip 0.3 mm per step in x.
+fn moving_phantom() -> LiveRuntime {
+    LiveRuntime::start(
+        Box::new(phantom()),
+        tiny_stage([0.0003, 0.0, 0.0], [0.0; 3]),
+        &options(SupervisorConfig::default()),
+    )
+    .unwrap()
+}
+
+/// Waits for `cycles` more servo cycles.
+fn wait_cycles(runtime: &LiveRuntime, cycles: u64) -> Snapshot {
+    let from = runtime.snapshots().borrow().cycle;
+    wait_for(runtime, "servo cycles", |s| s.cycle >= from + cycles)
+}
+
+#[test]
+fn an_abort_wins_over_a_full_request_queue_within_one_servo_cycle() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    let runtime = moving_phantom();
+    let mut events = runtime.events();
+    let operator = Operator::start(&runtime);
+    start_and_approve(&runtime, &operator);
+    wait_for(&runtime, "motion", |s| s.gate == Gate::Move);
+    // A client floods the request queue with (valid, pressed) heartbeats.
+    let (stop, refused) = (
+        Arc::new(AtomicBool::new(false)),
+        Arc::new(AtomicU64::new(0)),
+    );
+    let flood = {
+        let (stop, refused, requests) = (stop.clone(), refused.clone(), runtime.requests());
+        std::thread::spawn(move || {
+            let mut seq = 1_000_000;
+            while !stop.load(Ordering::Relaxed) {
+                seq += 1;
+                let sent = requests.try_send(surgmoe_runtime::live::Request::Command {
+                    command: Command::Deadman {
+                        seq,
+                        position: DeadmanPosition::Pressed,
+                    },
+                    reply: None,
+                });
+                if sent.is_err() {
+                    refused.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        })
+    };
+    let started = Instant::now();
+    while refused.load(Ordering::Relaxed) == 0 {
+        assert!(started.elapsed() < WAIT, "the flood never filled the queue");
+        std::thread::yield_now();
+    }
+    assert!(
+        matches!(
+            runtime.send(Command::Deadman {
+                seq: 1,
+                position: DeadmanPosition::Released
+            }),
+            Err(CommandError::Busy) | Ok(())
+        ),
+        "the queue path is the one that can be full"
+    );
+    let requested_at = runtime.snapshots().borrow().cycle;
+    runtime.request_abort(Role::Supervisor, "abort through a flood");
+    let ended = wait_for(&runtime, "the abort", |s| {
+        s.rollout == RolloutState::Aborted
+    });
+    stop.store(true, Ordering::Relaxed);
+    flood.join().unwrap();
+    // The snapshot read before the request may be one cycle old; the abort lands in the next.
+    assert!(
+        ended.cycle <= requested_at + 2,
+        "aborted at cycle {}, requested after cycle {requested_at}",
+        ended.cycle
+    );
+    assert_eq!(ended.order, ServoOrder::Hold);
+    let mut aborted = None;
+    while let Ok(event) = events.try_recv() {
+        if event.event.to == RolloutState::Aborted {
+            aborted = Some(event.event);
+        }
+    }
+    let aborted = aborted.expect("an abort event");
+    assert_eq!(aborted.cause.code(), "aborted", "{aborted:?}");
+    let described = format!("{:?}", aborted.cause);
+    assert!(
+        described.contains("abort through a flood") && described.contains("Supervisor"),
+        "{described}"
+    );
+}
+
+#[test]
+fn an_abort_with_nothing_live_changes_nothing_and_does_not_carry_over() {
+    let runtime = moving_phantom();
+    wait_cycles(&runtime, 2);
+    runtime.request_abort(Role::Operator, "nothing is live");
+    wait_cycles(&runtime, 3);
+    assert_eq!(runtime.snapshots().borrow().rollout, RolloutState::Idle);
+    // The roll-out that starts afterwards is not aborted by the old request.
+    runtime.command_blocking(Command::Start).unwrap();
+    let later = wait_cycles(&runtime, 3);
+    assert_eq!(later.rollout, RolloutState::AwaitingApproval);
+}
+
+#[test]
+fn the_policy_predicts_only_while_a_rollout_is_live() {
+    let runtime = moving_phantom();
+    wait_cycles(&runtime, 10);
+    assert!(
+        runtime.outputs().borrow().is_none(),
+        "an idle loop predicts nothing"
+    );
+    runtime.command_blocking(Command::Start).unwrap();
+    // The operator sees the prediction before approving.
+    wait_for(&runtime, "a prediction while awaiting approval", |s| {
+        s.rollout == RolloutState::AwaitingApproval && s.output.is_some()
+    });
+    runtime
+        .command_blocking(Command::Abort {
+            by: Role::Operator,
+            reason: "test".into(),
+        })
+        .unwrap();
+    // One prediction may still be in flight when the roll-out ends.
+    wait_cycles(&runtime, 3);
+    let last = runtime.outputs().borrow().map(|o| o.at);
+    wait_cycles(&runtime, 10);
+    assert_eq!(
+        runtime.outputs().borrow().map(|o| o.at),
+        last,
+        "an ended roll-out predicts nothing"
     );
 }
 
@@ -298,9 +433,8 @@ fn the_rtde_rig_completes_a_short_rollout_against_the_emulator_with_a_videotests
         PolicyStage::from_policy(tiny_policy([0.0003, 0.0, 0.0], [0.0; 3]), "tiny").unwrap();
     let runtime =
         LiveRuntime::start(Box::new(rig), stage, &options(SupervisorConfig::default())).unwrap();
-    wait_for(&runtime, "camera frames and policy outputs", |s| {
-        s.frame_index.is_some() && s.output.is_some()
-    });
+    // The policy predicts once a roll-out is live (start_and_approve).
+    wait_for(&runtime, "camera frames", |s| s.frame_index.is_some());
     let operator = Operator::start(&runtime);
     start_and_approve(&runtime, &operator);
     let moving = wait_for(&runtime, "motion", |s| s.gate == Gate::Move);

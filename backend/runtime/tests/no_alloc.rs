@@ -48,7 +48,13 @@ fn the_ur5e_servo_cycle_allocates_nothing() {
     let at = |cycle: u64| Stamp(cycle * u64::try_from(period.as_nanos()).unwrap());
     servo.command(&Command::Start, at(0)).unwrap();
     servo
-        .command(&Command::Approve { by: Role::Operator }, at(0))
+        .command(
+            &Command::Approve {
+                by: Role::Operator,
+                approval_id: 1,
+            },
+            at(0),
+        )
         .unwrap();
     let beat = |servo: &mut ServoStage, seq: u64, position, now| {
         let _ = servo.command(&Command::Deadman { seq, position }, now);

@@ -66,6 +66,19 @@ impl Catalog {
         }
     }
 
+    /// The names of the datasets, in the order they are served.
+    pub fn names(&self) -> Vec<String> {
+        self.dirs.iter().map(|(name, _)| name.clone()).collect()
+    }
+
+    /// The name the dataset at `dir` is served under.
+    pub fn name_of(&self, dir: &Path) -> Option<&str> {
+        self.dirs
+            .iter()
+            .find(|(_, d)| d == dir)
+            .map(|(name, _)| name.as_str())
+    }
+
     pub(crate) fn dir_of(&self, name: &str) -> Option<&Path> {
         self.dirs
             .iter()

@@ -61,6 +61,9 @@ impl From<HubError> for ApiFailure {
             HubError::InvalidState(_) => (StatusCode::CONFLICT, ErrorCode::InvalidState),
             HubError::Conflict(_) => (StatusCode::CONFLICT, ErrorCode::InvalidRequest),
             HubError::LeaseHeld { .. } => (StatusCode::CONFLICT, ErrorCode::LeaseHeld),
+            HubError::AbortUnconfirmed { .. } => {
+                (StatusCode::SERVICE_UNAVAILABLE, ErrorCode::Internal)
+            }
             HubError::Command(CommandError::Busy) => {
                 (StatusCode::SERVICE_UNAVAILABLE, ErrorCode::Internal)
             }
@@ -75,7 +78,7 @@ impl From<HubError> for ApiFailure {
                 Refusal::RigUnavailable { .. } => {
                     (StatusCode::SERVICE_UNAVAILABLE, ErrorCode::Internal)
                 }
-                Refusal::AcknowledgeFailed { .. } => {
+                Refusal::AcknowledgeFailed { .. } | Refusal::ApprovalMismatch { .. } => {
                     (StatusCode::CONFLICT, ErrorCode::InvalidState)
                 }
             },

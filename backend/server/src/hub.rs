@@ -25,7 +25,9 @@ use axum::extract::ws::Utf8Bytes;
 use bytes::Bytes;
 use surgmoe_runtime::clock::{MonotonicClock, Stamp};
 use surgmoe_runtime::frame::Frame;
-use surgmoe_runtime::live::{CommandError, LiveRuntime, Request, RolloutEvent, Snapshot};
+use surgmoe_runtime::live::{
+    AbortSwitch, CommandError, LiveRuntime, Request, RolloutEvent, Snapshot,
+};
 use surgmoe_runtime::policy::PolicyOutput;
 use surgmoe_runtime::rig::LeftEye;
 use surgmoe_runtime::supervisor::{
@@ -33,10 +35,13 @@ use surgmoe_runtime::supervisor::{
 };
 use surgmoe_shared::frame::StereoFrame;
 use surgmoe_shared::message::{
-    DeadmanStatus, LoopTiming, PolicyTelemetry, Prediction, RobotState, Role, RolloutUpdate,
-    SafetyFault, SafetyState, ServerMessage, SupervisorEventNotice, Telemetry, WireMessage as _,
+    DeadmanStatus, EnablingPosition, LoopTiming, PolicyTelemetry, Prediction, RobotState, Role,
+    RolloutUpdate, SafetyFault, SafetyState, ServerMessage, SupervisorEventNotice, Telemetry,
+    WireMessage as _,
 };
-use surgmoe_shared::rest::{RolloutState, RolloutStatus, StartRolloutRequest, StereoSourceKind};
+use surgmoe_shared::rest::{
+    PendingApproval, RolloutState, RolloutStatus, StartRolloutRequest, StereoSourceKind,
+};
 use tokio::sync::{broadcast, oneshot, watch};
 
 use crate::audit::{AuditKind, AuditTrail};
@@ -54,6 +59,12 @@ pub const STREAM_JPEG_QUALITY: u8 = 85;
 const NOTICE_QUEUE: usize = 1024;
 /// The longest time limit a roll-out may ask for.
 pub const MAX_DURATION_LIMIT_S: f64 = 3600.0;
+/// How long an abort waits for the loop to show the roll-out ended before it answers 503 (the
+/// servo reads the abort within one cycle, 2–8 ms; this is for a loop that hangs).
+pub const ABORT_CONFIRM: Duration = Duration::from_secs(1);
+/// How long the answer to a retried approval waits for the loop's next snapshot (one servo
+/// cycle is 2-33 ms).
+const APPROVE_SETTLE: Duration = Duration::from_millis(100);
 
 /// What the server runs, for the API and the telemetry.
 #[derive(Debug, Clone)]
@@ -105,6 +116,12 @@ pub enum HubError {
     },
     #[error(transparent)]
     Command(#[from] CommandError),
+    /// The abort is latched but the loop did not show the roll-out ended in time (a hung loop):
+    /// it aborts when the loop next runs a cycle.
+    #[error(
+        "abort of roll-out {id} requested; the loop has not confirmed it within {waited_ms} ms (the abort stays latched)"
+    )]
+    AbortUnconfirmed { id: String, waited_ms: u64 },
 }
 
 /// Counters for `/metrics`.
@@ -221,6 +238,8 @@ pub struct Hub {
     setup: LiveSetup,
     runtime: Mutex<Option<LiveRuntime>>,
     requests: SyncSender<Request>,
+    /// The abort's own path into the servo loop (never full, never behind the queue).
+    abort_switch: Arc<AbortSwitch>,
     snapshots: watch::Receiver<Snapshot>,
     stereo: watch::Receiver<Option<Arc<Frame>>>,
     clock: MonotonicClock,
@@ -241,6 +260,32 @@ pub struct Hub {
     recorder: Option<Arc<Recorder>>,
     /// The motion labeller over the current roll-out's frames: (roll-out number, labeller, label).
     live_label: Mutex<(u64, LiveLabeller, Option<surgmoe_shared::Phase>)>,
+}
+
+/// The shortest snapshot age that counts as a stopped loop: the telemetry task samples on a tokio
+/// worker, and its own scheduling delay (a few ms under load) is not the loop's.
+pub const LOOP_STALE_FLOOR: Duration = Duration::from_millis(20);
+
+/// A snapshot older than two servo periods (and than [`LOOP_STALE_FLOOR`]) means the servo loop
+/// has stopped publishing: it is hung or dead.
+pub fn loop_is_stale(age: Duration, servo_period: Duration) -> bool {
+    age > (servo_period * 2).max(LOOP_STALE_FLOOR)
+}
+
+/// The request for approval the supervisor's state waits at, as the API reports it.
+fn pending_approval(state: &State) -> Option<PendingApproval> {
+    match *state {
+        State::AwaitingApproval {
+            gate, approval_id, ..
+        } => Some(PendingApproval {
+            approval_id,
+            phase: match gate {
+                ApprovalGate::Start => None,
+                ApprovalGate::Phase(phase) => Some(phase),
+            },
+        }),
+        _ => None,
+    }
 }
 
 fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -268,6 +313,7 @@ impl Hub {
         let hub = Arc::new(Hub {
             setup,
             requests: runtime.requests(),
+            abort_switch: runtime.abort_switch(),
             snapshots: runtime.snapshots(),
             stereo: runtime.frames(),
             clock,
@@ -461,6 +507,11 @@ impl Hub {
         }
     }
 
+    /// The newest roll-out's id.
+    pub fn current_rollout_id(&self) -> Option<String> {
+        lock(&self.registry).current().map(|r| r.status.id.clone())
+    }
+
     pub fn lease(&self) -> Option<Lease> {
         lock(&self.lease).clone()
     }
@@ -514,12 +565,13 @@ impl Hub {
             .map_err(CommandError::Refused)
     }
 
-    /// A deadman heartbeat (fire and forget: the next one follows within 100 ms).
-    pub fn heartbeat(&self, seq: u64, held: bool) -> Result<(), CommandError> {
-        let position = if held {
-            DeadmanPosition::Pressed
-        } else {
-            DeadmanPosition::Released
+    /// A deadman heartbeat (fire and forget: the next one follows within 100 ms). All three
+    /// positions reach the supervisor: an over-press holds like a release.
+    pub fn heartbeat(&self, seq: u64, reported: EnablingPosition) -> Result<(), CommandError> {
+        let position = match reported {
+            EnablingPosition::Enabled => DeadmanPosition::Pressed,
+            EnablingPosition::Released => DeadmanPosition::Released,
+            EnablingPosition::OverPressed => DeadmanPosition::OverPressed,
         };
         self.queue(Request::Command {
             command: Command::Deadman { seq, position },
@@ -583,6 +635,14 @@ impl Hub {
             created_by: caller.user.clone(),
         });
         self.command(Command::Start).await?;
+        let mut status = status;
+        status.state = RolloutState::AwaitingApproval;
+        // A fresh supervisor per roll-out: its start is always request 1 (the supervisor's
+        // `an_approval_approves_only_the_request_it_names`).
+        status.pending_approval = Some(PendingApproval {
+            approval_id: 1,
+            phase: None,
+        });
         self.notify(&ServerMessage::RolloutUpdate(RolloutUpdate {
             rollout: status.clone(),
             previous: None,
@@ -613,26 +673,81 @@ impl Hub {
         }
     }
 
-    pub async fn approve(&self, id: &str, caller: &Caller) -> Result<RolloutStatus, HubError> {
+    /// Approves the request for approval `approval_id` of roll-out `id`: both must be the ones
+    /// pending (a retry of an approval already granted is answered and changes nothing).
+    pub async fn approve(
+        &self,
+        id: &str,
+        approval_id: u32,
+        caller: &Caller,
+    ) -> Result<RolloutStatus, HubError> {
         self.current_is(id)?;
-        let event = self.command(Command::Approve { by: caller.role }).await?;
+        let mut snapshots = self.snapshots.clone();
+        snapshots.borrow_and_update();
+        let event = self
+            .command(Command::Approve {
+                by: caller.role,
+                approval_id,
+            })
+            .await?;
+        if event.is_none() {
+            // A retry changed nothing, so no event says the state: the next snapshot does (the
+            // one now may be a cycle older than the approval it repeats).
+            let _ = tokio::time::timeout(APPROVE_SETTLE, snapshots.changed()).await;
+        }
         self.status_after(id, event.as_ref())
     }
 
+    /// Aborts whatever roll-out is live, over the abort's own path ([`AbortSwitch`]): never
+    /// refused for a full request queue or for naming a roll-out that is not the live one (`named`
+    /// is only reported back in the audit). Idempotent: when the newest roll-out has already ended
+    /// its status is the answer. Answers once the loop shows the roll-out ended.
     pub async fn abort(
         &self,
-        id: &str,
+        named: Option<&str>,
         caller: &Caller,
         reason: &str,
     ) -> Result<RolloutStatus, HubError> {
-        self.current_is(id)?;
-        let event = self
-            .command(Command::Abort {
-                by: caller.role,
-                reason: reason.to_owned(),
-            })
-            .await?;
-        self.status_after(id, event.as_ref())
+        let current = lock(&self.registry)
+            .current()
+            .cloned()
+            .ok_or_else(|| HubError::InvalidState("there is no roll-out to abort".to_owned()))?;
+        let status = self.live_status(&current);
+        if status.state.is_terminal() || status.state == RolloutState::Idle {
+            return Ok(status);
+        }
+        if let Some(named) = named
+            && named != current.status.id
+        {
+            self.audit.note(
+                AuditKind::Action,
+                "abort_redirected",
+                Some(&current.status.id),
+                Some(&caller.user),
+                Some(caller.role),
+                &format!("the abort named {named}; the live roll-out is aborted"),
+            );
+        }
+        self.abort_switch.request(caller.role, reason);
+        let number = current.number;
+        let mut snapshots = self.snapshots.clone();
+        let ended = tokio::time::timeout(
+            ABORT_CONFIRM,
+            // A snapshot of an older roll-out (published before this one's first cycle) is not
+            // an answer; a newer roll-out means this one has ended.
+            snapshots.wait_for(|s| {
+                s.rollout_number > number || (s.rollout_number == number && s.rollout.is_terminal())
+            }),
+        )
+        .await;
+        match ended {
+            Ok(Ok(_)) => self.status(&current.status.id),
+            Ok(Err(_)) => Err(HubError::Command(CommandError::Stopped)),
+            Err(_) => Err(HubError::AbortUnconfirmed {
+                id: current.status.id,
+                waited_ms: u64::try_from(ABORT_CONFIRM.as_millis()).unwrap_or(u64::MAX),
+            }),
+        }
     }
 
     pub async fn stop(&self, id: &str, reason: &str) -> Result<RolloutStatus, HubError> {
@@ -663,6 +778,9 @@ impl Hub {
         let mut status = self.status(id)?;
         if let Some(event) = event {
             status.state = event.to;
+            if event.to != RolloutState::AwaitingApproval {
+                status.pending_approval = None;
+            }
             if matches!(
                 event.cause,
                 Cause::Approved {
@@ -682,6 +800,7 @@ impl Hub {
         let snapshot = self.snapshots.borrow();
         if snapshot.rollout_number == record.number {
             status.state = snapshot.rollout;
+            status.pending_approval = pending_approval(&snapshot.state);
         }
         status
     }
@@ -847,6 +966,8 @@ impl Hub {
 
     fn telemetry_of(&self, snapshot: &Snapshot, seq: u64) -> Telemetry {
         let status = &snapshot.status;
+        // The hub republishes the newest snapshot on its own clock: a hung loop would look live.
+        let loop_age = self.clock.now().since(snapshot.at);
         let faults = match snapshot.state {
             State::Faulted { fault, .. } => vec![SafetyFault {
                 code: fault.code().to_owned(),
@@ -860,6 +981,7 @@ impl Hub {
                 let mut status = record.status.clone();
                 if record.number == snapshot.rollout_number {
                     status.state = snapshot.rollout;
+                    status.pending_approval = pending_approval(&snapshot.state);
                 }
                 status
             })
@@ -909,6 +1031,8 @@ impl Hub {
                 late_p99_us: snapshot.jitter.quantile_us(0.99),
                 late_max_us: snapshot.jitter.max_us,
                 frame_age_ms,
+                loop_age_ms: loop_age.as_secs_f64() * 1e3,
+                loop_stale: loop_is_stale(loop_age, snapshot.servo_period),
             }),
             recording: self.recorder.as_ref().map(|r| r.status()),
             labelled_phase,
@@ -1096,6 +1220,18 @@ mod tests {
         client.last_seq.store(3, Ordering::Relaxed);
         assert_eq!(client.behind(3), 0);
         assert_eq!(client.behind(40), 37);
+    }
+
+    #[test]
+    fn a_snapshot_older_than_two_servo_periods_is_a_stale_loop() {
+        let phantom = Duration::from_micros(33_333);
+        assert!(!loop_is_stale(Duration::from_millis(40), phantom));
+        assert!(loop_is_stale(Duration::from_millis(70), phantom));
+        // At 500 Hz two periods are 4 ms; the floor keeps the telemetry task's own jitter out.
+        let ur5e = Duration::from_millis(2);
+        assert!(!loop_is_stale(Duration::from_millis(15), ur5e));
+        assert!(loop_is_stale(Duration::from_millis(25), ur5e));
+        assert!(loop_is_stale(Duration::from_secs(5), ur5e), "a hung loop");
     }
 
     #[test]

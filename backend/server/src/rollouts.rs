@@ -66,6 +66,8 @@ impl Registry {
             end_reason: None,
             episode_index: None,
             frames: 0,
+            // What is pending comes from the loop's state (the hub fills it in).
+            pending_approval: None,
         };
         self.records.push(RolloutRecord {
             status: status.clone(),

@@ -177,8 +177,7 @@ async fn run(
                     {
                         current = Some(id.to_owned());
                         rollouts.fetch_add(1, Ordering::Relaxed);
-                        let approve =
-                            json!({"v":1,"type":"approve","request_id":seq,"rollout_id":id});
+                        let approve = json!({"v":1,"type":"approve","request_id":seq,"rollout_id":id,"approval_id":1});
                         let _ = control.send(Message::text(approve.to_string())).await;
                         press_at = Instant::now() + Duration::from_millis(200);
                     }

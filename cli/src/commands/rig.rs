@@ -104,8 +104,11 @@ impl BenchOperator {
             State::Idle => {
                 let _ = runtime.command_blocking(Command::Start);
             }
-            State::AwaitingApproval { .. } => {
-                let _ = runtime.command_blocking(Command::Approve { by: Role::Operator });
+            State::AwaitingApproval { approval_id, .. } => {
+                let _ = runtime.command_blocking(Command::Approve {
+                    by: Role::Operator,
+                    approval_id,
+                });
             }
             State::Completed { .. } | State::Aborted { .. } | State::Faulted { .. } => {
                 let _ = runtime.new_rollout_blocking();

@@ -111,8 +111,15 @@ impl Headless {
 
     pub fn approve(&mut self) {
         let now = self.now();
+        let approval_id = self.servo.supervisor().next_approval_id();
         self.servo
-            .command(&Command::Approve { by: Role::Operator }, now)
+            .command(
+                &Command::Approve {
+                    by: Role::Operator,
+                    approval_id,
+                },
+                now,
+            )
             .unwrap();
     }
 

@@ -18,7 +18,8 @@ use serde::Deserialize;
 use surgmoe_models::saliency::{INDEX_FILE, SaliencyIndex, default_dir as saliency_dir};
 use surgmoe_shared::message::{ErrorCode, SupervisorEventNotice};
 use surgmoe_shared::rest::{
-    ApiError, EpisodeDetail, EpisodeList, EpisodeSaliency, EpisodeSeries, SaliencyFrameSummary,
+    ApiError, EpisodeDetail, EpisodeList, EpisodeSaliency, EpisodeSeries, OpenRecording,
+    SaliencyFrameSummary,
 };
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
@@ -59,7 +60,8 @@ async fn blocking<T: Send + 'static>(
         .map_err(|e| internal(&format!("the reader failed: {e}")))?
 }
 
-/// Every episode of every dataset the server serves, the recording first.
+/// Every episode of every dataset the server serves, the recording first; the episode being
+/// recorded now; and what the server serves (so an empty list can say why).
 #[utoipa::path(get, path = "/episodes", tag = "episodes", security(("bearer" = [])),
     responses(
         (status = 200, description = "the episodes", body = EpisodeList),
@@ -70,8 +72,29 @@ async fn list(
     State(state): State<Arc<AppState>>,
     _caller: Caller,
 ) -> Result<Json<EpisodeList>, ApiFailure> {
+    let recorder = state.hub().and_then(|hub| hub.recorder().map(|r| (hub, r)));
+    let recording = recorder.and_then(|(hub, recorder)| {
+        let status = recorder.status();
+        status.active.then(|| OpenRecording {
+            dataset: state
+                .episodes()
+                .name_of(recorder.dir())
+                .unwrap_or("recordings")
+                .to_owned(),
+            index: status.episode_index.unwrap_or(status.episodes),
+            frames: status.frames,
+            rollout_id: hub.current_rollout_id(),
+        })
+    });
+    let records_rollouts = recorder.is_some();
+    let datasets = state.episodes().names();
     let episodes = blocking(move || state.episodes().summaries()).await?;
-    Ok(Json(EpisodeList { episodes }))
+    Ok(Json(EpisodeList {
+        episodes,
+        recording,
+        records_rollouts,
+        datasets,
+    }))
 }
 
 /// One episode: its summary, image size and format, features and the supervisor's events.

@@ -13,7 +13,8 @@ use axum::extract::{Path, State};
 use axum::http::StatusCode;
 use surgmoe_shared::message::{ErrorCode, Role};
 use surgmoe_shared::rest::{
-    EndRolloutRequest, RolloutEvents, RolloutList, RolloutStatus, StartRolloutRequest,
+    ApproveRequest, EndRolloutRequest, RolloutEvents, RolloutList, RolloutStatus,
+    StartRolloutRequest,
 };
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
@@ -35,6 +36,7 @@ pub(crate) fn router() -> OpenApiRouter<Arc<AppState>> {
         .routes(routes!(events))
         .routes(routes!(approve))
         .routes(routes!(abort))
+        .routes(routes!(abort_current))
         .routes(routes!(stop))
 }
 
@@ -203,44 +205,53 @@ async fn events(
     }))
 }
 
-/// Approves the start (or the phase gate the roll-out waits at). The arm moves only while the
-/// operator's deadman is pressed as well.
+/// Approves the request for approval the roll-out waits at (the start, or a phase gate), named
+/// by its `approval_id`. Only the operator whose console holds the control lease (whose deadman
+/// it is) may approve. The arm moves only while that deadman is pressed as well.
 #[utoipa::path(post, path = "/rollouts/{rollout_id}/approve", tag = "rollouts", security(("bearer" = [])),
     params(("rollout_id" = String, Path, description = "`r-000001`, …")),
+    request_body = ApproveRequest,
     responses(
-        (status = 200, description = "approved", body = RolloutStatus),
+        (status = 200, description = "approved (or a retry of an approval already granted)", body = RolloutStatus),
+        (status = 400, description = "malformed body", body = ApiError),
         (status = 401, description = "no valid token", body = ApiError),
         (status = 403, description = "not an operator", body = ApiError),
         (status = 404, description = "no such roll-out", body = ApiError),
-        (status = 409, description = "nothing to approve, or another operator holds the lease", body = ApiError),
+        (status = 409, description = "nothing to approve, another request for approval is pending, or the caller does not hold the control lease", body = ApiError),
+        (status = 413, description = "body over 64 KiB", body = ApiError),
+        (status = 415, description = "not application/json", body = ApiError),
         (status = 503, description = "no rig, or the loop is busy", body = ApiError),
     ))]
 async fn approve(
     State(state): State<Arc<AppState>>,
     caller: Caller,
     Path(rollout_id): Path<String>,
+    body: Result<ApiJson<ApproveRequest>, ApiFailure>,
 ) -> Result<Json<RolloutStatus>, ApiFailure> {
     require(&state, &caller, &[Role::Operator], "approve a roll-out")?;
+    let ApiJson(request) = body.map_err(|f| refused(&state, &caller, Some(&rollout_id), f))?;
     let hub = state.live()?;
-    if let Some(lease) = hub.lease()
-        && lease.user != caller.user
-    {
+    let lease_refusal = match hub.lease() {
+        Some(lease) if lease.user == caller.user => None,
+        Some(lease) => Some(format!(
+            "{} holds the control lease at the console; only that operator may approve",
+            lease.user
+        )),
+        None => Some(
+            "no console holds the control lease, so no deadman can follow the approval; approve from the console that holds it"
+                .to_owned(),
+        ),
+    };
+    if let Some(message) = lease_refusal {
         return Err(refused(
             &state,
             &caller,
             Some(&rollout_id),
-            ApiFailure::new(
-                StatusCode::CONFLICT,
-                ErrorCode::LeaseHeld,
-                &format!(
-                    "{} holds the control lease at the console; only that operator may approve",
-                    lease.user
-                ),
-            ),
+            ApiFailure::new(StatusCode::CONFLICT, ErrorCode::LeaseHeld, &message),
         ));
     }
     let status = hub
-        .approve(&rollout_id, &caller)
+        .approve(&rollout_id, request.approval_id, &caller)
         .await
         .map_err(|e| refused(&state, &caller, Some(&rollout_id), e.into()))?;
     action(
@@ -253,20 +264,21 @@ async fn approve(
     Ok(Json(status))
 }
 
-/// Aborts the roll-out: the arm stops and the roll-out ends.
+/// Aborts the live roll-out: the arm stops and the roll-out ends. Never refused for naming a
+/// roll-out that has ended (the live one is aborted) or for a busy loop; aborting a roll-out that
+/// has already ended answers its status.
 #[utoipa::path(post, path = "/rollouts/{rollout_id}/abort", tag = "rollouts", security(("bearer" = [])),
-    params(("rollout_id" = String, Path, description = "`r-000001`, …")),
+    params(("rollout_id" = String, Path, description = "`r-000001`, …; any id aborts the live roll-out")),
     request_body = EndRolloutRequest,
     responses(
-        (status = 200, description = "aborted", body = RolloutStatus),
+        (status = 200, description = "aborted (or had already ended)", body = RolloutStatus),
         (status = 400, description = "malformed body or empty reason", body = ApiError),
         (status = 401, description = "no valid token", body = ApiError),
         (status = 403, description = "a viewer", body = ApiError),
-        (status = 404, description = "no such roll-out", body = ApiError),
-        (status = 409, description = "the roll-out has ended", body = ApiError),
+        (status = 409, description = "there is no roll-out", body = ApiError),
         (status = 413, description = "body over 64 KiB", body = ApiError),
         (status = 415, description = "not application/json", body = ApiError),
-        (status = 503, description = "no rig, or the loop is busy", body = ApiError),
+        (status = 503, description = "no rig, or the loop did not confirm within 1 s (the abort stays latched)", body = ApiError),
     ))]
 async fn abort(
     State(state): State<Arc<AppState>>,
@@ -274,19 +286,50 @@ async fn abort(
     Path(rollout_id): Path<String>,
     body: Result<ApiJson<EndRolloutRequest>, ApiFailure>,
 ) -> Result<Json<RolloutStatus>, ApiFailure> {
+    abort_live(&state, &caller, Some(&rollout_id), body).await
+}
+
+/// Aborts whatever roll-out is live, without naming it (the console's and OR software's panic
+/// path); the same rules as the abort by id.
+#[utoipa::path(post, path = "/rollouts/current/abort", tag = "rollouts", security(("bearer" = [])),
+    request_body = EndRolloutRequest,
+    responses(
+        (status = 200, description = "aborted (or had already ended)", body = RolloutStatus),
+        (status = 400, description = "malformed body or empty reason", body = ApiError),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 403, description = "a viewer", body = ApiError),
+        (status = 409, description = "there is no roll-out", body = ApiError),
+        (status = 413, description = "body over 64 KiB", body = ApiError),
+        (status = 415, description = "not application/json", body = ApiError),
+        (status = 503, description = "no rig, or the loop did not confirm within 1 s (the abort stays latched)", body = ApiError),
+    ))]
+async fn abort_current(
+    State(state): State<Arc<AppState>>,
+    caller: Caller,
+    body: Result<ApiJson<EndRolloutRequest>, ApiFailure>,
+) -> Result<Json<RolloutStatus>, ApiFailure> {
+    abort_live(&state, &caller, None, body).await
+}
+
+async fn abort_live(
+    state: &AppState,
+    caller: &Caller,
+    named: Option<&str>,
+    body: Result<ApiJson<EndRolloutRequest>, ApiFailure>,
+) -> Result<Json<RolloutStatus>, ApiFailure> {
     require(
-        &state,
-        &caller,
+        state,
+        caller,
         &[Role::Operator, Role::Supervisor],
         "abort a roll-out",
     )?;
-    let reason = reason_of(&state, &caller, Some(&rollout_id), body)?;
+    let reason = reason_of(state, caller, named, body)?;
     let hub = state.live()?;
     let status = hub
-        .abort(&rollout_id, &caller, &reason)
+        .abort(named, caller, &reason)
         .await
-        .map_err(|e| refused(&state, &caller, Some(&rollout_id), e.into()))?;
-    action(&state, &caller, "abort", Some(&rollout_id), &reason);
+        .map_err(|e| refused(state, caller, named, e.into()))?;
+    action(state, caller, "abort", Some(&status.id), &reason);
     Ok(Json(status))
 }
 

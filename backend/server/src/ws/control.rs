@@ -22,13 +22,14 @@ use axum::http::HeaderMap;
 use axum::response::Response;
 use futures_util::{SinkExt as _, StreamExt as _};
 use surgmoe_shared::message::{
-    Ack, ClientMessage, ErrorCode, ErrorNotice, Hello, Role, ServerMessage, WireMessage as _,
+    Ack, ClientMessage, EnablingPosition, ErrorCode, ErrorNotice, Hello, Role, ServerMessage,
+    WireMessage as _,
 };
 
-use crate::state::AppState;
 use crate::audit::AuditKind;
 use crate::auth::{Caller, WS_PROTOCOL, role_name};
 use crate::hub::{Channel, Hub, HubError, role_index};
+use crate::state::AppState;
 
 /// A connection that has sent nothing (not even a pong) for this long is gone.
 pub const SILENCE_LIMIT: Duration = Duration::from_secs(3);
@@ -43,11 +44,12 @@ pub enum Step {
     Reply(ServerMessage),
     Heartbeat {
         seq: u64,
-        held: bool,
+        position: EnablingPosition,
     },
     Approve {
         request_id: u64,
         rollout_id: String,
+        approval_id: u32,
     },
     Abort {
         request_id: u64,
@@ -109,7 +111,7 @@ impl ControlSession {
                 }
                 vec![Step::Heartbeat {
                     seq: deadman.seq,
-                    held: deadman.held,
+                    position: deadman.reported_position(),
                 }]
             }
             ClientMessage::Approve(approve) => {
@@ -130,6 +132,7 @@ impl ControlSession {
                 vec![Step::Approve {
                     request_id: approve.request_id,
                     rollout_id: approve.rollout_id,
+                    approval_id: approve.approval_id,
                 }]
             }
             ClientMessage::Abort(abort) => {
@@ -227,7 +230,7 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
         session: session.clone(),
     });
     let mut last_heard = Instant::now();
-    let mut last_held = false;
+    let mut last_position = EnablingPosition::Released;
     let mut ping = tokio::time::interval(PING_PERIOD);
     let end = 'session: {
         if sink.send(text(&hello)).await.is_err() {
@@ -251,26 +254,29 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
                                 audit.note(AuditKind::Refusal, crate::api::rollouts::code_name(code), None, who.0, who.1, &detail);
                                 None
                             }
-                            Step::Heartbeat { seq, held } => {
-                                if held != last_held {
-                                    audit.note(AuditKind::Action, if held { "deadman_pressed" } else { "deadman_released" }, None, who.0, who.1, &format!("heartbeat {seq}"));
-                                    last_held = held;
+                            Step::Heartbeat { seq, position } => {
+                                if position != last_position {
+                                    let code = match position {
+                                        EnablingPosition::Enabled => "deadman_pressed",
+                                        EnablingPosition::Released => "deadman_released",
+                                        EnablingPosition::OverPressed => "deadman_over_pressed",
+                                    };
+                                    audit.note(AuditKind::Action, code, None, who.0, who.1, &format!("heartbeat {seq}"));
+                                    last_position = position;
                                 }
-                                hub.heartbeat(seq, held).err().map(|e| ServerMessage::Error(ErrorNotice {
+                                hub.heartbeat(seq, position).err().map(|e| ServerMessage::Error(ErrorNotice {
                                     request_id: None,
                                     code: ErrorCode::Internal,
                                     message: e.to_string(),
                                 }))
                             }
-                            Step::Approve { request_id, rollout_id } => {
-                                let result = hub.approve(&rollout_id, &caller).await;
+                            Step::Approve { request_id, rollout_id, approval_id } => {
+                                let result = hub.approve(&rollout_id, approval_id, &caller).await;
                                 Some(answer(audit, &caller, request_id, Some(&rollout_id), "approve", result.map(|_| ())))
                             }
                             Step::Abort { request_id, rollout_id, reason } => {
-                                let result = match hub.resolve(rollout_id.as_deref()) {
-                                    Ok(id) => hub.abort(&id, &caller, &reason).await.map(|_| id),
-                                    Err(e) => Err(e),
-                                };
+                                // Whatever is live is aborted: a stale or missing id never refuses it.
+                                let result = hub.abort(rollout_id.as_deref(), &caller, &reason).await.map(|status| status.id);
                                 match result {
                                     Ok(id) => Some(answer(audit, &caller, request_id, Some(&id), "abort", Ok(()))),
                                     Err(e) => Some(answer(audit, &caller, request_id, rollout_id.as_deref(), "abort", Err(e))),
@@ -366,7 +372,8 @@ mod tests {
     }
 
     const DEADMAN: &str = r#"{"v":1,"type":"deadman","seq":1,"held":true}"#;
-    const APPROVE: &str = r#"{"v":1,"type":"approve","request_id":1,"rollout_id":"r-000001"}"#;
+    const APPROVE: &str =
+        r#"{"v":1,"type":"approve","request_id":1,"rollout_id":"r-000001","approval_id":1}"#;
     const ABORT: &str = r#"{"v":1,"type":"abort","request_id":2,"reason":"test"}"#;
 
     fn moves(steps: &[Step]) -> bool {
@@ -387,7 +394,10 @@ mod tests {
         let holder = session(Role::Operator, true);
         assert_eq!(
             holder.on_text(DEADMAN),
-            [Step::Heartbeat { seq: 1, held: true }]
+            [Step::Heartbeat {
+                seq: 1,
+                position: EnablingPosition::Enabled
+            }]
         );
         assert!(matches!(
             holder.on_text(APPROVE).as_slice(),
@@ -439,7 +449,7 @@ mod tests {
             r#"{"v":1,"type":"deadman","seq":1,"held":true,"extra":1}"#,
             r#"{"v":1,"type":"deadman","seq":-1,"held":true}"#,
             r#"{"v":1,"type":"deadman","seq":1,"held":"yes"}"#,
-            r#"{"v":1,"type":"approve","request_id":1,"rollout_id":""}"#,
+            r#"{"v":1,"type":"approve","request_id":1,"rollout_id":"","approval_id":1}"#,
             r#"{"v":1,"type":"telemetry"}"#,
         ] {
             let steps = holder.on_text(bad);
