@@ -235,6 +235,9 @@ struct ServoThread {
     /// When the policy was last woken: outputs from before it (computed before a pause) are not
     /// the policy's current word and are not passed to the supervisor.
     policy_resumed_at: Stamp,
+    /// Someone outside the loop wants camera frames (a viewer of the stream): the phantom renders
+    /// in its cycle while this or the policy wants them, and rests otherwise.
+    frames_wanted: Arc<AtomicBool>,
 }
 
 impl ServoThread {
@@ -461,6 +464,7 @@ pub struct LiveRuntime {
     clock: MonotonicClock,
     stop: Arc<AtomicBool>,
     abort: Arc<AbortSwitch>,
+    frames_wanted: Arc<AtomicBool>,
     threads: Vec<JoinHandle<()>>,
 }
 
@@ -479,6 +483,7 @@ impl LiveRuntime {
         let stop = Arc::new(AtomicBool::new(false));
         let abort = Arc::new(AbortSwitch::default());
         let policy_active = Arc::new(AtomicBool::new(false));
+        let frames_wanted = Arc::new(AtomicBool::new(false));
         let policy_generation = Arc::new(AtomicU64::new(0));
         let (requests_tx, requests_rx) = std::sync::mpsc::sync_channel(REQUEST_QUEUE);
         let (frames_tx, frames_rx) = watch::channel::<Option<Arc<Frame>>>(None);
@@ -560,6 +565,7 @@ impl LiveRuntime {
             let frames = frames_rx.clone();
             let abort = Arc::clone(&abort);
             let policy_active = Arc::clone(&policy_active);
+            let frames_wanted = Arc::clone(&frames_wanted);
             threads.push(spawn("surgmoe-servo", move || {
                 let mut thread = ServoThread {
                     rig,
@@ -573,6 +579,7 @@ impl LiveRuntime {
                     aborts_seen: 0,
                     policy_active,
                     policy_resumed_at: now,
+                    frames_wanted,
                 };
                 let period = thread.rig.servo_period();
                 let mut jitter = JitterHistogram::default();
@@ -596,19 +603,26 @@ impl LiveRuntime {
                         frame_at = Some(frame.at);
                         frame_index = Some(frame.index);
                     }
-                    let report =
-                        thread
-                            .servo
-                            .cycle(thread.rig.as_mut(), latest.as_ref(), frame_at, now);
+                    // Like outputs, frames from before the wake-up are not the camera's word now.
+                    let fresh_frame_at = frame_at.filter(|&at| at >= resumed_at);
+                    let report = thread.servo.cycle(
+                        thread.rig.as_mut(),
+                        latest.as_ref(),
+                        fresh_frame_at,
+                        now,
+                    );
                     if let Some(event) = &report.decision.event {
                         let _ = thread.events.send(RolloutEvent {
                             rollout_number: thread.rollout_number,
                             event: event.clone(),
                         });
                     }
-                    // The phantom's camera is part of its cycle: render the world it just stepped.
+                    // The phantom's camera is part of its cycle: render the world it just stepped,
+                    // when the policy or a viewer wants to see it (an idle server rests).
                     let index = frame_index.map_or(0, |i| i + 1);
-                    if let Ok(Some(frame)) = thread.rig.capture(index, clock.now()) {
+                    let wanted = thread.policy_active.load(Ordering::Acquire)
+                        || thread.frames_wanted.load(Ordering::Acquire);
+                    if wanted && let Ok(Some(frame)) = thread.rig.capture(index, clock.now()) {
                         frame_at = Some(frame.at);
                         frame_index = Some(frame.index);
                         frames_tx.send_replace(Some(Arc::new(frame)));
@@ -687,8 +701,15 @@ impl LiveRuntime {
             clock,
             stop,
             abort,
+            frames_wanted,
             threads,
         })
+    }
+
+    /// Says whether anyone outside the loop (a stream viewer) wants camera frames while no
+    /// roll-out is live; the phantom renders only while the policy or a viewer wants them.
+    pub fn frames_wanted(&self) -> Arc<AtomicBool> {
+        Arc::clone(&self.frames_wanted)
     }
 
     /// The abort's own path; [`LiveRuntime::request_abort`] sets it.

@@ -324,6 +324,34 @@ fn an_abort_with_nothing_live_changes_nothing_and_does_not_carry_over() {
 }
 
 #[test]
+fn an_idle_phantom_renders_only_for_a_viewer_or_a_live_rollout() {
+    use std::sync::atomic::Ordering;
+    let runtime = moving_phantom();
+    let rendered = |runtime: &LiveRuntime| runtime.frames().borrow().as_ref().map(|f| f.index);
+    wait_cycles(&runtime, 10);
+    assert_eq!(
+        rendered(&runtime),
+        None,
+        "nobody wants frames: nothing is rendered"
+    );
+    // A viewer connects: frames flow; it leaves: they stop.
+    runtime.frames_wanted().store(true, Ordering::Release);
+    wait_for(&runtime, "frames for a viewer", |s| s.frame_index.is_some());
+    runtime.frames_wanted().store(false, Ordering::Release);
+    wait_cycles(&runtime, 2);
+    let last = rendered(&runtime);
+    wait_cycles(&runtime, 10);
+    assert_eq!(rendered(&runtime), last, "the viewer left: no more frames");
+    // A live roll-out: the policy wants frames, and the stale ones from before are not its
+    // camera's word (no camera-stall fault at the start).
+    runtime.command_blocking(Command::Start).unwrap();
+    let seen = wait_for(&runtime, "frames and a prediction for the roll-out", |s| {
+        s.output.is_some() && s.frame_index > last
+    });
+    assert_eq!(seen.rollout, RolloutState::AwaitingApproval, "{seen:?}");
+}
+
+#[test]
 fn the_policy_predicts_only_while_a_rollout_is_live() {
     let runtime = moving_phantom();
     wait_cycles(&runtime, 10);

@@ -240,6 +240,8 @@ pub struct Hub {
     requests: SyncSender<Request>,
     /// The abort's own path into the servo loop (never full, never behind the queue).
     abort_switch: Arc<AbortSwitch>,
+    /// Tells the loop a viewer wants frames (the phantom rests when nobody does).
+    frames_wanted: Arc<std::sync::atomic::AtomicBool>,
     snapshots: watch::Receiver<Snapshot>,
     stereo: watch::Receiver<Option<Arc<Frame>>>,
     clock: MonotonicClock,
@@ -314,6 +316,7 @@ impl Hub {
             setup,
             requests: runtime.requests(),
             abort_switch: runtime.abort_switch(),
+            frames_wanted: runtime.frames_wanted(),
             snapshots: runtime.snapshots(),
             stereo: runtime.frames(),
             clock,
@@ -505,6 +508,12 @@ impl Hub {
             // until the queue takes it: dropping this would leave a held deadman behind.
             self.send_until_taken(Command::DeadmanLost);
         }
+    }
+
+    /// A `/ws/stream` viewer came or went: the loop renders for viewers while there are any.
+    pub fn viewers_changed(&self) {
+        let watched = !lock(&self.metrics.stream_clients).is_empty();
+        self.frames_wanted.store(watched, Ordering::Release);
     }
 
     /// The newest roll-out's id.
@@ -713,7 +722,9 @@ impl Hub {
             .cloned()
             .ok_or_else(|| HubError::InvalidState("there is no roll-out to abort".to_owned()))?;
         let status = self.live_status(&current);
-        if status.state.is_terminal() || status.state == RolloutState::Idle {
+        // Only an end is final: an `idle` here is a snapshot from before the roll-out's start
+        // reached the loop (a created roll-out is live), so it is aborted like any other.
+        if status.state.is_terminal() {
             return Ok(status);
         }
         if let Some(named) = named
@@ -1119,6 +1130,13 @@ impl Hub {
             if frame.left.is_none() {
                 continue;
             }
+            self.label_frame();
+            if !self.frame_wanted() {
+                // Nobody watches and nothing records: an idle server does not encode. The gap
+                // this leaves is not a frame the encoder missed.
+                last_index = None;
+                continue;
+            }
             if let Some(last) = last_index
                 && frame.index > last + 1
             {
@@ -1127,7 +1145,6 @@ impl Hub {
                     .fetch_add(frame.index - last - 1, Ordering::Relaxed);
             }
             last_index = Some(frame.index);
-            self.label_frame();
             let timestamp_us = (self.epoch_ms * 1e3 + frame.at.as_secs_f64() * 1e6).max(0.0) as u64;
             let encoded =
                 tokio::task::spawn_blocking(move || encode_stereo(&frame, timestamp_us)).await;
@@ -1149,6 +1166,13 @@ impl Hub {
 }
 
 impl Hub {
+    /// Whether an encoded frame has a use: a `/ws/stream` viewer, or an episode being recorded.
+    fn frame_wanted(&self) -> bool {
+        let watched = !lock(&self.metrics.stream_clients).is_empty();
+        let recording = self.recorder.as_ref().is_some_and(|r| r.status().active);
+        watched || recording
+    }
+
     /// Feeds the live labeller the frame's tip and gripper (a new roll-out starts it afresh).
     fn label_frame(&self) {
         let snapshot = self.snapshot();

@@ -51,6 +51,7 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner)
         .insert(session.clone(), Arc::clone(&counters));
+    hub.viewers_changed();
     let gauge = &hub.metrics.clients[Channel::Stream as usize][role_index(caller.role)];
     gauge.fetch_add(1, Ordering::Relaxed);
     state.audit().note(
@@ -144,6 +145,7 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner)
         .remove(&session);
+    hub.viewers_changed();
     state.audit().note(
         AuditKind::Action,
         "stream_disconnect",
