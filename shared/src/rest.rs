@@ -147,7 +147,41 @@ pub struct PendingApproval {
 #[serde(deny_unknown_fields)]
 pub struct ApproveRequest {
     /// The pending request's `approval_id` (`RolloutStatus.pending_approval`).
+    #[serde(deserialize_with = "whole_u32")]
     pub approval_id: u32,
+}
+
+/// A `u32` written as any JSON number with a whole value (`2` or `2.0`: JSON Schema's
+/// `integer` admits both, and clients generated from the OpenAPI document may send either).
+fn whole_u32<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<u32, D::Error> {
+    struct Whole;
+    impl serde::de::Visitor<'_> for Whole {
+        type Value = u32;
+        fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            f.write_str("a whole number from 0 to 4294967295")
+        }
+        fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<u32, E> {
+            u32::try_from(v).map_err(|_| E::custom(format!("{v} is over 4294967295")))
+        }
+        fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<u32, E> {
+            u32::try_from(v).map_err(|_| E::custom(format!("{v} is not from 0 to 4294967295")))
+        }
+        fn visit_f64<E: serde::de::Error>(self, v: f64) -> Result<u32, E> {
+            if v.fract() == 0.0 && (0.0..=f64::from(u32::MAX)).contains(&v) {
+                #[allow(
+                    clippy::cast_possible_truncation,
+                    clippy::cast_sign_loss,
+                    reason = "checked: a whole number in u32's range"
+                )]
+                Ok(v as u32)
+            } else {
+                Err(E::custom(format!(
+                    "{v} is not a whole number from 0 to 4294967295"
+                )))
+            }
+        }
+    }
+    deserializer.deserialize_any(Whole)
 }
 
 /// `GET /api/rollouts`.
@@ -395,6 +429,20 @@ mod tests {
             EpisodeOutcome::Interrupted,
             EpisodeOutcome::Demonstration,
         ] {
+            assert_eq!(
+                serde_json::from_str::<ApproveRequest>(r#"{"approval_id":2.0}"#).ok(),
+                Some(ApproveRequest { approval_id: 2 })
+            );
+            for bad in [
+                r#"{"approval_id":2.5}"#,
+                r#"{"approval_id":-1}"#,
+                r#"{"approval_id":"2"}"#,
+            ] {
+                assert!(
+                    serde_json::from_str::<ApproveRequest>(bad).is_err(),
+                    "{bad}"
+                );
+            }
             round_trip(&EpisodeList {
                 episodes: vec![EpisodeSummary {
                     id: "recordings/4".to_owned(),

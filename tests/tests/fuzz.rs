@@ -208,10 +208,10 @@ async fn ten_thousand_bad_rest_bodies_are_each_a_4xx_api_error() -> anyhow::Resu
         })?;
         ensure!(!error.message.is_empty());
     }
-    // A body over the limit is refused as such.
+    // A body over the limit is refused as such (stop; an abort goes ahead whatever its body).
     let huge = json!({"reason": "x".repeat(100_000)}).to_string();
     let response = client
-        .post(server.at("api/rollouts/r-000001/abort"))
+        .post(server.at("api/rollouts/r-000001/stop"))
         .bearer_auth(&users.operator)
         .header("content-type", "application/json")
         .body(huge)

@@ -562,6 +562,19 @@ async fn an_abort_is_never_refused_for_a_stale_id_a_flooded_socket_or_a_dead_con
     assert_eq!(code, 200, "{body}");
     assert_eq!(body["id"].as_str(), Some(fourth.id.as_str()), "{body}");
     assert_eq!(body["state"], "aborted", "{body}");
+    // A bad body (no JSON, no reason) does not stop an abort: refused, noted, aborted.
+    let fifth = create(&server, &users.operator).await?;
+    let response = reqwest::Client::new()
+        .post(server.at("api/rollouts/current/abort"))
+        .bearer_auth(&users.supervisor)
+        .header("content-type", "application/json")
+        .body("not json")
+        .send()
+        .await?;
+    assert_eq!(response.status(), 200);
+    let body: Value = response.json().await?;
+    assert_eq!(body["id"].as_str(), Some(fifth.id.as_str()), "{body}");
+    assert_eq!(body["state"], "aborted", "{body}");
     let codes = audit_codes(&users)?;
     assert!(
         codes.iter().any(|(_, code)| code == "abort_redirected"),

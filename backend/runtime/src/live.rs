@@ -16,7 +16,7 @@
 //! and the next cycle holds as well. The servo thread does not log.
 //!
 //! Abort has a path of its own, the [`AbortSwitch`]: a latch any thread sets, read at the top of
-//! every servo cycle and after every request the servo handles while it waits. It cannot be full,
+//! every servo cycle and before every request the servo handles while it waits. It cannot be full,
 //! never queues behind heartbeats, and aborts whatever roll-out is live when the servo reads it.
 
 use std::io::Write as _;
@@ -146,12 +146,18 @@ pub enum Request {
     },
     /// The recorder's health (a write failure faults the roll-out).
     RecordingOk(bool),
+    /// A supervisor command for roll-out `rollout_number` only: refused when another roll-out
+    /// is current (a late approval of an ended roll-out never reaches the next one).
+    CommandFor {
+        rollout_number: u64,
+        command: Command,
+        reply: Option<oneshot::Sender<Result<Option<SupervisorEvent>, Refusal>>>,
+    },
 }
 
-/// What the servo thread owns besides its loop variables.
 /// The abort's own path (STYLE §4, "Abort is a one-way latch with its own path"): a counter of
 /// abort requests that any thread increases and the servo thread compares with the last it acted
-/// on, at the top of every cycle and after every request it handles between cycles. Unlike the
+/// on, at the top of every cycle and before every request it handles between cycles. Unlike the
 /// bounded request queue it cannot be full, so heartbeats flooding the queue, or a rig that is
 /// slow to drain it, never delay or refuse an abort; the servo aborts whatever roll-out is live
 /// when it reads the switch (an abort with nothing live changes nothing).
@@ -159,6 +165,8 @@ pub enum Request {
 pub struct AbortSwitch {
     requested: AtomicU64,
     by: AtomicU8,
+    /// The roll-out the newest request aims at (0: whatever is live).
+    target: AtomicU64,
     /// The newest request's reason. Writers hold the lock only to copy a string; the servo takes
     /// it with `try_lock` and never waits for it (it falls back to [`AbortSwitch::FALLBACK_REASON`]).
     reason: std::sync::Mutex<String>,
@@ -168,8 +176,11 @@ impl AbortSwitch {
     /// The reason the servo records when a writer holds the reason at that instant.
     pub const FALLBACK_REASON: &'static str = "abort requested";
 
-    /// Latches an abort; returns the request's number (1, 2, …).
-    pub fn request(&self, by: Role, reason: &str) -> u64 {
+    /// Latches an abort of roll-out `target` (its number; `None`: whatever is live, and an idle
+    /// loop has nothing live); returns the request's number (1, 2, …). A named roll-out is
+    /// aborted in any state before its end, `Idle` included: the server creates a roll-out
+    /// before its start reaches the loop, and an abort in between must not be lost.
+    pub fn request(&self, by: Role, reason: &str, target: Option<u64>) -> u64 {
         {
             let mut slot = self
                 .reason
@@ -178,6 +189,7 @@ impl AbortSwitch {
             reason.clone_into(&mut slot);
         }
         self.by.store(role_code(by), Ordering::Release);
+        self.target.store(target.unwrap_or(0), Ordering::Release);
         self.requested.fetch_add(1, Ordering::AcqRel) + 1
     }
 
@@ -186,18 +198,19 @@ impl AbortSwitch {
         self.requested.load(Ordering::Acquire)
     }
 
-    /// The newest request when it is newer than `seen`: (its number, who, why).
-    fn newer_than(&self, seen: u64) -> Option<(u64, Role, String)> {
+    /// The newest request when it is newer than `seen`: (its number, who, why, which roll-out).
+    fn newer_than(&self, seen: u64) -> Option<(u64, Role, String, Option<u64>)> {
         let requested = self.requested.load(Ordering::Acquire);
         if requested == seen {
             return None;
         }
         let by = role_of(self.by.load(Ordering::Acquire));
+        let target = Some(self.target.load(Ordering::Acquire)).filter(|&n| n != 0);
         let reason = self
             .reason
             .try_lock()
             .map_or_else(|_| Self::FALLBACK_REASON.to_owned(), |slot| slot.clone());
-        Some((requested, by, reason))
+        Some((requested, by, reason, target))
     }
 }
 
@@ -212,8 +225,9 @@ const fn role_code(role: Role) -> u8 {
 const fn role_of(code: u8) -> Role {
     match code {
         0 => Role::Operator,
-        1 => Role::Supervisor,
-        _ => Role::Viewer,
+        2 => Role::Viewer,
+        // Never written; an abort is never dropped for an unreadable role.
+        _ => Role::Supervisor,
     }
 }
 
@@ -253,12 +267,17 @@ impl ServoThread {
 
     /// Acts on an abort latched since the last look: whatever roll-out is live is aborted.
     fn check_abort(&mut self, now: Stamp, clock: MonotonicClock) {
-        let Some((number, by, reason)) = self.abort.newer_than(self.aborts_seen) else {
+        let Some((number, by, reason, target)) = self.abort.newer_than(self.aborts_seen) else {
             return;
         };
         self.aborts_seen = number;
         let state = self.servo.state();
-        if state.is_terminal() || state == State::Idle {
+        let nothing_live = match target {
+            // A named roll-out: aborted until it ends, in `Idle` too (created, not yet started).
+            Some(rollout_number) => rollout_number != self.rollout_number || state.is_terminal(),
+            None => state.is_terminal() || state == State::Idle,
+        };
+        if nothing_live {
             return;
         }
         self.handle(
@@ -301,6 +320,8 @@ impl ServoThread {
                                 self.policy_period,
                                 now,
                             );
+                            // The last roll-out's outputs and frames are not this one's.
+                            self.policy_resumed_at = now;
                             self.policy_generation.fetch_add(1, Ordering::Release);
                             self.rollout_number = number;
                             Ok(number)
@@ -340,6 +361,20 @@ impl ServoThread {
                 }
             }
             Request::RecordingOk(ok) => self.servo.set_recording_ok(ok),
+            Request::CommandFor {
+                rollout_number,
+                command,
+                reply,
+            } => {
+                if rollout_number == self.rollout_number {
+                    self.handle(Request::Command { command, reply }, now, clock);
+                } else if let Some(reply) = reply {
+                    let _ = reply.send(Err(Refusal::OtherRollout {
+                        asked: rollout_number,
+                        current: self.rollout_number,
+                    }));
+                }
+            }
         }
     }
 }
@@ -598,7 +633,9 @@ impl LiveRuntime {
                     }
                     thread.pace_policy(now);
                     let resumed_at = thread.policy_resumed_at;
-                    let latest = (*outputs.borrow_and_update()).filter(|o| o.at >= resumed_at);
+                    // An output counts only if its input frame was captured after the wake-up.
+                    let latest =
+                        (*outputs.borrow_and_update()).filter(|o| o.frame_at >= resumed_at);
                     if let Some(frame) = frames.borrow().as_ref() {
                         frame_at = Some(frame.at);
                         frame_index = Some(frame.index);
@@ -720,7 +757,7 @@ impl LiveRuntime {
     /// Aborts whatever roll-out is live at the servo's next look (within one servo cycle), however
     /// full the request queue is; returns the request's number.
     pub fn request_abort(&self, by: Role, reason: &str) -> u64 {
-        self.abort.request(by, reason)
+        self.abort.request(by, reason, None)
     }
 
     pub fn clock(&self) -> MonotonicClock {

@@ -512,6 +512,9 @@ pub enum Refusal {
     RigUnavailable { detail: String },
     #[error("the arm's fault is not cleared: {detail}")]
     AcknowledgeFailed { detail: String },
+    /// The command was for a roll-out that is no longer the loop's current one.
+    #[error("roll-out {asked} is no longer current (the loop runs roll-out {current})")]
+    OtherRollout { asked: u64, current: u64 },
     /// The approval names another request than the one pending (a late or retried approval
     /// must not approve a later gate).
     #[error(

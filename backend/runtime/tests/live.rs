@@ -16,7 +16,7 @@ use surgmoe_runtime::live::{CommandError, LiveOptions, LiveRuntime, Snapshot};
 use surgmoe_runtime::policy::PolicyStage;
 use surgmoe_runtime::replay::ReplayCamera;
 use surgmoe_runtime::rig::ServoOrder;
-use surgmoe_runtime::supervisor::{Command, DeadmanPosition, Gate, SupervisorConfig};
+use surgmoe_runtime::supervisor::{Command, DeadmanPosition, Gate, Refusal, SupervisorConfig};
 use surgmoe_shared::message::Role;
 use surgmoe_shared::rest::RolloutState;
 
@@ -307,6 +307,62 @@ fn an_abort_wins_over_a_full_request_queue_within_one_servo_cycle() {
     assert!(
         described.contains("abort through a flood") && described.contains("Supervisor"),
         "{described}"
+    );
+}
+
+#[test]
+fn an_abort_of_a_named_rollout_lands_even_before_its_start_reaches_the_loop() {
+    let runtime = moving_phantom();
+    wait_cycles(&runtime, 2);
+    // The server registers a roll-out before its start reaches the loop: an abort aimed at it
+    // in between is not "nothing live".
+    let number = runtime.snapshots().borrow().rollout_number;
+    runtime
+        .abort_switch()
+        .request(Role::Supervisor, "before the start", Some(number));
+    let ended = wait_for(&runtime, "the abort of the idle roll-out", |s| {
+        s.rollout == RolloutState::Aborted
+    });
+    assert_eq!(ended.rollout_number, number);
+    // The start that follows is refused: the roll-out has ended.
+    assert!(runtime.command_blocking(Command::Start).is_err());
+    // An abort aimed at an older roll-out never touches the current one.
+    runtime.new_rollout_blocking().unwrap();
+    runtime.command_blocking(Command::Start).unwrap();
+    runtime
+        .abort_switch()
+        .request(Role::Supervisor, "stale", Some(number));
+    let later = wait_cycles(&runtime, 3);
+    assert_eq!(later.rollout, RolloutState::AwaitingApproval);
+}
+
+#[test]
+fn a_command_for_another_rollout_is_refused_by_the_loop() {
+    let runtime = moving_phantom();
+    runtime.command_blocking(Command::Start).unwrap();
+    let current = runtime.snapshots().borrow().rollout_number;
+    let (reply, answer) = tokio::sync::oneshot::channel();
+    runtime
+        .requests()
+        .try_send(surgmoe_runtime::live::Request::CommandFor {
+            rollout_number: current + 7,
+            command: Command::Approve {
+                by: Role::Operator,
+                approval_id: 1,
+            },
+            reply: Some(reply),
+        })
+        .unwrap();
+    let refused = answer.blocking_recv().unwrap();
+    assert!(
+        matches!(refused, Err(Refusal::OtherRollout { .. })),
+        "{refused:?}"
+    );
+    let now = wait_cycles(&runtime, 2);
+    assert_eq!(
+        now.rollout,
+        RolloutState::AwaitingApproval,
+        "nothing approved"
     );
 }
 

@@ -78,9 +78,9 @@ impl From<HubError> for ApiFailure {
                 Refusal::RigUnavailable { .. } => {
                     (StatusCode::SERVICE_UNAVAILABLE, ErrorCode::Internal)
                 }
-                Refusal::AcknowledgeFailed { .. } | Refusal::ApprovalMismatch { .. } => {
-                    (StatusCode::CONFLICT, ErrorCode::InvalidState)
-                }
+                Refusal::AcknowledgeFailed { .. }
+                | Refusal::ApprovalMismatch { .. }
+                | Refusal::OtherRollout { .. } => (StatusCode::CONFLICT, ErrorCode::InvalidState),
             },
         };
         ApiFailure::new(status, code, &message)

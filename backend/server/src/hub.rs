@@ -512,8 +512,11 @@ impl Hub {
 
     /// A `/ws/stream` viewer came or went: the loop renders for viewers while there are any.
     pub fn viewers_changed(&self) {
-        let watched = !lock(&self.metrics.stream_clients).is_empty();
-        self.frames_wanted.store(watched, Ordering::Release);
+        // Read and stored under the lock, so a viewer arriving as another leaves cannot leave
+        // the flag at the older answer.
+        let clients = lock(&self.metrics.stream_clients);
+        self.frames_wanted
+            .store(!clients.is_empty(), Ordering::Release);
     }
 
     /// The newest roll-out's id.
@@ -690,15 +693,24 @@ impl Hub {
         approval_id: u32,
         caller: &Caller,
     ) -> Result<RolloutStatus, HubError> {
-        self.current_is(id)?;
+        let record = self.current_is(id)?;
         let mut snapshots = self.snapshots.clone();
         snapshots.borrow_and_update();
-        let event = self
-            .command(Command::Approve {
+        // Bound to the roll-out in the loop too: between the check above and the loop, another
+        // roll-out may have begun, and every roll-out's start is approval 1.
+        let (reply, answer) = oneshot::channel();
+        self.queue(Request::CommandFor {
+            rollout_number: record.number,
+            command: Command::Approve {
                 by: caller.role,
                 approval_id,
-            })
-            .await?;
+            },
+            reply: Some(reply),
+        })?;
+        let event = answer
+            .await
+            .map_err(|_| CommandError::Stopped)?
+            .map_err(CommandError::Refused)?;
         if event.is_none() {
             // A retry changed nothing, so no event says the state: the next snapshot does (the
             // one now may be a cycle older than the approval it repeats).
@@ -739,7 +751,8 @@ impl Hub {
                 &format!("the abort named {named}; the live roll-out is aborted"),
             );
         }
-        self.abort_switch.request(caller.role, reason);
+        self.abort_switch
+            .request(caller.role, reason, Some(current.number));
         let number = current.number;
         let mut snapshots = self.snapshots.clone();
         let ended = tokio::time::timeout(

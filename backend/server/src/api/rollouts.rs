@@ -265,19 +265,18 @@ async fn approve(
 }
 
 /// Aborts the live roll-out: the arm stops and the roll-out ends. Never refused for naming a
-/// roll-out that has ended (the live one is aborted) or for a busy loop; aborting a roll-out that
-/// has already ended answers its status.
+/// roll-out that has ended (the live one is aborted), for a busy loop or for a bad body (the
+/// reason is then noted as refused); aborting a roll-out that has already ended answers its
+/// status.
 #[utoipa::path(post, path = "/rollouts/{rollout_id}/abort", tag = "rollouts", security(("bearer" = [])),
     params(("rollout_id" = String, Path, description = "`r-000001`, …; any id aborts the live roll-out")),
-    request_body = EndRolloutRequest,
+    request_body(content = Option<serde_json::Value>, content_type = "application/json",
+        description = "`{\"reason\": \"...\"}` (EndRolloutRequest); any body is accepted: a missing or bad one is noted as refused and the abort goes ahead"),
     responses(
         (status = 200, description = "aborted (or had already ended)", body = RolloutStatus),
-        (status = 400, description = "malformed body or empty reason", body = ApiError),
         (status = 401, description = "no valid token", body = ApiError),
         (status = 403, description = "a viewer", body = ApiError),
         (status = 409, description = "there is no roll-out", body = ApiError),
-        (status = 413, description = "body over 64 KiB", body = ApiError),
-        (status = 415, description = "not application/json", body = ApiError),
         (status = 503, description = "no rig, or the loop did not confirm within 1 s (the abort stays latched)", body = ApiError),
     ))]
 async fn abort(
@@ -292,15 +291,13 @@ async fn abort(
 /// Aborts whatever roll-out is live, without naming it (the console's and OR software's panic
 /// path); the same rules as the abort by id.
 #[utoipa::path(post, path = "/rollouts/current/abort", tag = "rollouts", security(("bearer" = [])),
-    request_body = EndRolloutRequest,
+    request_body(content = Option<serde_json::Value>, content_type = "application/json",
+        description = "`{\"reason\": \"...\"}` (EndRolloutRequest); any body is accepted: a missing or bad one is noted as refused and the abort goes ahead"),
     responses(
         (status = 200, description = "aborted (or had already ended)", body = RolloutStatus),
-        (status = 400, description = "malformed body or empty reason", body = ApiError),
         (status = 401, description = "no valid token", body = ApiError),
         (status = 403, description = "a viewer", body = ApiError),
         (status = 409, description = "there is no roll-out", body = ApiError),
-        (status = 413, description = "body over 64 KiB", body = ApiError),
-        (status = 415, description = "not application/json", body = ApiError),
         (status = 503, description = "no rig, or the loop did not confirm within 1 s (the abort stays latched)", body = ApiError),
     ))]
 async fn abort_current(
@@ -323,8 +320,15 @@ async fn abort_live(
         &[Role::Operator, Role::Supervisor],
         "abort a roll-out",
     )?;
-    let reason = reason_of(state, caller, named, body)?;
     let hub = state.live()?;
+    // A body that is missing, malformed or has a bad reason does not stop the abort: it is
+    // refused (audited) and the roll-out is aborted with a note saying so.
+    let reason = reason_of(state, caller, named, body).unwrap_or_else(|refusal| {
+        format!(
+            "aborted over REST; its reason was refused: {}",
+            refusal.body.message
+        )
+    });
     let status = hub
         .abort(named, caller, &reason)
         .await
