@@ -193,11 +193,6 @@ impl AbortSwitch {
         self.requested.fetch_add(1, Ordering::AcqRel) + 1
     }
 
-    /// Abort requests so far.
-    pub fn requested(&self) -> u64 {
-        self.requested.load(Ordering::Acquire)
-    }
-
     /// The newest request when it is newer than `seen`: (its number, who, why, which roll-out).
     fn newer_than(&self, seen: u64) -> Option<(u64, Role, String, Option<u64>)> {
         let requested = self.requested.load(Ordering::Acquire);

@@ -674,17 +674,6 @@ impl Hub {
         }
     }
 
-    /// The current roll-out's id, checked against `id` when one is given.
-    pub fn resolve(&self, id: Option<&str>) -> Result<String, HubError> {
-        match id {
-            Some(id) => self.current_is(id).map(|r| r.status.id),
-            None => lock(&self.registry)
-                .current()
-                .map(|r| r.status.id.clone())
-                .ok_or_else(|| HubError::InvalidState("there is no roll-out".to_owned())),
-        }
-    }
-
     /// Approves the request for approval `approval_id` of roll-out `id`: both must be the ones
     /// pending (a retry of an approval already granted is answered and changes nothing).
     pub async fn approve(
