@@ -35,7 +35,7 @@ use crate::phantom::{PhantomRig, frame_period};
 use crate::policy::{ENSEMBLE_COEFF, PolicyError, PolicyOutput, PolicySource, PolicyStage};
 use crate::rig::{Rig as _, RigError, RigStatus};
 use crate::stats::{fisher_exact, holm, mcnemar_exact, wilson95};
-use crate::supervisor::{Cause, Command, State, SupervisorConfig};
+use crate::supervisor::{Cause, Command, GateTrigger, State, SupervisorConfig};
 
 /// A trial that has not finished after this long has failed, seconds of simulated time.
 pub const MAX_TRIAL_S: f64 = 30.0;
@@ -127,11 +127,27 @@ pub struct RunSpec {
     pub seed: u64,
     pub trials: usize,
     pub shard: Shard,
+    #[serde(deserialize_with = "recorded_supervisor")]
     pub supervisor: SupervisorConfig,
     /// The temporal ensembling coefficient (runs recorded before it was an option used the
     /// default).
     #[serde(default = "default_ensemble_coeff")]
     pub ensemble_coeff: f64,
+}
+
+/// A run's supervisor as it was recorded: runs recorded before the measured Retract gate have no
+/// `measured_retract_m` and ran with the policy's estimate alone (a missing field elsewhere takes
+/// the current default, as a config file's does).
+fn recorded_supervisor<'de, D: serde::Deserializer<'de>>(
+    deserializer: D,
+) -> Result<SupervisorConfig, D::Error> {
+    let mut value = serde_json::Value::deserialize(deserializer)?;
+    if let Some(fields) = value.as_object_mut() {
+        fields
+            .entry("measured_retract_m")
+            .or_insert(serde_json::Value::Null);
+    }
+    serde_json::from_value(value).map_err(serde::de::Error::custom)
 }
 
 fn default_ensemble_coeff() -> f64 {
@@ -181,6 +197,16 @@ pub struct StageTimes {
     pub maintaining: Option<f64>,
 }
 
+/// A phase gate that fired in a trial: which phase, what showed it, when, and the true phase then.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GateFiring {
+    pub phase: Phase,
+    pub trigger: GateTrigger,
+    /// The trial's frame (servo cycle) it fired in.
+    pub frame: usize,
+    pub true_phase: Option<Phase>,
+}
+
 /// One finished trial (a line of `trials.jsonl`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrialRecord {
@@ -213,6 +239,9 @@ pub struct TrialRecord {
     /// Why the rig refused the last refused move (RCM limit or arm), for failure analysis.
     #[serde(default)]
     pub last_refusal: Option<String>,
+    /// Every phase gate that fired, in order; absent in runs recorded before it was kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub phase_gates: Option<Vec<GateFiring>>,
 }
 
 /// One cycle of a trial, as `surgmoe eval record` keeps it: the frame the policy saw, what it
@@ -319,6 +348,7 @@ impl TrialRunner {
         let mut frames = 0;
         let mut end_cause = "time_limit".to_owned();
         let mut last_refusal = None;
+        let mut phase_gates = Vec::new();
         while frames < max_frames {
             let now = Stamp::from_secs_f64(frames as f64 * dt);
             operator.act(&mut servo, now);
@@ -341,6 +371,16 @@ impl TrialRunner {
                 estimated += 1;
             }
             let report = servo.cycle(rig, Some(&output), Some(frame.at), now);
+            if let Some(Cause::PhaseGate { phase, trigger }) =
+                report.decision.event.as_ref().map(|e| &e.cause)
+            {
+                phase_gates.push(GateFiring {
+                    phase: *phase,
+                    trigger: *trigger,
+                    frame: frames,
+                    true_phase,
+                });
+            }
             observe(&TrialFrame {
                 frame: &frame,
                 output: &output,
@@ -440,6 +480,7 @@ impl TrialRunner {
                 0.0
             },
             last_refusal,
+            phase_gates: Some(phase_gates),
         })
     }
 }
@@ -721,6 +762,54 @@ pub struct Summary {
     pub holds: u64,
     /// Trials per end cause ("finished", "time_limit", fault codes).
     pub end_causes: BTreeMap<String, usize>,
+    /// How often the Retract gate fired, over the trials that kept their gates.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub retract_gate: Option<RetractGateCounts>,
+}
+
+/// How often the Retract gate fired in an evaluation, and what made it fire.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RetractGateCounts {
+    /// Trials that kept their gates (runs recorded since the measured gate).
+    pub trials: usize,
+    /// Trials in which it fired.
+    pub fired: usize,
+    /// ... first on the policy's estimate.
+    pub by_policy_estimate: usize,
+    /// ... first on the measured state.
+    pub by_measured_state: usize,
+    /// Trials that succeeded at retracting.
+    pub retracted: usize,
+    /// Of those, trials in which the gate fired (it must be all of them).
+    pub retracted_and_gated: usize,
+}
+
+impl RetractGateCounts {
+    fn of(trials: &[&TrialRecord]) -> Option<RetractGateCounts> {
+        let mut counts = RetractGateCounts {
+            trials: 0,
+            fired: 0,
+            by_policy_estimate: 0,
+            by_measured_state: 0,
+            retracted: 0,
+            retracted_and_gated: 0,
+        };
+        for t in trials {
+            let Some(gates) = &t.phase_gates else {
+                continue;
+            };
+            counts.trials += 1;
+            let first = gates.iter().find(|g| g.phase == Phase::Retract);
+            counts.fired += usize::from(first.is_some());
+            counts.by_policy_estimate +=
+                usize::from(first.is_some_and(|g| g.trigger == GateTrigger::PolicyEstimate));
+            counts.by_measured_state +=
+                usize::from(first.is_some_and(|g| g.trigger == GateTrigger::MeasuredState));
+            counts.retracted += usize::from(t.success.retracting);
+            counts.retracted_and_gated += usize::from(t.success.retracting && first.is_some());
+        }
+        (counts.trials > 0).then_some(counts)
+    }
 }
 
 fn stage_flags(s: &Success) -> [bool; 5] {
@@ -821,6 +910,7 @@ impl Summary {
             refusals: sorted.iter().map(|t| t.refusals).sum(),
             holds: sorted.iter().map(|t| t.holds).sum(),
             end_causes,
+            retract_gate: RetractGateCounts::of(&sorted),
         }
     }
 
@@ -875,6 +965,17 @@ impl Summary {
                 .collect::<Vec<_>>()
                 .join(", ")
         ));
+        if let Some(g) = &self.retract_gate {
+            out.push_str(&format!(
+                "\nRetract gate: fired in {}/{} trials ({} on the policy's estimate, {} on the measured state); in {}/{} of the trials that retracted.\n",
+                g.fired,
+                g.trials,
+                g.by_policy_estimate,
+                g.by_measured_state,
+                g.retracted_and_gated,
+                g.retracted
+            ));
+        }
         out
     }
 }
@@ -1074,6 +1175,9 @@ pub fn trial_differences(recorded: &TrialRecord, rerun: &TrialRecord) -> Vec<Dif
     }
     d.exact("policy_steps", &a.policy_steps, &b.policy_steps);
     d.exact("last_refusal", &a.last_refusal, &b.last_refusal);
+    if a.phase_gates.is_some() {
+        d.exact("phase_gates", &a.phase_gates, &b.phase_gates);
+    }
     d.found
 }
 
@@ -1325,6 +1429,7 @@ mod tests {
             policy_steps: 10,
             inference_hz: 1.0,
             last_refusal: None,
+            phase_gates: None,
         }
     }
 
@@ -1495,6 +1600,46 @@ mod tests {
         assert!(
             !bad.path().join("run.json").exists(),
             "a refused run leaves its directory as it was"
+        );
+    }
+
+    #[test]
+    fn the_retract_gate_fires_in_every_trial_that_retracts_and_old_runs_replay_without_it() {
+        let dir = tempfile::tempdir().unwrap();
+        expert_run(dir.path(), 2);
+        let spec = read_run(dir.path()).unwrap().unwrap();
+        assert_eq!(
+            spec.supervisor.measured_retract_m,
+            Some(SupervisorConfig::DEFAULT_MEASURED_RETRACT_M)
+        );
+        let trials = read_trials(&dir.path().join("trials.jsonl")).unwrap();
+        let summary = Summary::of(&spec, &trials);
+        let gate = summary.retract_gate.expect("the trials kept their gates");
+        assert_eq!(gate.trials, 2);
+        assert!(gate.retracted > 0, "the expert retracts: {summary:?}");
+        assert_eq!(gate.retracted_and_gated, gate.retracted, "{gate:?}");
+        for t in &trials {
+            let gates = t.phase_gates.as_ref().unwrap();
+            assert_eq!(
+                t.approvals as usize,
+                1 + gates.len(),
+                "one approval per gate"
+            );
+        }
+        // A run.json from before the measured gate replays with the policy's estimate alone.
+        let path = dir.path().join("run.json");
+        let mut json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let supervisor = json["supervisor"].as_object_mut().unwrap();
+        supervisor.remove("measured_retract_m").unwrap();
+        std::fs::write(&path, json.to_string()).unwrap();
+        assert_eq!(
+            read_run(dir.path())
+                .unwrap()
+                .unwrap()
+                .supervisor
+                .measured_retract_m,
+            None
         );
     }
 

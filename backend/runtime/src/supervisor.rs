@@ -59,6 +59,11 @@ pub struct SupervisorConfig {
     pub approval_phases: [bool; NUM_PHASES],
     /// Consecutive policy steps that must agree on a gated phase before the supervisor holds.
     pub phase_debounce: u32,
+    /// Withdrawal of the tip from where the jaws closed, as the rig measures it, that is Retract
+    /// whatever the policy estimates, m: the Retract gate fires for any policy (ACT's motion
+    /// labeller almost never says Retract). The policy's estimate stays an earlier trigger.
+    /// `None`: the policy's estimate alone (evaluations recorded before the measured gate).
+    pub measured_retract_m: Option<f64>,
 }
 
 impl Default for SupervisorConfig {
@@ -76,6 +81,7 @@ impl Default for SupervisorConfig {
             max_policy_step_m: 0.003,
             approval_phases,
             phase_debounce: 3,
+            measured_retract_m: Some(Self::DEFAULT_MEASURED_RETRACT_M),
         }
     }
 }
@@ -85,6 +91,9 @@ impl SupervisorConfig {
     pub const DEFAULT_CAMERA_STALL_MS: u64 = 250;
     /// The default inference-stall limit, ms.
     pub const DEFAULT_INFERENCE_STALL_MS: u64 = 500;
+    /// The default measured Retract trigger, m: about three frames of the expert's retraction
+    /// (0.7 mm a frame), far above the tip's jitter while it holds.
+    pub const DEFAULT_MEASURED_RETRACT_M: f64 = 0.002;
 
     fn heartbeat_timeout(&self) -> Duration {
         Duration::from_millis(self.heartbeat_timeout_ms)
@@ -338,6 +347,7 @@ pub enum Cause {
     },
     PhaseGate {
         phase: Phase,
+        trigger: GateTrigger,
     },
     DeadmanPressEdge,
     Hold {
@@ -384,9 +394,14 @@ impl Cause {
                     format!("{} approved entry into {}", role_name(*by), phase.name())
                 }
             },
-            Cause::PhaseGate { phase } => {
-                format!("{} needs the operator's approval", phase.name())
-            }
+            Cause::PhaseGate { phase, trigger } => format!(
+                "{} needs the operator's approval ({})",
+                phase.name(),
+                match trigger {
+                    GateTrigger::PolicyEstimate => "the policy estimates it",
+                    GateTrigger::MeasuredState => "the jaws are closed and the tip withdraws",
+                }
+            ),
             Cause::DeadmanPressEdge => "the deadman was pressed: motion resumes".into(),
             Cause::Hold { hold } => match hold {
                 HoldCause::AwaitingPressEdge => "release and press the deadman to move".into(),
@@ -403,6 +418,16 @@ impl Cause {
             }
         }
     }
+}
+
+/// What made a phase gate fire.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GateTrigger {
+    /// The policy's phase estimate, debounced (the early trigger).
+    PolicyEstimate,
+    /// The rig's measured state (the jaws closed and the tip withdrawing), for any policy.
+    MeasuredState,
 }
 
 const fn role_name(role: Role) -> &'static str {
@@ -462,6 +487,10 @@ pub struct Observations {
     pub rcm_error_m: f64,
     /// Measured tool force, N, where the rig measures one.
     pub tool_force_n: Option<f64>,
+    /// The rig's jaws are closed (measured).
+    pub gripper_closed: bool,
+    /// The measured tip in the camera frame, m.
+    pub tip_camera_m: [f64; 3],
     /// The rig refused the previous command.
     pub last_command_refused: bool,
     /// The recorder is keeping up (no write error).
@@ -552,6 +581,10 @@ pub struct Supervisor {
     refusals_in_a_row: u32,
     /// Consecutive cycles with the tool force over its limit.
     force_over_cycles: u32,
+    /// Where the tip was when the jaws closed (measured), while they stay closed.
+    grasp_at_m: Option<[f64; 3]>,
+    /// The tip's distance from `grasp_at_m` this cycle, m (NaN when the tip is not finite).
+    withdrawal_m: f64,
     /// Where the age of an input never seen (no frame, no policy output yet) counts from: the
     /// supervisor's creation, then the roll-out's start (the policy only predicts while a
     /// roll-out is live, so an idle wait before the start is not an inference stall).
@@ -569,6 +602,8 @@ impl Supervisor {
             phase_run: None,
             refusals_in_a_row: 0,
             force_over_cycles: 0,
+            grasp_at_m: None,
+            withdrawal_m: 0.0,
             inputs_since: now,
         }
     }
@@ -843,6 +878,7 @@ impl Supervisor {
     /// One servo cycle: faults first, then the phase gate, then the deadman and the force limit,
     /// then the command check. Returns the gate for this cycle.
     pub fn tick(&mut self, obs: &Observations, now: Stamp) -> Decision {
+        self.track_grasp(obs);
         let decision = self.tick_inner(obs, now);
         if let Some(event) = &decision.event
             && event.from != event.to
@@ -881,7 +917,7 @@ impl Supervisor {
             let to = State::Faulted { at: now, fault };
             return self.go(to, Cause::Fault { fault }, now);
         }
-        if let Some(phase) = self.gated_phase()
+        if let Some((phase, trigger)) = self.gated_phase()
             && matches!(self.state, State::Running { .. } | State::Held { .. })
         {
             let to = State::AwaitingApproval {
@@ -889,7 +925,7 @@ impl Supervisor {
                 gate: ApprovalGate::Phase(phase),
                 approval_id: self.approvals_granted + 1,
             };
-            return self.go(to, Cause::PhaseGate { phase }, now);
+            return self.go(to, Cause::PhaseGate { phase, trigger }, now);
         }
         let timeout = self.config.heartbeat_timeout();
         let hold_cause = if !self.deadman.fresh(now, timeout) {
@@ -984,14 +1020,39 @@ impl Supervisor {
         };
     }
 
-    /// A debounced phase whose entry needs approval and has not been approved yet.
-    fn gated_phase(&self) -> Option<Phase> {
-        let (phase, run) = self.phase_run?;
-        let index = usize::from(phase.id());
-        (run >= self.config.phase_debounce.max(1)
-            && self.config.approval_phases[index]
-            && !self.passed_gates[index])
-            .then_some(phase)
+    /// Follows the jaws and the tip every cycle, whatever the state: where the tip was when the
+    /// jaws closed, and how far it is from there now.
+    fn track_grasp(&mut self, obs: &Observations) {
+        if !obs.gripper_closed {
+            self.grasp_at_m = None;
+            self.withdrawal_m = 0.0;
+            return;
+        }
+        let at = *self.grasp_at_m.get_or_insert(obs.tip_camera_m);
+        let d = std::array::from_fn::<f64, 3, _>(|i| obs.tip_camera_m[i] - at[i]);
+        self.withdrawal_m = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    }
+
+    /// The phase the rig's measured state shows, where it shows one: Retract once the tip has
+    /// withdrawn from where the jaws closed (a tip that is not finite counts as withdrawn).
+    fn measured_phase(&self) -> Option<Phase> {
+        let limit = self.config.measured_retract_m?;
+        (self.grasp_at_m.is_some() && !within(self.withdrawal_m, limit)).then_some(Phase::Retract)
+    }
+
+    /// A phase whose entry needs approval and has not been approved yet, and what showed it:
+    /// the policy's debounced estimate (early), else the measured state.
+    fn gated_phase(&self) -> Option<(Phase, GateTrigger)> {
+        let open = |phase: Phase| {
+            let index = usize::from(phase.id());
+            self.config.approval_phases[index] && !self.passed_gates[index]
+        };
+        let estimated = self
+            .phase_run
+            .filter(|&(phase, run)| run >= self.config.phase_debounce.max(1) && open(phase))
+            .map(|(phase, _)| (phase, GateTrigger::PolicyEstimate));
+        let measured = self.measured_phase().filter(|&phase| open(phase));
+        estimated.or(measured.map(|phase| (phase, GateTrigger::MeasuredState)))
     }
 
     fn go(&mut self, to: State, cause: Cause, now: Stamp) -> Decision {
@@ -1038,6 +1099,8 @@ mod tests {
             robot_mode: RobotMode::Idle,
             rcm_error_m: 0.0001,
             tool_force_n: Some(0.5),
+            gripper_closed: false,
+            tip_camera_m: [0.0, 0.0, 0.08],
             last_command_refused: false,
             recording_ok: true,
         }
@@ -1397,7 +1460,8 @@ mod tests {
                 assert_eq!(
                     d.event.map(|e| e.cause),
                     Some(Cause::PhaseGate {
-                        phase: Phase::Retract
+                        phase: Phase::Retract,
+                        trigger: GateTrigger::PolicyEstimate,
                     })
                 );
             } else {
@@ -1415,6 +1479,90 @@ mod tests {
         // Once approved, the same phase does not gate again in this roll-out.
         for _ in 0..10 {
             assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+        }
+    }
+
+    /// Closes the jaws at the bench's tip and moves the tip `withdraw_m` along +y, one cycle.
+    fn grasp_and_withdraw(b: &mut Bench, withdraw_m: f64) -> Decision {
+        b.obs.gripper_closed = true;
+        b.obs.tip_camera_m[1] += withdraw_m;
+        b.cycle(Some(DeadmanPosition::Pressed))
+    }
+
+    #[test]
+    fn the_retract_gate_fires_from_the_measured_state_whatever_the_policy_estimates() {
+        // ACT's labeller may never say Retract: the policy says ApproachGrasp throughout.
+        let mut b = Bench::running();
+        b.obs.phase = Some(Phase::ApproachGrasp);
+        // The jaws close: Hold by measurement, not gated; the tip moves up to the limit.
+        assert_eq!(grasp_and_withdraw(&mut b, 0.0).gate, Gate::Move);
+        assert_eq!(grasp_and_withdraw(&mut b, 0.0015).gate, Gate::Move);
+        assert_eq!(
+            grasp_and_withdraw(&mut b, 0.0005).gate,
+            Gate::Move,
+            "2 mm: at the limit"
+        );
+        let d = grasp_and_withdraw(&mut b, 0.0001);
+        b.assert_holds(&d, RolloutState::AwaitingApproval);
+        assert_eq!(
+            d.event.map(|e| e.cause),
+            Some(Cause::PhaseGate {
+                phase: Phase::Retract,
+                trigger: GateTrigger::MeasuredState,
+            })
+        );
+        assert_eq!(
+            b.sup.pending_approval(),
+            Some((2, ApprovalGate::Phase(Phase::Retract)))
+        );
+        b.cmd(&b.approve(Role::Operator)).unwrap();
+        b.cycle(Some(DeadmanPosition::Released));
+        for _ in 0..10 {
+            assert_eq!(grasp_and_withdraw(&mut b, 0.0005).gate, Gate::Move);
+        }
+    }
+
+    #[test]
+    fn an_open_grasper_moving_far_is_not_retract_and_reclosing_measures_from_the_new_grasp() {
+        let mut b = Bench::running();
+        // Open jaws travel anywhere: approach, not retraction.
+        for _ in 0..10 {
+            b.obs.tip_camera_m[0] += 0.002;
+            assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+        }
+        // Closed, moved 1.5 mm, opened (a missed grasp), closed again: measured from here.
+        assert_eq!(grasp_and_withdraw(&mut b, 0.0015).gate, Gate::Move);
+        b.obs.gripper_closed = false;
+        assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+        assert_eq!(grasp_and_withdraw(&mut b, 0.0).gate, Gate::Move);
+        assert_eq!(grasp_and_withdraw(&mut b, 0.0015).gate, Gate::Move);
+        let d = grasp_and_withdraw(&mut b, 0.0010);
+        assert_eq!(
+            d.state,
+            RolloutState::AwaitingApproval,
+            "2.5 mm from the new grasp"
+        );
+    }
+
+    #[test]
+    fn a_tip_that_is_not_finite_with_closed_jaws_asks_for_the_retract_approval() {
+        let mut b = Bench::running();
+        assert_eq!(grasp_and_withdraw(&mut b, 0.0).gate, Gate::Move);
+        b.obs.tip_camera_m = [f64::NAN; 3];
+        let d = b.cycle(Some(DeadmanPosition::Pressed));
+        b.assert_holds(&d, RolloutState::AwaitingApproval);
+    }
+
+    #[test]
+    fn without_the_measured_trigger_only_the_estimate_gates() {
+        // Evaluations recorded before the measured gate replay with the estimate alone.
+        let mut b = Bench::with(SupervisorConfig {
+            measured_retract_m: None,
+            ..SupervisorConfig::default()
+        });
+        b.enter_running();
+        for _ in 0..10 {
+            assert_eq!(grasp_and_withdraw(&mut b, 0.001).gate, Gate::Move);
         }
     }
 
@@ -1675,6 +1823,10 @@ mod tests {
             let mut force_over_in_a_row = 0u32;
             let mut retract_run = 0u32;
             let mut retract_approved = false;
+            // The model of the measured Retract trigger: the jaws, the tip, where they closed.
+            let mut closed = false;
+            let mut tip = [0.0f64, 0.0, 0.08];
+            let mut grasp_at: Option<[f64; 3]> = None;
             let (mut refuse_burst, mut force_burst, mut stale_burst) = (0u32, 0u32, 0u32);
             let mut camera_burst = 0u32;
             for _ in 0..1000 {
@@ -1792,6 +1944,20 @@ mod tests {
                 refuse_burst = refuse_burst.saturating_sub(1);
                 force_burst = force_burst.saturating_sub(1);
                 stale_burst = stale_burst.saturating_sub(1);
+                // The jaws toggle now and then; the tip walks ~0.3 mm a cycle, now and then a
+                // millimetre-scale jump.
+                if rng.below(40) == 0 {
+                    closed = !closed;
+                }
+                let walk = if rng.below(50) == 0 { 0.004 } else { 0.0006 };
+                for axis in &mut tip {
+                    *axis += walk * (rng.uniform() - 0.5);
+                }
+                grasp_at = closed.then(|| grasp_at.unwrap_or(tip));
+                let withdrawn = grasp_at.is_some_and(|at| {
+                    let d: f64 = (0..3).map(|i| (tip[i] - at[i]).powi(2)).sum();
+                    d.sqrt() > config.measured_retract_m.unwrap()
+                });
                 let obs = Observations {
                     frame_at: Some(if bad && rng.below(2) == 0 {
                         Stamp(now.0.saturating_sub(400_000_000))
@@ -1816,6 +1982,8 @@ mod tests {
                         0.0001
                     },
                     tool_force_n: Some(if force_over { 5.0 } else { 1.0 }),
+                    gripper_closed: closed,
+                    tip_camera_m: tip,
                     last_command_refused: refused,
                     recording_ok: !(single == 5 || bad && rng.below(5) == 0),
                 };
@@ -1893,6 +2061,10 @@ mod tests {
                     assert!(
                         retract_run < config.phase_debounce.max(1) || retract_approved,
                         "episode {episode}: moved into Retract without its approval"
+                    );
+                    assert!(
+                        !withdrawn || retract_approved,
+                        "episode {episode}: withdrew a grasp without the Retract approval"
                     );
                     if !obs.last_command_refused {
                         refused_in_a_row = 0;
