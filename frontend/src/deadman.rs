@@ -164,6 +164,7 @@ mod tests {
             fresh,
             last_seq: 1,
             age_ms: Some(10.0),
+            enabling_device: false,
         }
     }
 

@@ -111,6 +111,10 @@ pub struct DeadmanStatus {
     pub last_seq: u64,
     /// Milliseconds since the last accepted heartbeat; absent before the first one.
     pub age_ms: Option<f64>,
+    /// The deadman is the arm's three-position enabling device, read by the rig every cycle
+    /// (`held` is its enabling position); the console's control is not used.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub enabling_device: bool,
 }
 
 /// One active safety fault.
@@ -793,6 +797,7 @@ mod tests {
                     fresh: true,
                     last_seq: 41,
                     age_ms: Some(12.5),
+                    enabling_device: false,
                 },
                 motion_permitted: true,
                 faults: vec![],

@@ -20,6 +20,30 @@ pub struct HealthResponse {
     /// runs no rig.
     #[serde(default)]
     pub source: Option<StereoSourceKind>,
+    /// What enables motion on its live loop; absent when it runs no rig.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deadman: Option<DeadmanKind>,
+}
+
+/// What enables motion: the console's control (pointer, deadman key or foot switch) or a
+/// three-position enabling device on the robot's safety inputs, which then takes precedence.
+/// `surgmoe serve --robot` needs one named (`--deadman`): the software one only explicitly.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum DeadmanKind {
+    Software,
+    EnablingDevice,
+}
+
+impl DeadmanKind {
+    /// As the config and the flag spell it.
+    pub const fn name(self) -> &'static str {
+        match self {
+            DeadmanKind::Software => "software",
+            DeadmanKind::EnablingDevice => "enabling_device",
+        }
+    }
 }
 
 /// `GET /api/whoami`: who the bearer token belongs to.
@@ -398,6 +422,7 @@ mod tests {
             protocol_version: 1,
             uptime_s: 3.25,
             source: Some(StereoSourceKind::Sim),
+            deadman: Some(DeadmanKind::EnablingDevice),
         });
         round_trip(&StartRolloutRequest {
             source: StereoSourceKind::Sim,

@@ -786,6 +786,43 @@ async fn lost_heartbeats_and_a_vanished_console_hold_the_arm_and_free_the_lease(
 }
 
 #[tokio::test]
+async fn a_lease_holder_that_answers_pings_but_sends_no_heartbeat_loses_the_lease()
+-> anyhow::Result<()> {
+    // A frozen tab: its socket stays open and the client library answers every ping, but the
+    // page's own heartbeats have stopped.
+    let users = TestUsers::create()?;
+    let (server, mut watch, operator) = approved_rollout(&users).await?;
+    watch
+        .telemetry_until("the lease taken", |t| {
+            t["safety"]["control_lease"].is_string()
+        })
+        .await?;
+    operator.set(None);
+    let stopped = std::time::Instant::now();
+    watch
+        .telemetry_until("the lease freed", |t| {
+            t["safety"]["control_lease"].is_null()
+        })
+        .await?;
+    let after = stopped.elapsed();
+    eprintln!("the silent lease holder lost the lease after {after:?}");
+    assert!(
+        after >= Duration::from_millis(900),
+        "freed before the 1 s limit: {after:?}"
+    );
+    // Another console takes it at once.
+    let next = Operator::open(&server, &users.second_operator).await?;
+    watch
+        .telemetry_until("the lease taken again", |t| {
+            t["safety"]["control_lease"].is_string()
+        })
+        .await?;
+    drop(next);
+    drop(operator);
+    Ok(())
+}
+
+#[tokio::test]
 async fn websockets_refuse_missing_and_wrong_tokens_and_rest_refuses_wrong_roles()
 -> anyhow::Result<()> {
     let users = TestUsers::create()?;

@@ -124,6 +124,16 @@ impl SafetyMode {
         matches!(self, SafetyMode::Normal | SafetyMode::Reduced)
     }
 
+    /// A three-position enabling device is not in its enabling position (released, or squeezed
+    /// past it): a category 2 stop the device itself ends when it returns to the middle
+    /// position (the device, not software, makes the return from over-press no edge).
+    pub fn is_three_position_stop(self) -> bool {
+        matches!(
+            self,
+            SafetyMode::SystemThreePositionEnablingStop | SafetyMode::TpThreePositionEnablingStop
+        )
+    }
+
     /// An emergency stop (power to the arm is cut).
     pub fn is_emergency_stop(self) -> bool {
         matches!(

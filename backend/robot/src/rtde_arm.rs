@@ -682,6 +682,11 @@ fn robot_mode(safety_mode: i32, program: Option<ProgramState>, speeds: &Joints) 
     if mode.is_emergency_stop() {
         return RobotMode::EmergencyStop;
     }
+    if mode.is_three_position_stop() {
+        // The enabling device holds the arm and ends the stop itself: not a latched fault (the
+        // rig decides what it means: the deadman where the cell has one, a stop otherwise).
+        return RobotMode::Holding;
+    }
     if !mode.allows_motion() {
         return RobotMode::ProtectiveStop;
     }
@@ -698,7 +703,7 @@ fn robot_mode(safety_mode: i32, program: Option<ProgramState>, speeds: &Joints) 
 /// run's); `was_playing`: the program played on an earlier package.
 fn package_fault(state: &RtdeState, fresh_program: bool, was_playing: bool) -> Option<ArmFault> {
     let mode = SafetyMode::from_register(state.safety_mode);
-    if !mode.allows_motion() {
+    if !mode.allows_motion() && !mode.is_three_position_stop() {
         return Some(ArmFault::Safety { mode });
     }
     if was_playing && state.runtime_state != RUNTIME_PLAYING {

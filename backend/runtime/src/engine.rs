@@ -98,6 +98,10 @@ pub struct ServoStage {
     last_refused: bool,
     recording_ok: bool,
     stats: ServoStats,
+    /// The rig's enabling device is the deadman: the console's heartbeats are refused and the
+    /// rig's reading becomes one heartbeat per cycle.
+    deadman_from_rig: bool,
+    rig_deadman_seq: u64,
 }
 
 impl ServoStage {
@@ -110,7 +114,22 @@ impl ServoStage {
             last_refused: false,
             recording_ok: true,
             stats: ServoStats::default(),
+            deadman_from_rig: false,
+            rig_deadman_seq: 0,
         }
+    }
+
+    /// The rig's hardware enabling device is the deadman (it takes precedence over the
+    /// console's): see [`crate::rig::Rig::has_enabling_device`].
+    #[must_use]
+    pub fn with_deadman_from_rig(mut self, from_rig: bool) -> ServoStage {
+        self.deadman_from_rig = from_rig;
+        self
+    }
+
+    /// The deadman is the rig's enabling device.
+    pub fn deadman_from_rig(&self) -> bool {
+        self.deadman_from_rig
     }
 
     pub fn supervisor(&self) -> &Supervisor {
@@ -136,6 +155,11 @@ impl ServoStage {
         command: &Command,
         now: Stamp,
     ) -> Result<Option<SupervisorEvent>, Refusal> {
+        if self.deadman_from_rig
+            && matches!(command, Command::Deadman { .. } | Command::DeadmanLost)
+        {
+            return Err(Refusal::DeadmanIsTheEnablingDevice);
+        }
         self.supervisor.command(command, now)
     }
 
@@ -150,6 +174,31 @@ impl ServoStage {
     ) -> CycleReport {
         let servo = rig.servo_period();
         let status = rig.status();
+        let before = self.supervisor.state().rollout_state();
+        // The rig's enabling device, read this cycle, is this cycle's heartbeat: a device out
+        // of its middle position holds at once, its return is the press edge. A rig that says
+        // it has one and reports none this cycle counts as released.
+        self.deadman_from_rig |= status.enabling_device.is_some();
+        let rig_deadman_event = if self.deadman_from_rig {
+            self.rig_deadman_seq += 1;
+            let position = if status.enabling_device == Some(true) {
+                DeadmanPosition::Pressed
+            } else {
+                DeadmanPosition::Released
+            };
+            self.supervisor
+                .command(
+                    &Command::Deadman {
+                        seq: self.rig_deadman_seq,
+                        position,
+                    },
+                    now,
+                )
+                .ok()
+                .flatten()
+        } else {
+            None
+        };
         let fresh = latest.is_some_and(|o| self.interpolator.load(o, servo, self.policy_period));
         let delta = self.interpolator.take(servo);
         let observations = Observations {
@@ -167,8 +216,10 @@ impl ServoStage {
             last_command_refused: self.last_refused,
             recording_ok: self.recording_ok,
         };
-        let before = self.supervisor.state().rollout_state();
-        let decision = self.supervisor.tick(&observations, now);
+        let mut decision = self.supervisor.tick(&observations, now);
+        if decision.event.is_none() {
+            decision.event = rig_deadman_event;
+        }
         let order = match (decision.gate, self.interpolator.close) {
             (Gate::Move, Some(close)) => ServoOrder::Move {
                 delta_camera_m: delta,

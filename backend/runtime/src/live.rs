@@ -288,7 +288,18 @@ impl ServoThread {
     fn handle(&mut self, request: Request, now: Stamp, clock: MonotonicClock) {
         match request {
             Request::Command { command, reply } => {
-                let result = self.servo.command(&command, now);
+                let result =
+                    if matches!(command, Command::Start) && self.servo.state() == State::Idle {
+                        // The rig prepares the start (the UR5e tares its force sensor) or refuses it.
+                        self.rig
+                            .start_rollout()
+                            .map_err(|error| Refusal::RigUnavailable {
+                                detail: error.to_string(),
+                            })
+                            .and_then(|()| self.servo.command(&command, now))
+                    } else {
+                        self.servo.command(&command, now)
+                    };
                 if let Ok(Some(event)) = &result {
                     if event.from == RolloutState::Running && event.to != RolloutState::Running {
                         // The arm stops now; the next cycle holds as well.
@@ -314,7 +325,8 @@ impl ServoThread {
                                 *self.servo.supervisor().config(),
                                 self.policy_period,
                                 now,
-                            );
+                            )
+                            .with_deadman_from_rig(self.rig.has_enabling_device());
                             // The last roll-out's outputs and frames are not this one's.
                             self.policy_resumed_at = now;
                             self.policy_generation.fetch_add(1, Ordering::Release);
@@ -520,7 +532,8 @@ impl LiveRuntime {
         let (outputs_tx, outputs_rx) = watch::channel::<Option<PolicyOutput>>(None);
         let (events_tx, _) = broadcast::channel(256);
         let now = clock.now();
-        let servo = ServoStage::new(options.supervisor, options.policy_period, now);
+        let servo = ServoStage::new(options.supervisor, options.policy_period, now)
+            .with_deadman_from_rig(rig.has_enabling_device());
         let policy_period = options.policy_period;
         let initial = Snapshot {
             at: now,

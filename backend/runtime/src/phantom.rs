@@ -107,6 +107,7 @@ impl Rig for PhantomRig {
             gripper_closed: w.robot.closure >= surgmoe_sim::episode::CLOSED_AT,
             rcm_error_m: setup.rcm_error_m(&state.joints),
             tool_force_n: Some(w.robot.grasper.force_n(&w.chain)),
+            enabling_device: None,
         }
     }
 

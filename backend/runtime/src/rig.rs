@@ -58,6 +58,9 @@ pub struct RigStatus {
     pub rcm_error_m: f64,
     /// Tool (tissue) force, N, where the rig measures it.
     pub tool_force_n: Option<f64>,
+    /// The cell's three-position enabling device is in its enabling position, where the rig has
+    /// one (the UR5e's safety inputs): then it, not the console, is the deadman.
+    pub enabling_device: Option<bool>,
 }
 
 /// The left eye of a parallel stereo pinhole pair, enough to draw camera-frame points over the
@@ -136,6 +139,11 @@ pub trait Rig: Send {
     fn world(&self) -> Option<&World> {
         None
     }
+    /// The rig reads a hardware three-position enabling device every cycle
+    /// ([`RigStatus::enabling_device`]): it is the deadman, and the console's is not.
+    fn has_enabling_device(&self) -> bool {
+        false
+    }
     /// The left eye's pinhole, when the rig knows its camera's intrinsics.
     fn left_eye(&self) -> Option<LeftEye> {
         None
@@ -144,6 +152,11 @@ pub trait Rig: Send {
     /// world; hardware stays where it is.
     fn new_episode(&mut self, number: u64) -> Result<(), RigError> {
         let _ = number;
+        Ok(())
+    }
+    /// The roll-out is about to start (before its approval is asked): the UR5e tares its force
+    /// sensor. An error refuses the start.
+    fn start_rollout(&mut self) -> Result<(), RigError> {
         Ok(())
     }
     /// Clears a stop the arm latched (a protective stop, the driver's faults), once its cause is

@@ -541,6 +541,9 @@ pub enum Refusal {
     RigUnavailable { detail: String },
     #[error("the arm's fault is not cleared: {detail}")]
     AcknowledgeFailed { detail: String },
+    /// The rig's hardware enabling device is the deadman here; the console's is not taken.
+    #[error("the deadman is the arm's three-position enabling device; the console's is not used")]
+    DeadmanIsTheEnablingDevice,
     /// The command was for a roll-out that is no longer the loop's current one.
     #[error("roll-out {asked} is no longer current (the loop runs roll-out {current})")]
     OtherRollout { asked: u64, current: u64 },
@@ -642,6 +645,7 @@ impl Supervisor {
                 .deadman
                 .last_at
                 .map(|at| now.since(at).as_secs_f64() * 1e3),
+            enabling_device: false,
         }
     }
 

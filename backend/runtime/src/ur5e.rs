@@ -18,7 +18,9 @@ use serde::{Deserialize, Serialize};
 use surgmoe_robot::driver::ArmDriver;
 use surgmoe_robot::kinematics::UR5E;
 use surgmoe_robot::rcm::{Aabb, CameraFrame, GrasperTool, RcmController, RcmLimits, RcmSetup};
+use surgmoe_robot::registers::SafetyMode;
 use surgmoe_robot::rtde_arm::RtdeArm;
+use surgmoe_shared::message::RobotMode;
 
 use crate::clock::Stamp;
 use crate::frame::Frame;
@@ -186,7 +188,17 @@ pub struct Ur5eRig {
     controller: RcmController,
     camera: Option<Box<dyn Camera>>,
     gripper_closed: bool,
+    /// The cell has a three-position enabling device on the controller's safety inputs: its
+    /// stop is the deadman. Without one, such a stop is a protective stop like any other.
+    enabling_device: bool,
+    /// The force the controller reported at the roll-out's start (the instrument's weight, the
+    /// sensor's offset), taken off every reading of the roll-out, N.
+    force_tare_n: [f64; 3],
 }
+
+/// The largest force a tare at the roll-out's start may take off, N: more than this before
+/// anything is grasped is a pull already on the tissue, or a sensor to fix, not an offset.
+pub const MAX_FORCE_TARE_N: f64 = 1.5;
 
 impl Ur5eRig {
     /// Builds the rig on a connected, started driver: the RCM controller locks the IK branch of
@@ -207,7 +219,17 @@ impl Ur5eRig {
             tokio,
             controller,
             camera: Some(camera),
+            enabling_device: false,
+            force_tare_n: [0.0; 3],
         })
+    }
+
+    /// The cell has a three-position enabling device on the controller's safety inputs: it is
+    /// the deadman, read every RTDE cycle.
+    #[must_use]
+    pub fn with_enabling_device(mut self) -> Ur5eRig {
+        self.enabling_device = true;
+        self
     }
 
     pub fn arm(&self) -> &RtdeArm {
@@ -229,15 +251,25 @@ impl Rig for Ur5eRig {
             .camera
             .point_to_camera(&Point3::from(tip.translation.vector));
         let q = setup.camera.base_from_camera.rotation.inverse() * tip.rotation;
+        let enabling_stop = SafetyMode::from_register(rtde.safety_mode).is_three_position_stop();
+        let force = Vector3::from_row_slice(&rtde.tcp_force[..3])
+            - Vector3::from_row_slice(&self.force_tare_n);
         RigStatus {
-            mode: state.mode,
+            // Without an enabling device in the cell's design, its stop is a protective stop.
+            mode: if enabling_stop && !self.enabling_device {
+                RobotMode::ProtectiveStop
+            } else {
+                state.mode
+            },
             joints: state.joints,
             tip_camera_m: tip_camera.coords.into(),
             tip_orientation_xyzw: [q.i, q.j, q.k, q.w],
             gripper_closed: state.gripper_closed,
             rcm_error_m: setup.rcm_error_m(&state.joints),
-            // The magnitude of the TCP force the controller reports (the tissue's pull).
-            tool_force_n: Some(Vector3::from_row_slice(&rtde.tcp_force[..3]).norm()),
+            // The magnitude of the TCP force the controller reports (the tissue's pull), less
+            // the roll-out's tare.
+            tool_force_n: Some(force.norm()),
+            enabling_device: self.enabling_device.then_some(!enabling_stop),
         }
     }
 
@@ -287,6 +319,29 @@ impl Rig for Ur5eRig {
 
     fn hold_now(&mut self) {
         self.arm.stop();
+    }
+
+    fn has_enabling_device(&self) -> bool {
+        self.enabling_device
+    }
+
+    /// The roll-out starts: the force sensor is tared where it reads (the arm holds, nothing is
+    /// grasped yet), up to [`MAX_FORCE_TARE_N`].
+    fn start_rollout(&mut self) -> Result<(), RigError> {
+        let reading = self.arm.rtde_state().tcp_force;
+        let force = Vector3::from_row_slice(&reading[..3]);
+        // Written so that a NaN reading refuses too.
+        if !matches!(
+            force.norm().partial_cmp(&MAX_FORCE_TARE_N),
+            Some(std::cmp::Ordering::Less | std::cmp::Ordering::Equal)
+        ) {
+            return Err(RigError::Arm(format!(
+                "the tool force reads {:.2} N before the roll-out; a tare takes off at most {MAX_FORCE_TARE_N} N (is something already pulling?)",
+                force.norm()
+            )));
+        }
+        self.force_tare_n = [force.x, force.y, force.z];
+        Ok(())
     }
 
     fn acknowledge_fault(&mut self) -> Result<(), RigError> {

@@ -754,3 +754,175 @@ fn a_latched_arm_fault_faults_every_rollout_until_the_operator_acknowledges_it()
         s.rollout_number == third && s.gate == Gate::Move && s.rollout == RolloutState::Running
     });
 }
+
+/// The UR5e rig with a three-position enabling device in the cell, on the emulator, with a
+/// looping replayed camera and a policy that moves the tip.
+fn enabling_device_rig() -> (
+    surgmoe_robot::ursim::UrSim,
+    LiveRuntime,
+    tokio::runtime::Runtime,
+    tempfile::TempDir,
+) {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (sim, calibration) = emulator_and_calibration(&rt, dir.path());
+    let root = replay_dataset(dir.path());
+    let camera = surgmoe_runtime::replay::ReplayCamera::open(&root, 0, true).unwrap();
+    let rig = rtde_rig(&rt, &sim, &calibration, Box::new(camera)).with_enabling_device();
+    let stage =
+        PolicyStage::from_policy(tiny_policy([0.0002, 0.0, 0.0], [0.0; 3]), "tiny").unwrap();
+    let runtime =
+        LiveRuntime::start(Box::new(rig), stage, &options(SupervisorConfig::default())).unwrap();
+    (sim, runtime, rt, dir)
+}
+
+#[test]
+fn the_arms_enabling_device_is_the_deadman_and_the_console_cannot_enable_it() {
+    let (sim, runtime, _rt, _dir) = enabling_device_rig();
+    // The console's heartbeats are refused: the enabling device takes precedence.
+    for command in [
+        Command::Deadman {
+            seq: 1_000_000,
+            position: DeadmanPosition::Pressed,
+        },
+        Command::DeadmanLost,
+    ] {
+        assert!(
+            matches!(
+                runtime.command_blocking(command),
+                Err(CommandError::Refused(
+                    surgmoe_runtime::supervisor::Refusal::DeadmanIsTheEnablingDevice
+                ))
+            ),
+            "a console heartbeat with an enabling device in the cell"
+        );
+    }
+    runtime.command_blocking(Command::Start).unwrap();
+    runtime
+        .command_blocking(Command::Approve {
+            by: Role::Operator,
+            approval_id: 1,
+        })
+        .unwrap();
+    // Approved with the device held all along: no press edge yet, so 100 cycles hold.
+    let from = wait_cycles(&runtime, 1).cycle;
+    let snapshot = wait_cycles(&runtime, 100);
+    assert_eq!(snapshot.status.enabling_device, Some(true));
+    assert!(snapshot.deadman.held && snapshot.deadman.fresh);
+    assert_eq!(snapshot.stats.moves, 0, "cycles {from}..{}", snapshot.cycle);
+    assert_eq!(snapshot.rollout, RolloutState::Held);
+
+    // Released, then back to the middle position: the press edge; the arm moves.
+    sim.set_enabling_device(false);
+    wait_for(&runtime, "the device's release", |s| {
+        s.status.enabling_device == Some(false) && !s.deadman.held
+    });
+    sim.set_enabling_device(true);
+    wait_for(&runtime, "motion on the device's press", |s| {
+        s.gate == Gate::Move && s.rollout == RolloutState::Running
+    });
+
+    // Released (or squeezed past the middle: the controller reports the same stop): held at
+    // once, not faulted; the arm stays where it stopped.
+    sim.set_enabling_device(false);
+    let held = wait_for(&runtime, "the hold on the device's release", |s| {
+        s.rollout == RolloutState::Held
+    });
+    assert!(
+        matches!(
+            held.state,
+            surgmoe_runtime::supervisor::State::Held {
+                cause: surgmoe_runtime::supervisor::HoldCause::DeadmanReleased,
+                ..
+            }
+        ),
+        "{:?}",
+        held.state
+    );
+    let stopped = sim.snapshot().joints;
+    let later = wait_cycles(&runtime, 50);
+    assert_eq!(later.rollout, RolloutState::Held);
+    assert_eq!(
+        sim.snapshot().joints,
+        stopped,
+        "nothing moves while released"
+    );
+    // Pressed again: motion resumes, the roll-out never faulted.
+    sim.set_enabling_device(true);
+    wait_for(&runtime, "motion again", |s| {
+        s.gate == Gate::Move && s.rollout == RolloutState::Running
+    });
+}
+
+#[test]
+fn without_an_enabling_device_in_the_cell_its_stop_faults_like_a_protective_stop() {
+    let MovingRtdeRig {
+        sim,
+        runtime,
+        operator: _operator,
+        _rt,
+        _dir,
+    } = moving_rtde_rig();
+    sim.set_enabling_device(false);
+    let faulted = wait_for(&runtime, "the fault", |s| {
+        s.rollout == RolloutState::Faulted
+    });
+    assert!(
+        matches!(
+            faulted.state,
+            surgmoe_runtime::supervisor::State::Faulted {
+                fault: surgmoe_runtime::supervisor::Fault::ProtectiveStop,
+                ..
+            }
+        ),
+        "{:?}",
+        faulted.state
+    );
+}
+
+#[test]
+fn the_ur5e_force_is_tared_at_the_start_and_a_large_offset_refuses_the_start() {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (sim, calibration) = emulator_and_calibration(&rt, dir.path());
+    let root = replay_dataset(dir.path());
+    let camera = surgmoe_runtime::replay::ReplayCamera::open(&root, 0, true).unwrap();
+    let rig = rtde_rig(&rt, &sim, &calibration, Box::new(camera));
+    let stage = PolicyStage::from_policy(tiny_policy([0.0; 3], [0.0; 3]), "tiny").unwrap();
+    let runtime =
+        LiveRuntime::start(Box::new(rig), stage, &options(SupervisorConfig::default())).unwrap();
+    // 2 N before anything is grasped: more than a tare may take off; the start is refused.
+    sim.set_tcp_force([0.0, 0.0, 2.0, 0.0, 0.0, 0.0]);
+    wait_cycles(&runtime, 20);
+    let refused = runtime.command_blocking(Command::Start);
+    assert!(
+        matches!(
+            &refused,
+            Err(CommandError::Refused(
+                surgmoe_runtime::supervisor::Refusal::RigUnavailable { detail }
+            )) if detail.contains("tare")
+        ),
+        "{refused:?}"
+    );
+    assert_eq!(runtime.snapshots().borrow().rollout, RolloutState::Idle);
+    // A 1 N offset (the instrument's weight) is tared: the reading starts at zero.
+    sim.set_tcp_force([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]);
+    wait_cycles(&runtime, 20);
+    let operator = Operator::start(&runtime);
+    start_and_approve(&runtime, &operator);
+    let moving = wait_for(&runtime, "motion", |s| s.gate == Gate::Move);
+    assert!(moving.status.tool_force_n.unwrap() < 1e-9, "{moving:?}");
+    // 2.5 N of pull on top: 3.5 N raw, 2.5 N tared — under the 3 N limit, still moving.
+    sim.set_tcp_force([0.0, 0.0, 3.5, 0.0, 0.0, 0.0]);
+    let pulled = wait_for(&runtime, "the pull", |s| {
+        s.status.tool_force_n.is_some_and(|f| f > 2.0)
+    });
+    assert!((pulled.status.tool_force_n.unwrap() - 2.5).abs() < 1e-9);
+    let still = wait_cycles(&runtime, 20);
+    assert_eq!(still.rollout, RolloutState::Running);
+    // 3.5 N of pull on top: over the limit once tared, the roll-out faults.
+    sim.set_tcp_force([0.0, 0.0, 4.5, 0.0, 0.0, 0.0]);
+    wait_for(&runtime, "the force fault", |s| {
+        s.rollout == RolloutState::Faulted
+    });
+}

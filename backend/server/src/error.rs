@@ -79,6 +79,7 @@ impl From<HubError> for ApiFailure {
                     (StatusCode::SERVICE_UNAVAILABLE, ErrorCode::Internal)
                 }
                 Refusal::AcknowledgeFailed { .. }
+                | Refusal::DeadmanIsTheEnablingDevice
                 | Refusal::ApprovalMismatch { .. }
                 | Refusal::OtherRollout { .. } => (StatusCode::CONFLICT, ErrorCode::InvalidState),
             },

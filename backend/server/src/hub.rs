@@ -78,6 +78,8 @@ pub struct LiveSetup {
     pub policy_path: Option<String>,
     /// The left eye's pinhole, to project the predicted trajectory (phantom; unknown on hardware).
     pub left_eye: Option<LeftEye>,
+    /// What enables motion (the console's control, or the arm's enabling device).
+    pub deadman: surgmoe_shared::rest::DeadmanKind,
 }
 
 /// One stereo frame as it goes on the wire.
@@ -1022,6 +1024,7 @@ impl Hub {
                     fresh: snapshot.deadman.fresh,
                     last_seq: snapshot.deadman.last_seq,
                     age_ms: snapshot.deadman.age_ms,
+                    enabling_device: status.enabling_device.is_some(),
                 },
                 motion_permitted: snapshot.gate == Gate::Move,
                 faults,

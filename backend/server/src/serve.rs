@@ -170,8 +170,10 @@ impl Server {
                 crate::VERSION,
                 options.bind,
                 live.as_ref().map_or(String::from(" (no rig)"), |l| format!(
-                    ", {:?} source, policy {}",
-                    l.setup.source, l.setup.policy
+                    ", {:?} source, policy {}, deadman {}",
+                    l.setup.source,
+                    l.setup.policy,
+                    l.setup.deadman.name()
                 ))
             ),
         );
@@ -444,6 +446,7 @@ mod tls_tests {
                 policy_kind: "expert".to_owned(),
                 policy_path: None,
                 left_eye: None,
+                deadman: surgmoe_shared::rest::DeadmanKind::Software,
             },
         };
         let server = Server::bind(

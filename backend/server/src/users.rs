@@ -112,6 +112,10 @@ pub struct ServeSettings {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_tool_force_n: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tool_force_above_ceiling: Option<bool>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deadman: Option<surgmoe_shared::rest::DeadmanKind>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub camera_stall_ms: Option<u64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub inference_stall_ms: Option<u64>,

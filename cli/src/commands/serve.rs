@@ -15,7 +15,7 @@ use surgmoe_server::hub::LiveSetup;
 use surgmoe_server::serve::Live;
 use surgmoe_server::users::ServeSettings;
 use surgmoe_server::{ServeOptions, Server};
-use surgmoe_shared::rest::StereoSourceKind;
+use surgmoe_shared::rest::{DeadmanKind, StereoSourceKind};
 use surgmoe_sim::render::Renderer;
 use surgmoe_sim::scene::Condition;
 
@@ -88,9 +88,19 @@ pub(crate) struct ServeArgs {
     #[arg(long = "dataset")]
     pub(crate) datasets: Vec<PathBuf>,
     /// The tissue-tension limit: a force at the tool over this holds the arm (the controller's
-    /// `actual_TCP_force` on the UR5e, the grasp force in the phantom), N [default: 3].
+    /// `actual_TCP_force` on the UR5e, tared at each roll-out's start; the grasp force in the
+    /// phantom), N [default: 3]. On the robot at most 5 N unless --tool-force-above-ceiling.
     #[arg(long)]
     pub(crate) max_tool_force_n: Option<f64>,
+    /// Accept a --max-tool-force-n above the robot's 5 N ceiling (audited at start).
+    #[arg(long)]
+    pub(crate) tool_force_above_ceiling: bool,
+    /// What enables motion: `enabling-device` (a three-position enabling device on the UR5e's
+    /// safety inputs, read every RTDE cycle; it takes precedence and the console's control is
+    /// not used) or `software` (the console's control, deadman key or foot switch). --robot
+    /// needs it named; --sim uses `software`.
+    #[arg(long, value_parser = parse_deadman)]
+    pub(crate) deadman: Option<DeadmanKind>,
     /// No new camera frame for this long faults the roll-out, ms [default: 250]. Lower anywhere;
     /// higher (up to 1000) only with --sim, for the phantom on a machine too busy to render it
     /// in time.
@@ -100,6 +110,20 @@ pub(crate) struct ServeArgs {
     /// higher (up to 2000) only with --sim.
     #[arg(long)]
     pub(crate) inference_stall_ms: Option<u64>,
+}
+
+/// The largest tissue-tension limit `--robot` takes without `--tool-force-above-ceiling`, N:
+/// retraction of bowel pulls ~1–3 N; 5 N leaves headroom without allowing a tearing pull.
+pub(crate) const ROBOT_TOOL_FORCE_CEILING_N: f64 = 5.0;
+
+fn parse_deadman(text: &str) -> Result<DeadmanKind, String> {
+    match text {
+        "software" => Ok(DeadmanKind::Software),
+        "enabling-device" | "enabling_device" => Ok(DeadmanKind::EnablingDevice),
+        other => Err(format!(
+            "`{other}` is no deadman: `enabling-device` or `software`"
+        )),
+    }
 }
 
 /// A stall limit's bounds: `floor` anywhere, at most the supervisor's default on a real arm and
@@ -168,6 +192,8 @@ pub(crate) struct ServeSettingsResolved {
     pub(crate) record_dir: Option<PathBuf>,
     pub(crate) record_file_mb: u64,
     pub(crate) max_tool_force_n: f64,
+    pub(crate) tool_force_above_ceiling: bool,
+    pub(crate) deadman: DeadmanKind,
     pub(crate) camera_stall_ms: u64,
     pub(crate) inference_stall_ms: u64,
     pub(crate) datasets: Vec<PathBuf>,
@@ -235,6 +261,12 @@ pub(crate) fn resolve_settings(
             .max_tool_force_n
             .or(file.max_tool_force_n)
             .unwrap_or(SupervisorConfig::default().max_tool_force_n),
+        tool_force_above_ceiling: args.tool_force_above_ceiling
+            || file.tool_force_above_ceiling.unwrap_or(false),
+        deadman: args
+            .deadman
+            .or(file.deadman)
+            .unwrap_or(DeadmanKind::Software),
         camera_stall_ms: args
             .camera_stall_ms
             .or(file.camera_stall_ms)
@@ -263,11 +295,25 @@ pub(crate) fn resolve_settings(
         !(resolved.sim && resolved.robot.is_some()),
         "--sim and --robot exclude each other (check the config's [serve] table too)"
     );
+    anyhow::ensure!(
+        !(resolved.sim && resolved.deadman == DeadmanKind::EnablingDevice),
+        "--deadman enabling-device needs --robot (the phantom has no safety inputs)"
+    );
     if resolved.robot.is_some() {
+        anyhow::ensure!(
+            resolved.max_tool_force_n <= ROBOT_TOOL_FORCE_CEILING_N
+                || resolved.tool_force_above_ceiling,
+            "--max-tool-force-n {} N is above the robot's {ROBOT_TOOL_FORCE_CEILING_N} N ceiling; add --tool-force-above-ceiling to accept it",
+            resolved.max_tool_force_n
+        );
         anyhow::ensure!(resolved.camera.is_some(), "--robot needs --camera PIPELINE");
         anyhow::ensure!(
             resolved.calibration.is_some(),
             "--robot needs --calibration DIR"
+        );
+        anyhow::ensure!(
+            args.deadman.or(file.deadman).is_some(),
+            "--robot needs the deadman named: --deadman enabling-device (a three-position enabling device on the controller's safety inputs) or, explicitly, --deadman software (the console's control; `deadman = \"software\"` in the config's [serve] table)"
         );
     }
     Ok(resolved)
@@ -354,6 +400,7 @@ fn phantom_live(args: &ServeSettingsResolved) -> anyhow::Result<Live> {
             policy_kind,
             policy_path,
             left_eye,
+            deadman: DeadmanKind::Software,
         },
     })
 }
@@ -379,7 +426,17 @@ fn robot_live(
     let (arm, _) = start_arm(robot, args.secondary_port, tokio)?;
     let layout = StereoLayout::from_args(camera, args.camera_right.as_deref());
     let camera = GstCamera::open(&layout, width, height)?;
-    let rig = Ur5eRig::new(arm, tokio.handle().clone(), &calibration, Box::new(camera))?;
+    let mut rig = Ur5eRig::new(arm, tokio.handle().clone(), &calibration, Box::new(camera))?;
+    if args.deadman == DeadmanKind::EnablingDevice {
+        rig = rig.with_enabling_device();
+    }
+    if args.max_tool_force_n > ROBOT_TOOL_FORCE_CEILING_N {
+        tracing::warn!(
+            limit_n = args.max_tool_force_n,
+            ceiling_n = ROBOT_TOOL_FORCE_CEILING_N,
+            "the tissue-tension limit is above the robot's ceiling (--tool-force-above-ceiling)"
+        );
+    }
     let (policy, policy_kind, policy_path) = describe(&stage, &args.policy);
     let runtime = LiveRuntime::start(Box::new(rig), stage, &live_options(args))?;
     Ok(Live {
@@ -390,6 +447,7 @@ fn robot_live(
             policy_kind,
             policy_path,
             left_eye: None,
+            deadman: args.deadman,
         },
     })
 }
@@ -463,6 +521,96 @@ mod tests {
     }
 
     #[test]
+    fn the_robot_needs_its_deadman_named_and_software_only_explicitly() {
+        let robot = [
+            "--robot",
+            "10.0.0.2",
+            "--camera",
+            "videotestsrc",
+            "--calibration",
+            "c",
+        ];
+        let error = resolve_settings(&args(&robot), &ServeSettings::default()).unwrap_err();
+        assert!(error.to_string().contains("--deadman"), "{error}");
+        for (flag, kind) in [
+            ("software", DeadmanKind::Software),
+            ("enabling-device", DeadmanKind::EnablingDevice),
+        ] {
+            let resolved = resolve_settings(
+                &args(&[&robot[..], &["--deadman", flag]].concat()),
+                &ServeSettings::default(),
+            )
+            .unwrap();
+            assert_eq!(resolved.deadman, kind);
+        }
+        // The config says it as `deadman = "software"` in [serve].
+        let file: ServeSettings = toml::from_str("deadman = \"software\"").unwrap();
+        assert_eq!(
+            resolve_settings(&args(&robot), &file).unwrap().deadman,
+            DeadmanKind::Software
+        );
+        assert!(toml::from_str::<ServeSettings>("deadman = \"pedal\"").is_err());
+        // The phantom has no safety inputs.
+        let error = resolve_settings(
+            &args(&["--sim", "--deadman", "enabling-device"]),
+            &ServeSettings::default(),
+        )
+        .unwrap_err();
+        assert!(error.to_string().contains("--robot"), "{error}");
+        assert_eq!(
+            resolve_settings(&args(&["--sim"]), &ServeSettings::default())
+                .unwrap()
+                .deadman,
+            DeadmanKind::Software
+        );
+    }
+
+    #[test]
+    fn the_robots_tissue_limit_is_capped_unless_overridden() {
+        let robot = [
+            "--robot",
+            "10.0.0.2",
+            "--camera",
+            "videotestsrc",
+            "--calibration",
+            "c",
+            "--deadman",
+            "enabling-device",
+        ];
+        let ok = resolve_settings(
+            &args(&[&robot[..], &["--max-tool-force-n", "5"]].concat()),
+            &ServeSettings::default(),
+        );
+        assert!(ok.is_ok(), "{ok:?}");
+        let error = resolve_settings(
+            &args(&[&robot[..], &["--max-tool-force-n", "5.5"]].concat()),
+            &ServeSettings::default(),
+        )
+        .unwrap_err();
+        assert!(error.to_string().contains("ceiling"), "{error}");
+        let overridden = resolve_settings(
+            &args(
+                &[
+                    &robot[..],
+                    &["--max-tool-force-n", "8", "--tool-force-above-ceiling"],
+                ]
+                .concat(),
+            ),
+            &ServeSettings::default(),
+        )
+        .unwrap();
+        assert_eq!(live_options(&overridden).supervisor.max_tool_force_n, 8.0);
+        // The phantom is not capped (its grasp force is simulated).
+        assert!(
+            resolve_settings(
+                &args(&["--sim", "--max-tool-force-n", "8"]),
+                &ServeSettings::default()
+            )
+            .is_ok()
+        );
+    }
+
+    #[test]
     fn the_tissue_tension_limit_reaches_the_supervisor() {
         let resolved = resolve_settings(
             &args(&["--max-tool-force-n", "1.5"]),
@@ -518,6 +666,8 @@ mod tests {
             "videotestsrc",
             "--calibration",
             "c",
+            "--deadman",
+            "software",
         ];
         let tight = [&robot[..], &["--camera-stall-ms", "100"]].concat();
         let tight = resolve_settings(&args(&tight), &ServeSettings::default()).unwrap();

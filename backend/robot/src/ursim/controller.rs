@@ -195,16 +195,32 @@ impl Controller {
     }
 
     /// Any safety mode the RTDE interface reports, as the safety system would enter it (tests
-    /// and drills): the arm stops; an emergency stop ends the program, the others pause it.
+    /// and drills): the arm stops; an emergency stop ends the program, a three-position
+    /// enabling stop (category 2: drives powered) holds the arm while the program runs on, the
+    /// others pause it.
     pub fn set_safety_mode(&mut self, mode: SafetyMode) {
         self.safety_mode = mode;
         if !mode.allows_motion() {
             self.halt();
             if mode.is_emergency_stop() {
                 self.stop_program("emergency stop");
-            } else {
+            } else if !mode.is_three_position_stop() {
                 self.pause_program();
             }
+        }
+    }
+
+    /// The cell's three-position enabling device on the safety inputs: in its enabling
+    /// position the safety system is normal; released or squeezed past it, it stops the arm.
+    pub fn set_enabling_device(&mut self, enabling: bool) {
+        match (enabling, self.safety_mode) {
+            (true, SafetyMode::SystemThreePositionEnablingStop) => {
+                self.safety_mode = SafetyMode::Normal;
+            }
+            (false, SafetyMode::Normal | SafetyMode::Reduced) => {
+                self.set_safety_mode(SafetyMode::SystemThreePositionEnablingStop);
+            }
+            _ => {}
         }
     }
 
@@ -244,7 +260,7 @@ impl Controller {
             self.halt();
             return;
         }
-        if !self.safety_mode.allows_motion() {
+        if !self.safety_mode.allows_motion() && !self.safety_mode.is_three_position_stop() {
             let mode = self.safety_mode;
             self.set_safety_mode(mode);
             return;
@@ -415,6 +431,11 @@ impl Controller {
             return Err(format!(
                 "servoj: t {time_s}, lookahead_time {lookahead} or gain {gain} out of range"
             ));
+        }
+        if self.safety_mode.is_three_position_stop() {
+            // The safety system holds the arm; the program runs on and its targets are ignored.
+            self.halt();
+            return Ok(Called::EndOfCycle(Value::None));
         }
         let dt = self.config.tick_s;
         let max_step = MAX_JOINT_SPEED_RAD_S * dt * (1.0 + 1e-9);

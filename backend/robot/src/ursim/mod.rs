@@ -206,6 +206,12 @@ impl UrSim {
         self.shared.controller().set_safety_mode(mode);
     }
 
+    /// Puts the cell's three-position enabling device in (`true`) or out of its enabling
+    /// position ([`Controller::set_enabling_device`]).
+    pub fn set_enabling_device(&self, enabling: bool) {
+        self.shared.controller().set_enabling_device(enabling);
+    }
+
     /// The dashboard's `play`.
     pub fn play(&self) -> bool {
         self.shared.controller().play()

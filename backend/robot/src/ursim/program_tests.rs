@@ -384,12 +384,43 @@ fn every_safety_mode_can_be_raised_and_only_normal_and_reduced_move() {
             assert_ne!(bits & (1 << 10), 0, "{mode:?}: stopped due to safety");
             let expected = if mode.is_emergency_stop() {
                 Runtime::Stopped
+            } else if mode.is_three_position_stop() {
+                // Category 2: the program runs on, the safety system holds the arm.
+                Runtime::Playing
             } else {
                 Runtime::Paused
             };
             assert_eq!(b.c.runtime, expected, "{mode:?}");
         }
     }
+}
+
+#[test]
+fn the_enabling_device_holds_the_arm_while_out_of_its_middle_position_and_the_program_runs_on() {
+    let mut b = Bench::new().armed();
+    let start = b.c.joints;
+    let mut q = start;
+    q[0] += 0.001;
+    b.c.set_enabling_device(false);
+    for _ in 0..5 {
+        b.cycle(Command::Servo, Some(&q));
+        assert_eq!(b.c.joints, start, "released: the arm stands");
+    }
+    assert_eq!(
+        b.c.output("safety_mode"),
+        Some(Value::Int32(
+            SafetyMode::SystemThreePositionEnablingStop as i32
+        ))
+    );
+    assert_eq!(b.c.runtime, Runtime::Playing);
+    // Back in the middle position: the safety system is normal and the next target moves.
+    b.c.set_enabling_device(true);
+    b.cycle(Command::Servo, Some(&q));
+    assert_eq!(b.c.joints, q);
+    // The device never clears a stop of another kind.
+    b.c.inject_protective_stop();
+    b.c.set_enabling_device(true);
+    assert_eq!(b.c.safety_mode, SafetyMode::ProtectiveStop);
 }
 
 #[test]

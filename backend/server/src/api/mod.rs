@@ -92,6 +92,7 @@ async fn health(State(state): State<Arc<AppState>>) -> Json<HealthResponse> {
         protocol_version: PROTOCOL_VERSION,
         uptime_s: state.uptime_s(),
         source: state.hub().map(|hub| hub.setup().source),
+        deadman: state.hub().map(|hub| hub.setup().deadman),
     })
 }
 

@@ -9,8 +9,9 @@
 //! - Deadman heartbeats and approvals come only from the lease holder. A supervisor may abort; a
 //!   viewer may do nothing. Every refused message is answered with an `error` and audited, and
 //!   changes nothing.
-//! - The holder's disconnect (or a connection that stops answering pings) releases the deadman:
-//!   the arm holds at once.
+//! - The holder's disconnect (or a connection that stops answering pings, or a lease holder that
+//!   sends no application message for [`LEASE_SILENCE_LIMIT`]) releases the deadman and the
+//!   lease: the arm holds at once.
 
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -33,8 +34,12 @@ use crate::state::AppState;
 
 /// A connection that has sent nothing (not even a pong) for this long is gone.
 pub const SILENCE_LIMIT: Duration = Duration::from_secs(3);
+/// The lease holder's console sends a heartbeat every 50 ms while its page runs; one that has
+/// sent no application message for this long is frozen or gone and loses the lease. Pongs do not
+/// count: a browser answers pings for a frozen or hidden tab.
+pub const LEASE_SILENCE_LIMIT: Duration = Duration::from_secs(1);
 /// How often the server pings a control connection.
-const PING_PERIOD: Duration = Duration::from_millis(500);
+const PING_PERIOD: Duration = Duration::from_millis(250);
 /// Close code for a refused connection (RFC 6455 §7.4.1: policy violation).
 const CLOSE_POLICY: u16 = 1008;
 
@@ -230,6 +235,7 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
         session: session.clone(),
     });
     let mut last_heard = Instant::now();
+    let mut last_message = Instant::now();
     let mut last_position = EnablingPosition::Released;
     let mut ping = tokio::time::interval(PING_PERIOD);
     let end = 'session: {
@@ -241,6 +247,9 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
                 incoming = stream.next() => {
                     let Some(Ok(message)) = incoming else { break 'session "disconnected" };
                     last_heard = Instant::now();
+                    if matches!(message, Message::Text(_) | Message::Binary(_)) {
+                        last_message = Instant::now();
+                    }
                     let steps = match message {
                         Message::Text(body) => control.on_text(body.as_str()),
                         Message::Binary(_) => error(None, ErrorCode::BadMessage, "control messages are JSON text".to_owned()),
@@ -293,6 +302,9 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
                 _ = ping.tick() => {
                     if last_heard.elapsed() > SILENCE_LIMIT {
                         break 'session "silent (no pong)";
+                    }
+                    if holds_lease && last_message.elapsed() > LEASE_SILENCE_LIMIT {
+                        break 'session "no heartbeat from the lease holder (a frozen or hidden page)";
                     }
                     if sink.send(Message::Ping(bytes::Bytes::new())).await.is_err() {
                         break 'session "send failed";
