@@ -19,7 +19,9 @@ use surgmoe_shared::message::{
     Abort, Approve, ClientMessage, DeadmanStatus, ErrorCode, PolicyTelemetry, Prediction,
     RecordingTelemetry, RobotMode, Role, ServerMessage, Telemetry, WireMessage as _,
 };
-use surgmoe_shared::rest::{RolloutState, RolloutStatus, StartRolloutRequest, StereoSourceKind};
+use surgmoe_shared::rest::{
+    DeadmanKind, RolloutState, RolloutStatus, StartRolloutRequest, StereoSourceKind,
+};
 use surgmoe_shared::{NUM_PHASES, Phase, StereoFrame};
 use wasm_bindgen::JsCast as _;
 
@@ -513,9 +515,11 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
     let alive = StoredValue::new_local(Rc::new(std::cell::Cell::new(true)));
     let next_request = StoredValue::new_local(Rc::new(std::cell::Cell::new(1u64)));
     let source = RwSignal::new(None::<StereoSourceKind>);
+    let deadman_kind = RwSignal::new(None::<DeadmanKind>);
     spawn_local(async move {
         if let Ok(health) = api::health().await {
             source.set(health.source);
+            deadman_kind.set(health.deadman);
         }
     });
 
@@ -558,7 +562,13 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
             if !operator || !alive.get() {
                 return;
             }
-            store.borrow_mut().control = ControlState::Connecting;
+            {
+                // A refused console asks again; it keeps saying who holds the lease meanwhile.
+                let mut s = store.borrow_mut();
+                if !matches!(s.control, ControlState::LeaseHeld(_)) {
+                    s.control = ControlState::Connecting;
+                }
+            }
             let handler_store = Rc::clone(&store);
             let handler_control = Rc::clone(&control);
             match Socket::open("/ws/control", &token, move |incoming| match incoming {
@@ -650,7 +660,13 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     let control_state = store.borrow().control.clone();
                     (
                         s.0.as_ref().is_none_or(|s| !s.is_open()) && !store.borrow().stream_open,
-                        matches!(control_state, ControlState::Lost(_)),
+                        // Lost, or refused while another console held the lease: ask again,
+                        // but never from a hidden page (it gave the lease up).
+                        matches!(
+                            control_state,
+                            ControlState::Lost(_) | ControlState::LeaseHeld(_)
+                        ) && s.1.as_ref().is_none_or(|s| !s.is_open())
+                            && !page_hidden(),
                     )
                 };
                 if stream_dead {
@@ -712,11 +728,15 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         vec![
             window_event_listener(ev::blur, move |_| p1(Input::Blur)),
             window_event_listener(ev::visibilitychange, move |_| {
-                let hidden = web_sys::window()
-                    .and_then(|w| w.document())
-                    .is_some_and(|d| d.hidden());
-                if hidden {
+                if page_hidden() {
                     p2(Input::Hidden);
+                    // A hidden page gives the control lease up (the release went out first);
+                    // it asks again when it is shown.
+                    sockets.with_value(|s| s.borrow_mut().1 = None);
+                    store_sv.with_value(|s| {
+                        s.borrow_mut().control =
+                            ControlState::Lost("the page was hidden: control given up".into());
+                    });
                 }
             }),
             window_event_listener(ev::keydown, move |event: web_sys::KeyboardEvent| {
@@ -875,6 +895,22 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         let pressed = control.with_value(|c| c.borrow().pressed());
         Shown::of(pressed, s.deadman.as_ref(), age)
     };
+    // Whose deadman the control shows: this console's only while it holds the lease; the arm's
+    // enabling device where the cell has one.
+    let deadman_owner = move || {
+        let s = summary.get();
+        if s.deadman.as_ref().is_some_and(|d| d.enabling_device) {
+            DeadmanOwner::EnablingDevice
+        } else if matches!(s.control, ControlState::Holding(_)) {
+            DeadmanOwner::ThisConsole
+        } else {
+            DeadmanOwner::Elsewhere(match (&s.control, &s.lease) {
+                (ControlState::LeaseHeld(message), _) => format!("NO CONTROL: {message}"),
+                (_, Some(session)) => format!("NO CONTROL: console {session} holds the lease"),
+                _ => "NO CONTROL: connecting…".to_owned(),
+            })
+        }
+    };
 
     let state = move || summary.get().rollout.map(|r| r.state);
     let approve_prompt = move || {
@@ -962,11 +998,15 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     </Show>
                     <button
                         id="deadman"
+                        data-owner=move || deadman_owner().code()
+                        disabled=move || deadman_owner() != DeadmanOwner::ThisConsole
                         class=move || {
-                            // Held while the roll-out blocks motion is not shown as "go".
-                            let shown = match deadman_shown() {
-                                Shown::Held if !summary.get().motion_permitted => Shown::Pressing,
-                                shown => shown,
+                            // Held while the roll-out blocks motion is not shown as "go"; a
+                            // console without the lease shows no deadman state at all.
+                            let shown = match (deadman_owner(), deadman_shown()) {
+                                (DeadmanOwner::Elsewhere(_), _) => Shown::NotHeld,
+                                (_, Shown::Held) if !summary.get().motion_permitted => Shown::Pressing,
+                                (_, shown) => shown,
                             };
                             format!("big deadman {}", shown.class())
                         }
@@ -976,13 +1016,24 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                         on:lostpointercapture=move |_| leave(Input::PointerUp)
                         on:contextmenu=|event: web_sys::MouseEvent| event.prevent_default()
                     >
-                        <span class="deadman-title">"DEADMAN"</span>
-                        <span class="deadman-state">{move || match deadman_shown() {
-                            // Held is not permission: the roll-out's state may still block motion.
-                            Shown::Held if !summary.get().motion_permitted => "HELD: motion blocked by the roll-out's state",
-                            shown => shown.label(),
+                        <span class="deadman-title">{move || match deadman_owner() {
+                            DeadmanOwner::EnablingDevice => "DEADMAN: THE ARM'S ENABLING DEVICE",
+                            _ => "DEADMAN",
                         }}</span>
-                        <span class="deadman-hint">"press and hold, or hold Space"</span>
+                        <span class="deadman-state">{move || match (deadman_owner(), deadman_shown()) {
+                            (DeadmanOwner::Elsewhere(text), _) => text,
+                            (DeadmanOwner::EnablingDevice, Shown::Held) => "ENABLED on the arm's device".to_owned(),
+                            (DeadmanOwner::EnablingDevice, Shown::Stale) => Shown::Stale.label().to_owned(),
+                            (DeadmanOwner::EnablingDevice, _) => "RELEASED on the arm's device".to_owned(),
+                            // Held is not permission: the roll-out's state may still block motion.
+                            (_, Shown::Held) if !summary.get().motion_permitted => "HELD: motion blocked by the roll-out's state".to_owned(),
+                            (_, shown) => shown.label().to_owned(),
+                        }}</span>
+                        <span class="deadman-hint">{move || match deadman_owner() {
+                            DeadmanOwner::EnablingDevice => "the console's control is not used",
+                            DeadmanOwner::Elsewhere(_) => "this console does not hold the control lease",
+                            DeadmanOwner::ThisConsole => "press and hold, or hold Space",
+                        }}</span>
                     </button>
                 })}
                 {can_abort.then(|| view! {
@@ -1034,6 +1085,14 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     {move || { let s = summary.get(); if !s.faults.is_empty() { format!("FAULT: {}", s.faults.join("; ")) } else if s.motion_permitted { "motion permitted".to_owned() } else { "motion blocked".to_owned() } }}
                 </span>
                 <span>{move || summary.get().rcm_error_mm.map_or("RCM —".to_owned(), |e| format!("RCM {e:.2} mm"))}</span>
+                <span id="status-deadman" class:bad=move || deadman_kind.get() == Some(DeadmanKind::Software) && source.get() == Some(StereoSourceKind::Capture)>
+                    {move || match deadman_kind.get() {
+                        Some(DeadmanKind::EnablingDevice) => "deadman: the arm's enabling device".to_owned(),
+                        Some(DeadmanKind::Software) if source.get() == Some(StereoSourceKind::Capture) => "deadman: SOFTWARE (console) on the robot, by config".to_owned(),
+                        Some(DeadmanKind::Software) => "deadman: console (software)".to_owned(),
+                        None => String::new(),
+                    }}
+                </span>
                 <span id="status-recording">{move || match summary.get().recording {
                     Some(r) if r.error.is_some() => format!("recording FAILED: {}", r.error.unwrap_or_default()),
                     Some(r) if r.active => format!("● recording episode {} ({} frames)", r.episode_index.unwrap_or(0), r.frames),
@@ -1047,6 +1106,33 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
             </footer>
         </div>
     }
+}
+
+/// Whose deadman the console's control stands for.
+#[derive(Debug, Clone, PartialEq)]
+enum DeadmanOwner {
+    /// This console holds the control lease: its own control.
+    ThisConsole,
+    /// The arm's three-position enabling device (the console's control is not used).
+    EnablingDevice,
+    /// Another console holds the lease, or none yet: what to say instead of a state.
+    Elsewhere(String),
+}
+
+impl DeadmanOwner {
+    fn code(&self) -> &'static str {
+        match self {
+            DeadmanOwner::ThisConsole => "this_console",
+            DeadmanOwner::EnablingDevice => "enabling_device",
+            DeadmanOwner::Elsewhere(_) => "elsewhere",
+        }
+    }
+}
+
+fn page_hidden() -> bool {
+    web_sys::window()
+        .and_then(|w| w.document())
+        .is_some_and(|d| d.hidden())
 }
 
 /// A key typed into a text field is not a console shortcut.

@@ -573,6 +573,114 @@ mod live {
         outcome
     }
 
+    /// An operator console outside the browser: holds the control lease with released
+    /// heartbeats every 50 ms until dropped.
+    async fn lease_holder(
+        server: &SurgmoeServer,
+        token: &str,
+    ) -> anyhow::Result<tokio::task::JoinHandle<()>> {
+        use futures_util::SinkExt as _;
+        let mut request = server.ws_url("ws/control").into_client_request()?;
+        request.headers_mut().insert(
+            "authorization",
+            HeaderValue::from_str(&format!("Bearer {token}"))?,
+        );
+        let (ws, _) = tokio_tungstenite::connect_async(request).await?;
+        let (mut sink, mut stream) = ws.split();
+        Ok(tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_millis(50));
+            let mut seq = 0u64;
+            loop {
+                tokio::select! {
+                    _ = tick.tick() => {
+                        seq += 1;
+                        let beat = format!(r#"{{"v":1,"type":"deadman","seq":{seq},"held":false}}"#);
+                        if sink.send(Message::text(beat)).await.is_err() { break; }
+                    }
+                    incoming = stream.next() => if incoming.is_none() { break },
+                }
+            }
+        }))
+    }
+
+    /// Waits until the deadman control stands for `owner` (`data-owner`).
+    async fn deadman_owner(browser: &Client, owner: &str) -> anyhow::Result<String> {
+        let deadline = Instant::now() + UI_TIMEOUT;
+        loop {
+            let deadman = browser.find(Locator::Css("#deadman")).await?;
+            let shown = deadman.attr("data-owner").await?.unwrap_or_default();
+            if shown == owner {
+                return Ok(deadman.text().await?);
+            }
+            ensure!(
+                Instant::now() < deadline,
+                "the deadman stands for {shown:?}, not {owner:?}: {}",
+                deadman.text().await?
+            );
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    #[tokio::test]
+    async fn a_console_without_the_lease_shows_no_deadman_state_asks_again_and_a_hidden_page_gives_it_up()
+    -> anyhow::Result<()> {
+        let users = TestUsers::create()?;
+        let server = SurgmoeServer::start_sim(&users, &[]).await?;
+        let holder = lease_holder(&server, &users.operator).await?;
+        let driver = ChromeDriver::start().await?;
+        let profile = tempfile::tempdir()?;
+        let browser = driver.browser(profile.path()).await?;
+        let outcome = async {
+            sign_in(&browser, &server.url, &users.second_operator).await?;
+            // Another console holds the lease: no deadman state here, and the control is off.
+            let text = deadman_owner(&browser, "elsewhere").await?;
+            ensure!(text.contains("NO CONTROL"), "{text}");
+            let deadman = browser.find(Locator::Css("#deadman")).await?;
+            ensure!(
+                deadman.attr("disabled").await?.is_some(),
+                "the control is disabled without the lease"
+            );
+            let class = deadman.attr("class").await?.unwrap_or_default();
+            ensure!(
+                class.split_whitespace().any(|c| c == "not-held"),
+                "a console without the lease never glows held: {class}"
+            );
+            screenshots(&browser, "console-no-lease").await?;
+            // The holder goes away: this console asks again and gets the lease.
+            holder.abort();
+            let text = deadman_owner(&browser, "this_console").await?;
+            ensure!(!text.contains("NO CONTROL"), "{text}");
+            let lease = browser.find(Locator::Css("#lease")).await?.text().await?;
+            ensure!(lease.contains("holds the control lease"), "{lease}");
+            // The page is hidden: it gives the lease up at once, and asks again when shown.
+            let set_hidden = |hidden: bool| {
+                format!(
+                    "Object.defineProperty(document, 'hidden', {{value: {hidden}, configurable: true}});
+                     document.dispatchEvent(new Event('visibilitychange', {{bubbles: true}}));"
+                )
+            };
+            browser.execute(&set_hidden(true), vec![]).await?;
+            let deadline = Instant::now() + UI_TIMEOUT;
+            loop {
+                let t = telemetry(&server, &users.viewer).await?;
+                if t["safety"]["control_lease"].is_null() {
+                    break;
+                }
+                ensure!(Instant::now() < deadline, "the hidden page kept the lease: {t}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            let lease = browser.find(Locator::Css("#lease")).await?.text().await?;
+            ensure!(lease.contains("hidden"), "{lease}");
+            browser.execute(&set_hidden(false), vec![]).await?;
+            deadman_owner(&browser, "this_console").await?;
+            anyhow::Ok(())
+        }
+        .await
+        .context("lease");
+        browser.close().await?;
+        outcome
+    }
+
     #[tokio::test]
     async fn supervise_has_no_approve_or_deadman_and_its_abort_ends_the_roll_out()
     -> anyhow::Result<()> {
