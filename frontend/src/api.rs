@@ -33,6 +33,26 @@ pub fn store_token(token: Option<&str>) {
     }
 }
 
+const FOOT_SWITCH_KEY: &str = "surgmoe.foot_switch_key";
+
+/// The `KeyboardEvent.code` this console's foot switch types (set per console: the switch is
+/// plugged into this machine).
+pub fn stored_foot_switch_key() -> Option<String> {
+    storage()?
+        .get_item(FOOT_SWITCH_KEY)
+        .ok()?
+        .filter(|k| !k.trim().is_empty())
+}
+
+pub fn store_foot_switch_key(code: Option<&str>) {
+    if let Some(storage) = storage() {
+        let _ = match code {
+            Some(code) => storage.set_item(FOOT_SWITCH_KEY, code),
+            None => storage.remove_item(FOOT_SWITCH_KEY),
+        };
+    }
+}
+
 async fn answer<T: DeserializeOwned>(response: Response) -> Result<T, String> {
     if response.ok() {
         return response

@@ -34,6 +34,12 @@ pub enum Input {
         repeat: bool,
     },
     KeyUp,
+    /// A keydown of the foot switch's key (a USB foot switch that types a key; the key is set
+    /// per console), with the same repeat rules as the deadman key.
+    FootDown {
+        repeat: bool,
+    },
+    FootUp,
     /// The window lost focus.
     Blur,
     /// The page was hidden (another tab, a minimised window, a locked screen).
@@ -42,22 +48,52 @@ pub enum Input {
     SocketClosed,
 }
 
+/// A key that holds the deadman while it is down.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct HeldKey {
+    down: bool,
+    /// Released by something other than its keyup while still down: it must come up before it
+    /// can press again.
+    needs_keyup: bool,
+}
+
+impl HeldKey {
+    fn key_down(&mut self, repeat: bool) {
+        if !repeat && !self.needs_keyup {
+            self.down = true;
+        }
+    }
+
+    fn key_up(&mut self) {
+        self.down = false;
+        self.needs_keyup = false;
+    }
+
+    /// Released by a blur, a hidden page or a closed socket.
+    fn released(&mut self) {
+        if self.down {
+            self.needs_keyup = true;
+        }
+        self.down = false;
+    }
+}
+
 /// The local press and the heartbeat counter.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct DeadmanControl {
     pointer: bool,
-    key: bool,
-    /// The key was released by something other than its keyup and is still down: it must come
-    /// up before it can press again.
-    key_needs_keyup: bool,
+    key: HeldKey,
+    foot_switch: HeldKey,
     seq: u64,
 }
 
 impl DeadmanControl {
-    /// What the heartbeat says produced it: the key while the key holds it, else the pointer.
-    /// Both are two-position controls: the console never reports an over-press.
+    /// What the heartbeat says produced it: the foot switch or the key while one holds it, else
+    /// the pointer. All are two-position controls: the console never reports an over-press.
     fn source(&self) -> DeadmanSource {
-        if self.key {
+        if self.foot_switch.down {
+            DeadmanSource::FootSwitch
+        } else if self.key.down {
             DeadmanSource::Key
         } else {
             DeadmanSource::Pointer
@@ -73,29 +109,21 @@ impl DeadmanControl {
         match input {
             Input::PointerDown => self.pointer = true,
             Input::PointerUp | Input::PointerCancel => self.pointer = false,
-            Input::KeyDown { repeat: true } => {}
-            Input::KeyDown { repeat: false } => {
-                if !self.key_needs_keyup {
-                    self.key = true;
-                }
-            }
-            Input::KeyUp => {
-                self.key = false;
-                self.key_needs_keyup = false;
-            }
+            Input::KeyDown { repeat } => self.key.key_down(repeat),
+            Input::KeyUp => self.key.key_up(),
+            Input::FootDown { repeat } => self.foot_switch.key_down(repeat),
+            Input::FootUp => self.foot_switch.key_up(),
             Input::Blur | Input::Hidden | Input::SocketClosed => {
                 self.pointer = false;
-                if self.key {
-                    self.key_needs_keyup = true;
-                }
-                self.key = false;
+                self.key.released();
+                self.foot_switch.released();
             }
         }
         before != self.pressed()
     }
 
     pub fn pressed(&self) -> bool {
-        self.pointer || self.key
+        self.pointer || self.key.down || self.foot_switch.down
     }
 
     /// The next heartbeat (its sequence number always advances).
@@ -225,6 +253,37 @@ mod tests {
             );
             assert!(control.pressed());
         }
+    }
+
+    #[test]
+    fn the_foot_switch_holds_it_with_the_keys_repeat_rules_and_says_so() {
+        let mut control = DeadmanControl::default();
+        assert!(
+            !control.apply(Input::FootDown { repeat: true }),
+            "a repeat is no press"
+        );
+        assert!(control.apply(Input::FootDown { repeat: false }));
+        assert_eq!(control.heartbeat().source, Some(DeadmanSource::FootSwitch));
+        for release in [Input::Blur, Input::Hidden, Input::SocketClosed] {
+            assert!(
+                control.apply(release),
+                "{release:?} releases the foot switch"
+            );
+            assert!(!control.apply(Input::FootDown { repeat: true }));
+            assert!(
+                !control.apply(Input::FootDown { repeat: false }),
+                "{release:?}"
+            );
+            control.apply(Input::FootUp);
+            assert!(control.apply(Input::FootDown { repeat: false }), "re-armed");
+        }
+        // The foot switch and Space are separate keys: one's keyup does not release the other.
+        control.apply(Input::KeyDown { repeat: false });
+        assert!(
+            !control.apply(Input::KeyUp),
+            "the foot switch still holds it"
+        );
+        assert!(control.apply(Input::FootUp));
     }
 
     #[test]

@@ -722,6 +722,8 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
             }
         });
     };
+    let foot_switch = RwSignal::new(api::stored_foot_switch_key());
+    let learning_foot_switch = RwSignal::new(false);
     let listeners = if operator {
         let (p1, p2, p3, p4) = (press, press, press, press);
         let abort_token = token.clone();
@@ -743,18 +745,36 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                 if typing(&event) {
                     return;
                 }
+                let code = event.code();
                 if event.key() == "Escape" {
+                    learning_foot_switch.set(false);
                     abort_now(sockets, store_sv, &abort_token);
-                } else if event.code() == "Space" {
+                } else if learning_foot_switch.get_untracked() {
+                    // The next key (not Space, not Escape) is the foot switch's.
+                    event.prevent_default();
+                    if code != "Space" && !code.is_empty() && !event.repeat() {
+                        api::store_foot_switch_key(Some(&code));
+                        foot_switch.set(Some(code));
+                        learning_foot_switch.set(false);
+                    }
+                } else if code == "Space" {
                     event.prevent_default();
                     p3(Input::KeyDown {
+                        repeat: event.repeat(),
+                    });
+                } else if foot_switch.get_untracked().as_deref() == Some(code.as_str()) {
+                    event.prevent_default();
+                    p3(Input::FootDown {
                         repeat: event.repeat(),
                     });
                 }
             }),
             window_event_listener(ev::keyup, move |event: web_sys::KeyboardEvent| {
-                if event.code() == "Space" {
+                let code = event.code();
+                if code == "Space" {
                     p4(Input::KeyUp);
+                } else if foot_switch.get_untracked().as_deref() == Some(code.as_str()) {
+                    p4(Input::FootUp);
                 }
             }),
         ]
@@ -1032,9 +1052,26 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                         <span class="deadman-hint">{move || match deadman_owner() {
                             DeadmanOwner::EnablingDevice => "the console's control is not used",
                             DeadmanOwner::Elsewhere(_) => "this console does not hold the control lease",
-                            DeadmanOwner::ThisConsole => "press and hold, or hold Space",
+                            DeadmanOwner::ThisConsole => "press and hold, or hold Space or the foot switch",
                         }}</span>
                     </button>
+                    <p class="foot-switch">
+                        <span id="foot-switch-key">{move || match foot_switch.get() {
+                            Some(code) => format!("foot switch: {code}"),
+                            None => "no foot switch set".to_owned(),
+                        }}</span>
+                        <button id="foot-switch-set"
+                            title="Press this, then the foot switch: the key it types holds the deadman on this console"
+                            on:click=move |_| learning_foot_switch.set(true)>
+                            {move || if learning_foot_switch.get() { "press the foot switch…" } else { "Set foot switch" }}
+                        </button>
+                        <button id="foot-switch-clear"
+                            disabled=move || foot_switch.get().is_none()
+                            on:click=move |_| {
+                                api::store_foot_switch_key(None);
+                                foot_switch.set(None);
+                            }>"Clear"</button>
+                    </p>
                 })}
                 {can_abort.then(|| view! {
                     <button id="abort" class="big abort" on:click=abort_click.clone()>"ABORT (Esc)"</button>

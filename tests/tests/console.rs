@@ -681,6 +681,119 @@ mod live {
         outcome
     }
 
+    /// A synthetic key event with this `code` on the window.
+    async fn key_code(
+        browser: &Client,
+        kind: &str,
+        code: &str,
+        repeat: bool,
+    ) -> anyhow::Result<()> {
+        browser
+            .execute(
+                &format!(
+                    "window.dispatchEvent(new KeyboardEvent('{kind}', {{code: '{code}', key: '{code}', repeat: {repeat}}}));"
+                ),
+                vec![],
+            )
+            .await?;
+        Ok(())
+    }
+
+    /// Waits for telemetry whose deadman says `held`, and returns its heartbeat number.
+    async fn server_deadman(
+        server: &SurgmoeServer,
+        token: &str,
+        held: bool,
+    ) -> anyhow::Result<u64> {
+        let deadline = Instant::now() + UI_TIMEOUT;
+        loop {
+            let t = telemetry(server, token).await?;
+            let deadman = &t["safety"]["deadman"];
+            if deadman["held"] == held && deadman["fresh"] == true {
+                return Ok(deadman["last_seq"].as_u64().unwrap_or(0));
+            }
+            ensure!(Instant::now() < deadline, "the server's deadman: {deadman}");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
+    #[tokio::test]
+    async fn a_foot_switch_key_set_at_the_console_holds_the_deadman_with_the_keys_repeat_rules()
+    -> anyhow::Result<()> {
+        let users = TestUsers::create()?;
+        let server = SurgmoeServer::start_sim(&users, &[]).await?;
+        let driver = ChromeDriver::start().await?;
+        let profile = tempfile::tempdir()?;
+        let browser = driver.browser(profile.path()).await?;
+        let outcome = async {
+            sign_in(&browser, &server.url, &users.operator).await?;
+            deadman_owner(&browser, "this_console").await?;
+            // Set: the next key the switch types (F13 here) is the foot switch's.
+            browser
+                .find(Locator::Css("#foot-switch-set"))
+                .await?
+                .click()
+                .await?;
+            key_code(&browser, "keydown", "F13", false).await?;
+            key_code(&browser, "keyup", "F13", false).await?;
+            let shown = browser
+                .find(Locator::Css("#foot-switch-key"))
+                .await?
+                .text()
+                .await?;
+            ensure!(shown.contains("F13"), "{shown}");
+            server_deadman(&server, &users.viewer, false).await?;
+            // Down: held at the server; up: released.
+            key_code(&browser, "keydown", "F13", false).await?;
+            server_deadman(&server, &users.viewer, true).await?;
+            key_code(&browser, "keyup", "F13", false).await?;
+            server_deadman(&server, &users.viewer, false).await?;
+            // Down, then the window loses focus: released; the OS's repeat and a fresh keydown
+            // without a keyup never press again (checked over 20 more heartbeats).
+            key_code(&browser, "keydown", "F13", false).await?;
+            server_deadman(&server, &users.viewer, true).await?;
+            browser
+                .execute("window.dispatchEvent(new Event('blur'));", vec![])
+                .await?;
+            let from = server_deadman(&server, &users.viewer, false).await?;
+            key_code(&browser, "keydown", "F13", true).await?;
+            key_code(&browser, "keydown", "F13", false).await?;
+            let deadline = Instant::now() + UI_TIMEOUT;
+            loop {
+                let t = telemetry(&server, &users.viewer).await?;
+                let deadman = &t["safety"]["deadman"];
+                ensure!(
+                    deadman["held"] == false,
+                    "pressed without a keyup: {deadman}"
+                );
+                if deadman["last_seq"].as_u64().unwrap_or(0) >= from + 20 {
+                    break;
+                }
+                ensure!(Instant::now() < deadline, "heartbeats stopped: {deadman}");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            key_code(&browser, "keyup", "F13", false).await?;
+            key_code(&browser, "keydown", "F13", false).await?;
+            server_deadman(&server, &users.viewer, true).await?;
+            key_code(&browser, "keyup", "F13", false).await?;
+            // The setting stays with this console.
+            browser.refresh().await?;
+            let shown = browser
+                .wait()
+                .at_most(UI_TIMEOUT)
+                .for_element(Locator::Css("#foot-switch-key"))
+                .await?
+                .text()
+                .await?;
+            ensure!(shown.contains("F13"), "after a reload: {shown}");
+            anyhow::Ok(())
+        }
+        .await
+        .context("foot switch");
+        browser.close().await?;
+        outcome
+    }
+
     #[tokio::test]
     async fn supervise_has_no_approve_or_deadman_and_its_abort_ends_the_roll_out()
     -> anyhow::Result<()> {
