@@ -149,8 +149,9 @@ pub async fn abort_current(token: &str, reason: &str) -> Result<RolloutStatus, S
     post("/api/rollouts/current/abort", token, Some(&body)).await
 }
 
-/// Clears a stop the arm latched (`204 No Content` on success).
-pub async fn acknowledge_arm_fault(token: &str, reason: &str) -> Result<(), String> {
+/// Acknowledges the last roll-out's fault and clears a stop the arm latched (`204 No Content`
+/// on success); the reason is audited.
+pub async fn acknowledge_fault(token: &str, reason: &str) -> Result<(), String> {
     let body = EndRolloutRequest {
         reason: reason.to_owned(),
     };

@@ -885,17 +885,35 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
             });
         }
     };
+    // A fault is acknowledged with the operator's reason (audited), before the next roll-out.
+    let acknowledge_reason = RwSignal::new(String::new());
     let acknowledge = {
         let token = token.clone();
         move |_| {
+            let reason = acknowledge_reason.get_untracked().trim().to_owned();
+            if reason.is_empty() {
+                return;
+            }
             let store = store_sv.get_value();
             let token = token.clone();
             spawn_local(async move {
-                let result =
-                    api::acknowledge_arm_fault(&token, "acknowledged at the console").await;
+                let result = api::acknowledge_fault(&token, &reason).await;
+                if result.is_ok() {
+                    acknowledge_reason.set(String::new());
+                }
                 store.borrow_mut().notice = result.err();
             });
         }
+    };
+    // A faulted roll-out, or a stop the arm latched, and nothing in progress.
+    let needs_acknowledge = move || {
+        let s = summary.get();
+        let ended = s.rollout.as_ref().is_none_or(|r| r.state.is_terminal());
+        ended
+            && (arm_stopped(s.mode)
+                || s.rollout
+                    .as_ref()
+                    .is_some_and(|r| r.state == RolloutState::Faulted))
     };
 
     let deadman_down = move |event: web_sys::PointerEvent| {
@@ -1004,9 +1022,15 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                         <button id="stop-rollout" on:click=stop.clone()
                             disabled=move || state().is_none_or(RolloutState::is_terminal)>"Stop"</button>
                         <button id="acknowledge-fault" on:click=acknowledge.clone()
-                            title="Clear a stop the arm latched, once its cause is gone; nothing moves"
-                            disabled=move || !(arm_stopped(summary.get().mode) && state().is_none_or(RolloutState::is_terminal))>"Acknowledge fault"</button>
+                            title="Acknowledge the fault (and clear a stop the arm latched, once its cause is gone) with a reason; nothing moves"
+                            disabled=move || !needs_acknowledge() || acknowledge_reason.get().trim().is_empty()>"Acknowledge fault"</button>
                     </div>
+                    <Show when=needs_acknowledge>
+                        <input id="acknowledge-reason" class="acknowledge-reason" type="text"
+                            placeholder="Why is it safe to go on? (needed to acknowledge the fault)"
+                            prop:value=move || acknowledge_reason.get()
+                            on:input=move |event| acknowledge_reason.set(event_target_value(&event))/>
+                    </Show>
                 })}
                 <Show when=move || summary.get().notice.is_some()>
                     <p class="notice" role="alert">{move || summary.get().notice.unwrap_or_default()}</p>

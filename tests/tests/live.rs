@@ -874,7 +874,7 @@ async fn websockets_refuse_missing_and_wrong_tokens_and_rest_refuses_wrong_roles
     assert_eq!(response.status(), 409);
     let codes = audit_codes(&users)?;
     assert!(
-        codes.contains(&("action".to_owned(), "arm_fault_acknowledged".to_owned())),
+        codes.contains(&("action".to_owned(), "fault_acknowledged".to_owned())),
         "{codes:?}"
     );
     let response = client.get(server.at("metrics")).send().await?;
@@ -958,6 +958,107 @@ fn lerobot_loads(dir: &std::path::Path) -> anyhow::Result<Option<String>> {
         String::from_utf8_lossy(&output.stderr)
     );
     Ok(Some(text))
+}
+
+/// A small file system that fills up: a tmpfs of `size` mounted on `dir`, unmounted on drop.
+struct SmallDisk(std::path::PathBuf);
+
+impl SmallDisk {
+    /// `None` (and why) where this machine cannot mount one (it needs root).
+    fn mount(dir: &std::path::Path, size: &str) -> Result<SmallDisk, String> {
+        let output = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(dir)
+            .output()
+            .map_err(|e| e.to_string())?;
+        if output.status.success() {
+            Ok(SmallDisk(dir.to_owned()))
+        } else {
+            Err(String::from_utf8_lossy(&output.stderr).trim().to_owned())
+        }
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount")
+            .arg("-l")
+            .arg(&self.0)
+            .status();
+    }
+}
+
+#[tokio::test]
+async fn the_servers_recorder_on_a_full_disk_faults_the_rollout_and_says_why() -> anyhow::Result<()>
+{
+    let users = TestUsers::create()?;
+    let record = users.data_dir().join("small-disk");
+    std::fs::create_dir_all(&record)?;
+    // 1 MiB: the dataset's metadata and a few batches of frames, then ENOSPC.
+    let disk = match SmallDisk::mount(&record, "1m") {
+        Ok(disk) => disk,
+        Err(why) => {
+            eprintln!("skipped: cannot mount a 1 MiB tmpfs for the full disk here ({why})");
+            return Ok(());
+        }
+    };
+    let record_arg = record.to_string_lossy().into_owned();
+    let server = SurgmoeServer::start_sim(&users, &["--record-dir", record_arg.as_str()]).await?;
+    let mut watch = Watcher::open(&server, &users.viewer).await?;
+    let mut operator = Operator::open(&server, &users.operator).await?;
+    let rollout = create(&server, &users.operator).await?;
+    let ack = operator
+        .request(json!({"v":1,"type":"approve","rollout_id":rollout.id,"approval_id":1}))
+        .await?;
+    ensure!(ack["type"] == "ack", "{ack}");
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    operator.set(Some(true));
+    let faulted = watch
+        .telemetry_until("the recording fault", |t| state(t) == "faulted")
+        .await?;
+    let status = get_json(
+        &server,
+        &users.viewer,
+        &format!("api/rollouts/{}", rollout.id),
+    )
+    .await?;
+    assert_eq!(status["state"], "faulted", "{status}");
+    assert!(
+        status["end_reason"]
+            .as_str()
+            .is_some_and(|r| r.contains("recorder cannot write")),
+        "the roll-out ended on the recorder: {status}"
+    );
+    assert_eq!(
+        faulted["safety"]["faults"][0]["code"], "recording_failed",
+        "{faulted}"
+    );
+    assert!(
+        faulted["recording"]["error"]
+            .as_str()
+            .is_some_and(|e| e.contains("No space left on device")),
+        "telemetry says why the recorder failed: {}",
+        faulted["recording"]
+    );
+    assert_eq!(faulted["safety"]["motion_permitted"], false);
+    // The next roll-out waits for the fault's acknowledge.
+    let refused = reqwest::Client::new()
+        .post(server.at("api/rollouts"))
+        .bearer_auth(&users.operator)
+        .json(&json!({"source":"sim"}))
+        .send()
+        .await?;
+    assert_eq!(refused.status(), 409);
+    let body: Value = refused.json().await?;
+    assert!(
+        body["message"]
+            .as_str()
+            .is_some_and(|m| m.contains("acknowledge")),
+        "{body}"
+    );
+    drop(server);
+    drop(disk);
+    Ok(())
 }
 
 #[tokio::test]

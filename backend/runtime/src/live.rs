@@ -141,7 +141,7 @@ pub enum Request {
         reply: Option<oneshot::Sender<Result<u64, Refusal>>>,
     },
     /// The operator's acknowledge of a stop the arm latched (only between roll-outs).
-    AcknowledgeArmFault {
+    AcknowledgeFault {
         reply: Option<oneshot::Sender<Result<(), Refusal>>>,
     },
     /// The recorder's health (a write failure faults the roll-out).
@@ -247,6 +247,8 @@ struct ServoThread {
     /// Someone outside the loop wants camera frames (a viewer of the stream): the phantom renders
     /// in its cycle while this or the policy wants them, and rests otherwise.
     frames_wanted: Arc<AtomicBool>,
+    /// The faulted roll-out's fault was acknowledged: only then may the next one be created.
+    fault_acknowledged: bool,
 }
 
 impl ServoThread {
@@ -317,7 +319,14 @@ impl ServoThread {
             }
             Request::NewRollout { reply } => {
                 let state = self.servo.state();
-                let result = if state.is_terminal() || state == State::Idle {
+                let result = if let State::Faulted { fault, .. } = state
+                    && !self.fault_acknowledged
+                {
+                    // A fault is understood before anything runs again (like an arm's stop).
+                    Err(Refusal::FaultNotAcknowledged {
+                        fault: fault.code(),
+                    })
+                } else if state.is_terminal() || state == State::Idle {
                     let number = self.rollout_number + 1;
                     match self.rig.new_episode(number) {
                         Ok(()) => {
@@ -331,6 +340,7 @@ impl ServoThread {
                             self.policy_resumed_at = now;
                             self.policy_generation.fetch_add(1, Ordering::Release);
                             self.rollout_number = number;
+                            self.fault_acknowledged = false;
                             Ok(number)
                         }
                         Err(error) => Err(Refusal::RigUnavailable {
@@ -348,18 +358,24 @@ impl ServoThread {
                     let _ = reply.send(result);
                 }
             }
-            Request::AcknowledgeArmFault { reply } => {
+            Request::AcknowledgeFault { reply } => {
                 let state = self.servo.state();
                 let result = if state.is_terminal() || state == State::Idle {
+                    // The arm's latch first: while its cause is present nothing is acknowledged.
                     self.rig
                         .acknowledge_fault()
                         .map_err(|error| Refusal::AcknowledgeFailed {
                             detail: error.to_string(),
                         })
+                        .map(|()| {
+                            if matches!(state, State::Faulted { .. }) {
+                                self.fault_acknowledged = true;
+                            }
+                        })
                 } else {
                     Err(Refusal::InvalidState {
                         state: state.rollout_state(),
-                        action: "acknowledge an arm fault",
+                        action: "acknowledge a fault",
                         needed: "no roll-out in progress",
                     })
                 };
@@ -623,6 +639,7 @@ impl LiveRuntime {
                     policy_active,
                     policy_resumed_at: now,
                     frames_wanted,
+                    fault_acknowledged: false,
                 };
                 let period = thread.rig.servo_period();
                 let mut jitter = JitterHistogram::default();
@@ -836,11 +853,12 @@ impl LiveRuntime {
             .map_err(CommandError::Refused)
     }
 
-    /// Acknowledges a stop the arm latched (blocking; for tests and the CLI).
-    pub fn acknowledge_arm_fault_blocking(&self) -> Result<(), CommandError> {
+    /// Acknowledges the last roll-out's fault and a stop the arm latched (blocking; for tests
+    /// and the CLI). The server audits it with the operator's reason.
+    pub fn acknowledge_fault_blocking(&self) -> Result<(), CommandError> {
         let (reply, answer) = oneshot::channel();
         self.requests
-            .try_send(Request::AcknowledgeArmFault { reply: Some(reply) })
+            .try_send(Request::AcknowledgeFault { reply: Some(reply) })
             .map_err(|_| CommandError::Busy)?;
         answer
             .blocking_recv()

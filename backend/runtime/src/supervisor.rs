@@ -541,6 +541,11 @@ pub enum Refusal {
     RigUnavailable { detail: String },
     #[error("the arm's fault is not cleared: {detail}")]
     AcknowledgeFailed { detail: String },
+    /// The last roll-out faulted and no one has acknowledged it yet.
+    #[error(
+        "the last roll-out faulted ({fault}); acknowledge the fault with a reason before the next one"
+    )]
+    FaultNotAcknowledged { fault: &'static str },
     /// The rig's hardware enabling device is the deadman here; the console's is not taken.
     #[error("the deadman is the arm's three-position enabling device; the console's is not used")]
     DeadmanIsTheEnablingDevice,

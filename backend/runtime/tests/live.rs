@@ -497,6 +497,33 @@ fn outputs_older_than_the_inference_bound_fault() {
         "{:?}",
         faulted.state
     );
+    // A supervisor fault is acknowledged, with a reason (the server audits it), before the next
+    // roll-out; an abort is not a fault and needs none.
+    let refused = runtime.new_rollout_blocking();
+    assert!(
+        matches!(
+            refused,
+            Err(CommandError::Refused(Refusal::FaultNotAcknowledged {
+                fault: "inference_stall"
+            }))
+        ),
+        "{refused:?}"
+    );
+    runtime.acknowledge_fault_blocking().unwrap();
+    let second = runtime.new_rollout_blocking().unwrap();
+    runtime.command_blocking(Command::Start).unwrap();
+    runtime
+        .command_blocking(Command::Abort {
+            by: Role::Operator,
+            reason: "test".into(),
+        })
+        .unwrap();
+    wait_for(&runtime, "the abort", |s| {
+        s.rollout_number == second && s.rollout == RolloutState::Aborted
+    });
+    runtime
+        .new_rollout_blocking()
+        .expect("an abort needs no acknowledge");
 }
 
 #[test]
@@ -686,7 +713,7 @@ fn the_ur5e_force_signal_faults_the_rollout_over_the_tissue_limit() {
 }
 
 #[test]
-fn a_latched_arm_fault_faults_every_rollout_until_the_operator_acknowledges_it() {
+fn a_latched_arm_fault_allows_no_new_rollout_until_its_cause_is_gone_and_it_is_acknowledged() {
     // Named bindings keep the emulator's runtime and directory alive (`..` would drop them).
     let MovingRtdeRig {
         sim,
@@ -697,7 +724,7 @@ fn a_latched_arm_fault_faults_every_rollout_until_the_operator_acknowledges_it()
     } = moving_rtde_rig();
     assert!(
         matches!(
-            runtime.acknowledge_arm_fault_blocking(),
+            runtime.acknowledge_fault_blocking(),
             Err(CommandError::Refused(
                 surgmoe_runtime::supervisor::Refusal::InvalidState { .. }
             ))
@@ -720,15 +747,24 @@ fn a_latched_arm_fault_faults_every_rollout_until_the_operator_acknowledges_it()
         "{:?}",
         faulted.state
     );
-    // The controller clears it; the driver's latch does not, so the next roll-out faults too.
+    // No new roll-out before the acknowledge; no acknowledge while the controller still
+    // reports the stop.
+    assert!(matches!(
+        runtime.new_rollout_blocking(),
+        Err(CommandError::Refused(Refusal::FaultNotAcknowledged {
+            fault: "protective_stop"
+        }))
+    ));
+    assert!(matches!(
+        runtime.acknowledge_fault_blocking(),
+        Err(CommandError::Refused(Refusal::AcknowledgeFailed { .. }))
+    ));
+    assert!(
+        runtime.new_rollout_blocking().is_err(),
+        "still not acknowledged"
+    );
+    // The controller clears it; the driver's latch stays until the acknowledge.
     assert!(sim.unlock_protective_stop());
-    let second = runtime.new_rollout_blocking().unwrap();
-    runtime
-        .command_blocking(Command::Start)
-        .expect("a fresh roll-out starts");
-    wait_for(&runtime, "the latched fault again", |s| {
-        s.rollout_number == second && s.rollout == RolloutState::Faulted
-    });
     let held = sim.snapshot().joints;
 
     // The driver learns that the stop was cleared from the controller's next output packages; an
@@ -736,7 +772,7 @@ fn a_latched_arm_fault_faults_every_rollout_until_the_operator_acknowledges_it()
     // present"), and pressing again once it has arrived succeeds.
     let deadline = Instant::now() + Duration::from_secs(5);
     loop {
-        match runtime.acknowledge_arm_fault_blocking() {
+        match runtime.acknowledge_fault_blocking() {
             Ok(()) => break,
             Err(CommandError::Refused(
                 surgmoe_runtime::supervisor::Refusal::AcknowledgeFailed { detail },

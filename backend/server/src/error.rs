@@ -80,6 +80,7 @@ impl From<HubError> for ApiFailure {
                 }
                 Refusal::AcknowledgeFailed { .. }
                 | Refusal::DeadmanIsTheEnablingDevice
+                | Refusal::FaultNotAcknowledged { .. }
                 | Refusal::ApprovalMismatch { .. }
                 | Refusal::OtherRollout { .. } => (StatusCode::CONFLICT, ErrorCode::InvalidState),
             },

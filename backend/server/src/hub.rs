@@ -557,9 +557,9 @@ impl Hub {
     }
 
     /// Clears a stop the arm latched (between roll-outs; the cause must be gone).
-    pub async fn acknowledge_arm_fault(&self) -> Result<(), CommandError> {
+    pub async fn acknowledge_fault(&self) -> Result<(), CommandError> {
         let (reply, answer) = oneshot::channel();
-        self.queue(Request::AcknowledgeArmFault { reply: Some(reply) })?;
+        self.queue(Request::AcknowledgeFault { reply: Some(reply) })?;
         answer
             .await
             .map_err(|_| CommandError::Stopped)?

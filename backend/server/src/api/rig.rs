@@ -49,9 +49,9 @@ async fn acknowledge(
     )?;
     let reason = reason_of(&state, &caller, None, body)?;
     let hub = state.live()?;
-    hub.acknowledge_arm_fault()
+    hub.acknowledge_fault()
         .await
         .map_err(|e| refused(&state, &caller, None, HubError::Command(e).into()))?;
-    action(&state, &caller, "arm_fault_acknowledged", None, &reason);
+    action(&state, &caller, "fault_acknowledged", None, &reason);
     Ok(StatusCode::NO_CONTENT)
 }
