@@ -1,7 +1,8 @@
 //! The surgmoe OR console. Browser-only (see `scripts/build-frontend`), except the deadman's
-//! logic, which builds everywhere so its tests run natively.
+//! logic and the frozen-picture check, which build everywhere so their tests run natively.
 
 pub mod deadman;
+pub mod picture;
 
 #[cfg(target_arch = "wasm32")]
 mod api;

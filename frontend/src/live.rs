@@ -92,6 +92,9 @@ struct Store {
     /// (time, frames shown) a second ago, and the rate since.
     rate_mark: Option<(f64, u64)>,
     shown_per_s: Option<u64>,
+    /// The newest frame's (index, capture stamp) and when a frame with a new stamp last came.
+    last_frame: Option<(u64, u64)>,
+    frame_changed_at_ms: Option<f64>,
 }
 
 /// The operator's control connection.
@@ -114,6 +117,8 @@ struct Summary {
     connected_s: Option<u64>,
     telemetry_age_ms: Option<u64>,
     stale: bool,
+    /// The picture is not live although telemetry is: what to say.
+    frozen: Option<String>,
     rollout: Option<RolloutStatus>,
     mode: Option<RobotMode>,
     rcm_error_mm: Option<f64>,
@@ -150,6 +155,12 @@ fn summarize(store: &Store) -> Summary {
         stale: age.is_none_or(|a| a > STALE_AFTER_MS)
             || t.and_then(|t| t.timing.as_ref())
                 .is_some_and(|t| t.loop_stale),
+        frozen: crate::picture::frozen_image(
+            now,
+            t.and_then(|t| t.timing.as_ref())
+                .and_then(|timing| timing.frame_age_ms),
+            store.frame_changed_at_ms,
+        ),
         rollout: t.and_then(|t| t.rollout.clone()),
         mode: t.map(|t| t.robot.mode),
         rcm_error_mm: t.map(|t| (t.robot.rcm_error_mm * 100.0).round() / 100.0),
@@ -259,6 +270,15 @@ fn on_frame(store: &Shared, bytes: Vec<u8>) {
     {
         let mut s = store.borrow_mut();
         s.frames_received += 1;
+        // A frame counts as new when its capture stamp moves (a server re-sending the same
+        // capture is a frozen picture too).
+        if let Ok(frame) = StereoFrame::decode(&bytes) {
+            let id = (frame.frame_index, frame.timestamp_us);
+            if s.last_frame.is_none_or(|(_, stamp)| stamp != id.1) {
+                s.frame_changed_at_ms = Some(now_ms());
+            }
+            s.last_frame = Some(id);
+        }
         if s.decoding {
             s.frames_skipped += 1;
             return;
@@ -988,6 +1008,11 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                         on:click=move |_| eye_mode.set(EyeMode::Anaglyph)>"Anaglyph"</button>
                 </div>
                 <canvas id="stereo" node_ref=stereo_ref width="512" height="192"></canvas>
+                <Show when=move || summary.get().frozen.is_some() && !summary.get().stale>
+                    <p id="frozen-banner" class="stale-banner" role="alert">
+                        {move || summary.get().frozen.unwrap_or_default()}
+                    </p>
+                </Show>
                 <Show when=move || summary.get().stale>
                     <p id="stale-banner" class="stale-banner" role="alert">
                         "Not live: telemetry is older than 0.5 s, or the servo loop has stopped"
