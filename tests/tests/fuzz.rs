@@ -1,5 +1,6 @@
-//! Bad input over real sockets: 10 000 mutated WebSocket messages and 10 000 mutated REST
-//! bodies from a seeded generator, sent to the real binary. Every one is answered with an error
+//! Bad input over real sockets: 10 000 mutated WebSocket messages, 10 000 mutated REST bodies
+//! and 2 000 mutated approvals of a live roll-out from a seeded generator, sent to the real
+//! binary. Every one is answered with an error
 //! (never a panic, a 5xx or silence), nothing moves, and the server still works afterwards.
 
 use std::time::Duration;
@@ -228,5 +229,122 @@ async fn ten_thousand_bad_rest_bodies_are_each_a_4xx_api_error() -> anyhow::Resu
         .json()
         .await?;
     assert_eq!(list["rollouts"], json!([]), "{list}");
+    Ok(())
+}
+
+/// Keeps an operator's control connection (and with it the control lease) with released
+/// heartbeats every 50 ms, until the task is dropped.
+async fn hold_the_lease(
+    server: &SurgmoeServer,
+    token: &str,
+) -> anyhow::Result<tokio::task::JoinHandle<()>> {
+    let mut request = server.ws_url("ws/control").into_client_request()?;
+    request.headers_mut().insert(
+        "authorization",
+        HeaderValue::from_str(&format!("Bearer {token}"))?,
+    );
+    let (ws, _) = tokio_tungstenite::connect_async(request).await?;
+    let (mut sink, mut stream) = ws.split();
+    Ok(tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_millis(50));
+        let mut seq = 0u64;
+        loop {
+            tokio::select! {
+                _ = tick.tick() => {
+                    seq += 1;
+                    let beat = json!({"v":1,"type":"deadman","seq":seq,"held":false}).to_string();
+                    if sink.send(Message::text(beat)).await.is_err() { break; }
+                }
+                incoming = stream.next() => if incoming.is_none() { break },
+            }
+        }
+    }))
+}
+
+#[tokio::test]
+async fn bad_approvals_of_a_live_rollout_are_each_refused_and_approve_nothing() -> anyhow::Result<()>
+{
+    const APPROVALS: usize = 2_000;
+    let users = TestUsers::create()?;
+    let server = SurgmoeServer::start_sim(&users, &[]).await?;
+    let client = reqwest::Client::new();
+    let rollout: Value = client
+        .post(server.at("api/rollouts"))
+        .bearer_auth(&users.operator)
+        .json(&json!({"source":"sim"}))
+        .send()
+        .await?
+        .json()
+        .await?;
+    ensure!(rollout["state"] == "awaiting_approval", "{rollout}");
+    let id = rollout["id"].as_str().context("an id")?.to_owned();
+    // The operator holds the control lease, so a REST approval is judged on its body alone.
+    let lease = hold_the_lease(&server, &users.operator).await?;
+    let route = format!("api/rollouts/{id}/approve");
+    let seeds = vec![
+        json!({"approval_id": 1}),
+        json!({"approval_id": 1, "note": "ok"}),
+    ];
+    let mut rng = Rng::new(20_261_218);
+    let (mut sent, mut wrong_ids) = (0, 0);
+    while sent < APPROVALS {
+        // One in ten: a well-formed approval of another request (a retry of an earlier one, a
+        // guess at a later one).
+        let body = if rng.below(10) == 0 {
+            let other = [0u64, 2, 3, 4_294_967_295][rng.below(4)];
+            json!({ "approval_id": other }).to_string()
+        } else {
+            mutate(&mut rng, &seeds)
+        };
+        let parsed = serde_json::from_str::<ApproveRequest>(&body).ok();
+        // The one body that approves (the pending request's id) is not bad input.
+        if parsed.as_ref().is_some_and(|a| a.approval_id == 1) {
+            continue;
+        }
+        sent += 1;
+        let response = client
+            .post(server.at(&route))
+            .bearer_auth(&users.operator)
+            .header("content-type", "application/json")
+            .body(body.clone())
+            .send()
+            .await?;
+        let status = response.status();
+        let text = response.text().await?;
+        let error: ApiError = serde_json::from_str(&text)
+            .with_context(|| format!("{body:.200}: {status} {text:.200}"))?;
+        if parsed.is_some() {
+            // Well-formed, for another request than the pending one: refused as such.
+            wrong_ids += 1;
+            ensure!(status == 409, "{body:.200}: {status} {text:.200}");
+            ensure!(error.message.contains("not the pending one"), "{text}");
+        } else {
+            ensure!(
+                status.is_client_error(),
+                "{body:.200}: {status} {text:.200}"
+            );
+        }
+    }
+    let status: Value = client
+        .get(server.at(&format!("api/rollouts/{id}")))
+        .bearer_auth(&users.viewer)
+        .send()
+        .await?
+        .json()
+        .await?;
+    assert_eq!(status["state"], "awaiting_approval", "{status}");
+    assert!(status["approved_at_ms"].is_null(), "{status}");
+    // The pending approval still goes through.
+    let approved = client
+        .post(server.at(&route))
+        .bearer_auth(&users.operator)
+        .json(&json!({"approval_id": 1}))
+        .send()
+        .await?;
+    assert_eq!(approved.status(), 200, "{}", approved.text().await?);
+    eprintln!(
+        "fuzzed {sent} approvals of a live roll-out ({wrong_ids} well-formed with a wrong id)"
+    );
+    lease.abort();
     Ok(())
 }
