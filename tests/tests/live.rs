@@ -128,6 +128,15 @@ impl Watcher {
                 seen.push(message);
             }
         }
+        // A check over a span is only as good as what arrived in it: at 30 Hz, at least one
+        // message per 100 ms, and the loop's cycles advancing (not a republished snapshot).
+        let cycles = |t: &Value| t["timing"]["cycles"].as_u64();
+        ensure!(
+            seen.len() as u128 >= span.as_millis() / 100
+                && seen.first().and_then(cycles) < seen.last().and_then(cycles),
+            "only {} telemetry messages from a running loop in {span:?}",
+            seen.len()
+        );
         Ok(seen)
     }
 }
@@ -741,8 +750,14 @@ async fn lost_heartbeats_and_a_vanished_console_hold_the_arm_and_free_the_lease(
         .telemetry_until("the hold", |t| state(t) == "held")
         .await?;
     assert_eq!(held["safety"]["deadman"]["fresh"], false, "{held}");
-    // Heartbeats return pressed: no motion without a new press edge.
+    // Heartbeats return pressed: no motion without a new press edge (checked once they have
+    // reached the server).
     operator.set(Some(true));
+    watch
+        .telemetry_until("the pressed heartbeats", |t| {
+            t["safety"]["deadman"]["held"] == true && t["safety"]["deadman"]["fresh"] == true
+        })
+        .await?;
     for t in watch.telemetry_for(Duration::from_millis(400)).await? {
         assert_eq!(t["safety"]["motion_permitted"], false, "{t}");
     }

@@ -155,8 +155,8 @@ fn live_phantom_moves_when_pressed_and_a_release_stops_the_arm_before_the_next_c
         next.at
     );
     let held = next.status.joints;
-    std::thread::sleep(Duration::from_millis(200));
-    let later = *runtime.snapshots().borrow();
+    // 25 more cycles (200 ms at the phantom's rate), counted, not slept.
+    let later = wait_cycles(&runtime, 25);
     let drift = held
         .iter()
         .zip(later.status.joints)
@@ -192,8 +192,16 @@ fn live_heartbeat_loss_holds_and_abort_ends_the_rollout() {
     assert!(causes.contains(&"heartbeat_lost"), "{causes:?}");
     // Heartbeats come back pressed: no motion without a release first.
     operator.set(Some(DeadmanPosition::Pressed));
-    std::thread::sleep(Duration::from_millis(150));
-    assert_eq!(runtime.snapshots().borrow().gate, Gate::Hold);
+    // Checked once the pressed heartbeats have reached the supervisor, over 20 more cycles.
+    let pressed = wait_for(&runtime, "the pressed heartbeats", |s| {
+        s.deadman.held && s.deadman.fresh
+    });
+    let later = wait_cycles(&runtime, 20);
+    assert_eq!(later.gate, Gate::Hold);
+    assert_eq!(
+        later.stats.moves, pressed.stats.moves,
+        "no move without a release first"
+    );
     runtime
         .command_blocking(Command::Abort {
             by: Role::Supervisor,
@@ -621,9 +629,8 @@ fn a_camera_that_stops_faults_as_a_camera_stall_and_a_lost_controller_as_a_disco
     let runtime =
         LiveRuntime::start(Box::new(rig), stage, &options(SupervisorConfig::default())).unwrap();
     runtime.command_blocking(Command::Start).unwrap();
-    std::thread::sleep(Duration::from_millis(100));
     assert_eq!(
-        runtime.snapshots().borrow().rollout,
+        wait_cycles(&runtime, 50).rollout,
         RolloutState::AwaitingApproval
     );
     drop(sim);
@@ -706,10 +713,13 @@ fn the_ur5e_force_signal_faults_the_rollout_over_the_tissue_limit() {
     sim.set_tcp_force([0.0; 6]);
     operator.set(Some(DeadmanPosition::Released));
     operator.set(Some(DeadmanPosition::Pressed));
-    std::thread::sleep(Duration::from_millis(100));
-    let now = *runtime.snapshots().borrow();
+    let pressed = wait_for(&runtime, "the pressed heartbeats", |s| {
+        s.deadman.held && s.deadman.fresh
+    });
+    let now = wait_cycles(&runtime, 50);
     assert_eq!(now.gate, Gate::Hold);
     assert_eq!(now.rollout, RolloutState::Faulted);
+    assert_eq!(now.stats.moves, pressed.stats.moves);
 }
 
 #[test]
