@@ -41,11 +41,13 @@ enum Command {
     /// Serve the OR console, the REST API and the WebSockets, with the live loop on the phantom
     /// (--sim) or a UR5e (--robot).
     Serve(Box<commands::serve::ServeArgs>),
-    /// Read the audit log.
+    /// Read the audit log, or (`surgmoe audit verify`) check its hash chain.
     Audit {
+        #[command(subcommand)]
+        check: Option<commands::audit::AuditCheck>,
         /// The server's data directory (its audit.sqlite), or the log file itself.
-        #[arg(long, env = "SURGMOE_DATA_DIR")]
-        data_dir: PathBuf,
+        #[arg(long, env = "SURGMOE_DATA_DIR", global = true)]
+        data_dir: Option<PathBuf>,
         /// Only this roll-out's entries.
         #[arg(long)]
         rollout: Option<String>,
@@ -472,10 +474,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             commands::serve::serve(&args)
         }
         Command::Audit {
+            check,
             data_dir,
             rollout,
             since,
-        } => commands::audit::audit(&data_dir, rollout, since.as_deref()),
+        } => {
+            let data_dir = data_dir.context("--data-dir DIR (or SURGMOE_DATA_DIR) is needed")?;
+            match check {
+                Some(commands::audit::AuditCheck::Verify) => commands::audit::verify(&data_dir),
+                None => commands::audit::audit(&data_dir, rollout, since.as_deref()),
+            }
+        }
         Command::Users { command } => commands::users::users(&command),
         Command::Ursim {
             bind,

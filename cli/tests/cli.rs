@@ -229,3 +229,51 @@ fn the_binary_runs_with_its_thread_count_in_the_environment() {
         "RAYON_NUM_THREADS not set after the re-exec: {threads:?}"
     );
 }
+
+#[test]
+fn audit_verify_passes_an_intact_log_and_names_the_first_edited_row() {
+    use surgmoe_server::audit::{Audit, AuditEntry, AuditKind};
+    let dir = tempfile::tempdir().unwrap();
+    let path = surgmoe_server::serve::audit_path(dir.path());
+    let audit = Audit::open(&path).unwrap();
+    for i in 1..=3u64 {
+        audit.record(AuditEntry {
+            mono_ns: i,
+            wall_ms: 1_765_000_000_000 + i,
+            kind: AuditKind::Action,
+            code: "approve".to_owned(),
+            rollout_id: Some("r-000001".to_owned()),
+            user: Some("olivia".to_owned()),
+            role: Some("operator".to_owned()),
+            detail: format!("approval-{i}"),
+        });
+    }
+    audit.close();
+    drop(audit);
+    let data_dir = dir.path().to_string_lossy().into_owned();
+    let intact = surgmoe(&["audit", "verify", "--data-dir", &data_dir]);
+    let stdout = String::from_utf8_lossy(&intact.stdout);
+    assert!(intact.status.success(), "{stdout}");
+    assert!(
+        stdout.contains("3 rows on an intact hash chain"),
+        "{stdout}"
+    );
+    // An editor that bypasses SQLite: the second row's detail changed in the file's bytes.
+    let mut bytes = std::fs::read(&path).unwrap();
+    let at = bytes
+        .windows(10)
+        .position(|w| w == b"approval-2")
+        .expect("the row's text is in the file");
+    bytes[at..at + 10].copy_from_slice(b"APPROVAL-2");
+    std::fs::write(&path, bytes).unwrap();
+    let tampered = surgmoe(&["audit", "verify", "--data-dir", &data_dir]);
+    let stderr = String::from_utf8_lossy(&tampered.stderr);
+    assert!(!tampered.status.success());
+    assert!(stderr.contains("audit row 2 is broken"), "{stderr}");
+    // Reading it still works: verify is the check, not a gate on reading.
+    assert!(
+        surgmoe(&["audit", "--data-dir", &data_dir])
+            .status
+            .success()
+    );
+}

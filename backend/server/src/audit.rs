@@ -3,6 +3,10 @@
 //!
 //! Append-only is enforced by the database, not by convention: triggers abort every `UPDATE` and
 //! `DELETE` on the table, and the server's writer holds one prepared `INSERT` and nothing else.
+//! Editing the file around the database is evident: every row carries a hash chained to the row
+//! before it (SHA-256 over the previous row's hash and this row's fields), and [`verify`]
+//! (`surgmoe audit verify`) names the first row that does not follow. Writes are durable when
+//! committed (`synchronous = FULL`: the WAL is synced at every commit, one per burst of entries).
 //! Entries carry both clocks: the loop's monotonic time (ordering, intervals) and wall time (what
 //! a person reads). One writer thread owns the connection; handlers hand it entries through an
 //! unbounded channel, so a request never waits for the disk, and every entry that was accepted is
@@ -31,6 +35,26 @@ pub enum AuditError {
     },
     #[error("cannot start the audit writer thread: {0}")]
     Thread(std::io::Error),
+}
+
+/// The first row whose hash does not follow from the row before it.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "audit row {id} is broken: {why} (the rows from it on were edited, inserted or a row before it deleted)"
+)]
+pub struct BrokenChain {
+    pub id: i64,
+    pub why: String,
+}
+
+/// What [`verify`] found in an intact log.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChainReport {
+    /// Rows on the chain.
+    pub chained: usize,
+    /// Rows written before the log kept a chain (a log from an earlier version), before the first
+    /// chained row.
+    pub unchained: usize,
 }
 
 /// What kind of thing happened.
@@ -104,7 +128,8 @@ CREATE TABLE IF NOT EXISTS audit (
     rollout_id TEXT,
     user TEXT,
     role TEXT,
-    detail TEXT NOT NULL
+    detail TEXT NOT NULL,
+    hash TEXT
 );
 CREATE INDEX IF NOT EXISTS audit_rollout ON audit (rollout_id);
 CREATE INDEX IF NOT EXISTS audit_wall ON audit (wall_ms);
@@ -115,8 +140,62 @@ BEGIN SELECT RAISE(ABORT, 'the audit log is append-only'); END;
 ";
 
 const INSERT: &str =
-    "INSERT INTO audit (mono_ns, wall_ms, kind, code, rollout_id, user, role, detail)
-                      VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)";
+    "INSERT INTO audit (mono_ns, wall_ms, kind, code, rollout_id, user, role, detail, hash)
+                      VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)";
+
+/// The chain's start: the "previous hash" of the first chained row.
+const GENESIS: &str = "surgmoe-audit-v1";
+
+/// A row's hash: SHA-256 over the previous row's hash and the row's fields, as a JSON array (one
+/// unambiguous encoding), in hex.
+#[allow(clippy::too_many_arguments)]
+fn row_hash(
+    previous: &str,
+    mono_ns: i64,
+    wall_ms: i64,
+    kind: &str,
+    code: &str,
+    rollout_id: Option<&str>,
+    user: Option<&str>,
+    role: Option<&str>,
+    detail: &str,
+) -> String {
+    use sha2::Digest as _;
+    let fields = serde_json::json!([
+        previous, mono_ns, wall_ms, kind, code, rollout_id, user, role, detail
+    ]);
+    sha2::Sha256::digest(fields.to_string().as_bytes())
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// Adds the hash column to a log from before the chain (its rows stay unchained).
+fn migrate(connection: &Connection) -> rusqlite::Result<()> {
+    let has_hash = connection
+        .prepare("SELECT 1 FROM pragma_table_info('audit') WHERE name = 'hash'")?
+        .exists([])?;
+    if !has_hash {
+        connection.execute_batch("ALTER TABLE audit ADD COLUMN hash TEXT")?;
+    }
+    Ok(())
+}
+
+/// The newest row's hash (the chain's end), or the genesis.
+fn chain_end(connection: &Connection) -> rusqlite::Result<String> {
+    let last: Option<Option<String>> = connection
+        .query_row(
+            "SELECT hash FROM audit ORDER BY id DESC LIMIT 1",
+            [],
+            |row| row.get(0),
+        )
+        .map(Some)
+        .or_else(|e| match e {
+            rusqlite::Error::QueryReturnedNoRows => Ok(None),
+            other => Err(other),
+        })?;
+    Ok(last.flatten().unwrap_or_else(|| GENESIS.to_owned()))
+}
 
 /// Handle to the audit writer. Cheap to share (`Arc`); `record` never blocks.
 #[derive(Debug)]
@@ -137,9 +216,11 @@ impl Audit {
         };
         let connection = Connection::open(path).map_err(open_error)?;
         connection
-            .execute_batch("PRAGMA journal_mode = WAL; PRAGMA synchronous = NORMAL;")
+            .execute_batch("PRAGMA journal_mode = WAL; PRAGMA synchronous = FULL;")
             .map_err(open_error)?;
         connection.execute_batch(SCHEMA).map_err(open_error)?;
+        migrate(&connection).map_err(open_error)?;
+        let end = chain_end(&connection).map_err(open_error)?;
         // Fail now, not in the writer, if the statement cannot be prepared.
         connection.prepare_cached(INSERT).map_err(open_error)?;
         let (entries, queue) = std::sync::mpsc::channel::<AuditEntry>();
@@ -153,7 +234,7 @@ impl Audit {
             );
             std::thread::Builder::new()
                 .name("surgmoe-audit".to_owned())
-                .spawn(move || write_loop(&connection, &queue, &written, &failed, &path))
+                .spawn(move || write_loop(&connection, &queue, end, &written, &failed, &path))
                 .map_err(AuditError::Thread)?
         };
         Ok(Audit {
@@ -215,6 +296,7 @@ impl Drop for Audit {
 fn write_loop(
     connection: &Connection,
     queue: &std::sync::mpsc::Receiver<AuditEntry>,
+    mut end: String,
     written: &AtomicU64,
     failed: &AtomicU64,
     path: &Path,
@@ -225,27 +307,46 @@ fn write_loop(
         while let Ok(more) = queue.try_recv() {
             batch.push(more);
         }
-        let result = (|| -> rusqlite::Result<()> {
+        let result = (|| -> rusqlite::Result<String> {
             let transaction = connection.unchecked_transaction()?;
+            let mut previous = end.clone();
             {
                 let mut insert = transaction.prepare_cached(INSERT)?;
                 for e in &batch {
+                    let mono_ns = i64::try_from(e.mono_ns).unwrap_or(i64::MAX);
+                    let wall_ms = i64::try_from(e.wall_ms).unwrap_or(i64::MAX);
+                    let hash = row_hash(
+                        &previous,
+                        mono_ns,
+                        wall_ms,
+                        e.kind.as_str(),
+                        &e.code,
+                        e.rollout_id.as_deref(),
+                        e.user.as_deref(),
+                        e.role.as_deref(),
+                        &e.detail,
+                    );
                     insert.execute(params![
-                        i64::try_from(e.mono_ns).unwrap_or(i64::MAX),
-                        i64::try_from(e.wall_ms).unwrap_or(i64::MAX),
+                        mono_ns,
+                        wall_ms,
                         e.kind.as_str(),
                         e.code,
                         e.rollout_id,
                         e.user,
                         e.role,
                         e.detail,
+                        hash,
                     ])?;
+                    previous = hash;
                 }
             }
-            transaction.commit()
+            transaction.commit()?;
+            Ok(previous)
         })();
         match result {
-            Ok(()) => {
+            Ok(new_end) => {
+                // The chain moves on only with what was committed.
+                end = new_end;
                 written.fetch_add(batch.len() as u64, Ordering::Relaxed);
             }
             Err(error) => {
@@ -353,6 +454,71 @@ pub fn read(path: &Path, query: &AuditQuery) -> Result<Vec<AuditRow>, AuditError
     rows.collect::<Result<Vec<_>, _>>().map_err(query_error)
 }
 
+/// Checks the log's hash chain: every chained row's hash must follow from the row before it and
+/// its own fields, and no unchained row may come after the chain began.
+pub fn verify(path: &Path) -> Result<Result<ChainReport, BrokenChain>, AuditError> {
+    let query_error = |source| AuditError::Query {
+        path: path.to_owned(),
+        source,
+    };
+    let connection = Connection::open_with_flags(
+        path,
+        OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
+    )
+    .map_err(|source| AuditError::Open {
+        path: path.to_owned(),
+        source,
+    })?;
+    let mut statement = connection
+        .prepare(
+            "SELECT id, mono_ns, wall_ms, kind, code, rollout_id, user, role, detail, hash
+             FROM audit ORDER BY id",
+        )
+        .map_err(query_error)?;
+    let mut rows = statement.query([]).map_err(query_error)?;
+    let mut report = ChainReport {
+        chained: 0,
+        unchained: 0,
+    };
+    let mut previous: Option<String> = None;
+    while let Some(row) = rows.next().map_err(query_error)? {
+        let get = |i| -> Result<Option<String>, AuditError> { row.get(i).map_err(query_error) };
+        let id: i64 = row.get(0).map_err(query_error)?;
+        let stored = get(9)?;
+        let Some(stored) = stored else {
+            if previous.is_some() {
+                return Ok(Err(BrokenChain {
+                    id,
+                    why: "it has no hash, after the chain began".to_owned(),
+                }));
+            }
+            report.unchained += 1;
+            continue;
+        };
+        let expected = row_hash(
+            previous.as_deref().unwrap_or(GENESIS),
+            row.get(1).map_err(query_error)?,
+            row.get(2).map_err(query_error)?,
+            &get(3)?.unwrap_or_default(),
+            &get(4)?.unwrap_or_default(),
+            get(5)?.as_deref(),
+            get(6)?.as_deref(),
+            get(7)?.as_deref(),
+            &get(8)?.unwrap_or_default(),
+        );
+        if expected != stored {
+            return Ok(Err(BrokenChain {
+                id,
+                why: "its hash does not follow from the row before it and its own fields"
+                    .to_owned(),
+            }));
+        }
+        report.chained += 1;
+        previous = Some(stored);
+    }
+    Ok(Ok(report))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -427,6 +593,80 @@ mod tests {
         let rows = read(&path, &AuditQuery::default()).unwrap();
         assert_eq!(rows.len(), 1);
         assert_eq!(rows[0].user.as_deref(), Some("olivia"));
+    }
+
+    #[test]
+    fn the_hash_chain_names_the_first_edited_or_deleted_row() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("audit.sqlite");
+        let audit = Audit::open(&path).unwrap();
+        for (i, code) in ["create", "approve", "deadman_pressed", "abort", "stop"]
+            .into_iter()
+            .enumerate()
+        {
+            audit.record(entry(code, Some("r-000001"), 1000 * (i as u64 + 1)));
+        }
+        audit.close();
+        // Reopened, the chain goes on from the last row.
+        let again = Audit::open(&path).unwrap();
+        again.record(entry("create", Some("r-000002"), 9000));
+        again.close();
+        assert_eq!(
+            verify(&path).unwrap(),
+            Ok(ChainReport {
+                chained: 6,
+                unchained: 0
+            })
+        );
+        // Someone with the file drops the trigger and edits row 3: verify names it.
+        let tampered = dir.path().join("tampered.sqlite");
+        std::fs::copy(&path, &tampered).unwrap();
+        let connection = Connection::open(&tampered).unwrap();
+        connection
+            .execute_batch(
+                "DROP TRIGGER audit_no_update; UPDATE audit SET user = 'mallory' WHERE id = 3;",
+            )
+            .unwrap();
+        drop(connection);
+        let broken = verify(&tampered).unwrap().unwrap_err();
+        assert_eq!(broken.id, 3, "{broken}");
+        // ... or deletes row 2: the row after it no longer follows.
+        let deleted = dir.path().join("deleted.sqlite");
+        std::fs::copy(&path, &deleted).unwrap();
+        let connection = Connection::open(&deleted).unwrap();
+        connection
+            .execute_batch("DROP TRIGGER audit_no_delete; DELETE FROM audit WHERE id = 2;")
+            .unwrap();
+        drop(connection);
+        assert_eq!(verify(&deleted).unwrap().unwrap_err().id, 3);
+    }
+
+    #[test]
+    fn a_log_from_before_the_chain_gets_one_from_its_next_row_on() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("audit.sqlite");
+        // The schema an earlier version wrote: no hash column.
+        let connection = Connection::open(&path).unwrap();
+        connection
+            .execute_batch(
+                "CREATE TABLE audit (id INTEGER PRIMARY KEY AUTOINCREMENT, mono_ns INTEGER NOT NULL,
+                 wall_ms INTEGER NOT NULL, kind TEXT NOT NULL, code TEXT NOT NULL, rollout_id TEXT,
+                 user TEXT, role TEXT, detail TEXT NOT NULL);
+                 INSERT INTO audit (mono_ns, wall_ms, kind, code, detail)
+                 VALUES (1, 1, 'server', 'server_start', 'old');",
+            )
+            .unwrap();
+        drop(connection);
+        let audit = Audit::open(&path).unwrap();
+        audit.record(entry("create", Some("r-000001"), 2000));
+        audit.close();
+        assert_eq!(
+            verify(&path).unwrap(),
+            Ok(ChainReport {
+                chained: 1,
+                unchained: 1
+            })
+        );
     }
 
     #[test]

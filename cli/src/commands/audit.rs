@@ -1,15 +1,20 @@
-//! `surgmoe audit`: the audit log, one line per entry, oldest first.
+//! `surgmoe audit`: the audit log, one line per entry, oldest first; `surgmoe audit verify`:
+//! its hash chain checked, naming the first broken row.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
 use surgmoe_server::audit::{AuditQuery, read};
 
-pub(crate) fn audit(
-    data_dir: &Path,
-    rollout: Option<String>,
-    since: Option<&str>,
-) -> anyhow::Result<()> {
+#[derive(Debug, Clone, Copy, clap::Subcommand)]
+pub(crate) enum AuditCheck {
+    /// Check that no row was edited, inserted or deleted since it was written (the hash chain);
+    /// exits non-zero naming the first broken row.
+    Verify,
+}
+
+/// The log file: the data directory's audit.sqlite, or the path itself.
+fn log_path(data_dir: &Path) -> anyhow::Result<PathBuf> {
     let path = if data_dir.is_dir() {
         surgmoe_server::serve::audit_path(data_dir)
     } else {
@@ -20,6 +25,35 @@ pub(crate) fn audit(
         "there is no audit log at {}: is this the server's --data-dir?",
         path.display()
     );
+    Ok(path)
+}
+
+pub(crate) fn verify(data_dir: &Path) -> anyhow::Result<()> {
+    let path = log_path(data_dir)?;
+    let report = surgmoe_server::audit::verify(&path)?
+        .with_context(|| format!("{} has been tampered with", path.display()))?;
+    println!(
+        "{}: {} rows on an intact hash chain{}",
+        path.display(),
+        report.chained,
+        if report.unchained > 0 {
+            format!(
+                " (the first {} rows predate the chain and are not covered)",
+                report.unchained
+            )
+        } else {
+            String::new()
+        }
+    );
+    Ok(())
+}
+
+pub(crate) fn audit(
+    data_dir: &Path,
+    rollout: Option<String>,
+    since: Option<&str>,
+) -> anyhow::Result<()> {
+    let path = log_path(data_dir)?;
     let since_ms = since.map(parse_since).transpose()?;
     let rows = read(
         &path,
