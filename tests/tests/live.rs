@@ -1076,6 +1076,109 @@ async fn the_servers_recorder_on_a_full_disk_faults_the_rollout_and_says_why() -
     Ok(())
 }
 
+/// Fills the file system under `dir` with one file, until it is full; returns its path.
+fn fill(dir: &std::path::Path) -> std::path::PathBuf {
+    use std::io::Write as _;
+    let path = dir.join("filler");
+    let mut file = std::fs::File::create(&path).expect("filler");
+    let chunk = vec![0u8; 64 * 1024];
+    while file.write_all(&chunk).is_ok() {}
+    let _ = file.sync_all();
+    path
+}
+
+#[tokio::test]
+async fn an_audit_log_that_cannot_be_written_holds_the_arm_and_refuses_starts_until_it_can()
+-> anyhow::Result<()> {
+    let users = TestUsers::create()?;
+    let data = users.data_dir();
+    std::fs::create_dir_all(&data)?;
+    let disk = match SmallDisk::mount(&data, "2m") {
+        Ok(disk) => disk,
+        Err(why) => {
+            eprintln!("skipped: cannot mount a small tmpfs for the audit log here ({why})");
+            return Ok(());
+        }
+    };
+    let (server, mut watch, operator) = approved_rollout(&users).await?;
+    let rollout_id = server_rollout(&server, &users).await?;
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    operator.set(Some(true));
+    watch
+        .telemetry_until("motion", |t| state(t) == "running")
+        .await?;
+    // The disk fills; the next entry (a refused request, audited) cannot be written.
+    let filler = fill(&data);
+    let client = reqwest::Client::new();
+    let refused = client
+        .post(server.at("api/rollouts"))
+        .bearer_auth(&users.viewer)
+        .json(&json!({"source":"sim"}))
+        .send()
+        .await?;
+    assert_eq!(refused.status(), 403);
+    let held = watch
+        .telemetry_until("the hold on the audit", |t| state(t) == "held")
+        .await?;
+    assert_eq!(
+        held["safety"]["deadman"]["held"], true,
+        "held with the deadman pressed: {held}"
+    );
+    assert_eq!(held["safety"]["motion_permitted"], false);
+    // Nothing starts while the record cannot be written.
+    let start = client
+        .post(server.at("api/rollouts"))
+        .bearer_auth(&users.operator)
+        .json(&json!({"source":"sim"}))
+        .send()
+        .await?;
+    assert_eq!(start.status(), 503);
+    let body: Value = start.json().await?;
+    assert!(
+        body["message"]
+            .as_str()
+            .is_some_and(|m| m.contains("audit log cannot be written")),
+        "{body}"
+    );
+    // Room again: the next entry is written, and a fresh press moves the arm again.
+    std::fs::remove_file(&filler)?;
+    let _ = client
+        .post(server.at("api/rollouts"))
+        .bearer_auth(&users.viewer)
+        .json(&json!({"source":"sim"}))
+        .send()
+        .await?;
+    operator.set(Some(false));
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    operator.set(Some(true));
+    watch
+        .telemetry_until("motion after the audit came back", |t| {
+            state(t) == "running"
+        })
+        .await?;
+    let stop = client
+        .post(server.at(&format!("api/rollouts/{rollout_id}/stop")))
+        .bearer_auth(&users.operator)
+        .json(&json!({"reason":"done"}))
+        .send()
+        .await?;
+    assert_eq!(stop.status(), 200);
+    drop(server);
+    // What was written is an intact chain (the lost entries were never written).
+    let verify = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
+        .args(["audit", "verify", "--data-dir"])
+        .arg(&data)
+        .output()?;
+    assert!(
+        verify.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&verify.stdout),
+        String::from_utf8_lossy(&verify.stderr)
+    );
+    drop(disk);
+    Ok(())
+}
+
 #[tokio::test]
 async fn roll_outs_are_recorded_and_a_killed_server_loses_at_most_the_last_batch()
 -> anyhow::Result<()> {

@@ -97,6 +97,7 @@ pub struct ServoStage {
     policy_period: Duration,
     last_refused: bool,
     recording_ok: bool,
+    audit_ok: bool,
     stats: ServoStats,
     /// The rig's enabling device is the deadman: the console's heartbeats are refused and the
     /// rig's reading becomes one heartbeat per cycle.
@@ -113,6 +114,7 @@ impl ServoStage {
             policy_period,
             last_refused: false,
             recording_ok: true,
+            audit_ok: true,
             stats: ServoStats::default(),
             deadman_from_rig: false,
             rig_deadman_seq: 0,
@@ -147,6 +149,11 @@ impl ServoStage {
     /// The recorder reports whether it keeps up; a failure faults the roll-out.
     pub fn set_recording_ok(&mut self, ok: bool) {
         self.recording_ok = ok;
+    }
+
+    /// The server reports whether its audit log can be written; while it cannot, the arm holds.
+    pub fn set_audit_ok(&mut self, ok: bool) {
+        self.audit_ok = ok;
     }
 
     /// An operator, supervisor or system command.
@@ -215,6 +222,7 @@ impl ServoStage {
             tip_camera_m: status.tip_camera_m,
             last_command_refused: self.last_refused,
             recording_ok: self.recording_ok,
+            audit_ok: self.audit_ok,
         };
         let mut decision = self.supervisor.tick(&observations, now);
         if decision.event.is_none() {

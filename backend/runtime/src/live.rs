@@ -146,6 +146,9 @@ pub enum Request {
     },
     /// The recorder's health (a write failure faults the roll-out).
     RecordingOk(bool),
+    /// The audit log's health (while it cannot be written the arm holds; it survives a new
+    /// roll-out).
+    AuditOk(bool),
     /// A supervisor command for roll-out `rollout_number` only: refused when another roll-out
     /// is current (a late approval of an ended roll-out never reaches the next one).
     CommandFor {
@@ -249,6 +252,8 @@ struct ServoThread {
     frames_wanted: Arc<AtomicBool>,
     /// The faulted roll-out's fault was acknowledged: only then may the next one be created.
     fault_acknowledged: bool,
+    /// The server's audit log can be written (kept across roll-outs).
+    audit_ok: bool,
 }
 
 impl ServoThread {
@@ -336,6 +341,7 @@ impl ServoThread {
                                 now,
                             )
                             .with_deadman_from_rig(self.rig.has_enabling_device());
+                            self.servo.set_audit_ok(self.audit_ok);
                             // The last roll-out's outputs and frames are not this one's.
                             self.policy_resumed_at = now;
                             self.policy_generation.fetch_add(1, Ordering::Release);
@@ -384,6 +390,10 @@ impl ServoThread {
                 }
             }
             Request::RecordingOk(ok) => self.servo.set_recording_ok(ok),
+            Request::AuditOk(ok) => {
+                self.audit_ok = ok;
+                self.servo.set_audit_ok(ok);
+            }
             Request::CommandFor {
                 rollout_number,
                 command,
@@ -640,6 +650,7 @@ impl LiveRuntime {
                     policy_resumed_at: now,
                     frames_wanted,
                     fault_acknowledged: false,
+                    audit_ok: true,
                 };
                 let period = thread.rig.servo_period();
                 let mut jitter = JitterHistogram::default();

@@ -178,6 +178,8 @@ pub enum HoldCause {
     HeartbeatLost,
     /// The tool force is over the tissue-tension limit (a fault if it stays there).
     ForceOverLimit,
+    /// The audit log cannot be written: nothing moves that the record would not show.
+    AuditUnavailable,
 }
 
 impl HoldCause {
@@ -188,6 +190,7 @@ impl HoldCause {
             HoldCause::DeadmanOverPressed => "deadman_over_pressed",
             HoldCause::HeartbeatLost => "heartbeat_lost",
             HoldCause::ForceOverLimit => "force_over_limit",
+            HoldCause::AuditUnavailable => "audit_unavailable",
         }
     }
 }
@@ -409,6 +412,7 @@ impl Cause {
                 HoldCause::DeadmanOverPressed => "the deadman was squeezed past enabling".into(),
                 HoldCause::HeartbeatLost => "the deadman's heartbeats stopped".into(),
                 HoldCause::ForceOverLimit => "the tool force is over the tension limit".into(),
+                HoldCause::AuditUnavailable => "the audit log cannot be written".into(),
             },
             Cause::Fault { fault } => fault.message(),
             Cause::Aborted { by, reason } => format!("{} aborted: {reason}", role_name(*by)),
@@ -495,6 +499,8 @@ pub struct Observations {
     pub last_command_refused: bool,
     /// The recorder is keeping up (no write error).
     pub recording_ok: bool,
+    /// The audit log can be written (the server's word; always true headless).
+    pub audit_ok: bool,
 }
 
 /// Operator, supervisor and system actions.
@@ -937,7 +943,9 @@ impl Supervisor {
             return self.go(to, Cause::PhaseGate { phase, trigger }, now);
         }
         let timeout = self.config.heartbeat_timeout();
-        let hold_cause = if !self.deadman.fresh(now, timeout) {
+        let hold_cause = if !obs.audit_ok {
+            Some(HoldCause::AuditUnavailable)
+        } else if !self.deadman.fresh(now, timeout) {
             Some(HoldCause::HeartbeatLost)
         } else {
             match self.deadman.position {
@@ -1112,6 +1120,7 @@ mod tests {
             tip_camera_m: [0.0, 0.0, 0.08],
             last_command_refused: false,
             recording_ok: true,
+            audit_ok: true,
         }
     }
 
@@ -1838,6 +1847,7 @@ mod tests {
             let mut grasp_at: Option<[f64; 3]> = None;
             let (mut refuse_burst, mut force_burst, mut stale_burst) = (0u32, 0u32, 0u32);
             let mut camera_burst = 0u32;
+            let mut audit_burst = 0u32;
             for _ in 0..1000 {
                 now = now.after(Duration::from_millis(1 + rng.below(60) as u64));
                 let roll = rng.uniform();
@@ -1943,6 +1953,11 @@ mod tests {
                 } else {
                     0
                 };
+                if audit_burst == 0 && rng.below(250) == 0 {
+                    audit_burst = 1 + rng.below(4) as u32;
+                }
+                let audit_ok = audit_burst == 0;
+                audit_burst = audit_burst.saturating_sub(1);
                 let refused = refuse_burst > 0 || rng.below(25) == 0;
                 let force_over = force_burst > 0 || (bad && rng.below(5) == 0);
                 let policy_age_ms = if stale_burst > 0 {
@@ -1995,6 +2010,7 @@ mod tests {
                     tip_camera_m: tip,
                     last_command_refused: refused,
                     recording_ok: !(single == 5 || bad && rng.below(5) == 0),
+                    audit_ok,
                 };
                 let state_before_tick = sup.state();
                 let live = !(state_before_tick.is_terminal() || state_before_tick == State::Idle);
@@ -2067,6 +2083,10 @@ mod tests {
                         "episode {episode}: moved on an old policy output"
                     );
                     assert!(!force_over, "episode {episode}: moved over the force limit");
+                    assert!(
+                        obs.audit_ok,
+                        "episode {episode}: moved while the audit log could not be written"
+                    );
                     assert!(
                         retract_run < config.phase_debounce.max(1) || retract_approved,
                         "episode {episode}: moved into Retract without its approval"

@@ -205,6 +205,8 @@ pub struct Audit {
     writer: Mutex<Option<JoinHandle<()>>>,
     written: std::sync::Arc<AtomicU64>,
     failed: std::sync::Arc<AtomicU64>,
+    /// The last burst was written (false after a failed one, true again after one that is).
+    writable: std::sync::Arc<std::sync::atomic::AtomicBool>,
 }
 
 impl Audit {
@@ -226,15 +228,19 @@ impl Audit {
         let (entries, queue) = std::sync::mpsc::channel::<AuditEntry>();
         let written = std::sync::Arc::new(AtomicU64::new(0));
         let failed = std::sync::Arc::new(AtomicU64::new(0));
+        let writable = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
         let writer = {
-            let (written, failed, path) = (
+            let (written, failed, ok, path) = (
                 std::sync::Arc::clone(&written),
                 std::sync::Arc::clone(&failed),
+                std::sync::Arc::clone(&writable),
                 path.to_owned(),
             );
             std::thread::Builder::new()
                 .name("surgmoe-audit".to_owned())
-                .spawn(move || write_loop(&connection, &queue, end, &written, &failed, &path))
+                .spawn(move || {
+                    write_loop(&connection, &queue, end, &written, &failed, &ok, &path);
+                })
                 .map_err(AuditError::Thread)?
         };
         Ok(Audit {
@@ -243,7 +249,20 @@ impl Audit {
             writer: Mutex::new(Some(writer)),
             written,
             failed,
+            writable,
         })
+    }
+
+    /// The log is being written: its last burst was committed and its writer runs. While it is
+    /// not, the server starts and approves nothing and the arm holds (fail closed).
+    pub fn writable(&self) -> bool {
+        self.writable.load(Ordering::Acquire)
+            && self
+                .writer
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .as_ref()
+                .is_some_and(|w| !w.is_finished())
     }
 
     pub fn path(&self) -> &Path {
@@ -299,6 +318,7 @@ fn write_loop(
     mut end: String,
     written: &AtomicU64,
     failed: &AtomicU64,
+    writable: &std::sync::atomic::AtomicBool,
     path: &Path,
 ) {
     while let Ok(first) = queue.recv() {
@@ -348,8 +368,10 @@ fn write_loop(
                 // The chain moves on only with what was committed.
                 end = new_end;
                 written.fetch_add(batch.len() as u64, Ordering::Relaxed);
+                writable.store(true, Ordering::Release);
             }
             Err(error) => {
+                writable.store(false, Ordering::Release);
                 failed.fetch_add(batch.len() as u64, Ordering::Relaxed);
                 tracing::error!(path = %path.display(), %error, lost = batch.len(), "cannot write the audit log");
             }
@@ -375,6 +397,11 @@ impl AuditTrail {
 
     pub fn audit(&self) -> Option<&Audit> {
         self.audit.as_deref()
+    }
+
+    /// Entries can be written (a server without a log has nothing to fail: `--robot` needs one).
+    pub fn writable(&self) -> bool {
+        self.audit.as_ref().is_none_or(|a| a.writable())
     }
 
     /// Records one entry. `user` and `role` say who acted, when someone did.

@@ -61,6 +61,9 @@ impl From<HubError> for ApiFailure {
             HubError::InvalidState(_) => (StatusCode::CONFLICT, ErrorCode::InvalidState),
             HubError::Conflict(_) => (StatusCode::CONFLICT, ErrorCode::InvalidRequest),
             HubError::LeaseHeld { .. } => (StatusCode::CONFLICT, ErrorCode::LeaseHeld),
+            HubError::AuditUnavailable { .. } => {
+                (StatusCode::SERVICE_UNAVAILABLE, ErrorCode::Internal)
+            }
             HubError::AbortUnconfirmed { .. } => {
                 (StatusCode::SERVICE_UNAVAILABLE, ErrorCode::Internal)
             }

@@ -118,6 +118,11 @@ pub enum HubError {
     },
     #[error(transparent)]
     Command(#[from] CommandError),
+    /// The audit log cannot be written: nothing starts and nothing is approved (fail closed).
+    #[error(
+        "the audit log cannot be written ({detail}); nothing is started or approved until it can, and a live roll-out holds"
+    )]
+    AuditUnavailable { detail: String },
     /// The abort is latched but the loop did not show the roll-out ended in time (a hung loop):
     /// it aborts when the loop next runs a cycle.
     #[error(
@@ -343,6 +348,7 @@ impl Hub {
         }
         tokio::spawn(Arc::clone(&hub).follow_events(events));
         tokio::spawn(Arc::clone(&hub).publish_telemetry());
+        tokio::spawn(Arc::clone(&hub).follow_audit());
         tokio::spawn(Arc::clone(&hub).publish_predictions(outputs));
         tokio::spawn(Arc::clone(&hub).encode_frames());
         hub
@@ -500,6 +506,29 @@ impl Hub {
         }
     }
 
+    /// Tells the loop whenever the audit log stops (or starts again) being writable: while it
+    /// cannot be written the arm holds (checked every 20 ms; sent until the queue takes it).
+    async fn follow_audit(self: Arc<Self>) {
+        let mut told = true;
+        let mut tick = tokio::time::interval(Duration::from_millis(20));
+        loop {
+            tick.tick().await;
+            let writable = self.audit.writable();
+            if writable != told {
+                let hub = Arc::clone(&self);
+                let taken = tokio::task::spawn_blocking(move || {
+                    hub.send_request_until_taken(Request::AuditOk(writable))
+                })
+                .await
+                .unwrap_or(false);
+                // Not taken (a queue full for a second): told again at the next tick.
+                if taken {
+                    told = writable;
+                }
+            }
+        }
+    }
+
     /// Gives the lease back if `session` holds it; the deadman counts as released.
     pub fn release_lease(&self, session: &str) {
         let mut lease = lock(&self.lease);
@@ -531,19 +560,25 @@ impl Hub {
     }
 
     fn send_until_taken(&self, command: Command) {
-        let mut request = Request::Command {
+        self.send_request_until_taken(Request::Command {
             command,
             reply: None,
-        };
+        });
+    }
+
+    /// Sends a request, waiting up to a second for room in the queue; false when it stayed full.
+    fn send_request_until_taken(&self, request: Request) -> bool {
+        let mut request = request;
         for _ in 0..1000 {
             match self.requests.try_send(request) {
-                Ok(()) | Err(TrySendError::Disconnected(_)) => return,
+                Ok(()) | Err(TrySendError::Disconnected(_)) => return true,
                 Err(TrySendError::Full(r)) => {
                     request = r;
                     std::thread::sleep(Duration::from_millis(1));
                 }
             }
         }
+        false
     }
 
     // ---- commands ------------------------------------------------------------------------
@@ -629,6 +664,7 @@ impl Hub {
                 "max_duration_s must be in (0, {MAX_DURATION_LIMIT_S}] s, got {limit}"
             )));
         }
+        self.audit_writable()?;
         let _one_at_a_time = self.create_lock.lock().await;
         if let Some(current) = lock(&self.registry).current()
             && !current.status.state.is_terminal()
@@ -664,6 +700,22 @@ impl Hub {
         Ok(status)
     }
 
+    /// Refuses what must be on the record while the record cannot be written.
+    fn audit_writable(&self) -> Result<(), HubError> {
+        if self.audit.writable() {
+            return Ok(());
+        }
+        let detail = self.audit.audit().map_or_else(String::new, |a| {
+            let (written, failed) = a.counts();
+            format!(
+                "{} entries lost, {written} written to {}",
+                failed,
+                a.path().display()
+            )
+        });
+        Err(HubError::AuditUnavailable { detail })
+    }
+
     /// The newest roll-out, when its id is `id` (only the newest can be acted on).
     fn current_is(&self, id: &str) -> Result<RolloutRecord, HubError> {
         let registry = lock(&self.registry);
@@ -685,6 +737,7 @@ impl Hub {
         caller: &Caller,
     ) -> Result<RolloutStatus, HubError> {
         let record = self.current_is(id)?;
+        self.audit_writable()?;
         let mut snapshots = self.snapshots.clone();
         snapshots.borrow_and_update();
         // Bound to the roll-out in the loop too: between the check above and the loop, another

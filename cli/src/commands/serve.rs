@@ -312,6 +312,10 @@ pub(crate) fn resolve_settings(
             "--robot needs --calibration DIR"
         );
         anyhow::ensure!(
+            resolved.data_dir.is_some(),
+            "--robot needs --data-dir DIR: on the robot the audit log is required (and the server starts and approves nothing while it cannot be written)"
+        );
+        anyhow::ensure!(
             args.deadman.or(file.deadman).is_some(),
             "--robot needs the deadman named: --deadman enabling-device (a three-position enabling device on the controller's safety inputs) or, explicitly, --deadman software (the console's control; `deadman = \"software\"` in the config's [serve] table)"
         );
@@ -529,6 +533,8 @@ mod tests {
             "videotestsrc",
             "--calibration",
             "c",
+            "--data-dir",
+            "/var/lib/surgmoe",
         ];
         let error = resolve_settings(&args(&robot), &ServeSettings::default()).unwrap_err();
         assert!(error.to_string().contains("--deadman"), "{error}");
@@ -566,6 +572,25 @@ mod tests {
     }
 
     #[test]
+    fn the_robot_needs_the_audit_log() {
+        let error = resolve_settings(
+            &args(&[
+                "--robot",
+                "10.0.0.2",
+                "--camera",
+                "videotestsrc",
+                "--calibration",
+                "c",
+                "--deadman",
+                "enabling-device",
+            ]),
+            &ServeSettings::default(),
+        )
+        .unwrap_err();
+        assert!(error.to_string().contains("--data-dir"), "{error}");
+    }
+
+    #[test]
     fn the_robots_tissue_limit_is_capped_unless_overridden() {
         let robot = [
             "--robot",
@@ -576,6 +601,8 @@ mod tests {
             "c",
             "--deadman",
             "enabling-device",
+            "--data-dir",
+            "/var/lib/surgmoe",
         ];
         let ok = resolve_settings(
             &args(&[&robot[..], &["--max-tool-force-n", "5"]].concat()),
@@ -668,6 +695,8 @@ mod tests {
             "c",
             "--deadman",
             "software",
+            "--data-dir",
+            "/var/lib/surgmoe",
         ];
         let tight = [&robot[..], &["--camera-stall-ms", "100"]].concat();
         let tight = resolve_settings(&args(&tight), &ServeSettings::default()).unwrap();
