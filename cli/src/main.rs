@@ -170,7 +170,8 @@ enum UsersCommand {
         #[arg(long)]
         config: PathBuf,
     },
-    /// Remove a user (its token stops working when the server restarts).
+    /// Remove a user: a running server reloads its config and refuses the token within a
+    /// second (and closes the user's open connections).
     Remove {
         name: String,
         #[arg(long)]

@@ -838,6 +838,69 @@ async fn a_lease_holder_that_answers_pings_but_sends_no_heartbeat_loses_the_leas
 }
 
 #[tokio::test]
+async fn a_user_removed_on_a_running_server_is_refused_within_a_second_and_loses_the_lease()
+-> anyhow::Result<()> {
+    let users = TestUsers::create()?;
+    let (server, mut watch, _operator) = approved_rollout(&users).await?;
+    let whoami = |token: String| {
+        let url = server.at("api/whoami");
+        async move {
+            reqwest::Client::new()
+                .get(url)
+                .bearer_auth(token)
+                .send()
+                .await
+                .map(|r| r.status().as_u16())
+        }
+    };
+    assert_eq!(
+        whoami(users.operator.clone()).await?,
+        200,
+        "verified (and cached)"
+    );
+    watch
+        .telemetry_until("the lease taken", |t| {
+            t["safety"]["control_lease"].is_string()
+        })
+        .await?;
+    let removed = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
+        .args(["users", "remove", "olivia", "--config"])
+        .arg(&users.config)
+        .output()?;
+    ensure!(
+        removed.status.success(),
+        "{}",
+        String::from_utf8_lossy(&removed.stderr)
+    );
+    let at = Instant::now();
+    loop {
+        if whoami(users.operator.clone()).await? == 401 {
+            break;
+        }
+        ensure!(at.elapsed() < WAIT, "the removed user's token still works");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let refused_after = at.elapsed();
+    eprintln!("the removed user's token was refused {refused_after:?} after `users remove`");
+    assert!(refused_after < Duration::from_secs(1), "{refused_after:?}");
+    // Their open control connection is closed: the lease is free, the arm holds.
+    watch
+        .telemetry_until("the lease freed", |t| {
+            t["safety"]["control_lease"].is_null()
+        })
+        .await?;
+    // Everyone else still gets in, and the removal is on the record.
+    assert_eq!(whoami(users.viewer.clone()).await?, 200);
+    drop(server);
+    let codes = audit_codes(&users)?;
+    assert!(
+        codes.contains(&("server".to_owned(), "user_removed".to_owned())),
+        "{codes:?}"
+    );
+    Ok(())
+}
+
+#[tokio::test]
 async fn websockets_refuse_missing_and_wrong_tokens_and_rest_refuses_wrong_roles()
 -> anyhow::Result<()> {
     let users = TestUsers::create()?;

@@ -41,14 +41,11 @@ pub async fn authenticate(
     if let Some(caller) = state.verified().get(&token) {
         return Ok(caller);
     }
-    let verifier = Arc::clone(state);
+    let config = state.config();
     let checked = token.clone();
     // argon2 is slow on purpose: verify off the async workers.
     let user = tokio::task::spawn_blocking(move || {
-        verifier
-            .config()
-            .verify(&checked)
-            .map(|u| (u.name.clone(), u.role))
+        config.verify(&checked).map(|u| (u.name.clone(), u.role))
     })
     .await
     .map_err(|_| ApiFailure {
@@ -58,6 +55,8 @@ pub async fn authenticate(
             message: "token verification failed".to_owned(),
         },
     })?;
+    // The users may have been reloaded while argon2 ran: a removed user is not let in.
+    let user = user.filter(|(name, role)| state.user_exists(name, *role));
     match user {
         Some((user, role)) => {
             let caller = Caller { user, role };

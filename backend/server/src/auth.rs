@@ -50,6 +50,14 @@ impl VerifiedTokens {
             .cloned()
     }
 
+    /// Forgets every verified token (the users changed).
+    pub(crate) fn clear(&self) {
+        self.tokens
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .clear();
+    }
+
     pub(crate) fn insert(&self, token: String, caller: Caller) {
         let mut tokens = self
             .tokens

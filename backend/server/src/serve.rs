@@ -210,6 +210,9 @@ impl Server {
         let state = AppState::with_parts(&options.static_dir, config, trail, hub)
             .with_models_dir(options.models_dir.clone())
             .with_datasets(datasets);
+        if let Some(path) = &options.config {
+            tokio::spawn(follow_config(std::sync::Arc::clone(&state), path.clone()));
+        }
         Ok(Server {
             listener,
             tls,
@@ -261,6 +264,60 @@ impl Server {
     /// The application state (for in-process tests).
     pub fn state(&self) -> &std::sync::Arc<AppState> {
         &self.state
+    }
+}
+
+/// How often the config file is checked for a change (`users add`/`remove` on a running server).
+pub const CONFIG_POLL: std::time::Duration = std::time::Duration::from_millis(250);
+
+/// Reloads the users when the config file changes (its modification time, size or inode): a
+/// removed user's token is refused within [`CONFIG_POLL`] plus a load. A file that no longer
+/// loads keeps the users as they were (audited), so a half-written edit locks no one out.
+async fn follow_config(state: std::sync::Arc<AppState>, path: PathBuf) {
+    let stamp = |path: &Path| {
+        std::fs::metadata(path).ok().map(|m| {
+            use std::os::unix::fs::MetadataExt as _;
+            (m.modified().ok(), m.len(), m.ino())
+        })
+    };
+    let mut seen = stamp(&path);
+    let mut tick = tokio::time::interval(CONFIG_POLL);
+    loop {
+        tick.tick().await;
+        let now = stamp(&path);
+        if now == seen {
+            continue;
+        }
+        seen = now;
+        let loaded = {
+            let path = path.clone();
+            tokio::task::spawn_blocking(move || crate::users::ServerConfig::load(&path)).await
+        };
+        match loaded {
+            Ok(Ok(config)) => {
+                state.replace_config(config);
+                state.audit().note(
+                    crate::audit::AuditKind::Server,
+                    "config_reloaded",
+                    None,
+                    None,
+                    None,
+                    &path.display().to_string(),
+                );
+            }
+            Ok(Err(error)) => {
+                tracing::error!(%error, "the changed config does not load; the users stay as they were");
+                state.audit().note(
+                    crate::audit::AuditKind::Server,
+                    "config_reload_failed",
+                    None,
+                    None,
+                    None,
+                    &error.to_string(),
+                );
+            }
+            Err(_) => {}
+        }
     }
 }
 

@@ -21,7 +21,9 @@ use crate::users::ServerConfig;
 pub struct AppState {
     started: Instant,
     static_dir: PathBuf,
-    config: ServerConfig,
+    /// The users as last loaded: replaced whole when the config file changes (`users remove`
+    /// on a running server), so a request sees one version or the next, never a mix.
+    config: std::sync::RwLock<Arc<ServerConfig>>,
     verified: VerifiedTokens,
     audit: AuditTrail,
     hub: Option<Arc<Hub>>,
@@ -49,7 +51,7 @@ impl AppState {
         Arc::new(AppState {
             started: Instant::now(),
             static_dir: static_dir.into(),
-            config,
+            config: std::sync::RwLock::new(Arc::new(config)),
             verified: VerifiedTokens::default(),
             audit,
             hub,
@@ -66,8 +68,59 @@ impl AppState {
         &self.static_dir
     }
 
-    pub fn config(&self) -> &ServerConfig {
-        &self.config
+    pub fn config(&self) -> Arc<ServerConfig> {
+        Arc::clone(
+            &self
+                .config
+                .read()
+                .unwrap_or_else(std::sync::PoisonError::into_inner),
+        )
+    }
+
+    /// Replaces the users (the config file changed): tokens that verified are forgotten, so a
+    /// removed user's token is refused from the next request on; the changes are audited.
+    pub fn replace_config(&self, config: ServerConfig) {
+        let old = self.config();
+        let names = |c: &ServerConfig| -> Vec<(String, surgmoe_shared::message::Role)> {
+            c.users.iter().map(|u| (u.name.clone(), u.role)).collect()
+        };
+        let (before, after) = (names(&old), names(&config));
+        *self
+            .config
+            .write()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = Arc::new(config);
+        self.verified.clear();
+        for (name, role) in after.iter().filter(|u| !before.contains(u)) {
+            self.audit.note(
+                crate::audit::AuditKind::Server,
+                "user_added",
+                None,
+                Some(name),
+                Some(*role),
+                &format!(
+                    "{name} ({}) is in the reloaded config",
+                    crate::auth::role_name(*role)
+                ),
+            );
+        }
+        for (name, role) in before.iter().filter(|u| !after.contains(u)) {
+            self.audit.note(
+                crate::audit::AuditKind::Server,
+                "user_removed",
+                None,
+                Some(name),
+                Some(*role),
+                &format!("{name} is no longer in the reloaded config: their token is refused"),
+            );
+        }
+    }
+
+    /// The user still exists with this role (an open connection of a removed user is closed).
+    pub fn user_exists(&self, name: &str, role: surgmoe_shared::message::Role) -> bool {
+        self.config()
+            .users
+            .iter()
+            .any(|u| u.name == name && u.role == role)
     }
 
     pub(crate) fn verified(&self) -> &VerifiedTokens {

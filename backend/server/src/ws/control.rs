@@ -306,6 +306,9 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
                     if holds_lease && last_message.elapsed() > LEASE_SILENCE_LIMIT {
                         break 'session "no heartbeat from the lease holder (a frozen or hidden page)";
                     }
+                    if !state.user_exists(&caller.user, caller.role) {
+                        break 'session "the user was removed from the config";
+                    }
                     if sink.send(Message::Ping(bytes::Bytes::new())).await.is_err() {
                         break 'session "send failed";
                     }

@@ -104,7 +104,8 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
                     Err(RecvError::Closed) => break 'session,
                 },
                 changed = telemetry.changed() => {
-                    if changed.is_err() { break 'session; }
+                    // A user removed from the config is gone within a telemetry period.
+                    if changed.is_err() || !state.user_exists(&caller.user, caller.role) { break 'session; }
                     match telemetry.borrow_and_update().clone() {
                         Some(t) => Message::Text(t),
                         None => continue,
