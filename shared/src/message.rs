@@ -306,6 +306,8 @@ pub enum ErrorCode {
     InvalidRequest,
     /// Something failed on the server.
     Internal,
+    /// Too many failed authentications from this address: wait (REST `429` with `Retry-After`).
+    RateLimited,
 }
 
 /// The server refused a client request or message.

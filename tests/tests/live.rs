@@ -901,6 +901,79 @@ async fn a_user_removed_on_a_running_server_is_refused_within_a_second_and_loses
 }
 
 #[tokio::test]
+async fn a_client_message_over_the_size_limit_closes_the_socket_and_changes_nothing()
+-> anyhow::Result<()> {
+    let users = TestUsers::create()?;
+    let (server, mut watch, _operator) = approved_rollout(&users).await?;
+    for path in ["ws/control", "ws/stream"] {
+        // A supervisor's socket: an abort is the largest message the protocol has.
+        let mut ws = connect(&server, path, Auth::Header(&users.supervisor)).await?;
+        let _hello = next_json(&mut ws, &mut 0).await?;
+        let huge = json!({"v":1,"type":"abort","request_id":1,"rollout_id":null,
+                          "reason":"x".repeat(100_000)});
+        let _ = ws.send(Message::text(huge.to_string())).await;
+        let closed = tokio::time::timeout(WAIT, async {
+            loop {
+                match ws.next().await {
+                    Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
+                    Some(Ok(_)) => {}
+                }
+            }
+        })
+        .await;
+        assert!(closed.is_ok(), "{path}: the socket stayed open");
+    }
+    // The oversized abort was never read: the roll-out is as it was.
+    let t = watch
+        .telemetry_until("telemetry", |t| t["rollout"].is_object())
+        .await?;
+    assert_eq!(state(&t), "held", "{t}");
+    Ok(())
+}
+
+#[tokio::test]
+async fn bad_tokens_from_one_address_are_rate_limited_with_retry_after() -> anyhow::Result<()> {
+    let users = TestUsers::create()?;
+    let server = SurgmoeServer::start_sim(&users, &[]).await?;
+    let client = reqwest::Client::new();
+    let whoami = |token: String| {
+        let request = client.get(server.at("api/whoami")).bearer_auth(token);
+        async move { request.send().await }
+    };
+    assert_eq!(whoami(users.operator.clone()).await?.status(), 200);
+    // A real user's name with wrong secrets, as fast as one client sends them.
+    let (mut unauthorized, mut limited) = (0, 0);
+    for i in 0..30 {
+        let response = whoami(format!("smt_olivia_{i:064x}")).await?;
+        match response.status().as_u16() {
+            401 => unauthorized += 1,
+            429 => {
+                limited += 1;
+                assert_eq!(
+                    response
+                        .headers()
+                        .get("retry-after")
+                        .map(|v| v.to_str().ok()),
+                    Some(Some("1"))
+                );
+                let body: Value = response.json().await?;
+                assert_eq!(body["code"], "rate_limited", "{body}");
+            }
+            other => anyhow::bail!("bad token {i}: {other}"),
+        }
+    }
+    eprintln!("30 bad tokens: {unauthorized} verified and refused, {limited} rate limited");
+    // The burst (10) is verified, then the address waits; a little refill may come meanwhile.
+    assert!((10..=14).contains(&unauthorized), "{unauthorized} verified");
+    assert_eq!(unauthorized + limited, 30);
+    // A token that already verified is not held up, and the allowance comes back.
+    assert_eq!(whoami(users.operator.clone()).await?.status(), 200);
+    tokio::time::sleep(Duration::from_millis(1100)).await;
+    assert_eq!(whoami("smt_olivia_00".to_owned()).await?.status(), 401);
+    Ok(())
+}
+
+#[tokio::test]
 async fn websockets_refuse_missing_and_wrong_tokens_and_rest_refuses_wrong_roles()
 -> anyhow::Result<()> {
     let users = TestUsers::create()?;

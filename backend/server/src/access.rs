@@ -11,7 +11,7 @@ use surgmoe_shared::message::{ErrorCode, Role};
 use surgmoe_shared::rest::ApiError;
 
 use crate::audit::AuditKind;
-use crate::auth::{Caller, role_name, token_of};
+use crate::auth::{Caller, Peer, role_name, token_of};
 use crate::error::ApiFailure;
 use crate::state::AppState;
 
@@ -24,6 +24,7 @@ pub async fn authenticate(
     state: &Arc<AppState>,
     headers: &HeaderMap,
     path: &str,
+    peer: Peer,
 ) -> Result<Caller, ApiFailure> {
     let Some(token) = token_of(headers) else {
         state.audit().note(
@@ -41,8 +42,27 @@ pub async fn authenticate(
     if let Some(caller) = state.verified().get(&token) {
         return Ok(caller);
     }
+    // An address that keeps failing waits: its bad tokens would each cost an argon2
+    // verification. Not audited one by one (the flood would be the audit's), counted instead.
+    if !state.limiter().allows(peer) {
+        state
+            .rate_limited
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        return Err(ApiFailure::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            ErrorCode::RateLimited,
+            "too many failed authentications from this address; retry later",
+        ));
+    }
     let config = state.config();
     let checked = token.clone();
+    let _permit = state.verifications().acquire().await.map_err(|_| {
+        ApiFailure::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            ErrorCode::Internal,
+            "the server is stopping",
+        )
+    })?;
     // argon2 is slow on purpose: verify off the async workers.
     let user = tokio::task::spawn_blocking(move || {
         config.verify(&checked).map(|u| (u.name.clone(), u.role))
@@ -72,6 +92,7 @@ pub async fn authenticate(
             Ok(caller)
         }
         None => {
+            state.limiter().charge(peer);
             // The name part of a wrong token says who it claims to be, not who it is.
             state.audit().note(
                 AuditKind::Refusal,
@@ -93,7 +114,8 @@ impl FromRequestParts<Arc<AppState>> for Caller {
         parts: &mut Parts,
         state: &Arc<AppState>,
     ) -> Result<Caller, ApiFailure> {
-        authenticate(state, &parts.headers, parts.uri.path()).await
+        let peer = parts.extensions.get::<Peer>().copied().unwrap_or_default();
+        authenticate(state, &parts.headers, parts.uri.path(), peer).await
     }
 }
 

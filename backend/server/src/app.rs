@@ -21,6 +21,26 @@ pub const CONSOLE_PAGES: [&str; 3] = ["/", "/supervise", "/review"];
 /// Largest request body the API reads (its bodies are a few hundred bytes).
 pub const BODY_LIMIT_BYTES: usize = 64 * 1024;
 
+/// Tags every request with the address it came from (the authentication limiter's key); `None`
+/// where no socket carried it (in-process tests).
+async fn tag_peer(
+    mut request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    let peer = request
+        .extensions()
+        .get::<axum::extract::ConnectInfo<std::net::SocketAddr>>()
+        .map(|info| info.0.ip())
+        .or_else(|| {
+            request
+                .extensions()
+                .get::<axum::extract::ConnectInfo<crate::tls::PeerAddr>>()
+                .map(|info| info.0.0.ip())
+        });
+    request.extensions_mut().insert(crate::auth::Peer(peer));
+    next.run(request).await
+}
+
 /// The whole HTTP application.
 pub fn router(state: Arc<AppState>) -> Router {
     let index = state.static_dir().join("index.html");
@@ -36,6 +56,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         .merge(console)
         .fallback_service(ServeDir::new(state.static_dir()))
         .layer(DefaultBodyLimit::max(BODY_LIMIT_BYTES))
+        .layer(axum::middleware::from_fn(tag_peer))
         .layer(TraceLayer::new_for_http())
         .with_state(state)
 }

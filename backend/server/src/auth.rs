@@ -20,6 +20,64 @@ pub const WS_TOKEN_PREFIX: &str = "bearer.";
 /// Verified tokens remembered at most (a server has a handful of users).
 const VERIFIED_CACHE: usize = 256;
 
+/// Failed authentications an address may make at once before it must wait, and how many more it
+/// earns per second: bad tokens cost argon2 verifications, so one client can cost the server at
+/// most this many per second (about 2 × 50 ms of one core).
+pub const AUTH_BURST: f64 = 10.0;
+pub const AUTH_REFILL_PER_S: f64 = 2.0;
+/// The `Retry-After` of a rate-limited answer, s: the next allowance comes within 1 / refill.
+pub const RETRY_AFTER_S: u64 = 1;
+/// Addresses the limiter remembers; beyond it, the fullest buckets are forgotten first.
+const LIMITER_ADDRESSES: usize = 4096;
+/// argon2 verifications running at once (the machine has two cores; the servo needs its own).
+pub const CONCURRENT_VERIFICATIONS: usize = 2;
+
+/// The address a request came from (`None` in-process, without a socket).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub struct Peer(pub Option<std::net::IpAddr>);
+
+/// A token bucket of failed authentications per client address.
+#[derive(Debug, Default)]
+pub struct AuthLimiter {
+    buckets: Mutex<HashMap<Peer, (f64, std::time::Instant)>>,
+}
+
+impl AuthLimiter {
+    fn allowance(tokens: f64, since: std::time::Instant, now: std::time::Instant) -> f64 {
+        (tokens + now.duration_since(since).as_secs_f64() * AUTH_REFILL_PER_S).min(AUTH_BURST)
+    }
+
+    /// Whether `peer` may have a token verified now.
+    pub(crate) fn allows(&self, peer: Peer) -> bool {
+        let now = std::time::Instant::now();
+        let buckets = self
+            .buckets
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        buckets
+            .get(&peer)
+            .is_none_or(|&(tokens, at)| Self::allowance(tokens, at, now) >= 1.0)
+    }
+
+    /// A token from `peer` failed to verify: it costs one allowance.
+    pub(crate) fn charge(&self, peer: Peer) {
+        let now = std::time::Instant::now();
+        let mut buckets = self
+            .buckets
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if buckets.len() >= LIMITER_ADDRESSES && !buckets.contains_key(&peer) {
+            // Forget the addresses with the most allowance left: they matter least.
+            buckets.retain(|_, &mut (tokens, at)| Self::allowance(tokens, at, now) < AUTH_BURST);
+            if buckets.len() >= LIMITER_ADDRESSES {
+                buckets.clear();
+            }
+        }
+        let (tokens, at) = buckets.get(&peer).copied().unwrap_or((AUTH_BURST, now));
+        buckets.insert(peer, (Self::allowance(tokens, at, now) - 1.0, now));
+    }
+}
+
 /// The authenticated caller of a request.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Caller {
@@ -93,6 +151,24 @@ pub fn token_of(headers: &HeaderMap) -> Option<String> {
 mod tests {
     use super::*;
     use axum::http::HeaderValue;
+
+    #[test]
+    fn an_address_that_keeps_failing_waits_and_earns_its_allowance_back() {
+        let limiter = AuthLimiter::default();
+        let mallory = Peer(Some([10, 0, 0, 66].into()));
+        let alice = Peer(Some([10, 0, 0, 1].into()));
+        for _ in 0..AUTH_BURST as usize {
+            assert!(limiter.allows(mallory));
+            limiter.charge(mallory);
+        }
+        assert!(!limiter.allows(mallory), "the burst is spent");
+        assert!(limiter.allows(alice), "another address is not limited");
+        // One allowance back after 1 / refill seconds.
+        std::thread::sleep(std::time::Duration::from_secs_f64(1.1 / AUTH_REFILL_PER_S));
+        assert!(limiter.allows(mallory));
+        limiter.charge(mallory);
+        assert!(!limiter.allows(mallory));
+    }
 
     #[test]
     fn the_token_comes_from_the_header_or_the_subprotocol() {

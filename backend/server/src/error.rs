@@ -37,7 +37,14 @@ impl IntoResponse for ApiFailure {
         if self.status.is_server_error() {
             tracing::error!(status = %self.status, message = %self.body.message, "request failed");
         }
-        (self.status, Json(self.body)).into_response()
+        let mut response = (self.status, Json(self.body)).into_response();
+        if self.status == StatusCode::TOO_MANY_REQUESTS {
+            response.headers_mut().insert(
+                axum::http::header::RETRY_AFTER,
+                axum::http::HeaderValue::from(crate::auth::RETRY_AFTER_S),
+            );
+        }
+        response
     }
 }
 

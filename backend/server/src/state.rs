@@ -25,6 +25,11 @@ pub struct AppState {
     /// on a running server), so a request sees one version or the next, never a mix.
     config: std::sync::RwLock<Arc<ServerConfig>>,
     verified: VerifiedTokens,
+    limiter: crate::auth::AuthLimiter,
+    /// Authentications answered `429` (for `/metrics`).
+    pub(crate) rate_limited: std::sync::atomic::AtomicU64,
+    /// At most this many argon2 verifications at once ([`crate::auth::CONCURRENT_VERIFICATIONS`]).
+    verifications: tokio::sync::Semaphore,
     audit: AuditTrail,
     hub: Option<Arc<Hub>>,
     models_dir: Option<PathBuf>,
@@ -53,6 +58,9 @@ impl AppState {
             static_dir: static_dir.into(),
             config: std::sync::RwLock::new(Arc::new(config)),
             verified: VerifiedTokens::default(),
+            limiter: crate::auth::AuthLimiter::default(),
+            rate_limited: std::sync::atomic::AtomicU64::new(0),
+            verifications: tokio::sync::Semaphore::new(crate::auth::CONCURRENT_VERIFICATIONS),
             audit,
             hub,
             models_dir: None,
@@ -125,6 +133,14 @@ impl AppState {
 
     pub(crate) fn verified(&self) -> &VerifiedTokens {
         &self.verified
+    }
+
+    pub(crate) fn limiter(&self) -> &crate::auth::AuthLimiter {
+        &self.limiter
+    }
+
+    pub(crate) fn verifications(&self) -> &tokio::sync::Semaphore {
+        &self.verifications
     }
 
     pub fn audit(&self) -> &AuditTrail {

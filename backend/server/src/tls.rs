@@ -157,6 +157,19 @@ impl axum::serve::Listener for TlsListener {
     }
 }
 
+/// The remote address of a TLS connection: the connect info of the TLS listener (a plain one
+/// gives axum's `SocketAddr`).
+#[derive(Debug, Clone, Copy)]
+pub struct PeerAddr(pub std::net::SocketAddr);
+
+impl<'a> axum::extract::connect_info::Connected<axum::serve::IncomingStream<'a, TlsListener>>
+    for PeerAddr
+{
+    fn connect_info(stream: axum::serve::IncomingStream<'a, TlsListener>) -> PeerAddr {
+        PeerAddr(*stream.remote_addr())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

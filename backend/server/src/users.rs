@@ -116,6 +116,8 @@ pub struct ServeSettings {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub deadman: Option<surgmoe_shared::rest::DeadmanKind>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plain_http: Option<bool>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub camera_stall_ms: Option<u64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub inference_stall_ms: Option<u64>,
@@ -218,17 +220,42 @@ impl ServerConfig {
     }
 
     /// The user a token belongs to, if it is valid (argon2 verification: call it off the async
-    /// runtime's workers).
+    /// runtime's workers). Every token costs one verification, whether its name part is a user
+    /// or not, so the answer's time does not tell which names exist.
     pub fn verify(&self, token: &str) -> Option<&UserRecord> {
-        let rest = token.strip_prefix("smt_")?;
-        let (name, _) = rest.split_once('_')?;
-        let user = self.users.iter().find(|u| u.name == name)?;
-        let hash = PasswordHash::new(&user.token_hash).ok()?;
-        Argon2::default()
+        let user = token
+            .strip_prefix("smt_")
+            .and_then(|rest| rest.split_once('_'))
+            .and_then(|(name, _)| self.users.iter().find(|u| u.name == name));
+        let stored = user.map_or_else(|| dummy_hash().to_owned(), |u| u.token_hash.clone());
+        let hash = PasswordHash::new(&stored).ok()?;
+        ARGON2_VERIFICATIONS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let verified = Argon2::default()
             .verify_password(token.as_bytes(), &hash)
-            .ok()
-            .map(|()| user)
+            .is_ok();
+        user.filter(|_| verified)
     }
+}
+
+/// argon2 verifications done by this process (tests check that every token costs one).
+pub static ARGON2_VERIFICATIONS: std::sync::atomic::AtomicU64 =
+    std::sync::atomic::AtomicU64::new(0);
+
+/// A hash with the same parameters as real tokens', of nothing anyone holds: tokens whose name
+/// is no user are verified against it.
+fn dummy_hash() -> &'static str {
+    static DUMMY: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    DUMMY.get_or_init(|| {
+        SaltString::encode_b64(b"surgmoe-no-user!")
+            .ok()
+            .and_then(|salt| {
+                Argon2::default()
+                    .hash_password(b"surgmoe: no such user", &salt)
+                    .ok()
+                    .map(|h| h.to_string())
+            })
+            .unwrap_or_default()
+    })
 }
 
 fn check_name(name: &str) -> Result<(), UsersError> {
@@ -260,6 +287,29 @@ pub fn parse_role(text: &str) -> Result<Role, UsersError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_token_costs_one_verification_whether_or_not_its_name_is_a_user() {
+        let mut config = ServerConfig::default();
+        let token = config.add("alice", Role::Operator).unwrap();
+        let count = || ARGON2_VERIFICATIONS.load(std::sync::atomic::Ordering::Relaxed);
+        for bad in [
+            "smt_alice_0000",   // a user's name, a wrong secret
+            "smt_mallory_0000", // no such user
+            "garbage",          // not even a token
+        ] {
+            let before = count();
+            assert!(config.verify(bad).is_none(), "{bad}");
+            assert!(
+                count() > before,
+                "{bad}: answered without an argon2 verification"
+            );
+        }
+        assert_eq!(
+            config.verify(&token).map(|u| u.name.as_str()),
+            Some("alice")
+        );
+    }
 
     #[test]
     fn a_token_verifies_for_its_user_only_and_survives_a_round_trip_through_the_file() {

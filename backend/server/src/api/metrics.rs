@@ -42,6 +42,14 @@ pub(crate) async fn metrics(
             failed,
         );
     }
+    counter(
+        &mut out,
+        "surgmoe_auth_rate_limited_total",
+        "authentications answered 429 (an address with too many failures)",
+        state
+            .rate_limited
+            .load(std::sync::atomic::Ordering::Relaxed),
+    );
     if let Some(hub) = state.hub() {
         render_live(&mut out, hub);
     }

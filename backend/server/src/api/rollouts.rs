@@ -84,6 +84,7 @@ pub(crate) const fn code_name(code: ErrorCode) -> &'static str {
         ErrorCode::NotFound => "not_found",
         ErrorCode::InvalidRequest => "invalid_request",
         ErrorCode::Internal => "internal",
+        ErrorCode::RateLimited => "rate_limited",
     }
 }
 

@@ -162,11 +162,14 @@ impl ControlSession {
 pub(crate) async fn upgrade(
     State(state): State<Arc<AppState>>,
     headers: HeaderMap,
+    axum::Extension(peer): axum::Extension<crate::auth::Peer>,
     ws: WebSocketUpgrade,
 ) -> Response {
-    match super::admit(&state, &headers, "/ws/control").await {
+    match super::admit(&state, &headers, "/ws/control", peer).await {
         Ok((caller, hub)) => ws
             .protocols([WS_PROTOCOL])
+            .max_message_size(super::MAX_CLIENT_MESSAGE_BYTES)
+            .max_frame_size(super::MAX_CLIENT_MESSAGE_BYTES)
             .on_upgrade(move |socket| run(socket, state, hub, caller)),
         Err(refused) => refused,
     }

@@ -14,13 +14,19 @@ use crate::auth::Caller;
 use crate::hub::Hub;
 use crate::state::AppState;
 
+/// The largest message a client may send on either socket: the protocol's largest client
+/// message (an abort with its reason) is well under 1 KiB; axum's default would be 64 MiB. A
+/// bigger one closes the connection (the transport refuses it before any parsing).
+pub const MAX_CLIENT_MESSAGE_BYTES: usize = 16 * 1024;
+
 /// The caller and the live loop of an upgrade request, or the refusal to answer it with.
 async fn admit(
     state: &Arc<AppState>,
     headers: &HeaderMap,
     path: &str,
+    peer: crate::auth::Peer,
 ) -> Result<(Caller, Arc<Hub>), Response> {
-    let caller = authenticate(state, headers, path)
+    let caller = authenticate(state, headers, path, peer)
         .await
         .map_err(IntoResponse::into_response)?;
     let hub = state.live().map_err(IntoResponse::into_response)?;

@@ -27,11 +27,14 @@ use crate::state::AppState;
 pub(crate) async fn upgrade(
     State(state): State<Arc<AppState>>,
     headers: HeaderMap,
+    axum::Extension(peer): axum::Extension<crate::auth::Peer>,
     ws: WebSocketUpgrade,
 ) -> Response {
-    match super::admit(&state, &headers, "/ws/stream").await {
+    match super::admit(&state, &headers, "/ws/stream", peer).await {
         Ok((caller, hub)) => ws
             .protocols([WS_PROTOCOL])
+            .max_message_size(super::MAX_CLIENT_MESSAGE_BYTES)
+            .max_frame_size(super::MAX_CLIENT_MESSAGE_BYTES)
             .on_upgrade(move |socket| run(socket, state, hub, caller)),
         Err(refused) => refused,
     }
