@@ -595,8 +595,11 @@ pub struct Supervisor {
     refusals_in_a_row: u32,
     /// Consecutive cycles with the tool force over its limit.
     force_over_cycles: u32,
-    /// Where the tip was when the jaws closed (measured), while they stay closed.
+    /// Where the tip was when the jaws closed (measured), until they have stayed open for
+    /// [`Supervisor::GRASP_RELEASE`].
     grasp_at_m: Option<[f64; 3]>,
+    /// When the jaws last opened (`None` while closed).
+    jaws_opened_at: Option<Stamp>,
     /// The tip's distance from `grasp_at_m` this cycle, m (NaN when the tip is not finite).
     withdrawal_m: f64,
     /// Where the age of an input never seen (no frame, no policy output yet) counts from: the
@@ -606,6 +609,9 @@ pub struct Supervisor {
 }
 
 impl Supervisor {
+    /// Jaws open this long let the grasp go (the next closure is a new grasp point).
+    pub const GRASP_RELEASE: Duration = Duration::from_millis(300);
+
     pub fn new(config: SupervisorConfig, now: Stamp) -> Supervisor {
         Supervisor {
             config,
@@ -617,6 +623,7 @@ impl Supervisor {
             refusals_in_a_row: 0,
             force_over_cycles: 0,
             grasp_at_m: None,
+            jaws_opened_at: None,
             withdrawal_m: 0.0,
             inputs_since: now,
         }
@@ -893,7 +900,7 @@ impl Supervisor {
     /// One servo cycle: faults first, then the phase gate, then the deadman and the force limit,
     /// then the command check. Returns the gate for this cycle.
     pub fn tick(&mut self, obs: &Observations, now: Stamp) -> Decision {
-        self.track_grasp(obs);
+        self.track_grasp(obs, now);
         let decision = self.tick_inner(obs, now);
         if let Some(event) = &decision.event
             && event.from != event.to
@@ -1038,14 +1045,26 @@ impl Supervisor {
     }
 
     /// Follows the jaws and the tip every cycle, whatever the state: where the tip was when the
-    /// jaws closed, and how far it is from there now.
-    fn track_grasp(&mut self, obs: &Observations) {
-        if !obs.gripper_closed {
-            self.grasp_at_m = None;
-            self.withdrawal_m = 0.0;
-            return;
+    /// jaws closed, and how far it is from there now. The grasp is let go only once the jaws have
+    /// stayed open for [`Supervisor::GRASP_RELEASE`]: a gripper command that flickers (ACT's
+    /// head near 0.5) must not restart the measurement every few frames while the tissue is held.
+    fn track_grasp(&mut self, obs: &Observations, now: Stamp) {
+        if obs.gripper_closed {
+            self.jaws_opened_at = None;
+        } else {
+            let opened = *self.jaws_opened_at.get_or_insert(now);
+            if now.since(opened) >= Self::GRASP_RELEASE {
+                self.grasp_at_m = None;
+                self.withdrawal_m = 0.0;
+            }
         }
-        let at = *self.grasp_at_m.get_or_insert(obs.tip_camera_m);
+        let Some(at) = self
+            .grasp_at_m
+            .or_else(|| obs.gripper_closed.then_some(obs.tip_camera_m))
+        else {
+            return;
+        };
+        self.grasp_at_m = Some(at);
         let d = std::array::from_fn::<f64, 3, _>(|i| obs.tip_camera_m[i] - at[i]);
         self.withdrawal_m = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
     }
@@ -1548,10 +1567,14 @@ mod tests {
             b.obs.tip_camera_m[0] += 0.002;
             assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
         }
-        // Closed, moved 1.5 mm, opened (a missed grasp), closed again: measured from here.
+        // Closed, moved 1.5 mm, opened for good (a missed grasp), closed again: measured from
+        // the new grasp.
         assert_eq!(grasp_and_withdraw(&mut b, 0.0015).gate, Gate::Move);
         b.obs.gripper_closed = false;
-        assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+        let open_cycles = Supervisor::GRASP_RELEASE.as_millis() / CYCLE.as_millis() + 1;
+        for _ in 0..open_cycles {
+            assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
+        }
         assert_eq!(grasp_and_withdraw(&mut b, 0.0).gate, Gate::Move);
         assert_eq!(grasp_and_withdraw(&mut b, 0.0015).gate, Gate::Move);
         let d = grasp_and_withdraw(&mut b, 0.0010);
@@ -1559,6 +1582,27 @@ mod tests {
             d.state,
             RolloutState::AwaitingApproval,
             "2.5 mm from the new grasp"
+        );
+    }
+
+    #[test]
+    fn jaws_that_flicker_open_keep_the_grasp_point_so_the_withdrawal_still_gates() {
+        let mut b = Bench::running();
+        assert_eq!(grasp_and_withdraw(&mut b, 0.0).gate, Gate::Move);
+        // The command flickers open for a cycle in every three while the tip withdraws 0.5 mm a
+        // cycle: 2 mm from the first closure is still Retract.
+        let mut gated = false;
+        for i in 0..12 {
+            b.obs.gripper_closed = i % 3 != 2;
+            b.obs.tip_camera_m[1] += 0.0005;
+            if b.cycle(Some(DeadmanPosition::Pressed)).state == RolloutState::AwaitingApproval {
+                gated = true;
+                break;
+            }
+        }
+        assert!(
+            gated,
+            "a flickering grasp withdrawn 6 mm never asked for Retract"
         );
     }
 
@@ -1845,6 +1889,7 @@ mod tests {
             let mut closed = false;
             let mut tip = [0.0f64, 0.0, 0.08];
             let mut grasp_at: Option<[f64; 3]> = None;
+            let mut opened_at: Option<Stamp> = None;
             let (mut refuse_burst, mut force_burst, mut stale_burst) = (0u32, 0u32, 0u32);
             let mut camera_burst = 0u32;
             let mut audit_burst = 0u32;
@@ -1977,7 +2022,15 @@ mod tests {
                 for axis in &mut tip {
                     *axis += walk * (rng.uniform() - 0.5);
                 }
-                grasp_at = closed.then(|| grasp_at.unwrap_or(tip));
+                // The model's grasp: set on closure, kept until the jaws stay open 300 ms.
+                if closed {
+                    opened_at = None;
+                } else if now.since(*opened_at.get_or_insert(now)) >= Duration::from_millis(300) {
+                    grasp_at = None;
+                }
+                if grasp_at.is_none() && closed {
+                    grasp_at = Some(tip);
+                }
                 let withdrawn = grasp_at.is_some_and(|at| {
                     let d: f64 = (0..3).map(|i| (tip[i] - at[i]).powi(2)).sum();
                     d.sqrt() > config.measured_retract_m.unwrap()

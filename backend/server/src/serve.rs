@@ -246,14 +246,17 @@ impl Server {
             Some(config) => {
                 let listener =
                     crate::tls::TlsListener::new(listener, config).map_err(ServeError::Run)?;
-                axum::serve(listener, router(state))
-                    .with_graceful_shutdown(shutdown)
-                    .await
-                    .map_err(ServeError::Run)
+                axum::serve(
+                    listener,
+                    router(state).into_make_service_with_connect_info::<crate::tls::PeerAddr>(),
+                )
+                .with_graceful_shutdown(shutdown)
+                .await
+                .map_err(ServeError::Run)
             }
             None => axum::serve(
                 listener.tap_io(|tcp| crate::connection::tune_connection(tcp)),
-                router(state),
+                router(state).into_make_service_with_connect_info::<SocketAddr>(),
             )
             .with_graceful_shutdown(shutdown)
             .await

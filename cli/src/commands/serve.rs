@@ -95,6 +95,10 @@ pub(crate) struct ServeArgs {
     /// Accept a --max-tool-force-n above the robot's 5 N ceiling (audited at start).
     #[arg(long)]
     pub(crate) tool_force_above_ceiling: bool,
+    /// Serve --robot on a non-loopback address without TLS (tokens and patient video in the
+    /// clear): only on an isolated network, and only said explicitly.
+    #[arg(long)]
+    pub(crate) plain_http: bool,
     /// What enables motion: `enabling-device` (a three-position enabling device on the UR5e's
     /// safety inputs, read every RTDE cycle; it takes precedence and the console's control is
     /// not used) or `software` (the console's control, deadman key or foot switch). --robot
@@ -193,6 +197,7 @@ pub(crate) struct ServeSettingsResolved {
     pub(crate) record_file_mb: u64,
     pub(crate) max_tool_force_n: f64,
     pub(crate) tool_force_above_ceiling: bool,
+    pub(crate) plain_http: bool,
     pub(crate) deadman: DeadmanKind,
     pub(crate) camera_stall_ms: u64,
     pub(crate) inference_stall_ms: u64,
@@ -263,6 +268,7 @@ pub(crate) fn resolve_settings(
             .unwrap_or(SupervisorConfig::default().max_tool_force_n),
         tool_force_above_ceiling: args.tool_force_above_ceiling
             || file.tool_force_above_ceiling.unwrap_or(false),
+        plain_http: args.plain_http || file.plain_http.unwrap_or(false),
         deadman: args
             .deadman
             .or(file.deadman)
@@ -310,6 +316,11 @@ pub(crate) fn resolve_settings(
         anyhow::ensure!(
             resolved.calibration.is_some(),
             "--robot needs --calibration DIR"
+        );
+        anyhow::ensure!(
+            resolved.tls.is_some() || resolved.bind.ip().is_loopback() || resolved.plain_http,
+            "--robot on {} (not loopback) needs --tls-cert and --tls-key: tokens and patient video would cross the network in the clear; --plain-http (or `plain_http = true` in [serve]) accepts that explicitly",
+            resolved.bind
         );
         anyhow::ensure!(
             resolved.data_dir.is_some(),
@@ -568,6 +579,44 @@ mod tests {
                 .unwrap()
                 .deadman,
             DeadmanKind::Software
+        );
+    }
+
+    #[test]
+    fn the_robot_off_loopback_needs_tls_unless_plain_http_is_said() {
+        let robot = [
+            "--robot",
+            "10.0.0.2",
+            "--camera",
+            "videotestsrc",
+            "--calibration",
+            "c",
+            "--deadman",
+            "enabling-device",
+            "--data-dir",
+            "/var/lib/surgmoe",
+            "--bind",
+            "0.0.0.0:8443",
+        ];
+        let error = resolve_settings(&args(&robot), &ServeSettings::default()).unwrap_err();
+        assert!(error.to_string().contains("--tls-cert"), "{error}");
+        let tls = [&robot[..], &["--tls-cert", "c.pem", "--tls-key", "k.pem"]].concat();
+        assert!(resolve_settings(&args(&tls), &ServeSettings::default()).is_ok());
+        let plain = [&robot[..], &["--plain-http"]].concat();
+        assert!(
+            resolve_settings(&args(&plain), &ServeSettings::default())
+                .unwrap()
+                .plain_http
+        );
+        let file: ServeSettings = toml::from_str("plain_http = true").unwrap();
+        assert!(resolve_settings(&args(&robot), &file).is_ok());
+        // The phantom may serve anywhere in the clear (no patient, no arm).
+        assert!(
+            resolve_settings(
+                &args(&["--sim", "--bind", "0.0.0.0:8080"]),
+                &ServeSettings::default()
+            )
+            .is_ok()
         );
     }
 
