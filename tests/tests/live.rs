@@ -1384,9 +1384,22 @@ async fn roll_outs_are_recorded_and_a_killed_server_loses_at_most_the_last_batch
     );
     assert_eq!(series["tip_m"].as_array().map(Vec::len), Some(frames));
     let client = reqwest::Client::new();
+    // Patient video: a viewer may review the series, not have the images.
+    for path in [
+        "api/episodes/recordings/0/frames/3",
+        "api/episodes/recordings/0/download",
+        "api/episodes/recordings/0/saliency/3",
+    ] {
+        let refused = client
+            .get(server.at(path))
+            .bearer_auth(&users.viewer)
+            .send()
+            .await?;
+        assert_eq!(refused.status(), 403, "{path}");
+    }
     let png = client
         .get(server.at("api/episodes/recordings/0/frames/3?eye=right&format=png"))
-        .bearer_auth(&users.viewer)
+        .bearer_auth(&users.supervisor)
         .send()
         .await?;
     assert_eq!(png.headers()["content-type"], "image/png");
@@ -1401,7 +1414,7 @@ async fn roll_outs_are_recorded_and_a_killed_server_loses_at_most_the_last_batch
     ] {
         let response = client
             .get(server.at(path))
-            .bearer_auth(&users.viewer)
+            .bearer_auth(&users.supervisor)
             .send()
             .await?;
         assert_eq!(response.status(), status, "{path}");
@@ -1410,7 +1423,7 @@ async fn roll_outs_are_recorded_and_a_killed_server_loses_at_most_the_last_batch
     }
     let download = client
         .get(server.at("api/episodes/recordings/0/download"))
-        .bearer_auth(&users.viewer)
+        .bearer_auth(&users.operator)
         .send()
         .await?;
     assert_eq!(download.status(), 200);
@@ -1424,7 +1437,7 @@ async fn roll_outs_are_recorded_and_a_killed_server_loses_at_most_the_last_batch
     let saliency = |path: &str| {
         client
             .get(server.at(path))
-            .bearer_auth(&users.viewer)
+            .bearer_auth(&users.supervisor)
             .send()
     };
     let none: Value = saliency("api/episodes/recordings/0/saliency")
@@ -1432,14 +1445,17 @@ async fn roll_outs_are_recorded_and_a_killed_server_loses_at_most_the_last_batch
         .json()
         .await?;
     assert_eq!(none["frames"], json!([]), "{none}");
-    let output = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
+    let mut saliency_command = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?);
+    saliency_command
         .arg("saliency")
         .arg("--checkpoint")
         .arg(surgmoe_e2e::repo_root().join("models/pretrained/moe-act-small"))
         .arg("--dataset")
         .arg(&record)
-        .args(["--episode", "0", "--frames", "0,3"])
-        .output()?;
+        .args(["--episode", "0", "--frames", "0,3"]);
+    // Off the test's runtime: the operator's heartbeats must keep going while it runs (a lease
+    // holder silent for a second loses the lease).
+    let output = tokio::task::spawn_blocking(move || saliency_command.output()).await??;
     ensure!(
         output.status.success(),
         "saliency: {}",

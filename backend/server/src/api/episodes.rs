@@ -16,7 +16,7 @@ use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::Deserialize;
 use surgmoe_models::saliency::{INDEX_FILE, SaliencyIndex, default_dir as saliency_dir};
-use surgmoe_shared::message::{ErrorCode, SupervisorEventNotice};
+use surgmoe_shared::message::{ErrorCode, Role, SupervisorEventNotice};
 use surgmoe_shared::rest::{
     ApiError, EpisodeDetail, EpisodeList, EpisodeSaliency, EpisodeSeries, OpenRecording,
     SaliencyFrameSummary,
@@ -58,6 +58,27 @@ async fn blocking<T: Send + 'static>(
     tokio::task::spawn_blocking(work)
         .await
         .map_err(|e| internal(&format!("the reader failed: {e}")))?
+}
+
+/// Recorded roll-outs are patient video: a viewer may list them and review their series, but
+/// their images (frames, saliency overlays, the download) need an operator or a supervisor. The
+/// datasets served beside them with `--dataset` are the server's to share (the operator chose to
+/// serve them). Refusals are audited.
+fn may_have_images(state: &AppState, caller: &Caller, dataset: &str) -> Result<(), ApiFailure> {
+    let recording = state
+        .hub()
+        .and_then(|hub| hub.recorder())
+        .and_then(|recorder| state.episodes().name_of(recorder.dir()))
+        .is_some_and(|name| name == dataset);
+    if !recording {
+        return Ok(());
+    }
+    crate::access::require(
+        state,
+        caller,
+        &[Role::Operator, Role::Supervisor],
+        "have the images of a recorded roll-out (patient video)",
+    )
 }
 
 /// Every episode of every dataset the server serves, the recording first; the episode being
@@ -192,10 +213,11 @@ struct FrameQuery {
     ))]
 async fn frame(
     State(state): State<Arc<AppState>>,
-    _caller: Caller,
+    caller: Caller,
     UrlPath((name, index, frame)): UrlPath<(String, String, String)>,
     query: Result<Query<FrameQuery>, QueryRejection>,
 ) -> Result<Response, ApiFailure> {
+    may_have_images(&state, &caller, &name)?;
     let bad = |message: &str| {
         ApiFailure::new(StatusCode::BAD_REQUEST, ErrorCode::InvalidRequest, message)
     };
@@ -389,9 +411,10 @@ async fn saliency_list(
     ))]
 async fn saliency_image(
     State(state): State<Arc<AppState>>,
-    _caller: Caller,
+    caller: Caller,
     UrlPath((name, index, frame)): UrlPath<(String, String, String)>,
 ) -> Result<Response, ApiFailure> {
+    may_have_images(&state, &caller, &name)?;
     let index = number(&index, "episode index")?;
     let frame = number(&frame, "frame index")?;
     let bytes = blocking(move || {
@@ -437,9 +460,10 @@ async fn saliency_image(
     ))]
 async fn download(
     State(state): State<Arc<AppState>>,
-    _caller: Caller,
+    caller: Caller,
     UrlPath((name, index)): UrlPath<(String, String)>,
 ) -> Result<Response, ApiFailure> {
+    may_have_images(&state, &caller, &name)?;
     let index = number(&index, "episode index")?;
     let (bytes, file_name) = blocking(move || {
         let (dataset, index) = state.episodes().episode(&name, index)?;
