@@ -30,13 +30,17 @@ fn set_query(episode: &str, frame: usize) {
     }
 }
 
-/// A frame's image as an object URL (an `<img>` cannot send the bearer header itself).
-async fn frame_url(token: &str, episode: &str, frame: usize, eye: &str) -> Option<String> {
-    image_url(
-        token,
+/// A frame's image as an object URL (an `<img>` cannot send the bearer header itself), or why
+/// there is none (a viewer may not have the images of a recorded roll-out).
+async fn frame_url(token: &str, episode: &str, frame: usize, eye: &str) -> Result<String, String> {
+    let bytes = api::get_bytes(
         &format!("/api/episodes/{episode}/frames/{frame}?eye={eye}"),
+        token,
     )
-    .await
+    .await?;
+    let parts = js_sys::Array::of1(&js_sys::Uint8Array::from(bytes.as_slice()));
+    let blob = web_sys::Blob::new_with_u8_array_sequence(&parts).map_err(|e| format!("{e:?}"))?;
+    web_sys::Url::create_object_url_with_blob(&blob).map_err(|e| format!("{e:?}"))
 }
 
 /// An authenticated image as an object URL.
@@ -142,6 +146,8 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
         .unwrap_or(0usize);
     let cursor = RwSignal::new(start);
     let images = RwSignal::new((None::<String>, None::<String>));
+    // Why the frame's images are not shown (said, not left blank).
+    let image_error = RwSignal::new(None::<String>);
     {
         let (token, id) = (token.clone(), id.clone());
         spawn_local(async move {
@@ -168,7 +174,8 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
                     for url in [old_l, old_r].into_iter().flatten() {
                         let _ = web_sys::Url::revoke_object_url(&url);
                     }
-                    images.set((left, right));
+                    image_error.set(left.as_ref().err().or(right.as_ref().err()).cloned());
+                    images.set((left.ok(), right.ok()));
                 }
             });
         });
@@ -303,6 +310,11 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
                 Some(Err(e)) => view! { <p class="notice" role="alert">{e}</p> }.into_any(),
                 Some(Ok(_)) => view! {
                     <div class="frames">
+                        <Show when=move || image_error.get().is_some()>
+                            <p id="review-image-error" class="notice" role="alert">
+                                {move || format!("No images: {}", image_error.get().unwrap_or_default())}
+                            </p>
+                        </Show>
                         <img id="review-left" alt="left eye" src=move || images.get().0.unwrap_or_default()/>
                         <img id="review-right" alt="right eye" src=move || images.get().1.unwrap_or_default()/>
                     </div>
