@@ -218,7 +218,7 @@ impl ServoStage {
             robot_mode: status.mode,
             rcm_error_m: status.rcm_error_m,
             tool_force_n: status.tool_force_n,
-            gripper_closed: status.gripper_closed,
+            gripper_closed: status.holding,
             tip_camera_m: status.tip_camera_m,
             last_command_refused: self.last_refused,
             recording_ok: self.recording_ok,

@@ -242,6 +242,10 @@ pub struct TrialRecord {
     /// Every phase gate that fired, in order; absent in runs recorded before it was kept.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub phase_gates: Option<Vec<GateFiring>>,
+    /// The farthest the tip got from where the jaws took hold, while holding, mm (the measured
+    /// Retract trigger's quantity); absent in runs recorded before it was kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_withdrawal_mm: Option<f64>,
 }
 
 /// One cycle of a trial, as `surgmoe eval record` keeps it: the frame the policy saw, what it
@@ -349,6 +353,7 @@ impl TrialRunner {
         let mut end_cause = "time_limit".to_owned();
         let mut last_refusal = None;
         let mut phase_gates = Vec::new();
+        let mut max_withdrawal_m = 0.0f64;
         while frames < max_frames {
             let now = Stamp::from_secs_f64(frames as f64 * dt);
             operator.act(&mut servo, now);
@@ -371,6 +376,7 @@ impl TrialRunner {
                 estimated += 1;
             }
             let report = servo.cycle(rig, Some(&output), Some(frame.at), now);
+            max_withdrawal_m = max_withdrawal_m.max(servo.supervisor().withdrawal_m());
             if let Some(Cause::PhaseGate { phase, trigger }) =
                 report.decision.event.as_ref().map(|e| &e.cause)
             {
@@ -481,6 +487,7 @@ impl TrialRunner {
             },
             last_refusal,
             phase_gates: Some(phase_gates),
+            max_withdrawal_mm: Some(max_withdrawal_m * 1e3),
         })
     }
 }
@@ -780,8 +787,14 @@ pub struct RetractGateCounts {
     pub by_measured_state: usize,
     /// Trials that succeeded at retracting.
     pub retracted: usize,
-    /// Of those, trials in which the gate fired (it must be all of them).
+    /// Of those, trials in which the gate fired.
     pub retracted_and_gated: usize,
+    /// Trials whose tip withdrew a held grasp farther than the measured trigger (the robot
+    /// pulled): the gate must have fired in every one of them.
+    #[serde(default)]
+    pub withdrew: usize,
+    #[serde(default)]
+    pub withdrew_and_gated: usize,
 }
 
 impl RetractGateCounts {
@@ -793,6 +806,8 @@ impl RetractGateCounts {
             by_measured_state: 0,
             retracted: 0,
             retracted_and_gated: 0,
+            withdrew: 0,
+            withdrew_and_gated: 0,
         };
         for t in trials {
             let Some(gates) = &t.phase_gates else {
@@ -807,6 +822,11 @@ impl RetractGateCounts {
                 usize::from(first.is_some_and(|g| g.trigger == GateTrigger::MeasuredState));
             counts.retracted += usize::from(t.success.retracting);
             counts.retracted_and_gated += usize::from(t.success.retracting && first.is_some());
+            let withdrew = t
+                .max_withdrawal_mm
+                .is_some_and(|mm| mm > 1e3 * SupervisorConfig::DEFAULT_MEASURED_RETRACT_M);
+            counts.withdrew += usize::from(withdrew);
+            counts.withdrew_and_gated += usize::from(withdrew && first.is_some());
         }
         (counts.trials > 0).then_some(counts)
     }
@@ -967,11 +987,13 @@ impl Summary {
         ));
         if let Some(g) = &self.retract_gate {
             out.push_str(&format!(
-                "\nRetract gate: fired in {}/{} trials ({} on the policy's estimate, {} on the measured state); in {}/{} of the trials that retracted.\n",
+                "\nRetract gate: fired in {}/{} trials ({} on the policy's estimate, {} on the measured state); in {}/{} of the trials whose tip withdrew a held grasp; in {}/{} of the trials that retracted.\n",
                 g.fired,
                 g.trials,
                 g.by_policy_estimate,
                 g.by_measured_state,
+                g.withdrew_and_gated,
+                g.withdrew,
                 g.retracted_and_gated,
                 g.retracted
             ));
@@ -1177,6 +1199,13 @@ pub fn trial_differences(recorded: &TrialRecord, rerun: &TrialRecord) -> Vec<Dif
     d.exact("last_refusal", &a.last_refusal, &b.last_refusal);
     if a.phase_gates.is_some() {
         d.exact("phase_gates", &a.phase_gates, &b.phase_gates);
+    }
+    if a.max_withdrawal_mm.is_some() {
+        d.close(
+            "max_withdrawal_mm",
+            a.max_withdrawal_mm,
+            b.max_withdrawal_mm,
+        );
     }
     d.found
 }
@@ -1430,6 +1459,7 @@ mod tests {
             inference_hz: 1.0,
             last_refusal: None,
             phase_gates: None,
+            max_withdrawal_mm: None,
         }
     }
 

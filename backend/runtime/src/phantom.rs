@@ -105,6 +105,7 @@ impl Rig for PhantomRig {
             tip_camera_m: [tip[0], tip[1], tip[2]],
             tip_orientation_xyzw: [q.i, q.j, q.k, q.w],
             gripper_closed: w.robot.closure >= surgmoe_sim::episode::CLOSED_AT,
+            holding: w.robot.grasper.attached.is_some(),
             rcm_error_m: setup.rcm_error_m(&state.joints),
             tool_force_n: Some(w.robot.grasper.force_n(&w.chain)),
             enabling_device: None,

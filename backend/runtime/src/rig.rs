@@ -54,6 +54,10 @@ pub struct RigStatus {
     /// Tool orientation in the camera frame, unit quaternion [x, y, z, w].
     pub tip_orientation_xyzw: [f64; 4],
     pub gripper_closed: bool,
+    /// The jaws hold tissue, as the rig can tell: the phantom's grasp itself (its jaws closed on
+    /// the bowel, until they open past the release point); the UR5e's gripper closed (it has no
+    /// tissue sensor). The measured Retract gate follows it.
+    pub holding: bool,
     /// Distance of the shaft from the trocar, m.
     pub rcm_error_m: f64,
     /// Tool (tissue) force, N, where the rig measures it.

@@ -91,9 +91,10 @@ impl SupervisorConfig {
     pub const DEFAULT_CAMERA_STALL_MS: u64 = 250;
     /// The default inference-stall limit, ms.
     pub const DEFAULT_INFERENCE_STALL_MS: u64 = 500;
-    /// The default measured Retract trigger, m: about three frames of the expert's retraction
-    /// (0.7 mm a frame), far above the tip's jitter while it holds.
-    pub const DEFAULT_MEASURED_RETRACT_M: f64 = 0.002;
+    /// The default measured Retract trigger, m: under two frames of the expert's retraction
+    /// (0.7 mm a frame), five times ACT's drift while it holds (0.2 mm in 2 s); ACT retracts
+    /// slowly (1–2 mm in 9 s), so a larger bound let some of its pulls go ungated.
+    pub const DEFAULT_MEASURED_RETRACT_M: f64 = 0.001;
 
     fn heartbeat_timeout(&self) -> Duration {
         Duration::from_millis(self.heartbeat_timeout_ms)
@@ -491,7 +492,7 @@ pub struct Observations {
     pub rcm_error_m: f64,
     /// Measured tool force, N, where the rig measures one.
     pub tool_force_n: Option<f64>,
-    /// The rig's jaws are closed (measured).
+    /// The rig's jaws hold tissue (measured: [`crate::rig::RigStatus::holding`]).
     pub gripper_closed: bool,
     /// The measured tip in the camera frame, m.
     pub tip_camera_m: [f64; 3],
@@ -665,6 +666,11 @@ impl Supervisor {
                 .map(|at| now.since(at).as_secs_f64() * 1e3),
             enabling_device: false,
         }
+    }
+
+    /// How far the tip is from where the jaws took hold (0 while nothing is held), m.
+    pub fn withdrawal_m(&self) -> f64 {
+        self.withdrawal_m
     }
 
     /// A press edge has been seen since the last stop (what a virtual operator waits for).
@@ -1532,14 +1538,15 @@ mod tests {
         let mut b = Bench::running();
         b.obs.phase = Some(Phase::ApproachGrasp);
         // The jaws close: Hold by measurement, not gated; the tip moves up to the limit.
+        let limit = SupervisorConfig::DEFAULT_MEASURED_RETRACT_M;
         assert_eq!(grasp_and_withdraw(&mut b, 0.0).gate, Gate::Move);
-        assert_eq!(grasp_and_withdraw(&mut b, 0.0015).gate, Gate::Move);
+        assert_eq!(grasp_and_withdraw(&mut b, 0.75 * limit).gate, Gate::Move);
         assert_eq!(
-            grasp_and_withdraw(&mut b, 0.0005).gate,
+            grasp_and_withdraw(&mut b, 0.25 * limit).gate,
             Gate::Move,
-            "2 mm: at the limit"
+            "at the limit"
         );
-        let d = grasp_and_withdraw(&mut b, 0.0001);
+        let d = grasp_and_withdraw(&mut b, 0.05 * limit);
         b.assert_holds(&d, RolloutState::AwaitingApproval);
         assert_eq!(
             d.event.map(|e| e.cause),
@@ -1555,7 +1562,7 @@ mod tests {
         b.cmd(&b.approve(Role::Operator)).unwrap();
         b.cycle(Some(DeadmanPosition::Released));
         for _ in 0..10 {
-            assert_eq!(grasp_and_withdraw(&mut b, 0.0005).gate, Gate::Move);
+            assert_eq!(grasp_and_withdraw(&mut b, 0.5 * limit).gate, Gate::Move);
         }
     }
 
@@ -1567,21 +1574,22 @@ mod tests {
             b.obs.tip_camera_m[0] += 0.002;
             assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
         }
-        // Closed, moved 1.5 mm, opened for good (a missed grasp), closed again: measured from
+        // Closed, moved 3/4 of the limit, opened for good (a missed grasp), closed again: measured from
         // the new grasp.
-        assert_eq!(grasp_and_withdraw(&mut b, 0.0015).gate, Gate::Move);
+        let limit = SupervisorConfig::DEFAULT_MEASURED_RETRACT_M;
+        assert_eq!(grasp_and_withdraw(&mut b, 0.75 * limit).gate, Gate::Move);
         b.obs.gripper_closed = false;
         let open_cycles = Supervisor::GRASP_RELEASE.as_millis() / CYCLE.as_millis() + 1;
         for _ in 0..open_cycles {
             assert_eq!(b.cycle(Some(DeadmanPosition::Pressed)).gate, Gate::Move);
         }
         assert_eq!(grasp_and_withdraw(&mut b, 0.0).gate, Gate::Move);
-        assert_eq!(grasp_and_withdraw(&mut b, 0.0015).gate, Gate::Move);
-        let d = grasp_and_withdraw(&mut b, 0.0010);
+        assert_eq!(grasp_and_withdraw(&mut b, 0.75 * limit).gate, Gate::Move);
+        let d = grasp_and_withdraw(&mut b, 0.5 * limit);
         assert_eq!(
             d.state,
             RolloutState::AwaitingApproval,
-            "2.5 mm from the new grasp"
+            "1.25 limits from the new grasp"
         );
     }
 

@@ -265,6 +265,7 @@ impl Rig for Ur5eRig {
             tip_camera_m: tip_camera.coords.into(),
             tip_orientation_xyzw: [q.i, q.j, q.k, q.w],
             gripper_closed: state.gripper_closed,
+            holding: state.gripper_closed,
             rcm_error_m: setup.rcm_error_m(&state.joints),
             // The magnitude of the TCP force the controller reports (the tissue's pull), less
             // the roll-out's tare.
