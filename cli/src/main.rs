@@ -164,6 +164,9 @@ enum UsersCommand {
         role: String,
         #[arg(long)]
         config: PathBuf,
+        /// Days the token works; then the server refuses it (`token_expired`).
+        #[arg(long, default_value_t = surgmoe_server::users::DEFAULT_TOKEN_LIFETIME_DAYS)]
+        lifetime_days: u64,
     },
     /// List the users and their roles.
     List {

@@ -39,7 +39,7 @@ pub async fn authenticate(
             "send `Authorization: Bearer <token>` (browsers: the WebSocket subprotocol `bearer.<token>`); `surgmoe users add` issues one",
         ));
     };
-    if let Some(caller) = state.verified().get(&token) {
+    if let Some(caller) = state.verified().get(&token, crate::users::unix_now_s()) {
         return Ok(caller);
     }
     // An address that keeps failing waits: its bad tokens would each cost an argon2
@@ -65,7 +65,9 @@ pub async fn authenticate(
     })?;
     // argon2 is slow on purpose: verify off the async workers.
     let user = tokio::task::spawn_blocking(move || {
-        config.verify(&checked).map(|u| (u.name.clone(), u.role))
+        config
+            .verify_at(&checked, crate::users::unix_now_s())
+            .map(|u| (u.name.clone(), u.role, u.expires_at_s))
     })
     .await
     .map_err(|_| ApiFailure {
@@ -76,9 +78,15 @@ pub async fn authenticate(
         },
     })?;
     // The users may have been reloaded while argon2 ran: a removed user is not let in.
-    let user = user.filter(|(name, role)| state.user_exists(name, *role));
+    let user = user.and_then(|(name, role, expiry)| {
+        if state.user_exists(&name, role) {
+            Ok((name, role, expiry))
+        } else {
+            Err(crate::users::TokenRefusal::Invalid)
+        }
+    });
     match user {
-        Some((user, role)) => {
+        Ok((user, role, expiry)) => {
             let caller = Caller { user, role };
             state.audit().note(
                 AuditKind::Login,
@@ -88,10 +96,23 @@ pub async fn authenticate(
                 Some(role),
                 path,
             );
-            state.verified().insert(token, caller.clone());
+            state.verified().insert(token, caller.clone(), expiry);
             Ok(caller)
         }
-        None => {
+        Err(crate::users::TokenRefusal::Expired) => {
+            state.audit().note(
+                AuditKind::Refusal,
+                "token_expired",
+                None,
+                None,
+                None,
+                &format!("{path}: a token past its expiry"),
+            );
+            Err(unauthorized(
+                "the token has expired; `surgmoe users add` issues a new one (`users remove` the old user first)",
+            ))
+        }
+        Err(crate::users::TokenRefusal::Invalid) => {
             state.limiter().charge(peer);
             // The name part of a wrong token says who it claims to be, not who it is.
             state.audit().note(

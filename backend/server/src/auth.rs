@@ -96,16 +96,19 @@ pub const fn role_name(role: Role) -> &'static str {
 /// Tokens that verified, so heartbeats of a reconnecting console do not pay argon2 each time.
 #[derive(Debug, Default)]
 pub struct VerifiedTokens {
-    tokens: Mutex<HashMap<String, Caller>>,
+    /// The caller and the token's expiry (Unix seconds; `None`: never).
+    tokens: Mutex<HashMap<String, (Caller, Option<u64>)>>,
 }
 
 impl VerifiedTokens {
-    pub(crate) fn get(&self, token: &str) -> Option<Caller> {
+    /// The caller of a token that verified, while it has not expired at `now_s`.
+    pub(crate) fn get(&self, token: &str, now_s: u64) -> Option<Caller> {
         self.tokens
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
             .get(token)
-            .cloned()
+            .filter(|(_, expiry)| expiry.is_none_or(|at| now_s < at))
+            .map(|(caller, _)| caller.clone())
     }
 
     /// Forgets every verified token (the users changed).
@@ -116,7 +119,7 @@ impl VerifiedTokens {
             .clear();
     }
 
-    pub(crate) fn insert(&self, token: String, caller: Caller) {
+    pub(crate) fn insert(&self, token: String, caller: Caller, expires_at_s: Option<u64>) {
         let mut tokens = self
             .tokens
             .lock()
@@ -124,7 +127,7 @@ impl VerifiedTokens {
         if tokens.len() >= VERIFIED_CACHE {
             tokens.clear();
         }
-        tokens.insert(token, caller);
+        tokens.insert(token, (caller, expires_at_s));
     }
 }
 
@@ -151,6 +154,22 @@ pub fn token_of(headers: &HeaderMap) -> Option<String> {
 mod tests {
     use super::*;
     use axum::http::HeaderValue;
+
+    #[test]
+    fn a_remembered_token_is_forgotten_at_its_expiry() {
+        let cache = VerifiedTokens::default();
+        let caller = Caller {
+            user: "alice".to_owned(),
+            role: Role::Operator,
+        };
+        cache.insert("t".to_owned(), caller.clone(), Some(1000));
+        assert_eq!(cache.get("t", 999), Some(caller));
+        assert_eq!(
+            cache.get("t", 1000),
+            None,
+            "expired: verified afresh, and refused"
+        );
+    }
 
     #[test]
     fn an_address_that_keeps_failing_waits_and_earns_its_allowance_back() {

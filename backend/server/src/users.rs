@@ -53,6 +53,29 @@ pub struct UserRecord {
     pub role: Role,
     /// argon2id PHC string of the token.
     pub token_hash: String,
+    /// When the token stops working, Unix seconds; absent: never (configs written before
+    /// tokens expired; `surgmoe users list` says so).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub expires_at_s: Option<u64>,
+}
+
+/// How long a token issued by `surgmoe users add` works unless `--lifetime-days` says otherwise.
+pub const DEFAULT_TOKEN_LIFETIME_DAYS: u64 = 90;
+
+/// Why a token was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TokenRefusal {
+    /// Not a token of any user (or not a token at all).
+    Invalid,
+    /// A user's token past its expiry.
+    Expired,
+}
+
+/// Seconds since the Unix epoch, now.
+pub fn unix_now_s() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs())
 }
 
 /// The server's config file. Unknown keys are refused, so a typo is an error, not a default.
@@ -176,8 +199,24 @@ impl ServerConfig {
         std::fs::rename(&tmp, path).map_err(|e| write(path, e))
     }
 
-    /// Adds a user and returns its token (shown once; only the hash is kept).
+    /// Adds a user whose token works for [`DEFAULT_TOKEN_LIFETIME_DAYS`] and returns it.
     pub fn add(&mut self, name: &str, role: Role) -> Result<String, UsersError> {
+        self.add_for(name, role, DEFAULT_TOKEN_LIFETIME_DAYS)
+    }
+
+    /// Adds a user whose token works for `lifetime_days` and returns it (shown once; only the
+    /// hash is kept).
+    pub fn add_for(
+        &mut self,
+        name: &str,
+        role: Role,
+        lifetime_days: u64,
+    ) -> Result<String, UsersError> {
+        if lifetime_days == 0 {
+            return Err(UsersError::Hash(
+                "a token's lifetime must be at least one day".to_owned(),
+            ));
+        }
         check_name(name)?;
         if self.users.iter().any(|u| u.name == name) {
             return Err(UsersError::Exists {
@@ -204,6 +243,7 @@ impl ServerConfig {
             name: name.to_owned(),
             role,
             token_hash,
+            expires_at_s: Some(unix_now_s().saturating_add(lifetime_days.saturating_mul(86_400))),
         });
         Ok(token)
     }
@@ -223,17 +263,27 @@ impl ServerConfig {
     /// runtime's workers). Every token costs one verification, whether its name part is a user
     /// or not, so the answer's time does not tell which names exist.
     pub fn verify(&self, token: &str) -> Option<&UserRecord> {
+        self.verify_at(token, unix_now_s()).ok()
+    }
+
+    /// [`ServerConfig::verify`] at `now_s` (Unix seconds), saying why a token is refused: an
+    /// expired token is told so only after its secret verified.
+    pub fn verify_at(&self, token: &str, now_s: u64) -> Result<&UserRecord, TokenRefusal> {
         let user = token
             .strip_prefix("smt_")
             .and_then(|rest| rest.split_once('_'))
             .and_then(|(name, _)| self.users.iter().find(|u| u.name == name));
         let stored = user.map_or_else(|| dummy_hash().to_owned(), |u| u.token_hash.clone());
-        let hash = PasswordHash::new(&stored).ok()?;
+        let hash = PasswordHash::new(&stored).map_err(|_| TokenRefusal::Invalid)?;
         ARGON2_VERIFICATIONS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let verified = Argon2::default()
             .verify_password(token.as_bytes(), &hash)
             .is_ok();
-        user.filter(|_| verified)
+        let user = user.filter(|_| verified).ok_or(TokenRefusal::Invalid)?;
+        match user.expires_at_s {
+            Some(expiry) if now_s >= expiry => Err(TokenRefusal::Expired),
+            _ => Ok(user),
+        }
     }
 }
 
@@ -287,6 +337,31 @@ pub fn parse_role(text: &str) -> Result<Role, UsersError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_token_expires_after_its_lifetime_and_is_told_so_only_with_its_secret() {
+        let mut config = ServerConfig::default();
+        let token = config.add_for("alice", Role::Operator, 2).unwrap();
+        let expiry = config.users[0].expires_at_s.unwrap();
+        let now = unix_now_s();
+        assert!((expiry - now).abs_diff(2 * 86_400) < 60, "{expiry} {now}");
+        assert!(config.verify_at(&token, expiry - 1).is_ok());
+        assert_eq!(
+            config.verify_at(&token, expiry).map(|u| u.name.clone()),
+            Err(TokenRefusal::Expired)
+        );
+        // A wrong secret is invalid, expired or not: expiry says nothing without the secret.
+        assert_eq!(
+            config
+                .verify_at("smt_alice_00", expiry + 10)
+                .map(|u| u.name.clone()),
+            Err(TokenRefusal::Invalid)
+        );
+        assert!(config.add_for("bob", Role::Viewer, 0).is_err());
+        // A config from before expiry: its tokens do not expire.
+        config.users[0].expires_at_s = None;
+        assert!(config.verify_at(&token, u64::MAX).is_ok());
+    }
 
     #[test]
     fn a_token_costs_one_verification_whether_or_not_its_name_is_a_user() {
