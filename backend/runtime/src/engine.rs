@@ -162,9 +162,9 @@ impl ServoStage {
         command: &Command,
         now: Stamp,
     ) -> Result<Option<SupervisorEvent>, Refusal> {
-        if self.deadman_from_rig
-            && matches!(command, Command::Deadman { .. } | Command::DeadmanLost)
-        {
+        // The console's heartbeats are not the deadman here; losing the console (its lease) still
+        // holds the arm, and the device must then be released and pressed again.
+        if self.deadman_from_rig && matches!(command, Command::Deadman { .. }) {
             return Err(Refusal::DeadmanIsTheEnablingDevice);
         }
         self.supervisor.command(command, now)

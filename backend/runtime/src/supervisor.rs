@@ -577,6 +577,7 @@ struct Next {
     state: State,
     deadman: Deadman,
     passed_gates: [bool; NUM_PHASES],
+    measured_retract_passed: bool,
     approvals_granted: u32,
     event: Option<SupervisorEvent>,
 }
@@ -589,6 +590,8 @@ pub struct Supervisor {
     deadman: Deadman,
     /// Phase gates approved in this roll-out.
     passed_gates: [bool; NUM_PHASES],
+    /// Retract was approved while the jaws held tissue (the measured trigger's own pass).
+    measured_retract_passed: bool,
     /// Approvals granted in this roll-out: the next request for approval is this + 1.
     approvals_granted: u32,
     /// The phase estimate and for how many consecutive cycles it has been the same.
@@ -619,6 +622,7 @@ impl Supervisor {
             state: State::Idle,
             deadman: Deadman::new(),
             passed_gates: [false; NUM_PHASES],
+            measured_retract_passed: false,
             approvals_granted: 0,
             phase_run: None,
             refusals_in_a_row: 0,
@@ -691,6 +695,7 @@ impl Supervisor {
         self.state = next.state;
         self.deadman = next.deadman;
         self.passed_gates = next.passed_gates;
+        self.measured_retract_passed = next.measured_retract_passed;
         self.approvals_granted = next.approvals_granted;
         Ok(next.event)
     }
@@ -709,6 +714,7 @@ impl Supervisor {
             state,
             deadman,
             passed_gates: self.passed_gates,
+            measured_retract_passed: self.measured_retract_passed,
             approvals_granted: self.approvals_granted,
             event,
         }
@@ -774,6 +780,12 @@ impl Supervisor {
                 next.approvals_granted = pending_id;
                 if let ApprovalGate::Phase(phase) = gate {
                     next.passed_gates[usize::from(phase.id())] = true;
+                    // Retract approved while the jaws hold tissue covers the withdrawal of that
+                    // hold; approved on an estimate with nothing held, it does not: the measured
+                    // withdrawal still asks.
+                    if phase == Phase::Retract && self.grasp_at_m.is_some() {
+                        next.measured_retract_passed = true;
+                    }
                 }
                 Ok(next)
             }
@@ -1093,7 +1105,10 @@ impl Supervisor {
             .phase_run
             .filter(|&(phase, run)| run >= self.config.phase_debounce.max(1) && open(phase))
             .map(|(phase, _)| (phase, GateTrigger::PolicyEstimate));
-        let measured = self.measured_phase().filter(|&phase| open(phase));
+        let measured = self.measured_phase().filter(|&phase| {
+            let index = usize::from(phase.id());
+            self.config.approval_phases[index] && !self.measured_retract_passed
+        });
         estimated.or(measured.map(|phase| (phase, GateTrigger::MeasuredState)))
     }
 
@@ -1615,6 +1630,32 @@ mod tests {
     }
 
     #[test]
+    fn a_retract_approved_on_an_estimate_with_nothing_held_does_not_cover_a_later_withdrawal() {
+        let mut b = Bench::running();
+        // A false Retract estimate before any grasp: gated and approved.
+        b.obs.phase = Some(Phase::Retract);
+        for _ in 0..3 {
+            b.cycle(Some(DeadmanPosition::Pressed));
+        }
+        assert_eq!(
+            b.sup.state().rollout_state(),
+            RolloutState::AwaitingApproval
+        );
+        b.cmd(&b.approve(Role::Operator)).unwrap();
+        b.cycle(Some(DeadmanPosition::Released));
+        b.obs.phase = Some(Phase::Hold);
+        assert_eq!(grasp_and_withdraw(&mut b, 0.0).gate, Gate::Move);
+        // The real withdrawal later asks again.
+        let limit = SupervisorConfig::DEFAULT_MEASURED_RETRACT_M;
+        let d = grasp_and_withdraw(&mut b, 1.5 * limit);
+        b.assert_holds(&d, RolloutState::AwaitingApproval);
+        assert_eq!(
+            b.sup.pending_approval(),
+            Some((3, ApprovalGate::Phase(Phase::Retract)))
+        );
+    }
+
+    #[test]
     fn a_tip_that_is_not_finite_with_closed_jaws_asks_for_the_retract_approval() {
         let mut b = Bench::running();
         assert_eq!(grasp_and_withdraw(&mut b, 0.0).gate, Gate::Move);
@@ -1898,6 +1939,8 @@ mod tests {
             let mut tip = [0.0f64, 0.0, 0.08];
             let mut grasp_at: Option<[f64; 3]> = None;
             let mut opened_at: Option<Stamp> = None;
+            let mut retract_approved_holding = false;
+            let retract_heavy = rng.below(5) == 0;
             let (mut refuse_burst, mut force_burst, mut stale_burst) = (0u32, 0u32, 0u32);
             let mut camera_burst = 0u32;
             let mut audit_burst = 0u32;
@@ -1969,7 +2012,10 @@ mod tests {
                                 State::AwaitingApproval {
                                     gate: ApprovalGate::Phase(Phase::Retract),
                                     ..
-                                } => retract_approved = true,
+                                } => {
+                                    retract_approved = true;
+                                    retract_approved_holding |= grasp_at.is_some();
+                                }
                                 _ => {}
                             }
                         }
@@ -2052,7 +2098,13 @@ mod tests {
                     policy_at: Some(Stamp(now.0.saturating_sub(policy_age_ms * 1_000_000))),
                     policy_ok: !(single == 1 || bad && rng.below(3) == 0),
                     policy_step_m: if rng.below(30) == 0 { 0.01 } else { 0.001 },
-                    phase: Some(Phase::ALL[rng.below(5)]),
+                    // Some episodes' estimates say Retract most of the time (a policy that
+                    // believes it early): approvals on the estimate, held or not, happen often.
+                    phase: Some(if retract_heavy && rng.below(5) != 0 {
+                        Phase::Retract
+                    } else {
+                        Phase::ALL[rng.below(5)]
+                    }),
                     fresh_policy_output: rng.below(2) == 0,
                     robot_mode: match single {
                         2 => RobotMode::ProtectiveStop,
@@ -2153,8 +2205,8 @@ mod tests {
                         "episode {episode}: moved into Retract without its approval"
                     );
                     assert!(
-                        !withdrawn || retract_approved,
-                        "episode {episode}: withdrew a grasp without the Retract approval"
+                        !withdrawn || retract_approved_holding,
+                        "episode {episode}: withdrew a grasp without a Retract approval given while holding"
                     );
                     if !obs.last_command_refused {
                         refused_in_a_row = 0;
@@ -2172,6 +2224,7 @@ mod tests {
                 }
             }
         }
+        eprintln!("{moves} moves checked");
         assert!(
             moves > 1000,
             "only {moves} moves: the random operator rarely got the arm moving"

@@ -329,7 +329,14 @@ impl Rig for Ur5eRig {
     /// The roll-out starts: the force sensor is tared where it reads (the arm holds, nothing is
     /// grasped yet), up to [`MAX_FORCE_TARE_N`].
     fn start_rollout(&mut self) -> Result<(), RigError> {
-        let reading = self.arm.rtde_state().tcp_force;
+        let rtde = self.arm.rtde_state();
+        if rtde.arm.gripper_closed {
+            // A tare with tissue in the jaws would zero a pull that is already there.
+            return Err(RigError::Arm(
+                "the gripper is closed: open it (release any tissue) before a roll-out starts, so the force can be tared".to_owned(),
+            ));
+        }
+        let reading = rtde.tcp_force;
         let force = Vector3::from_row_slice(&reading[..3]);
         // Written so that a NaN reading refuses too.
         if !matches!(

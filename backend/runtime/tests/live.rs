@@ -826,13 +826,11 @@ fn enabling_device_rig() -> (
 fn the_arms_enabling_device_is_the_deadman_and_the_console_cannot_enable_it() {
     let (sim, runtime, _rt, _dir) = enabling_device_rig();
     // The console's heartbeats are refused: the enabling device takes precedence.
-    for command in [
-        Command::Deadman {
+    {
+        let command = Command::Deadman {
             seq: 1_000_000,
             position: DeadmanPosition::Pressed,
-        },
-        Command::DeadmanLost,
-    ] {
+        };
         assert!(
             matches!(
                 runtime.command_blocking(command),
@@ -896,6 +894,25 @@ fn the_arms_enabling_device_is_the_deadman_and_the_console_cannot_enable_it() {
     // Pressed again: motion resumes, the roll-out never faulted.
     sim.set_enabling_device(true);
     wait_for(&runtime, "motion again", |s| {
+        s.gate == Gate::Move && s.rollout == RolloutState::Running
+    });
+    // The console that held the lease goes away: the arm holds although the device is still
+    // held, and moves again only after the device is released and pressed.
+    runtime
+        .command_blocking(Command::DeadmanLost)
+        .expect("losing the console is taken");
+    let lost = wait_for(&runtime, "the hold on the lost console", |s| {
+        s.rollout == RolloutState::Held
+    });
+    let later = wait_cycles(&runtime, 50);
+    assert_eq!(
+        later.stats.moves, lost.stats.moves,
+        "held with the device still pressed"
+    );
+    sim.set_enabling_device(false);
+    wait_for(&runtime, "the release", |s| !s.deadman.held);
+    sim.set_enabling_device(true);
+    wait_for(&runtime, "motion after a fresh press", |s| {
         s.gate == Gate::Move && s.rollout == RolloutState::Running
     });
 }

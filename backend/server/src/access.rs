@@ -44,7 +44,7 @@ pub async fn authenticate(
     }
     // An address that keeps failing waits: its bad tokens would each cost an argon2
     // verification. Not audited one by one (the flood would be the audit's), counted instead.
-    if !state.limiter().allows(peer) {
+    if !state.limiter().take(peer) {
         state
             .rate_limited
             .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -56,13 +56,20 @@ pub async fn authenticate(
     }
     let config = state.config();
     let checked = token.clone();
-    let _permit = state.verifications().acquire().await.map_err(|_| {
+    let busy = || {
         ApiFailure::new(
             StatusCode::SERVICE_UNAVAILABLE,
             ErrorCode::Internal,
-            "the server is stopping",
+            "the server is busy verifying tokens; retry",
         )
-    })?;
+    };
+    let _permit = tokio::time::timeout(
+        crate::auth::VERIFICATION_WAIT,
+        state.verifications().acquire(),
+    )
+    .await
+    .map_err(|_| busy())?
+    .map_err(|_| busy())?;
     // argon2 is slow on purpose: verify off the async workers.
     let user = tokio::task::spawn_blocking(move || {
         config
@@ -87,6 +94,7 @@ pub async fn authenticate(
     });
     match user {
         Ok((user, role, expiry)) => {
+            state.limiter().refund(peer);
             let caller = Caller { user, role };
             state.audit().note(
                 AuditKind::Login,
@@ -113,7 +121,6 @@ pub async fn authenticate(
             ))
         }
         Err(crate::users::TokenRefusal::Invalid) => {
-            state.limiter().charge(peer);
             // The name part of a wrong token says who it claims to be, not who it is.
             state.audit().note(
                 AuditKind::Refusal,

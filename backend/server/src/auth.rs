@@ -29,8 +29,11 @@ pub const AUTH_REFILL_PER_S: f64 = 2.0;
 pub const RETRY_AFTER_S: u64 = 1;
 /// Addresses the limiter remembers; beyond it, the fullest buckets are forgotten first.
 const LIMITER_ADDRESSES: usize = 4096;
-/// argon2 verifications running at once (the machine has two cores; the servo needs its own).
-pub const CONCURRENT_VERIFICATIONS: usize = 2;
+/// argon2 verifications running at once (one core; the servo and the policy need the other).
+pub const CONCURRENT_VERIFICATIONS: usize = 1;
+/// How long a verification may wait for its turn before the answer is `503` (a queue of
+/// requests behind a flood must not grow without bound).
+pub const VERIFICATION_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
 
 /// The address a request came from (`None` in-process, without a socket).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
@@ -47,25 +50,49 @@ impl AuthLimiter {
         (tokens + now.duration_since(since).as_secs_f64() * AUTH_REFILL_PER_S).min(AUTH_BURST)
     }
 
-    /// Whether `peer` may have a token verified now.
-    pub(crate) fn allows(&self, peer: Peer) -> bool {
-        let now = std::time::Instant::now();
-        let buckets = self
-            .buckets
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner);
-        buckets
-            .get(&peer)
-            .is_none_or(|&(tokens, at)| Self::allowance(tokens, at, now) >= 1.0)
-    }
-
-    /// A token from `peer` failed to verify: it costs one allowance.
-    pub(crate) fn charge(&self, peer: Peer) {
+    /// Takes one allowance for a verification from `peer`, before it runs (so concurrent
+    /// requests cannot all pass); false when none is left. A token that verifies gives it back
+    /// ([`AuthLimiter::refund`]).
+    pub(crate) fn take(&self, peer: Peer) -> bool {
         let now = std::time::Instant::now();
         let mut buckets = self
             .buckets
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let left = buckets
+            .get(&peer)
+            .map_or(AUTH_BURST, |&(tokens, at)| Self::allowance(tokens, at, now));
+        if left < 1.0 {
+            return false;
+        }
+        Self::make_room(&mut buckets, peer, now);
+        buckets.insert(peer, (left - 1.0, now));
+        true
+    }
+
+    /// The token verified: the allowance taken for it comes back.
+    pub(crate) fn refund(&self, peer: Peer) {
+        let now = std::time::Instant::now();
+        let mut buckets = self
+            .buckets
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some(&(tokens, at)) = buckets.get(&peer) {
+            buckets.insert(
+                peer,
+                (
+                    (Self::allowance(tokens, at, now) + 1.0).min(AUTH_BURST),
+                    now,
+                ),
+            );
+        }
+    }
+
+    fn make_room(
+        buckets: &mut HashMap<Peer, (f64, std::time::Instant)>,
+        peer: Peer,
+        now: std::time::Instant,
+    ) {
         if buckets.len() >= LIMITER_ADDRESSES && !buckets.contains_key(&peer) {
             // Forget the addresses with the most allowance left: they matter least.
             buckets.retain(|_, &mut (tokens, at)| Self::allowance(tokens, at, now) < AUTH_BURST);
@@ -73,8 +100,6 @@ impl AuthLimiter {
                 buckets.clear();
             }
         }
-        let (tokens, at) = buckets.get(&peer).copied().unwrap_or((AUTH_BURST, now));
-        buckets.insert(peer, (Self::allowance(tokens, at, now) - 1.0, now));
     }
 }
 
@@ -177,16 +202,21 @@ mod tests {
         let mallory = Peer(Some([10, 0, 0, 66].into()));
         let alice = Peer(Some([10, 0, 0, 1].into()));
         for _ in 0..AUTH_BURST as usize {
-            assert!(limiter.allows(mallory));
-            limiter.charge(mallory);
+            assert!(limiter.take(mallory));
         }
-        assert!(!limiter.allows(mallory), "the burst is spent");
-        assert!(limiter.allows(alice), "another address is not limited");
+        assert!(!limiter.take(mallory), "the burst is spent");
+        assert!(limiter.take(alice), "another address is not limited");
+        limiter.refund(alice);
         // One allowance back after 1 / refill seconds.
         std::thread::sleep(std::time::Duration::from_secs_f64(1.1 / AUTH_REFILL_PER_S));
-        assert!(limiter.allows(mallory));
-        limiter.charge(mallory);
-        assert!(!limiter.allows(mallory));
+        assert!(limiter.take(mallory));
+        assert!(!limiter.take(mallory));
+        // A verification that succeeds costs nothing.
+        let bob = Peer(Some([10, 0, 0, 2].into()));
+        for _ in 0..3 * AUTH_BURST as usize {
+            assert!(limiter.take(bob));
+            limiter.refund(bob);
+        }
     }
 
     #[test]

@@ -701,7 +701,7 @@ impl Hub {
     }
 
     /// Refuses what must be on the record while the record cannot be written.
-    fn audit_writable(&self) -> Result<(), HubError> {
+    pub fn audit_writable(&self) -> Result<(), HubError> {
         if self.audit.writable() {
             return Ok(());
         }

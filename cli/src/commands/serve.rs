@@ -92,7 +92,7 @@ pub(crate) struct ServeArgs {
     /// phantom), N [default: 3]. On the robot at most 5 N unless --tool-force-above-ceiling.
     #[arg(long)]
     pub(crate) max_tool_force_n: Option<f64>,
-    /// Accept a --max-tool-force-n above the robot's 5 N ceiling (audited at start).
+    /// Accept a --max-tool-force-n above the robot's 5 N ceiling (a warning in the log).
     #[arg(long)]
     pub(crate) tool_force_above_ceiling: bool,
     /// Serve --robot on a non-loopback address without TLS (tokens and patient video in the

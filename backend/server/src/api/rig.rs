@@ -49,6 +49,9 @@ async fn acknowledge(
     )?;
     let reason = reason_of(&state, &caller, None, body)?;
     let hub = state.live()?;
+    // Acknowledging a fault goes on the record with its reason, or not at all.
+    hub.audit_writable()
+        .map_err(|e| refused(&state, &caller, None, e.into()))?;
     hub.acknowledge_fault()
         .await
         .map_err(|e| refused(&state, &caller, None, HubError::Command(e).into()))?;
