@@ -1276,14 +1276,11 @@ async fn an_audit_log_that_cannot_be_written_holds_the_arm_and_refuses_starts_un
             .is_some_and(|m| m.contains("audit log cannot be written")),
         "{body}"
     );
-    // Room again: the next entry is written, and a fresh press moves the arm again.
+    // Room again: the server's own probe finds the log writable (nobody needs to act), and a
+    // fresh press moves the arm again.
     std::fs::remove_file(&filler)?;
-    let _ = client
-        .post(server.at("api/rollouts"))
-        .bearer_auth(&users.viewer)
-        .json(&json!({"source":"sim"}))
-        .send()
-        .await?;
+    // Nothing else writes for 1.5 s: only the probe can find the log writable again.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
     operator.set(Some(false));
     tokio::time::sleep(Duration::from_millis(150)).await;
     operator.set(Some(true));
@@ -1300,6 +1297,11 @@ async fn an_audit_log_that_cannot_be_written_holds_the_arm_and_refuses_starts_un
         .await?;
     assert_eq!(stop.status(), 200);
     drop(server);
+    let codes = audit_codes(&users)?;
+    assert!(
+        codes.contains(&("server".to_owned(), "audit_probe".to_owned())),
+        "the probe that found the log writable again is on the record: {codes:?}"
+    );
     // What was written is an intact chain (the lost entries were never written).
     let verify = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
         .args(["audit", "verify", "--data-dir"])

@@ -511,9 +511,23 @@ impl Hub {
     async fn follow_audit(self: Arc<Self>) {
         let mut told = true;
         let mut tick = tokio::time::interval(Duration::from_millis(20));
+        let mut probed = std::time::Instant::now();
         loop {
             tick.tick().await;
             let writable = self.audit.writable();
+            // Writability is learned from writes: while the log fails, a probe entry every
+            // second finds out when it can be written again, even if nobody acts meanwhile.
+            if !writable && probed.elapsed() >= Duration::from_secs(1) {
+                probed = std::time::Instant::now();
+                self.audit.note(
+                    AuditKind::Server,
+                    "audit_probe",
+                    None,
+                    None,
+                    None,
+                    "the audit log could not be written; checking whether it can be again",
+                );
+            }
             if writable != told {
                 let hub = Arc::clone(&self);
                 let taken = tokio::task::spawn_blocking(move || {
