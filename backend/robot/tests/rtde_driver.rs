@@ -213,7 +213,8 @@ async fn every_stopping_safety_mode_latches_a_typed_fault_until_acknowledged() {
     let sim = emulator().await;
     let mut arm = started(&sim).await;
     for mode in SafetyMode::ALL {
-        if mode.allows_motion() {
+        // A three-position enabling stop is the enabling device's, not a latched fault (below).
+        if mode.allows_motion() || mode.is_three_position_stop() {
             continue;
         }
         sim.set_safety_mode(mode);
@@ -244,6 +245,32 @@ async fn every_stopping_safety_mode_latches_a_typed_fault_until_acknowledged() {
         arm.acknowledge_fault().await.unwrap();
         assert_eq!(arm.fault(), None);
     }
+    let mut target = arm.state().joints;
+    target[0] += 0.01;
+    servo_to(&mut arm, &target).await.unwrap();
+}
+
+#[tokio::test]
+async fn an_enabling_device_stop_holds_without_latching_and_ends_with_the_device() {
+    let sim = emulator().await;
+    let mut arm = started(&sim).await;
+    sim.set_enabling_device(false);
+    wait_for(&mut arm, "the 3PE stop", |s| {
+        s.safety_mode == SafetyMode::SystemThreePositionEnablingStop as i32
+    })
+    .await;
+    let stopped = arm.rtde_state();
+    assert_eq!(
+        stopped.arm.mode,
+        RobotMode::Holding,
+        "held, not a protective stop"
+    );
+    // Many packages later: still no latched fault.
+    let later = stopped.packages + 50;
+    wait_for(&mut arm, "50 more packages", |s| s.packages >= later).await;
+    assert_eq!(arm.fault(), None, "a 3PE stop is not latched");
+    sim.set_enabling_device(true);
+    wait_for(&mut arm, "normal again", |s| s.safety_mode == 1).await;
     let mut target = arm.state().joints;
     target[0] += 0.01;
     servo_to(&mut arm, &target).await.unwrap();
