@@ -1279,7 +1279,8 @@ async fn an_audit_log_that_cannot_be_written_holds_the_arm_and_refuses_starts_un
     // Room again: the server's own probe finds the log writable (nobody needs to act), and a
     // fresh press moves the arm again.
     std::fs::remove_file(&filler)?;
-    // Nothing else writes for 1.5 s: only the probe can find the log writable again.
+    // Nothing else writes for 1.5 s: the hub's probe (or SQLite reusing its WAL's space) finds
+    // the log writable again.
     tokio::time::sleep(Duration::from_millis(1500)).await;
     operator.set(Some(false));
     tokio::time::sleep(Duration::from_millis(150)).await;
@@ -1299,8 +1300,8 @@ async fn an_audit_log_that_cannot_be_written_holds_the_arm_and_refuses_starts_un
     drop(server);
     let codes = audit_codes(&users)?;
     assert!(
-        codes.contains(&("server".to_owned(), "audit_probe".to_owned())),
-        "the probe that found the log writable again is on the record: {codes:?}"
+        codes.contains(&("refusal".to_owned(), "forbidden".to_owned())),
+        "the refusal audited while the disk was full was kept and written afterwards: {codes:?}"
     );
     // What was written is an intact chain (the lost entries were never written).
     let verify = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)

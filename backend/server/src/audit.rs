@@ -143,6 +143,9 @@ const INSERT: &str =
     "INSERT INTO audit (mono_ns, wall_ms, kind, code, rollout_id, user, role, detail, hash)
                       VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)";
 
+/// Entries of failed bursts kept for the next try; beyond it the oldest are lost (counted).
+const UNWRITTEN_KEPT: usize = 10_000;
+
 /// The chain's start: the "previous hash" of the first chained row.
 const GENESIS: &str = "surgmoe-audit-v1";
 
@@ -321,62 +324,85 @@ fn write_loop(
     writable: &std::sync::atomic::AtomicBool,
     path: &Path,
 ) {
-    while let Ok(first) = queue.recv() {
-        // One transaction per burst: a deadman flurry costs one fsync, not one per entry.
-        let mut batch = vec![first];
-        while let Ok(more) = queue.try_recv() {
-            batch.push(more);
-        }
-        let result = (|| -> rusqlite::Result<String> {
-            let transaction = connection.unchecked_transaction()?;
-            let mut previous = end.clone();
-            {
-                let mut insert = transaction.prepare_cached(INSERT)?;
-                for e in &batch {
-                    let mono_ns = i64::try_from(e.mono_ns).unwrap_or(i64::MAX);
-                    let wall_ms = i64::try_from(e.wall_ms).unwrap_or(i64::MAX);
-                    let hash = row_hash(
-                        &previous,
-                        mono_ns,
-                        wall_ms,
-                        e.kind.as_str(),
-                        &e.code,
-                        e.rollout_id.as_deref(),
-                        e.user.as_deref(),
-                        e.role.as_deref(),
-                        &e.detail,
-                    );
-                    insert.execute(params![
-                        mono_ns,
-                        wall_ms,
-                        e.kind.as_str(),
-                        e.code,
-                        e.rollout_id,
-                        e.user,
-                        e.role,
-                        e.detail,
-                        hash,
-                    ])?;
-                    previous = hash;
-                }
-            }
-            transaction.commit()?;
-            Ok(previous)
-        })();
-        match result {
+    // Entries of bursts that could not be written, retried (first) with the next burst, up to
+    // a bound: a disk that fills and empties loses nothing it can keep.
+    let mut unwritten: Vec<AuditEntry> = Vec::new();
+    let write = |batch: Vec<AuditEntry>, end: &mut String| -> Vec<AuditEntry> {
+        match write_batch(connection, &batch, end) {
             Ok(new_end) => {
                 // The chain moves on only with what was committed.
-                end = new_end;
+                *end = new_end;
                 written.fetch_add(batch.len() as u64, Ordering::Relaxed);
                 writable.store(true, Ordering::Release);
+                Vec::new()
             }
             Err(error) => {
                 writable.store(false, Ordering::Release);
-                failed.fetch_add(batch.len() as u64, Ordering::Relaxed);
-                tracing::error!(path = %path.display(), %error, lost = batch.len(), "cannot write the audit log");
+                let mut batch = batch;
+                let lost = batch.len().saturating_sub(UNWRITTEN_KEPT);
+                failed.fetch_add(lost as u64, Ordering::Relaxed);
+                tracing::error!(path = %path.display(), %error, kept = batch.len() - lost, lost, "cannot write the audit log; retrying with the next entries");
+                // The newest are kept (they say what is happening now).
+                batch.split_off(lost)
             }
         }
+    };
+    while let Ok(first) = queue.recv() {
+        // One transaction per burst: a deadman flurry costs one fsync, not one per entry.
+        let mut batch = std::mem::take(&mut unwritten);
+        batch.push(first);
+        while let Ok(more) = queue.try_recv() {
+            batch.push(more);
+        }
+        unwritten = write(batch, &mut end);
     }
+    // Closing: one last try for what could not be written.
+    if !unwritten.is_empty() {
+        let left = write(unwritten, &mut end);
+        failed.fetch_add(left.len() as u64, Ordering::Relaxed);
+    }
+}
+
+/// Writes one burst in one transaction, chained to `end`; returns the new chain end.
+fn write_batch(
+    connection: &Connection,
+    batch: &[AuditEntry],
+    end: &str,
+) -> rusqlite::Result<String> {
+    let transaction = connection.unchecked_transaction()?;
+    let mut previous = end.to_owned();
+    {
+        let mut insert = transaction.prepare_cached(INSERT)?;
+        for e in batch {
+            let mono_ns = i64::try_from(e.mono_ns).unwrap_or(i64::MAX);
+            let wall_ms = i64::try_from(e.wall_ms).unwrap_or(i64::MAX);
+            let hash = row_hash(
+                &previous,
+                mono_ns,
+                wall_ms,
+                e.kind.as_str(),
+                &e.code,
+                e.rollout_id.as_deref(),
+                e.user.as_deref(),
+                e.role.as_deref(),
+                &e.detail,
+            );
+            insert.execute(params![
+                mono_ns,
+                wall_ms,
+                e.kind.as_str(),
+                e.code,
+                e.rollout_id,
+                e.user,
+                e.role,
+                e.detail,
+                hash,
+            ])?;
+            previous = hash;
+        }
+    }
+    transaction.commit()?;
+    Ok(previous)
 }
 
 /// The server's way into the audit log: stamps entries with both clocks. Without a log (a
