@@ -901,6 +901,45 @@ async fn a_user_removed_on_a_running_server_is_refused_within_a_second_and_loses
 }
 
 #[tokio::test]
+async fn a_user_removed_and_added_again_at_once_ends_the_old_tokens_sessions() -> anyhow::Result<()>
+{
+    let users = TestUsers::create()?;
+    let (server, mut watch, _operator) = approved_rollout(&users).await?;
+    watch
+        .telemetry_until("the lease taken", |t| {
+            t["safety"]["control_lease"].is_string()
+        })
+        .await?;
+    // Both within one poll of the config: the name and the role are the same, the token is not.
+    let binary = surgmoe_e2e::surgmoe_binary()?;
+    let run = |args: &[&str]| {
+        std::process::Command::new(&binary)
+            .args(args)
+            .arg("--config")
+            .arg(&users.config)
+            .output()
+    };
+    ensure!(run(&["users", "remove", "olivia"])?.status.success());
+    let added = run(&["users", "add", "olivia", "--role", "operator"])?;
+    ensure!(added.status.success());
+    let new_token = String::from_utf8(added.stdout)?.trim().to_owned();
+    watch
+        .telemetry_until("the old token's lease freed", |t| {
+            t["safety"]["control_lease"].is_null()
+        })
+        .await?;
+    let status = |token: String| {
+        let request = reqwest::Client::new()
+            .get(server.at("api/whoami"))
+            .bearer_auth(token);
+        async move { request.send().await.map(|r| r.status().as_u16()) }
+    };
+    assert_eq!(status(users.operator.clone()).await?, 401, "the old token");
+    assert_eq!(status(new_token).await?, 200, "the new token");
+    Ok(())
+}
+
+#[tokio::test]
 async fn a_client_message_over_the_size_limit_closes_the_socket_and_changes_nothing()
 -> anyhow::Result<()> {
     let users = TestUsers::create()?;

@@ -55,6 +55,7 @@ pub async fn authenticate(
         ));
     }
     let config = state.config();
+    let generation = state.verified().generation();
     let checked = token.clone();
     let busy = || {
         ApiFailure::new(
@@ -74,7 +75,7 @@ pub async fn authenticate(
     let user = tokio::task::spawn_blocking(move || {
         config
             .verify_at(&checked, crate::users::unix_now_s())
-            .map(|u| (u.name.clone(), u.role, u.expires_at_s))
+            .map(|u| (u.name.clone(), u.role, u.expires_at_s, u.credential()))
     })
     .await
     .map_err(|_| ApiFailure {
@@ -85,17 +86,22 @@ pub async fn authenticate(
         },
     })?;
     // The users may have been reloaded while argon2 ran: a removed user is not let in.
-    let user = user.and_then(|(name, role, expiry)| {
-        if state.user_exists(&name, role) {
-            Ok((name, role, expiry))
+    let user = user.and_then(|(user, role, expiry, credential)| {
+        let caller = Caller {
+            user,
+            role,
+            credential,
+        };
+        if state.session_valid(&caller) {
+            Ok((caller, expiry))
         } else {
             Err(crate::users::TokenRefusal::Invalid)
         }
     });
     match user {
-        Ok((user, role, expiry)) => {
+        Ok((caller, expiry)) => {
             state.limiter().refund(peer);
-            let caller = Caller { user, role };
+            let role = caller.role;
             state.audit().note(
                 AuditKind::Login,
                 "login",
@@ -104,7 +110,9 @@ pub async fn authenticate(
                 Some(role),
                 path,
             );
-            state.verified().insert(token, caller.clone(), expiry);
+            state
+                .verified()
+                .insert(token, caller.clone(), expiry, generation);
             Ok(caller)
         }
         Err(crate::users::TokenRefusal::Expired) => {

@@ -108,6 +108,9 @@ impl AuthLimiter {
 pub struct Caller {
     pub user: String,
     pub role: Role,
+    /// Which token of the user it was (a digest of its stored hash): a user removed and added
+    /// again has a new one, so the old token's sessions end.
+    pub credential: u64,
 }
 
 pub const fn role_name(role: Role) -> &'static str {
@@ -121,8 +124,9 @@ pub const fn role_name(role: Role) -> &'static str {
 /// Tokens that verified, so heartbeats of a reconnecting console do not pay argon2 each time.
 #[derive(Debug, Default)]
 pub struct VerifiedTokens {
-    /// The caller and the token's expiry (Unix seconds; `None`: never).
-    tokens: Mutex<HashMap<String, (Caller, Option<u64>)>>,
+    /// The caller and the token's expiry (Unix seconds; `None`: never), and the cache's
+    /// generation (bumped at every clear).
+    tokens: Mutex<(HashMap<String, (Caller, Option<u64>)>, u64)>,
 }
 
 impl VerifiedTokens {
@@ -131,24 +135,47 @@ impl VerifiedTokens {
         self.tokens
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .0
             .get(token)
             .filter(|(_, expiry)| expiry.is_none_or(|at| now_s < at))
             .map(|(caller, _)| caller.clone())
     }
 
-    /// Forgets every verified token (the users changed).
-    pub(crate) fn clear(&self) {
+    /// The generation a verification starts in: its result is remembered only if no clear came
+    /// in between ([`VerifiedTokens::insert`]).
+    pub(crate) fn generation(&self) -> u64 {
         self.tokens
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
-            .clear();
+            .1
     }
 
-    pub(crate) fn insert(&self, token: String, caller: Caller, expires_at_s: Option<u64>) {
+    /// Forgets every verified token (the users changed).
+    pub(crate) fn clear(&self) {
         let mut tokens = self
             .tokens
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
+        tokens.0.clear();
+        tokens.1 += 1;
+    }
+
+    pub(crate) fn insert(
+        &self,
+        token: String,
+        caller: Caller,
+        expires_at_s: Option<u64>,
+        generation: u64,
+    ) {
+        let mut guard = self
+            .tokens
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if guard.1 != generation {
+            // The users changed while this token was verified: not remembered.
+            return;
+        }
+        let tokens = &mut guard.0;
         if tokens.len() >= VERIFIED_CACHE {
             tokens.clear();
         }
@@ -186,14 +213,25 @@ mod tests {
         let caller = Caller {
             user: "alice".to_owned(),
             role: Role::Operator,
+            credential: 1,
         };
-        cache.insert("t".to_owned(), caller.clone(), Some(1000));
-        assert_eq!(cache.get("t", 999), Some(caller));
+        cache.insert(
+            "t".to_owned(),
+            caller.clone(),
+            Some(1000),
+            cache.generation(),
+        );
+        assert_eq!(cache.get("t", 999), Some(caller.clone()));
         assert_eq!(
             cache.get("t", 1000),
             None,
             "expired: verified afresh, and refused"
         );
+        // A verification that began before a clear is not remembered after it.
+        let before = cache.generation();
+        cache.clear();
+        cache.insert("u".to_owned(), caller, None, before);
+        assert_eq!(cache.get("u", 0), None);
     }
 
     #[test]

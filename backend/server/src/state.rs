@@ -123,12 +123,12 @@ impl AppState {
         }
     }
 
-    /// The user still exists with this role (an open connection of a removed user is closed).
-    pub fn user_exists(&self, name: &str, role: surgmoe_shared::message::Role) -> bool {
-        self.config()
-            .users
-            .iter()
-            .any(|u| u.name == name && u.role == role)
+    /// The caller's user still exists with this role and the same token (an open connection of
+    /// a removed, or removed and added again, user is closed).
+    pub fn session_valid(&self, caller: &crate::auth::Caller) -> bool {
+        self.config().users.iter().any(|u| {
+            u.name == caller.user && u.role == caller.role && u.credential() == caller.credential
+        })
     }
 
     pub(crate) fn verified(&self) -> &VerifiedTokens {

@@ -59,6 +59,17 @@ pub struct UserRecord {
     pub expires_at_s: Option<u64>,
 }
 
+impl UserRecord {
+    /// A digest of the stored token hash: which token of the user a session was opened with.
+    pub fn credential(&self) -> u64 {
+        self.token_hash
+            .bytes()
+            .fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+                (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3)
+            })
+    }
+}
+
 /// How long a token issued by `surgmoe users add` works unless `--lifetime-days` says otherwise.
 pub const DEFAULT_TOKEN_LIFETIME_DAYS: u64 = 90;
 

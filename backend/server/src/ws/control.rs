@@ -309,7 +309,7 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
                     if holds_lease && last_message.elapsed() > LEASE_SILENCE_LIMIT {
                         break 'session "no heartbeat from the lease holder (a frozen or hidden page)";
                     }
-                    if !state.user_exists(&caller.user, caller.role) {
+                    if !state.session_valid(&caller) {
                         break 'session "the user was removed from the config";
                     }
                     if sink.send(Message::Ping(bytes::Bytes::new())).await.is_err() {
@@ -384,6 +384,7 @@ mod tests {
             caller: Caller {
                 user: "u".to_owned(),
                 role,
+                credential: 0,
             },
             holds_lease,
         }

@@ -108,7 +108,7 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
                 },
                 changed = telemetry.changed() => {
                     // A user removed from the config is gone within a telemetry period.
-                    if changed.is_err() || !state.user_exists(&caller.user, caller.role) { break 'session; }
+                    if changed.is_err() || !state.session_valid(&caller) { break 'session; }
                     match telemetry.borrow_and_update().clone() {
                         Some(t) => Message::Text(t),
                         None => continue,
