@@ -126,8 +126,11 @@ pub const fn role_name(role: Role) -> &'static str {
 pub struct VerifiedTokens {
     /// The caller and the token's expiry (Unix seconds; `None`: never), and the cache's
     /// generation (bumped at every clear).
-    tokens: Mutex<(HashMap<String, (Caller, Option<u64>)>, u64)>,
+    tokens: Mutex<(Remembered, u64)>,
 }
+
+/// Verified tokens: the caller and the token's expiry (Unix seconds; `None`: never).
+type Remembered = HashMap<String, (Caller, Option<u64>)>;
 
 impl VerifiedTokens {
     /// The caller of a token that verified, while it has not expired at `now_s`.
