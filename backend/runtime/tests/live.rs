@@ -989,3 +989,31 @@ fn the_ur5e_force_is_tared_at_the_start_and_a_large_offset_refuses_the_start() {
         s.rollout == RolloutState::Faulted
     });
 }
+
+#[test]
+fn the_ur5e_refuses_to_start_a_rollout_with_the_gripper_closed() {
+    use surgmoe_runtime::rig::Rig as _;
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (sim, calibration) = emulator_and_calibration(&rt, dir.path());
+    let root = replay_dataset(dir.path());
+    let camera = ReplayCamera::open(&root, 0, true).unwrap();
+    let mut rig = rtde_rig(&rt, &sim, &calibration, Box::new(camera));
+    assert!(rig.start_rollout().is_ok(), "open jaws, no force: tared");
+    // The jaws close (still on tissue from an earlier roll-out, say): no tare over it.
+    rig.servo(ServoOrder::Move {
+        delta_camera_m: [0.0; 3],
+        close: true,
+    });
+    let started = Instant::now();
+    while !rig.status().gripper_closed {
+        assert!(
+            started.elapsed() < Duration::from_secs(5),
+            "the gripper never closed"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let refused = rig.start_rollout().unwrap_err().to_string();
+    assert!(refused.contains("gripper is closed"), "{refused}");
+    drop(sim);
+}
