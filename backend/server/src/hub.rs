@@ -925,6 +925,18 @@ impl Hub {
                         .events_lagged
                         .fetch_add(lost, Ordering::Relaxed);
                     let snapshot = self.snapshot();
+                    // The record says what it missed and where the roll-out stood after it.
+                    self.audit.note(
+                        AuditKind::Transition,
+                        "events_lagged",
+                        None,
+                        None,
+                        None,
+                        &format!(
+                            "{lost} supervisor events were not received; roll-out {} is {:?} now",
+                            snapshot.rollout_number, snapshot.rollout
+                        ),
+                    );
                     let update = lock(&self.registry).reconcile(
                         snapshot.rollout_number,
                         snapshot.rollout,
