@@ -277,6 +277,12 @@ fn a_checkpoints_trials_do_not_depend_on_the_thread_count() {
         "{notes}"
     );
     assert_eq!(notes["end_state"], one[0]["end_state"]);
+    // Whether the task succeeded is kept beside how the roll-out ended (/review shows a failed
+    // trial as `task failed`, not `completed`).
+    assert_eq!(
+        notes["task_success"], one[0]["success"]["end_to_end"],
+        "{notes}"
+    );
     // A second call appends; a bad trial list is refused and adds nothing.
     stdout(&record("0"));
     let output = record("0,x");

@@ -58,6 +58,7 @@ fn outcome_name(outcome: EpisodeOutcome) -> &'static str {
         EpisodeOutcome::Faulted => "faulted",
         EpisodeOutcome::Interrupted => "interrupted",
         EpisodeOutcome::Demonstration => "demonstration",
+        EpisodeOutcome::TaskFailed => "task failed",
     }
 }
 

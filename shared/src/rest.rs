@@ -261,6 +261,9 @@ pub enum EpisodeOutcome {
     Interrupted,
     /// Not a roll-out: a demonstration in a dataset.
     Demonstration,
+    /// An evaluation trial that ran to its end without the task succeeding (`surgmoe eval
+    /// record`; a live roll-out's outcome is how it ended, not whether the task succeeded).
+    TaskFailed,
 }
 
 /// A recorded episode (one roll-out) or a dataset's demonstration.

@@ -162,6 +162,21 @@ fn read_notes(dir: &Path, index: usize) -> Option<EpisodeNotes> {
     serde_json::from_slice(&bytes).ok()
 }
 
+/// An episode's outcome from its notes: how the roll-out ended, and for an evaluation trial that
+/// ran to its end, whether the task succeeded.
+fn outcome_of(notes: Option<&EpisodeNotes>) -> EpisodeOutcome {
+    match notes {
+        None => EpisodeOutcome::Demonstration,
+        Some(n) if n.recovered || n.end_state.is_none() => EpisodeOutcome::Interrupted,
+        Some(n) => match n.end_state.as_deref() {
+            Some("aborted") => EpisodeOutcome::Aborted,
+            Some("faulted") => EpisodeOutcome::Faulted,
+            _ if n.task_success == Some(false) => EpisodeOutcome::TaskFailed,
+            _ => EpisodeOutcome::Completed,
+        },
+    }
+}
+
 pub(crate) fn summary(
     name: &str,
     dir: &Path,
@@ -171,15 +186,7 @@ pub(crate) fn summary(
     let (from, to) = dataset.episodes[index];
     let fps = f64::from(dataset.info.fps.max(1));
     let notes = read_notes(dir, index);
-    let outcome = match &notes {
-        None => EpisodeOutcome::Demonstration,
-        Some(n) if n.recovered || n.end_state.is_none() => EpisodeOutcome::Interrupted,
-        Some(n) => match n.end_state.as_deref() {
-            Some("aborted") => EpisodeOutcome::Aborted,
-            Some("faulted") => EpisodeOutcome::Faulted,
-            _ => EpisodeOutcome::Completed,
-        },
-    };
+    let outcome = outcome_of(notes.as_ref());
     let summary = EpisodeSummary {
         id: format!("{name}/{index}"),
         dataset: name.to_owned(),
@@ -194,4 +201,36 @@ pub(crate) fn summary(
         has_predictions: dataset.info.features.contains_key(POLICY_PHASE_PROBS),
     };
     (summary, notes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_evaluation_trial_that_failed_its_task_is_not_shown_as_completed() {
+        let notes = |end: &str, task_success: Option<bool>| EpisodeNotes {
+            end_state: Some(end.to_owned()),
+            task_success,
+            ..EpisodeNotes::default()
+        };
+        assert_eq!(
+            outcome_of(Some(&notes("completed", Some(false)))),
+            EpisodeOutcome::TaskFailed
+        );
+        assert_eq!(
+            outcome_of(Some(&notes("completed", Some(true)))),
+            EpisodeOutcome::Completed
+        );
+        // A live roll-out has no task verdict: its outcome is how it ended.
+        assert_eq!(
+            outcome_of(Some(&notes("completed", None))),
+            EpisodeOutcome::Completed
+        );
+        assert_eq!(
+            outcome_of(Some(&notes("faulted", Some(false)))),
+            EpisodeOutcome::Faulted
+        );
+        assert_eq!(outcome_of(None), EpisodeOutcome::Demonstration);
+    }
 }

@@ -150,6 +150,9 @@ pub struct EpisodeNotes {
     pub frames_dropped: u64,
     /// Committed when the server next started, after a crash (the last batch may be missing).
     pub recovered: bool,
+    /// Evaluation trials (`surgmoe eval record`): whether the task succeeded end to end.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task_success: Option<bool>,
 }
 
 pub fn notes_path(root: &Path, episode: u64) -> PathBuf {

@@ -432,6 +432,7 @@ fn record(
                 "eval trial {trial} ({condition}, seed {seed}): {verdict}, {} after {:.1} s",
                 outcome.end_cause, outcome.duration_s
             )),
+            task_success: Some(outcome.success.end_to_end),
             ..EpisodeNotes::default()
         };
         let path = notes_path(out, committed as u64);
