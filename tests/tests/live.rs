@@ -940,6 +940,37 @@ async fn a_user_removed_and_added_again_at_once_ends_the_old_tokens_sessions() -
 }
 
 #[tokio::test]
+async fn websockets_beyond_the_cap_are_refused_until_one_closes() -> anyhow::Result<()> {
+    let users = TestUsers::create()?;
+    let server = SurgmoeServer::start_sim(&users, &[]).await?;
+    let mut open = Vec::new();
+    for _ in 0..128 {
+        // Viewers on /ws/control: they may do nothing, and get no video.
+        open.push(connect(&server, "ws/control", Auth::Header(&users.viewer)).await?);
+    }
+    match connect(&server, "ws/control", Auth::Header(&users.viewer)).await {
+        Err(tungstenite::Error::Http(response)) => assert_eq!(response.status(), 503),
+        other => anyhow::bail!("the 129th socket: {:?}", other.map(|_| "accepted")),
+    }
+    // One closes: its place is given back.
+    drop(open.pop());
+    let deadline = Instant::now() + WAIT;
+    loop {
+        match connect(&server, "ws/control", Auth::Header(&users.viewer)).await {
+            Ok(ws) => {
+                open.push(ws);
+                break;
+            }
+            Err(_) if Instant::now() < deadline => {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            Err(error) => anyhow::bail!("no place came back: {error}"),
+        }
+    }
+    Ok(())
+}
+
+#[tokio::test]
 async fn a_client_message_over_the_size_limit_closes_the_socket_and_changes_nothing()
 -> anyhow::Result<()> {
     let users = TestUsers::create()?;

@@ -26,6 +26,8 @@ pub struct AppState {
     config: std::sync::RwLock<Arc<ServerConfig>>,
     verified: VerifiedTokens,
     limiter: crate::auth::AuthLimiter,
+    /// WebSockets open now ([`crate::ws::MAX_SOCKETS`]).
+    sockets: Arc<std::sync::atomic::AtomicUsize>,
     /// Authentications answered `429` (for `/metrics`).
     pub(crate) rate_limited: std::sync::atomic::AtomicU64,
     /// At most this many argon2 verifications at once ([`crate::auth::CONCURRENT_VERIFICATIONS`]).
@@ -59,6 +61,7 @@ impl AppState {
             config: std::sync::RwLock::new(Arc::new(config)),
             verified: VerifiedTokens::default(),
             limiter: crate::auth::AuthLimiter::default(),
+            sockets: Arc::new(std::sync::atomic::AtomicUsize::new(0)),
             rate_limited: std::sync::atomic::AtomicU64::new(0),
             verifications: tokio::sync::Semaphore::new(crate::auth::CONCURRENT_VERIFICATIONS),
             audit,
@@ -133,6 +136,10 @@ impl AppState {
 
     pub(crate) fn verified(&self) -> &VerifiedTokens {
         &self.verified
+    }
+
+    pub(crate) fn sockets(&self) -> &Arc<std::sync::atomic::AtomicUsize> {
+        &self.sockets
     }
 
     pub(crate) fn limiter(&self) -> &crate::auth::AuthLimiter {

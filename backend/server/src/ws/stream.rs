@@ -31,11 +31,14 @@ pub(crate) async fn upgrade(
     ws: WebSocketUpgrade,
 ) -> Response {
     match super::admit(&state, &headers, "/ws/stream", peer).await {
-        Ok((caller, hub)) => ws
+        Ok((caller, hub, slot)) => ws
             .protocols([WS_PROTOCOL])
             .max_message_size(super::MAX_CLIENT_MESSAGE_BYTES)
             .max_frame_size(super::MAX_CLIENT_MESSAGE_BYTES)
-            .on_upgrade(move |socket| run(socket, state, hub, caller)),
+            .on_upgrade(move |socket| async move {
+                let _slot = slot;
+                run(socket, state, hub, caller).await;
+            }),
         Err(refused) => refused,
     }
 }
