@@ -334,3 +334,36 @@ pub fn review_fixtures(dir: &Path) -> anyhow::Result<(PathBuf, PathBuf)> {
     ])?;
     Ok((dataset, models))
 }
+
+/// An operator console outside the browser: holds the control lease with released heartbeats
+/// every 50 ms (a lease holder silent for a second loses it) until the task is aborted.
+pub async fn hold_control_lease(
+    server: &SurgmoeServer,
+    token: &str,
+) -> anyhow::Result<tokio::task::JoinHandle<()>> {
+    use futures_util::{SinkExt as _, StreamExt as _};
+    use tokio_tungstenite::tungstenite::Message;
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest as _;
+    use tokio_tungstenite::tungstenite::http::HeaderValue;
+    let mut request = server.ws_url("ws/control").into_client_request()?;
+    request.headers_mut().insert(
+        "authorization",
+        HeaderValue::from_str(&format!("Bearer {token}"))?,
+    );
+    let (ws, _) = tokio_tungstenite::connect_async(request).await?;
+    let (mut sink, mut stream) = ws.split();
+    Ok(tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_millis(50));
+        let mut seq = 0u64;
+        loop {
+            tokio::select! {
+                _ = tick.tick() => {
+                    seq += 1;
+                    let beat = json!({"v":1,"type":"deadman","seq":seq,"held":false}).to_string();
+                    if sink.send(Message::text(beat)).await.is_err() { break; }
+                }
+                incoming = stream.next() => if incoming.is_none() { break },
+            }
+        }
+    }))
+}

@@ -573,36 +573,6 @@ mod live {
         outcome
     }
 
-    /// An operator console outside the browser: holds the control lease with released
-    /// heartbeats every 50 ms until dropped.
-    async fn lease_holder(
-        server: &SurgmoeServer,
-        token: &str,
-    ) -> anyhow::Result<tokio::task::JoinHandle<()>> {
-        use futures_util::SinkExt as _;
-        let mut request = server.ws_url("ws/control").into_client_request()?;
-        request.headers_mut().insert(
-            "authorization",
-            HeaderValue::from_str(&format!("Bearer {token}"))?,
-        );
-        let (ws, _) = tokio_tungstenite::connect_async(request).await?;
-        let (mut sink, mut stream) = ws.split();
-        Ok(tokio::spawn(async move {
-            let mut tick = tokio::time::interval(Duration::from_millis(50));
-            let mut seq = 0u64;
-            loop {
-                tokio::select! {
-                    _ = tick.tick() => {
-                        seq += 1;
-                        let beat = format!(r#"{{"v":1,"type":"deadman","seq":{seq},"held":false}}"#);
-                        if sink.send(Message::text(beat)).await.is_err() { break; }
-                    }
-                    incoming = stream.next() => if incoming.is_none() { break },
-                }
-            }
-        }))
-    }
-
     /// Waits until the deadman control stands for `owner` (`data-owner`).
     async fn deadman_owner(browser: &Client, owner: &str) -> anyhow::Result<String> {
         let deadline = Instant::now() + UI_TIMEOUT;
@@ -626,7 +596,7 @@ mod live {
     -> anyhow::Result<()> {
         let users = TestUsers::create()?;
         let server = SurgmoeServer::start_sim(&users, &[]).await?;
-        let holder = lease_holder(&server, &users.operator).await?;
+        let holder = surgmoe_e2e::hold_control_lease(&server, &users.operator).await?;
         let driver = ChromeDriver::start().await?;
         let profile = tempfile::tempdir()?;
         let browser = driver.browser(profile.path()).await?;
@@ -659,18 +629,35 @@ mod live {
                      document.dispatchEvent(new Event('visibilitychange', {{bubbles: true}}));"
                 )
             };
+            // The server's telemetry says so too before the page is hidden (it can lag the page).
+            let lease_is = |held: bool| {
+                let (server, token) = (&server, users.viewer.clone());
+                async move {
+                    let deadline = Instant::now() + UI_TIMEOUT;
+                    loop {
+                        let t = telemetry(server, &token).await?;
+                        if t["safety"]["control_lease"].is_string() == held {
+                            return anyhow::Ok(());
+                        }
+                        ensure!(Instant::now() < deadline, "the lease is not held={held}: {t}");
+                        tokio::time::sleep(Duration::from_millis(100)).await;
+                    }
+                }
+            };
+            lease_is(true).await?;
             browser.execute(&set_hidden(true), vec![]).await?;
+            // The page says it gave the lease up (its text changes at 10 Hz), and the server
+            // freed it.
             let deadline = Instant::now() + UI_TIMEOUT;
             loop {
-                let t = telemetry(&server, &users.viewer).await?;
-                if t["safety"]["control_lease"].is_null() {
+                let lease = browser.find(Locator::Css("#lease")).await?.text().await?;
+                if lease.contains("hidden") {
                     break;
                 }
-                ensure!(Instant::now() < deadline, "the hidden page kept the lease: {t}");
-                tokio::time::sleep(Duration::from_millis(100)).await;
+                ensure!(Instant::now() < deadline, "{lease}");
+                tokio::time::sleep(Duration::from_millis(50)).await;
             }
-            let lease = browser.find(Locator::Css("#lease")).await?.text().await?;
-            ensure!(lease.contains("hidden"), "{lease}");
+            lease_is(false).await?;
             browser.execute(&set_hidden(false), vec![]).await?;
             deadman_owner(&browser, "this_console").await?;
             anyhow::Ok(())

@@ -232,35 +232,6 @@ async fn ten_thousand_bad_rest_bodies_are_each_a_4xx_api_error() -> anyhow::Resu
     Ok(())
 }
 
-/// Keeps an operator's control connection (and with it the control lease) with released
-/// heartbeats every 50 ms, until the task is dropped.
-async fn hold_the_lease(
-    server: &SurgmoeServer,
-    token: &str,
-) -> anyhow::Result<tokio::task::JoinHandle<()>> {
-    let mut request = server.ws_url("ws/control").into_client_request()?;
-    request.headers_mut().insert(
-        "authorization",
-        HeaderValue::from_str(&format!("Bearer {token}"))?,
-    );
-    let (ws, _) = tokio_tungstenite::connect_async(request).await?;
-    let (mut sink, mut stream) = ws.split();
-    Ok(tokio::spawn(async move {
-        let mut tick = tokio::time::interval(Duration::from_millis(50));
-        let mut seq = 0u64;
-        loop {
-            tokio::select! {
-                _ = tick.tick() => {
-                    seq += 1;
-                    let beat = json!({"v":1,"type":"deadman","seq":seq,"held":false}).to_string();
-                    if sink.send(Message::text(beat)).await.is_err() { break; }
-                }
-                incoming = stream.next() => if incoming.is_none() { break },
-            }
-        }
-    }))
-}
-
 #[tokio::test]
 async fn bad_approvals_of_a_live_rollout_are_each_refused_and_approve_nothing() -> anyhow::Result<()>
 {
@@ -279,7 +250,7 @@ async fn bad_approvals_of_a_live_rollout_are_each_refused_and_approve_nothing() 
     ensure!(rollout["state"] == "awaiting_approval", "{rollout}");
     let id = rollout["id"].as_str().context("an id")?.to_owned();
     // The operator holds the control lease, so a REST approval is judged on its body alone.
-    let lease = hold_the_lease(&server, &users.operator).await?;
+    let lease = surgmoe_e2e::hold_control_lease(&server, &users.operator).await?;
     let route = format!("api/rollouts/{id}/approve");
     let seeds = vec![
         json!({"approval_id": 1}),

@@ -672,25 +672,24 @@ mod tests {
             })
         );
         // Someone with the file drops the trigger and edits row 3: verify names it.
-        let tampered = dir.path().join("tampered.sqlite");
-        std::fs::copy(&path, &tampered).unwrap();
-        let connection = Connection::open(&tampered).unwrap();
-        connection
-            .execute_batch(
-                "DROP TRIGGER audit_no_update; UPDATE audit SET user = 'mallory' WHERE id = 3;",
-            )
-            .unwrap();
-        drop(connection);
+        // A copy of the log edited around the server (triggers dropped first).
+        let edited = |name: &str, sql: &str| {
+            let copy = dir.path().join(name);
+            std::fs::copy(&path, &copy).unwrap();
+            Connection::open(&copy).unwrap().execute_batch(sql).unwrap();
+            copy
+        };
+        let tampered = edited(
+            "tampered.sqlite",
+            "DROP TRIGGER audit_no_update; UPDATE audit SET user = 'mallory' WHERE id = 3;",
+        );
         let broken = verify(&tampered).unwrap().unwrap_err();
         assert_eq!(broken.id, 3, "{broken}");
         // ... or deletes row 2: the row after it no longer follows.
-        let deleted = dir.path().join("deleted.sqlite");
-        std::fs::copy(&path, &deleted).unwrap();
-        let connection = Connection::open(&deleted).unwrap();
-        connection
-            .execute_batch("DROP TRIGGER audit_no_delete; DELETE FROM audit WHERE id = 2;")
-            .unwrap();
-        drop(connection);
+        let deleted = edited(
+            "deleted.sqlite",
+            "DROP TRIGGER audit_no_delete; DELETE FROM audit WHERE id = 2;",
+        );
         assert_eq!(verify(&deleted).unwrap().unwrap_err().id, 3);
     }
 

@@ -495,6 +495,20 @@ mod tests {
         Wrapper::parse_from(std::iter::once("serve").chain(flags.iter().copied())).args
     }
 
+    /// `--robot` with its camera and calibration, then `extra`.
+    fn robot_flags<'a>(extra: &[&'a str]) -> Vec<&'a str> {
+        let mut flags = vec![
+            "--robot",
+            "10.0.0.2",
+            "--camera",
+            "videotestsrc",
+            "--calibration",
+            "c",
+        ];
+        flags.extend_from_slice(extra);
+        flags
+    }
+
     #[test]
     fn flags_override_the_config_which_overrides_the_defaults() {
         let file = ServeSettings {
@@ -537,16 +551,7 @@ mod tests {
 
     #[test]
     fn the_robot_needs_its_deadman_named_and_software_only_explicitly() {
-        let robot = [
-            "--robot",
-            "10.0.0.2",
-            "--camera",
-            "videotestsrc",
-            "--calibration",
-            "c",
-            "--data-dir",
-            "/var/lib/surgmoe",
-        ];
+        let robot = robot_flags(&["--data-dir", "/var/lib/surgmoe"]);
         let error = resolve_settings(&args(&robot), &ServeSettings::default()).unwrap_err();
         assert!(error.to_string().contains("--deadman"), "{error}");
         for (flag, kind) in [
@@ -584,20 +589,14 @@ mod tests {
 
     #[test]
     fn the_robot_off_loopback_needs_tls_unless_plain_http_is_said() {
-        let robot = [
-            "--robot",
-            "10.0.0.2",
-            "--camera",
-            "videotestsrc",
-            "--calibration",
-            "c",
+        let robot = robot_flags(&[
             "--deadman",
             "enabling-device",
             "--data-dir",
             "/var/lib/surgmoe",
             "--bind",
             "0.0.0.0:8443",
-        ];
+        ]);
         let error = resolve_settings(&args(&robot), &ServeSettings::default()).unwrap_err();
         assert!(error.to_string().contains("--tls-cert"), "{error}");
         let tls = [&robot[..], &["--tls-cert", "c.pem", "--tls-key", "k.pem"]].concat();
@@ -623,16 +622,7 @@ mod tests {
     #[test]
     fn the_robot_needs_the_audit_log() {
         let error = resolve_settings(
-            &args(&[
-                "--robot",
-                "10.0.0.2",
-                "--camera",
-                "videotestsrc",
-                "--calibration",
-                "c",
-                "--deadman",
-                "enabling-device",
-            ]),
+            &args(&robot_flags(&["--deadman", "enabling-device"])),
             &ServeSettings::default(),
         )
         .unwrap_err();
@@ -641,18 +631,12 @@ mod tests {
 
     #[test]
     fn the_robots_tissue_limit_is_capped_unless_overridden() {
-        let robot = [
-            "--robot",
-            "10.0.0.2",
-            "--camera",
-            "videotestsrc",
-            "--calibration",
-            "c",
+        let robot = robot_flags(&[
             "--deadman",
             "enabling-device",
             "--data-dir",
             "/var/lib/surgmoe",
-        ];
+        ]);
         let ok = resolve_settings(
             &args(&[&robot[..], &["--max-tool-force-n", "5"]].concat()),
             &ServeSettings::default(),
@@ -735,18 +719,7 @@ mod tests {
             SupervisorConfig::default().inference_stall_ms
         );
         // Tightening is allowed on the arm; relaxing is not.
-        let robot = [
-            "--robot",
-            "10.0.0.2",
-            "--camera",
-            "videotestsrc",
-            "--calibration",
-            "c",
-            "--deadman",
-            "software",
-            "--data-dir",
-            "/var/lib/surgmoe",
-        ];
+        let robot = robot_flags(&["--deadman", "software", "--data-dir", "/var/lib/surgmoe"]);
         let tight = [&robot[..], &["--camera-stall-ms", "100"]].concat();
         let tight = resolve_settings(&args(&tight), &ServeSettings::default()).unwrap();
         assert_eq!(live_options(&tight).supervisor.camera_stall_ms, 100);
