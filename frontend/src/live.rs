@@ -1104,6 +1104,12 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                             DeadmanOwner::ThisConsole => "press and hold, or hold Space or the foot switch",
                         }}</span>
                     </button>
+                })}
+                {can_abort.then(|| view! {
+                    <button id="abort" class="big abort" on:click=abort_click.clone()>"ABORT (Esc)"</button>
+                })}
+                // Set-up, not operation: below Abort, so it never pushes Abort down.
+                {operator.then(|| view! {
                     <p class="foot-switch">
                         <span id="foot-switch-key">{move || match foot_switch.get() {
                             Some(code) => format!("foot switch: {code}"),
@@ -1121,9 +1127,6 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                                 foot_switch.set(None);
                             }>"Clear"</button>
                     </p>
-                })}
-                {can_abort.then(|| view! {
-                    <button id="abort" class="big abort" on:click=abort_click.clone()>"ABORT (Esc)"</button>
                 })}
                 <div id="phase-bars" class="phase-bars">
                     {Phase::ALL.into_iter().map(|p| {
