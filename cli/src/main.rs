@@ -410,6 +410,11 @@ enum BenchCommand {
         policy: String,
         #[arg(long, default_value = "static", env = "SURGMOE_STATIC_DIR")]
         static_dir: PathBuf,
+        /// Meanwhile, attack the server: this many concurrent clients send REST requests with
+        /// bad tokens (a real user's name, a wrong secret) as fast as the server answers them,
+        /// over loopback, for the whole run.
+        #[arg(long, default_value_t = 0)]
+        auth_flood: usize,
     },
     /// The RTDE driver against the emulator running the servo program (in-process, real
     /// sockets): packages per second received, stale packages dropped, the controller's cycles
@@ -575,7 +580,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 duration_s,
                 policy,
                 static_dir,
-            } => commands::bench_stream::bench_stream(viewers, duration_s, &policy, &static_dir),
+                auth_flood,
+            } => commands::bench_stream::bench_stream(
+                viewers,
+                duration_s,
+                &policy,
+                &static_dir,
+                auth_flood,
+            ),
         },
         Command::Generate {
             episodes,

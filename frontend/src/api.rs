@@ -123,8 +123,27 @@ pub async fn health() -> Result<HealthResponse, String> {
     answer(response).await
 }
 
-pub async fn whoami(token: &str) -> Result<WhoAmIResponse, String> {
-    get("/api/whoami", token).await
+/// Why a sign-in could not be checked: the server refused the token (it is wrong, expired or
+/// revoked: forget it), or it could not be asked (an outage: keep it and ask again).
+#[derive(Debug, Clone, PartialEq)]
+pub enum WhoAmIError {
+    Refused(String),
+    Unreachable(String),
+}
+
+pub async fn whoami(token: &str) -> Result<WhoAmIResponse, WhoAmIError> {
+    let response = send_get("/api/whoami", token)
+        .await
+        .map_err(WhoAmIError::Unreachable)?;
+    let status = response.status();
+    let refused = status == 401 || status == 403;
+    answer(response).await.map_err(|message| {
+        if refused {
+            WhoAmIError::Refused(message)
+        } else {
+            WhoAmIError::Unreachable(message)
+        }
+    })
 }
 
 pub async fn create_rollout(
@@ -184,7 +203,13 @@ fn ws_url(path: &str) -> Result<String, String> {
 pub enum Incoming {
     Text(String),
     Binary(Vec<u8>),
-    Closed { reason: String },
+    /// The socket closed; `was_open` is false when it never opened (the server refused the
+    /// upgrade: a bad token, a full server, or no server at all; the browser does not say
+    /// which, so the page asks over REST).
+    Closed {
+        reason: String,
+        was_open: bool,
+    },
 }
 
 /// An open WebSocket and the callbacks keeping it alive; dropping it closes the socket.
@@ -192,6 +217,7 @@ pub struct Socket {
     ws: web_sys::WebSocket,
     _on_message: Closure<dyn FnMut(web_sys::MessageEvent)>,
     _on_close: Closure<dyn FnMut(web_sys::CloseEvent)>,
+    _on_open: Closure<dyn FnMut(web_sys::Event)>,
 }
 
 impl Socket {
@@ -220,19 +246,36 @@ impl Socket {
                 }
             },
         );
+        let opened = std::rc::Rc::new(std::cell::Cell::new(false));
+        let on_open = {
+            let opened = std::rc::Rc::clone(&opened);
+            Closure::<dyn FnMut(web_sys::Event)>::new(move |_| opened.set(true))
+        };
         let on_close =
             Closure::<dyn FnMut(web_sys::CloseEvent)>::new(move |event: web_sys::CloseEvent| {
                 on(Incoming::Closed {
                     reason: event.reason(),
+                    was_open: opened.get(),
                 });
             });
         ws.set_onmessage(Some(on_message.as_ref().unchecked_ref()));
         ws.set_onclose(Some(on_close.as_ref().unchecked_ref()));
+        ws.set_onopen(Some(on_open.as_ref().unchecked_ref()));
         Ok(Socket {
             ws,
             _on_message: on_message,
             _on_close: on_close,
+            _on_open: on_open,
         })
+    }
+
+    /// Closed or closing: a socket still in its handshake is not (a slow server is given its
+    /// time, not replaced every tick).
+    pub fn is_closed(&self) -> bool {
+        matches!(
+            self.ws.ready_state(),
+            web_sys::WebSocket::CLOSED | web_sys::WebSocket::CLOSING
+        )
     }
 
     /// Sends a text message; false when the socket is not open.
@@ -249,6 +292,17 @@ impl Drop for Socket {
     fn drop(&mut self) {
         self.ws.set_onmessage(None);
         self.ws.set_onclose(None);
+        self.ws.set_onopen(None);
         let _ = self.ws.close();
     }
+}
+
+/// Waits `ms` milliseconds (a timer promise; the page goes on meanwhile).
+pub async fn sleep_ms(ms: i32) {
+    let promise = js_sys::Promise::new(&mut |resolve, _| {
+        if let Some(window) = web_sys::window() {
+            let _ = window.set_timeout_with_callback_and_timeout_and_arguments_0(&resolve, ms);
+        }
+    });
+    let _ = wasm_bindgen_futures::JsFuture::from(promise).await;
 }

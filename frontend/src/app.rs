@@ -91,7 +91,13 @@ pub fn App() -> impl IntoView {
     // Who is signed in: the stored token, checked against the server.
     let (session, set_session) = signal(None::<(String, WhoAmIResponse)>);
     let (sign_in_error, set_sign_in_error) = signal(None::<String>);
-    let check = move |token: String| {
+    // Only the server's refusal forgets a token: an outage (no answer, a 5xx) keeps it and asks
+    // again, so a blip never signs the OR out.
+    fn check(
+        token: String,
+        set_session: WriteSignal<Option<(String, WhoAmIResponse)>>,
+        set_sign_in_error: WriteSignal<Option<String>>,
+    ) {
         spawn_local(async move {
             match api::whoami(&token).await {
                 Ok(me) => {
@@ -99,13 +105,21 @@ pub fn App() -> impl IntoView {
                     set_sign_in_error.set(None);
                     set_session.set(Some((token, me)));
                 }
-                Err(reason) => {
+                Err(api::WhoAmIError::Refused(reason)) => {
                     api::store_token(None);
                     set_sign_in_error.set(Some(reason));
                 }
+                Err(api::WhoAmIError::Unreachable(reason)) => {
+                    set_sign_in_error.set(Some(format!(
+                        "cannot check the sign-in ({reason}); trying again"
+                    )));
+                    let retry = move || check(token, set_session, set_sign_in_error);
+                    set_timeout(retry, HEALTH_POLL);
+                }
             }
         });
-    };
+    }
+    let check = move |token: String| check(token, set_session, set_sign_in_error);
     if let Some(token) = api::stored_token() {
         check(token);
     }

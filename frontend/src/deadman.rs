@@ -172,6 +172,16 @@ impl Shown {
         }
     }
 
+    /// The state in one or two words, in capitals large enough to read across the room.
+    pub fn short(self) -> &'static str {
+        match self {
+            Shown::Held => "HELD",
+            Shown::Pressing => "WAITING",
+            Shown::NotHeld => "NOT HELD",
+            Shown::Stale => "STALE",
+        }
+    }
+
     pub fn label(self) -> &'static str {
         match self {
             Shown::Held => "HELD: the arm may move",

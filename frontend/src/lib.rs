@@ -1,13 +1,20 @@
-//! The surgmoe OR console. Browser-only (see `scripts/build-frontend`), except the deadman's
-//! logic and the frozen-picture check, which build everywhere so their tests run natively.
+//! The surgmoe OR console. Browser-only (see `scripts/build-frontend`), except the logic that
+//! decides what it shows and sends — the deadman, the frozen-picture check, Approve's hold, the
+//! alerts, the palette and the reconnect schedule — which builds everywhere so its tests run natively.
 
+pub mod alerts;
+pub mod approval;
 pub mod deadman;
+pub mod palette;
 pub mod picture;
+pub mod reconnect;
 
 #[cfg(target_arch = "wasm32")]
 mod api;
 #[cfg(target_arch = "wasm32")]
 mod app;
+#[cfg(target_arch = "wasm32")]
+mod canvas;
 #[cfg(target_arch = "wasm32")]
 mod live;
 #[cfg(target_arch = "wasm32")]

@@ -25,11 +25,17 @@ use surgmoe_shared::rest::{
 use surgmoe_shared::{NUM_PHASES, Phase, StereoFrame};
 use wasm_bindgen::JsCast as _;
 
+use crate::alerts::{Alert, Alerts, Conditions};
 use crate::api::{self, Incoming, Socket};
+use crate::approval::{Approving, HoldToApprove, approval_text};
+use crate::canvas::context;
 use crate::deadman::{DeadmanControl, HEARTBEAT_MS, Input, STALE_AFTER_MS, Shown};
+use crate::palette::{Marker, phase_colour};
 
 /// Seconds of history the phase timeline shows.
 const TIMELINE_S: f64 = 180.0;
+/// Telemetry comes several times a second: a longer silence is drawn as a gap, ms.
+const TIMELINE_GAP_MS: f64 = 1000.0;
 
 /// Which page the view is on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -44,16 +50,6 @@ enum EyeMode {
     SideBySide,
     Left,
     Anaglyph,
-}
-
-pub fn phase_colour(phase: u8) -> &'static str {
-    match phase {
-        0 => "#8b98a5",
-        1 => "#58a6ff",
-        2 => "#d29922",
-        3 => "#bc8cff",
-        _ => "#3fb950",
-    }
 }
 
 /// The page's monotonic clock, ms (`performance.now()`: the wall clock can jump, which would
@@ -79,12 +75,17 @@ struct Store {
     telemetry: Option<Telemetry>,
     telemetry_at_ms: Option<f64>,
     prediction: Option<Prediction>,
+    prediction_at_ms: Option<f64>,
     /// (time, predicted phase, labelled phase) samples, newest last.
     timeline: VecDeque<(f64, Option<u8>, Option<u8>)>,
     /// (time, event code) of approvals, holds, faults and aborts.
     markers: VecDeque<(f64, String)>,
     stream_open: bool,
     stream_since_ms: Option<f64>,
+    /// Why the stream socket cannot connect, when the server refused it (asked over REST).
+    stream_refused: Option<String>,
+    stream_backoff: crate::reconnect::Backoff,
+    control_backoff: crate::reconnect::Backoff,
     control: ControlState,
     notice: Option<String>,
     /// The supervisor's words for the phase that waits for approval (its `phase_gate` event).
@@ -114,6 +115,7 @@ enum ControlState {
 #[derive(Debug, Clone, PartialEq, Default)]
 struct Summary {
     stream_open: bool,
+    stream_refused: Option<String>,
     connected_s: Option<u64>,
     telemetry_age_ms: Option<u64>,
     stale: bool,
@@ -145,6 +147,7 @@ fn summarize(store: &Store) -> Summary {
     let t = store.telemetry.as_ref();
     Summary {
         stream_open: store.stream_open,
+        stream_refused: store.stream_refused.clone(),
         connected_s: store
             .stream_since_ms
             .filter(|_| store.stream_open)
@@ -225,7 +228,9 @@ fn on_stream_message(store: &Shared, incoming: Incoming) {
                 s.telemetry_at_ms = Some(now);
             }
             Ok(ServerMessage::Prediction(prediction)) => {
-                store.borrow_mut().prediction = Some(prediction);
+                let mut s = store.borrow_mut();
+                s.prediction = Some(prediction);
+                s.prediction_at_ms = Some(now_ms());
             }
             Ok(ServerMessage::SupervisorEvent(event)) => {
                 let mut s = store.borrow_mut();
@@ -321,11 +326,6 @@ async fn decode_pair(bytes: &[u8]) -> Option<(web_sys::ImageBitmap, web_sys::Ima
     ))
 }
 
-/// The 2-D context of a canvas.
-pub fn context(canvas: &web_sys::HtmlCanvasElement) -> Option<web_sys::CanvasRenderingContext2d> {
-    canvas.get_context("2d").ok()??.dyn_into().ok()
-}
-
 /// Draws the stereo pair, the predicted trajectory and the stale veil.
 fn draw_stereo(canvas: &web_sys::HtmlCanvasElement, store: &Store, mode: EyeMode) {
     let Some(ctx) = context(canvas) else { return };
@@ -377,7 +377,17 @@ fn draw_stereo(canvas: &web_sys::HtmlCanvasElement, store: &Store, mode: EyeMode
             }
         }
     }
-    if let Some(prediction) = &store.prediction {
+    // The predicted trajectory only while it is the policy's current word: fresh, and for a
+    // roll-out that has not ended (an old prediction over a live picture would mislead).
+    let live_rollout = store
+        .telemetry
+        .as_ref()
+        .and_then(|t| t.rollout.as_ref())
+        .is_some_and(|r| !r.state.is_terminal());
+    let fresh = store
+        .prediction_at_ms
+        .is_some_and(|at| now_ms() - at <= STALE_AFTER_MS);
+    if let Some(prediction) = store.prediction.as_ref().filter(|_| live_rollout && fresh) {
         draw_trajectory(&ctx, prediction, wf, hf);
     }
     let stale = store
@@ -457,21 +467,73 @@ fn draw_timeline(canvas: &web_sys::HtmlCanvasElement, store: &Store) {
             ctx.fill_rect(x0, h * 0.5, (x1 - x0).max(1.0), h * 0.22);
         }
     };
+    // A sample stands for the time until the next one, but not across an outage: a gap in
+    // telemetry stays a gap (hatched), not a phase painted over time nobody saw.
+    let gap = |x0: f64, x1: f64| {
+        ctx.set_fill_style_str("#2a3440");
+        let mut x = x0;
+        while x < x1 {
+            ctx.fill_rect(x, 3.0, 2.0_f64.min(x1 - x), h * 0.72);
+            x += 6.0;
+        }
+    };
     for pair in samples.windows(2) {
         let (a, b) = (pair[0], pair[1]);
-        band(x_of(a.0), x_of(b.0), a.1, a.2);
+        if b.0 - a.0 > TIMELINE_GAP_MS {
+            band(x_of(a.0), x_of(a.0 + TIMELINE_GAP_MS / 2.0), a.1, a.2);
+            gap(x_of(a.0 + TIMELINE_GAP_MS / 2.0), x_of(b.0));
+        } else {
+            band(x_of(a.0), x_of(b.0), a.1, a.2);
+        }
     }
     if let Some(last) = samples.last() {
-        band(x_of(last.0), w, last.1, last.2);
+        if now - last.0 > TIMELINE_GAP_MS {
+            band(
+                x_of(last.0),
+                x_of(last.0 + TIMELINE_GAP_MS / 2.0),
+                last.1,
+                last.2,
+            );
+            gap(x_of(last.0 + TIMELINE_GAP_MS / 2.0), w);
+        } else {
+            band(x_of(last.0), w, last.1, last.2);
+        }
     }
+    // Markers: a thin line through the bands and a shape at the top, so colour is not the
+    // only thing that tells an approval (triangle) from a hold (diamond) and a fault (cross).
     for (t, code) in &store.markers {
-        let colour = match code.as_str() {
-            "approved" => "#3fb950",
-            "hold" => "#d29922",
-            _ => "#f85149",
-        };
-        ctx.set_fill_style_str(colour);
-        ctx.fill_rect(x_of(*t) - 1.5, 0.0, 3.0, h);
+        let marker = Marker::of(code);
+        let x = x_of(*t);
+        ctx.set_fill_style_str(marker.colour());
+        ctx.set_stroke_style_str(marker.colour());
+        ctx.fill_rect(x - 1.0, 0.0, 2.0, h);
+        let r = 7.0;
+        ctx.begin_path();
+        match marker {
+            Marker::Approval => {
+                ctx.move_to(x, 1.0);
+                ctx.line_to(x + r, 1.0 + 2.0 * r);
+                ctx.line_to(x - r, 1.0 + 2.0 * r);
+                ctx.close_path();
+                ctx.fill();
+            }
+            Marker::Hold => {
+                ctx.move_to(x, 1.0);
+                ctx.line_to(x + r, 1.0 + r);
+                ctx.line_to(x, 1.0 + 2.0 * r);
+                ctx.line_to(x - r, 1.0 + r);
+                ctx.close_path();
+                ctx.fill();
+            }
+            Marker::Fault => {
+                ctx.set_line_width(3.0);
+                ctx.move_to(x - r, 1.0);
+                ctx.line_to(x + r, 1.0 + 2.0 * r);
+                ctx.move_to(x + r, 1.0);
+                ctx.line_to(x - r, 1.0 + 2.0 * r);
+                ctx.stroke();
+            }
+        }
     }
     ctx.set_fill_style_str("#8b98a5");
     ctx.set_font("12px system-ui");
@@ -535,11 +597,29 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
     let alive = StoredValue::new_local(Rc::new(std::cell::Cell::new(true)));
     let next_request = StoredValue::new_local(Rc::new(std::cell::Cell::new(1u64)));
     let source = RwSignal::new(None::<StereoSourceKind>);
+    // Sounds, Approve's hold, and what the page shows of both.
+    let alerts = StoredValue::new_local(Rc::new(RefCell::new(Alerts::default())));
+    let audio = StoredValue::new_local(Rc::new(RefCell::new(None::<web_sys::AudioContext>)));
+    let approval = StoredValue::new_local(Rc::new(RefCell::new(HoldToApprove::default())));
+    let approve_progress = RwSignal::new(0.0f64);
+    let approve_enabled = RwSignal::new(false);
+    let mute_left_s = RwSignal::new(0u64);
+    let sounded = RwSignal::new(String::new());
+    // The faulted roll-out this console acknowledged: its alarm stops.
+    let acknowledged = RwSignal::new(None::<String>);
     let deadman_kind = RwSignal::new(None::<DeadmanKind>);
+    // What the server runs, asked until it answers (a first request lost in a blip must not
+    // leave the page saying "this server runs no rig" for good).
+    let page_alive = alive.get_value();
     spawn_local(async move {
-        if let Ok(health) = api::health().await {
-            source.set(health.source);
-            deadman_kind.set(health.deadman);
+        while page_alive.get() {
+            if let Ok(health) = api::health().await {
+                // `try_`: the page may have gone while the request was out.
+                let _ = source.try_set(health.source);
+                let _ = deadman_kind.try_set(health.deadman);
+                return;
+            }
+            api::sleep_ms(1000).await;
         }
     });
 
@@ -554,6 +634,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                 return;
             }
             let handler_store = Rc::clone(&store);
+            let probe_token = token.clone();
             match Socket::open("/ws/stream", &token, move |incoming| {
                 if let Incoming::Text(text) = &incoming
                     && let Ok(ServerMessage::Hello(_)) = ServerMessage::decode(text)
@@ -561,6 +642,19 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     let mut s = handler_store.borrow_mut();
                     s.stream_open = true;
                     s.stream_since_ms = Some(now_ms());
+                    s.stream_refused = None;
+                    s.stream_backoff.connected();
+                }
+                if let Incoming::Closed {
+                    was_open: false, ..
+                } = &incoming
+                {
+                    // Refused before it opened: the browser does not say why; the server does.
+                    let (store, token) = (Rc::clone(&handler_store), probe_token.clone());
+                    spawn_local(async move {
+                        let why = refusal_reason(&token).await;
+                        store.borrow_mut().stream_refused = Some(why);
+                    });
                 }
                 on_stream_message(&handler_store, incoming);
             }) {
@@ -591,22 +685,30 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
             }
             let handler_store = Rc::clone(&store);
             let handler_control = Rc::clone(&control);
+            let handler_approval = approval.get_value();
+            let probe_token = token.clone();
             match Socket::open("/ws/control", &token, move |incoming| match incoming {
                 Incoming::Text(text) => match ServerMessage::decode(&text) {
                     Ok(ServerMessage::Hello(hello)) => {
-                        handler_store.borrow_mut().control = ControlState::Holding(hello.session);
+                        let mut s = handler_store.borrow_mut();
+                        s.control = ControlState::Holding(hello.session);
+                        s.control_backoff.connected();
                     }
                     Ok(ServerMessage::Error(error)) if error.code == ErrorCode::LeaseHeld => {
                         handler_store.borrow_mut().control = ControlState::LeaseHeld(error.message);
                     }
                     Ok(ServerMessage::Error(error)) => {
+                        handler_approval.borrow_mut().answered();
                         handler_store.borrow_mut().notice = Some(error.message);
                     }
-                    Ok(ServerMessage::Ack(_)) => handler_store.borrow_mut().notice = None,
+                    Ok(ServerMessage::Ack(_)) => {
+                        handler_approval.borrow_mut().answered();
+                        handler_store.borrow_mut().notice = None;
+                    }
                     _ => {}
                 },
                 Incoming::Binary(_) => {}
-                Incoming::Closed { reason, .. } => {
+                Incoming::Closed { reason, was_open } => {
                     handler_control.borrow_mut().apply(Input::SocketClosed);
                     let mut s = handler_store.borrow_mut();
                     if !matches!(s.control, ControlState::LeaseHeld(_)) {
@@ -615,6 +717,16 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                         } else {
                             reason
                         });
+                        if !was_open {
+                            let (store, token) = (Rc::clone(&handler_store), probe_token.clone());
+                            spawn_local(async move {
+                                let why = refusal_reason(&token).await;
+                                let mut s = store.borrow_mut();
+                                if matches!(s.control, ControlState::Lost(_)) {
+                                    s.control = ControlState::Lost(why);
+                                }
+                            });
+                        }
                     }
                 }
             }) {
@@ -667,32 +779,98 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     }
                 }
                 let next = summarize(&store.borrow());
+                let now = now_ms();
+                let rollout = next.rollout.as_ref();
+                let conditions = Conditions {
+                    awaiting_approval: rollout
+                        .is_some_and(|r| r.state == RolloutState::AwaitingApproval),
+                    fault_or_stop: arm_stopped(next.mode)
+                        || rollout.is_some_and(|r| {
+                            r.state == RolloutState::Faulted
+                                && acknowledged.get_untracked().as_deref() != Some(r.id.as_str())
+                        }),
+                    stale: next.stale,
+                    control_lost: operator && matches!(next.control, ControlState::Lost(_)),
+                };
+                let due = alerts.with_value(|a| a.borrow_mut().update(now, conditions));
+                if let Some(alert) = due {
+                    audio.with_value(|audio| play(audio, alert));
+                }
+                alerts.with_value(|a| {
+                    let a = a.borrow();
+                    mute_left_s.set(a.mute_left_s(now));
+                    let counts = Alert::ALL
+                        .iter()
+                        .map(|alert| format!("{}:{}", alert.code(), a.sounded[*alert as usize]))
+                        .collect::<Vec<_>>()
+                        .join(",");
+                    if sounded.get_untracked() != counts {
+                        sounded.set(counts);
+                    }
+                });
+                // Approve stands for the request that waits now, and only for it.
+                approval.with_value(|a| {
+                    let mut a = a.borrow_mut();
+                    a.offer(rollout.and_then(|r| {
+                        let pending = r.pending_approval.as_ref()?;
+                        (r.state == RolloutState::AwaitingApproval)
+                            .then(|| (r.id.clone(), pending.approval_id))
+                    }));
+                    let enabled = a.enabled(now);
+                    if approve_enabled.get_untracked() != enabled {
+                        approve_enabled.set(enabled);
+                    }
+                });
                 if summary.get_untracked() != next {
                     summary.set(next);
                 }
                 let now = now_ms();
-                if now - last_retry.get() < 1000.0 {
-                    return;
-                }
-                last_retry.set(now);
-                let (stream_dead, control_dead) = {
+                // A socket in its handshake is alive: a slow server gets its time.
+                let (stream_dead, control_dead, lease_held) = {
                     let s = sockets.borrow();
                     let control_state = store.borrow().control.clone();
                     (
-                        s.0.as_ref().is_none_or(|s| !s.is_open()) && !store.borrow().stream_open,
+                        s.0.as_ref().is_none_or(Socket::is_closed) && !store.borrow().stream_open,
                         // Lost, or refused while another console held the lease: ask again,
                         // but never from a hidden page (it gave the lease up).
                         matches!(
                             control_state,
                             ControlState::Lost(_) | ControlState::LeaseHeld(_)
-                        ) && s.1.as_ref().is_none_or(|s| !s.is_open())
+                        ) && s.1.as_ref().is_none_or(Socket::is_closed)
                             && !page_hidden(),
+                        matches!(control_state, ControlState::LeaseHeld(_)),
                     )
                 };
-                if stream_dead {
+                // Lost connections back off (1, 2, 4 … 15 s); a console refused the lease asks
+                // every second, so it takes the lease as soon as it frees.
+                let stream_due = stream_dead && {
+                    let mut s = store.borrow_mut();
+                    let due = s.stream_backoff.due(now);
+                    if due {
+                        s.stream_backoff.tried(now);
+                    }
+                    due
+                };
+                let control_due = control_dead && {
+                    let mut s = store.borrow_mut();
+                    if lease_held {
+                        let due = now - last_retry.get() >= 1000.0;
+                        if due {
+                            last_retry.set(now);
+                        }
+                        due
+                    } else {
+                        let due = s.control_backoff.due(now);
+                        if due {
+                            s.control_backoff.tried(now);
+                        }
+                        due
+                    }
+                };
+                if stream_due {
                     open_stream();
                 }
-                if control_dead {
+                if control_due {
                     open_control();
                 }
             },
@@ -700,6 +878,53 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         )
         .ok()
     };
+
+    // Approve's hold, advanced every animation frame while pressed: one approval when it
+    // completes, for the request it stood for.
+    let send_approval = move |rollout_id: String, approval_id: u32| {
+        let id = next_request.with_value(|n| {
+            let id = n.get();
+            n.set(id + 1);
+            id
+        });
+        let message = ClientMessage::Approve(Approve {
+            request_id: id,
+            rollout_id,
+            approval_id,
+        });
+        let sent = sockets.with_value(|s| {
+            s.borrow()
+                .1
+                .as_ref()
+                .is_some_and(|s| s.send(&message.encode()))
+        });
+        if !sent {
+            approval.with_value(|a| a.borrow_mut().answered());
+            store_sv.with_value(|s| {
+                s.borrow_mut().notice = Some("not connected for control: cannot approve".into());
+            });
+        }
+    };
+    let approval_frame: Rc<dyn Fn()> = Rc::new(move || {
+        let Some(control) = approval.try_get_value() else {
+            return;
+        };
+        let now = now_ms();
+        let (progress, due) = {
+            let mut control = control.borrow_mut();
+            let due = control.tick(now);
+            (control.progress(now), due)
+        };
+        if (approve_progress.get_untracked() - progress).abs() > 0.005
+            || (progress == 0.0 && approve_progress.get_untracked() != 0.0)
+        {
+            approve_progress.set(progress);
+        }
+        if let Some((rollout_id, approval_id)) = due {
+            approve_enabled.set(false);
+            send_approval(rollout_id, approval_id);
+        }
+    });
 
     // Drawing on animation frames.
     let stereo_ref = NodeRef::<leptos::html::Canvas>::new();
@@ -713,6 +938,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
             stereo: NodeRef<leptos::html::Canvas>,
             timeline: NodeRef<leptos::html::Canvas>,
             mode: RwSignal<EyeMode>,
+            on_frame: Rc<dyn Fn()>,
         ) {
             request_animation_frame(move || {
                 if !alive.get() {
@@ -726,10 +952,18 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     draw_timeline(&canvas, &s);
                 }
                 drop(s);
-                schedule(store, alive, stereo, timeline, mode);
+                on_frame();
+                schedule(store, alive, stereo, timeline, mode, on_frame);
             });
         }
-        schedule(store, alive, stereo_ref, timeline_ref, eye_mode);
+        schedule(
+            store,
+            alive,
+            stereo_ref,
+            timeline_ref,
+            eye_mode,
+            Rc::clone(&approval_frame),
+        );
     }
 
     // The deadman's release paths that are not on the control itself.
@@ -762,14 +996,20 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                 }
             }),
             window_event_listener(ev::keydown, move |event: web_sys::KeyboardEvent| {
+                if event.key() == "Escape" {
+                    // Wherever focus is, a text field too; a held key's repeats are not more
+                    // aborts.
+                    learning_foot_switch.set(false);
+                    if !event.repeat() {
+                        abort_now(sockets, store_sv, &abort_token);
+                    }
+                    return;
+                }
                 if typing(&event) {
                     return;
                 }
                 let code = event.code();
-                if event.key() == "Escape" {
-                    learning_foot_switch.set(false);
-                    abort_now(sockets, store_sv, &abort_token);
-                } else if learning_foot_switch.get_untracked() {
+                if learning_foot_switch.get_untracked() {
                     // The next key (not Space, not Escape) is the foot switch's.
                     event.prevent_default();
                     if code != "Space" && !code.is_empty() && !event.repeat() {
@@ -803,7 +1043,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         vec![window_event_listener(
             ev::keydown,
             move |event: web_sys::KeyboardEvent| {
-                if event.key() == "Escape" && !typing(&event) {
+                if event.key() == "Escape" && !event.repeat() {
                     abort_now(sockets, store_sv, &token);
                 }
             },
@@ -811,6 +1051,14 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
     } else {
         Vec::new()
     };
+    // Browsers start sound only after a gesture on the page: the first press or key opens it.
+    let mut listeners = listeners;
+    for kind in ["pointerdown", "keydown"] {
+        let audio = audio.get_value();
+        listeners.push(window_event_listener_untyped(kind, move |_| {
+            unlock_audio(&audio)
+        }));
+    }
 
     on_cleanup(move || {
         alive.with_value(|a| a.set(false));
@@ -833,40 +1081,6 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         });
     });
 
-    let approve = move |_| {
-        let Some(rollout) = summary.get_untracked().rollout else {
-            return;
-        };
-        // The approval names the request it approves, as the server issued it: a click that
-        // arrives late can never approve a later gate.
-        let Some(pending) = rollout.pending_approval else {
-            store_sv.with_value(|s| {
-                s.borrow_mut().notice = Some("nothing awaits approval".into());
-            });
-            return;
-        };
-        let id = next_request.with_value(|n| {
-            let id = n.get();
-            n.set(id + 1);
-            id
-        });
-        let message = ClientMessage::Approve(Approve {
-            request_id: id,
-            rollout_id: rollout.id,
-            approval_id: pending.approval_id,
-        });
-        let sent = sockets.with_value(|s| {
-            s.borrow()
-                .1
-                .as_ref()
-                .is_some_and(|s| s.send(&message.encode()))
-        });
-        if !sent {
-            store_sv.with_value(|s| {
-                s.borrow_mut().notice = Some("not connected for control: cannot approve".into());
-            });
-        }
-    };
     let abort_token = token.clone();
     let abort_click = move |_| abort_now(sockets, store_sv, &abort_token);
     let create = {
@@ -920,6 +1134,8 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                 let result = api::acknowledge_fault(&token, &reason).await;
                 if result.is_ok() {
                     acknowledge_reason.set(String::new());
+                    // Its alarm stops; the next roll-out starts afresh.
+                    acknowledged.set(summary.get_untracked().rollout.map(|r| r.id));
                 }
                 store.borrow_mut().notice = result.err();
             });
@@ -971,43 +1187,141 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
     };
 
     let state = move || summary.get().rollout.map(|r| r.state);
+    // What Approve approves, in full; `None` while nothing awaits.
     let approve_prompt = move || {
         let s = summary.get();
         let rollout = s.rollout?;
         (rollout.state == RolloutState::AwaitingApproval).then(|| {
-            if let Some(phase) = rollout.pending_approval.and_then(|p| p.phase) {
-                format!(
-                    "Approve the transition: {} needs the operator's approval",
-                    phase.name()
-                )
-            } else if rollout.approved_at_ms.is_none() {
-                format!("Approve the start of {}", rollout.id)
+            let phase = rollout.pending_approval.as_ref().and_then(|p| p.phase);
+            let approving = if phase.is_none() && rollout.approved_at_ms.is_none() {
+                Approving::Start
             } else {
-                // The supervisor names the gated phase ("Retract needs the operator's approval").
-                let next = s.gate_message.unwrap_or_else(|| {
-                    let phase = s
-                        .policy
-                        .and_then(|p| p.phase)
-                        .map_or("the next phase", Phase::name);
-                    format!("{phase} needs the operator's approval")
-                });
-                format!("Approve the transition: {next}")
-            }
+                Approving::Transition {
+                    phase: phase.or_else(|| s.policy.as_ref().and_then(|p| p.phase)),
+                    gate: s.gate_message.as_deref(),
+                }
+            };
+            approval_text(source.get(), &rollout.policy, &rollout.id, approving)
         })
+    };
+    // The banner for what stops the arm or takes control away: one at a time, the gravest.
+    let banner = move || {
+        let s = summary.get();
+        if arm_stopped(s.mode) {
+            let (title, detail) = match s.mode {
+                Some(RobotMode::EmergencyStop) => (
+                    "EMERGENCY STOP",
+                    "the cell's emergency stop is pressed; release it, then acknowledge",
+                ),
+                Some(RobotMode::ProtectiveStop) => (
+                    "PROTECTIVE STOP",
+                    "the arm stopped itself; acknowledge once its cause is gone",
+                ),
+                _ => (
+                    "ARM FAULT",
+                    "the controller faulted; acknowledge once its cause is gone",
+                ),
+            };
+            return Some(("stop", title.to_owned(), detail.to_owned()));
+        }
+        if let Some(rollout) = s
+            .rollout
+            .as_ref()
+            .filter(|r| r.state == RolloutState::Faulted)
+        {
+            let reason = rollout.end_reason.clone().unwrap_or_default();
+            return Some(("fault", format!("FAULT: {} stopped", rollout.id), reason));
+        }
+        if !s.faults.is_empty() {
+            return Some(("fault", "FAULT".to_owned(), s.faults.join("; ")));
+        }
+        if let (true, ControlState::Lost(reason)) = (operator, &s.control) {
+            return Some((
+                "control-lost",
+                "CONTROL LOST".to_owned(),
+                format!("{reason}: the arm holds; reconnecting"),
+            ));
+        }
+        None
+    };
+
+    // Approve's hold: pointer, touch or Enter held on the button; anything that ends the hold
+    // before the second is up voids it.
+    let approve_down = move |event: web_sys::PointerEvent| {
+        event.prevent_default();
+        if let Some(target) = event
+            .target()
+            .and_then(|t| t.dyn_into::<web_sys::Element>().ok())
+        {
+            let _ = target.set_pointer_capture(event.pointer_id());
+        }
+        approval.with_value(|a| a.borrow_mut().press(now_ms()));
+    };
+    let approve_up = move || approval.with_value(|a| a.borrow_mut().release());
+    let (approve_up1, approve_up2, approve_up3, approve_up4) =
+        (approve_up, approve_up, approve_up, approve_up);
+    let mute_click = move |_| {
+        let now = now_ms();
+        alerts.with_value(|a| {
+            let mut a = a.borrow_mut();
+            a.toggle_mute(now);
+            mute_left_s.set(a.mute_left_s(now));
+        });
     };
 
     view! {
         <div class="live" class:stale=move || summary.get().stale>
             <section class="viewer">
+                {operator.then(|| view! {
+                    <div id="approval" class="approval" class:waiting=move || approve_prompt().is_some()>
+                        <p class="approve-prompt" aria-live="assertive">
+                            {move || approve_prompt().unwrap_or_else(|| "Nothing awaits approval".to_owned())}
+                        </p>
+                        <button id="approve" class="approve"
+                            disabled=move || !approve_enabled.get()
+                            data-progress=move || format!("{:.2}", approve_progress.get())
+                            on:pointerdown=approve_down
+                            on:pointerup=move |_| approve_up1()
+                            on:pointercancel=move |_| approve_up2()
+                            on:lostpointercapture=move |_| approve_up3()
+                            on:keydown=move |event: web_sys::KeyboardEvent| {
+                                if event.key() == "Enter" {
+                                    event.prevent_default();
+                                    if !event.repeat() {
+                                        approval.with_value(|a| a.borrow_mut().press(now_ms()));
+                                    }
+                                }
+                            }
+                            on:keyup=move |event: web_sys::KeyboardEvent| {
+                                if event.key() == "Enter" {
+                                    approve_up4();
+                                }
+                            }
+                            on:contextmenu=|event: web_sys::MouseEvent| event.prevent_default()
+                        >
+                            <i class="progress" style=move || format!("width:{:.0}%", approve_progress.get() * 100.0)></i>
+                            <span class="label">"APPROVE"<small>"press and hold 1 s"</small></span>
+                        </button>
+                    </div>
+                })}
+                {move || banner().map(|(kind, title, detail)| view! {
+                    <p id="banner" class=format!("banner {kind}") role="alert" data-kind=kind>
+                        {title}<small>{detail}</small>
+                    </p>
+                })}
                 <div class="eye-modes" role="group" aria-label="stereo display">
                     <button class:active=move || eye_mode.get() == EyeMode::SideBySide
+                        aria-pressed=move || (eye_mode.get() == EyeMode::SideBySide).to_string()
                         on:click=move |_| eye_mode.set(EyeMode::SideBySide)>"Side by side"</button>
                     <button class:active=move || eye_mode.get() == EyeMode::Left
+                        aria-pressed=move || (eye_mode.get() == EyeMode::Left).to_string()
                         on:click=move |_| eye_mode.set(EyeMode::Left)>"Left eye"</button>
                     <button class:active=move || eye_mode.get() == EyeMode::Anaglyph
+                        aria-pressed=move || (eye_mode.get() == EyeMode::Anaglyph).to_string()
                         on:click=move |_| eye_mode.set(EyeMode::Anaglyph)>"Anaglyph"</button>
                 </div>
-                <canvas id="stereo" node_ref=stereo_ref width="512" height="192"></canvas>
+                <canvas id="stereo" node_ref=stereo_ref width="512" height="192"
+                    role="img" aria-label="the endoscope's stereo picture with the predicted trajectory"></canvas>
                 <Show when=move || summary.get().frozen.is_some() && !summary.get().stale>
                     <p id="frozen-banner" class="stale-banner" role="alert">
                         {move || summary.get().frozen.unwrap_or_default()}
@@ -1019,96 +1333,25 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     </p>
                 </Show>
                 <div class="timeline">
-                    <canvas id="timeline" node_ref=timeline_ref width="1200" height="56"></canvas>
+                    <canvas id="timeline" node_ref=timeline_ref width="1200" height="56"
+                        role="img" aria-label="phase timeline of the last three minutes"></canvas>
                     <div class="legend">
                         {Phase::ALL.into_iter().map(|p| view! {
                             <span><i style=format!("background:{}", phase_colour(p.id()))></i>{p.name()}</span>
                         }).collect_view()}
-                        <span><i class="marker approved"></i>"approved"</span>
-                        <span><i class="marker hold"></i>"hold"</span>
-                        <span><i class="marker fault"></i>"fault / abort"</span>
+                        {[Marker::Approval, Marker::Hold, Marker::Fault].into_iter().map(|m| view! {
+                            <span><b class="marker" style=format!("color:{}", m.colour())>{m.glyph()}</b>{match m {
+                                Marker::Approval => "approved",
+                                Marker::Hold => "hold",
+                                Marker::Fault => "fault / abort",
+                            }}</span>
+                        }).collect_view()}
                         <span class="legend-note">"top: predicted by the gate · beneath: the motion labeller"</span>
                     </div>
                 </div>
-            </section>
-            <aside class="controls">
-                <div id="rollout-state" class=move || format!("rollout-state {}", state_class(state()))>
-                    {move || state().map_or("no roll-out", state_name)}
-                </div>
-                <div class="rollout-id">
-                    {move || summary.get().rollout.map(|r| r.id).unwrap_or_default()}
-                </div>
-                // Starting, stopping and acknowledging come first, so they are on screen at
-                // 1280 x 800 without scrolling; the phase bars below them are for reading.
-                {operator.then(|| view! {
-                    <div class="rollout-controls">
-                        <button id="create-rollout" on:click=create.clone()
-                            disabled=move || state().is_some_and(|s| !s.is_terminal())>"New roll-out"</button>
-                        <button id="stop-rollout" on:click=stop.clone()
-                            disabled=move || state().is_none_or(RolloutState::is_terminal)>"Stop"</button>
-                        <button id="acknowledge-fault" on:click=acknowledge.clone()
-                            title="Acknowledge the fault (and clear a stop the arm latched, once its cause is gone) with a reason; nothing moves"
-                            disabled=move || !needs_acknowledge() || acknowledge_reason.get().trim().is_empty()>"Acknowledge fault"</button>
-                    </div>
-                    <Show when=needs_acknowledge>
-                        <input id="acknowledge-reason" class="acknowledge-reason" type="text"
-                            placeholder="Why is it safe to go on? (needed to acknowledge the fault)"
-                            prop:value=move || acknowledge_reason.get()
-                            on:input=move |event| acknowledge_reason.set(event_target_value(&event))/>
-                    </Show>
-                })}
-                <Show when=move || summary.get().notice.is_some()>
-                    <p class="notice" role="alert">{move || summary.get().notice.unwrap_or_default()}</p>
-                </Show>
-                {operator.then(|| view! {
-                    <Show when=move || approve_prompt().is_some()>
-                        <p class="approve-prompt">{move || approve_prompt().unwrap_or_default()}</p>
-                        <button id="approve" class="big approve" on:click=approve>"Approve"</button>
-                    </Show>
-                    <button
-                        id="deadman"
-                        data-owner=move || deadman_owner().code()
-                        disabled=move || deadman_owner() != DeadmanOwner::ThisConsole
-                        class=move || {
-                            // Held while the roll-out blocks motion is not shown as "go"; a
-                            // console without the lease shows no deadman state at all.
-                            let shown = match (deadman_owner(), deadman_shown()) {
-                                (DeadmanOwner::Elsewhere(_), _) => Shown::NotHeld,
-                                (_, Shown::Held) if !summary.get().motion_permitted => Shown::Pressing,
-                                (_, shown) => shown,
-                            };
-                            format!("big deadman {}", shown.class())
-                        }
-                        on:pointerdown=deadman_down
-                        on:pointerup=move |_| up(Input::PointerUp)
-                        on:pointercancel=move |_| cancel(Input::PointerCancel)
-                        on:lostpointercapture=move |_| leave(Input::PointerUp)
-                        on:contextmenu=|event: web_sys::MouseEvent| event.prevent_default()
-                    >
-                        <span class="deadman-title">{move || match deadman_owner() {
-                            DeadmanOwner::EnablingDevice => "DEADMAN: THE ARM'S ENABLING DEVICE",
-                            _ => "DEADMAN",
-                        }}</span>
-                        <span class="deadman-state">{move || match (deadman_owner(), deadman_shown()) {
-                            (DeadmanOwner::Elsewhere(text), _) => text,
-                            (DeadmanOwner::EnablingDevice, Shown::Held) => "ENABLED on the arm's device".to_owned(),
-                            (DeadmanOwner::EnablingDevice, Shown::Stale) => Shown::Stale.label().to_owned(),
-                            (DeadmanOwner::EnablingDevice, _) => "RELEASED on the arm's device".to_owned(),
-                            // Held is not permission: the roll-out's state may still block motion.
-                            (_, Shown::Held) if !summary.get().motion_permitted => "HELD: motion blocked by the roll-out's state".to_owned(),
-                            (_, shown) => shown.label().to_owned(),
-                        }}</span>
-                        <span class="deadman-hint">{move || match deadman_owner() {
-                            DeadmanOwner::EnablingDevice => "the console's control is not used",
-                            DeadmanOwner::Elsewhere(_) => "this console does not hold the control lease",
-                            DeadmanOwner::ThisConsole => "press and hold, or hold Space or the foot switch",
-                        }}</span>
-                    </button>
-                })}
-                {can_abort.then(|| view! {
-                    <button id="abort" class="big abort" on:click=abort_click.clone()>"ABORT (Esc)"</button>
-                })}
-                // Set-up, not operation: below Abort, so it never pushes Abort down.
+                <div class="below-view">
+                // For reading and set-up, not operation: beside the picture, so the controls
+                // column holds only what is operated and fits 1280 x 800 above Abort.
                 {operator.then(|| view! {
                     <p class="foot-switch">
                         <span id="foot-switch-key">{move || match foot_switch.get() {
@@ -1142,7 +1385,112 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                         }
                     }).collect_view()}
                 </div>
+                </div>
+            </section>
+            <aside class="controls">
+                <div id="rollout-state" role="status" aria-live="polite"
+                    class=move || format!("rollout-state {}", state_class(state()))>
+                    {move || state().map_or("no roll-out", state_name)}
+                </div>
+                <div class="rollout-id">
+                    <span>{move || summary.get().rollout.map(|r| r.id).unwrap_or_default()}</span>
+                    <button id="mute" class="mute"
+                        aria-pressed=move || (mute_left_s.get() > 0).to_string()
+                        data-sounded=move || sounded.get()
+                        title="Silence the console's alerts for two minutes (they come back by themselves)"
+                        on:click=mute_click>
+                        {move || match mute_left_s.get() {
+                            0 => "sound on".to_owned(),
+                            left => format!("MUTED {}:{:02}", left / 60, left % 60),
+                        }}
+                    </button>
+                </div>
+                // Starting, stopping and acknowledging come first, so they are on screen at
+                // 1280 x 800 without scrolling; the phase bars below them are for reading.
                 {operator.then(|| view! {
+                    <div class="rollout-controls">
+                        <button id="create-rollout" on:click=create.clone()
+                            disabled=move || state().is_some_and(|s| !s.is_terminal())>"New roll-out"<small>"awaits approval"</small></button>
+                        <button id="stop-rollout" on:click=stop.clone()
+                            title="End the roll-out normally: the arm holds and the recording is kept"
+                            disabled=move || state().is_none_or(RolloutState::is_terminal)>"Stop"<small>"end normally, keep recording"</small></button>
+                        <button id="acknowledge-fault" on:click=acknowledge.clone()
+                            title="Acknowledge the fault (and clear a stop the arm latched, once its cause is gone) with a reason; nothing moves"
+                            disabled=move || !needs_acknowledge() || acknowledge_reason.get().trim().is_empty()>"Acknowledge fault"<small>"with a reason"</small></button>
+                    </div>
+                    <Show when=needs_acknowledge>
+                        <input id="acknowledge-reason" class="acknowledge-reason" type="text"
+                            aria-label="why it is safe to go on"
+                            placeholder="Why is it safe to go on? (needed to acknowledge the fault)"
+                            prop:value=move || acknowledge_reason.get()
+                            on:input=move |event| acknowledge_reason.set(event_target_value(&event))/>
+                    </Show>
+                })}
+                <Show when=move || summary.get().notice.is_some()>
+                    <p class="notice" role="alert">{move || summary.get().notice.unwrap_or_default()}</p>
+                </Show>
+                {operator.then(|| view! {
+                    <button
+                        id="deadman"
+                        data-owner=move || deadman_owner().code()
+                        disabled=move || deadman_owner() != DeadmanOwner::ThisConsole
+                        class=move || {
+                            // Held while the roll-out blocks motion is not shown as "go"; a
+                            // console without the lease shows no deadman state at all.
+                            let shown = match (deadman_owner(), deadman_shown()) {
+                                (DeadmanOwner::Elsewhere(_), _) => Shown::NotHeld,
+                                (_, Shown::Held) if !summary.get().motion_permitted => Shown::Pressing,
+                                (_, shown) => shown,
+                            };
+                            format!("big deadman {}", shown.class())
+                        }
+                        on:pointerdown=deadman_down
+                        on:pointerup=move |_| up(Input::PointerUp)
+                        on:pointercancel=move |_| cancel(Input::PointerCancel)
+                        on:lostpointercapture=move |_| leave(Input::PointerUp)
+                        on:contextmenu=|event: web_sys::MouseEvent| event.prevent_default()
+                    >
+                        <span class="deadman-title">{move || match deadman_owner() {
+                            DeadmanOwner::EnablingDevice => "DEADMAN: THE ARM'S ENABLING DEVICE",
+                            _ => "DEADMAN",
+                        }}</span>
+                        <span class="deadman-state" aria-live="polite">{move || match (deadman_owner(), deadman_shown()) {
+                            (DeadmanOwner::Elsewhere(_), _) => "NO CONTROL".to_owned(),
+                            (DeadmanOwner::EnablingDevice, Shown::Held) => "ENABLED".to_owned(),
+                            (DeadmanOwner::EnablingDevice, Shown::Stale) => "STALE".to_owned(),
+                            (DeadmanOwner::EnablingDevice, _) => "RELEASED".to_owned(),
+                            (_, Shown::Held) if !summary.get().motion_permitted => "HELD".to_owned(),
+                            (_, shown) => shown.short().to_owned(),
+                        }}</span>
+                        <span class="deadman-detail">{move || match (deadman_owner(), deadman_shown()) {
+                            (DeadmanOwner::Elsewhere(text), _) => text,
+                            (DeadmanOwner::EnablingDevice, Shown::Held) => "ENABLED on the arm's device".to_owned(),
+                            (DeadmanOwner::EnablingDevice, Shown::Stale) => Shown::Stale.label().to_owned(),
+                            (DeadmanOwner::EnablingDevice, _) => "RELEASED on the arm's device".to_owned(),
+                            // Held is not permission: the roll-out's state may still block motion.
+                            (_, Shown::Held) if !summary.get().motion_permitted => "HELD: motion blocked by the roll-out's state".to_owned(),
+                            (_, shown) => shown.label().to_owned(),
+                        }}</span>
+                        <span class="deadman-hint">{move || match deadman_owner() {
+                            DeadmanOwner::EnablingDevice => "the console's control is not used",
+                            DeadmanOwner::Elsewhere(_) => "this console does not hold the control lease",
+                            DeadmanOwner::ThisConsole => "press and hold, or hold Space or the foot switch",
+                        }}</span>
+                    </button>
+                })}
+                {operator.then(|| view! {
+                    <p id="lease-state" role="status"
+                        class=move || match summary.get().control {
+                            ControlState::Holding(_) => "lease-state here",
+                            _ => "lease-state elsewhere",
+                        }>
+                        {move || match summary.get().control {
+                            ControlState::Holding(_) => "CONTROL: HERE",
+                            ControlState::Connecting => "CONNECTING",
+                            ControlState::Lost(_) => "CONTROL LOST",
+                            ControlState::LeaseHeld(_) | ControlState::None => "NO CONTROL",
+                        }}
+                    </p>
                     <p id="lease" class="lease">{move || match summary.get().control {
                         ControlState::Holding(session) => format!("this console holds the control lease ({session})"),
                         ControlState::LeaseHeld(message) => format!("control refused: {message}"),
@@ -1158,11 +1506,19 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     }}</p>
                 })}
             </aside>
+            // Fixed to the window: never scrolls, never moves, whatever the page shows.
+            {can_abort.then(|| view! {
+                <button id="abort" class="abort" on:click=abort_click.clone()
+                    title="Stop now: the arm holds and the roll-out ends for good (Escape does the same)">
+                    "ABORT"<small>"stop now, terminal · Esc"</small>
+                </button>
+            })}
             <footer class="statusbar">
                 <span id="status-connection" class:bad=move || !summary.get().stream_open>
-                    {move || { let s = summary.get(); match (s.stream_open, s.connected_s) {
-                        (true, Some(age)) => format!("stream connected {age} s"),
-                        _ => "stream disconnected".to_owned(),
+                    {move || { let s = summary.get(); match (s.stream_open, s.connected_s, s.stream_refused) {
+                        (true, Some(age), _) => format!("stream connected {age} s"),
+                        (false, _, Some(why)) => format!("stream refused: {why}"),
+                        _ => "stream disconnected; reconnecting".to_owned(),
                     }}}
                 </span>
                 <span id="status-age">{move || summary.get().telemetry_age_ms.map_or("telemetry —".to_owned(), |a| format!("telemetry {a} ms old"))}</span>
@@ -1215,6 +1571,76 @@ impl DeadmanOwner {
             DeadmanOwner::EnablingDevice => "enabling_device",
             DeadmanOwner::Elsewhere(_) => "elsewhere",
         }
+    }
+}
+
+/// Why the server refused a socket, asked over REST (the browser reports a refused upgrade as
+/// a bare close): the token, the protocol, or the server itself.
+async fn refusal_reason(token: &str) -> String {
+    match api::health().await {
+        Err(reason) => return format!("the server cannot be reached ({reason}); retrying"),
+        Ok(health) if health.protocol_version != surgmoe_shared::PROTOCOL_VERSION => {
+            return format!(
+                "the server speaks protocol v{}, this console v{}: reload the page",
+                health.protocol_version,
+                surgmoe_shared::PROTOCOL_VERSION
+            );
+        }
+        Ok(_) => {}
+    }
+    match api::whoami(token).await {
+        Err(api::WhoAmIError::Refused(reason)) => {
+            format!("the server refused this console's token: {reason}")
+        }
+        Err(api::WhoAmIError::Unreachable(reason)) => {
+            format!("the server did not answer ({reason}); retrying")
+        }
+        Ok(_) => "the server refused the connection (it may be at its connection limit); retrying"
+            .to_owned(),
+    }
+}
+
+/// Opens (or resumes) the page's audio context: browsers allow it only after a gesture.
+fn unlock_audio(audio: &Rc<RefCell<Option<web_sys::AudioContext>>>) {
+    let mut slot = audio.borrow_mut();
+    if slot.is_none() {
+        *slot = web_sys::AudioContext::new().ok();
+    }
+    if let Some(context) = slot.as_ref()
+        && context.state() != web_sys::AudioContextState::Running
+    {
+        let _ = context.resume();
+    }
+}
+
+/// Sounds `alert`'s tones with oscillators (nothing to download). Before the page's first
+/// gesture the context may still be suspended: the tones are then scheduled and silent, which
+/// the status bar's sound indicator shows.
+fn play(audio: &Rc<RefCell<Option<web_sys::AudioContext>>>, alert: Alert) {
+    unlock_audio(audio);
+    let slot = audio.borrow();
+    let Some(context) = slot.as_ref() else {
+        return;
+    };
+    let mut at = context.current_time() + 0.02;
+    for &(frequency, duration_ms, pause_ms) in alert.tones() {
+        let (Ok(oscillator), Ok(gain)) = (context.create_oscillator(), context.create_gain())
+        else {
+            return;
+        };
+        oscillator.set_type(web_sys::OscillatorType::Triangle);
+        oscillator.frequency().set_value(frequency as f32);
+        let end = at + duration_ms / 1000.0;
+        let level = gain.gain();
+        let _ = level.set_value_at_time(0.0, at);
+        let _ = level.linear_ramp_to_value_at_time(0.3, at + 0.01);
+        let _ = level.set_value_at_time(0.3, (end - 0.02).max(at + 0.01));
+        let _ = level.linear_ramp_to_value_at_time(0.0, end);
+        let _ = oscillator.connect_with_audio_node(&gain);
+        let _ = gain.connect_with_audio_node(&context.destination());
+        let _ = oscillator.start_with_when(at);
+        let _ = oscillator.stop_with_when(end + 0.01);
+        at = end + pause_ms / 1000.0;
     }
 }
 

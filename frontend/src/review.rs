@@ -13,7 +13,8 @@ use surgmoe_shared::rest::{EpisodeList, EpisodeOutcome, EpisodeSaliency, Episode
 use wasm_bindgen::JsCast as _;
 
 use crate::api;
-use crate::live::{context, phase_colour};
+use crate::canvas::context;
+use crate::palette::phase_colour;
 
 fn query(name: &str) -> Option<String> {
     let search = web_sys::window()?.location().search().ok()?;

@@ -170,8 +170,12 @@ pub struct RecordingTelemetry {
     pub active: bool,
     /// The episode being recorded, or the last one committed.
     pub episode_index: Option<u64>,
-    /// Frames of the episode so far.
+    /// Frames of the episode so far (written by the recorder).
     pub frames: u64,
+    /// Frames of the episode the server handed to the recorder (kept, queued or dropped): what
+    /// a crash is measured against.
+    #[serde(default)]
+    pub frames_handed: u64,
     /// Frames the recorder could not keep up with since the server started.
     pub frames_dropped: u64,
     /// Episodes committed to the dataset.
@@ -829,6 +833,7 @@ mod tests {
                 active: true,
                 episode_index: Some(3),
                 frames: 120,
+                frames_handed: 121,
                 frames_dropped: 0,
                 episodes: 3,
                 error: None,

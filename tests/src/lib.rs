@@ -24,6 +24,8 @@ pub const CHROMIUM_FLAGS: &[&str] = &[
     "--disable-quic",
     "--no-first-run",
     "--window-size=1280,800",
+    // The console's alerts sound without a gesture first (a test cannot make a real one).
+    "--autoplay-policy=no-user-gesture-required",
 ];
 
 /// How long a process gets to come up before the test fails.
@@ -366,4 +368,27 @@ pub async fn hold_control_lease(
             }
         }
     }))
+}
+
+/// The audit log's (kind, code) rows, read with the real `surgmoe audit`.
+pub fn audit_codes(users: &TestUsers) -> anyhow::Result<Vec<(String, String)>> {
+    let output = std::process::Command::new(surgmoe_binary()?)
+        .args(["audit", "--data-dir"])
+        .arg(users.data_dir())
+        .output()?;
+    ensure!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    String::from_utf8(output.stdout)?
+        .lines()
+        .map(|line| {
+            let row: serde_json::Value = serde_json::from_str(line)?;
+            Ok((
+                row["kind"].as_str().unwrap_or_default().to_owned(),
+                row["code"].as_str().unwrap_or_default().to_owned(),
+            ))
+        })
+        .collect()
 }

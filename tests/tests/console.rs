@@ -236,6 +236,97 @@ mod live {
         Ok(())
     }
 
+    /// Holds Approve with the mouse for `hold`, then lets go.
+    async fn hold_approve(browser: &Client, hold: Duration) -> anyhow::Result<()> {
+        let approve = browser
+            .wait()
+            .at_most(UI_TIMEOUT)
+            .for_element(Locator::Css("#approve:not([disabled])"))
+            .await?;
+        let actions = MouseActions::new("mouse".into())
+            .then(PointerAction::MoveToElement {
+                element: approve,
+                duration: None,
+                x: 0.0,
+                y: 0.0,
+            })
+            .then(PointerAction::Down {
+                button: MOUSE_BUTTON_LEFT,
+            })
+            .then(PointerAction::Pause { duration: hold })
+            .then(PointerAction::Up {
+                button: MOUSE_BUTTON_LEFT,
+            });
+        browser.perform_actions(actions).await?;
+        Ok(())
+    }
+
+    /// The bounding box of the element `css`: (x, y, width, height) in CSS pixels, and the
+    /// window's inner size.
+    async fn rect(browser: &Client, css: &str) -> anyhow::Result<([f64; 4], [f64; 2])> {
+        let value = browser
+            .execute(
+                "const r = document.querySelector(arguments[0]).getBoundingClientRect();
+                 return [r.x, r.y, r.width, r.height, window.innerWidth, window.innerHeight];",
+                vec![Value::String(css.to_owned())],
+            )
+            .await?;
+        let n: Vec<f64> = value
+            .as_array()
+            .context("a rect")?
+            .iter()
+            .filter_map(Value::as_f64)
+            .collect();
+        ensure!(n.len() == 6, "{value}");
+        Ok(([n[0], n[1], n[2], n[3]], [n[4], n[5]]))
+    }
+
+    /// Abort at this window size: inside the window, the largest control, and in the same place
+    /// after the page scrolls.
+    async fn abort_is_fixed_and_largest(
+        browser: &Client,
+        size: (u32, u32),
+    ) -> anyhow::Result<[f64; 4]> {
+        browser.set_window_size(size.0, size.1).await?;
+        tokio::time::sleep(Duration::from_millis(400)).await;
+        let (abort, window) = rect(browser, "#abort").await?;
+        ensure!(
+            abort[0] >= 0.0
+                && abort[1] >= 0.0
+                && abort[0] + abort[2] <= window[0]
+                && abort[1] + abort[3] <= window[1],
+            "Abort {abort:?} is not inside the {window:?} window at {size:?}"
+        );
+        let largest = browser
+            .execute(
+                "let best = 0, id = '';
+                 for (const b of document.querySelectorAll('button')) {
+                   const r = b.getBoundingClientRect();
+                   if (b.id !== 'abort' && r.width * r.height > best) { best = r.width * r.height; id = b.id; }
+                 }
+                 return [best, id];",
+                vec![],
+            )
+            .await?;
+        let other = largest[0].as_f64().unwrap_or(0.0);
+        ensure!(
+            abort[2] * abort[3] > other,
+            "Abort ({:.0} px²) is not the largest control: {largest} at {size:?}",
+            abort[2] * abort[3]
+        );
+        browser
+            .execute("window.scrollTo(0, document.body.scrollHeight);", vec![])
+            .await?;
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let (scrolled, _) = rect(browser, "#abort").await?;
+        ensure!(
+            scrolled == abort,
+            "Abort moved when the page scrolled: {abort:?} → {scrolled:?}"
+        );
+        browser.execute("window.scrollTo(0, 0);", vec![]).await?;
+        Ok(abort)
+    }
+
     async fn release(browser: &Client) -> anyhow::Result<()> {
         let actions = MouseActions::new("mouse".into()).then(PointerAction::Up {
             button: MOUSE_BUTTON_LEFT,
@@ -269,21 +360,18 @@ mod live {
                 .click()
                 .await?;
             shows_state(&browser, "awaiting approval").await?;
-            let approve = browser
-                .wait()
-                .at_most(UI_TIMEOUT)
-                .for_element(Locator::Css("#approve"))
-                .await?;
             let prompt = browser
                 .find(Locator::Css(".approve-prompt"))
                 .await?
                 .text()
                 .await?;
             ensure!(
-                prompt.contains("start"),
-                "the prompt says what waits: {prompt}"
+                prompt.contains("start")
+                    && prompt.contains("the phantom")
+                    && prompt.contains("policy expert"),
+                "the prompt says what waits, where and with which policy: {prompt}"
             );
-            approve.click().await?;
+            hold_approve(&browser, Duration::from_millis(1300)).await?;
             shows_state(&browser, "held").await?;
             let lease = browser.find(Locator::Css("#lease")).await?.text().await?;
             ensure!(lease.contains("holds the control lease"), "{lease}");
@@ -417,6 +505,125 @@ mod live {
             // Abort is one press (Escape works too).
             browser.find(Locator::Css("#abort")).await?.click().await?;
             shows_state(&browser, "aborted").await?;
+            anyhow::Ok(())
+        }
+        .await;
+        browser.close().await?;
+        outcome
+    }
+
+    /// The audit rows `code` of kind action.
+    fn actions(users: &TestUsers, code: &str) -> anyhow::Result<usize> {
+        Ok(surgmoe_e2e::audit_codes(users)?
+            .iter()
+            .filter(|(kind, c)| kind == "action" && c == code)
+            .count())
+    }
+
+    #[tokio::test]
+    async fn abort_is_fixed_and_largest_approve_needs_a_held_second_and_escape_aborts_from_anywhere()
+    -> anyhow::Result<()> {
+        let users = TestUsers::create()?;
+        let server = SurgmoeServer::start_sim(
+            &users,
+            &["--camera-stall-ms", "1000", "--inference-stall-ms", "2000"],
+        )
+        .await?;
+        let driver = ChromeDriver::start().await?;
+        let profile = tempfile::tempdir()?;
+        let browser = driver.browser(profile.path()).await?;
+        let outcome = async {
+            sign_in(&browser, &server.url, &users.operator).await?;
+            shows_state(&browser, "no roll-out").await?;
+            abort_is_fixed_and_largest(&browser, (1920, 1080)).await?;
+            let abort_before = abort_is_fixed_and_largest(&browser, (1280, 800)).await?;
+            let (approve_before, _) = rect(&browser, "#approve").await?;
+            let (deadman_before, _) = rect(&browser, "#deadman").await?;
+            let idle_prompt = browser.find(Locator::Css(".approve-prompt")).await?.text().await?;
+            ensure!(idle_prompt.contains("Nothing awaits"), "{idle_prompt}");
+            ensure!(
+                browser.find(Locator::Css("#approve")).await?.attr("disabled").await?.is_some(),
+                "Approve is disabled while nothing awaits"
+            );
+
+            // A request for approval: nothing moves on the page, and it sounds.
+            browser.find(Locator::Css("#create-rollout")).await?.click().await?;
+            shows_state(&browser, "awaiting approval").await?;
+            for (css, before) in [("#abort", abort_before), ("#approve", approve_before), ("#deadman", deadman_before)] {
+                let (now, _) = rect(&browser, css).await?;
+                ensure!(now == before, "{css} moved when the request for approval came: {before:?} → {now:?}");
+            }
+            let deadline = Instant::now() + UI_TIMEOUT;
+            loop {
+                let sounded = browser.find(Locator::Css("#mute")).await?.attr("data-sounded").await?.unwrap_or_default();
+                if sounded.contains("awaiting_approval:1") {
+                    break;
+                }
+                ensure!(Instant::now() < deadline, "no alert for the request for approval: {sounded}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            screenshots(&browser, "console-awaiting-approval").await?;
+
+            // A press shorter than a second approves nothing.
+            hold_approve(&browser, Duration::from_millis(300)).await?;
+            tokio::time::sleep(Duration::from_millis(1500)).await;
+            ensure!(
+                shown_state(&browser).await?.eq_ignore_ascii_case("awaiting approval"),
+                "a short press approved"
+            );
+            ensure!(actions(&users, "approve")? == 0, "a short press sent an approval");
+            // Held well past the second: one approval, not one per frame of the hold.
+            hold_approve(&browser, Duration::from_millis(2500)).await?;
+            shows_state(&browser, "held").await?;
+            ensure!(actions(&users, "approve")? == 1, "one hold, one approval");
+
+            // The mute is visible and says how long it lasts.
+            let mute = browser.find(Locator::Css("#mute")).await?;
+            mute.click().await?;
+            let deadline = Instant::now() + UI_TIMEOUT;
+            loop {
+                let mute = browser.find(Locator::Css("#mute")).await?;
+                let (pressed, text) = (mute.attr("aria-pressed").await?, mute.text().await?);
+                if pressed.as_deref() == Some("true") && text.starts_with("MUTED") {
+                    break;
+                }
+                ensure!(Instant::now() < deadline, "the mute does not show: {text}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+
+            // Escape aborts wherever focus is, a text field too; its key repeat does not.
+            browser
+                .execute(
+                    "const field = document.createElement('input');
+                     field.id = 'scratch'; document.body.appendChild(field); field.focus();
+                     field.dispatchEvent(new KeyboardEvent('keydown', {key: 'Escape', code: 'Escape', repeat: true, bubbles: true}));",
+                    vec![],
+                )
+                .await?;
+            tokio::time::sleep(Duration::from_millis(800)).await;
+            ensure!(
+                shown_state(&browser).await?.eq_ignore_ascii_case("held"),
+                "a repeated Escape aborted"
+            );
+            browser
+                .execute(
+                    "document.getElementById('scratch').dispatchEvent(new KeyboardEvent('keydown', {key: 'Escape', code: 'Escape', bubbles: true}));",
+                    vec![],
+                )
+                .await?;
+            shows_state(&browser, "aborted").await?;
+
+            // The server goes away: CONTROL LOST, as a banner.
+            server.kill().await?;
+            let banner = browser
+                .wait()
+                .at_most(UI_TIMEOUT)
+                .for_element(Locator::Css("#banner[data-kind='control-lost']"))
+                .await?
+                .text()
+                .await?;
+            ensure!(banner.contains("CONTROL LOST"), "{banner}");
+            screenshots(&browser, "console-control-lost").await?;
             anyhow::Ok(())
         }
         .await;
@@ -818,6 +1025,9 @@ mod live {
                 tokio::time::sleep(Duration::from_millis(100)).await;
             }
             screenshots(&browser, "supervise").await?;
+            // Abort is fixed and the largest control here too.
+            abort_is_fixed_and_largest(&browser, (1920, 1080)).await?;
+            abort_is_fixed_and_largest(&browser, (1280, 800)).await?;
             browser.find(Locator::Css("#abort")).await?.click().await?;
             shows_state(&browser, "aborted").await?;
             let status = reqwest::Client::new()

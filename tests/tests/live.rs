@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context as _, bail, ensure};
 use futures_util::{SinkExt as _, StreamExt as _};
 use serde_json::{Value, json};
-use surgmoe_e2e::{SurgmoeServer, TestUsers};
+use surgmoe_e2e::{SurgmoeServer, TestUsers, audit_codes};
 use surgmoe_shared::frame::StereoFrame;
 use surgmoe_shared::rest::{RolloutList, RolloutStatus};
 use tokio::net::TcpStream;
@@ -267,28 +267,6 @@ async fn create(server: &SurgmoeServer, token: &str) -> anyhow::Result<RolloutSt
         response.text().await?
     );
     Ok(response.json().await?)
-}
-
-fn audit_codes(users: &TestUsers) -> anyhow::Result<Vec<(String, String)>> {
-    let output = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
-        .args(["audit", "--data-dir"])
-        .arg(users.data_dir())
-        .output()?;
-    ensure!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    String::from_utf8(output.stdout)?
-        .lines()
-        .map(|line| {
-            let row: Value = serde_json::from_str(line)?;
-            Ok((
-                row["kind"].as_str().unwrap_or_default().to_owned(),
-                row["code"].as_str().unwrap_or_default().to_owned(),
-            ))
-        })
-        .collect()
 }
 
 #[tokio::test]
@@ -935,7 +913,22 @@ async fn a_user_removed_and_added_again_at_once_ends_the_old_tokens_sessions() -
         async move { request.send().await.map(|r| r.status().as_u16()) }
     };
     assert_eq!(status(users.operator.clone()).await?, 401, "the old token");
-    assert_eq!(status(new_token).await?, 200, "the new token");
+    // The lease frees on the reload that saw the removal; when the two commands straddle a
+    // poll of the config, the addition is the next reload's (within the second the contract
+    // gives), so the new token is waited for, not asked once.
+    let at = Instant::now();
+    while status(new_token.clone()).await? != 200 {
+        ensure!(
+            at.elapsed() < Duration::from_secs(2),
+            "the new token is still refused 2 s after the lease freed"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(
+        status(users.operator.clone()).await?,
+        401,
+        "the old token, still"
+    );
     Ok(())
 }
 
@@ -1200,6 +1193,18 @@ impl SmallDisk {
     }
 }
 
+impl SmallDisk {
+    /// Grows the file system to `size` (a disk that was full gets room again).
+    fn grow(&self, size: &str) -> anyhow::Result<()> {
+        let status = std::process::Command::new("mount")
+            .args(["-o", &format!("remount,size={size}")])
+            .arg(&self.0)
+            .status()?;
+        ensure!(status.success(), "remount {}: {status}", self.0.display());
+        Ok(())
+    }
+}
+
 impl Drop for SmallDisk {
     fn drop(&mut self) {
         let _ = std::process::Command::new("umount")
@@ -1262,7 +1267,7 @@ async fn the_servers_recorder_on_a_full_disk_faults_the_rollout_and_says_why() -
         faulted["recording"]
     );
     assert_eq!(faulted["safety"]["motion_permitted"], false);
-    // The next roll-out waits for the fault's acknowledge.
+    let handed = faulted["recording"]["frames_handed"].as_u64().unwrap_or(0);
     let refused = reqwest::Client::new()
         .post(server.at("api/rollouts"))
         .bearer_auth(&users.operator)
@@ -1277,9 +1282,79 @@ async fn the_servers_recorder_on_a_full_disk_faults_the_rollout_and_says_why() -
             .is_some_and(|m| m.contains("acknowledge")),
         "{body}"
     );
+
+    // The faulted episode keeps what it staged before the disk filled: once there is room, it
+    // is in the dataset (committed then, or kept staged and committed before the next episode).
+    disk.grow("64m")?;
+    // The recorder says when it can write again (the status bar's "recording FAILED" clears),
+    // as the operator sees before going on; a roll-out started before then faults as well.
+    watch
+        .telemetry_until("the recorder recovered", |t| {
+            t["recording"]["error"].is_null() && t["recording"]["active"] == false
+        })
+        .await?;
+    let acknowledged = reqwest::Client::new()
+        .post(server.at("api/rig/acknowledge"))
+        .bearer_auth(&users.operator)
+        .json(&json!({"reason":"the recording disk was grown"}))
+        .send()
+        .await?;
+    ensure!(
+        acknowledged.status().is_success(),
+        "acknowledge: {}",
+        acknowledged.text().await?
+    );
+    let next = create(&server, &users.operator).await?;
+    let ack = operator
+        .request(json!({"v":1,"type":"approve","rollout_id":next.id,"approval_id":1}))
+        .await?;
+    ensure!(ack["type"] == "ack", "{ack}");
+    let listed = wait_for_episodes(&server, &users.viewer, 1).await?;
+    let episode = &listed["episodes"][0];
+    assert_eq!(episode["rollout_id"], rollout.id.as_str(), "{listed}");
+    let kept = episode["frames"].as_u64().unwrap_or(0);
+    assert!(
+        kept >= 30 && kept <= handed,
+        "the faulted episode keeps its staged frames: {kept} of {handed} handed: {listed}"
+    );
+    assert!(
+        matches!(episode["outcome"].as_str(), Some("faulted" | "interrupted")),
+        "{listed}"
+    );
+    // The next roll-out records instead of faulting.
+    let recording = watch
+        .telemetry_until("the next roll-out recording", |t| {
+            t["rollout"]["id"] == next.id.as_str()
+                && t["recording"]["active"] == true
+                && t["recording"]["frames_handed"].as_u64() >= Some(30)
+                && t["recording"]["frames"].as_u64() >= Some(30)
+        })
+        .await?;
+    assert_ne!(state(&recording), "faulted", "{recording}");
+    assert_eq!(recording["recording"]["error"], Value::Null, "{recording}");
     drop(server);
     drop(disk);
     Ok(())
+}
+
+/// Polls the episodes list until it holds `count` episodes (at most 20 s).
+async fn wait_for_episodes(
+    server: &SurgmoeServer,
+    token: &str,
+    count: usize,
+) -> anyhow::Result<Value> {
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(20);
+    loop {
+        let listed = get_json(server, token, "api/episodes").await?;
+        if listed["episodes"].as_array().map_or(0, Vec::len) >= count {
+            return Ok(listed);
+        }
+        ensure!(
+            tokio::time::Instant::now() < deadline,
+            "no {count} episodes listed: {listed}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
 }
 
 /// Fills the file system under `dir` with one file, until it is full; returns its path.
@@ -1567,7 +1642,23 @@ async fn roll_outs_are_recorded_and_a_killed_server_loses_at_most_the_last_batch
     // A second roll-out, killed with SIGKILL mid-way after two batches were staged.
     let second = create(&server, &users.operator).await?;
     let recording = record_frames(&mut watch, &mut operator, &second.id, 75).await?;
-    let recorded = recording["recording"]["frames"].as_u64().unwrap_or(0);
+    // Measured against what the server handed the recorder, not the writer's own count: a
+    // recorder that dropped or sat on frames would look whole by its own count.
+    let handed = recording["recording"]["frames_handed"]
+        .as_u64()
+        .unwrap_or(0);
+    let written = recording["recording"]["frames"].as_u64().unwrap_or(0);
+    assert_eq!(
+        recording["recording"]["frames_dropped"], 0,
+        "{}",
+        recording["recording"]
+    );
+    let queued = handed.saturating_sub(written);
+    assert!(
+        handed >= 75 && queued <= 3,
+        "the writer keeps up: {}",
+        recording["recording"]
+    );
     server.kill().await?;
     drop(operator);
     let before = Dataset::open(&record)?;
@@ -1584,9 +1675,11 @@ async fn roll_outs_are_recorded_and_a_killed_server_loses_at_most_the_last_batch
     assert_eq!(after.episodes.len(), 2);
     let (from, to) = after.episodes[1];
     let kept = (to - from) as u64;
+    // Lost at most: the unstaged part of the last batch (29), the frame held back for its
+    // action (1), and what was still queued when telemetry was read.
     assert!(
-        kept >= 60 && kept + 30 >= recorded,
-        "kept {kept} of {recorded} frames: at most the last batch may be lost"
+        kept >= 60 && kept + 30 + queued >= handed,
+        "kept {kept} of the {handed} frames handed to the recorder ({queued} queued): at most the last batch may be lost"
     );
     assert!(
         after.meta.iter().any(|m| m.file > 0),

@@ -97,6 +97,7 @@ pub struct ServoStage {
     policy_period: Duration,
     last_refused: bool,
     recording_ok: bool,
+    episodes_recording_ok: bool,
     audit_ok: bool,
     stats: ServoStats,
     /// The rig's enabling device is the deadman: the console's heartbeats are refused and the
@@ -114,6 +115,7 @@ impl ServoStage {
             policy_period,
             last_refused: false,
             recording_ok: true,
+            episodes_recording_ok: true,
             audit_ok: true,
             stats: ServoStats::default(),
             deadman_from_rig: false,
@@ -149,6 +151,12 @@ impl ServoStage {
     /// The recorder reports whether it keeps up; a failure faults the roll-out.
     pub fn set_recording_ok(&mut self, ok: bool) {
         self.recording_ok = ok;
+    }
+
+    /// The server's episode recorder, reported apart from the cycle log so that one recovering
+    /// never clears the other's failure.
+    pub fn set_episodes_recording_ok(&mut self, ok: bool) {
+        self.episodes_recording_ok = ok;
     }
 
     /// The server reports whether its audit log can be written; while it cannot, the arm holds.
@@ -221,7 +229,7 @@ impl ServoStage {
             gripper_closed: status.holding,
             tip_camera_m: status.tip_camera_m,
             last_command_refused: self.last_refused,
-            recording_ok: self.recording_ok,
+            recording_ok: self.recording_ok && self.episodes_recording_ok,
             audit_ok: self.audit_ok,
         };
         let mut decision = self.supervisor.tick(&observations, now);

@@ -144,8 +144,11 @@ pub enum Request {
     AcknowledgeFault {
         reply: Option<oneshot::Sender<Result<(), Refusal>>>,
     },
-    /// The recorder's health (a write failure faults the roll-out).
+    /// The cycle log's health (a write failure faults the roll-out; it stays failed).
     RecordingOk(bool),
+    /// The server's episode recorder's health: a write failure faults the roll-out, and the
+    /// recorder says when it can write again (its stranded episode committed).
+    EpisodesRecordingOk(bool),
     /// The audit log's health (while it cannot be written the arm holds; it survives a new
     /// roll-out).
     AuditOk(bool),
@@ -254,6 +257,10 @@ struct ServoThread {
     fault_acknowledged: bool,
     /// The server's audit log can be written (kept across roll-outs).
     audit_ok: bool,
+    /// The cycle log's and the episode recorder's health, carried into every new roll-out (a
+    /// recorder that failed is still failed until it says otherwise).
+    recording_ok: bool,
+    episodes_recording_ok: bool,
 }
 
 impl ServoThread {
@@ -342,6 +349,9 @@ impl ServoThread {
                             )
                             .with_deadman_from_rig(self.rig.has_enabling_device());
                             self.servo.set_audit_ok(self.audit_ok);
+                            self.servo.set_recording_ok(self.recording_ok);
+                            self.servo
+                                .set_episodes_recording_ok(self.episodes_recording_ok);
                             // The last roll-out's outputs and frames are not this one's.
                             self.policy_resumed_at = now;
                             self.policy_generation.fetch_add(1, Ordering::Release);
@@ -389,7 +399,14 @@ impl ServoThread {
                     let _ = reply.send(result);
                 }
             }
-            Request::RecordingOk(ok) => self.servo.set_recording_ok(ok),
+            Request::RecordingOk(ok) => {
+                self.recording_ok = ok;
+                self.servo.set_recording_ok(ok);
+            }
+            Request::EpisodesRecordingOk(ok) => {
+                self.episodes_recording_ok = ok;
+                self.servo.set_episodes_recording_ok(ok);
+            }
             Request::AuditOk(ok) => {
                 self.audit_ok = ok;
                 self.servo.set_audit_ok(ok);
@@ -438,6 +455,58 @@ pub struct LiveOptions {
     /// Where the servo cycles are recorded as JSON lines (`None`: not recorded). A write error
     /// (a full disk) faults the roll-out.
     pub record_to: Option<PathBuf>,
+    /// Run the servo and policy threads at real-time priority (`SCHED_FIFO`) where the OS
+    /// allows it; where it does not, they run at normal priority and a warning says why.
+    pub realtime: bool,
+}
+
+/// `SCHED_FIFO` priorities (1–99): the servo cycle above the policy, both above every normal
+/// thread (the server, the viewers' encoders, the recorder).
+pub const SERVO_PRIORITY: u8 = 80;
+pub const POLICY_PRIORITY: u8 = 40;
+
+/// Which of the loop's threads got real-time priority.
+#[derive(Debug, Default)]
+pub struct RealtimeThreads {
+    pub servo: AtomicBool,
+    pub policy: AtomicBool,
+}
+
+/// Moves the calling thread to `SCHED_FIFO` at `priority`; false (with a logged warning) where
+/// the OS refuses (no `CAP_SYS_NICE`, no `RLIMIT_RTPRIO`, a container that forbids it).
+pub fn make_realtime(thread: &str, priority: u8) -> bool {
+    use thread_priority::{
+        RealtimeThreadSchedulePolicy, ThreadPriority, ThreadPriorityValue, ThreadSchedulePolicy,
+        set_thread_priority_and_policy, thread_native_id,
+    };
+    let result = ThreadPriorityValue::try_from(priority)
+        .map_err(|e| e.to_owned())
+        .and_then(|value| {
+            set_thread_priority_and_policy(
+                thread_native_id(),
+                ThreadPriority::Crossplatform(value),
+                ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo),
+            )
+            .map_err(|e| format!("{e:?}"))
+        });
+    match result {
+        Ok(()) => {
+            tracing::info!(
+                thread,
+                priority,
+                "running at real-time priority (SCHED_FIFO)"
+            );
+            true
+        }
+        Err(why) => {
+            tracing::warn!(
+                thread,
+                %why,
+                "cannot run at real-time priority (needs CAP_SYS_NICE or an rtprio limit); running at normal priority"
+            );
+            false
+        }
+    }
 }
 
 impl Default for LiveOptions {
@@ -448,6 +517,7 @@ impl Default for LiveOptions {
             supervisor: SupervisorConfig::default(),
             policy_period: crate::phantom::frame_period(),
             record_to: None,
+            realtime: false,
         }
     }
 }
@@ -533,6 +603,7 @@ pub struct LiveRuntime {
     stop: Arc<AtomicBool>,
     abort: Arc<AbortSwitch>,
     frames_wanted: Arc<AtomicBool>,
+    realtime: Arc<RealtimeThreads>,
     threads: Vec<JoinHandle<()>>,
 }
 
@@ -579,6 +650,7 @@ impl LiveRuntime {
             servo_period: rig.servo_period(),
         };
         let (snapshots_tx, snapshots_rx) = watch::channel(initial);
+        let realtime = Arc::new(RealtimeThreads::default());
         let mut threads = Vec::new();
         let records = match &options.record_to {
             Some(path) => {
@@ -603,7 +675,20 @@ impl LiveRuntime {
             let generation = Arc::clone(&policy_generation);
             let active = Arc::clone(&policy_active);
             let mut frames = frames_rx.clone();
+            let (realtime, wanted) = (Arc::clone(&realtime), options.realtime);
+            if options.realtime {
+                // Threads inherit their creator's scheduling: the policy's rayon workers are
+                // started here, on a normal thread, so a FIFO policy thread cannot hand its
+                // priority to a worker per core (which would starve the server's other threads
+                // through every forward pass).
+                let _ = rayon::current_num_threads();
+            }
             threads.push(spawn("surgmoe-policy", move || {
+                if wanted {
+                    realtime
+                        .policy
+                        .store(make_realtime("policy", POLICY_PRIORITY), Ordering::Release);
+                }
                 let mut seen_generation = 0;
                 while !stop.load(Ordering::Relaxed) {
                     if !active.load(Ordering::Acquire) {
@@ -635,7 +720,13 @@ impl LiveRuntime {
             let abort = Arc::clone(&abort);
             let policy_active = Arc::clone(&policy_active);
             let frames_wanted = Arc::clone(&frames_wanted);
+            let (realtime, wanted) = (Arc::clone(&realtime), options.realtime);
             threads.push(spawn("surgmoe-servo", move || {
+                if wanted {
+                    realtime
+                        .servo
+                        .store(make_realtime("servo", SERVO_PRIORITY), Ordering::Release);
+                }
                 let mut thread = ServoThread {
                     rig,
                     servo,
@@ -651,6 +742,8 @@ impl LiveRuntime {
                     frames_wanted,
                     fault_acknowledged: false,
                     audit_ok: true,
+                    recording_ok: true,
+                    episodes_recording_ok: true,
                 };
                 let period = thread.rig.servo_period();
                 let mut jitter = JitterHistogram::default();
@@ -775,8 +868,14 @@ impl LiveRuntime {
             stop,
             abort,
             frames_wanted,
+            realtime,
             threads,
         })
+    }
+
+    /// Which of the loop's threads run at real-time priority (set once each thread started).
+    pub fn realtime(&self) -> Arc<RealtimeThreads> {
+        Arc::clone(&self.realtime)
     }
 
     /// Says whether anyone outside the loop (a stream viewer) wants camera frames while no

@@ -21,6 +21,10 @@ pub const CONSOLE_PAGES: [&str; 3] = ["/", "/supervise", "/review"];
 /// Largest request body the API reads (its bodies are a few hundred bytes).
 pub const BODY_LIMIT_BYTES: usize = 64 * 1024;
 
+/// A request is handled within this or answered `408` (a body trickled a byte at a time holds
+/// no connection for long). A WebSocket's upgrade answers at once; the socket then runs apart.
+pub const REQUEST_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(30);
+
 /// Tags every request with the address it came from (the authentication limiter's key); `None`
 /// where no socket carried it (in-process tests).
 async fn tag_peer(
@@ -30,13 +34,7 @@ async fn tag_peer(
     let peer = request
         .extensions()
         .get::<axum::extract::ConnectInfo<std::net::SocketAddr>>()
-        .map(|info| info.0.ip())
-        .or_else(|| {
-            request
-                .extensions()
-                .get::<axum::extract::ConnectInfo<crate::tls::PeerAddr>>()
-                .map(|info| info.0.0.ip())
-        });
+        .map(|info| info.0.ip());
     request.extensions_mut().insert(crate::auth::Peer(peer));
     next.run(request).await
 }
@@ -56,6 +54,10 @@ pub fn router(state: Arc<AppState>) -> Router {
         .merge(console)
         .fallback_service(ServeDir::new(state.static_dir()))
         .layer(DefaultBodyLimit::max(BODY_LIMIT_BYTES))
+        .layer(tower_http::timeout::TimeoutLayer::with_status_code(
+            axum::http::StatusCode::REQUEST_TIMEOUT,
+            REQUEST_TIMEOUT,
+        ))
         .layer(axum::middleware::from_fn(tag_peer))
         .layer(TraceLayer::new_for_http())
         .with_state(state)

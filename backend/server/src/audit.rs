@@ -8,9 +8,13 @@
 //! (`surgmoe audit verify`) names the first row that does not follow. Writes are durable when
 //! committed (`synchronous = FULL`: the WAL is synced at every commit, one per burst of entries).
 //! Entries carry both clocks: the loop's monotonic time (ordering, intervals) and wall time (what
-//! a person reads). One writer thread owns the connection; handlers hand it entries through an
-//! unbounded channel, so a request never waits for the disk, and every entry that was accepted is
-//! written before the writer exits (`Audit::close`).
+//! a person reads). One writer thread owns the connection; handlers hand it entries through a
+//! bounded queue ([`QUEUE`]), so a request never waits for the disk, and every entry that was
+//! accepted is written before the writer exits (`Audit::close`). A flood cannot crowd the record
+//! out: refusals and logins are shed (counted) once the queue is half full, and an entry that
+//! finds the queue full is lost (counted) and makes the log unwritable until the writer catches
+//! up, as does a writer stuck on one burst for [`HUNG_AFTER`] (a disk that hangs): both fail
+//! closed.
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -146,6 +150,13 @@ const INSERT: &str =
 /// Entries of failed bursts kept for the next try; beyond it the oldest are lost (counted).
 const UNWRITTEN_KEPT: usize = 10_000;
 
+/// Entries that may wait for the writer.
+pub const QUEUE: usize = 16_384;
+
+/// A burst that takes longer than this to commit means the disk is hung: the log reads
+/// unwritable (the arm holds, nothing is approved) until the burst is done.
+pub const HUNG_AFTER: std::time::Duration = std::time::Duration::from_secs(2);
+
 /// The chain's start: the "previous hash" of the first chained row.
 const GENESIS: &str = "surgmoe-audit-v1";
 
@@ -204,12 +215,32 @@ fn chain_end(connection: &Connection) -> rusqlite::Result<String> {
 #[derive(Debug)]
 pub struct Audit {
     path: PathBuf,
-    entries: Mutex<Option<std::sync::mpsc::Sender<AuditEntry>>>,
+    entries: Mutex<Option<std::sync::mpsc::SyncSender<AuditEntry>>>,
     writer: Mutex<Option<JoinHandle<()>>>,
-    written: std::sync::Arc<AtomicU64>,
-    failed: std::sync::Arc<AtomicU64>,
-    /// The last burst was written (false after a failed one, true again after one that is).
-    writable: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    progress: std::sync::Arc<Progress>,
+}
+
+/// What the writer thread and the handles share.
+#[derive(Debug)]
+struct Progress {
+    written: AtomicU64,
+    failed: AtomicU64,
+    /// Refusals and logins not queued because the queue was half full.
+    shed: AtomicU64,
+    /// Entries in the queue.
+    queued: std::sync::atomic::AtomicUsize,
+    /// The last burst was written and no entry found the queue full since (false after a
+    /// failed burst or an overflow, true again after a burst that is written).
+    writable: std::sync::atomic::AtomicBool,
+    /// When the burst being written began (ms on `clock`, plus one), 0 when the writer waits.
+    busy_since_ms: AtomicU64,
+    clock: std::time::Instant,
+}
+
+impl Progress {
+    fn now_ms(&self) -> u64 {
+        u64::try_from(self.clock.elapsed().as_millis()).unwrap_or(u64::MAX)
+    }
 }
 
 impl Audit {
@@ -228,21 +259,22 @@ impl Audit {
         let end = chain_end(&connection).map_err(open_error)?;
         // Fail now, not in the writer, if the statement cannot be prepared.
         connection.prepare_cached(INSERT).map_err(open_error)?;
-        let (entries, queue) = std::sync::mpsc::channel::<AuditEntry>();
-        let written = std::sync::Arc::new(AtomicU64::new(0));
-        let failed = std::sync::Arc::new(AtomicU64::new(0));
-        let writable = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+        let (entries, queue) = std::sync::mpsc::sync_channel::<AuditEntry>(QUEUE);
+        let progress = std::sync::Arc::new(Progress {
+            written: AtomicU64::new(0),
+            failed: AtomicU64::new(0),
+            shed: AtomicU64::new(0),
+            queued: std::sync::atomic::AtomicUsize::new(0),
+            writable: std::sync::atomic::AtomicBool::new(true),
+            busy_since_ms: AtomicU64::new(0),
+            clock: std::time::Instant::now(),
+        });
         let writer = {
-            let (written, failed, ok, path) = (
-                std::sync::Arc::clone(&written),
-                std::sync::Arc::clone(&failed),
-                std::sync::Arc::clone(&writable),
-                path.to_owned(),
-            );
+            let (progress, path) = (std::sync::Arc::clone(&progress), path.to_owned());
             std::thread::Builder::new()
                 .name("surgmoe-audit".to_owned())
                 .spawn(move || {
-                    write_loop(&connection, &queue, end, &written, &failed, &ok, &path);
+                    write_loop(&connection, &queue, end, &progress, &path);
                 })
                 .map_err(AuditError::Thread)?
         };
@@ -250,16 +282,19 @@ impl Audit {
             path: path.to_owned(),
             entries: Mutex::new(Some(entries)),
             writer: Mutex::new(Some(writer)),
-            written,
-            failed,
-            writable,
+            progress,
         })
     }
 
     /// The log is being written: its last burst was committed and its writer runs. While it is
     /// not, the server starts and approves nothing and the arm holds (fail closed).
     pub fn writable(&self) -> bool {
-        self.writable.load(Ordering::Acquire)
+        let busy_since = self.progress.busy_since_ms.load(Ordering::Acquire);
+        let hung = busy_since != 0
+            && self.progress.now_ms().saturating_sub(busy_since - 1)
+                > HUNG_AFTER.as_millis() as u64;
+        !hung
+            && self.progress.writable.load(Ordering::Acquire)
             && self
                 .writer
                 .lock()
@@ -272,24 +307,53 @@ impl Audit {
         &self.path
     }
 
-    /// Queues an entry; written in order by the writer thread.
+    /// Queues an entry; written in order by the writer thread. Never blocks.
     pub fn record(&self, entry: AuditEntry) {
+        let progress = &self.progress;
+        if matches!(entry.kind, AuditKind::Refusal | AuditKind::Login)
+            && progress.queued.load(Ordering::Acquire) >= QUEUE / 2
+        {
+            // What a flood brings: the other half stays free for what the record must hold.
+            progress.shed.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
         let sender = self
             .entries
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
-        let sent = sender.as_ref().is_some_and(|s| s.send(entry).is_ok());
+        // Counted before the send, so the writer's decrement never comes first.
+        progress.queued.fetch_add(1, Ordering::AcqRel);
+        let sent = match sender.as_ref() {
+            Some(sender) => match sender.try_send(entry) {
+                Ok(()) => true,
+                Err(std::sync::mpsc::TrySendError::Full(_)) => {
+                    // An entry the record should hold is lost: nothing more may be approved
+                    // until the writer has caught up.
+                    progress.writable.store(false, Ordering::Release);
+                    tracing::error!(path = %self.path.display(), "the audit queue is full; an entry was lost");
+                    false
+                }
+                Err(std::sync::mpsc::TrySendError::Disconnected(_)) => false,
+            },
+            None => false,
+        };
         if !sent {
-            self.failed.fetch_add(1, Ordering::Relaxed);
+            progress.queued.fetch_sub(1, Ordering::AcqRel);
+            progress.failed.fetch_add(1, Ordering::Relaxed);
         }
     }
 
     /// Entries written so far, and entries that could not be written.
     pub fn counts(&self) -> (u64, u64) {
         (
-            self.written.load(Ordering::Relaxed),
-            self.failed.load(Ordering::Relaxed),
+            self.progress.written.load(Ordering::Relaxed),
+            self.progress.failed.load(Ordering::Relaxed),
         )
+    }
+
+    /// Refusals and logins shed because the queue was half full (a flood).
+    pub fn shed(&self) -> u64 {
+        self.progress.shed.load(Ordering::Relaxed)
     }
 
     /// Writes everything queued and stops the writer.
@@ -319,21 +383,29 @@ fn write_loop(
     connection: &Connection,
     queue: &std::sync::mpsc::Receiver<AuditEntry>,
     mut end: String,
-    written: &AtomicU64,
-    failed: &AtomicU64,
-    writable: &std::sync::atomic::AtomicBool,
+    progress: &Progress,
     path: &Path,
 ) {
+    let (written, failed, writable) = (&progress.written, &progress.failed, &progress.writable);
     // Entries of bursts that could not be written, retried (first) with the next burst, up to
     // a bound: a disk that fills and empties loses nothing it can keep.
     let mut unwritten: Vec<AuditEntry> = Vec::new();
     let write = |batch: Vec<AuditEntry>, end: &mut String| -> Vec<AuditEntry> {
-        match write_batch(connection, &batch, end) {
+        progress
+            .busy_since_ms
+            .store(progress.now_ms() + 1, Ordering::Release);
+        let result = write_batch(connection, &batch, end);
+        progress.busy_since_ms.store(0, Ordering::Release);
+        match result {
             Ok(new_end) => {
                 // The chain moves on only with what was committed.
                 *end = new_end;
                 written.fetch_add(batch.len() as u64, Ordering::Relaxed);
-                writable.store(true, Ordering::Release);
+                // Caught up, unless the queue overflowed again meanwhile.
+                writable.store(
+                    progress.queued.load(Ordering::Acquire) < QUEUE,
+                    Ordering::Release,
+                );
                 Vec::new()
             }
             Err(error) => {
@@ -350,10 +422,14 @@ fn write_loop(
     while let Ok(first) = queue.recv() {
         // One transaction per burst: a deadman flurry costs one fsync, not one per entry.
         let mut batch = std::mem::take(&mut unwritten);
+        let retried = batch.len();
         batch.push(first);
         while let Ok(more) = queue.try_recv() {
             batch.push(more);
         }
+        progress
+            .queued
+            .fetch_sub(batch.len() - retried, Ordering::AcqRel);
         unwritten = write(batch, &mut end);
     }
     // Closing: one last try for what could not be written.
@@ -587,6 +663,91 @@ mod tests {
             role: Some("operator".to_owned()),
             detail: format!("{code} detail"),
         }
+    }
+
+    /// Another connection holds the database's write lock: the writer's next burst waits on it
+    /// (a disk that hangs, as far as the writer can tell) until `release` is dropped.
+    fn hold_write_lock(path: &Path) -> Connection {
+        let other = Connection::open(path).unwrap();
+        other.execute_batch("BEGIN EXCLUSIVE").unwrap();
+        other
+    }
+
+    fn wait_until(what: &str, mut done: impl FnMut() -> bool) {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+        while !done() {
+            assert!(std::time::Instant::now() < deadline, "{what}");
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+    }
+
+    #[test]
+    fn a_writer_stuck_on_a_burst_reads_unwritable_until_it_is_done() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("audit.sqlite");
+        let audit = Audit::open(&path).unwrap();
+        audit.record(entry("create", Some("r-000001"), 1000));
+        wait_until("the first entry is written", || audit.counts().0 == 1);
+        let lock = hold_write_lock(&path);
+        audit.record(entry("approve", Some("r-000001"), 2000));
+        std::thread::sleep(std::time::Duration::from_millis(300));
+        assert!(
+            audit.writable(),
+            "a burst shorter than HUNG_AFTER is not a hang"
+        );
+        wait_until("the stuck burst reads unwritable", || !audit.writable());
+        lock.execute_batch("ROLLBACK").unwrap();
+        drop(lock);
+        wait_until("the burst is written once the disk answers", || {
+            audit.writable() && audit.counts().0 == 2
+        });
+        audit.close();
+        let rows = read(&path, &AuditQuery::default()).unwrap();
+        assert_eq!(rows.len(), 2);
+        assert!(verify(&path).unwrap().is_ok());
+    }
+
+    #[test]
+    fn a_flood_of_refusals_is_shed_at_half_the_queue_and_an_overflow_fails_closed() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("audit.sqlite");
+        let audit = Audit::open(&path).unwrap();
+        let lock = hold_write_lock(&path);
+        // The writer takes one entry into its (stuck) burst; the rest queue behind it.
+        audit.record(entry("create", Some("r-000001"), 1000));
+        wait_until("the writer is in its burst", || {
+            audit.progress.busy_since_ms.load(Ordering::Acquire) != 0
+        });
+        let refusal = |i: u64| AuditEntry {
+            kind: AuditKind::Refusal,
+            ..entry("bad_token", None, 2000 + i)
+        };
+        for i in 0..QUEUE as u64 {
+            audit.record(refusal(i));
+        }
+        assert_eq!(
+            audit.shed(),
+            (QUEUE - QUEUE / 2) as u64,
+            "refusals past half the queue"
+        );
+        // What the record must hold still fits in the other half.
+        for i in 0..(QUEUE / 2) as u64 {
+            audit.record(entry("deadman_pressed", Some("r-000001"), 50_000 + i));
+        }
+        assert_eq!(audit.counts().1, 0, "nothing lost yet");
+        assert!(audit.progress.writable.load(Ordering::Acquire));
+        // One more finds the queue full: lost, counted, and the log fails closed.
+        audit.record(entry("approve", Some("r-000001"), 90_000));
+        assert_eq!(audit.counts().1, 1);
+        assert!(!audit.writable());
+        lock.execute_batch("ROLLBACK").unwrap();
+        drop(lock);
+        wait_until(
+            "the writer catches up and the log is writable again",
+            || audit.writable() && audit.counts().0 == 1 + QUEUE as u64,
+        );
+        audit.close();
+        assert!(verify(&path).unwrap().is_ok());
     }
 
     #[test]

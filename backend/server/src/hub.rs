@@ -244,6 +244,8 @@ impl RateMeter {
 pub struct Hub {
     setup: LiveSetup,
     runtime: Mutex<Option<LiveRuntime>>,
+    /// Which of the loop's threads got real-time priority (`/metrics`).
+    pub realtime: Arc<surgmoe_runtime::live::RealtimeThreads>,
     requests: SyncSender<Request>,
     /// The abort's own path into the servo loop (never full, never behind the queue).
     abort_switch: Arc<AbortSwitch>,
@@ -324,6 +326,7 @@ impl Hub {
             requests: runtime.requests(),
             abort_switch: runtime.abort_switch(),
             frames_wanted: runtime.frames_wanted(),
+            realtime: runtime.realtime(),
             snapshots: runtime.snapshots(),
             stereo: runtime.frames(),
             clock,
@@ -443,6 +446,14 @@ impl Hub {
             let Some(number) = recording else {
                 continue;
             };
+            // The index `begin` answered is the writer's guess until it takes the start (a
+            // failed one, or an episode committed late, changes it): kept true in the registry.
+            let actual = recorder.current_episode();
+            if let Some(record) = lock(&self.registry).by_number_mut(number)
+                && record.status.episode_index != actual
+            {
+                record.status.episode_index = actual;
+            }
             let events_now = lock(&self.registry)
                 .by_number(number)
                 .map_or(events_seen, |r| r.events.len() as u64 + r.events_dropped);

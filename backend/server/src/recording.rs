@@ -150,6 +150,9 @@ pub struct EpisodeNotes {
     pub frames_dropped: u64,
     /// Committed when the server next started, after a crash (the last batch may be missing).
     pub recovered: bool,
+    /// A write failed during the recording: the episode holds the frames staged before it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub write_error: Option<String>,
     /// Evaluation trials (`surgmoe eval record`): whether the task succeeded end to end.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub task_success: Option<bool>,
@@ -192,6 +195,44 @@ fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
         .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
+fn writer_options(data_file_mb: u64) -> WriterOptions {
+    let mut options = WriterOptions::new(30, TASK);
+    options.batch_frames = BATCH_FRAMES;
+    options.data_file_bytes = data_file_mb.max(1) * 1024 * 1024;
+    // The JPEGs are decoded for statistics one frame in ten (LeRobot samples too).
+    options.image_stats_every = 10;
+    options.extras = extra_features();
+    options
+}
+
+/// Opens the dataset, committing (and noting as recovered) an episode a crash or a failed
+/// commit left staged.
+fn open_writer(
+    dir: &Path,
+    options: &WriterOptions,
+) -> Result<(DatasetWriter, Vec<RecoveredEpisode>), surgmoe_models::ModelError> {
+    let mut relabel = |states: &[[f32; 4]]| labels(states);
+    let (writer, recovered) = DatasetWriter::open(dir, options.clone(), &mut relabel)?;
+    for episode in &recovered {
+        let path = notes_path(dir, episode.episode_index as u64);
+        let mut notes: EpisodeNotes = std::fs::read(&path)
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok())
+            .unwrap_or_default();
+        notes.episode_index = episode.episode_index as u64;
+        notes.recovered = true;
+        if let Err(error) = write_notes(&path, &notes) {
+            tracing::warn!(path = %path.display(), %error, "cannot write the episode's notes");
+        }
+        tracing::warn!(
+            episode = episode.episode_index,
+            frames = episode.frames,
+            "committed an episode a crash or a failed write left staged"
+        );
+    }
+    Ok((writer, recovered))
+}
+
 impl Recorder {
     /// Opens (or creates) the dataset in `dir`, committing an episode a crash left staged, and
     /// starts the writer thread. `runtime` is where a write error is reported (it faults the
@@ -201,41 +242,17 @@ impl Recorder {
         data_file_mb: u64,
         runtime: SyncSender<Request>,
     ) -> Result<(Recorder, Vec<RecoveredEpisode>), RecordError> {
-        let mut options = WriterOptions::new(30, TASK);
-        options.batch_frames = BATCH_FRAMES;
-        options.data_file_bytes = data_file_mb.max(1) * 1024 * 1024;
-        // The JPEGs are decoded for statistics one frame in ten (LeRobot samples too).
-        options.image_stats_every = 10;
-        options.extras = extra_features();
-        let mut relabel = |states: &[[f32; 4]]| labels(states);
+        let options = writer_options(data_file_mb);
         let (writer, recovered) =
-            DatasetWriter::open(dir, options, &mut relabel).map_err(|source| {
-                RecordError::Dataset {
-                    dir: dir.to_owned(),
-                    source,
-                }
+            open_writer(dir, &options).map_err(|source| RecordError::Dataset {
+                dir: dir.to_owned(),
+                source,
             })?;
-        for episode in &recovered {
-            let path = notes_path(dir, episode.episode_index as u64);
-            let mut notes: EpisodeNotes = std::fs::read(&path)
-                .ok()
-                .and_then(|b| serde_json::from_slice(&b).ok())
-                .unwrap_or_default();
-            notes.episode_index = episode.episode_index as u64;
-            notes.recovered = true;
-            if let Err(error) = write_notes(&path, &notes) {
-                tracing::warn!(path = %path.display(), %error, "cannot write the episode's notes");
-            }
-            tracing::warn!(
-                episode = episode.episode_index,
-                frames = episode.frames,
-                "committed an episode a crash left staged"
-            );
-        }
         let status = Arc::new(Mutex::new(RecordingTelemetry {
             active: false,
             episode_index: writer.episodes().checked_sub(1).map(|e| e as u64),
             frames: 0,
+            frames_handed: 0,
             frames_dropped: 0,
             episodes: writer.episodes() as u64,
             error: None,
@@ -244,7 +261,7 @@ impl Recorder {
         let thread_status = Arc::clone(&status);
         let thread = std::thread::Builder::new()
             .name("surgmoe-episodes".into())
-            .spawn(move || write_loop(writer, &messages, &thread_status, &runtime))
+            .spawn(move || write_loop(writer, &options, &messages, &thread_status, &runtime))
             .map_err(RecordError::Thread)?;
         Ok((
             Recorder {
@@ -273,14 +290,24 @@ impl Recorder {
             status.active = true;
             status.episode_index = Some(index);
             status.frames = 0;
+            status.frames_handed = 0;
             index
         };
         self.queue.send(Message::Begin(notes)).ok()?;
         Some(index)
     }
 
+    /// The episode being recorded, as the writer began it (`None`: the roll-out is not being
+    /// recorded, its start failed); before the writer has taken the start, the index `begin`
+    /// answered.
+    pub fn current_episode(&self) -> Option<u64> {
+        let status = lock(&self.status);
+        status.episode_index.filter(|_| status.active)
+    }
+
     /// Queues a frame of the open episode; a full queue drops it (counted).
     pub fn frame(&self, frame: RecordedFrame) {
+        lock(&self.status).frames_handed += 1;
         match self.queue.try_send(Message::Frame(Box::new(frame))) {
             Ok(()) => {}
             Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
@@ -335,21 +362,50 @@ struct Open {
     held_back: Option<DatasetFrame>,
     states: Vec<[f32; 4]>,
     dropped_at_start: u64,
-    /// A write failed: the rest of the episode is ignored (what was staged stays on disk).
-    broken: bool,
+    /// A write failed: the rest of the episode is ignored and what was staged is kept.
+    write_error: Option<String>,
+    /// The writer began it (false: its start failed and the roll-out goes unrecorded).
+    begun: bool,
+}
+
+impl Open {
+    fn begun(index: u64, notes: EpisodeNotes, dropped_at_start: u64) -> Open {
+        Open {
+            index,
+            notes,
+            held_back: None,
+            states: Vec::new(),
+            dropped_at_start,
+            write_error: None,
+            begun: true,
+        }
+    }
+
+    /// A roll-out the recorder could not begin: held as open so that its failure lasts until
+    /// the roll-out ends.
+    fn not_recorded(notes: EpisodeNotes, error: String) -> Open {
+        Open {
+            index: 0,
+            notes,
+            held_back: None,
+            states: Vec::new(),
+            dropped_at_start: 0,
+            write_error: Some(error),
+            begun: false,
+        }
+    }
 }
 
 fn write_loop(
     mut writer: DatasetWriter,
+    options: &WriterOptions,
     messages: &Receiver<Message>,
     status: &Mutex<RecordingTelemetry>,
     runtime: &SyncSender<Request>,
 ) {
-    let fail = |error: &dyn std::fmt::Display| {
-        tracing::error!(%error, "the recorder cannot write; faulting the roll-out");
-        lock(status).error = Some(error.to_string());
-        // Retried until the loop takes it: losing it would hide the failure.
-        let mut message = Request::RecordingOk(false);
+    // Retried until the loop takes it: losing a report would hide a failure (or a recovery).
+    let report = |ok: bool| {
+        let mut message = Request::EpisodesRecordingOk(ok);
         loop {
             match runtime.try_send(message) {
                 Ok(()) => break,
@@ -361,12 +417,54 @@ fn write_loop(
             }
         }
     };
+    // A write failed: the roll-out faulted, and the loop keeps faulting new ones (it carries the
+    // flag into each) until the recorder says it can write again, which it says only between
+    // roll-outs, after the failed roll-out's End, with nothing left staged.
+    let failed = std::cell::Cell::new(false);
+    let fail = |error: &dyn std::fmt::Display| {
+        tracing::error!(%error, "the recorder cannot write; faulting the roll-out");
+        lock(status).error = Some(error.to_string());
+        failed.set(true);
+        report(false);
+    };
+    let root = writer.root().to_owned();
     let mut open: Option<Open> = None;
-    while let Ok(message) = messages.recv() {
+    // A failed commit (or a failed start) left the writer in doubt: it is opened again (which
+    // commits a staged episode, as after a crash) before it writes anything else. Retried at
+    // most once a second, so the recorder recovers by itself once the disk has room.
+    let mut stranded = false;
+    let last_reopen = std::cell::Cell::new(None::<std::time::Instant>);
+    let try_reopen = |writer: &mut DatasetWriter, stranded: &mut bool| {
+        if last_reopen
+            .get()
+            .is_some_and(|at| at.elapsed() < std::time::Duration::from_secs(1))
+        {
+            return;
+        }
+        last_reopen.set(Some(std::time::Instant::now()));
+        if let Some(reopened) = reopen(&root, options, status) {
+            *writer = reopened;
+            *stranded = false;
+        }
+    };
+    loop {
+        let message = if stranded && open.is_none() {
+            match messages.recv_timeout(std::time::Duration::from_secs(1)) {
+                Ok(message) => Some(message),
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => None,
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => return,
+            }
+        } else {
+            match messages.recv() {
+                Ok(message) => Some(message),
+                Err(_) => break,
+            }
+        };
         match message {
-            Message::Begin(notes) => {
+            None => {}
+            Some(Message::Begin(notes)) => {
                 if let Some(previous) = open.take() {
-                    finish(
+                    stranded |= !finish(
                         &mut writer,
                         previous,
                         EpisodeNotes::default(),
@@ -374,7 +472,16 @@ fn write_loop(
                         &fail,
                     );
                 }
-                match writer.begin_episode() {
+                if stranded {
+                    last_reopen.set(None);
+                    try_reopen(&mut writer, &mut stranded);
+                }
+                let begun = if stranded {
+                    Err("an earlier episode is still staged and cannot be committed".to_owned())
+                } else {
+                    writer.begin_episode().map_err(|e| e.to_string())
+                };
+                match begun {
                     Ok(index) => {
                         // Written now as well, so an episode recovered after a crash knows its
                         // roll-out.
@@ -384,20 +491,24 @@ fn write_loop(
                         if let Err(error) = write_notes(&path, &started) {
                             tracing::warn!(path = %path.display(), %error, "cannot write the episode's notes");
                         }
-                        open = Some(Open {
-                            index: index as u64,
-                            notes,
-                            held_back: None,
-                            states: Vec::new(),
-                            dropped_at_start: lock(status).frames_dropped,
-                            broken: false,
-                        });
+                        let mut status = lock(status);
+                        // What the hub guessed at `begin`, made true.
+                        status.episode_index = Some(index as u64);
+                        open = Some(Open::begun(index as u64, notes, status.frames_dropped));
                     }
-                    Err(error) => fail(&error),
+                    Err(error) => {
+                        fail(&error);
+                        // Checked again (by opening the writer afresh) before it is trusted,
+                        // and held open as unrecorded until this roll-out's End, so the
+                        // failure cannot be cleared while the roll-out runs.
+                        stranded = true;
+                        open = Some(Open::not_recorded(notes, error));
+                        lock(status).episode_index = None;
+                    }
                 }
             }
-            Message::Frame(frame) => {
-                let Some(episode) = open.as_mut().filter(|o| !o.broken) else {
+            Some(Message::Frame(frame)) => {
+                let Some(episode) = open.as_mut().filter(|o| o.write_error.is_none()) else {
                     continue;
                 };
                 let Some(current) = dataset_frame(&frame) else {
@@ -407,7 +518,7 @@ fn write_loop(
                 if let Some(mut previous) = episode.held_back.take() {
                     previous.action = executed(&previous.state, &current.state);
                     if let Err(error) = writer.push_encoded(previous) {
-                        episode.broken = true;
+                        episode.write_error = Some(error.to_string());
                         fail(&error);
                         continue;
                     }
@@ -416,17 +527,27 @@ fn write_loop(
                 episode.held_back = Some(current);
                 lock(status).frames = episode.states.len() as u64;
             }
-            Message::End(notes) => {
+            Some(Message::End(notes)) => {
                 if let Some(episode) = open.take() {
-                    finish(&mut writer, episode, notes, status, &fail);
+                    stranded |= !finish(&mut writer, episode, notes, status, &fail);
                 }
             }
-            Message::Shutdown(notes) => {
+            Some(Message::Shutdown(notes)) => {
                 if let Some(episode) = open.take() {
                     finish(&mut writer, episode, notes, status, &fail);
                 }
                 return;
             }
+        }
+        if stranded && open.is_none() {
+            try_reopen(&mut writer, &mut stranded);
+        }
+        // Between roll-outs, with nothing left staged: the next roll-out may record again.
+        if failed.get() && !stranded && open.is_none() {
+            failed.set(false);
+            lock(status).error = None;
+            tracing::info!("the recorder can write again");
+            report(true);
         }
     }
     if let Some(episode) = open.take() {
@@ -462,53 +583,126 @@ fn dataset_frame(frame: &RecordedFrame) -> Option<DatasetFrame> {
     })
 }
 
+/// Opens the writer afresh after a failure (committing what a failed commit left staged, its
+/// notes as `finish` wrote them); `None` while it still cannot (the error is in the status,
+/// logged once per distinct error).
+fn reopen(
+    root: &Path,
+    options: &WriterOptions,
+    status: &Mutex<RecordingTelemetry>,
+) -> Option<DatasetWriter> {
+    let mut relabel = |states: &[[f32; 4]]| labels(states);
+    match DatasetWriter::open(root, options.clone(), &mut relabel) {
+        Ok((writer, committed)) => {
+            for episode in committed {
+                tracing::warn!(
+                    episode = episode.episode_index,
+                    frames = episode.frames,
+                    "committed the frames an episode staged before its write failed"
+                );
+            }
+            let mut status = lock(status);
+            status.episodes = writer.episodes() as u64;
+            status.episode_index = writer.episodes().checked_sub(1).map(|e| e as u64);
+            Some(writer)
+        }
+        Err(error) => {
+            let error = error.to_string();
+            let mut status = lock(status);
+            if status.error.as_deref() != Some(error.as_str()) {
+                tracing::warn!(%error, "the recorder cannot open its dataset yet; retried every second");
+                status.error = Some(error);
+            }
+            None
+        }
+    }
+}
+
+/// Commits the episode; answers false when a failed commit left it staged (the writer must be
+/// opened again before it writes anything else). The notes are written first, with how the
+/// roll-out ended, so an episode that a later open commits keeps them.
 fn finish(
     writer: &mut DatasetWriter,
     mut episode: Open,
     end: EpisodeNotes,
     status: &Mutex<RecordingTelemetry>,
     fail: &dyn Fn(&dyn std::fmt::Display),
-) {
-    if episode.broken {
-        let _ = writer.discard_episode();
-        return;
+) -> bool {
+    let mut write_error = episode.write_error.take();
+    if !episode.begun {
+        // Never recorded: nothing staged, no notes.
+        return true;
     }
-    if let Some(last) = episode.held_back.take() {
+    if write_error.is_none()
+        && let Some(last) = episode.held_back.take()
+    {
         // The last frame: nothing followed it.
         if let Err(error) = writer.push_encoded(last) {
-            let _ = writer.discard_episode();
-            return fail(&error);
+            fail(&error);
+            write_error = Some(error.to_string());
         }
     }
-    if episode.states.is_empty() {
-        let _ = writer.discard_episode();
-        return;
-    }
-    let phases = labels(&episode.states);
-    match writer.end_episode(Some(&phases)) {
-        Ok(index) => {
-            let mut notes = episode.notes;
-            notes.episode_index = index as u64;
-            notes.ended_at_ms = end.ended_at_ms;
-            notes.end_state = end.end_state;
-            notes.end_reason = end.end_reason;
-            notes.events = end.events;
-            notes.frames_dropped = lock(status).frames_dropped - episode.dropped_at_start;
-            let path = notes_path(writer.root(), index as u64);
-            if let Err(error) = write_notes(&path, &notes) {
-                tracing::warn!(path = %path.display(), %error, "cannot write the episode's notes");
+    let path = notes_path(writer.root(), episode.index);
+    let mut notes = episode.notes;
+    notes.episode_index = episode.index;
+    notes.ended_at_ms = end.ended_at_ms;
+    notes.end_state = end.end_state;
+    notes.end_reason = end.end_reason;
+    notes.events = end.events;
+    notes.frames_dropped = lock(status).frames_dropped - episode.dropped_at_start;
+    notes.write_error.clone_from(&write_error);
+    let save = |notes: &EpisodeNotes| {
+        if let Err(error) = write_notes(&path, notes) {
+            tracing::warn!(path = %path.display(), %error, "cannot write the episode's notes");
+        }
+    };
+    save(&notes);
+    let committed = if write_error.is_some() {
+        // A write failed: what reached the disk is kept, and the notes say why it is short.
+        let mut relabel = |states: &[[f32; 4]]| labels(states);
+        match writer.end_episode_staged(&mut relabel) {
+            Ok(kept) => kept.map(|k| (k.episode_index, k.frames)),
+            Err(error) => {
+                tracing::error!(%error, "cannot commit what the episode staged; kept staged for the next open");
+                // The episode will exist once the writer is opened again: the next one's index
+                // counts it.
+                lock(status).episodes += 1;
+                return false;
             }
-            let mut status = lock(status);
-            status.episodes = writer.episodes() as u64;
-            status.episode_index = Some(episode.index);
-            tracing::info!(
-                episode = index,
-                frames = episode.states.len(),
-                "episode recorded"
-            );
         }
-        Err(error) => fail(&error),
+    } else if episode.states.is_empty() {
+        let _ = writer.discard_episode();
+        None
+    } else {
+        let phases = labels(&episode.states);
+        match writer.end_episode(Some(&phases)) {
+            Ok(index) => Some((index, episode.states.len())),
+            Err(error) => {
+                fail(&error);
+                notes.write_error = Some(error.to_string());
+                save(&notes);
+                lock(status).episodes += 1;
+                return false;
+            }
+        }
+    };
+    let Some((index, frames)) = committed else {
+        // Nothing was kept: no notes for an episode that does not exist.
+        let _ = std::fs::remove_file(&path);
+        return true;
+    };
+    if index as u64 != episode.index {
+        notes.episode_index = index as u64;
+        let moved = notes_path(writer.root(), index as u64);
+        if let Err(error) = write_notes(&moved, &notes) {
+            tracing::warn!(path = %moved.display(), %error, "cannot write the episode's notes");
+        }
     }
+    let mut status = lock(status);
+    status.episodes = writer.episodes() as u64;
+    status.episode_index = Some(index as u64);
+    tracing::info!(episode = index, frames, "episode recorded");
+    true
 }
 
 #[cfg(test)]

@@ -5,7 +5,6 @@ use std::io;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
-use axum::serve::ListenerExt as _;
 use tokio::net::TcpListener;
 
 use crate::app::router;
@@ -242,26 +241,15 @@ impl Server {
             state,
             _stop,
         } = self;
-        match tls {
-            Some(config) => {
-                let listener =
-                    crate::tls::TlsListener::new(listener, config).map_err(ServeError::Run)?;
-                axum::serve(
-                    listener,
-                    router(state).into_make_service_with_connect_info::<crate::tls::PeerAddr>(),
-                )
-                .with_graceful_shutdown(shutdown)
-                .await
-                .map_err(ServeError::Run)
-            }
-            None => axum::serve(
-                listener.tap_io(|tcp| crate::connection::tune_connection(tcp)),
-                router(state).into_make_service_with_connect_info::<SocketAddr>(),
-            )
-            .with_graceful_shutdown(shutdown)
-            .await
-            .map_err(ServeError::Run),
-        }
+        crate::connection::serve(
+            listener,
+            tls,
+            router(state),
+            crate::connection::ConnectionLimits::default(),
+            shutdown,
+        )
+        .await;
+        Ok(())
     }
 
     /// The application state (for in-process tests).

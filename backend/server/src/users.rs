@@ -151,6 +151,9 @@ pub struct ServeSettings {
     pub deadman: Option<surgmoe_shared::rest::DeadmanKind>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub plain_http: Option<bool>,
+    /// The servo and policy threads at real-time priority (default: on with the robot).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub realtime: Option<bool>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub camera_stall_ms: Option<u64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]

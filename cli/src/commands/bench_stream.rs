@@ -5,6 +5,11 @@
 //! deadman pressed (a new roll-out whenever one ends), so the loop moves the whole time. The
 //! viewers count frames and bytes; the server's own counters (servo cycles, missed deadlines,
 //! frames skipped per client) come from `/metrics` at the end. Numbers are printed, never asserted.
+//!
+//! `--auth-flood N` attacks the server meanwhile: N concurrent loopback clients send REST
+//! requests with bad tokens (the viewer's name, a wrong secret: each one a candidate for an argon2
+//! verification) back to back for the whole run, and the bench reports what they were answered
+//! beside the loop's figures. The server runs with its audit log (`--data-dir`), as on the robot.
 
 use std::path::Path;
 use std::process::Stdio;
@@ -70,9 +75,46 @@ pub(crate) fn bench_stream(
     duration_s: f64,
     policy: &str,
     static_dir: &Path,
+    auth_flood: usize,
 ) -> anyhow::Result<()> {
     let tokio = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
-    tokio.block_on(run(viewers, duration_s, policy, static_dir))
+    tokio.block_on(run(viewers, duration_s, policy, static_dir, auth_flood))
+}
+
+/// What the flood's requests were answered, by status.
+#[derive(Debug, Default)]
+struct FloodCounts {
+    sent: AtomicU64,
+    unauthorized: AtomicU64,
+    rate_limited: AtomicU64,
+    busy: AtomicU64,
+    other: AtomicU64,
+    failed: AtomicU64,
+}
+
+/// One attacking client: bad tokens back to back until `stop`.
+async fn flood(base: String, counts: Arc<FloodCounts>, stop: Arc<AtomicBool>, client: usize) {
+    let http = reqwest::Client::new();
+    let mut i = 0u64;
+    while !stop.load(Ordering::Relaxed) {
+        i += 1;
+        // A real user's name with a wrong secret: past the rate limit, each would be verified.
+        let token = format!("smt_bench-viewer_{client:08x}{i:056x}");
+        counts.sent.fetch_add(1, Ordering::Relaxed);
+        let answer = http
+            .get(format!("{base}api/rollouts"))
+            .bearer_auth(&token)
+            .send()
+            .await;
+        let bucket = match answer.map(|r| r.status().as_u16()) {
+            Ok(401) => &counts.unauthorized,
+            Ok(429) => &counts.rate_limited,
+            Ok(503) => &counts.busy,
+            Ok(_) => &counts.other,
+            Err(_) => &counts.failed,
+        };
+        bucket.fetch_add(1, Ordering::Relaxed);
+    }
 }
 
 async fn run(
@@ -80,6 +122,7 @@ async fn run(
     duration_s: f64,
     policy: &str,
     static_dir: &Path,
+    auth_flood: usize,
 ) -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
     let config_path = dir.path().join("surgmoe.toml");
@@ -95,14 +138,19 @@ async fn run(
             "127.0.0.1:0",
             "--policy",
             policy,
+            // As the robot runs it: the loop's threads at real-time priority where allowed.
+            "--realtime",
+            "on",
         ])
         .arg("--config")
         .arg(&config_path)
         .arg("--static-dir")
         .arg(static_dir)
-        // Recorded, as every roll-out of the product is.
+        // Recorded and audited, as every roll-out on the robot is.
         .arg("--record-dir")
         .arg(dir.path().join("recordings"))
+        .arg("--data-dir")
+        .arg(dir.path().join("data"))
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .kill_on_drop(true)
@@ -222,8 +270,20 @@ async fn run(
             }
         }));
     }
+    let flood_counts = Arc::new(FloodCounts::default());
+    let flood_tasks: Vec<_> = (0..auth_flood)
+        .map(|client| {
+            tokio::spawn(flood(
+                base.clone(),
+                Arc::clone(&flood_counts),
+                Arc::clone(&stop),
+                client,
+            ))
+        })
+        .collect();
     // Warm-up, then the measured window.
     tokio::time::sleep(Duration::from_secs(3)).await;
+    let flood_before = flood_counts.sent.load(Ordering::Relaxed);
     let before: Vec<(u64, u64, u64)> = counts
         .iter()
         .map(|c| {
@@ -240,6 +300,7 @@ async fn run(
     eprintln!("bench stream: {viewers} viewers for {duration_s} s (policy {policy})");
     tokio::time::sleep(Duration::from_secs_f64(duration_s)).await;
     let wall = started.elapsed().as_secs_f64();
+    let flood_sent = flood_counts.sent.load(Ordering::Relaxed) - flood_before;
     let cpu = cpu_seconds(pid)? - cpu_before;
     let metrics_after = scrape(&http, &base, &viewer).await?;
     let per_viewer: Vec<(f64, f64, f64)> = counts
@@ -255,7 +316,7 @@ async fn run(
         .collect();
     stop.store(true, Ordering::Relaxed);
     let _ = operator_task.await;
-    for task in viewer_tasks {
+    for task in viewer_tasks.into_iter().chain(flood_tasks) {
         let _ = task.await;
     }
     let _ = child.kill().await;
@@ -283,8 +344,23 @@ async fn run(
             "servo_cycles": delta("surgmoe_servo_cycles_total"),
             "servo_deadline_misses": delta("surgmoe_servo_deadline_misses_total"),
             "servo_lateness_max_s": metric(&metrics_after, "surgmoe_servo_lateness_max_seconds"),
+            "servo_realtime": metric(&metrics_after, "surgmoe_thread_realtime{thread=\"servo\"}"),
+            "policy_realtime": metric(&metrics_after, "surgmoe_thread_realtime{thread=\"policy\"}"),
             "recorded_episodes": metric(&metrics_after, "surgmoe_recording_episodes_total"),
             "recorder_frames_dropped": metric(&metrics_after, "surgmoe_recording_frames_dropped_total"),
+            "auth_flood": {
+                "clients": auth_flood,
+                "requests_per_s": flood_sent as f64 / wall,
+                "answered_401": flood_counts.unauthorized.load(Ordering::Relaxed),
+                "answered_429": flood_counts.rate_limited.load(Ordering::Relaxed),
+                "answered_503": flood_counts.busy.load(Ordering::Relaxed),
+                "answered_other": flood_counts.other.load(Ordering::Relaxed),
+                "transport_errors": flood_counts.failed.load(Ordering::Relaxed),
+                "server_rate_limited": delta("surgmoe_auth_rate_limited_total"),
+                "audit_entries_written": delta("surgmoe_audit_entries_total"),
+                "audit_entries_shed": delta("surgmoe_audit_shed_total"),
+                "audit_entries_lost": delta("surgmoe_audit_failures_total"),
+            },
             "server_cpu_core_share": cpu / wall,
             "server_cpu_machine_share": cpu / wall / cores as f64,
             "cores": cores,

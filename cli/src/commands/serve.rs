@@ -99,6 +99,11 @@ pub(crate) struct ServeArgs {
     /// clear): only on an isolated network, and only said explicitly.
     #[arg(long)]
     pub(crate) plain_http: bool,
+    /// Run the servo and policy threads at real-time priority (SCHED_FIFO; where the OS refuses,
+    /// normal priority and a warning): `on` or `off` [default: on with --robot, off with --sim,
+    /// where a debug build's policy thread would crowd out the rest of a small machine].
+    #[arg(long, value_parser = parse_on_off)]
+    pub(crate) realtime: Option<bool>,
     /// What enables motion: `enabling-device` (a three-position enabling device on the UR5e's
     /// safety inputs, read every RTDE cycle; it takes precedence and the console's control is
     /// not used) or `software` (the console's control, deadman key or foot switch). --robot
@@ -119,6 +124,14 @@ pub(crate) struct ServeArgs {
 /// The largest tissue-tension limit `--robot` takes without `--tool-force-above-ceiling`, N:
 /// retraction of bowel pulls ~1–3 N; 5 N leaves headroom without allowing a tearing pull.
 pub(crate) const ROBOT_TOOL_FORCE_CEILING_N: f64 = 5.0;
+
+fn parse_on_off(text: &str) -> Result<bool, String> {
+    match text {
+        "on" | "true" => Ok(true),
+        "off" | "false" => Ok(false),
+        other => Err(format!("`{other}`: `on` or `off`")),
+    }
+}
 
 fn parse_deadman(text: &str) -> Result<DeadmanKind, String> {
     match text {
@@ -198,6 +211,7 @@ pub(crate) struct ServeSettingsResolved {
     pub(crate) max_tool_force_n: f64,
     pub(crate) tool_force_above_ceiling: bool,
     pub(crate) plain_http: bool,
+    pub(crate) realtime: bool,
     pub(crate) deadman: DeadmanKind,
     pub(crate) camera_stall_ms: u64,
     pub(crate) inference_stall_ms: u64,
@@ -269,6 +283,10 @@ pub(crate) fn resolve_settings(
         tool_force_above_ceiling: args.tool_force_above_ceiling
             || file.tool_force_above_ceiling.unwrap_or(false),
         plain_http: args.plain_http || file.plain_http.unwrap_or(false),
+        realtime: args
+            .realtime
+            .or(file.realtime)
+            .unwrap_or(args.robot.is_some() || file.robot.is_some()),
         deadman: args
             .deadman
             .or(file.deadman)
@@ -476,6 +494,7 @@ fn live_options(args: &ServeSettingsResolved) -> LiveOptions {
             inference_stall_ms: args.inference_stall_ms,
             ..SupervisorConfig::default()
         },
+        realtime: args.realtime,
         ..LiveOptions::default()
     }
 }
@@ -616,6 +635,35 @@ mod tests {
                 &ServeSettings::default()
             )
             .is_ok()
+        );
+    }
+
+    #[test]
+    fn the_robots_loop_runs_at_real_time_priority_unless_said_otherwise() {
+        let robot = robot_flags(&[
+            "--deadman",
+            "enabling-device",
+            "--data-dir",
+            "/var/lib/surgmoe",
+        ]);
+        let resolved = |flags: &[&str], file: &ServeSettings| {
+            resolve_settings(&args(flags), file).unwrap().realtime
+        };
+        assert!(resolved(&robot, &ServeSettings::default()));
+        assert!(!resolved(
+            &[&robot[..], &["--realtime", "off"]].concat(),
+            &ServeSettings::default()
+        ));
+        assert!(!resolved(&["--sim"], &ServeSettings::default()));
+        assert!(resolved(
+            &["--sim", "--realtime", "on"],
+            &ServeSettings::default()
+        ));
+        let file: ServeSettings = toml::from_str("realtime = false").unwrap();
+        assert!(!resolved(&robot, &file));
+        assert!(
+            live_options(&resolve_settings(&args(&robot), &ServeSettings::default()).unwrap())
+                .realtime
         );
     }
 

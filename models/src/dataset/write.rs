@@ -697,6 +697,33 @@ impl DatasetWriter {
         Ok(open.index)
     }
 
+    /// Ends the open episode with only the frames it already staged, labelled by `relabel`:
+    /// a write failed, so the frames not yet staged are dropped, and what reached the disk is
+    /// kept. Answers the committed episode, or `None` when nothing was staged. A failed commit
+    /// leaves the batches staged (and any half-done commit journalled): the writer must then be
+    /// dropped and [`DatasetWriter::open`]ed again, which rolls the commit back and commits the
+    /// episode, exactly as after a crash.
+    pub fn end_episode_staged(
+        &mut self,
+        relabel: &mut dyn FnMut(&[[f32; ACTION_DIM]]) -> Vec<u8>,
+    ) -> Result<Option<RecoveredEpisode>> {
+        let Some(open) = self.open.take() else {
+            return Ok(None);
+        };
+        let batches = staged_batches(&open.dir)?;
+        if batches.is_empty() {
+            fs::remove_dir_all(&open.dir).map_err(io_err(&open.dir))?;
+            return Ok(None);
+        }
+        let states = self.staged_states(&batches)?;
+        let phases = relabel(&states);
+        self.commit(open.index, &open.dir, &batches, Some(&phases))?;
+        Ok(Some(RecoveredEpisode {
+            episode_index: open.index,
+            frames: states.len(),
+        }))
+    }
+
     /// Drops the open episode and what it staged.
     pub fn discard_episode(&mut self) -> Result<()> {
         if let Some(open) = self.open.take() {
@@ -1192,6 +1219,40 @@ mod tests {
         assert_eq!(ds.phases[6..], [4; 8], "relabelled by the caller");
         assert_eq!(ds.images(13).unwrap().1, frames(1, 10)[7].right);
         assert!(!root.join(STAGING_DIR).join("episode-000001").exists());
+    }
+
+    #[test]
+    fn an_episode_cut_short_by_a_failed_write_keeps_what_it_staged() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("rec");
+        let mut options = WriterOptions::new(30, "t");
+        options.batch_frames = 4;
+        let (mut writer, _) = DatasetWriter::open(&root, options, &mut no_relabel).unwrap();
+        writer.add_episode(&frames(0, 6)).unwrap();
+        writer.begin_episode().unwrap();
+        for frame in &frames(1, 10) {
+            writer.push(frame).unwrap();
+        }
+        // 8 frames staged in two batches, 2 pending: the caller saw a write fail and ends it.
+        let kept = writer.end_episode_staged(&mut no_relabel).unwrap();
+        assert_eq!(
+            kept,
+            Some(RecoveredEpisode {
+                episode_index: 1,
+                frames: 8
+            })
+        );
+        let ds = Dataset::open(&root).unwrap();
+        assert_eq!(ds.episodes, vec![(0, 6), (6, 14)]);
+        assert_eq!(ds.images(13).unwrap().1, frames(1, 10)[7].right);
+        assert_eq!(ds.phases[6..], [4; 8], "labelled by the caller");
+        assert!(!root.join(STAGING_DIR).join("episode-000001").exists());
+        // Nothing staged: nothing committed, nothing left behind.
+        writer.begin_episode().unwrap();
+        writer.push(&frames(2, 1)[0]).unwrap();
+        assert_eq!(writer.end_episode_staged(&mut no_relabel).unwrap(), None);
+        assert_eq!(writer.episodes(), 2);
+        assert!(!root.join(STAGING_DIR).join("episode-000002").exists());
     }
 
     #[test]

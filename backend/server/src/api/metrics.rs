@@ -41,6 +41,12 @@ pub(crate) async fn metrics(
             "audit entries that could not be written",
             failed,
         );
+        counter(
+            &mut out,
+            "surgmoe_audit_shed_total",
+            "refusals and logins not audited because the audit queue was half full (a flood)",
+            audit.shed(),
+        );
     }
     counter(
         &mut out,
@@ -101,6 +107,24 @@ fn render_live(out: &mut String, hub: &crate::hub::Hub) {
         "surgmoe_servo_deadline_misses_total",
         "servo cycles that started more than one period late",
         jitter.missed,
+    );
+    let realtime = |flag: &std::sync::atomic::AtomicBool| {
+        f64::from(u8::from(flag.load(std::sync::atomic::Ordering::Acquire)))
+    };
+    gauge(
+        out,
+        "surgmoe_thread_realtime",
+        "1 where the loop's thread runs at real-time priority (SCHED_FIFO)",
+        &[
+            (
+                "{thread=\"servo\"}".to_owned(),
+                realtime(&hub.realtime.servo),
+            ),
+            (
+                "{thread=\"policy\"}".to_owned(),
+                realtime(&hub.realtime.policy),
+            ),
+        ],
     );
     gauge(
         out,
