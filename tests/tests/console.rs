@@ -989,6 +989,52 @@ mod live {
     }
 
     #[tokio::test]
+    async fn a_revoked_token_says_why_the_stream_is_refused_instead_of_reconnecting_forever()
+    -> anyhow::Result<()> {
+        let users = TestUsers::create()?;
+        let server = SurgmoeServer::start_sim(&users, &[]).await?;
+        let driver = ChromeDriver::start().await?;
+        let profile = tempfile::tempdir()?;
+        let browser = driver.browser(profile.path()).await?;
+        let outcome = async {
+            sign_in(&browser, &server.at("supervise"), &users.viewer).await?;
+            let connection = || async {
+                browser
+                    .find(Locator::Css("#status-connection"))
+                    .await?
+                    .text()
+                    .await
+                    .map_err(anyhow::Error::from)
+            };
+            let deadline = Instant::now() + UI_TIMEOUT;
+            while !connection().await?.starts_with("stream connected") {
+                ensure!(Instant::now() < deadline, "the stream never connected");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            // The viewer is removed on the running server: its stream is closed, and the
+            // reconnect is refused (401); the page asks why and says so.
+            let removed = std::process::Command::new(surgmoe_e2e::surgmoe_binary()?)
+                .args(["users", "remove", "vic", "--config"])
+                .arg(&users.config)
+                .output()?;
+            ensure!(removed.status.success(), "users remove");
+            let deadline = Instant::now() + UI_TIMEOUT;
+            loop {
+                let text = connection().await?;
+                if text.contains("refused this console's token") {
+                    break;
+                }
+                ensure!(Instant::now() < deadline, "the page does not say why: {text}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            anyhow::Ok(())
+        }
+        .await;
+        browser.close().await?;
+        outcome
+    }
+
+    #[tokio::test]
     async fn supervise_has_no_approve_or_deadman_and_its_abort_ends_the_roll_out()
     -> anyhow::Result<()> {
         let users = TestUsers::create()?;
