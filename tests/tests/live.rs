@@ -1006,12 +1006,20 @@ async fn bad_tokens_from_one_address_are_rate_limited_with_retry_after() -> anyh
     assert_eq!(whoami(users.operator.clone()).await?.status(), 200);
     // A real user's name with wrong secrets, as fast as one client sends them.
     let (mut unauthorized, mut limited) = (0, 0);
+    let started = Instant::now();
     for i in 0..30 {
+        let asked = Instant::now();
         let response = whoami(format!("smt_olivia_{i:064x}")).await?;
         match response.status().as_u16() {
             401 => unauthorized += 1,
             429 => {
                 limited += 1;
+                // Answered late, so a flood is slowed to a few requests a second.
+                assert!(
+                    asked.elapsed() >= Duration::from_millis(200),
+                    "a 429 after {:?}",
+                    asked.elapsed()
+                );
                 assert_eq!(
                     response
                         .headers()
@@ -1025,9 +1033,17 @@ async fn bad_tokens_from_one_address_are_rate_limited_with_retry_after() -> anyh
             other => anyhow::bail!("bad token {i}: {other}"),
         }
     }
-    eprintln!("30 bad tokens: {unauthorized} verified and refused, {limited} rate limited");
-    // The burst (10) is verified, then the address waits; a little refill may come meanwhile.
-    assert!((10..=14).contains(&unauthorized), "{unauthorized} verified");
+    let elapsed = started.elapsed().as_secs_f64();
+    eprintln!(
+        "30 bad tokens in {elapsed:.1} s: {unauthorized} verified and refused, {limited} rate limited"
+    );
+    // The burst (10) is verified, then the address earns 2 a second back, no more.
+    let allowed = 10 + (2.0 * elapsed).ceil() as usize + 1;
+    assert!(
+        (10..=allowed).contains(&unauthorized),
+        "{unauthorized} verified in {elapsed:.1} s (at most {allowed})"
+    );
+    assert!(limited >= 10, "{limited} limited");
     assert_eq!(unauthorized + limited, 30);
     // A token that already verified is not held up, and the allowance comes back.
     assert_eq!(whoami(users.operator.clone()).await?.status(), 200);

@@ -48,6 +48,11 @@ pub async fn authenticate(
         state
             .rate_limited
             .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        // Answered late: a client that asks again at once (a flood) is held to a few requests
+        // a second per connection instead of thousands, each costing the loop's machine a
+        // request's handling. The wait is a timer, not work, and the connection caps bound
+        // how many can wait.
+        tokio::time::sleep(crate::auth::RATE_LIMITED_DELAY).await;
         return Err(ApiFailure::new(
             StatusCode::TOO_MANY_REQUESTS,
             ErrorCode::RateLimited,

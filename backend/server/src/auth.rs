@@ -33,6 +33,9 @@ const LIMITER_ADDRESSES: usize = 4096;
 pub const CONCURRENT_VERIFICATIONS: usize = 1;
 /// How long a verification may wait for its turn before the answer is `503` (a queue of
 /// requests behind a flood must not grow without bound).
+/// How long a rate-limited request waits for its `429`.
+pub const RATE_LIMITED_DELAY: std::time::Duration = std::time::Duration::from_millis(250);
+
 pub const VERIFICATION_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
 
 /// The address a request came from (`None` in-process, without a socket).
