@@ -1024,7 +1024,10 @@ mod live {
                 if text.contains("refused this console's token") {
                     break;
                 }
-                ensure!(Instant::now() < deadline, "the page does not say why: {text}");
+                ensure!(
+                    Instant::now() < deadline,
+                    "the page does not say why: {text}"
+                );
                 tokio::time::sleep(Duration::from_millis(100)).await;
             }
             anyhow::Ok(())
