@@ -205,15 +205,28 @@ impl<I> StallGuard<I> {
         }
     }
 
-    /// After a write returned `Pending`: the error once it has been pending for `limit`.
-    fn check(&mut self, cx: &mut std::task::Context<'_>) -> Option<std::io::Error> {
+    /// A write's outcome, watched: progress clears the stall timer; `Pending` starts it, and
+    /// once it has run `limit` the write fails.
+    fn watch<T>(
+        &mut self,
+        cx: &mut std::task::Context<'_>,
+        polled: std::task::Poll<std::io::Result<T>>,
+    ) -> std::task::Poll<std::io::Result<T>> {
+        if polled.is_ready() {
+            self.stalled = None;
+            return polled;
+        }
         let limit = self.limit;
         let sleep = self
             .stalled
             .get_or_insert_with(|| Box::pin(tokio::time::sleep(limit)));
-        sleep.as_mut().poll(cx).is_ready().then(|| {
-            std::io::Error::new(std::io::ErrorKind::TimedOut, "the client stopped reading")
-        })
+        if sleep.as_mut().poll(cx).is_ready() {
+            return std::task::Poll::Ready(Err(std::io::Error::new(
+                std::io::ErrorKind::TimedOut,
+                "the client stopped reading",
+            )));
+        }
+        std::task::Poll::Pending
     }
 }
 
@@ -233,32 +246,16 @@ impl<I: tokio::io::AsyncWrite + Unpin> tokio::io::AsyncWrite for StallGuard<I> {
         cx: &mut std::task::Context<'_>,
         buf: &[u8],
     ) -> std::task::Poll<std::io::Result<usize>> {
-        match std::pin::Pin::new(&mut self.io).poll_write(cx, buf) {
-            std::task::Poll::Pending => match self.check(cx) {
-                Some(error) => std::task::Poll::Ready(Err(error)),
-                None => std::task::Poll::Pending,
-            },
-            ready => {
-                self.stalled = None;
-                ready
-            }
-        }
+        let polled = std::pin::Pin::new(&mut self.io).poll_write(cx, buf);
+        self.watch(cx, polled)
     }
 
     fn poll_flush(
         mut self: std::pin::Pin<&mut Self>,
         cx: &mut std::task::Context<'_>,
     ) -> std::task::Poll<std::io::Result<()>> {
-        match std::pin::Pin::new(&mut self.io).poll_flush(cx) {
-            std::task::Poll::Pending => match self.check(cx) {
-                Some(error) => std::task::Poll::Ready(Err(error)),
-                None => std::task::Poll::Pending,
-            },
-            ready => {
-                self.stalled = None;
-                ready
-            }
-        }
+        let polled = std::pin::Pin::new(&mut self.io).poll_flush(cx);
+        self.watch(cx, polled)
     }
 
     fn poll_shutdown(
@@ -273,16 +270,8 @@ impl<I: tokio::io::AsyncWrite + Unpin> tokio::io::AsyncWrite for StallGuard<I> {
         cx: &mut std::task::Context<'_>,
         bufs: &[std::io::IoSlice<'_>],
     ) -> std::task::Poll<std::io::Result<usize>> {
-        match std::pin::Pin::new(&mut self.io).poll_write_vectored(cx, bufs) {
-            std::task::Poll::Pending => match self.check(cx) {
-                Some(error) => std::task::Poll::Ready(Err(error)),
-                None => std::task::Poll::Pending,
-            },
-            ready => {
-                self.stalled = None;
-                ready
-            }
-        }
+        let polled = std::pin::Pin::new(&mut self.io).poll_write_vectored(cx, bufs);
+        self.watch(cx, polled)
     }
 
     fn is_write_vectored(&self) -> bool {
