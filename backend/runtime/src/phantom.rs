@@ -25,6 +25,32 @@ pub fn frame_period() -> Duration {
     Duration::from_secs_f64(1.0 / f64::from(FPS))
 }
 
+/// `SCHED_FIFO` priority of the renderer's rasteriser threads: below the servo cycle, which waits
+/// for them, above the policy and every normal thread.
+pub const RENDER_PRIORITY: u8 = 70;
+
+/// A renderer whose rasteriser threads run at real-time priority ([`RENDER_PRIORITY`]) where the
+/// OS allows it, and whether they do. The phantom renders inside the servo cycle, and lavapipe
+/// rasterises on threads of its own (`llvmpipe-N`): at normal priority they share the cores with
+/// the server's, so a flood of connections made the real-time servo cycle wait on them and miss
+/// its deadline. Threads inherit their creator's scheduling, and lavapipe starts its threads when
+/// the device is created, so the renderer is created on a short-lived real-time thread.
+pub fn realtime_renderer(width: u32, height: u32) -> Result<(Renderer, bool), RigError> {
+    std::thread::scope(|scope| {
+        let created = std::thread::Builder::new()
+            .name("surgmoe-render".into())
+            .spawn_scoped(scope, || {
+                let realtime = crate::live::make_realtime("renderer", RENDER_PRIORITY);
+                Renderer::new(width, height).map(|renderer| (renderer, realtime))
+            })
+            .map_err(|e| RigError::Thread(e.to_string()))?;
+        match created.join() {
+            Ok(result) => Ok(result?),
+            Err(panic) => std::panic::resume_unwind(panic),
+        }
+    })
+}
+
 /// The phantom as a rig.
 #[derive(Debug)]
 pub struct PhantomRig {

@@ -108,6 +108,8 @@ pub enum RigError {
     Arm(String),
     #[error("calibration: {0}")]
     Calibration(String),
+    #[error("cannot start a thread: {0}")]
+    Thread(String),
 }
 
 /// A source of stereo frames that runs on its own thread in live mode (the UR5e's capture or a

@@ -105,3 +105,39 @@ fn the_servo_and_policy_threads_run_at_real_time_priority_where_the_os_allows_it
     wait_for(&runtime, "the loop runs", |s| s.cycle > 10);
     assert_eq!(thread_policy("surgmoe-servo").map(|p| p.0), Some(0));
 }
+
+/// How many of this process's rasteriser threads (lavapipe's `llvmpipe-N`) run at `SCHED_FIFO`.
+fn realtime_rasterisers() -> usize {
+    std::fs::read_dir("/proc/self/task")
+        .unwrap()
+        .flatten()
+        .filter(|task| {
+            let comm = std::fs::read_to_string(task.path().join("comm")).unwrap_or_default();
+            if !comm.starts_with("llvmpipe-") {
+                return false;
+            }
+            let stat = std::fs::read_to_string(task.path().join("stat")).unwrap_or_default();
+            stat.rsplit_once(')')
+                .and_then(|(_, after)| after.split_whitespace().nth(38).map(str::to_owned))
+                .is_some_and(|policy| policy == "1")
+        })
+        .count()
+}
+
+#[test]
+fn a_realtime_renderers_rasteriser_threads_run_at_real_time_priority() {
+    // The other test's renderers rasterise at normal priority, so only this one adds any.
+    let before = realtime_rasterisers();
+    let (renderer, realtime) = surgmoe_runtime::phantom::realtime_renderer(32, 24).unwrap();
+    let after = realtime_rasterisers();
+    if realtime {
+        assert!(
+            after > before,
+            "lavapipe's threads inherit the renderer thread's SCHED_FIFO ({before} → {after})"
+        );
+    } else {
+        eprintln!("this machine refuses SCHED_FIFO: the renderer runs at normal priority");
+        assert_eq!(after, before);
+    }
+    drop(renderer);
+}

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use anyhow::Context as _;
 use surgmoe_runtime::capture::{GstCamera, StereoLayout};
 use surgmoe_runtime::live::{LiveOptions, LiveRuntime};
-use surgmoe_runtime::phantom::{LiveEpisodes, PhantomRig};
+use surgmoe_runtime::phantom::{LiveEpisodes, PhantomRig, realtime_renderer};
 use surgmoe_runtime::rig::Rig;
 use surgmoe_runtime::supervisor::SupervisorConfig;
 use surgmoe_runtime::ur5e::{Calibration, Ur5eRig};
@@ -413,7 +413,13 @@ fn phantom_live(args: &ServeSettingsResolved) -> anyhow::Result<Live> {
         Some(size) => size,
         None => crate::commands::models::parse_resolution(&args.view_size)?,
     };
-    let renderer = Renderer::new(width, height).context("cannot start the phantom's renderer")?;
+    let renderer = if args.realtime {
+        realtime_renderer(width, height)
+            .context("cannot start the phantom's renderer")?
+            .0
+    } else {
+        Renderer::new(width, height).context("cannot start the phantom's renderer")?
+    };
     let rig = PhantomRig::live(
         LiveEpisodes {
             condition,
