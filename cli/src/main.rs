@@ -416,6 +416,20 @@ enum BenchCommand {
         #[arg(long, default_value_t = 0)]
         auth_flood: usize,
     },
+    /// What the durable audit log costs: entries per second back to back and the latency of
+    /// single entries, with `synchronous = FULL` (the server's) and `NORMAL`. Prints JSON.
+    Audit {
+        /// Where the scratch log is written: the disk of the server's `--data-dir`.
+        #[arg(long, default_value = ".")]
+        dir: PathBuf,
+        #[arg(long, default_value_t = 100_000)]
+        entries: u64,
+        /// Single entries, one at a time at `--rate-hz`.
+        #[arg(long, default_value_t = 500)]
+        singles: u64,
+        #[arg(long, default_value_t = 50.0)]
+        rate_hz: f64,
+    },
     /// The RTDE driver against the emulator running the servo program (in-process, real
     /// sockets): packages per second received, stale packages dropped, the controller's cycles
     /// per second, while servoing a slow sweep. Prints JSON.
@@ -575,6 +589,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             BenchCommand::Deadman { rig, trials } => commands::rig::bench_deadman(&rig, trials),
             BenchCommand::Rtde { seconds } => commands::rig::bench_rtde(seconds),
+            BenchCommand::Audit {
+                dir,
+                entries,
+                singles,
+                rate_hz,
+            } => commands::bench_audit::bench_audit(&dir, entries, singles, rate_hz),
             BenchCommand::Stream {
                 viewers,
                 duration_s,

@@ -243,16 +243,35 @@ impl Progress {
     }
 }
 
+/// How a commit reaches the disk. The server always runs [`Durability::Full`]; the other is
+/// there so `surgmoe bench audit` can say what durability costs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Durability {
+    /// `synchronous = FULL`: the WAL is synced at every commit; a committed entry survives a
+    /// power cut.
+    Full,
+    /// `synchronous = NORMAL`: synced at checkpoints only; the last commits can be lost.
+    Normal,
+}
+
 impl Audit {
     /// Opens (creating if needed) the log at `path` and starts its writer.
     pub fn open(path: &Path) -> Result<Audit, AuditError> {
+        Self::open_with(path, Durability::Full)
+    }
+
+    /// [`Audit::open`] with the durability given (the bench's comparison).
+    pub fn open_with(path: &Path, durability: Durability) -> Result<Audit, AuditError> {
         let open_error = |source| AuditError::Open {
             path: path.to_owned(),
             source,
         };
         let connection = Connection::open(path).map_err(open_error)?;
         connection
-            .execute_batch("PRAGMA journal_mode = WAL; PRAGMA synchronous = FULL;")
+            .execute_batch(match durability {
+                Durability::Full => "PRAGMA journal_mode = WAL; PRAGMA synchronous = FULL;",
+                Durability::Normal => "PRAGMA journal_mode = WAL; PRAGMA synchronous = NORMAL;",
+            })
             .map_err(open_error)?;
         connection.execute_batch(SCHEMA).map_err(open_error)?;
         migrate(&connection).map_err(open_error)?;

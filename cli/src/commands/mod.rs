@@ -11,6 +11,7 @@
 //! * [`users`]: `users add|list|remove`; [`robot`]: `ursim`, `calibrate`.
 
 pub mod audit;
+pub mod bench_audit;
 pub mod bench_stream;
 pub mod eval;
 pub mod models;
