@@ -6,6 +6,8 @@ export SURGMOE_WASM_TARGET_DIR="${SURGMOE_WASM_TARGET_DIR:-$CARGO_TARGET_DIR/was
 export PATH="$HOME/.cargo/bin:$PATH"
 # Python tools of the tests (the ur-rtde conformance peer) live outside the repository.
 export SURGMOE_VENV="${SURGMOE_VENV:-$HOME/.cache/surgmoe/venv}"
+# npm packages of the tests (axe-core, the accessibility rules the browser tests inject).
+export SURGMOE_NPM="${SURGMOE_NPM:-$HOME/.cache/surgmoe/npm}"
 
 # Runs Debian's cargo/rustc-web for wasm32 with the standard library built from rust-web-src.
 wasm_cargo() {

@@ -1,10 +1,12 @@
 //! The surgmoe OR console. Browser-only (see `scripts/build-frontend`), except the logic that
 //! decides what it shows and sends — the deadman, the frozen-picture check, Approve's hold, the
-//! alerts, the palette and the reconnect schedule — which builds everywhere so its tests run natively.
+//! alerts, the notices, the palette and the reconnect schedule — which builds everywhere so its
+//! tests run natively.
 
 pub mod alerts;
 pub mod approval;
 pub mod deadman;
+pub mod notices;
 pub mod palette;
 pub mod picture;
 pub mod reconnect;

@@ -30,6 +30,7 @@ use crate::api::{self, Incoming, Socket};
 use crate::approval::{Approving, HoldToApprove, approval_text};
 use crate::canvas::context;
 use crate::deadman::{DeadmanControl, HEARTBEAT_MS, Input, STALE_AFTER_MS, Shown};
+use crate::notices::{Notice, Notices, Source};
 use crate::palette::{Marker, phase_colour};
 
 /// Seconds of history the phase timeline shows.
@@ -87,7 +88,7 @@ struct Store {
     stream_backoff: crate::reconnect::Backoff,
     control_backoff: crate::reconnect::Backoff,
     control: ControlState,
-    notice: Option<String>,
+    notices: Notices,
     /// The supervisor's words for the phase that waits for approval (its `phase_gate` event).
     gate_message: Option<String>,
     /// (time, frames shown) a second ago, and the rate since.
@@ -137,7 +138,7 @@ struct Summary {
     client_fps: Option<u64>,
     frames_received: u64,
     frames_skipped: u64,
-    notice: Option<String>,
+    notices: Vec<Notice>,
     gate_message: Option<String>,
 }
 
@@ -194,7 +195,7 @@ fn summarize(store: &Store) -> Summary {
         client_fps: store.shown_per_s,
         frames_received: store.frames_received,
         frames_skipped: store.frames_skipped,
-        notice: store.notice.clone(),
+        notices: store.notices.items().to_vec(),
         gate_message: store.gate_message.clone(),
     }
 }
@@ -295,35 +296,46 @@ fn on_frame(store: &Shared, bytes: Vec<u8>) {
         let decoded = decode_pair(&bytes).await;
         let mut s = store.borrow_mut();
         s.decoding = false;
-        if let Some((left, right)) = decoded {
-            s.left = Some(left);
-            s.right = Some(right);
-            s.frames_shown += 1;
+        match decoded {
+            Ok((left, right)) => {
+                s.left = Some(left);
+                s.right = Some(right);
+                s.frames_shown += 1;
+            }
+            // On screen, counted: a picture that stops updating says why.
+            Err(error) => s.notices.show(Source::Frames, error),
         }
     });
 }
 
-async fn bitmap(jpeg: &[u8]) -> Option<web_sys::ImageBitmap> {
+async fn bitmap(jpeg: &[u8]) -> Result<web_sys::ImageBitmap, String> {
+    let failed = |e: wasm_bindgen::JsValue| e.as_string().unwrap_or_else(|| format!("{e:?}"));
     let parts = js_sys::Array::of1(&js_sys::Uint8Array::from(jpeg));
     let options = web_sys::BlobPropertyBag::new();
     options.set_type("image/jpeg");
-    let blob = web_sys::Blob::new_with_u8_array_sequence_and_options(&parts, &options).ok()?;
-    let promise = web_sys::window()?
+    let blob =
+        web_sys::Blob::new_with_u8_array_sequence_and_options(&parts, &options).map_err(failed)?;
+    let promise = web_sys::window()
+        .ok_or("no window")?
         .create_image_bitmap_with_blob(&blob)
-        .ok()?;
+        .map_err(failed)?;
     wasm_bindgen_futures::JsFuture::from(promise)
         .await
-        .ok()?
+        .map_err(|_| "its JPEG image does not decode".to_owned())?
         .dyn_into()
-        .ok()
+        .map_err(|_| "the browser gave no image".to_owned())
 }
 
-async fn decode_pair(bytes: &[u8]) -> Option<(web_sys::ImageBitmap, web_sys::ImageBitmap)> {
-    let frame = StereoFrame::decode(bytes).ok()?;
-    Some((
-        bitmap(frame.left_jpeg).await?,
-        bitmap(frame.right_jpeg).await?,
-    ))
+async fn decode_pair(bytes: &[u8]) -> Result<(web_sys::ImageBitmap, web_sys::ImageBitmap), String> {
+    let frame = StereoFrame::decode(bytes)
+        .map_err(|e| format!("a video frame from the server is not a stereo frame: {e}"))?;
+    let left = bitmap(frame.left_jpeg)
+        .await
+        .map_err(|e| format!("a video frame's left image: {e}"))?;
+    let right = bitmap(frame.right_jpeg)
+        .await
+        .map_err(|e| format!("a video frame's right image: {e}"))?;
+    Ok((left, right))
 }
 
 /// Draws the stereo pair, the predicted trajectory and the stale veil.
@@ -659,7 +671,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                 on_stream_message(&handler_store, incoming);
             }) {
                 Ok(socket) => sockets.borrow_mut().0 = Some(socket),
-                Err(error) => store.borrow_mut().notice = Some(error),
+                Err(error) => store.borrow_mut().notices.show(Source::Stream, error),
             }
         })
     };
@@ -699,11 +711,14 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     }
                     Ok(ServerMessage::Error(error)) => {
                         handler_approval.borrow_mut().answered();
-                        handler_store.borrow_mut().notice = Some(error.message);
+                        handler_store
+                            .borrow_mut()
+                            .notices
+                            .show(Source::Control, error.message);
                     }
                     Ok(ServerMessage::Ack(_)) => {
                         handler_approval.borrow_mut().answered();
-                        handler_store.borrow_mut().notice = None;
+                        handler_store.borrow_mut().notices.clear(Source::Control);
                     }
                     _ => {}
                 },
@@ -787,6 +802,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     fault_or_stop: arm_stopped(next.mode)
                         || rollout.is_some_and(|r| {
                             r.state == RolloutState::Faulted
+                                && r.fault_acknowledged.is_none()
                                 && acknowledged.get_untracked().as_deref() != Some(r.id.as_str())
                         }),
                     stale: next.stale,
@@ -901,7 +917,9 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         if !sent {
             approval.with_value(|a| a.borrow_mut().answered());
             store_sv.with_value(|s| {
-                s.borrow_mut().notice = Some("not connected for control: cannot approve".into());
+                s.borrow_mut()
+                    .notices
+                    .show(Source::Control, "not connected for control: cannot approve");
             });
         }
     };
@@ -1087,8 +1105,11 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         let token = token.clone();
         move |_| {
             let Some(source) = source.get_untracked() else {
-                store_sv
-                    .with_value(|s| s.borrow_mut().notice = Some("this server runs no rig".into()));
+                store_sv.with_value(|s| {
+                    s.borrow_mut()
+                        .notices
+                        .show(Source::Rig, "this server runs no rig");
+                });
                 return;
             };
             let store = store_sv.get_value();
@@ -1101,7 +1122,10 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     note: Some("from the OR console".into()),
                 };
                 let result = api::create_rollout(&token, &request).await;
-                store.borrow_mut().notice = result.err();
+                store
+                    .borrow_mut()
+                    .notices
+                    .show_result(Source::Request, &result);
             });
         }
     };
@@ -1115,7 +1139,10 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
             let token = token.clone();
             spawn_local(async move {
                 let result = api::stop_rollout(&token, &rollout.id, "stopped at the console").await;
-                store.borrow_mut().notice = result.err();
+                store
+                    .borrow_mut()
+                    .notices
+                    .show_result(Source::Request, &result);
             });
         }
     };
@@ -1137,7 +1164,10 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     // Its alarm stops; the next roll-out starts afresh.
                     acknowledged.set(summary.get_untracked().rollout.map(|r| r.id));
                 }
-                store.borrow_mut().notice = result.err();
+                store
+                    .borrow_mut()
+                    .notices
+                    .show_result(Source::Request, &result);
             });
         }
     };
@@ -1147,9 +1177,17 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         let ended = s.rollout.as_ref().is_none_or(|r| r.state.is_terminal());
         ended
             && (arm_stopped(s.mode)
-                || s.rollout
-                    .as_ref()
-                    .is_some_and(|r| r.state == RolloutState::Faulted))
+                || s.rollout.as_ref().is_some_and(|r| {
+                    r.state == RolloutState::Faulted && r.fault_acknowledged.is_none()
+                }))
+    };
+    // Who acknowledged the last roll-out's fault and why, as the server recorded it (every
+    // console shows it, not only the one that sent it).
+    let fault_acknowledged = move || {
+        summary.get().rollout.and_then(|r| {
+            r.fault_acknowledged
+                .map(|a| format!("Fault acknowledged by {}: {}", a.by, a.reason))
+        })
     };
 
     let deadman_down = move |event: web_sys::PointerEvent| {
@@ -1227,12 +1265,18 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         if let Some(rollout) = s
             .rollout
             .as_ref()
-            .filter(|r| r.state == RolloutState::Faulted)
+            .filter(|r| r.state == RolloutState::Faulted && r.fault_acknowledged.is_none())
         {
             let reason = rollout.end_reason.clone().unwrap_or_default();
             return Some(("fault", format!("FAULT: {} stopped", rollout.id), reason));
         }
-        if !s.faults.is_empty() {
+        // The supervisor's fault belongs to the newest roll-out: acknowledged there, it is dealt
+        // with.
+        let acknowledged = s
+            .rollout
+            .as_ref()
+            .is_some_and(|r| r.fault_acknowledged.is_some());
+        if !s.faults.is_empty() && !acknowledged {
             return Some(("fault", "FAULT".to_owned(), s.faults.join("; ")));
         }
         if let (true, ControlState::Lost(reason)) = (operator, &s.control) {
@@ -1426,9 +1470,26 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                             on:input=move |event| acknowledge_reason.set(event_target_value(&event))/>
                     </Show>
                 })}
-                <Show when=move || summary.get().notice.is_some()>
-                    <p class="notice" role="alert">{move || summary.get().notice.unwrap_or_default()}</p>
+                <Show when=move || fault_acknowledged().is_some()>
+                    <p id="fault-acknowledged" class="fault-acknowledged">
+                        {move || fault_acknowledged().unwrap_or_default()}
+                    </p>
                 </Show>
+                <ul class="notices" aria-label="notices">
+                    {move || summary.get().notices.into_iter().map(|notice| {
+                        let id = notice.id;
+                        let dismiss = move |_| {
+                            store_sv.with_value(|s| s.borrow_mut().notices.dismiss(id));
+                        };
+                        view! {
+                            <li class="notice" role="alert" data-source=notice.source.code()>
+                                <span>{notice.shown()}</span>
+                                <button class="dismiss" title="Dismiss this notice (only this one)"
+                                    aria-label="dismiss" on:click=dismiss>"✕"</button>
+                            </li>
+                        }
+                    }).collect_view()}
+                </ul>
                 {operator.then(|| view! {
                     <button
                         id="deadman"
@@ -1695,11 +1756,17 @@ fn abort_now(
     if let Some(socket) = sockets.borrow().1.as_ref() {
         socket.send(&message.encode());
     }
-    store.borrow_mut().notice = Some("abort sent; waiting for the server".into());
+    store
+        .borrow_mut()
+        .notices
+        .show(Source::Abort, "abort sent; waiting for the server");
     let token = token.to_owned();
     spawn_local(async move {
         let result = api::abort_current(&token, ABORT_REASON).await;
-        store.borrow_mut().notice = Some(abort_notice(&result));
+        store
+            .borrow_mut()
+            .notices
+            .show(Source::Abort, abort_notice(&result));
     });
 }
 

@@ -320,7 +320,7 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
                         <img id="review-left" alt="left eye" src=move || images.get().0.unwrap_or_default()/>
                         <img id="review-right" alt="right eye" src=move || images.get().1.unwrap_or_default()/>
                     </div>
-                    <input id="cursor" type="range" min="0" max=move || len().saturating_sub(1)
+                    <input id="cursor" type="range" aria-label="frame of the episode" min="0" max=move || len().saturating_sub(1)
                         prop:value=move || cursor.get().to_string()
                         on:input=move |event| {
                             let value = event.target()
@@ -346,9 +346,11 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
                         </label>
                     </div>
                     <p id="cursor-info" class="cursor-info">{move || at_cursor().unwrap_or_default()}</p>
-                    <canvas id="tip-plot" node_ref=plot width="1200" height="140"></canvas>
+                    <canvas id="tip-plot" node_ref=plot width="1200" height="140"
+                        role="img" aria-label="plot of the tip's x, y and z in the camera frame over the episode, with the gripper closed as a grey band"></canvas>
                     <p class="legend-text">"the tip in the camera frame (x red, y green, z blue, each scaled to its range) · the gripper closed (grey band)"</p>
-                    <canvas id="phase-band" node_ref=band width="1200" height="90"></canvas>
+                    <canvas id="phase-band" node_ref=band width="1200" height="90"
+                        role="img" aria-label="phase bands over the episode: the labeller's, the policy's and PhaseNet's"></canvas>
                     <p class="legend-text">"rows: the labeller's phases · the policy's predicted phases (recordings) · PhaseNet in this browser"</p>
                     <div class="phasenet">
                         <button id="run-phasenet" on:click=run_phasenet.clone()

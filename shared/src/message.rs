@@ -782,6 +782,7 @@ mod tests {
             episode_index: Some(3),
             frames: 120,
             pending_approval: None,
+            fault_acknowledged: None,
         }
     }
 

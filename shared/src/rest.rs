@@ -150,6 +150,22 @@ pub struct RolloutStatus {
     /// What the roll-out waits for the operator to approve, while it awaits approval.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pending_approval: Option<PendingApproval>,
+    /// Who acknowledged the fault this roll-out ended in, and why it is safe to go on (absent
+    /// until then, and for a roll-out that did not fault).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fault_acknowledged: Option<FaultAcknowledgement>,
+}
+
+/// An operator's acknowledgement of a fault (`POST /api/rig/acknowledge`), as every console
+/// shows it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct FaultAcknowledgement {
+    /// The operator's user name.
+    pub by: String,
+    pub reason: String,
+    /// Unix time in milliseconds.
+    pub at_ms: u64,
 }
 
 /// A request for the operator's approval: an approval must name it (`approval_id`), so a late
@@ -414,6 +430,7 @@ mod tests {
                 approval_id: 2,
                 phase: Some(crate::Phase::Retract),
             }),
+            fault_acknowledged: None,
         }
     }
 

@@ -98,8 +98,34 @@ impl SurgmoeServer {
 
     /// Starts `surgmoe serve --bind 127.0.0.1:0` with extra arguments, and waits for its URL.
     pub async fn start_with(args: &[&str]) -> anyhow::Result<SurgmoeServer> {
+        Self::start_bound("127.0.0.1:0", args).await
+    }
+
+    /// [`SurgmoeServer::start`] on a given loopback port (a server restarted where the console
+    /// knew it).
+    pub async fn start_on(port: u16) -> anyhow::Result<SurgmoeServer> {
+        let static_dir = repo_root().join("static");
+        Self::start_bound(
+            &format!("127.0.0.1:{port}"),
+            &["--static-dir", &static_dir.to_string_lossy()],
+        )
+        .await
+    }
+
+    /// The port it listens on.
+    pub fn port(&self) -> anyhow::Result<u16> {
+        Ok(self
+            .url
+            .trim_end_matches('/')
+            .rsplit(':')
+            .next()
+            .context("no port in the URL")?
+            .parse()?)
+    }
+
+    async fn start_bound(bind: &str, args: &[&str]) -> anyhow::Result<SurgmoeServer> {
         let mut child = Command::new(surgmoe_binary()?)
-            .args(["serve", "--bind", "127.0.0.1:0"])
+            .args(["serve", "--bind", bind])
             .args(args)
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
@@ -242,6 +268,23 @@ impl TestUsers {
 impl SurgmoeServer {
     /// `surgmoe serve --sim` with the scripted expert, `users`' config and a data directory.
     pub async fn start_sim(users: &TestUsers, extra: &[&str]) -> anyhow::Result<SurgmoeServer> {
+        Self::start_sim_bound(users, "127.0.0.1:0", extra).await
+    }
+
+    /// [`SurgmoeServer::start_sim`] on a given loopback port (restarted where the console knew it).
+    pub async fn start_sim_on(
+        users: &TestUsers,
+        port: u16,
+        extra: &[&str],
+    ) -> anyhow::Result<SurgmoeServer> {
+        Self::start_sim_bound(users, &format!("127.0.0.1:{port}"), extra).await
+    }
+
+    async fn start_sim_bound(
+        users: &TestUsers,
+        bind: &str,
+        extra: &[&str],
+    ) -> anyhow::Result<SurgmoeServer> {
         let static_dir = repo_root().join("static");
         ensure!(
             static_dir.join("pkg/surgmoe_frontend_bg.wasm").is_file(),
@@ -261,7 +304,7 @@ impl SurgmoeServer {
         ];
         args.extend(extra.iter().map(|a| (*a).to_owned()));
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
-        Self::start_with(&args).await
+        Self::start_bound(bind, &args).await
     }
 
     /// `ws://127.0.0.1:PORT/<path>`.
@@ -370,8 +413,8 @@ pub async fn hold_control_lease(
     }))
 }
 
-/// The audit log's (kind, code) rows, read with the real `surgmoe audit`.
-pub fn audit_codes(users: &TestUsers) -> anyhow::Result<Vec<(String, String)>> {
+/// The audit log's rows as JSON, read with the real `surgmoe audit`.
+pub fn audit_rows(users: &TestUsers) -> anyhow::Result<Vec<serde_json::Value>> {
     let output = std::process::Command::new(surgmoe_binary()?)
         .args(["audit", "--data-dir"])
         .arg(users.data_dir())
@@ -383,12 +426,236 @@ pub fn audit_codes(users: &TestUsers) -> anyhow::Result<Vec<(String, String)>> {
     );
     String::from_utf8(output.stdout)?
         .lines()
-        .map(|line| {
-            let row: serde_json::Value = serde_json::from_str(line)?;
-            Ok((
+        .map(|line| Ok(serde_json::from_str(line)?))
+        .collect()
+}
+
+/// The audit log's (kind, code) rows.
+pub fn audit_codes(users: &TestUsers) -> anyhow::Result<Vec<(String, String)>> {
+    Ok(audit_rows(users)?
+        .iter()
+        .map(|row| {
+            (
                 row["kind"].as_str().unwrap_or_default().to_owned(),
                 row["code"].as_str().unwrap_or_default().to_owned(),
-            ))
+            )
         })
-        .collect()
+        .collect())
+}
+
+/// A TCP proxy in front of a server that can freeze the picture while everything else flows: on
+/// a WebSocket it passes through, it drops the server's binary messages (the stereo frames)
+/// while frozen and passes every text message (telemetry, events) and everything the browser
+/// sends. What a stalled video path between the server and a console looks like: the telemetry
+/// stays live, the picture stops.
+#[derive(Debug)]
+pub struct FreezingProxy {
+    /// `http://127.0.0.1:PORT/`, to open in the browser instead of the server's.
+    pub url: String,
+    frozen: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    /// Binary messages dropped so far.
+    dropped: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    accept: tokio::task::JoinHandle<()>,
+}
+
+impl FreezingProxy {
+    /// Listens on a free loopback port and forwards every connection to `server`'s address.
+    pub async fn start(server: &SurgmoeServer) -> anyhow::Result<FreezingProxy> {
+        let upstream = server
+            .url
+            .strip_prefix("http://")
+            .context("the proxy speaks plain HTTP")?
+            .trim_end_matches('/')
+            .to_owned();
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let url = format!("http://{}/", listener.local_addr()?);
+        let frozen = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let dropped = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let (f, d) = (frozen.clone(), dropped.clone());
+        let accept = tokio::spawn(async move {
+            while let Ok((client, _)) = listener.accept().await {
+                let (upstream, frozen, dropped) = (upstream.clone(), f.clone(), d.clone());
+                tokio::spawn(async move {
+                    if let Ok(server) = tokio::net::TcpStream::connect(&upstream).await {
+                        let _ = Self::relay(client, server, &frozen, &dropped).await;
+                    }
+                });
+            }
+        });
+        Ok(FreezingProxy {
+            url,
+            frozen,
+            dropped,
+            accept,
+        })
+    }
+
+    /// `url` joined with a path such as `supervise`.
+    pub fn at(&self, path: &str) -> String {
+        format!("{}{}", self.url, path.trim_start_matches('/'))
+    }
+
+    pub fn set_frozen(&self, frozen: bool) {
+        self.frozen
+            .store(frozen, std::sync::atomic::Ordering::Release);
+    }
+
+    pub fn dropped(&self) -> u64 {
+        self.dropped.load(std::sync::atomic::Ordering::Acquire)
+    }
+
+    async fn relay(
+        client: tokio::net::TcpStream,
+        server: tokio::net::TcpStream,
+        frozen: &std::sync::atomic::AtomicBool,
+        dropped: &std::sync::atomic::AtomicU64,
+    ) -> anyhow::Result<()> {
+        use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
+        let (mut client_read, mut client_write) = client.into_split();
+        let (mut server_read, mut server_write) = server.into_split();
+        let upward = async move {
+            let _ = tokio::io::copy(&mut client_read, &mut server_write).await;
+            let _ = server_write.shutdown().await;
+        };
+        let downward = async move {
+            let mut pending: Vec<u8> = Vec::new();
+            let mut buffer = vec![0u8; 64 * 1024];
+            // Until a `101` response has ended, bytes pass as they are (HTTP).
+            let mut websocket = false;
+            let mut decided = false;
+            let mut upgraded = false;
+            // Whether the message whose fragments are arriving is being dropped.
+            let mut dropping = false;
+            loop {
+                let n = server_read.read(&mut buffer).await?;
+                if n == 0 {
+                    break;
+                }
+                pending.extend_from_slice(&buffer[..n]);
+                if !decided {
+                    if pending.len() < 12 && !pending.contains(&b'\n') {
+                        continue;
+                    }
+                    websocket = pending.starts_with(b"HTTP/1.1 101");
+                    decided = true;
+                }
+                if !websocket {
+                    client_write.write_all(&pending).await?;
+                    pending.clear();
+                    continue;
+                }
+                let mut out = Vec::new();
+                if !upgraded {
+                    // The 101's headers pass once; frames follow them.
+                    let Some(end) = pending.windows(4).position(|w| w == b"\r\n\r\n") else {
+                        continue;
+                    };
+                    let headers = &pending[..end];
+                    ensure!(
+                        !headers
+                            .windows(10)
+                            .any(|w| w.eq_ignore_ascii_case(b"extensions")),
+                        "a compressed WebSocket cannot have messages dropped"
+                    );
+                    out.extend_from_slice(&pending[..end + 4]);
+                    pending.drain(..end + 4);
+                    upgraded = true;
+                }
+                let mut at = 0;
+                // Frames: FIN/opcode byte, length (7 bits, or 16 or 64 more), unmasked payload.
+                while let Some((header, length)) = frame_size(&pending[at..]) {
+                    let frame = &pending[at..at + header + length];
+                    let opcode = frame[0] & 0x0f;
+                    match opcode {
+                        0x2 => dropping = frozen.load(std::sync::atomic::Ordering::Acquire),
+                        0x1 => dropping = false,
+                        _ => {}
+                    }
+                    let control = opcode >= 0x8;
+                    if dropping && !control {
+                        if frame[0] & 0x80 != 0 {
+                            dropped.fetch_add(1, std::sync::atomic::Ordering::AcqRel);
+                        }
+                    } else {
+                        out.extend_from_slice(frame);
+                    }
+                    at += header + length;
+                }
+                pending.drain(..at);
+                client_write.write_all(&out).await?;
+            }
+            anyhow::Ok(())
+        };
+        let (_, down) = tokio::join!(upward, downward);
+        down
+    }
+}
+
+/// The header and payload lengths of the WebSocket frame at the start of `bytes` (a server's:
+/// unmasked), once all of it is there.
+fn frame_size(bytes: &[u8]) -> Option<(usize, usize)> {
+    let short = usize::from(*bytes.get(1)? & 0x7f);
+    let (header, length) = match short {
+        126 => (
+            4,
+            usize::from(u16::from_be_bytes([*bytes.get(2)?, *bytes.get(3)?])),
+        ),
+        127 => {
+            let raw: [u8; 8] = bytes.get(2..10)?.try_into().ok()?;
+            (10, usize::try_from(u64::from_be_bytes(raw)).ok()?)
+        }
+        n => (2, n),
+    };
+    (bytes.len() >= header + length).then_some((header, length))
+}
+
+impl Drop for FreezingProxy {
+    fn drop(&mut self) {
+        self.accept.abort();
+    }
+}
+
+/// axe-core's browser bundle, installed by `scripts/setup` from the npm registry.
+pub fn axe_script() -> anyhow::Result<String> {
+    let npm = std::env::var_os("SURGMOE_NPM").map_or_else(
+        || PathBuf::from(std::env::var_os("HOME").unwrap_or_default()).join(".cache/surgmoe/npm"),
+        PathBuf::from,
+    );
+    let path = npm.join("node_modules/axe-core/axe.min.js");
+    std::fs::read_to_string(&path)
+        .with_context(|| format!("{} is missing: run scripts/setup", path.display()))
+}
+
+/// Runs axe-core on the page `browser` shows and returns its violations whose impact is serious
+/// or critical, each as "rule (impact): help — the first elements it found".
+pub async fn accessibility_violations(browser: &Client) -> anyhow::Result<Vec<String>> {
+    browser.execute(&axe_script()?, vec![]).await?;
+    let found = browser
+        .execute_async(
+            "const done = arguments[arguments.length - 1];
+             axe.run(document, {resultTypes: ['violations']})
+                .then(r => done(r.violations.map(v => ({
+                    id: v.id, impact: v.impact, help: v.help,
+                    nodes: v.nodes.slice(0, 3).map(n => n.target.join(' '))}))))
+                .catch(e => done({error: String(e)}));",
+            vec![],
+        )
+        .await?;
+    if let Some(error) = found.get("error") {
+        bail!("axe-core failed: {error}");
+    }
+    let violations = found.as_array().context("axe-core returned no list")?;
+    Ok(violations
+        .iter()
+        .filter(|v| matches!(v["impact"].as_str(), Some("serious" | "critical")))
+        .map(|v| {
+            format!(
+                "{} ({}): {} — {}",
+                v["id"].as_str().unwrap_or_default(),
+                v["impact"].as_str().unwrap_or_default(),
+                v["help"].as_str().unwrap_or_default(),
+                v["nodes"]
+            )
+        })
+        .collect())
 }

@@ -11,7 +11,7 @@ use surgmoe_shared::rest::HealthResponse;
 const UI_TIMEOUT: Duration = Duration::from_secs(30);
 
 #[tokio::test]
-async fn console_shows_the_server_version_and_loses_the_connection_when_the_server_stops()
+async fn console_shows_the_server_version_loses_the_connection_when_the_server_stops_and_reconnects_when_it_is_back()
 -> anyhow::Result<()> {
     let server = SurgmoeServer::start().await?;
     let health: HealthResponse = reqwest::get(server.at("api/health")).await?.json().await?;
@@ -51,6 +51,7 @@ async fn console_shows_the_server_version_and_loses_the_connection_when_the_serv
         }
 
         // When the server goes away the indicator says so and the last version stays visible.
+        let port = server.port()?;
         server.kill().await?;
         browser
             .wait()
@@ -59,6 +60,16 @@ async fn console_shows_the_server_version_and_loses_the_connection_when_the_serv
             .await?;
         let version = browser.find(Locator::Css("#server-version")).await?;
         assert_eq!(version.text().await?, health.version);
+
+        // Back on the same address, it is found again without a reload (the reconnect backs
+        // off to at most 15 s between tries).
+        let restarted = SurgmoeServer::start_on(port).await?;
+        browser
+            .wait()
+            .at_most(UI_TIMEOUT)
+            .for_element(Locator::Css("#connection.connected"))
+            .await?;
+        drop(restarted);
         anyhow::Ok(())
     }
     .await;
@@ -533,8 +544,16 @@ mod live {
         let profile = tempfile::tempdir()?;
         let browser = driver.browser(profile.path()).await?;
         let outcome = async {
+            browser.goto(&server.url).await?;
+            browser
+                .wait()
+                .at_most(UI_TIMEOUT)
+                .for_element(Locator::Css("#token-input"))
+                .await?;
+            accessible(&browser, "sign-in").await?;
             sign_in(&browser, &server.url, &users.operator).await?;
             shows_state(&browser, "no roll-out").await?;
+            accessible(&browser, "operator, no roll-out").await?;
             abort_is_fixed_and_largest(&browser, (1920, 1080)).await?;
             let abort_before = abort_is_fixed_and_largest(&browser, (1280, 800)).await?;
             let (approve_before, _) = rect(&browser, "#approve").await?;
@@ -563,6 +582,7 @@ mod live {
                 tokio::time::sleep(Duration::from_millis(100)).await;
             }
             screenshots(&browser, "console-awaiting-approval").await?;
+            accessible(&browser, "operator, awaiting approval").await?;
 
             // A press shorter than a second approves nothing.
             hold_approve(&browser, Duration::from_millis(300)).await?;
@@ -614,6 +634,7 @@ mod live {
             shows_state(&browser, "aborted").await?;
 
             // The server goes away: CONTROL LOST, as a banner.
+            let port = server.port()?;
             server.kill().await?;
             let banner = browser
                 .wait()
@@ -624,6 +645,20 @@ mod live {
                 .await?;
             ensure!(banner.contains("CONTROL LOST"), "{banner}");
             screenshots(&browser, "console-control-lost").await?;
+
+            // Restarted where it was, the server is found again without a reload: both sockets
+            // reconnect (backing off to at most 15 s), the banner goes, the lease is taken anew.
+            let restarted = SurgmoeServer::start_sim_on(&users, port, &[]).await?;
+            shows_state(&browser, "no roll-out").await?;
+            wait_text(&browser, "#banner", "the banner after the restart", |t| {
+                t.is_none()
+            })
+            .await?;
+            wait_text(&browser, "#lease", "the lease after the restart", |t| {
+                t.is_some_and(|t| t.contains("holds the control lease"))
+            })
+            .await?;
+            drop(restarted);
             anyhow::Ok(())
         }
         .await;
@@ -735,6 +770,7 @@ mod live {
             ensure!(cells.to_string() == frames, "the confusion matrix counts {cells} of {frames} frames");
             let probs = browser.find(Locator::Css("#phasenet-at-cursor")).await?.text().await?;
             ensure!(probs.contains("PhaseNet at the cursor"), "{probs}");
+            accessible(&browser, "review, an episode analysed").await?;
             if let Ok(segment) = browser.find(Locator::Css("#disagreements button")).await {
                 let label = segment.text().await?;
                 segment.click().await?;
@@ -1037,6 +1073,299 @@ mod live {
         outcome
     }
 
+    /// axe-core on the page as it is: no serious or critical violation.
+    async fn accessible(browser: &Client, page: &str) -> anyhow::Result<()> {
+        let violations = surgmoe_e2e::accessibility_violations(browser).await?;
+        ensure!(
+            violations.is_empty(),
+            "{page}: {} serious or critical accessibility violations:\n{}",
+            violations.len(),
+            violations.join("\n")
+        );
+        Ok(())
+    }
+
+    /// The text of `css`, or `None` while the page has no such element.
+    async fn text_of(browser: &Client, css: &str) -> anyhow::Result<Option<String>> {
+        match browser.find(Locator::Css(css)).await {
+            Ok(element) => match element.text().await {
+                Ok(text) => Ok(Some(text)),
+                // Removed between the find and the read.
+                Err(e) if e.is_stale_element_reference() => Ok(None),
+                Err(e) => Err(e.into()),
+            },
+            Err(e) if e.is_no_such_element() => Ok(None),
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    /// Waits until `check` holds for the text of `css` (`None`: absent).
+    async fn wait_text(
+        browser: &Client,
+        css: &str,
+        what: &str,
+        check: impl Fn(Option<&str>) -> bool,
+    ) -> anyhow::Result<()> {
+        let deadline = Instant::now() + UI_TIMEOUT;
+        loop {
+            let text = text_of(browser, css).await?;
+            if check(text.as_deref()) {
+                return Ok(());
+            }
+            ensure!(Instant::now() < deadline, "{what}: {css} is {text:?}");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    #[tokio::test]
+    async fn a_fault_is_a_banner_until_acknowledged_with_a_reason_which_every_console_sees()
+    -> anyhow::Result<()> {
+        let users = TestUsers::create()?;
+        // A tissue-tension limit of 0.01 N faults the roll-out as soon as the expert's grasp
+        // pulls (3 cycles over the limit): a real supervisor fault, on demand. The stall limits
+        // are relaxed as in the other roll-out tests (2 busy cores).
+        let server = SurgmoeServer::start_sim(
+            &users,
+            &[
+                "--max-tool-force-n",
+                "0.01",
+                "--camera-stall-ms",
+                "1000",
+                "--inference-stall-ms",
+                "2000",
+            ],
+        )
+        .await?;
+        let driver = ChromeDriver::start().await?;
+        let (operator_profile, supervisor_profile) = (tempfile::tempdir()?, tempfile::tempdir()?);
+        let operator = driver.browser(operator_profile.path()).await?;
+        let supervisor = driver.browser(supervisor_profile.path()).await?;
+        let outcome = async {
+            sign_in(&operator, &server.url, &users.operator).await?;
+            sign_in(&supervisor, &server.at("supervise"), &users.supervisor).await?;
+            shows_state(&operator, "no roll-out").await?;
+            operator
+                .find(Locator::Css("#create-rollout"))
+                .await?
+                .click()
+                .await?;
+            shows_state(&operator, "awaiting approval").await?;
+            hold_approve(&operator, Duration::from_millis(1300)).await?;
+            shows_state(&operator, "held").await?;
+            tokio::time::sleep(Duration::from_millis(300)).await;
+            press_to_run(&operator).await?;
+            // Held down until the grasp faults it (a late heartbeat's hold is pressed afresh).
+            let deadline = Instant::now() + UI_TIMEOUT * 2;
+            loop {
+                let shown = shown_state(&operator).await?;
+                if shown.eq_ignore_ascii_case("faulted") {
+                    break;
+                }
+                ensure!(Instant::now() < deadline, "the grasp never faulted: {shown}");
+                if shown.eq_ignore_ascii_case("held") {
+                    release(&operator).await?;
+                    tokio::time::sleep(Duration::from_millis(300)).await;
+                    press(&operator).await?;
+                }
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+            release(&operator).await?;
+            for browser in [&operator, &supervisor] {
+                wait_text(browser, "#banner", "the fault's banner", |t| {
+                    t.is_some_and(|t| t.contains("FAULT") && t.contains("tension"))
+                })
+                .await?;
+                let kind = browser
+                    .find(Locator::Css("#banner"))
+                    .await?
+                    .attr("data-kind")
+                    .await?;
+                ensure!(kind.as_deref() == Some("fault"), "{kind:?}");
+            }
+            screenshots(&operator, "console-fault").await?;
+            accessible(&operator, "operator, a fault's banner").await?;
+
+            // Until acknowledged with a reason, nothing starts: the button needs the reason,
+            // and the server refuses a new roll-out.
+            let acknowledge = operator.find(Locator::Css("#acknowledge-fault")).await?;
+            ensure!(
+                acknowledge.attr("disabled").await?.is_some(),
+                "Acknowledge is enabled with no reason typed"
+            );
+            let refused = reqwest::Client::new()
+                .post(server.at("api/rollouts"))
+                .bearer_auth(&users.operator)
+                .json(&serde_json::json!({"source":"sim"}))
+                .send()
+                .await?;
+            ensure!(refused.status() == 409, "{}", refused.status());
+
+            // Errors reach the screen, each with its own dismiss: the console's own New roll-out
+            // is refused (a request notice), an abort finds nothing live (an abort notice);
+            // dismissing the first leaves the second.
+            operator
+                .find(Locator::Css("#create-rollout"))
+                .await?
+                .click()
+                .await?;
+            wait_text(
+                &operator,
+                ".notice[data-source='request'] span",
+                "the refused request's notice",
+                |t| t.is_some_and(|t| t.contains("acknowledge")),
+            )
+            .await?;
+            operator
+                .execute(
+                    "document.body.dispatchEvent(new KeyboardEvent('keydown', {key: 'Escape', code: 'Escape', bubbles: true}));",
+                    vec![],
+                )
+                .await?;
+            wait_text(
+                &operator,
+                ".notice[data-source='abort'] span",
+                "the abort's answer",
+                |t| t.is_some_and(|t| t.starts_with("abort ") && !t.contains("waiting")),
+            )
+            .await?;
+            operator
+                .find(Locator::Css(".notice[data-source='request'] button.dismiss"))
+                .await?
+                .click()
+                .await?;
+            wait_text(
+                &operator,
+                ".notice[data-source='request']",
+                "the dismissed notice",
+                |t| t.is_none(),
+            )
+            .await?;
+            ensure!(
+                text_of(&operator, ".notice[data-source='abort'] span")
+                    .await?
+                    .is_some(),
+                "dismissing one notice cleared another"
+            );
+            let reason = "stall limit set for this test, policy checked";
+            operator
+                .find(Locator::Css("#acknowledge-reason"))
+                .await?
+                .send_keys(reason)
+                .await?;
+            ensure!(
+                acknowledge.attr("disabled").await?.is_none(),
+                "Acknowledge stays disabled with a reason typed"
+            );
+            acknowledge.click().await?;
+
+            // Both consoles: the banner ends and they say who acknowledged it and why.
+            for browser in [&operator, &supervisor] {
+                wait_text(browser, "#banner", "the banner after the acknowledge", |t| {
+                    t.is_none()
+                })
+                .await?;
+                wait_text(
+                    browser,
+                    "#fault-acknowledged",
+                    "the acknowledgement",
+                    |t| t.is_some_and(|t| t.contains("olivia") && t.contains(reason)),
+                )
+                .await?;
+            }
+            ensure!(
+                text_of(&operator, "#acknowledge-reason").await?.is_none(),
+                "the reason field is gone once acknowledged"
+            );
+            let rows = surgmoe_e2e::audit_rows(&users)?;
+            ensure!(
+                rows.iter().any(|row| row["code"] == "fault_acknowledged"
+                    && row["detail"].as_str().is_some_and(|d| d.contains(reason))),
+                "the acknowledge and its reason are on the record"
+            );
+            let created = reqwest::Client::new()
+                .post(server.at("api/rollouts"))
+                .bearer_auth(&users.operator)
+                .json(&serde_json::json!({"source":"sim"}))
+                .send()
+                .await?;
+            ensure!(created.status() == 201, "{}", created.status());
+            anyhow::Ok(())
+        }
+        .await
+        .context("fault banner and acknowledge");
+        operator.close().await?;
+        supervisor.close().await?;
+        outcome
+    }
+
+    #[tokio::test]
+    async fn a_picture_that_stops_while_telemetry_flows_is_flagged_frozen_and_clears_when_it_moves()
+    -> anyhow::Result<()> {
+        let users = TestUsers::create()?;
+        let server = SurgmoeServer::start_sim(&users, &[]).await?;
+        // The console talks to the server through a proxy that can stop the frames alone.
+        let proxy = surgmoe_e2e::FreezingProxy::start(&server).await?;
+        let driver = ChromeDriver::start().await?;
+        let profile = tempfile::tempdir()?;
+        let browser = driver.browser(profile.path()).await?;
+        let outcome = async {
+            let created = reqwest::Client::new()
+                .post(server.at("api/rollouts"))
+                .bearer_auth(&users.operator)
+                .json(&serde_json::json!({"source":"sim"}))
+                .send()
+                .await?;
+            ensure!(created.status() == 201, "{}", created.status());
+            sign_in(&browser, &proxy.url, &users.operator).await?;
+            shows_state(&browser, "awaiting approval").await?;
+            let deadline = Instant::now() + UI_TIMEOUT;
+            loop {
+                let width = browser
+                    .execute("return document.getElementById('stereo').width;", vec![])
+                    .await?;
+                if width.as_u64() == Some(256) {
+                    break;
+                }
+                ensure!(Instant::now() < deadline, "the stereo canvas is {width}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            ensure!(
+                text_of(&browser, "#frozen-banner").await?.is_none(),
+                "a live picture is flagged frozen"
+            );
+
+            // Frames stop; telemetry goes on (the state stays shown, nothing reads stale).
+            proxy.set_frozen(true);
+            wait_text(&browser, "#frozen-banner", "the frozen banner", |t| {
+                t.is_some_and(|t| t.contains("FROZEN IMAGE") && t.contains("no new frame"))
+            })
+            .await?;
+            ensure!(proxy.dropped() > 0, "no frame was held back");
+            ensure!(
+                shown_state(&browser)
+                    .await?
+                    .eq_ignore_ascii_case("awaiting approval"),
+                "telemetry still flows"
+            );
+            screenshots(&browser, "console-frozen").await?;
+
+            // Frames again: the flag clears by itself.
+            proxy.set_frozen(false);
+            wait_text(
+                &browser,
+                "#frozen-banner",
+                "the banner after frames return",
+                |t| t.is_none(),
+            )
+            .await?;
+            anyhow::Ok(())
+        }
+        .await
+        .context("frozen picture");
+        browser.close().await?;
+        outcome
+    }
+
     #[tokio::test]
     async fn supervise_has_no_approve_or_deadman_and_its_abort_ends_the_roll_out()
     -> anyhow::Result<()> {
@@ -1074,6 +1403,7 @@ mod live {
                 tokio::time::sleep(Duration::from_millis(100)).await;
             }
             screenshots(&browser, "supervise").await?;
+            accessible(&browser, "supervise").await?;
             // Abort is fixed and the largest control here too.
             abort_is_fixed_and_largest(&browser, (1920, 1080)).await?;
             abort_is_fixed_and_largest(&browser, (1280, 800)).await?;

@@ -40,7 +40,8 @@ use surgmoe_shared::message::{
     WireMessage as _,
 };
 use surgmoe_shared::rest::{
-    PendingApproval, RolloutState, RolloutStatus, StartRolloutRequest, StereoSourceKind,
+    FaultAcknowledgement, PendingApproval, RolloutState, RolloutStatus, StartRolloutRequest,
+    StereoSourceKind,
 };
 use tokio::sync::{broadcast, oneshot, watch};
 
@@ -616,14 +617,29 @@ impl Hub {
         })
     }
 
-    /// Clears a stop the arm latched (between roll-outs; the cause must be gone).
-    pub async fn acknowledge_fault(&self) -> Result<(), CommandError> {
+    /// Acknowledges the fault the last roll-out ended in and clears a stop the arm latched
+    /// (between roll-outs; the cause must be gone). Every console is told who acknowledged it
+    /// and why, so none keeps sounding a fault that has been dealt with.
+    pub async fn acknowledge_fault(&self, by: &str, reason: &str) -> Result<(), CommandError> {
         let (reply, answer) = oneshot::channel();
         self.queue(Request::AcknowledgeFault { reply: Some(reply) })?;
         answer
             .await
             .map_err(|_| CommandError::Stopped)?
-            .map_err(CommandError::Refused)
+            .map_err(CommandError::Refused)?;
+        let acknowledged = lock(&self.registry).acknowledge(FaultAcknowledgement {
+            by: by.to_owned(),
+            reason: reason.to_owned(),
+            at_ms: self.now_ms(),
+        });
+        if let Some(status) = acknowledged {
+            let previous = status.state;
+            self.notify(&ServerMessage::RolloutUpdate(RolloutUpdate {
+                rollout: status,
+                previous: Some(previous),
+            }));
+        }
+        Ok(())
     }
 
     /// Sends a command and waits for the supervisor's answer.

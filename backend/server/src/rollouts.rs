@@ -7,7 +7,7 @@
 //! reconciled from it.
 
 use surgmoe_shared::message::SupervisorEventNotice;
-use surgmoe_shared::rest::{RolloutState, RolloutStatus, StereoSourceKind};
+use surgmoe_shared::rest::{FaultAcknowledgement, RolloutState, RolloutStatus, StereoSourceKind};
 
 /// Events kept per roll-out for `GET /api/rollouts/{id}/events` (the audit log keeps all).
 pub const EVENTS_KEPT: usize = 10_000;
@@ -68,6 +68,7 @@ impl Registry {
             frames: 0,
             // What is pending comes from the loop's state (the hub fills it in).
             pending_approval: None,
+            fault_acknowledged: None,
         };
         self.records.push(RolloutRecord {
             status: status.clone(),
@@ -134,6 +135,20 @@ impl Registry {
         (previous != record.status.state).then(|| (record.status.clone(), previous))
     }
 
+    /// Records the operator's acknowledgement of the fault the newest roll-out ended in; its new
+    /// status, or `None` when it did not fault (an acknowledge that cleared only the arm's latch)
+    /// or was acknowledged already.
+    pub fn acknowledge(&mut self, acknowledgement: FaultAcknowledgement) -> Option<RolloutStatus> {
+        let record = self.current_mut()?;
+        if record.status.state != RolloutState::Faulted
+            || record.status.fault_acknowledged.is_some()
+        {
+            return None;
+        }
+        record.status.fault_acknowledged = Some(acknowledgement);
+        Some(record.status.clone())
+    }
+
     /// Sets the current roll-out's state from the runtime's snapshot (after lost events).
     pub fn reconcile(
         &mut self,
@@ -185,6 +200,54 @@ mod tests {
             from,
             to,
         }
+    }
+
+    #[test]
+    fn only_a_faulted_roll_out_takes_an_acknowledgement_and_only_once() {
+        let acknowledgement = |reason: &str| FaultAcknowledgement {
+            by: "olivia".to_owned(),
+            reason: reason.to_owned(),
+            at_ms: 5000,
+        };
+        let mut registry = Registry::default();
+        assert!(
+            registry
+                .acknowledge(acknowledgement("no roll-out"))
+                .is_none()
+        );
+        registry.create(new(2));
+        assert!(
+            registry.acknowledge(acknowledgement("not ended")).is_none(),
+            "a roll-out awaiting approval has no fault to acknowledge"
+        );
+        registry.apply(
+            2,
+            notice(
+                "inference_stall",
+                RolloutState::AwaitingApproval,
+                RolloutState::Faulted,
+                4000,
+            ),
+            false,
+        );
+        let status = registry
+            .acknowledge(acknowledgement("the policy restarted"))
+            .unwrap();
+        assert_eq!(
+            status
+                .fault_acknowledged
+                .as_ref()
+                .map(|a| a.reason.as_str()),
+            Some("the policy restarted")
+        );
+        assert!(
+            registry.acknowledge(acknowledgement("again")).is_none(),
+            "the first acknowledgement stands"
+        );
+        assert_eq!(
+            registry.current().unwrap().status.fault_acknowledged,
+            Some(acknowledgement("the policy restarted"))
+        );
     }
 
     #[test]

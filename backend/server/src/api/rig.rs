@@ -52,7 +52,7 @@ async fn acknowledge(
     // Acknowledging a fault goes on the record with its reason, or not at all.
     hub.audit_writable()
         .map_err(|e| refused(&state, &caller, None, e.into()))?;
-    hub.acknowledge_fault()
+    hub.acknowledge_fault(&caller.user, &reason)
         .await
         .map_err(|e| refused(&state, &caller, None, HubError::Command(e).into()))?;
     action(&state, &caller, "fault_acknowledged", None, &reason);
