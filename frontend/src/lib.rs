@@ -1,15 +1,17 @@
 //! The surgmoe OR console. Browser-only (see `scripts/build-frontend`), except the logic that
 //! decides what it shows and sends — the deadman, the frozen-picture check, Approve's hold, the
-//! alerts, the notices, the palette and the reconnect schedule — which builds everywhere so its
-//! tests run natively.
+//! alerts, the notices, the palette, the reconnect schedule, the review's keys and its CSV
+//! export — which builds everywhere so its tests run natively.
 
 pub mod alerts;
 pub mod approval;
 pub mod deadman;
+pub mod export;
 pub mod notices;
 pub mod palette;
 pub mod picture;
 pub mod reconnect;
+pub mod scrub;
 
 #[cfg(target_arch = "wasm32")]
 mod api;

@@ -1,7 +1,9 @@
 //! `/review`: the recorded roll-outs and datasets the server serves, and one episode with a cursor
 //! over its frames, its labelled phases and (recordings) the phases the policy predicted, and the
 //! AblationCAM overlays `surgmoe saliency` made for it, when there are any.
-//! Deep links: `/review?episode=DATASET/INDEX&t=FRAME`; ← and → step the cursor.
+//! Deep links: `/review?episode=DATASET/INDEX&t=FRAME`. ← and → step the cursor, Shift a second
+//! at a time, Home and End jump to the ends, and a click or drag on the plots scrubs
+//! (`scrub.rs`); the plotted series download as CSV (`export.rs`) and the episode as parquet.
 
 use std::rc::Rc;
 
@@ -15,6 +17,7 @@ use wasm_bindgen::JsCast as _;
 use crate::api;
 use crate::canvas::context;
 use crate::palette::phase_colour;
+use crate::scrub::{KeyPress, frame_at, key_target};
 
 fn query(name: &str) -> Option<String> {
     let search = web_sys::window()?.location().search().ok()?;
@@ -42,6 +45,44 @@ async fn frame_url(token: &str, episode: &str, frame: usize, eye: &str) -> Resul
     let parts = js_sys::Array::of1(&js_sys::Uint8Array::from(bytes.as_slice()));
     let blob = web_sys::Blob::new_with_u8_array_sequence(&parts).map_err(|e| format!("{e:?}"))?;
     web_sys::Url::create_object_url_with_blob(&blob).map_err(|e| format!("{e:?}"))
+}
+
+/// Hands `bytes` to the browser as a file download named `name`.
+fn save_file(bytes: &[u8], mime: &str, name: &str) -> Result<(), String> {
+    let failed = |e: wasm_bindgen::JsValue| format!("{e:?}");
+    let parts = js_sys::Array::of1(&js_sys::Uint8Array::from(bytes));
+    let options = web_sys::BlobPropertyBag::new();
+    options.set_type(mime);
+    let blob =
+        web_sys::Blob::new_with_u8_array_sequence_and_options(&parts, &options).map_err(failed)?;
+    let url = web_sys::Url::create_object_url_with_blob(&blob).map_err(failed)?;
+    let document = web_sys::window()
+        .and_then(|w| w.document())
+        .ok_or("no document")?;
+    let link: web_sys::HtmlAnchorElement = document
+        .create_element("a")
+        .map_err(failed)?
+        .dyn_into()
+        .map_err(|_| "not a link".to_owned())?;
+    link.set_href(&url);
+    link.set_download(name);
+    link.click();
+    // The click has started the download; the URL is not needed after it.
+    let _ = web_sys::Url::revoke_object_url(&url);
+    Ok(())
+}
+
+/// Whether a keyboard event's target is a control that uses the keys itself.
+fn in_control(event: &web_sys::KeyboardEvent) -> bool {
+    event
+        .target()
+        .and_then(|t| t.dyn_into::<web_sys::Element>().ok())
+        .is_some_and(|e| {
+            matches!(
+                e.tag_name().as_str(),
+                "INPUT" | "SELECT" | "TEXTAREA" | "BUTTON"
+            )
+        })
 }
 
 /// An authenticated image as an object URL.
@@ -192,19 +233,43 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
     let speed = RwSignal::new(1.0f64);
     let keys = window_event_listener(ev::keydown, move |event: web_sys::KeyboardEvent| {
         let n = len();
-        if n == 0 {
-            return;
-        }
-        match event.key().as_str() {
-            "ArrowRight" => cursor.update(|c| *c = (*c + 1).min(n - 1)),
-            "ArrowLeft" => cursor.update(|c| *c = c.saturating_sub(1)),
-            " " => {
-                event.prevent_default();
-                playing.update(|p| *p = !*p);
-            }
-            _ => {}
+        let key = event.key();
+        let press = KeyPress {
+            key: &key,
+            shift: event.shift_key(),
+            other_modifier: event.ctrl_key() || event.alt_key() || event.meta_key(),
+            in_control: in_control(&event),
+        };
+        if let Some(target) = key_target(press, cursor.get_untracked(), n) {
+            event.prevent_default();
+            cursor.set(target);
+        } else if key == " " && n > 0 && !press.in_control && !press.other_modifier {
+            // A focused button takes Space itself (a second toggle would undo it).
+            event.prevent_default();
+            playing.update(|p| *p = !*p);
         }
     });
+    // A click or drag on a plot puts the cursor on the frame under the pointer.
+    let scrub = move |event: web_sys::PointerEvent| {
+        if event.buttons() & 1 == 0 {
+            return;
+        }
+        let Some(canvas) = event
+            .target()
+            .and_then(|t| t.dyn_into::<web_sys::HtmlCanvasElement>().ok())
+        else {
+            return;
+        };
+        if event.type_() == "pointerdown" {
+            let _ = canvas.set_pointer_capture(event.pointer_id());
+            playing.set(false);
+        }
+        let left = canvas.get_bounding_client_rect().left();
+        let width = f64::from(canvas.client_width());
+        if let Some(frame) = frame_at(f64::from(event.client_x()) - left, width, len()) {
+            cursor.set(frame);
+        }
+    };
     // Playback: the cursor advances at the episode's rate times the speed.
     let fps = move || series.get().and_then(Result::ok).map_or(30.0, |s| s.fps);
     let carry = StoredValue::new(0.0f64);
@@ -252,15 +317,74 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
             if frames == 0 || phasenet.get_untracked().status == RunStatus::Running {
                 return;
             }
+            // A new run ends the last one's worker: none is left running behind the page.
+            worker.update_value(|w| {
+                if let Some(w) = w.take() {
+                    w.worker.terminate();
+                }
+            });
+            let generation = phasenet.get_untracked().generation + 1;
             phasenet.set(PhaseNetRun {
                 status: RunStatus::Running,
                 probs: vec![None; frames],
+                generation,
                 ..PhaseNetRun::default()
             });
-            match start_worker(&token, &id, frames, phasenet) {
+            match start_worker(&token, &id, frames, phasenet, generation) {
                 Ok(running) => worker.set_value(Some(running)),
                 Err(e) => phasenet.update(|p| p.status = RunStatus::Failed(e)),
             }
+        }
+    };
+    let cancel_phasenet = move |_| {
+        worker.update_value(|w| {
+            if let Some(w) = w.take() {
+                w.worker.terminate();
+            }
+        });
+        phasenet.update(|p| {
+            if p.status == RunStatus::Running {
+                p.status = RunStatus::Cancelled;
+                // Whatever a chunk still in flight brings belongs to no run.
+                p.generation += 1;
+            }
+        });
+    };
+    // Exports: the plotted series as CSV (with PhaseNet's where it ran), the episode's parquet.
+    let export_error = RwSignal::new(None::<String>);
+    let export_csv = {
+        let id = id.clone();
+        move |_| {
+            let Some(Ok(s)) = series.get_untracked() else {
+                return;
+            };
+            let csv = phasenet.with_untracked(|p| crate::export::series_csv(&s, &p.probs));
+            export_error.set(
+                save_file(
+                    csv.as_bytes(),
+                    "text/csv",
+                    &crate::export::file_name(&id, "csv"),
+                )
+                .err(),
+            );
+        }
+    };
+    let export_parquet = {
+        let (token, id) = (token.clone(), id.clone());
+        move |_| {
+            let (token, id) = (token.clone(), id.clone());
+            spawn_local(async move {
+                let result = api::get_bytes(&format!("/api/episodes/{id}/download"), &token)
+                    .await
+                    .and_then(|bytes| {
+                        save_file(
+                            &bytes,
+                            "application/vnd.apache.parquet",
+                            &crate::export::file_name(&id, "parquet"),
+                        )
+                    });
+                export_error.set(result.err());
+            });
         }
     };
     let band = NodeRef::<leptos::html::Canvas>::new();
@@ -347,15 +471,29 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
                     </div>
                     <p id="cursor-info" class="cursor-info">{move || at_cursor().unwrap_or_default()}</p>
                     <canvas id="tip-plot" node_ref=plot width="1200" height="140"
+                        on:pointerdown=scrub on:pointermove=scrub
                         role="img" aria-label="plot of the tip's x, y and z in the camera frame over the episode, with the gripper closed as a grey band"></canvas>
                     <p class="legend-text">"the tip in the camera frame (x red, y green, z blue, each scaled to its range) · the gripper closed (grey band)"</p>
                     <canvas id="phase-band" node_ref=band width="1200" height="90"
+                        on:pointerdown=scrub on:pointermove=scrub
                         role="img" aria-label="phase bands over the episode: the labeller's, the policy's and PhaseNet's"></canvas>
                     <p class="legend-text">"rows: the labeller's phases · the policy's predicted phases (recordings) · PhaseNet in this browser"</p>
                     <div class="phasenet">
                         <button id="run-phasenet" on:click=run_phasenet.clone()
                             disabled=move || phasenet.get().status == RunStatus::Running>"Run PhaseNet in the browser"</button>
+                        <Show when=move || phasenet.get().status == RunStatus::Running>
+                            <button id="cancel-phasenet" on:click=cancel_phasenet>"Cancel"</button>
+                        </Show>
                         <span id="phasenet-status">{move || phasenet.get().describe()}</span>
+                    </div>
+                    <div class="export">
+                        <button id="export-csv" on:click=export_csv.clone()
+                            title="The plotted series, one row per frame (with PhaseNet's probabilities where it ran)">"Download CSV"</button>
+                        <button id="export-parquet" on:click=export_parquet.clone()
+                            title="The episode's frames and series as the dataset stores them (LeRobot v3.0 parquet)">"Download parquet"</button>
+                        <Show when=move || export_error.get().is_some()>
+                            <span class="notice" role="alert">{move || format!("export failed: {}", export_error.get().unwrap_or_default())}</span>
+                        </Show>
                     </div>
                     <p id="phasenet-at-cursor" class="cursor-info">{move || {
                         let t = cursor.get();
@@ -415,6 +553,7 @@ enum RunStatus {
     NotRun,
     Running,
     Done,
+    Cancelled,
     Failed(String),
 }
 
@@ -426,6 +565,8 @@ struct PhaseNetRun {
     done: usize,
     /// Inference time in the worker, milliseconds, over `done` frames.
     inference_ms: f64,
+    /// Which run this is: a worker's messages update only the run it was started for.
+    generation: u64,
 }
 
 impl PhaseNetRun {
@@ -446,15 +587,21 @@ impl PhaseNetRun {
                 self.probs.len()
             ),
             RunStatus::Done => format!("PhaseNet: {} frames{rate}", self.done),
+            RunStatus::Cancelled => format!(
+                "PhaseNet cancelled at {} of {} frames",
+                self.done,
+                self.probs.len()
+            ),
             RunStatus::Failed(e) => format!("PhaseNet failed: {e}"),
         }
     }
 }
 
-/// The worker and the callback that keeps it answering.
+/// The worker and the callbacks that keep it answering.
 struct RunningWorker {
     worker: web_sys::Worker,
     _on_message: wasm_bindgen::closure::Closure<dyn FnMut(web_sys::MessageEvent)>,
+    _on_error: wasm_bindgen::closure::Closure<dyn FnMut(web_sys::ErrorEvent)>,
 }
 
 /// Frames per message to the worker.
@@ -478,7 +625,16 @@ fn start_worker(
     episode: &str,
     frames: usize,
     run: RwSignal<PhaseNetRun>,
+    generation: u64,
 ) -> Result<Rc<RunningWorker>, String> {
+    // Updates the run only while it is still the one this worker was started for.
+    let update = move |f: &dyn Fn(&mut PhaseNetRun)| {
+        let _ = run.try_update(|r| {
+            if r.generation == generation {
+                f(r);
+            }
+        });
+    };
     let options = web_sys::WorkerOptions::new();
     options.set_type(web_sys::WorkerType::Module);
     let worker = web_sys::Worker::new_with_options("/review-worker.js", &options)
@@ -508,7 +664,7 @@ fn start_worker(
                             ]));
                         }
                         (Err(e), _) | (_, Err(e)) => {
-                            let _ = run.try_update(|r| r.status = RunStatus::Failed(e));
+                            update(&|r| r.status = RunStatus::Failed(e.clone()));
                             return;
                         }
                     }
@@ -544,7 +700,7 @@ fn start_worker(
                             })
                             .unwrap_or_default();
                         if index >= 0.0 && probs.len() == 5 {
-                            let _ = run.try_update(|r| {
+                            update(&|r| {
                                 if let Some(slot) = r.probs.get_mut(index as usize) {
                                     *slot =
                                         Some([probs[0], probs[1], probs[2], probs[3], probs[4]]);
@@ -557,6 +713,9 @@ fn start_worker(
                         let ms = get("ms").and_then(|v| v.as_f64()).unwrap_or(0.0);
                         let finished = run
                             .try_update(|r| {
+                                if r.generation != generation || r.status != RunStatus::Running {
+                                    return true;
+                                }
                                 r.inference_ms += ms;
                                 if r.done >= r.probs.len() {
                                     r.status = RunStatus::Done;
@@ -573,7 +732,7 @@ fn start_worker(
                         let message = get("message")
                             .and_then(|v| v.as_string())
                             .unwrap_or_default();
-                        let _ = run.try_update(|r| r.status = RunStatus::Failed(message));
+                        update(&|r| r.status = RunStatus::Failed(message.clone()));
                     }
                     _ => {}
                 }
@@ -582,6 +741,20 @@ fn start_worker(
     };
     use wasm_bindgen::JsCast as _;
     worker.set_onmessage(Some(on_message.as_ref().unchecked_ref()));
+    // A worker that fails to load or dies says so instead of leaving the run "running".
+    let on_error = wasm_bindgen::closure::Closure::<dyn FnMut(web_sys::ErrorEvent)>::new(
+        move |event: web_sys::ErrorEvent| {
+            event.prevent_default();
+            let message = event.message();
+            let message = if message.is_empty() {
+                "the worker could not load or stopped".to_owned()
+            } else {
+                format!("the worker stopped: {message}")
+            };
+            update(&|r| r.status = RunStatus::Failed(message.clone()));
+        },
+    );
+    worker.set_onerror(Some(on_error.as_ref().unchecked_ref()));
     {
         let worker = worker.clone();
         spawn_local(async move {
@@ -597,7 +770,7 @@ fn start_worker(
                     let _ = worker.post_message(&message);
                 }
                 (Err(e), _) | (_, Err(e)) => {
-                    let _ = run.try_update(|r| r.status = RunStatus::Failed(e));
+                    update(&|r| r.status = RunStatus::Failed(e.clone()));
                 }
             }
         });
@@ -605,6 +778,7 @@ fn start_worker(
     Ok(Rc::new(RunningWorker {
         worker,
         _on_message: on_message,
+        _on_error: on_error,
     }))
 }
 

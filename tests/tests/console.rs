@@ -667,7 +667,8 @@ mod live {
     }
 
     #[tokio::test]
-    async fn review_lists_episodes_and_steps_a_cursor_through_one() -> anyhow::Result<()> {
+    async fn review_lists_episodes_scrubs_with_keys_and_clicks_and_exports_csv_and_parquet()
+    -> anyhow::Result<()> {
         let users = TestUsers::create()?;
         let (dataset, models) = surgmoe_e2e::review_fixtures(&users.data_dir())?;
         let dataset_arg = dataset.to_string_lossy().into_owned();
@@ -740,6 +741,123 @@ mod live {
             }
             let url = browser.current_url().await?;
             ensure!(url.as_str().ends_with("episode=synth/0&t=1"), "{url}");
+
+            // The review's keys: End, Home, Shift+→ a second at a time; a focused control keeps
+            // its keys; a click on a plot puts the cursor under the pointer.
+            let frames: usize = row.text().await?.split_whitespace().nth(2).unwrap_or("0").parse()?;
+            ensure!(frames > 2, "the synthetic episode has {frames} frames");
+            let key = |key: &'static str, shift: bool| {
+                let browser = browser.clone();
+                async move {
+                    browser
+                        .execute(
+                            &format!("window.dispatchEvent(new KeyboardEvent('keydown', {{key: '{key}', shiftKey: {shift}}}));"),
+                            vec![],
+                        )
+                        .await
+                }
+            };
+            let at_frame = |frame: usize| {
+                let info = info.clone();
+                async move {
+                    let deadline = Instant::now() + UI_TIMEOUT;
+                    while !info.text().await?.starts_with(&format!("frame {frame} ")) {
+                        ensure!(Instant::now() < deadline, "expected frame {frame}: {}", info.text().await?);
+                        tokio::time::sleep(Duration::from_millis(50)).await;
+                    }
+                    anyhow::Ok(())
+                }
+            };
+            key("End", false).await?;
+            at_frame(frames - 1).await?;
+            key("Home", false).await?;
+            at_frame(0).await?;
+            key("ArrowRight", true).await?;
+            at_frame(30.min(frames - 1)).await?;
+            browser
+                .execute(
+                    "const s = document.getElementById('speed'); s.focus();
+                     s.dispatchEvent(new KeyboardEvent('keydown', {key: 'End', bubbles: true}));",
+                    vec![],
+                )
+                .await?;
+            tokio::time::sleep(Duration::from_millis(300)).await;
+            at_frame(30.min(frames - 1)).await?;
+            let band = browser.find(Locator::Css("#phase-band")).await?;
+            browser
+                .perform_actions(
+                    MouseActions::new("mouse".into())
+                        .then(PointerAction::MoveToElement { element: band, duration: None, x: 0.0, y: 0.0 })
+                        .then(PointerAction::Down { button: MOUSE_BUTTON_LEFT })
+                        .then(PointerAction::Up { button: MOUSE_BUTTON_LEFT }),
+                )
+                .await?;
+            let deadline = Instant::now() + UI_TIMEOUT;
+            loop {
+                let shown: usize = info
+                    .text()
+                    .await?
+                    .split_whitespace()
+                    .nth(1)
+                    .and_then(|f| f.parse().ok())
+                    .unwrap_or(usize::MAX);
+                // The middle of the plot, give or take a pixel's frame.
+                if shown.abs_diff(frames / 2) <= 1 + frames / 600 {
+                    break;
+                }
+                ensure!(Instant::now() < deadline, "a click mid-plot shows frame {shown} of {frames}");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+
+            // Exports: the CSV has a row per frame, the parquet is a parquet file. The page's
+            // downloads are caught as they start (their blob URLs kept for the test to read).
+            browser
+                .execute(
+                    "window.__downloads = [];
+                     HTMLAnchorElement.prototype.click = function () { window.__downloads.push({href: this.href, name: this.download}); };
+                     URL.revokeObjectURL = function () {};",
+                    vec![],
+                )
+                .await?;
+            browser.find(Locator::Css("#export-csv")).await?.click().await?;
+            browser.find(Locator::Css("#export-parquet")).await?.click().await?;
+            let deadline = Instant::now() + UI_TIMEOUT;
+            let downloads = loop {
+                let found = browser
+                    .execute("return window.__downloads.map(d => d.name);", vec![])
+                    .await?;
+                if found.as_array().is_some_and(|a| a.len() == 2) {
+                    break found;
+                }
+                if let Ok(error) = browser.find(Locator::Css(".export .notice")).await {
+                    anyhow::bail!("export failed: {}", error.text().await?);
+                }
+                ensure!(Instant::now() < deadline, "downloads started: {found}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            };
+            ensure!(
+                downloads == serde_json::json!(["episode-synth_0.csv", "episode-synth_0.parquet"]),
+                "{downloads}"
+            );
+            let csv = browser
+                .execute_async(
+                    "const done = arguments[arguments.length - 1];
+                     fetch(window.__downloads[0].href).then(r => r.text()).then(done);",
+                    vec![],
+                )
+                .await?;
+            let csv = csv.as_str().context("the CSV")?;
+            ensure!(csv.starts_with("frame,timestamp_s,tip_x_m"), "{}", &csv[..csv.len().min(200)]);
+            ensure!(csv.lines().count() == frames + 1, "{} lines for {frames} frames", csv.lines().count());
+            let magic = browser
+                .execute_async(
+                    "const done = arguments[arguments.length - 1];
+                     fetch(window.__downloads[1].href).then(r => r.arrayBuffer())
+                        .then(b => done(String.fromCharCode(...new Uint8Array(b.slice(0, 4)))));",
+                    vec![],
+                )
+                .await?;
+            ensure!(magic == "PAR1", "the parquet download starts with {magic}");
 
             // PhaseNet in the worker over every frame, then the episode's analysis.
             browser.find(Locator::Css("#run-phasenet")).await?.click().await?;
