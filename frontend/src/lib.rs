@@ -1,7 +1,7 @@
 //! The surgmoe OR console. Browser-only (see `scripts/build-frontend`), except the logic that
 //! decides what it shows and sends — the deadman, the frozen-picture check, Approve's hold, the
-//! alerts, the notices, the palette, the reconnect schedule, the review's keys and its CSV
-//! export — which builds everywhere so its tests run natively.
+//! alerts, the notices, the palette, the reconnect schedule, when to redraw, the review's keys
+//! and its CSV export — which builds everywhere so its tests run natively.
 
 pub mod alerts;
 pub mod approval;
@@ -11,6 +11,7 @@ pub mod notices;
 pub mod palette;
 pub mod picture;
 pub mod reconnect;
+pub mod redraw;
 pub mod scrub;
 
 #[cfg(target_arch = "wasm32")]

@@ -31,6 +31,7 @@ use crate::approval::{Approving, HoldToApprove, approval_text};
 use crate::canvas::context;
 use crate::deadman::{DeadmanControl, HEARTBEAT_MS, Input, STALE_AFTER_MS, Shown};
 use crate::notices::{Notice, Notices, Source};
+use crate::redraw::{Redraw, StereoKey, TimelineKey};
 use crate::palette::{Marker, phase_colour};
 
 /// Seconds of history the phase timeline shows.
@@ -89,6 +90,8 @@ struct Store {
     control_backoff: crate::reconnect::Backoff,
     control: ControlState,
     notices: Notices,
+    /// Which canvases need drawing, and how often they were drawn.
+    redraw: Redraw,
     /// The supervisor's words for the phase that waits for approval (its `phase_gate` event).
     gate_message: Option<String>,
     /// (time, frames shown) a second ago, and the rate since.
@@ -298,8 +301,13 @@ fn on_frame(store: &Shared, bytes: Vec<u8>) {
         s.decoding = false;
         match decoded {
             Ok((left, right)) => {
-                s.left = Some(left);
-                s.right = Some(right);
+                // A replaced bitmap's memory is given back now, not when the collector runs.
+                for old in [s.left.replace(left), s.right.replace(right)]
+                    .into_iter()
+                    .flatten()
+                {
+                    old.close();
+                }
                 s.frames_shown += 1;
             }
             // On screen, counted: a picture that stops updating says why.
@@ -389,8 +397,33 @@ fn draw_stereo(canvas: &web_sys::HtmlCanvasElement, store: &Store, mode: EyeMode
             }
         }
     }
-    // The predicted trajectory only while it is the policy's current word: fresh, and for a
-    // roll-out that has not ended (an old prediction over a live picture would mislead).
+    if let Some(prediction) = overlay(store) {
+        draw_trajectory(&ctx, prediction, wf, hf);
+    }
+    if veiled(store) {
+        ctx.set_fill_style_str("rgba(40, 44, 52, 0.75)");
+        ctx.fill_rect(0.0, 0.0, wf * f64::from(eyes), hf);
+        ctx.set_fill_style_str("#f0b429");
+        let unit = (hf / 96.0).max(1.0);
+        ctx.set_font(&format!("bold {:.0}px system-ui", 9.0 * unit));
+        let _ = ctx.fill_text("STALE: no telemetry for over 0.5 s", 6.0 * unit, hf / 2.0);
+    }
+}
+
+/// The predicted trajectory, while it is the policy's current word: fresh, for a roll-out that
+/// has not ended, over a picture that is not frozen (an old prediction over a live picture, or a
+/// new one over an old picture, would mislead).
+fn overlay(store: &Store) -> Option<&Prediction> {
+    let frozen = crate::picture::frozen_image(
+        now_ms(),
+        store
+            .telemetry
+            .as_ref()
+            .and_then(|t| t.timing.as_ref())
+            .and_then(|timing| timing.frame_age_ms),
+        store.frame_changed_at_ms,
+    )
+    .is_some();
     let live_rollout = store
         .telemetry
         .as_ref()
@@ -399,19 +432,27 @@ fn draw_stereo(canvas: &web_sys::HtmlCanvasElement, store: &Store, mode: EyeMode
     let fresh = store
         .prediction_at_ms
         .is_some_and(|at| now_ms() - at <= STALE_AFTER_MS);
-    if let Some(prediction) = store.prediction.as_ref().filter(|_| live_rollout && fresh) {
-        draw_trajectory(&ctx, prediction, wf, hf);
-    }
-    let stale = store
+    store
+        .prediction
+        .as_ref()
+        .filter(|_| live_rollout && fresh && !frozen)
+}
+
+/// The stale veil: no telemetry for over half a second.
+fn veiled(store: &Store) -> bool {
+    store
         .telemetry_at_ms
-        .is_none_or(|at| now_ms() - at > STALE_AFTER_MS);
-    if stale {
-        ctx.set_fill_style_str("rgba(40, 44, 52, 0.75)");
-        ctx.fill_rect(0.0, 0.0, wf * f64::from(eyes), hf);
-        ctx.set_fill_style_str("#f0b429");
-        let unit = (hf / 96.0).max(1.0);
-        ctx.set_font(&format!("bold {:.0}px system-ui", 9.0 * unit));
-        let _ = ctx.fill_text("STALE: no telemetry for over 0.5 s", 6.0 * unit, hf / 2.0);
+        .is_none_or(|at| now_ms() - at > STALE_AFTER_MS)
+}
+
+/// What the stereo canvas would show now, to redraw it only when that changes.
+fn stereo_key(store: &Store, mode: EyeMode, canvas: &web_sys::HtmlCanvasElement) -> StereoKey {
+    StereoKey {
+        frames_shown: store.frames_shown,
+        mode: mode as u8,
+        overlay: overlay(store).and(store.prediction_at_ms.map(f64::to_bits)),
+        stale: veiled(store),
+        size: (canvas.width(), canvas.height()),
     }
 }
 
@@ -962,13 +1003,28 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                 if !alive.get() {
                     return;
                 }
-                let s = store.borrow();
+                let mut s = store.borrow_mut();
+                let mut redraw = std::mem::take(&mut s.redraw);
                 if let Some(canvas) = stereo.get_untracked() {
-                    draw_stereo(&canvas, &s, mode.get_untracked());
+                    let mode = mode.get_untracked();
+                    if redraw.stereo_due(stereo_key(&s, mode, &canvas)) {
+                        draw_stereo(&canvas, &s, mode);
+                        let _ = canvas.set_attribute("data-draws", &redraw.stereo_draws.to_string());
+                    }
                 }
                 if let Some(canvas) = timeline.get_untracked() {
-                    draw_timeline(&canvas, &s);
+                    let key = TimelineKey {
+                        samples: s.timeline.len(),
+                        newest_at_ms: s.timeline.back().map(|(t, _, _)| t.to_bits()),
+                    };
+                    // One pixel of the timeline spans this long: scrolling it by less is not seen.
+                    let scroll_ms = TIMELINE_S * 1e3 / f64::from(canvas.width().max(1));
+                    if redraw.timeline_due(key, now_ms(), scroll_ms) {
+                        draw_timeline(&canvas, &s);
+                        let _ = canvas.set_attribute("data-draws", &redraw.timeline_draws.to_string());
+                    }
                 }
+                s.redraw = redraw;
                 drop(s);
                 on_frame();
                 schedule(store, alive, stereo, timeline, mode, on_frame);

@@ -1417,7 +1417,7 @@ mod live {
     }
 
     #[tokio::test]
-    async fn a_picture_that_stops_while_telemetry_flows_is_flagged_frozen_and_clears_when_it_moves()
+    async fn a_picture_that_stops_while_telemetry_flows_is_flagged_frozen_not_redrawn_and_clears_when_it_moves()
     -> anyhow::Result<()> {
         let users = TestUsers::create()?;
         let server = SurgmoeServer::start_sim(&users, &[]).await?;
@@ -1465,9 +1465,27 @@ mod live {
                     .eq_ignore_ascii_case("awaiting approval"),
                 "telemetry still flows"
             );
+            // Nothing new to show: the picture is not redrawn (telemetry still arrives).
+            let draws = async || -> anyhow::Result<u64> {
+                Ok(browser
+                    .find(Locator::Css("#stereo"))
+                    .await?
+                    .attr("data-draws")
+                    .await?
+                    .unwrap_or_default()
+                    .parse()?)
+            };
+            let before = draws().await?;
+            tokio::time::sleep(Duration::from_secs(1)).await;
+            let after = draws().await?;
+            ensure!(
+                after == before,
+                "a frozen picture was redrawn {} times in 1 s",
+                after - before
+            );
             screenshots(&browser, "console-frozen").await?;
 
-            // Frames again: the flag clears by itself.
+            // Frames again: the flag clears by itself, and the picture is drawn again.
             proxy.set_frozen(false);
             wait_text(
                 &browser,
@@ -1476,6 +1494,7 @@ mod live {
                 |t| t.is_none(),
             )
             .await?;
+            ensure!(draws().await? > after, "new frames were not drawn");
             anyhow::Ok(())
         }
         .await
