@@ -31,8 +31,8 @@ use crate::approval::{Approving, HoldToApprove, approval_text};
 use crate::canvas::context;
 use crate::deadman::{DeadmanControl, HEARTBEAT_MS, Input, STALE_AFTER_MS, Shown};
 use crate::notices::{Notice, Notices, Source};
-use crate::redraw::{Redraw, StereoKey, TimelineKey};
 use crate::palette::{Marker, phase_colour};
+use crate::redraw::{Redraw, StereoKey, TimelineKey};
 
 /// Seconds of history the phase timeline shows.
 const TIMELINE_S: f64 = 180.0;
@@ -405,8 +405,18 @@ fn draw_stereo(canvas: &web_sys::HtmlCanvasElement, store: &Store, mode: EyeMode
         ctx.fill_rect(0.0, 0.0, wf * f64::from(eyes), hf);
         ctx.set_fill_style_str("#f0b429");
         let unit = (hf / 96.0).max(1.0);
-        ctx.set_font(&format!("bold {:.0}px system-ui", 9.0 * unit));
-        let _ = ctx.fill_text("STALE: no telemetry for over 0.5 s", 6.0 * unit, hf / 2.0);
+        let text = "STALE: no telemetry for over 0.5 s";
+        // Sized to the picture's height, and shrunk to fit its width (one eye is half as wide).
+        let mut size = 9.0 * unit;
+        ctx.set_font(&format!("bold {size:.0}px system-ui"));
+        let room = wf * f64::from(eyes) - 12.0 * unit;
+        if let Ok(measured) = ctx.measure_text(text)
+            && measured.width() > room
+        {
+            size *= room / measured.width();
+            ctx.set_font(&format!("bold {size:.0}px system-ui"));
+        }
+        let _ = ctx.fill_text(text, 6.0 * unit, hf / 2.0);
     }
 }
 
@@ -1009,7 +1019,8 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     let mode = mode.get_untracked();
                     if redraw.stereo_due(stereo_key(&s, mode, &canvas)) {
                         draw_stereo(&canvas, &s, mode);
-                        let _ = canvas.set_attribute("data-draws", &redraw.stereo_draws.to_string());
+                        let _ =
+                            canvas.set_attribute("data-draws", &redraw.stereo_draws.to_string());
                     }
                 }
                 if let Some(canvas) = timeline.get_untracked() {
@@ -1021,7 +1032,8 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     let scroll_ms = TIMELINE_S * 1e3 / f64::from(canvas.width().max(1));
                     if redraw.timeline_due(key, now_ms(), scroll_ms) {
                         draw_timeline(&canvas, &s);
-                        let _ = canvas.set_attribute("data-draws", &redraw.timeline_draws.to_string());
+                        let _ =
+                            canvas.set_attribute("data-draws", &redraw.timeline_draws.to_string());
                     }
                 }
                 s.redraw = redraw;
@@ -1490,7 +1502,15 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
             <aside class="controls">
                 <div id="rollout-state" role="status" aria-live="polite"
                     class=move || format!("rollout-state {}", state_class(state()))>
-                    {move || state().map_or("no roll-out", state_name)}
+                    // Lines break between words only ("NO / ROLL-OUT", never "ROLL- / OUT").
+                    {move || {
+                        let name = state().map_or("no roll-out", state_name);
+                        let words: Vec<_> = name.split(' ').collect();
+                        let last = words.len().saturating_sub(1);
+                        words.into_iter().enumerate().map(|(i, word)| view! {
+                            <span class="word">{word}</span>{(i < last).then_some(" ")}
+                        }).collect_view()
+                    }}
                 </div>
                 <div class="rollout-id">
                     <span>{move || summary.get().rollout.map(|r| r.id).unwrap_or_default()}</span>

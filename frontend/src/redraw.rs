@@ -82,10 +82,7 @@ mod tests {
         assert!(!redraw.stereo_due(key(1)), "nothing new: no draw");
         assert!(redraw.stereo_due(key(2)), "a new frame");
         assert!(
-            redraw.stereo_due(StereoKey {
-                mode: 2,
-                ..key(2)
-            }),
+            redraw.stereo_due(StereoKey { mode: 2, ..key(2) }),
             "the eye mode"
         );
         assert!(

@@ -1504,6 +1504,130 @@ mod live {
     }
 
     #[tokio::test]
+    async fn a_bad_token_is_refused_a_viewer_only_watches_the_veil_covers_stale_telemetry_and_sign_out_forgets()
+    -> anyhow::Result<()> {
+        let users = TestUsers::create()?;
+        let server = SurgmoeServer::start_sim(&users, &[]).await?;
+        let driver = ChromeDriver::start().await?;
+        let profile = tempfile::tempdir()?;
+        let browser = driver.browser(profile.path()).await?;
+        let pid = server.pid().context("the server's pid")?.to_string();
+        let signal = |name: &str| {
+            std::process::Command::new("kill")
+                .args([name, pid.as_str()])
+                .status()
+                .map_err(anyhow::Error::from)
+                .and_then(|s| {
+                    ensure!(s.success(), "kill {name} {pid}");
+                    Ok(())
+                })
+        };
+        let outcome = async {
+            // A token the server does not know: refused, said so, still signed out.
+            browser.goto(&server.url).await?;
+            browser
+                .wait()
+                .at_most(UI_TIMEOUT)
+                .for_element(Locator::Css("#token-input"))
+                .await?
+                .send_keys("smt_vic_not-a-real-secret")
+                .await?;
+            browser
+                .find(Locator::Css("#token-submit"))
+                .await?
+                .click()
+                .await?;
+            wait_text(&browser, "#sign-in .notice", "the refusal", |t| t.is_some()).await?;
+            ensure!(
+                browser.find(Locator::Css("#token-input")).await.is_ok(),
+                "a bad token signed in"
+            );
+
+            // A viewer on the operator page watches: no control at all.
+            sign_in(&browser, &server.url, &users.viewer).await?;
+            shows_state(&browser, "no roll-out").await?;
+            for absent in ["#approve", "#deadman", "#create-rollout", "#abort"] {
+                ensure!(
+                    browser.find(Locator::Css(absent)).await.is_err(),
+                    "a viewer has {absent}"
+                );
+            }
+            // Anaglyph: one eye's width on the canvas (both eyes merged).
+            let width = async || -> anyhow::Result<u64> {
+                browser
+                    .execute("return document.getElementById('stereo').width;", vec![])
+                    .await?
+                    .as_u64()
+                    .context("the canvas width")
+            };
+            let deadline = Instant::now() + UI_TIMEOUT;
+            while width().await? != 256 {
+                ensure!(
+                    Instant::now() < deadline,
+                    "side by side: {}",
+                    width().await?
+                );
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            browser
+                .find(Locator::XPath("//button[text()='Anaglyph']"))
+                .await?
+                .click()
+                .await?;
+            let deadline = Instant::now() + UI_TIMEOUT;
+            while width().await? != 128 {
+                ensure!(Instant::now() < deadline, "anaglyph: {}", width().await?);
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+
+            // The server stops answering (SIGSTOP): the veil and the stale banner; back
+            // (SIGCONT): they go.
+            signal("-STOP")?;
+            let stale = wait_text(&browser, "#stale-banner", "the stale banner", |t| {
+                t.is_some_and(|t| t.contains("Not live"))
+            })
+            .await;
+            screenshots(&browser, "console-stale").await?;
+            signal("-CONT")?;
+            stale?;
+            wait_text(&browser, "#stale-banner", "the banner after SIGCONT", |t| {
+                t.is_none()
+            })
+            .await?;
+
+            // Sign out forgets the token: a reload asks for one.
+            browser
+                .find(Locator::XPath("//button[text()='sign out']"))
+                .await?
+                .click()
+                .await?;
+            browser
+                .wait()
+                .at_most(UI_TIMEOUT)
+                .for_element(Locator::Css("#token-input"))
+                .await?;
+            browser.refresh().await?;
+            browser
+                .wait()
+                .at_most(UI_TIMEOUT)
+                .for_element(Locator::Css("#token-input"))
+                .await?;
+            tokio::time::sleep(Duration::from_millis(500)).await;
+            ensure!(
+                browser.find(Locator::Css("#rollout-state")).await.is_err(),
+                "signed in again after a sign-out and a reload"
+            );
+            anyhow::Ok(())
+        }
+        .await
+        .context("viewer, bad token, stale, sign out");
+        // Never leave the server stopped.
+        let _ = signal("-CONT");
+        browser.close().await?;
+        outcome
+    }
+
+    #[tokio::test]
     async fn supervise_has_no_approve_or_deadman_and_its_abort_ends_the_roll_out()
     -> anyhow::Result<()> {
         let users = TestUsers::create()?;
