@@ -601,7 +601,7 @@ impl PhaseNetRun {
 struct RunningWorker {
     worker: web_sys::Worker,
     _on_message: wasm_bindgen::closure::Closure<dyn FnMut(web_sys::MessageEvent)>,
-    _on_error: wasm_bindgen::closure::Closure<dyn FnMut(web_sys::ErrorEvent)>,
+    _on_error: wasm_bindgen::closure::Closure<dyn FnMut(web_sys::Event)>,
 }
 
 /// Frames per message to the worker.
@@ -742,10 +742,14 @@ fn start_worker(
     use wasm_bindgen::JsCast as _;
     worker.set_onmessage(Some(on_message.as_ref().unchecked_ref()));
     // A worker that fails to load or dies says so instead of leaving the run "running".
-    let on_error = wasm_bindgen::closure::Closure::<dyn FnMut(web_sys::ErrorEvent)>::new(
-        move |event: web_sys::ErrorEvent| {
+    // A script that fails to load fires a plain `Event`; an error inside it an `ErrorEvent`.
+    let on_error = wasm_bindgen::closure::Closure::<dyn FnMut(web_sys::Event)>::new(
+        move |event: web_sys::Event| {
             event.prevent_default();
-            let message = event.message();
+            let message = event
+                .dyn_ref::<web_sys::ErrorEvent>()
+                .map(web_sys::ErrorEvent::message)
+                .unwrap_or_default();
             let message = if message.is_empty() {
                 "the worker could not load or stopped".to_owned()
             } else {

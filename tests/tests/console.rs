@@ -431,6 +431,25 @@ mod live {
             shows_state(&browser, "held").await?;
             release(&browser).await?;
 
+            // The browser cancelling the pointer (a touch turned into a scroll, a palm) or taking
+            // its capture away releases it too.
+            for event in ["pointercancel", "lostpointercapture"] {
+                tokio::time::sleep(Duration::from_millis(300)).await;
+                press_to_run(&browser).await?;
+                browser
+                    .execute(
+                        &format!(
+                            "document.getElementById('deadman').dispatchEvent(new PointerEvent('{event}', {{bubbles: true}}));"
+                        ),
+                        vec![],
+                    )
+                    .await?;
+                shows_state(&browser, "held")
+                    .await
+                    .with_context(|| format!("after {event}"))?;
+                release(&browser).await?;
+            }
+
             // Space: the OS's key repeat after a blur is never a press. Press Space (a real
             // keydown), blur the window (a release), then the repeats a still-held key sends, and
             // even a fresh keydown without a keyup: the deadman stays released. Checked after the
@@ -858,6 +877,23 @@ mod live {
                 )
                 .await?;
             ensure!(magic == "PAR1", "the parquet download starts with {magic}");
+
+            // A worker that cannot load says so (its onerror), and the run can be started again.
+            browser
+                .execute(
+                    "const Real = window.Worker;
+                     window.Worker = function (url, options) {
+                         window.Worker = Real;
+                         return new Real('/no-such-worker.js', options);
+                     };",
+                    vec![],
+                )
+                .await?;
+            browser.find(Locator::Css("#run-phasenet")).await?.click().await?;
+            wait_text(&browser, "#phasenet-status", "the worker's failure", |t| {
+                t.is_some_and(|t| t.starts_with("PhaseNet failed: the worker"))
+            })
+            .await?;
 
             // PhaseNet in the worker over every frame, then the episode's analysis.
             browser.find(Locator::Css("#run-phasenet")).await?.click().await?;
