@@ -1443,6 +1443,19 @@ mod live {
                 .send()
                 .await?;
             ensure!(created.status() == 201, "{}", created.status());
+
+            // Stop ends it normally: completed, and the record says who stopped it.
+            shows_state(&operator, "awaiting approval").await?;
+            operator
+                .find(Locator::Css("#stop-rollout"))
+                .await?
+                .click()
+                .await?;
+            shows_state(&operator, "completed").await?;
+            ensure!(
+                text_of(&operator, "#banner").await?.is_none(),
+                "a normal stop is not a banner"
+            );
             anyhow::Ok(())
         }
         .await
