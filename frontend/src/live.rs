@@ -309,6 +309,8 @@ fn on_frame(store: &Shared, bytes: Vec<u8>) {
                     old.close();
                 }
                 s.frames_shown += 1;
+                // The picture decodes again: what was said about it is over.
+                s.notices.clear(Source::Frames);
             }
             // On screen, counted: a picture that stops updating says why.
             Err(error) => s.notices.show(Source::Frames, error),
@@ -721,7 +723,10 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                 }
                 on_stream_message(&handler_store, incoming);
             }) {
-                Ok(socket) => sockets.borrow_mut().0 = Some(socket),
+                Ok(socket) => {
+                    sockets.borrow_mut().0 = Some(socket);
+                    store.borrow_mut().notices.clear(Source::Stream);
+                }
                 Err(error) => store.borrow_mut().notices.show(Source::Stream, error),
             }
         })
@@ -1027,6 +1032,8 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     let key = TimelineKey {
                         samples: s.timeline.len(),
                         newest_at_ms: s.timeline.back().map(|(t, _, _)| t.to_bits()),
+                        markers: s.markers.len(),
+                        newest_marker_at_ms: s.markers.back().map(|(t, _)| t.to_bits()),
                     };
                     // One pixel of the timeline spans this long: scrolling it by less is not seen.
                     let scroll_ms = TIMELINE_S * 1e3 / f64::from(canvas.width().max(1));
@@ -1249,6 +1256,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     r.state == RolloutState::Faulted && r.fault_acknowledged.is_none()
                 }))
     };
+    let notices = Memo::new(move |_| summary.get().notices);
     // Who acknowledged the last roll-out's fault and why, as the server recorded it (every
     // console shows it, not only the one that sent it).
     let fault_acknowledged = move || {
@@ -1551,20 +1559,24 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                         {move || fault_acknowledged().unwrap_or_default()}
                     </p>
                 </Show>
+                // Keyed by notice (and its count): the 10 Hz summary does not rebuild the list,
+                // so a press on a ✕ is not lost to a replaced button and alerts are not re-read.
                 <ul class="notices" aria-label="notices">
-                    {move || summary.get().notices.into_iter().map(|notice| {
-                        let id = notice.id;
-                        let dismiss = move |_| {
-                            store_sv.with_value(|s| s.borrow_mut().notices.dismiss(id));
-                        };
-                        view! {
-                            <li class="notice" role="alert" data-source=notice.source.code()>
-                                <span>{notice.shown()}</span>
-                                <button class="dismiss" title="Dismiss this notice (only this one)"
-                                    aria-label="dismiss" on:click=dismiss>"✕"</button>
-                            </li>
-                        }
-                    }).collect_view()}
+                    <For each=move || notices.get()
+                        key=|notice| (notice.id, notice.repeats)
+                        children=move |notice| {
+                            let id = notice.id;
+                            let dismiss = move |_| {
+                                store_sv.with_value(|s| s.borrow_mut().notices.dismiss(id));
+                            };
+                            view! {
+                                <li class="notice" role="alert" data-source=notice.source.code()>
+                                    <span>{notice.shown()}</span>
+                                    <button class="dismiss" title="Dismiss this notice (only this one)"
+                                        aria-label="dismiss" on:click=dismiss>"✕"</button>
+                                </li>
+                            }
+                        }/>
                 </ul>
                 {operator.then(|| view! {
                     <button

@@ -17,12 +17,15 @@ pub struct StereoKey {
     pub size: (u32, u32),
 }
 
-/// What the timeline shows: its newest sample. The timeline also scrolls with time.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// What the timeline shows: its newest sample and marker. The timeline also scrolls with time.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct TimelineKey {
     pub samples: usize,
     /// The newest sample's time, ms (its bits: compared exactly).
     pub newest_at_ms: Option<u64>,
+    /// Approval, hold and fault markers, and the newest one's time (bits).
+    pub markers: usize,
+    pub newest_marker_at_ms: Option<u64>,
 }
 
 /// Decides, frame by frame, which canvas needs drawing; counts the draws (the page shows them
@@ -111,6 +114,7 @@ mod tests {
         let k = TimelineKey {
             samples: 10,
             newest_at_ms: Some(1000),
+            ..TimelineKey::default()
         };
         assert!(redraw.timeline_due(k, 0.0, 150.0));
         assert!(!redraw.timeline_due(k, 100.0, 150.0));
@@ -118,8 +122,18 @@ mod tests {
         let newer = TimelineKey {
             samples: 11,
             newest_at_ms: Some(1033),
+            ..TimelineKey::default()
         };
         assert!(redraw.timeline_due(newer, 160.0, 150.0), "a new sample");
-        assert_eq!(redraw.timeline_draws, 3);
+        let marked = TimelineKey {
+            markers: 1,
+            newest_marker_at_ms: Some(1040),
+            ..newer
+        };
+        assert!(
+            redraw.timeline_due(marked, 170.0, 150.0),
+            "a marker between samples"
+        );
+        assert_eq!(redraw.timeline_draws, 4);
     }
 }

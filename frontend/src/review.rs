@@ -72,17 +72,12 @@ fn save_file(bytes: &[u8], mime: &str, name: &str) -> Result<(), String> {
     Ok(())
 }
 
-/// Whether a keyboard event's target is a control that uses the keys itself.
-fn in_control(event: &web_sys::KeyboardEvent) -> bool {
+/// The tag of the element a keyboard event is aimed at (`INPUT`, `BUTTON`, …), if any.
+fn target_tag(event: &web_sys::KeyboardEvent) -> Option<String> {
     event
         .target()
         .and_then(|t| t.dyn_into::<web_sys::Element>().ok())
-        .is_some_and(|e| {
-            matches!(
-                e.tag_name().as_str(),
-                "INPUT" | "SELECT" | "TEXTAREA" | "BUTTON"
-            )
-        })
+        .map(|e| e.tag_name())
 }
 
 /// An authenticated image as an object URL.
@@ -234,16 +229,20 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
     let keys = window_event_listener(ev::keydown, move |event: web_sys::KeyboardEvent| {
         let n = len();
         let key = event.key();
+        let tag = target_tag(&event);
         let press = KeyPress {
             key: &key,
             shift: event.shift_key(),
             other_modifier: event.ctrl_key() || event.alt_key() || event.meta_key(),
-            in_control: in_control(&event),
+            // Fields and menus use the arrows, Home and End; a button (focused after a click)
+            // does not, and keeps only Space.
+            in_control: matches!(tag.as_deref(), Some("INPUT" | "SELECT" | "TEXTAREA")),
         };
+        let on_button = tag.as_deref() == Some("BUTTON");
         if let Some(target) = key_target(press, cursor.get_untracked(), n) {
             event.prevent_default();
             cursor.set(target);
-        } else if key == " " && n > 0 && !press.in_control && !press.other_modifier {
+        } else if key == " " && n > 0 && !press.in_control && !on_button && !press.other_modifier {
             // A focused button takes Space itself (a second toggle would undo it).
             event.prevent_default();
             playing.update(|p| *p = !*p);
@@ -306,7 +305,7 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
     on_cleanup(move || {
         worker.try_update_value(|w| {
             if let Some(w) = w.take() {
-                w.worker.terminate();
+                w.stop();
             }
         });
     });
@@ -320,7 +319,7 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
             // A new run ends the last one's worker: none is left running behind the page.
             worker.update_value(|w| {
                 if let Some(w) = w.take() {
-                    w.worker.terminate();
+                    w.stop();
                 }
             });
             let generation = phasenet.get_untracked().generation + 1;
@@ -336,10 +335,21 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
             }
         }
     };
+    // A run that has finished or failed needs its worker no more.
+    Effect::new(move |_| {
+        let ended = phasenet.with(|p| matches!(p.status, RunStatus::Done | RunStatus::Failed(_)));
+        if ended {
+            worker.update_value(|w| {
+                if let Some(w) = w.take() {
+                    w.stop();
+                }
+            });
+        }
+    });
     let cancel_phasenet = move |_| {
         worker.update_value(|w| {
             if let Some(w) = w.take() {
-                w.worker.terminate();
+                w.stop();
             }
         });
         phasenet.update(|p| {
@@ -602,6 +612,16 @@ struct RunningWorker {
     worker: web_sys::Worker,
     _on_message: wasm_bindgen::closure::Closure<dyn FnMut(web_sys::MessageEvent)>,
     _on_error: wasm_bindgen::closure::Closure<dyn FnMut(web_sys::Event)>,
+}
+
+impl RunningWorker {
+    /// Ends the worker. Its handlers are unset first: an event it had already queued must not
+    /// reach callbacks that are about to be dropped.
+    fn stop(&self) {
+        self.worker.set_onmessage(None);
+        self.worker.set_onerror(None);
+        self.worker.terminate();
+    }
 }
 
 /// Frames per message to the worker.

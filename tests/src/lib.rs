@@ -473,9 +473,11 @@ impl FreezingProxy {
         let dropped = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
         let (f, d) = (frozen.clone(), dropped.clone());
         let accept = tokio::spawn(async move {
+            // The relays live in the accept task's set: aborting it (the drop) ends them all.
+            let mut relays = tokio::task::JoinSet::new();
             while let Ok((client, _)) = listener.accept().await {
                 let (upstream, frozen, dropped) = (upstream.clone(), f.clone(), d.clone());
-                tokio::spawn(async move {
+                relays.spawn(async move {
                     if let Ok(server) = tokio::net::TcpStream::connect(&upstream).await {
                         let _ = Self::relay(client, server, &frozen, &dropped).await;
                     }

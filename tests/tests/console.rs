@@ -764,7 +764,9 @@ mod live {
             // The review's keys: End, Home, Shift+→ a second at a time; a focused control keeps
             // its keys; a click on a plot puts the cursor under the pointer.
             let frames: usize = row.text().await?.split_whitespace().nth(2).unwrap_or("0").parse()?;
-            ensure!(frames > 2, "the synthetic episode has {frames} frames");
+            // More than Shift+→'s 30 frames, so that step and the focused menu's End are told
+            // apart from the episode's end.
+            ensure!(frames > 31, "the synthetic episode has {frames} frames");
             let key = |key: &'static str, shift: bool| {
                 let browser = browser.clone();
                 async move {
@@ -1596,10 +1598,11 @@ mod live {
             sign_in(&browser, &server.url, &users.viewer).await?;
             shows_state(&browser, "no roll-out").await?;
             for absent in ["#approve", "#deadman", "#create-rollout", "#abort"] {
-                ensure!(
-                    browser.find(Locator::Css(absent)).await.is_err(),
-                    "a viewer has {absent}"
-                );
+                match browser.find(Locator::Css(absent)).await {
+                    Err(e) if e.is_no_such_element() => {}
+                    Err(e) => return Err(e.into()),
+                    Ok(_) => anyhow::bail!("a viewer has {absent}"),
+                }
             }
             // Anaglyph: one eye's width on the canvas (both eyes merged).
             let width = async || -> anyhow::Result<u64> {
@@ -1631,14 +1634,33 @@ mod live {
 
             // The server stops answering (SIGSTOP): the veil and the stale banner; back
             // (SIGCONT): they go.
+            let draws = async || -> anyhow::Result<u64> {
+                Ok(browser
+                    .find(Locator::Css("#stereo"))
+                    .await?
+                    .attr("data-draws")
+                    .await?
+                    .unwrap_or_default()
+                    .parse()?)
+            };
             signal("-STOP")?;
+            // Frames stop with the server: past its last ones, a redraw can only be the veil.
+            tokio::time::sleep(Duration::from_millis(250)).await;
+            let before_veil = draws().await;
             let stale = wait_text(&browser, "#stale-banner", "the stale banner", |t| {
                 t.is_some_and(|t| t.contains("Not live"))
             })
             .await;
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            let veiled = draws().await;
             screenshots(&browser, "console-stale").await?;
             signal("-CONT")?;
             stale?;
+            let (before_veil, veiled) = (before_veil?, veiled?);
+            ensure!(
+                veiled > before_veil,
+                "the picture was not redrawn with the veil ({before_veil} → {veiled} draws)"
+            );
             wait_text(&browser, "#stale-banner", "the banner after SIGCONT", |t| {
                 t.is_none()
             })

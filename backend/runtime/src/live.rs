@@ -140,9 +140,11 @@ pub enum Request {
     NewRollout {
         reply: Option<oneshot::Sender<Result<u64, Refusal>>>,
     },
-    /// The operator's acknowledge of a stop the arm latched (only between roll-outs).
+    /// The operator's acknowledge of the last roll-out's fault and of a stop the arm latched
+    /// (only between roll-outs). Answered with the number of the faulted roll-out it
+    /// acknowledged (`None`: there was none, only the arm's latch).
     AcknowledgeFault {
-        reply: Option<oneshot::Sender<Result<(), Refusal>>>,
+        reply: Option<oneshot::Sender<Result<Option<u64>, Refusal>>>,
     },
     /// The cycle log's health (a write failure faults the roll-out; it stays failed).
     RecordingOk(bool),
@@ -384,9 +386,10 @@ impl ServoThread {
                             detail: error.to_string(),
                         })
                         .map(|()| {
-                            if matches!(state, State::Faulted { .. }) {
+                            matches!(state, State::Faulted { .. }).then(|| {
                                 self.fault_acknowledged = true;
-                            }
+                                self.rollout_number
+                            })
                         })
                 } else {
                     Err(Refusal::InvalidState {
@@ -965,7 +968,7 @@ impl LiveRuntime {
 
     /// Acknowledges the last roll-out's fault and a stop the arm latched (blocking; for tests
     /// and the CLI). The server audits it with the operator's reason.
-    pub fn acknowledge_fault_blocking(&self) -> Result<(), CommandError> {
+    pub fn acknowledge_fault_blocking(&self) -> Result<Option<u64>, CommandError> {
         let (reply, answer) = oneshot::channel();
         self.requests
             .try_send(Request::AcknowledgeFault { reply: Some(reply) })

@@ -783,7 +783,7 @@ fn a_latched_arm_fault_allows_no_new_rollout_until_its_cause_is_gone_and_it_is_a
     let deadline = Instant::now() + Duration::from_secs(5);
     loop {
         match runtime.acknowledge_fault_blocking() {
-            Ok(()) => break,
+            Ok(_) => break,
             Err(CommandError::Refused(
                 surgmoe_runtime::supervisor::Refusal::AcknowledgeFailed { detail },
             )) if detail.contains("still present") && Instant::now() < deadline => {

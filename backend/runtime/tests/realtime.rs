@@ -136,8 +136,18 @@ fn a_realtime_renderers_rasteriser_threads_run_at_real_time_priority() {
             "lavapipe's threads inherit the renderer thread's SCHED_FIFO ({before} → {after})"
         );
     } else {
-        eprintln!("this machine refuses SCHED_FIFO: the renderer runs at normal priority");
-        assert_eq!(after, before);
+        // Where the OS allows it (root, as CI runs), a refusal is a failure, not a skip.
+        let allowed = std::process::Command::new("chrt")
+            .args(["-f", "1", "true"])
+            .status()
+            .is_ok_and(|s| s.success());
+        assert!(
+            !allowed,
+            "SCHED_FIFO is allowed here, yet the renderer did not get it"
+        );
+        eprintln!(
+            "skipped: this machine refuses SCHED_FIFO, so the renderer runs at normal priority"
+        );
     }
     drop(renderer);
 }

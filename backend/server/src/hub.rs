@@ -623,15 +623,23 @@ impl Hub {
     pub async fn acknowledge_fault(&self, by: &str, reason: &str) -> Result<(), CommandError> {
         let (reply, answer) = oneshot::channel();
         self.queue(Request::AcknowledgeFault { reply: Some(reply) })?;
-        answer
+        let faulted = answer
             .await
             .map_err(|_| CommandError::Stopped)?
             .map_err(CommandError::Refused)?;
-        let acknowledged = lock(&self.registry).acknowledge(FaultAcknowledgement {
-            by: by.to_owned(),
-            reason: reason.to_owned(),
-            at_ms: self.now_ms(),
-        });
+        // The loop says which roll-out's fault it acknowledged; the registry may not have
+        // applied that roll-out's fault event yet, so it is not asked what state it holds.
+        let Some(number) = faulted else {
+            return Ok(());
+        };
+        let acknowledged = lock(&self.registry).acknowledge(
+            number,
+            FaultAcknowledgement {
+                by: by.to_owned(),
+                reason: reason.to_owned(),
+                at_ms: self.now_ms(),
+            },
+        );
         if let Some(status) = acknowledged {
             let previous = status.state;
             self.notify(&ServerMessage::RolloutUpdate(RolloutUpdate {

@@ -135,16 +135,19 @@ impl Registry {
         (previous != record.status.state).then(|| (record.status.clone(), previous))
     }
 
-    /// Records the operator's acknowledgement of the fault the newest roll-out ended in; its new
-    /// status, or `None` when it did not fault (an acknowledge that cleared only the arm's latch)
-    /// or was acknowledged already.
-    pub fn acknowledge(&mut self, acknowledgement: FaultAcknowledgement) -> Option<RolloutStatus> {
-        let record = self.current_mut()?;
-        if record.status.state != RolloutState::Faulted
-            || record.status.fault_acknowledged.is_some()
-        {
+    /// Records the operator's acknowledgement of the fault roll-out `number` ended in (the loop
+    /// says which one faulted; its fault event may not have been applied here yet, so the state
+    /// is set too): its new status, or `None` for an unknown roll-out or one acknowledged already.
+    pub fn acknowledge(
+        &mut self,
+        number: u64,
+        acknowledgement: FaultAcknowledgement,
+    ) -> Option<RolloutStatus> {
+        let record = self.by_number_mut(number)?;
+        if record.status.fault_acknowledged.is_some() {
             return None;
         }
+        record.status.state = RolloutState::Faulted;
         record.status.fault_acknowledged = Some(acknowledgement);
         Some(record.status.clone())
     }
@@ -203,7 +206,7 @@ mod tests {
     }
 
     #[test]
-    fn only_a_faulted_roll_out_takes_an_acknowledgement_and_only_once() {
+    fn a_faulted_roll_out_takes_one_acknowledgement_even_before_its_fault_event() {
         let acknowledgement = |reason: &str| FaultAcknowledgement {
             by: "olivia".to_owned(),
             reason: reason.to_owned(),
@@ -212,14 +215,28 @@ mod tests {
         let mut registry = Registry::default();
         assert!(
             registry
-                .acknowledge(acknowledgement("no roll-out"))
-                .is_none()
+                .acknowledge(2, acknowledgement("no roll-out"))
+                .is_none(),
+            "an unknown roll-out"
         );
         registry.create(new(2));
-        assert!(
-            registry.acknowledge(acknowledgement("not ended")).is_none(),
-            "a roll-out awaiting approval has no fault to acknowledge"
+        // The loop faulted it and has acknowledged the fault; the fault event is on its way.
+        let status = registry
+            .acknowledge(2, acknowledgement("the policy restarted"))
+            .unwrap();
+        assert_eq!(status.state, RolloutState::Faulted);
+        assert_eq!(
+            status
+                .fault_acknowledged
+                .as_ref()
+                .map(|a| a.reason.as_str()),
+            Some("the policy restarted")
         );
+        assert!(
+            registry.acknowledge(2, acknowledgement("again")).is_none(),
+            "the first acknowledgement stands"
+        );
+        // The late fault event changes nothing of it.
         registry.apply(
             2,
             notice(
@@ -230,23 +247,13 @@ mod tests {
             ),
             false,
         );
-        let status = registry
-            .acknowledge(acknowledgement("the policy restarted"))
-            .unwrap();
-        assert_eq!(
-            status
-                .fault_acknowledged
-                .as_ref()
-                .map(|a| a.reason.as_str()),
-            Some("the policy restarted")
-        );
-        assert!(
-            registry.acknowledge(acknowledgement("again")).is_none(),
-            "the first acknowledgement stands"
-        );
         assert_eq!(
             registry.current().unwrap().status.fault_acknowledged,
             Some(acknowledgement("the policy restarted"))
+        );
+        assert_eq!(
+            registry.current().unwrap().status.state,
+            RolloutState::Faulted
         );
     }
 
