@@ -798,7 +798,8 @@ pub struct RetractGateCounts {
 }
 
 impl RetractGateCounts {
-    fn of(trials: &[&TrialRecord]) -> Option<RetractGateCounts> {
+    /// `bound_m`: the run's own measured trigger (a pull is what that run would have gated).
+    fn of(trials: &[&TrialRecord], bound_m: f64) -> Option<RetractGateCounts> {
         let mut counts = RetractGateCounts {
             trials: 0,
             fired: 0,
@@ -822,9 +823,7 @@ impl RetractGateCounts {
                 usize::from(first.is_some_and(|g| g.trigger == GateTrigger::MeasuredState));
             counts.retracted += usize::from(t.success.retracting);
             counts.retracted_and_gated += usize::from(t.success.retracting && first.is_some());
-            let withdrew = t
-                .max_withdrawal_mm
-                .is_some_and(|mm| mm > 1e3 * SupervisorConfig::DEFAULT_MEASURED_RETRACT_M);
+            let withdrew = t.max_withdrawal_mm.is_some_and(|mm| mm > 1e3 * bound_m);
             counts.withdrew += usize::from(withdrew);
             counts.withdrew_and_gated += usize::from(withdrew && first.is_some());
         }
@@ -930,7 +929,12 @@ impl Summary {
             refusals: sorted.iter().map(|t| t.refusals).sum(),
             holds: sorted.iter().map(|t| t.holds).sum(),
             end_causes,
-            retract_gate: RetractGateCounts::of(&sorted),
+            retract_gate: RetractGateCounts::of(
+                &sorted,
+                spec.supervisor
+                    .measured_retract_m
+                    .unwrap_or(SupervisorConfig::DEFAULT_MEASURED_RETRACT_M),
+            ),
         }
     }
 

@@ -91,10 +91,12 @@ impl SupervisorConfig {
     pub const DEFAULT_CAMERA_STALL_MS: u64 = 250;
     /// The default inference-stall limit, ms.
     pub const DEFAULT_INFERENCE_STALL_MS: u64 = 500;
-    /// The default measured Retract trigger, m: under two frames of the expert's retraction
-    /// (0.7 mm a frame), five times ACT's drift while it holds (0.2 mm in 2 s); ACT retracts
-    /// slowly (1–2 mm in 9 s), so a larger bound let some of its pulls go ungated.
-    pub const DEFAULT_MEASURED_RETRACT_M: f64 = 0.001;
+    /// The default measured Retract trigger, m: under a frame of the expert's retraction (0.7 mm
+    /// a frame), 2.5 times ACT's drift while it holds (0.2 mm in 2 s), and about half the
+    /// smallest pull the phantom counted as a retraction (ACT, 0.92 mm in all: a grasp on a
+    /// bowel the surgeon had already straightened). ACT retracts slowly (1–2 mm in 9 s), so a
+    /// larger bound let some of its pulls go ungated (2 mm: 3 of 60; 1 mm: that one).
+    pub const DEFAULT_MEASURED_RETRACT_M: f64 = 0.0005;
 
     fn heartbeat_timeout(&self) -> Duration {
         Duration::from_millis(self.heartbeat_timeout_ms)
@@ -278,8 +280,11 @@ impl Fault {
             Fault::ProtectiveStop => "the robot is in a protective stop".into(),
             Fault::EmergencyStop => "the robot is in an emergency stop".into(),
             Fault::ToolForce { force_n, limit_n } => {
+                // Three decimals below 0.1 N, so a small limit and a force just over it do not
+                // read the same.
+                let decimals = if limit_n.abs() < 0.1 { 3 } else { 2 };
                 format!(
-                    "the tool force {force_n:.2} N is over the tissue-tension limit {limit_n:.2} N"
+                    "the tool force {force_n:.decimals$} N is over the tissue-tension limit {limit_n:.decimals$} N"
                 )
             }
             Fault::ArmFault => {
@@ -2067,12 +2072,17 @@ mod tests {
                 refuse_burst = refuse_burst.saturating_sub(1);
                 force_burst = force_burst.saturating_sub(1);
                 stale_burst = stale_burst.saturating_sub(1);
-                // The jaws toggle now and then; the tip walks ~0.3 mm a cycle, now and then a
-                // millimetre-scale jump.
+                // The jaws toggle now and then; the tip walks up to 0.3 of the measured trigger's
+                // bound a cycle, now and then a jump of twice the bound.
                 if rng.below(40) == 0 {
                     closed = !closed;
                 }
-                let walk = if rng.below(50) == 0 { 0.004 } else { 0.0006 };
+                let bound = config.measured_retract_m.unwrap();
+                let walk = if rng.below(50) == 0 {
+                    4.0 * bound
+                } else {
+                    0.6 * bound
+                };
                 for axis in &mut tip {
                     *axis += walk * (rng.uniform() - 0.5);
                 }
