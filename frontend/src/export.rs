@@ -33,7 +33,7 @@ pub fn series_csv(series: &EpisodeSeries, phasenet: &[Option<[f32; NUM_PHASES]>]
     out.push('\n');
     let probs = |row: Option<[f32; NUM_PHASES]>| -> Vec<String> {
         match row {
-            Some(p) => p.iter().map(|v| v.to_string()).collect(),
+            Some(p) => p.iter().map(ToString::to_string).collect(),
             None => vec![String::new(); NUM_PHASES],
         }
     };

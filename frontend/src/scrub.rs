@@ -38,7 +38,8 @@ pub fn key_target(press: KeyPress<'_>, cursor: usize, len: usize) -> Option<usiz
 /// The frame under horizontal position `x` (CSS pixels from the plot's left edge) of a plot
 /// `width` wide that spans frames `0..len` evenly; clamped to the episode.
 pub fn frame_at(x: f64, width: f64, len: usize) -> Option<usize> {
-    if len == 0 || !(width > 0.0) || !x.is_finite() {
+    // A NaN width is refused with the rest: only a positive width spans frames.
+    if len == 0 || width.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) || !x.is_finite() {
         return None;
     }
     let fraction = (x / width).clamp(0.0, 1.0);
