@@ -1546,19 +1546,26 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                             title="Acknowledge the fault (and clear a stop the arm latched, once its cause is gone) with a reason; nothing moves"
                             disabled=move || !needs_acknowledge() || acknowledge_reason.get().trim().is_empty()>"Acknowledge fault"<small>"with a reason"</small></button>
                     </div>
-                    <Show when=needs_acknowledge>
-                        <input id="acknowledge-reason" class="acknowledge-reason" type="text"
-                            aria-label="why it is safe to go on"
-                            placeholder="Why is it safe to go on? (needed to acknowledge the fault)"
-                            prop:value=move || acknowledge_reason.get()
-                            on:input=move |event| acknowledge_reason.set(event_target_value(&event))/>
-                    </Show>
                 })}
-                <Show when=move || fault_acknowledged().is_some()>
-                    <p id="fault-acknowledged" class="fault-acknowledged">
-                        {move || fault_acknowledged().unwrap_or_default()}
-                    </p>
-                </Show>
+                // One reserved line for the acknowledgement (the reason's field, or who
+                // acknowledged and why): whichever shows, nothing below it moves.
+                <div class="acknowledge-slot">
+                    {operator.then(|| view! {
+                        <Show when=needs_acknowledge>
+                            <input id="acknowledge-reason" class="acknowledge-reason" type="text"
+                                aria-label="why it is safe to go on"
+                                placeholder="Why is it safe to go on? (needed to acknowledge the fault)"
+                                prop:value=move || acknowledge_reason.get()
+                                on:input=move |event| acknowledge_reason.set(event_target_value(&event))/>
+                        </Show>
+                    })}
+                    <Show when=move || fault_acknowledged().is_some() && !needs_acknowledge()>
+                        <p id="fault-acknowledged" class="fault-acknowledged"
+                            title=move || fault_acknowledged().unwrap_or_default()>
+                            {move || fault_acknowledged().unwrap_or_default()}
+                        </p>
+                    </Show>
+                </div>
                 // Keyed by notice (and its count): the 10 Hz summary does not rebuild the list,
                 // so a press on a ✕ is not lost to a replaced button and alerts are not re-read.
                 <ul class="notices" aria-label="notices">

@@ -1306,6 +1306,8 @@ mod live {
                 .click()
                 .await?;
             shows_state(&operator, "awaiting approval").await?;
+            // Where the deadman is: a fault, its banner, the reason's field and notices must not move it.
+            let (deadman_at, _) = rect(&operator, "#deadman").await?;
             hold_approve(&operator, Duration::from_millis(1300)).await?;
             shows_state(&operator, "held").await?;
             tokio::time::sleep(Duration::from_millis(300)).await;
@@ -1340,6 +1342,8 @@ mod live {
             }
             screenshots(&operator, "console-fault").await?;
             accessible(&operator, "operator, a fault's banner").await?;
+            let (now, _) = rect(&operator, "#deadman").await?;
+            ensure!(now[..2] == deadman_at[..2], "the fault moved the deadman: {deadman_at:?} → {now:?}");
 
             // Until acknowledged with a reason, nothing starts: the button needs the reason,
             // and the server refuses a new roll-out.
@@ -1384,6 +1388,7 @@ mod live {
                 |t| t.is_some_and(|t| t.starts_with("abort ") && !t.contains("waiting")),
             )
             .await?;
+            screenshots(&operator, "console-notices").await?;
             operator
                 .find(Locator::Css(".notice[data-source='request'] button.dismiss"))
                 .await?
@@ -1402,6 +1407,8 @@ mod live {
                     .is_some(),
                 "dismissing one notice cleared another"
             );
+            let (now, _) = rect(&operator, "#deadman").await?;
+            ensure!(now[..2] == deadman_at[..2], "a notice moved the deadman: {deadman_at:?} → {now:?}");
             let reason = "stall limit set for this test, policy checked";
             operator
                 .find(Locator::Css("#acknowledge-reason"))
@@ -1432,6 +1439,8 @@ mod live {
                 text_of(&operator, "#acknowledge-reason").await?.is_none(),
                 "the reason field is gone once acknowledged"
             );
+            let (now, _) = rect(&operator, "#deadman").await?;
+            ensure!(now[..2] == deadman_at[..2], "the acknowledgement moved the deadman: {deadman_at:?} → {now:?}");
             let rows = surgmoe_e2e::audit_rows(&users)?;
             ensure!(
                 rows.iter().any(|row| row["code"] == "fault_acknowledged"
