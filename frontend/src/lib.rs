@@ -13,6 +13,7 @@ pub mod picture;
 pub mod reconnect;
 pub mod redraw;
 pub mod scrub;
+pub mod text;
 
 #[cfg(target_arch = "wasm32")]
 mod api;

@@ -1696,8 +1696,8 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                 </span>
                 <span id="status-recording">{move || match summary.get().recording {
                     Some(r) if r.error.is_some() => format!("recording FAILED: {}", r.error.unwrap_or_default()),
-                    Some(r) if r.active => format!("● recording episode {} ({} frames)", r.episode_index.unwrap_or(0), r.frames),
-                    Some(r) => format!("recording idle ({} episodes)", r.episodes),
+                    Some(r) if r.active => format!("● recording episode {} ({})", r.episode_index.unwrap_or(0), crate::text::count(r.frames, "frame", "frames")),
+                    Some(r) => format!("recording idle ({})", crate::text::count(r.episodes, "episode", "episodes")),
                     None => "not recording".to_owned(),
                 }}</span>
                 <span>{move || summary.get().missed_deadlines.map_or(String::new(), |m| format!("missed deadlines {m}"))}</span>

@@ -592,15 +592,18 @@ impl PhaseNetRun {
         match &self.status {
             RunStatus::NotRun => "PhaseNet has not run on this episode".to_owned(),
             RunStatus::Running => format!(
-                "PhaseNet: {} of {} frames{rate}",
+                "PhaseNet: {} of {}{rate}",
                 self.done,
-                self.probs.len()
+                crate::text::count(self.probs.len() as u64, "frame", "frames")
             ),
-            RunStatus::Done => format!("PhaseNet: {} frames{rate}", self.done),
+            RunStatus::Done => format!(
+                "PhaseNet: {}{rate}",
+                crate::text::count(self.done as u64, "frame", "frames")
+            ),
             RunStatus::Cancelled => format!(
-                "PhaseNet cancelled at {} of {} frames",
+                "PhaseNet cancelled at {} of {}",
                 self.done,
-                self.probs.len()
+                crate::text::count(self.probs.len() as u64, "frame", "frames")
             ),
             RunStatus::Failed(e) => format!("PhaseNet failed: {e}"),
         }
