@@ -1871,13 +1871,20 @@ const ABORT_REASON: &str = "aborted at the console";
 /// What the console says once the server has answered an abort.
 pub fn abort_notice(result: &Result<RolloutStatus, String>) -> String {
     match result {
-        Ok(status) if status.state.is_terminal() => {
+        Ok(status) if status.state == RolloutState::Aborted => {
             format!(
                 "abort acknowledged: roll-out {} is {}",
                 status.id,
                 state_name(status.state)
             )
         }
+        // Ended some other way (completed, faulted) before the abort reached it: it is stopped,
+        // but the abort did not stop it, and the operator should not read that it did.
+        Ok(status) if status.state.is_terminal() => format!(
+            "nothing to abort: roll-out {} had already ended ({})",
+            status.id,
+            state_name(status.state)
+        ),
         Ok(status) => format!(
             "abort not confirmed: roll-out {} is still {}",
             status.id,

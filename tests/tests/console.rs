@@ -1385,7 +1385,7 @@ mod live {
                 &operator,
                 ".notice[data-source='abort'] span",
                 "the abort's answer",
-                |t| t.is_some_and(|t| t.starts_with("abort ") && !t.contains("waiting")),
+                |t| t.is_some_and(|t| t.starts_with("nothing to abort") && t.contains("faulted")),
             )
             .await?;
             screenshots(&operator, "console-notices").await?;
