@@ -277,6 +277,13 @@ fn a_checkpoints_trials_do_not_depend_on_the_thread_count() {
         "{notes}"
     );
     assert_eq!(notes["end_state"], one[0]["end_state"]);
+    // The camera's geometry, so that review draws the recorded chunks over the picture.
+    assert!(
+        notes["left_eye"]["hfov_rad"]
+            .as_f64()
+            .is_some_and(|h| h > 0.0),
+        "{notes}"
+    );
     // Whether the task succeeded is kept beside how the roll-out ended (/review shows a failed
     // trial as `task failed`, not `completed`).
     assert_eq!(

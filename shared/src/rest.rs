@@ -301,6 +301,88 @@ pub struct EpisodeSummary {
     pub outcome: EpisodeOutcome,
     /// The recording carries the policy's predictions (phase probabilities, chunks).
     pub has_predictions: bool,
+    /// A reviewer's flag on it (re-label, or leave out of training), when there is one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flag: Option<EpisodeFlag>,
+}
+
+/// Why a reviewer flagged an episode: the "flag for re-labelling / exclusion from training"
+/// workflow of LeRobot's dataset visualizer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub enum FlagReason {
+    /// Its phase labels are wrong and need another look.
+    Relabel,
+    /// It should not be trained on (a bad demonstration, a failed trial).
+    Exclude,
+}
+
+impl FlagReason {
+    pub const ALL: [FlagReason; 2] = [FlagReason::Relabel, FlagReason::Exclude];
+
+    /// The reason as the API spells it.
+    pub const fn key(self) -> &'static str {
+        match self {
+            FlagReason::Relabel => "relabel",
+            FlagReason::Exclude => "exclude",
+        }
+    }
+
+    /// The reason in words, completing "flagged to …".
+    pub const fn describe(self) -> &'static str {
+        match self {
+            FlagReason::Relabel => "re-label its phases",
+            FlagReason::Exclude => "leave it out of training",
+        }
+    }
+}
+
+/// The most characters a flag's note may have.
+pub const MAX_FLAG_NOTE_CHARS: usize = 500;
+
+/// A reviewer's flag on an episode, kept by the server (`--data-dir`) and audited.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct EpisodeFlag {
+    pub reason: FlagReason,
+    /// Why, in the reviewer's words.
+    pub note: String,
+    /// Who flagged it.
+    pub by: String,
+    /// When, milliseconds since the Unix epoch.
+    pub at_ms: u64,
+}
+
+/// `PUT /api/episodes/{dataset}/{index}/flag`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct FlagRequest {
+    pub reason: FlagReason,
+    /// Why: required, at most [`MAX_FLAG_NOTE_CHARS`] characters.
+    #[cfg_attr(feature = "openapi", schema(min_length = 1, max_length = 500))]
+    pub note: String,
+}
+
+impl FlagRequest {
+    /// The note trimmed, or why it is refused.
+    pub fn checked_note(&self) -> Result<String, String> {
+        let note = self.note.trim();
+        if note.is_empty() {
+            return Err("a flag needs a note saying why".to_owned());
+        }
+        let chars = note.chars().count();
+        if chars > MAX_FLAG_NOTE_CHARS {
+            return Err(format!(
+                "the note has {chars} characters; at most {MAX_FLAG_NOTE_CHARS}"
+            ));
+        }
+        if note.chars().any(|c| c.is_control() && c != '\n') {
+            return Err("the note holds control characters".to_owned());
+        }
+        Ok(note.to_owned())
+    }
 }
 
 /// `GET /api/episodes`.
@@ -392,6 +474,11 @@ pub struct EpisodeSeries {
     pub predicted_phase_probs: Option<Vec<[f32; crate::NUM_PHASES]>>,
     pub predicted_gripper_prob: Option<Vec<f32>>,
     pub supervisor_events: Option<Vec<u32>>,
+    /// Recordings whose camera is known: per frame, the policy's chunk as the predicted tip
+    /// path over the left image, normalised `[u, v]` (0..1 from the top-left; `None` behind the
+    /// eye), as the live console draws it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub predicted_path_left: Option<Vec<Vec<Option<[f32; 2]>>>>,
 }
 
 /// The body of every non-2xx response under `/api`.
@@ -501,6 +588,12 @@ mod tests {
                     started_at_ms: Some(10),
                     outcome,
                     has_predictions: true,
+                    flag: Some(EpisodeFlag {
+                        reason: FlagReason::Exclude,
+                        note: "the grasp slipped twice".to_owned(),
+                        by: "alice".to_owned(),
+                        at_ms: 12,
+                    }),
                 }],
                 recording: Some(OpenRecording {
                     dataset: "recordings".to_owned(),
@@ -516,6 +609,35 @@ mod tests {
             code: ErrorCode::NotFound,
             message: "no roll-out r-9".to_owned(),
         });
+    }
+
+    #[test]
+    fn a_flag_needs_a_short_printable_note_and_a_known_reason() {
+        let request = |note: &str| FlagRequest {
+            reason: FlagReason::Relabel,
+            note: note.to_owned(),
+        };
+        assert_eq!(
+            request("  labels late at the grasp \n").checked_note(),
+            Ok("labels late at the grasp".to_owned())
+        );
+        assert!(request("   ").checked_note().is_err());
+        assert!(
+            request(&"x".repeat(MAX_FLAG_NOTE_CHARS + 1))
+                .checked_note()
+                .is_err()
+        );
+        assert!(
+            request(&"é".repeat(MAX_FLAG_NOTE_CHARS))
+                .checked_note()
+                .is_ok()
+        );
+        assert!(request("bell \u{7}").checked_note().is_err());
+        assert!(serde_json::from_str::<FlagRequest>(r#"{"reason":"delete","note":"x"}"#).is_err());
+        for reason in FlagReason::ALL {
+            let text = serde_json::to_string(&reason).unwrap();
+            assert_eq!(text, format!("\"{}\"", reason.key()));
+        }
     }
 
     #[test]

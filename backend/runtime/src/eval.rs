@@ -258,6 +258,8 @@ pub struct TrialFrame<'a> {
     pub rollout_state: RolloutState,
     /// Supervisor events this cycle (0 or 1).
     pub events: u32,
+    /// The camera's left eye (`None` without images), to draw the chunk over the picture.
+    pub left_eye: Option<crate::rig::LeftEye>,
 }
 
 /// Everything a worker reuses between trials.
@@ -393,6 +395,7 @@ impl TrialRunner {
                 status: rig.status(),
                 rollout_state: servo.state().rollout_state(),
                 events: u32::from(report.decision.event.is_some()),
+                left_eye: rig.left_eye(),
             });
             if let Some(refusal) = &report.refused {
                 last_refusal = Some(refusal.to_string());

@@ -69,7 +69,7 @@ pub struct RigStatus {
 
 /// The left eye of a parallel stereo pinhole pair, enough to draw camera-frame points over the
 /// left image (the console's predicted trajectory).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LeftEye {
     pub hfov_rad: f64,
     /// The camera frame sits midway between the eyes; the left eye is half this to its −x.

@@ -157,7 +157,7 @@ impl Catalog {
     }
 }
 
-fn read_notes(dir: &Path, index: usize) -> Option<EpisodeNotes> {
+pub(crate) fn read_notes(dir: &Path, index: usize) -> Option<EpisodeNotes> {
     let bytes = std::fs::read(notes_path(dir, index as u64)).ok()?;
     serde_json::from_slice(&bytes).ok()
 }
@@ -199,6 +199,7 @@ pub(crate) fn summary(
         started_at_ms: notes.as_ref().and_then(|n| n.started_at_ms),
         outcome,
         has_predictions: dataset.info.features.contains_key(POLICY_PHASE_PROBS),
+        flag: None,
     };
     (summary, notes)
 }

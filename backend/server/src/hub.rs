@@ -404,6 +404,7 @@ impl Hub {
                 .iter()
                 .filter_map(|e| serde_json::to_value(e).ok())
                 .collect(),
+            left_eye: self.setup.left_eye,
             ..EpisodeNotes::default()
         }
     }
@@ -449,8 +450,11 @@ impl Hub {
             };
             // The index `begin` answered is the writer's guess until it takes the start (a
             // failed one, or an episode committed late, changes it): kept true in the registry.
+            // Not once the roll-out has ended: its end has committed the episode (the recorder is
+            // no longer active then, which must not erase the index it committed).
             let actual = recorder.current_episode();
             if let Some(record) = lock(&self.registry).by_number_mut(number)
+                && !record.status.state.is_terminal()
                 && record.status.episode_index != actual
             {
                 record.status.episode_index = actual;

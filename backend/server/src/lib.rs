@@ -26,6 +26,7 @@ pub mod auth;
 pub mod catalog;
 pub mod connection;
 pub mod error;
+pub mod flags;
 pub mod hub;
 pub mod recording;
 pub mod rollouts;

@@ -156,6 +156,9 @@ pub struct EpisodeNotes {
     /// Evaluation trials (`surgmoe eval record`): whether the task succeeded end to end.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub task_success: Option<bool>,
+    /// The camera's left eye, so that review can draw the recorded chunks over the picture.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub left_eye: Option<surgmoe_runtime::rig::LeftEye>,
 }
 
 pub fn notes_path(root: &Path, episode: u64) -> PathBuf {

@@ -41,6 +41,8 @@ pub enum ServeError {
     #[error(transparent)]
     Audit(#[from] crate::audit::AuditError),
     #[error(transparent)]
+    Flags(#[from] crate::flags::FlagsError),
+    #[error(transparent)]
     Tls(#[from] crate::tls::TlsError),
     #[error("cannot create the data directory {path}: {source}")]
     DataDir { path: PathBuf, source: io::Error },
@@ -145,17 +147,20 @@ impl Server {
                         source,
                     },
                 })?;
-        let audit = match &options.data_dir {
+        let (audit, flags) = match &options.data_dir {
             Some(dir) => {
                 std::fs::create_dir_all(dir).map_err(|source| ServeError::DataDir {
                     path: dir.clone(),
                     source,
                 })?;
-                Some(std::sync::Arc::new(crate::audit::Audit::open(
-                    &audit_path(dir),
-                )?))
+                (
+                    Some(std::sync::Arc::new(crate::audit::Audit::open(
+                        &audit_path(dir),
+                    )?)),
+                    Some(crate::flags::Flags::open(&crate::flags::flags_path(dir))?),
+                )
             }
-            None => None,
+            None => (None, None),
         };
         let trail = crate::audit::AuditTrail::new(audit);
         trail.note(
@@ -208,7 +213,8 @@ impl Server {
         }
         let state = AppState::with_parts(&options.static_dir, config, trail, hub)
             .with_models_dir(options.models_dir.clone())
-            .with_datasets(datasets);
+            .with_datasets(datasets)
+            .with_flags(flags);
         if let Some(path) = &options.config {
             tokio::spawn(follow_config(std::sync::Arc::clone(&state), path.clone()));
         }

@@ -36,6 +36,8 @@ pub struct AppState {
     hub: Option<Arc<Hub>>,
     models_dir: Option<PathBuf>,
     episodes: Catalog,
+    /// Reviewers' flags on episodes (`None`: no `--data-dir`, nowhere to keep them).
+    flags: Option<crate::flags::Flags>,
 }
 
 impl AppState {
@@ -68,6 +70,7 @@ impl AppState {
             hub,
             models_dir: None,
             episodes: Catalog::default(),
+            flags: None,
         })
     }
 
@@ -168,6 +171,25 @@ impl AppState {
             state.episodes = Catalog::new(dirs);
         }
         self
+    }
+
+    /// Where reviewers' flags are kept.
+    pub fn with_flags(mut self: Arc<Self>, flags: Option<crate::flags::Flags>) -> Arc<AppState> {
+        if let Some(state) = Arc::get_mut(&mut self) {
+            state.flags = flags;
+        }
+        self
+    }
+
+    /// The flags, or the error that says how to keep them.
+    pub fn flags(&self) -> Result<&crate::flags::Flags, ApiFailure> {
+        self.flags.as_ref().ok_or_else(|| {
+            ApiFailure::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                ErrorCode::InvalidState,
+                "this server keeps no flags; start it with `--data-dir DIR`",
+            )
+        })
     }
 
     pub fn episodes(&self) -> &Catalog {

@@ -340,7 +340,9 @@ fn record(
         let mut states: Vec<[f32; 4]> = Vec::new();
         let mut held: Option<EncodedFrame> = None;
         let mut failure: Option<anyhow::Error> = None;
+        let mut left_eye = None;
         let mut keep = |f: &TrialFrame<'_>| -> anyhow::Result<()> {
+            left_eye = left_eye.or(f.left_eye);
             let (Some(left), Some(right)) = (&f.frame.left, &f.frame.right) else {
                 anyhow::bail!("the trial's frames have no images");
             };
@@ -433,6 +435,7 @@ fn record(
                 outcome.end_cause, outcome.duration_s
             )),
             task_success: Some(outcome.success.end_to_end),
+            left_eye,
             ..EpisodeNotes::default()
         };
         let path = notes_path(out, committed as u64);

@@ -18,16 +18,19 @@ use serde::Deserialize;
 use surgmoe_models::saliency::{INDEX_FILE, SaliencyIndex, default_dir as saliency_dir};
 use surgmoe_shared::message::{ErrorCode, Role, SupervisorEventNotice};
 use surgmoe_shared::rest::{
-    ApiError, EpisodeDetail, EpisodeList, EpisodeSaliency, EpisodeSeries, OpenRecording,
-    SaliencyFrameSummary,
+    ApiError, EpisodeDetail, EpisodeFlag, EpisodeList, EpisodeSaliency, EpisodeSeries,
+    EpisodeSummary, FlagRequest, OpenRecording, SaliencyFrameSummary,
 };
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
+use crate::audit::AuditKind;
 use crate::auth::Caller;
 use crate::catalog::{internal, not_found, summary};
-use crate::error::ApiFailure;
-use crate::recording::{POLICY_GRIPPER, POLICY_PHASE_PROBS, SUPERVISOR};
+use crate::error::{ApiFailure, ApiJson};
+use crate::recording::{
+    POLICY_CHUNK, POLICY_CHUNK_LEN, POLICY_GRIPPER, POLICY_PHASE_PROBS, SUPERVISOR,
+};
 use crate::state::AppState;
 
 pub(crate) fn router() -> OpenApiRouter<Arc<AppState>> {
@@ -39,6 +42,7 @@ pub(crate) fn router() -> OpenApiRouter<Arc<AppState>> {
         .routes(routes!(download))
         .routes(routes!(saliency_list))
         .routes(routes!(saliency_image))
+        .routes(routes!(flag, unflag))
 }
 
 /// A path segment that must be a whole number.
@@ -109,7 +113,12 @@ async fn list(
     });
     let records_rollouts = recorder.is_some();
     let datasets = state.episodes().names();
-    let episodes = blocking(move || state.episodes().summaries()).await?;
+    let episodes = blocking(move || {
+        let mut episodes = state.episodes().summaries()?;
+        with_flags(&state, &mut episodes)?;
+        Ok(episodes)
+    })
+    .await?;
     Ok(Json(EpisodeList {
         episodes,
         recording,
@@ -139,7 +148,8 @@ async fn detail(
     blocking(move || {
         let catalog = state.episodes();
         let (dataset, index, dir) = catalog.episode_in(&name, index)?;
-        let (summary, notes) = summary(&name, dir, &dataset, index);
+        let (mut summary, notes) = summary(&name, dir, &dataset, index);
+        with_flags(&state, std::slice::from_mut(&mut summary))?;
         let (height, width) = dataset.image_size().unwrap_or((0, 0));
         let first = dataset.episodes[index].0;
         let (left, _) = dataset
@@ -299,7 +309,8 @@ async fn series(
 ) -> Result<Json<EpisodeSeries>, ApiFailure> {
     let index = number(&index, "episode index")?;
     blocking(move || {
-        let (dataset, index) = state.episodes().episode(&name, index)?;
+        let (dataset, index, dir) = state.episodes().episode_in(&name, index)?;
+        let left_eye = crate::catalog::read_notes(dir, index).and_then(|n| n.left_eye);
         let (from, to) = dataset.episodes[index];
         let fps = f64::from(dataset.info.fps.max(1));
         let extra = |feature: &str| {
@@ -322,6 +333,18 @@ async fn series(
                 .map(|r| r.get(1).copied().unwrap_or(0.0).max(0.0) as u32)
                 .collect()
         });
+        let path = match (left_eye, extra(POLICY_CHUNK)?, extra(POLICY_CHUNK_LEN)?) {
+            (Some(eye), Some(chunks), Some(lens)) => Some(
+                dataset.states[from..to]
+                    .iter()
+                    .zip(chunks.iter().zip(&lens))
+                    .map(|(state, (chunk, len))| {
+                        predicted_path(eye, [state[0], state[1], state[2]], chunk, len)
+                    })
+                    .collect(),
+            ),
+            _ => None,
+        };
         Ok(Json(EpisodeSeries {
             fps,
             timestamp_s: (0..to - from).map(|t| (t as f64 / fps) as f32).collect(),
@@ -338,6 +361,7 @@ async fn series(
             predicted_phase_probs: phase_probs,
             predicted_gripper_prob: gripper,
             supervisor_events: events,
+            predicted_path_left: path,
         }))
     })
     .await
@@ -487,4 +511,201 @@ async fn download(
         bytes,
     )
         .into_response())
+}
+
+/// A recorded chunk (`policy.chunk`, `steps` of them in use) as the tip path it predicts from
+/// `tip`, over the left image: what the live console drew at that frame.
+fn predicted_path(
+    eye: surgmoe_runtime::rig::LeftEye,
+    tip: [f32; 3],
+    chunk: &[f32],
+    steps: &[f32],
+) -> Vec<Option<[f32; 2]>> {
+    let steps = steps
+        .first()
+        .filter(|s| s.is_finite() && **s >= 0.0)
+        .map_or(0, |s| *s as usize)
+        .min(chunk.len() / 3);
+    let mut at = tip.map(f64::from);
+    (0..steps)
+        .map(|j| {
+            for (axis, delta) in at.iter_mut().zip(&chunk[3 * j..3 * j + 3]) {
+                *axis += f64::from(*delta);
+            }
+            eye.project(at)
+        })
+        .collect()
+}
+
+/// Puts each summary's flag on it (a server without `--data-dir` keeps none).
+fn with_flags(state: &AppState, summaries: &mut [EpisodeSummary]) -> Result<(), ApiFailure> {
+    let Ok(flags) = state.flags() else {
+        return Ok(());
+    };
+    let (all, unreadable) = flags.all().map_err(|e| internal(&e.to_string()))?;
+    for e in unreadable {
+        tracing::warn!("a flag in review.sqlite cannot be read: {e}");
+    }
+    for summary in summaries {
+        summary.flag = all.get(&(summary.dataset.clone(), summary.index)).cloned();
+    }
+    Ok(())
+}
+
+fn wall_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX))
+}
+
+/// Flags an episode for re-labelling or exclusion from training, with a note; replaces its
+/// flag if it had one. Operators and supervisors only; audited (`episode_flagged`).
+#[utoipa::path(put, path = "/episodes/{dataset}/{index}/flag", tag = "episodes",
+    security(("bearer" = [])),
+    params(("dataset" = String, Path, description = "the dataset's name"),
+           ("index" = u64, Path, description = "the episode's index in it")),
+    request_body = FlagRequest,
+    responses(
+        (status = 200, description = "the flag as kept", body = EpisodeFlag),
+        (status = 400, description = "a malformed index, reason or note", body = ApiError),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 403, description = "a viewer", body = ApiError),
+        (status = 404, description = "no such dataset or episode", body = ApiError),
+        (status = 415, description = "the body is not JSON", body = ApiError),
+        (status = 503, description = "the server keeps no flags (no `--data-dir`)", body = ApiError),
+    ))]
+async fn flag(
+    State(state): State<Arc<AppState>>,
+    caller: Caller,
+    UrlPath((name, index)): UrlPath<(String, String)>,
+    body: Result<ApiJson<FlagRequest>, ApiFailure>,
+) -> Result<Json<EpisodeFlag>, ApiFailure> {
+    crate::access::require(
+        &state,
+        &caller,
+        &[Role::Operator, Role::Supervisor],
+        "flag an episode",
+    )?;
+    let index = number(&index, "episode index")?;
+    let ApiJson(request) = body?;
+    blocking(move || {
+        // Which episode first: a note is judged only for one that exists.
+        state.episodes().episode(&name, index)?;
+        let note = request.checked_note().map_err(|message| {
+            ApiFailure::new(StatusCode::BAD_REQUEST, ErrorCode::InvalidRequest, &message)
+        })?;
+        let flag = EpisodeFlag {
+            reason: request.reason,
+            note,
+            by: caller.user.clone(),
+            at_ms: wall_ms(),
+        };
+        let previous = state
+            .flags()?
+            .set(&name, index, &flag)
+            .map_err(|e| internal(&e.to_string()))?;
+        state.audit().note(
+            AuditKind::Action,
+            "episode_flagged",
+            None,
+            Some(&caller.user),
+            Some(caller.role),
+            &format!(
+                "{name}/{index} flagged to {}: {}{}",
+                flag.reason.describe(),
+                flag.note,
+                previous.map_or(String::new(), |p| format!(
+                    " (replacing {}'s flag to {}: {})",
+                    p.by,
+                    p.reason.describe(),
+                    p.note
+                ))
+            ),
+        );
+        Ok(Json(flag))
+    })
+    .await
+}
+
+/// Clears an episode's flag. Operators and supervisors only; audited (`episode_unflagged`).
+#[utoipa::path(delete, path = "/episodes/{dataset}/{index}/flag", tag = "episodes",
+    security(("bearer" = [])),
+    params(("dataset" = String, Path, description = "the dataset's name"),
+           ("index" = u64, Path, description = "the episode's index in it")),
+    responses(
+        (status = 200, description = "the flag that was cleared", body = EpisodeFlag),
+        (status = 400, description = "a malformed index", body = ApiError),
+        (status = 401, description = "no valid token", body = ApiError),
+        (status = 403, description = "a viewer", body = ApiError),
+        (status = 404, description = "no such episode, or it has no flag", body = ApiError),
+        (status = 503, description = "the server keeps no flags (no `--data-dir`)", body = ApiError),
+    ))]
+async fn unflag(
+    State(state): State<Arc<AppState>>,
+    caller: Caller,
+    UrlPath((name, index)): UrlPath<(String, String)>,
+) -> Result<Json<EpisodeFlag>, ApiFailure> {
+    crate::access::require(
+        &state,
+        &caller,
+        &[Role::Operator, Role::Supervisor],
+        "clear an episode's flag",
+    )?;
+    let index = number(&index, "episode index")?;
+    blocking(move || {
+        state.episodes().episode(&name, index)?;
+        let cleared = state
+            .flags()?
+            .clear(&name, index)
+            .map_err(|e| internal(&e.to_string()))?
+            .ok_or_else(|| not_found(&format!("{name}/{index} has no flag")))?;
+        state.audit().note(
+            AuditKind::Action,
+            "episode_unflagged",
+            None,
+            Some(&caller.user),
+            Some(caller.role),
+            &format!(
+                "{name}/{index}: cleared {}'s flag to {}: {}",
+                cleared.by,
+                cleared.reason.describe(),
+                cleared.note
+            ),
+        );
+        Ok(Json(cleared))
+    })
+    .await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use surgmoe_runtime::rig::LeftEye;
+
+    #[test]
+    fn a_recorded_chunk_is_drawn_from_the_tip_and_stops_at_its_length() {
+        let eye = LeftEye {
+            hfov_rad: 1.0,
+            baseline_m: 0.0,
+            aspect: 1.0,
+        };
+        // Straight ahead, then 1 cm right twice; the third step is past the chunk's length.
+        let chunk = [0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.01, 0.0, 0.0, 9.0, 9.0, 9.0];
+        let path = predicted_path(eye, [0.0, 0.0, 0.1], &chunk, &[3.0]);
+        assert_eq!(path.len(), 3);
+        assert_eq!(path[0], Some([0.5, 0.5]));
+        let (u1, u2) = (path[1].unwrap()[0], path[2].unwrap()[0]);
+        assert!(u1 > 0.5 && u2 > u1, "{path:?}");
+        // A length past the columns, a negative or NaN one, and a step behind the eye.
+        assert_eq!(
+            predicted_path(eye, [0.0, 0.0, 0.1], &chunk, &[99.0]).len(),
+            4
+        );
+        assert!(predicted_path(eye, [0.0, 0.0, 0.1], &chunk, &[-1.0]).is_empty());
+        assert!(predicted_path(eye, [0.0, 0.0, 0.1], &chunk, &[f32::NAN]).is_empty());
+        assert_eq!(
+            predicted_path(eye, [0.0, 0.0, 0.1], &[0.0, 0.0, -0.2], &[1.0]),
+            vec![None]
+        );
+    }
 }
