@@ -72,9 +72,14 @@ async fn failure(response: Response) -> String {
     }
 }
 
-async fn send_get(path: &str, token: &str) -> Result<Response, String> {
+async fn send_get(
+    path: &str,
+    token: &str,
+    signal: Option<&web_sys::AbortSignal>,
+) -> Result<Response, String> {
     Request::get(path)
         .header("Authorization", &format!("Bearer {token}"))
+        .abort_signal(signal)
         .send()
         .await
         .map_err(|e| format!("server unreachable: {e}"))
@@ -82,12 +87,21 @@ async fn send_get(path: &str, token: &str) -> Result<Response, String> {
 
 /// A JSON resource, or the server's error message.
 pub async fn get<T: DeserializeOwned>(path: &str, token: &str) -> Result<T, String> {
-    answer(send_get(path, token).await?).await
+    answer(send_get(path, token, None).await?).await
 }
 
 /// A binary resource (a frame, PhaseNet's weights), or the server's error message.
 pub async fn get_bytes(path: &str, token: &str) -> Result<Vec<u8>, String> {
-    let response = send_get(path, token).await?;
+    get_bytes_until(path, token, None).await
+}
+
+/// [`get_bytes`] that `signal` can cancel (a prefetch the cursor has left behind).
+pub async fn get_bytes_until(
+    path: &str,
+    token: &str,
+    signal: Option<&web_sys::AbortSignal>,
+) -> Result<Vec<u8>, String> {
+    let response = send_get(path, token, signal).await?;
     if response.ok() {
         return response.binary().await.map_err(|e| e.to_string());
     }
@@ -115,6 +129,35 @@ async fn post<B: Serialize, T: DeserializeOwned>(
     answer(response).await
 }
 
+/// Flags an episode (`PUT /api/episodes/{id}/flag`); the answer is the flag as kept.
+pub async fn flag_episode(
+    token: &str,
+    episode: &str,
+    request: &surgmoe_shared::rest::FlagRequest,
+) -> Result<surgmoe_shared::rest::EpisodeFlag, String> {
+    let response = Request::put(&format!("/api/episodes/{episode}/flag"))
+        .header("Authorization", &format!("Bearer {token}"))
+        .json(request)
+        .map_err(|e| e.to_string())?
+        .send()
+        .await
+        .map_err(|e| format!("server unreachable: {e}"))?;
+    answer(response).await
+}
+
+/// Clears an episode's flag (`DELETE /api/episodes/{id}/flag`).
+pub async fn unflag_episode(
+    token: &str,
+    episode: &str,
+) -> Result<surgmoe_shared::rest::EpisodeFlag, String> {
+    let response = Request::delete(&format!("/api/episodes/{episode}/flag"))
+        .header("Authorization", &format!("Bearer {token}"))
+        .send()
+        .await
+        .map_err(|e| format!("server unreachable: {e}"))?;
+    answer(response).await
+}
+
 pub async fn health() -> Result<HealthResponse, String> {
     let response = Request::get("/api/health")
         .send()
@@ -132,7 +175,7 @@ pub enum WhoAmIError {
 }
 
 pub async fn whoami(token: &str) -> Result<WhoAmIResponse, WhoAmIError> {
-    let response = send_get("/api/whoami", token)
+    let response = send_get("/api/whoami", token, None)
         .await
         .map_err(WhoAmIError::Unreachable)?;
     let status = response.status();

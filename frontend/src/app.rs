@@ -189,7 +189,7 @@ pub fn App() -> impl IntoView {
                 }.into_any(),
                 Some((token, me)) => match page {
                     "supervise" => view! { <LiveView page=Page::Supervise role=me.role token=token/> }.into_any(),
-                    "review" => view! { <crate::review::Review token=token/> }.into_any(),
+                    "review" => view! { <crate::review::Review token=token role=me.role/> }.into_any(),
                     _ => view! { <LiveView page=Page::Operator role=me.role token=token/> }.into_any(),
                 },
             }}

@@ -1,5 +1,6 @@
 //! The review page's plotted series as CSV, one row per frame: what a researcher takes to a
-//! notebook or a spreadsheet. Pure, so its columns are tested natively.
+//! notebook or a spreadsheet; and the plots' hover readout of one frame. Pure, so their columns
+//! and words are tested natively.
 
 use surgmoe_shared::rest::EpisodeSeries;
 use surgmoe_shared::{NUM_PHASES, Phase};
@@ -76,6 +77,66 @@ pub fn series_csv(series: &EpisodeSeries, phasenet: &[Option<[f32; NUM_PHASES]>]
 }
 
 /// The file name of an episode's export: its id with the dataset's `/` made safe.
+/// The plots' values at frame `t`, as the hover readout says them: time, tip (mm), the recorded
+/// action (mm), the gripper, and for a recording the gripper probability, the gate's
+/// probabilities and the supervisor's events there.
+pub fn readout(series: &EpisodeSeries, t: usize) -> String {
+    let mm = |v: f32| format!("{:.1}", v * 1e3).replace('-', "−");
+    let mut parts = vec![format!(
+        "{:.2} s (frame {t})",
+        series.timestamp_s.get(t).copied().unwrap_or(0.0)
+    )];
+    if let Some(tip) = series.tip_m.get(t) {
+        parts.push(format!(
+            "tip {}, {}, {} mm",
+            mm(tip[0]),
+            mm(tip[1]),
+            mm(tip[2])
+        ));
+    }
+    if let Some(action) = series.action.get(t) {
+        parts.push(format!(
+            "step {}, {}, {} mm",
+            mm(action[0]),
+            mm(action[1]),
+            mm(action[2])
+        ));
+    }
+    if let Some(closed) = series.gripper_closed.get(t) {
+        parts.push(format!(
+            "gripper {}",
+            if *closed { "closed" } else { "open" }
+        ));
+    }
+    if let Some(p) = series
+        .predicted_gripper_prob
+        .as_ref()
+        .and_then(|g| g.get(t))
+    {
+        parts.push(format!("grip p {p:.2}"));
+    }
+    if let Some(row) = series.predicted_phase_probs.as_ref().and_then(|p| p.get(t)) {
+        let gate: Vec<String> = Phase::ALL
+            .iter()
+            .map(|ph| format!("{} {:.0} %", ph.name(), row[usize::from(ph.id())] * 100.0))
+            .collect();
+        parts.push(format!("gate: {}", gate.join(", ")));
+    }
+    if let Some(n) = series
+        .supervisor_events
+        .as_ref()
+        .and_then(|e| e.get(t))
+        .filter(|n| **n > 0)
+    {
+        parts.push(if *n == 1 {
+            "a supervisor event".to_owned()
+        } else {
+            format!("{n} supervisor events")
+        });
+    }
+    parts.join(" · ")
+}
+
 pub fn file_name(episode: &str, extension: &str) -> String {
     let safe: String = episode
         .chars()
@@ -104,8 +165,31 @@ mod tests {
             phase: vec![1, 2],
             predicted_phase_probs: predicted.then(|| vec![[0.0, 0.9, 0.1, 0.0, 0.0]; 2]),
             predicted_gripper_prob: predicted.then(|| vec![0.1, 0.95]),
-            supervisor_events: None,
+            supervisor_events: predicted.then(|| vec![0, 1]),
+            predicted_path_left: None,
         }
+    }
+
+    #[test]
+    fn the_readout_names_every_plotted_value_at_the_frame_with_units() {
+        let text = readout(&series(true), 1);
+        assert!(
+            text.starts_with("0.03 s (frame 1) · tip 1.5, −2.0, 79.0 mm"),
+            "{text}"
+        );
+        assert!(
+            text.contains("step 0.0, 0.0, 0.0 mm · gripper closed · grip p 0.95"),
+            "{text}"
+        );
+        assert!(
+            text.contains("gate: Idle 0 %, Approach & Grasp 90 %"),
+            "{text}"
+        );
+        assert!(text.ends_with("a supervisor event"), "{text}");
+        // A demonstration: no probabilities, no events; a frame past the end: only its number.
+        let demo = readout(&series(false), 0);
+        assert!(!demo.contains("gate") && !demo.contains("grip p"), "{demo}");
+        assert_eq!(readout(&series(false), 9), "0.00 s (frame 9)");
     }
 
     #[test]

@@ -11,13 +11,20 @@ use leptos::ev;
 use leptos::prelude::*;
 use leptos::task::spawn_local;
 use surgmoe_shared::Phase;
-use surgmoe_shared::rest::{EpisodeList, EpisodeOutcome, EpisodeSaliency, EpisodeSeries};
+use surgmoe_shared::message::Role;
+use surgmoe_shared::rest::{EpisodeList, EpisodeSaliency, EpisodeSeries};
 use wasm_bindgen::JsCast as _;
 
 use crate::api;
 use crate::canvas::context;
+use crate::frames::Frames;
 use crate::palette::phase_colour;
+use crate::playback::{TICK_MS, frames_per_tick, prefetch_window, step as playback_step};
 use crate::scrub::{KeyPress, frame_at, key_target};
+
+pub(crate) use crate::review_words as words;
+
+use words::{empty_text, flag_word, outcome_name};
 
 fn query(name: &str) -> Option<String> {
     let search = web_sys::window()?.location().search().ok()?;
@@ -27,24 +34,14 @@ fn query(name: &str) -> Option<String> {
 }
 
 /// Rewrites the address bar's query, so the view can be linked to.
-fn set_query(episode: &str, frame: usize) {
+fn set_query(episode: &str, frame: usize, compare: Option<&str>) {
     if let Some(history) = web_sys::window().and_then(|w| w.history().ok()) {
-        let url = format!("/review?episode={episode}&t={frame}");
+        let url = match compare {
+            Some(other) => format!("/review?episode={episode}&t={frame}&compare={other}"),
+            None => format!("/review?episode={episode}&t={frame}"),
+        };
         let _ = history.replace_state_with_url(&wasm_bindgen::JsValue::NULL, "", Some(&url));
     }
-}
-
-/// A frame's image as an object URL (an `<img>` cannot send the bearer header itself), or why
-/// there is none (a viewer may not have the images of a recorded roll-out).
-async fn frame_url(token: &str, episode: &str, frame: usize, eye: &str) -> Result<String, String> {
-    let bytes = api::get_bytes(
-        &format!("/api/episodes/{episode}/frames/{frame}?eye={eye}"),
-        token,
-    )
-    .await?;
-    let parts = js_sys::Array::of1(&js_sys::Uint8Array::from(bytes.as_slice()));
-    let blob = web_sys::Blob::new_with_u8_array_sequence(&parts).map_err(|e| format!("{e:?}"))?;
-    web_sys::Url::create_object_url_with_blob(&blob).map_err(|e| format!("{e:?}"))
 }
 
 /// Hands `bytes` to the browser as a file download named `name`.
@@ -88,64 +85,75 @@ async fn image_url(token: &str, path: &str) -> Option<String> {
     web_sys::Url::create_object_url_with_blob(&blob).ok()
 }
 
-fn outcome_name(outcome: EpisodeOutcome) -> &'static str {
-    match outcome {
-        EpisodeOutcome::Completed => "completed",
-        EpisodeOutcome::Aborted => "aborted",
-        EpisodeOutcome::Faulted => "faulted",
-        EpisodeOutcome::Interrupted => "interrupted",
-        EpisodeOutcome::Demonstration => "demonstration",
-        EpisodeOutcome::TaskFailed => "task failed",
-    }
-}
-
-/// Why the list is empty, as true for this server as the list itself.
-pub fn empty_text(list: &EpisodeList) -> String {
-    match (list.records_rollouts, list.datasets.len()) {
-        (true, _) => "No episodes yet: this server records every roll-out; an episode is listed \
-                      here when its roll-out ends."
-            .to_owned(),
-        (false, 0) => "No episodes: this server was started without --record-dir (roll-outs) or \
-                       --dataset DIR."
-            .to_owned(),
-        (false, _) => format!(
-            "No episodes: the datasets this server serves ({}) hold none.",
-            list.datasets.join(", ")
-        ),
-    }
+/// A policy as the compare menu shows it: a checkpoint's directory name, not its whole path.
+fn short_policy(policy: &str) -> &str {
+    policy
+        .trim_end_matches('/')
+        .rsplit('/')
+        .next()
+        .unwrap_or(policy)
 }
 
 #[component]
-pub fn Review(token: String) -> impl IntoView {
+pub fn Review(token: String, role: Role) -> impl IntoView {
     let episodes = RwSignal::new(None::<Result<EpisodeList, String>>);
     let selected = RwSignal::new(query("episode"));
+    // Bumped to read the list again (a flag changed).
+    let reload = RwSignal::new(0u64);
     {
         let token = token.clone();
-        spawn_local(async move {
-            let list = api::get::<EpisodeList>("/api/episodes", &token).await;
-            episodes.set(Some(list));
+        Effect::new(move |_| {
+            reload.track();
+            let token = token.clone();
+            spawn_local(async move {
+                let list = api::get::<EpisodeList>("/api/episodes", &token).await;
+                // A failed reread keeps the list it had (a flag's own notice says what failed).
+                if list.is_ok() || episodes.get_untracked().is_none() {
+                    episodes.set(Some(list));
+                }
+            });
         });
     }
+    let others = Signal::derive(move || {
+        episodes
+            .get()
+            .and_then(Result::ok)
+            .map(|list| {
+                list.episodes
+                    .iter()
+                    .map(|e| {
+                        let label = match &e.policy {
+                            Some(policy) => format!("{} · {}", e.id, short_policy(policy)),
+                            None => e.id.clone(),
+                        };
+                        (e.id.clone(), label)
+                    })
+                    .collect()
+            })
+            .unwrap_or_default()
+    });
+    let on_flag_change = Callback::new(move |()| reload.update(|r| *r += 1));
     view! {
         <div class="review">
-            <section class="episode-list">
-                <h2>"Episodes"</h2>
+            <section class="episode-list" tabindex="0" aria-label=words::EPISODES>
+                <h2>{words::EPISODES}</h2>
                 {move || match episodes.get() {
-                    None => view! { <p class="placeholder">"loading…"</p> }.into_any(),
+                    None => view! { <p class="placeholder">{words::LOADING}</p> }.into_any(),
                     Some(Err(e)) => view! { <p class="notice" role="alert">{e}</p> }.into_any(),
                     Some(Ok(list)) if list.episodes.is_empty() && list.recording.is_none() => view! {
                         <p class="placeholder" id="episodes-empty">{empty_text(&list)}</p>
                     }.into_any(),
                     Some(Ok(list)) => view! {
                         <table id="episodes">
-                            <thead><tr><th>"episode"</th><th>"roll-out"</th><th>"outcome"</th><th>"frames"</th><th>"s"</th></tr></thead>
+                            <thead><tr><th>{words::COL_EPISODE}</th><th>{words::COL_ROLLOUT}</th><th>{words::COL_OUTCOME}</th><th>{words::COL_FRAMES}</th><th>{words::COL_SECONDS}</th><th>{words::COL_FLAG}</th></tr></thead>
                             <tbody>
                             {list.recording.clone().map(|open| view! {
                                 <tr class="recording" id="episode-recording">
                                     <td>{format!("{}/{}", open.dataset, open.index)}</td>
                                     <td>{open.rollout_id.clone().unwrap_or_default()}</td>
-                                    <td>"recording…"</td>
+                                    <td>{words::RECORDING}</td>
                                     <td>{open.frames}</td>
+                                    <td></td>
                                     <td></td>
                                 </tr>
                             })}
@@ -159,6 +167,9 @@ pub fn Review(token: String) -> impl IntoView {
                                         <td>{outcome_name(e.outcome)}</td>
                                         <td>{e.frames}</td>
                                         <td>{format!("{:.1}", e.duration_s)}</td>
+                                        <td class="flag-cell" title=e.flag.as_ref().map(|f| f.note.clone())>
+                                            {e.flag.as_ref().map(|f| format!("⚑ {}", flag_word(f.reason)))}
+                                        </td>
                                     </tr>
                                 }
                             }).collect_view()}
@@ -169,23 +180,85 @@ pub fn Review(token: String) -> impl IntoView {
             </section>
             {move || selected.get().map(|id| {
                 let token = token.clone();
-                view! { <EpisodeView id=id token=token/> }
+                view! { <EpisodeView id=id token=token role=role others=others on_flag_change=on_flag_change/> }
             })}
         </div>
     }
 }
 
 #[component]
-fn EpisodeView(id: String, token: String) -> impl IntoView {
-    let series = RwSignal::new(None::<Result<EpisodeSeries, String>>);
+fn EpisodeView(
+    id: String,
+    token: String,
+    role: Role,
+    /// The other episodes to compare with: id and label.
+    others: Signal<Vec<(String, String)>>,
+    /// A flag was set or cleared (the list shows flags).
+    on_flag_change: Callback<()>,
+) -> impl IntoView {
+    let series = RwSignal::new(None::<Result<std::sync::Arc<EpisodeSeries>, String>>);
+    let compare = RwSignal::new(
+        query("compare").filter(|_| query("episode").as_deref() == Some(id.as_str())),
+    );
+    let show_path = RwSignal::new(true);
+    let path_canvas = NodeRef::<leptos::html::Canvas>::new();
+    let id_for_compare = id.clone();
     let start = query("t")
         .filter(|_| query("episode").as_deref() == Some(id.as_str()))
         .and_then(|t| t.parse().ok())
         .unwrap_or(0usize);
     let cursor = RwSignal::new(start);
     let images = RwSignal::new((None::<String>, None::<String>));
+    // The frame whose images are shown (the cursor's, once they are in hand).
+    let shown = RwSignal::new(None::<usize>);
     // Why the frame's images are not shown (said, not left blank).
     let image_error = RwSignal::new(None::<String>);
+    let frames = Frames::new(token.clone(), id.clone());
+    {
+        // Cleanups must be Send: the store is reached through a local stored value.
+        let kept = StoredValue::new_local(Some(Rc::clone(&frames)));
+        on_cleanup(move || {
+            kept.try_update_value(|f| {
+                if let Some(f) = f.take() {
+                    f.close();
+                }
+            });
+        });
+    }
+    let (frames_held, frames_in_flight) = (frames.held, frames.in_flight);
+    // The address names the episode compared with, too.
+    {
+        let id = id.clone();
+        Effect::new(move |previous: Option<()>| {
+            let other = compare.get();
+            if previous.is_some() {
+                set_query(&id, cursor.get_untracked(), other.as_deref());
+            }
+        });
+    }
+    // The policy's chunk at the shown frame, over the left image.
+    Effect::new(move |_| {
+        let (Some(Ok(s)), Some(canvas)) = (series.get(), path_canvas.get()) else {
+            return;
+        };
+        let frame = shown.get().filter(|_| show_path.get());
+        draw_path(&canvas, &s, frame);
+    });
+    let path_text = move || {
+        let s = series.get().and_then(Result::ok)?;
+        let Some(paths) = &s.predicted_path_left else {
+            return Some(words::NO_PATH.to_owned());
+        };
+        let frame = shown.get()?;
+        let steps = paths.get(frame).map_or(0, Vec::len);
+        Some(if !show_path.get() {
+            words::PATH_HIDDEN.to_owned()
+        } else if steps == 0 {
+            words::no_chunk(frame)
+        } else {
+            words::chunk_drawn(frame, steps)
+        })
+    };
     {
         let (token, id) = (token.clone(), id.clone());
         spawn_local(async move {
@@ -194,28 +267,7 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
             if let Ok(s) = &result {
                 cursor.update(|c| *c = (*c).min(s.phase.len().saturating_sub(1)));
             }
-            series.set(Some(result));
-        });
-    }
-    // Load the cursor's frame (newest request wins).
-    {
-        let (token, id) = (token.clone(), id.clone());
-        Effect::new(move |_| {
-            let frame = cursor.get();
-            set_query(&id, frame);
-            let (token, id) = (token.clone(), id.clone());
-            spawn_local(async move {
-                let left = frame_url(&token, &id, frame, "left").await;
-                let right = frame_url(&token, &id, frame, "right").await;
-                if cursor.get_untracked() == frame {
-                    let (old_l, old_r) = images.get_untracked();
-                    for url in [old_l, old_r].into_iter().flatten() {
-                        let _ = web_sys::Url::revoke_object_url(&url);
-                    }
-                    image_error.set(left.as_ref().err().or(right.as_ref().err()).cloned());
-                    images.set((left.ok(), right.ok()));
-                }
-            });
+            series.set(Some(result.map(std::sync::Arc::new)));
         });
     }
     let len = move || {
@@ -224,8 +276,43 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
             .and_then(Result::ok)
             .map_or(0, |s| s.phase.len())
     };
+    let fps = move || series.get().and_then(Result::ok).map_or(30.0, |s| s.fps);
     let playing = RwSignal::new(false);
     let speed = RwSignal::new(1.0f64);
+    let looping = RwSignal::new(false);
+    // The player's fraction of a frame carried between ticks.
+    let carry = StoredValue::new(0.0f64);
+    // Show the cursor's frame once its images are in hand, and keep the next ones coming
+    // (those the player will show at this speed); a fetch the cursor left behind is cancelled.
+    {
+        let (frames, id) = (Rc::clone(&frames), id.clone());
+        let last_cursor = StoredValue::new(usize::MAX);
+        Effect::new(move |_| {
+            let frame = cursor.get();
+            frames.version.track();
+            let n = len();
+            let moved = last_cursor.get_value() != frame;
+            last_cursor.set_value(frame);
+            if moved {
+                set_query(&id, frame, compare.get_untracked().as_deref());
+            }
+            if n == 0 {
+                return;
+            }
+            let per_tick = frames_per_tick(fps(), speed.get());
+            frames.want(
+                &prefetch_window(frame, n, carry.get_value(), per_tick, looping.get()),
+                moved,
+            );
+            if let Some((left, right)) = frames.ready(frame) {
+                images.set((Some(left), Some(right)));
+                shown.set(Some(frame));
+                image_error.set(None);
+            } else if let Some(why) = frames.failure(frame) {
+                image_error.set(Some(why));
+            }
+        });
+    }
     let keys = window_event_listener(ev::keydown, move |event: web_sys::KeyboardEvent| {
         let n = len();
         let key = event.key();
@@ -248,52 +335,76 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
             playing.update(|p| *p = !*p);
         }
     });
-    // A click or drag on a plot puts the cursor on the frame under the pointer.
+    // A click or drag on a plot puts the cursor on the frame under the pointer; hovering
+    // reads the values there out.
+    let hover = RwSignal::new(None::<usize>);
     let scrub = move |event: web_sys::PointerEvent| {
-        if event.buttons() & 1 == 0 {
-            return;
-        }
         let Some(canvas) = event
             .target()
             .and_then(|t| t.dyn_into::<web_sys::HtmlCanvasElement>().ok())
         else {
             return;
         };
+        let (area_left, area_width) = crate::plot::css_area(&canvas);
+        let x = f64::from(event.client_x()) - canvas.get_bounding_client_rect().left() - area_left;
+        let frame = frame_at(x, area_width, len());
+        if event.buttons() & 1 == 0 {
+            hover.set(frame);
+            return;
+        }
         if event.type_() == "pointerdown" {
             let _ = canvas.set_pointer_capture(event.pointer_id());
             playing.set(false);
         }
-        let left = canvas.get_bounding_client_rect().left();
-        let width = f64::from(canvas.client_width());
-        if let Some(frame) = frame_at(f64::from(event.client_x()) - left, width, len()) {
+        if let Some(frame) = frame {
             cursor.set(frame);
         }
     };
-    // Playback: the cursor advances at the episode's rate times the speed.
-    let fps = move || series.get().and_then(Result::ok).map_or(30.0, |s| s.fps);
-    let carry = StoredValue::new(0.0f64);
-    let player = set_interval_with_handle(
-        move || {
-            if !playing.get_untracked() {
-                return;
-            }
-            let n = len();
-            let step = carry.get_value() + fps() * speed.get_untracked() * 0.04;
-            let whole = step.floor();
-            carry.set_value(step - whole);
-            if whole >= 1.0 {
-                let next = cursor.get_untracked() + whole as usize;
-                if next + 1 >= n {
-                    cursor.set(n.saturating_sub(1));
-                    playing.set(false);
-                } else {
-                    cursor.set(next);
+    let unhover = move |_: web_sys::PointerEvent| hover.set(None);
+    // Playback: the cursor advances at the episode's rate times the speed, but only onto a
+    // frame whose images are in hand (or that has none to wait for): it waits for the picture
+    // rather than run ahead of it, so the image and the text name the same frame.
+    let player = {
+        let frames = Rc::clone(&frames);
+        set_interval_with_handle(
+            move || {
+                if !playing.get_untracked() {
+                    return;
                 }
-            }
-        },
-        std::time::Duration::from_millis(40),
-    )
-    .ok();
+                let per_tick = frames_per_tick(fps(), speed.get_untracked());
+                let s = playback_step(
+                    cursor.get_untracked(),
+                    len(),
+                    carry.get_value(),
+                    per_tick,
+                    looping.get_untracked(),
+                );
+                let Some(next) = s.next else {
+                    carry.set_value(s.carry);
+                    return;
+                };
+                if frames.ready(next).is_none() && frames.failure(next).is_none() {
+                    // Not in hand yet: ask for it first (the window follows the carry), and wait.
+                    let window = prefetch_window(
+                        cursor.get_untracked(),
+                        len(),
+                        carry.get_value(),
+                        per_tick,
+                        looping.get_untracked(),
+                    );
+                    frames.want(&window, false);
+                    return;
+                }
+                carry.set_value(s.carry);
+                cursor.set(next);
+                if s.ended {
+                    playing.set(false);
+                }
+            },
+            std::time::Duration::from_millis(TICK_MS as u64),
+        )
+        .ok()
+    };
     on_cleanup(move || {
         keys.remove();
         if let Some(p) = player {
@@ -399,16 +510,29 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
     };
     let band = NodeRef::<leptos::html::Canvas>::new();
     let plot = NodeRef::<leptos::html::Canvas>::new();
+    let gate_plot = NodeRef::<leptos::html::Canvas>::new();
+    let action_plot = NodeRef::<leptos::html::Canvas>::new();
     Effect::new(move |_| {
         let (Some(Ok(s)), Some(canvas)) = (series.get(), band.get()) else {
             return;
         };
         let at = cursor.get();
-        phasenet.with(|p| draw_band(&canvas, &s, &p.probs, at));
+        phasenet.with(|p| draw_band(&canvas, &s, &p.probs, at, s.phase.len()));
         if let Some(canvas) = plot.get() {
             draw_tip(&canvas, &s, at);
         }
+        if let Some(canvas) = action_plot.get() {
+            draw_actions(&canvas, &s, at);
+        }
+        if let Some(canvas) = gate_plot.get() {
+            draw_gate(&canvas, &s, at);
+        }
     });
+    let readout = move || {
+        let s = series.get().and_then(Result::ok)?;
+        let t = hover.get()?;
+        Some(crate::export::readout(&s, t))
+    };
     let analysis = Memo::new(move |_| {
         let s = series.get().and_then(Result::ok)?;
         phasenet.with(|p| (p.status == RunStatus::Done).then(|| analyse(&s, &p.probs)))
@@ -423,38 +547,51 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
             .and_then(|p| p.get(t))
             .and_then(Phase::argmax);
         let tip = s.tip_m.get(t)?;
-        Some(format!(
-            "frame {t} · {:.2} s · label {} · predicted {} · tip ({:.1}, {:.1}, {:.1}) mm · gripper {}",
+        Some(words::at_cursor(
+            t,
             s.timestamp_s.get(t).copied().unwrap_or(0.0),
             label.name(),
             predicted.map_or("—", Phase::name),
-            tip[0] * 1e3,
-            tip[1] * 1e3,
-            tip[2] * 1e3,
-            if s.gripper_closed.get(t).copied().unwrap_or(false) {
-                "closed"
-            } else {
-                "open"
-            },
+            *tip,
+            s.gripper_closed.get(t).copied().unwrap_or(false),
         ))
     };
     view! {
         <section class="episode" id="episode-view">
             <h2>{id.clone()}</h2>
             {move || match series.get() {
-                None => view! { <p class="placeholder">"loading…"</p> }.into_any(),
+                None => view! { <p class="placeholder">{words::LOADING}</p> }.into_any(),
                 Some(Err(e)) => view! { <p class="notice" role="alert">{e}</p> }.into_any(),
                 Some(Ok(_)) => view! {
                     <div class="frames">
                         <Show when=move || image_error.get().is_some()>
                             <p id="review-image-error" class="notice" role="alert">
-                                {move || format!("No images: {}", image_error.get().unwrap_or_default())}
+                                {move || words::no_images(&image_error.get().unwrap_or_default())}
                             </p>
                         </Show>
-                        <img id="review-left" alt="left eye" src=move || images.get().0.unwrap_or_default()/>
-                        <img id="review-right" alt="right eye" src=move || images.get().1.unwrap_or_default()/>
+                        <div class="eye">
+                            <img id="review-left" alt=words::LEFT_EYE src=move || images.get().0.unwrap_or_default()
+                                data-frame=move || shown.get().map(|f| f.to_string())/>
+                            <canvas id="review-path" node_ref=path_canvas class="path-overlay"
+                                aria-hidden="true" hidden=move || !show_path.get()></canvas>
+                        </div>
+                        <img id="review-right" alt=words::RIGHT_EYE src=move || images.get().1.unwrap_or_default()
+                            data-frame=move || shown.get().map(|f| f.to_string())/>
+                        {
+                            let token = token.clone();
+                            move || compare.get().map(|other| view! {
+                                <crate::compare::ComparePane id=other token=token.clone() cursor=cursor
+                                    fps=Signal::derive(fps) len=Signal::derive(len) show_path=show_path
+                                    per_tick=Signal::derive(move || frames_per_tick(fps(), speed.get()))/>
+                            })
+                        }
                     </div>
-                    <input id="cursor" type="range" aria-label="frame of the episode" min="0" max=move || len().saturating_sub(1)
+                    <p id="review-frames-status" class="legend-text"
+                        data-held=move || frames_held.get().to_string()
+                        data-in-flight=move || frames_in_flight.get().to_string()>
+                        {move || path_text()}
+                    </p>
+                    <input id="cursor" type="range" aria-label=words::CURSOR_LABEL min="0" max=move || len().saturating_sub(1)
                         prop:value=move || cursor.get().to_string()
                         on:input=move |event| {
                             let value = event.target()
@@ -464,9 +601,9 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
                         }/>
                     <div class="player">
                         <button id="play" on:click=move |_| playing.update(|p| *p = !*p)>
-                            {move || if playing.get() { "Pause (Space)" } else { "Play (Space)" }}
+                            {move || if playing.get() { words::PAUSE } else { words::PLAY }}
                         </button>
-                        <label>"speed "
+                        <label>{words::SPEED}
                             <select id="speed" on:change=move |event| {
                                 let value = event.target()
                                     .and_then(|t| t.dyn_into::<web_sys::HtmlSelectElement>().ok())
@@ -478,31 +615,71 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
                                 }).collect_view()}
                             </select>
                         </label>
+                        <label><input id="loop" type="checkbox" prop:checked=move || looping.get()
+                            on:change=move |_| looping.update(|l| *l = !*l)/>{words::LOOP}</label>
+                        <label><input id="show-path" type="checkbox" prop:checked=move || show_path.get()
+                            on:change=move |_| show_path.update(|s| *s = !*s)/>{words::SHOW_PATH}</label>
+                        <label>{words::COMPARE_WITH}
+                            <select id="compare" on:change=move |event| {
+                                let value = event.target()
+                                    .and_then(|t| t.dyn_into::<web_sys::HtmlSelectElement>().ok())
+                                    .map(|s| s.value());
+                                compare.set(value.filter(|v| !v.is_empty()));
+                            }>
+                                <option value="" selected=move || compare.get().is_none()>{words::NO_COMPARE}</option>
+                                {
+                                    let id_for_compare = id_for_compare.clone();
+                                    move || others.get().into_iter().filter(|(other, _)| *other != id_for_compare).map(|(other, label)| {
+                                        let chosen = { let other = other.clone(); move || compare.get().as_deref() == Some(other.as_str()) };
+                                        view! { <option value=other.clone() selected=chosen>{label}</option> }
+                                    }).collect_view()
+                                }
+                            </select>
+                        </label>
                     </div>
                     <p id="cursor-info" class="cursor-info">{move || at_cursor().unwrap_or_default()}</p>
-                    <canvas id="tip-plot" node_ref=plot width="1200" height="140"
-                        on:pointerdown=scrub on:pointermove=scrub
-                        role="img" aria-label="plot of the tip's x, y and z in the camera frame over the episode, with the gripper closed as a grey band"></canvas>
-                    <p class="legend-text">"the tip in the camera frame (x red, y green, z blue, each scaled to its range) · the gripper closed (grey band)"</p>
+                    <p id="plot-readout" class="cursor-info readout" aria-live="off">
+                        {move || readout().unwrap_or_else(|| words::HOVER_HINT.to_owned())}
+                    </p>
+                    <canvas id="tip-plot" node_ref=plot width="1200" height="150"
+                        on:pointerdown=scrub on:pointermove=scrub on:pointerleave=unhover
+                        role="img" aria-label=words::TIP_PLOT_LABEL></canvas>
+                    <p class="legend-text">
+                        <span class="swatch" style="background:#d55e00"></span>" x · "
+                        <span class="swatch" style="background:#009e73"></span>" y · "
+                        <span class="swatch" style="background:#56b4e9"></span>" z: the tip in the camera frame, mm · grey band: the gripper closed · ▼ a supervisor event"
+                    </p>
+                    <canvas id="action-plot" node_ref=action_plot width="1200" height="110"
+                        on:pointerdown=scrub on:pointermove=scrub on:pointerleave=unhover
+                        role="img" aria-label=words::ACTION_PLOT_LABEL></canvas>
+                    <p class="legend-text">{words::ACTION_LEGEND}</p>
+                    <canvas id="gate-plot" node_ref=gate_plot width="1200" height="110"
+                        on:pointerdown=scrub on:pointermove=scrub on:pointerleave=unhover
+                        role="img" aria-label=words::GATE_PLOT_LABEL></canvas>
+                    <p class="legend-text">{move || if series.get().and_then(Result::ok).is_some_and(|s| s.predicted_phase_probs.is_some()) {
+                        words::GATE_LEGEND
+                    } else {
+                        words::GATE_NONE
+                    }}</p>
                     <canvas id="phase-band" node_ref=band width="1200" height="90"
-                        on:pointerdown=scrub on:pointermove=scrub
-                        role="img" aria-label="phase bands over the episode: the labeller's, the policy's and PhaseNet's"></canvas>
-                    <p class="legend-text">"rows: the labeller's phases · the policy's predicted phases (recordings) · PhaseNet in this browser"</p>
+                        on:pointerdown=scrub on:pointermove=scrub on:pointerleave=unhover
+                        role="img" aria-label=words::BANDS_LABEL></canvas>
+                    <p class="legend-text">{words::BANDS_LEGEND}</p>
                     <div class="phasenet">
                         <button id="run-phasenet" on:click=run_phasenet.clone()
-                            disabled=move || phasenet.get().status == RunStatus::Running>"Run PhaseNet in the browser"</button>
+                            disabled=move || phasenet.get().status == RunStatus::Running>{words::RUN_PHASENET}</button>
                         <Show when=move || phasenet.get().status == RunStatus::Running>
-                            <button id="cancel-phasenet" on:click=cancel_phasenet>"Cancel"</button>
+                            <button id="cancel-phasenet" on:click=cancel_phasenet>{words::CANCEL}</button>
                         </Show>
                         <span id="phasenet-status">{move || phasenet.get().describe()}</span>
                     </div>
                     <div class="export">
                         <button id="export-csv" on:click=export_csv.clone()
-                            title="The plotted series, one row per frame (with PhaseNet's probabilities where it ran)">"Download CSV"</button>
+                            title=words::CSV_TITLE>{words::DOWNLOAD_CSV}</button>
                         <button id="export-parquet" on:click=export_parquet.clone()
-                            title="The episode's frames and series as the dataset stores them (LeRobot v3.0 parquet)">"Download parquet"</button>
+                            title=words::PARQUET_TITLE>{words::DOWNLOAD_PARQUET}</button>
                         <Show when=move || export_error.get().is_some()>
-                            <span class="notice" role="alert">{move || format!("export failed: {}", export_error.get().unwrap_or_default())}</span>
+                            <span class="notice" role="alert">{move || words::export_failed(&export_error.get().unwrap_or_default())}</span>
                         </Show>
                     </div>
                     <p id="phasenet-at-cursor" class="cursor-info">{move || {
@@ -510,8 +687,9 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
                         phasenet.with(|p| p.probs.get(t).copied().flatten()).map(|probs| {
                             Phase::ALL.iter().map(|ph| format!("{} {:.0}%", ph.name(), probs[usize::from(ph.id())] * 100.0))
                                 .collect::<Vec<_>>().join(" · ")
-                        }).map(|text| format!("PhaseNet at the cursor: {text}")).unwrap_or_default()
+                        }).map(|text| words::phasenet_at_cursor(&text)).unwrap_or_default()
                     }}</p>
+                    <crate::flagging::FlagPanel id=id.clone() token=token.clone() role=role on_change=on_flag_change/>
                     {move || analysis.get().map(|a| view! { <Analysis analysis=a cursor=cursor/> })}
                     <Saliency id=id.clone() token=token.clone() cursor=cursor/>
                 }.into_any(),
@@ -520,11 +698,14 @@ fn EpisodeView(id: String, token: String) -> impl IntoView {
     }
 }
 
-fn draw_band(
+/// The phase bands of `series` (the labeller's, the policy's, PhaseNet's) with the cursor, over
+/// a width that spans `span` frames (the episode's own length, or the one it is compared with).
+pub(crate) fn draw_band(
     canvas: &web_sys::HtmlCanvasElement,
     series: &EpisodeSeries,
     phasenet: &[Option<[f32; 5]>],
     cursor: usize,
+    span: usize,
 ) {
     let Some(ctx) = context(canvas) else {
         return;
@@ -532,29 +713,111 @@ fn draw_band(
     let (w, h) = (f64::from(canvas.width()), f64::from(canvas.height()));
     ctx.set_fill_style_str("#0b0f14");
     ctx.fill_rect(0.0, 0.0, w, h);
-    let n = series.phase.len().max(1) as f64;
-    let step = w / n;
-    let row = h / 3.0;
+    let frames = span.max(1);
+    let step = (w - crate::plot::LEFT - crate::plot::RIGHT) / frames as f64;
+    let x = |t: usize| crate::plot::x_of(t as f64, w, frames);
+    let rows = 3.0;
+    let row = (h - 10.0) / rows;
+    let top = 10.0;
+    ctx.set_font("12px system-ui, sans-serif");
+    ctx.set_fill_style_str("#9aa7b4");
+    for (i, name) in ["labels", "policy", "PhaseNet"].iter().enumerate() {
+        let _ = ctx.fill_text(name, 4.0, top + row * i as f64 + row / 2.0 + 4.0);
+    }
     for (t, phase) in series.phase.iter().enumerate() {
         ctx.set_fill_style_str(phase_colour(*phase));
-        ctx.fill_rect(t as f64 * step, 2.0, step.max(1.0), row - 4.0);
+        ctx.fill_rect(x(t), top + 2.0, step.max(1.0), row - 4.0);
     }
     if let Some(predicted) = &series.predicted_phase_probs {
         for (t, probs) in predicted.iter().enumerate() {
             let phase = Phase::argmax(probs).map_or(0, Phase::id);
             ctx.set_fill_style_str(phase_colour(phase));
-            ctx.fill_rect(t as f64 * step, row + 2.0, step.max(1.0), row - 4.0);
+            ctx.fill_rect(x(t), top + row + 2.0, step.max(1.0), row - 4.0);
         }
     }
     for (t, probs) in phasenet.iter().enumerate() {
         if let Some(probs) = probs {
             let phase = Phase::argmax(probs).map_or(0, Phase::id);
             ctx.set_fill_style_str(phase_colour(phase));
-            ctx.fill_rect(t as f64 * step, 2.0 * row + 2.0, step.max(1.0), row - 4.0);
+            ctx.fill_rect(x(t), top + 2.0 * row + 2.0, step.max(1.0), row - 4.0);
         }
     }
-    ctx.set_fill_style_str("#ffffff");
-    ctx.fill_rect(cursor as f64 * step, 0.0, 2.0, h);
+    crate::plot::draw_events(&ctx, &event_frames(series), w, h, frames);
+    crate::plot::draw_cursor(&ctx, cursor, w, h, frames);
+}
+
+/// The chunk the policy predicted at `frame` (recordings with their camera), drawn over the
+/// left image as the live console drew it: the path in the colour of the phase the gate chose,
+/// a dot where it starts. The canvas says how many points it drew (`data-points`).
+pub(crate) fn draw_path(
+    canvas: &web_sys::HtmlCanvasElement,
+    series: &EpisodeSeries,
+    frame: Option<usize>,
+) {
+    let ratio = web_sys::window().map_or(1.0, |w| w.device_pixel_ratio());
+    let (cw, ch) = (
+        (f64::from(canvas.client_width()) * ratio).round() as u32,
+        (f64::from(canvas.client_height()) * ratio).round() as u32,
+    );
+    if (canvas.width(), canvas.height()) != (cw.max(1), ch.max(1)) {
+        canvas.set_width(cw.max(1));
+        canvas.set_height(ch.max(1));
+    }
+    let Some(ctx) = context(canvas) else {
+        return;
+    };
+    let (w, h) = (f64::from(canvas.width()), f64::from(canvas.height()));
+    ctx.clear_rect(0.0, 0.0, w, h);
+    let path = frame.and_then(|f| {
+        series
+            .predicted_path_left
+            .as_ref()
+            .and_then(|p| p.get(f))
+            .map(|path| (f, path))
+    });
+    let mut drawn = 0usize;
+    if let Some((f, path)) = path {
+        let phase = series
+            .predicted_phase_probs
+            .as_ref()
+            .and_then(|p| p.get(f))
+            .and_then(Phase::argmax)
+            .map_or(0, Phase::id);
+        let unit = (h / 120.0).max(1.0);
+        ctx.set_line_width(2.0 * unit);
+        ctx.set_stroke_style_str(phase_colour(phase));
+        ctx.begin_path();
+        let mut pen_down = false;
+        for point in path {
+            match point {
+                Some([u, v]) => {
+                    let (x, y) = (f64::from(*u) * w, f64::from(*v) * h);
+                    if pen_down {
+                        ctx.line_to(x, y);
+                    } else {
+                        ctx.move_to(x, y);
+                    }
+                    pen_down = true;
+                    drawn += 1;
+                }
+                None => pen_down = false,
+            }
+        }
+        ctx.stroke();
+        if let Some(Some([u, v])) = path.first() {
+            ctx.set_fill_style_str("#e6edf3");
+            ctx.begin_path();
+            let _ = ctx.arc(
+                f64::from(*u) * w,
+                f64::from(*v) * h,
+                3.0 * unit,
+                0.0,
+                std::f64::consts::TAU,
+            );
+            ctx.fill();
+        }
+    }
+    let _ = canvas.set_attribute("data-points", &drawn.to_string());
 }
 
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -590,22 +853,11 @@ impl PhaseNetRun {
             String::new()
         };
         match &self.status {
-            RunStatus::NotRun => "PhaseNet has not run on this episode".to_owned(),
-            RunStatus::Running => format!(
-                "PhaseNet: {} of {}{rate}",
-                self.done,
-                crate::text::count(self.probs.len() as u64, "frame", "frames")
-            ),
-            RunStatus::Done => format!(
-                "PhaseNet: {}{rate}",
-                crate::text::count(self.done as u64, "frame", "frames")
-            ),
-            RunStatus::Cancelled => format!(
-                "PhaseNet cancelled at {} of {}",
-                self.done,
-                crate::text::count(self.probs.len() as u64, "frame", "frames")
-            ),
-            RunStatus::Failed(e) => format!("PhaseNet failed: {e}"),
+            RunStatus::NotRun => words::PHASENET_NOT_RUN.to_owned(),
+            RunStatus::Running => words::phasenet_running(self.done, self.probs.len(), &rate),
+            RunStatus::Done => words::phasenet_done(self.done, &rate),
+            RunStatus::Cancelled => words::phasenet_cancelled(self.done, self.probs.len()),
+            RunStatus::Failed(e) => words::phasenet_failed(e),
         }
     }
 }
@@ -892,7 +1144,7 @@ fn Analysis(analysis: EpisodeAnalysis, cursor: RwSignal<usize>) -> impl IntoView
     view! {
         <div class="analysis">
             <div>
-                <h3>{format!("Confusion: labels × PhaseNet (accuracy {:.1} %)", analysis.accuracy * 100.0)}</h3>
+                <h3>{words::confusion_heading(analysis.accuracy)}</h3>
                 <table id="confusion" class="matrix">
                     <thead><tr><th>"label \\ PhaseNet"</th>{names.iter().map(|n| view! { <th>{*n}</th> }).collect_view()}</tr></thead>
                     <tbody>{analysis.confusion.iter().enumerate().map(|(l, row)| view! {
@@ -901,7 +1153,7 @@ fn Analysis(analysis: EpisodeAnalysis, cursor: RwSignal<usize>) -> impl IntoView
                 </table>
             </div>
             <div>
-                <h3>{format!("Utilisation: mean distribution of {} per labelled phase", analysis.utilisation_of)}</h3>
+                <h3>{words::utilisation_heading(analysis.utilisation_of)}</h3>
                 <table id="utilisation" class="matrix">
                     <thead><tr><th>"label \\ expert"</th>{names.iter().map(|n| view! { <th>{*n}</th> }).collect_view()}</tr></thead>
                     <tbody>{analysis.utilisation.iter().enumerate().map(|(l, row)| view! {
@@ -912,7 +1164,7 @@ fn Analysis(analysis: EpisodeAnalysis, cursor: RwSignal<usize>) -> impl IntoView
                 </table>
             </div>
             <div>
-                <h3>{format!("Where PhaseNet and the labels disagree ({} segments)", analysis.disagreements.len())}</h3>
+                <h3>{words::disagreements_heading(analysis.disagreements.len())}</h3>
                 <ul id="disagreements" class="disagreements">
                     {analysis.disagreements.iter().map(|&(a, b, label, guess)| view! {
                         <li><button class="link" on:click=move |_| cursor.set(a)>
@@ -925,47 +1177,120 @@ fn Analysis(analysis: EpisodeAnalysis, cursor: RwSignal<usize>) -> impl IntoView
     }
 }
 
+/// Frames at which the supervisor decided something (recordings).
+fn event_frames(series: &EpisodeSeries) -> Vec<usize> {
+    series
+        .supervisor_events
+        .as_ref()
+        .map(|events| {
+            events
+                .iter()
+                .enumerate()
+                .filter(|(_, n)| **n > 0)
+                .map(|(t, _)| t)
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// The line colours of x, y and z (Okabe–Ito vermillion, bluish green, sky blue).
+const TIP_COLOURS: [&str; 3] = ["#d55e00", "#009e73", "#56b4e9"];
+
+/// A plot of x, y and z per frame in mm (`rows`' first three values, m), with the events.
+fn draw_xyz<const N: usize>(
+    canvas: &web_sys::HtmlCanvasElement,
+    series: &EpisodeSeries,
+    rows: &[[f32; N]],
+    unit: &str,
+    shaded: Option<&[bool]>,
+    cursor: usize,
+) {
+    let axes: [Vec<f64>; 3] =
+        std::array::from_fn(|i| rows.iter().map(|r| f64::from(r[i]) * 1e3).collect());
+    let lines: Vec<crate::plot::Line<'_>> = axes
+        .iter()
+        .zip(TIP_COLOURS)
+        .map(|(values, colour)| crate::plot::Line { values, colour })
+        .collect();
+    let events = event_frames(series);
+    crate::plot::draw(
+        canvas,
+        &crate::plot::Plot {
+            lines: &lines,
+            unit,
+            range: None,
+            frames: rows.len(),
+            fps: series.fps,
+            cursor,
+            shaded,
+            events: &events,
+            reference: None,
+        },
+    );
+}
+
+/// The tip's x, y and z in the camera frame, mm, with the gripper's closed spans shaded.
 fn draw_tip(canvas: &web_sys::HtmlCanvasElement, series: &EpisodeSeries, cursor: usize) {
-    let Some(ctx) = context(canvas) else {
-        return;
-    };
-    let (w, h) = (f64::from(canvas.width()), f64::from(canvas.height()));
-    ctx.set_fill_style_str("#0b0f14");
-    ctx.fill_rect(0.0, 0.0, w, h);
-    let n = series.tip_m.len();
-    if n == 0 {
-        return;
-    }
-    let step = w / n as f64;
-    ctx.set_fill_style_str("rgba(139, 152, 165, 0.25)");
-    for (t, closed) in series.gripper_closed.iter().enumerate() {
-        if *closed {
-            ctx.fill_rect(t as f64 * step, 0.0, step.max(1.0), h);
-        }
-    }
-    for (axis, colour) in [(0, "#f85149"), (1, "#3fb950"), (2, "#58a6ff")] {
-        let values: Vec<f64> = series.tip_m.iter().map(|p| f64::from(p[axis])).collect();
-        let (lo, hi) = values
-            .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
-                (a.min(*v), b.max(*v))
-            });
-        let span = (hi - lo).max(1e-6);
-        ctx.set_stroke_style_str(colour);
-        ctx.set_line_width(2.0);
-        ctx.begin_path();
-        for (t, v) in values.iter().enumerate() {
-            let (x, y) = (t as f64 * step, h - 6.0 - (v - lo) / span * (h - 12.0));
-            if t == 0 {
-                ctx.move_to(x, y);
-            } else {
-                ctx.line_to(x, y);
-            }
-        }
-        ctx.stroke();
-    }
-    ctx.set_fill_style_str("#ffffff");
-    ctx.fill_rect(cursor as f64 * step, 0.0, 2.0, h);
+    draw_xyz(
+        canvas,
+        series,
+        &series.tip_m,
+        "mm",
+        Some(&series.gripper_closed),
+        cursor,
+    );
+}
+
+/// The recorded action: the tip's step each frame in the camera frame, mm.
+fn draw_actions(canvas: &web_sys::HtmlCanvasElement, series: &EpisodeSeries, cursor: usize) {
+    draw_xyz(canvas, series, &series.action, "mm/frame", None, cursor);
+}
+
+/// The gate's five phase probabilities (in the phases' colours) and the gripper probability
+/// (white, with its 0.5 threshold dashed); a demonstration has neither and says so.
+fn draw_gate(canvas: &web_sys::HtmlCanvasElement, series: &EpisodeSeries, cursor: usize) {
+    let n = series.phase.len();
+    let phases: Vec<Vec<f64>> = (0..surgmoe_shared::NUM_PHASES)
+        .map(|i| {
+            series
+                .predicted_phase_probs
+                .as_ref()
+                .map_or_else(Vec::new, |rows| {
+                    rows.iter().map(|r| f64::from(r[i])).collect()
+                })
+        })
+        .collect();
+    let gripper: Vec<f64> = series
+        .predicted_gripper_prob
+        .as_ref()
+        .map_or_else(Vec::new, |g| g.iter().map(|p| f64::from(*p)).collect());
+    let colours: Vec<&str> = (0..surgmoe_shared::NUM_PHASES as u8)
+        .map(phase_colour)
+        .collect();
+    let mut lines: Vec<crate::plot::Line<'_>> = phases
+        .iter()
+        .zip(&colours)
+        .map(|(values, colour)| crate::plot::Line { values, colour })
+        .collect();
+    lines.push(crate::plot::Line {
+        values: &gripper,
+        colour: "#ffffff",
+    });
+    let events = event_frames(series);
+    crate::plot::draw(
+        canvas,
+        &crate::plot::Plot {
+            lines: &lines,
+            unit: "p",
+            range: Some((0.0, 1.0)),
+            frames: n,
+            fps: series.fps,
+            cursor,
+            shaded: None,
+            events: &events,
+            reference: Some(0.5),
+        },
+    );
 }
 
 /// The episode's AblationCAM overlays (`surgmoe saliency`): one button per overlaid frame, which
@@ -1037,7 +1362,7 @@ fn Saliency(id: String, token: String, cursor: RwSignal<usize>) -> impl IntoView
                 .collect_view();
             view! {
                 <section id="saliency" class="saliency">
-                    <h3>"Saliency (AblationCAM)"</h3>
+                    <h3>{words::SALIENCY}</h3>
                     <p class="legend-text">{format!(
                         "where the policy's predicted motion depends on the image, both eyes (blue: not at all, red: most) · {}",
                         l.checkpoint.clone().unwrap_or_default()
@@ -1049,28 +1374,5 @@ fn Saliency(id: String, token: String, cursor: RwSignal<usize>) -> impl IntoView
             }
             .into_any()
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn list(records_rollouts: bool, datasets: &[&str]) -> EpisodeList {
-        EpisodeList {
-            episodes: Vec::new(),
-            recording: None,
-            records_rollouts,
-            datasets: datasets.iter().map(|d| (*d).to_owned()).collect(),
-        }
-    }
-
-    #[test]
-    fn the_empty_list_says_what_this_server_serves() {
-        assert!(empty_text(&list(true, &["recordings"])).contains("records every roll-out"));
-        assert!(empty_text(&list(false, &[])).contains("started without --record-dir"));
-        let datasets = empty_text(&list(false, &["demos", "ex-vivo"]));
-        assert!(datasets.contains("demos, ex-vivo"), "{datasets}");
-        assert!(!datasets.contains("--record-dir"), "{datasets}");
     }
 }

@@ -1,0 +1,229 @@
+//! The page's connections to the server: the stream socket (telemetry, predictions, frames; any
+//! role) and the control socket (the operator's lease, heartbeats and commands), each opened by
+//! an opener the 10 Hz tick calls again after a close (with its back-off); why a socket was
+//! refused, asked over REST; and what the server runs, asked until it answers.
+
+use super::*;
+
+/// What the server runs (its picture's source and its deadman), asked until it answers (a first
+/// request lost in a blip must not leave the page saying "this server runs no rig" for good).
+pub(super) fn ask_what_the_server_runs(
+    alive: Rc<std::cell::Cell<bool>>,
+    source: RwSignal<Option<StereoSourceKind>>,
+    deadman_kind: RwSignal<Option<DeadmanKind>>,
+) {
+    spawn_local(async move {
+        while alive.get() {
+            if let Ok(health) = api::health().await {
+                // `try_`: the page may have gone while the request was out.
+                let _ = source.try_set(health.source);
+                let _ = deadman_kind.try_set(health.deadman);
+                return;
+            }
+            api::sleep_ms(1000).await;
+        }
+    });
+}
+
+/// Opens the stream socket into `store` (its messages, its refusal's reason).
+pub(super) fn stream_opener(
+    store: Shared,
+    token: String,
+    sockets: Sockets,
+    alive: Rc<std::cell::Cell<bool>>,
+) -> Rc<dyn Fn()> {
+    Rc::new(move || {
+        if !alive.get() {
+            return;
+        }
+        let handler_store = Rc::clone(&store);
+        let probe_token = token.clone();
+        match Socket::open("/ws/stream", &token, move |incoming| {
+            if let Incoming::Text(text) = &incoming
+                && let Ok(ServerMessage::Hello(_)) = ServerMessage::decode(text)
+            {
+                let mut s = handler_store.borrow_mut();
+                s.stream_open = true;
+                s.stream_since_ms = Some(now_ms());
+                s.stream_refused = None;
+                s.stream_backoff.connected();
+            }
+            if let Incoming::Closed {
+                was_open: false, ..
+            } = &incoming
+            {
+                // Refused before it opened: the browser does not say why; the server does.
+                let (store, token) = (Rc::clone(&handler_store), probe_token.clone());
+                spawn_local(async move {
+                    let why = refusal_reason(&token).await;
+                    store.borrow_mut().stream_refused = Some(why);
+                });
+            }
+            on_stream_message(&handler_store, incoming);
+        }) {
+            Ok(socket) => {
+                sockets.borrow_mut().0 = Some(socket);
+                store.borrow_mut().notices.clear(Source::Stream);
+            }
+            Err(error) => store.borrow_mut().notices.show(Source::Stream, error),
+        }
+    })
+}
+
+/// Opens the control socket (operator page only): the lease, acknowledgements and refusals of
+/// commands, and a close, which releases the deadman.
+pub(super) fn control_opener(
+    operator: bool,
+    store: Shared,
+    token: String,
+    sockets: Sockets,
+    control: Rc<RefCell<DeadmanControl>>,
+    approval: Rc<RefCell<HoldToApprove>>,
+    alive: Rc<std::cell::Cell<bool>>,
+) -> Rc<dyn Fn()> {
+    Rc::new(move || {
+        if !operator || !alive.get() {
+            return;
+        }
+        {
+            // A refused console asks again; it keeps saying who holds the lease meanwhile.
+            let mut s = store.borrow_mut();
+            if !matches!(s.control, ControlState::LeaseHeld(_)) {
+                s.control = ControlState::Connecting;
+            }
+        }
+        let handler_store = Rc::clone(&store);
+        let handler_control = Rc::clone(&control);
+        let handler_approval = Rc::clone(&approval);
+        let probe_token = token.clone();
+        match Socket::open("/ws/control", &token, move |incoming| match incoming {
+            Incoming::Text(text) => match ServerMessage::decode(&text) {
+                Ok(ServerMessage::Hello(hello)) => {
+                    let mut s = handler_store.borrow_mut();
+                    s.control = ControlState::Holding(hello.session);
+                    s.control_backoff.connected();
+                }
+                Ok(ServerMessage::Error(error)) if error.code == ErrorCode::LeaseHeld => {
+                    handler_store.borrow_mut().control = ControlState::LeaseHeld(error.message);
+                }
+                Ok(ServerMessage::Error(error)) => {
+                    handler_approval.borrow_mut().answered();
+                    handler_store
+                        .borrow_mut()
+                        .notices
+                        .show(Source::Control, error.message);
+                }
+                Ok(ServerMessage::Ack(_)) => {
+                    handler_approval.borrow_mut().answered();
+                    handler_store.borrow_mut().notices.clear(Source::Control);
+                }
+                _ => {}
+            },
+            Incoming::Binary(_) => {}
+            Incoming::Closed { reason, was_open } => {
+                handler_control.borrow_mut().apply(Input::SocketClosed);
+                let mut s = handler_store.borrow_mut();
+                if !matches!(s.control, ControlState::LeaseHeld(_)) {
+                    s.control = ControlState::Lost(if reason.is_empty() {
+                        "the control connection closed".to_owned()
+                    } else {
+                        reason
+                    });
+                    if !was_open {
+                        let (store, token) = (Rc::clone(&handler_store), probe_token.clone());
+                        spawn_local(async move {
+                            let why = refusal_reason(&token).await;
+                            let mut s = store.borrow_mut();
+                            if matches!(s.control, ControlState::Lost(_)) {
+                                s.control = ControlState::Lost(why);
+                            }
+                        });
+                    }
+                }
+            }
+        }) {
+            Ok(socket) => sockets.borrow_mut().1 = Some(socket),
+            Err(error) => store.borrow_mut().control = ControlState::Lost(error),
+        }
+    })
+}
+
+/// Which closed sockets the tick opens again now: a lost connection backs off (1, 2, 4 … 15 s);
+/// a console refused the lease asks every second (`last_retry`), so it takes the lease as soon
+/// as it frees; a socket still in its handshake is left alone.
+pub(super) fn reconnect_due(
+    store: &Shared,
+    sockets: &Sockets,
+    last_retry: &std::cell::Cell<f64>,
+) -> (bool, bool) {
+    let now = now_ms();
+    // A socket in its handshake is alive: a slow server gets its time.
+    let (stream_dead, control_dead, lease_held) = {
+        let s = sockets.borrow();
+        let control_state = store.borrow().control.clone();
+        (
+            s.0.as_ref().is_none_or(Socket::is_closed) && !store.borrow().stream_open,
+            // Lost, or refused while another console held the lease: ask again,
+            // but never from a hidden page (it gave the lease up).
+            matches!(
+                control_state,
+                ControlState::Lost(_) | ControlState::LeaseHeld(_)
+            ) && s.1.as_ref().is_none_or(Socket::is_closed)
+                && !page_hidden(),
+            matches!(control_state, ControlState::LeaseHeld(_)),
+        )
+    };
+    // Lost connections back off (1, 2, 4 … 15 s); a console refused the lease asks
+    // every second, so it takes the lease as soon as it frees.
+    let stream_due = stream_dead && {
+        let mut s = store.borrow_mut();
+        let due = s.stream_backoff.due(now);
+        if due {
+            s.stream_backoff.tried(now);
+        }
+        due
+    };
+    let control_due = control_dead && {
+        let mut s = store.borrow_mut();
+        if lease_held {
+            let due = now - last_retry.get() >= 1000.0;
+            if due {
+                last_retry.set(now);
+            }
+            due
+        } else {
+            let due = s.control_backoff.due(now);
+            if due {
+                s.control_backoff.tried(now);
+            }
+            due
+        }
+    };
+    (stream_due, control_due)
+}
+
+/// Why the server refused a socket, asked over REST (the browser reports a refused upgrade as
+/// a bare close): the token, the protocol, or the server itself.
+pub(super) async fn refusal_reason(token: &str) -> String {
+    match api::health().await {
+        Err(reason) => return format!("the server cannot be reached ({reason}); retrying"),
+        Ok(health) if health.protocol_version != surgmoe_shared::PROTOCOL_VERSION => {
+            return format!(
+                "the server speaks protocol v{}, this console v{}: reload the page",
+                health.protocol_version,
+                surgmoe_shared::PROTOCOL_VERSION
+            );
+        }
+        Ok(_) => {}
+    }
+    match api::whoami(token).await {
+        Err(api::WhoAmIError::Refused(reason)) => {
+            format!("the server refused this console's token: {reason}")
+        }
+        Err(api::WhoAmIError::Unreachable(reason)) => {
+            format!("the server did not answer ({reason}); retrying")
+        }
+        Ok(_) => "the server refused the connection (it may be at its connection limit); retrying"
+            .to_owned(),
+    }
+}
