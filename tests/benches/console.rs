@@ -1,9 +1,12 @@
 //! `cargo bench -p surgmoe-e2e --bench console` (after `cargo build --release -p surgmoe-cli
 //! --bins` and `scripts/build-frontend`): the console in headless Chromium against a live
 //! `surgmoe serve --sim` (2×256×192, `SURGMOE_BENCH_POLICY`, default `expert`) for
-//! `SURGMOE_BENCH_SECONDS` (default 60): frames the page received and drew per second and frames
-//! it skipped, against the frames the server encoded; then PhaseNet over a synthetic episode in the
-//! review page's worker. Prints one JSON object; asserts nothing.
+//! `SURGMOE_BENCH_SECONDS` (default 60): frames the page received per second and frames it
+//! skipped, against the frames the server encoded; how often it redrew the stereo canvas and the
+//! timeline; and the share of the wall time the page's main thread was busy (all its tasks, and
+//! the script among them, from the Chrome DevTools Protocol's `Performance.getMetrics`); then
+//! PhaseNet over a synthetic episode in the review page's worker. Prints one JSON object; asserts
+//! nothing.
 
 use std::time::{Duration, Instant};
 
@@ -32,6 +35,55 @@ async fn text_of(browser: &Client, id: &str) -> anyhow::Result<String> {
         )
         .await?;
     Ok(value.as_str().unwrap_or_default().to_owned())
+}
+
+/// A canvas's `data-draws` (how many times the page redrew it).
+async fn draws(browser: &Client, id: &str) -> anyhow::Result<u64> {
+    let value = browser
+        .execute(
+            "const e = document.getElementById(arguments[0]); return e ? e.getAttribute('data-draws') : null;",
+            vec![serde_json::json!(id)],
+        )
+        .await?;
+    Ok(value.as_str().and_then(|v| v.parse().ok()).unwrap_or(0))
+}
+
+/// A Chrome DevTools Protocol command through ChromeDriver (`goog/cdp/execute`).
+#[derive(Debug)]
+struct Cdp(&'static str);
+
+impl fantoccini::wd::WebDriverCompatibleCommand for Cdp {
+    fn endpoint(
+        &self,
+        base_url: &url::Url,
+        session_id: Option<&str>,
+    ) -> Result<url::Url, url::ParseError> {
+        base_url.join(&format!(
+            "session/{}/goog/cdp/execute",
+            session_id.unwrap_or_default()
+        ))
+    }
+
+    fn method_and_body(&self, _: &url::Url) -> (http::Method, Option<String>) {
+        (
+            http::Method::POST,
+            Some(serde_json::json!({ "cmd": self.0, "params": {} }).to_string()),
+        )
+    }
+}
+
+/// The page's main-thread time so far, s: all its tasks and the script among them (CDP
+/// `Performance.getMetrics`' `TaskDuration` and `ScriptDuration`).
+async fn main_thread_s(browser: &Client) -> anyhow::Result<(f64, f64)> {
+    let metrics = browser.issue_cmd(Cdp("Performance.getMetrics")).await?;
+    let value = |name: &str| {
+        metrics["metrics"]
+            .as_array()
+            .and_then(|m| m.iter().find(|e| e["name"] == name))
+            .and_then(|e| e["value"].as_f64())
+            .with_context(|| format!("no {name} in {metrics}"))
+    };
+    Ok((value("TaskDuration")?, value("ScriptDuration")?))
 }
 
 async fn metric(server: &SurgmoeServer, token: &str, name: &str) -> anyhow::Result<f64> {
@@ -106,6 +158,12 @@ async fn run() -> anyhow::Result<serde_json::Value> {
             attr(&browser, "data-received").await?,
             attr(&browser, "data-skipped").await?,
         );
+        let (stereo0, timeline0) = (
+            draws(&browser, "stereo").await?,
+            draws(&browser, "timeline").await?,
+        );
+        browser.issue_cmd(Cdp("Performance.enable")).await?;
+        let (task0, script0) = main_thread_s(&browser).await?;
         let encoded0 = metric(
             &server,
             &users.viewer,
@@ -115,9 +173,14 @@ async fn run() -> anyhow::Result<serde_json::Value> {
         let t0 = Instant::now();
         tokio::time::sleep(Duration::from_secs(seconds)).await;
         let wall = t0.elapsed().as_secs_f64();
+        let (task1, script1) = main_thread_s(&browser).await?;
         let (received1, skipped1) = (
             attr(&browser, "data-received").await?,
             attr(&browser, "data-skipped").await?,
+        );
+        let (stereo1, timeline1) = (
+            draws(&browser, "stereo").await?,
+            draws(&browser, "timeline").await?,
         );
         let encoded1 = metric(
             &server,
@@ -163,8 +226,12 @@ async fn run() -> anyhow::Result<serde_json::Value> {
             "seconds": wall,
             "server_frames_encoded_per_s": (encoded1 - encoded0) / wall,
             "page_frames_received_per_s": received / wall,
-            "page_frames_drawn_per_s": (received - skipped as f64) / wall,
+            "page_frames_decoded_per_s": (received - skipped as f64) / wall,
             "page_frames_skipped": skipped,
+            "stereo_canvas_draws_per_s": (stereo1 - stereo0) as f64 / wall,
+            "timeline_draws_per_s": (timeline1 - timeline0) as f64 / wall,
+            "main_thread_busy_share": (task1 - task0) / wall,
+            "main_thread_script_share": (script1 - script0) / wall,
             "phasenet": phasenet,
             "phasenet_frames_per_s_in_worker": phasenet_fps,
         }))

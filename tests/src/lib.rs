@@ -1,5 +1,7 @@
 //! Harness of the end-to-end tests: the real `surgmoe` binary and a real headless Chromium.
 
+pub mod screens;
+
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
@@ -380,6 +382,32 @@ pub fn review_fixtures(dir: &Path) -> anyhow::Result<(PathBuf, PathBuf)> {
     Ok((dataset, models))
 }
 
+/// Evaluation trial 0 recorded under the shipped MoE-ACT and then ACT (`surgmoe eval record`):
+/// a two-episode dataset `trials` under `dir` in the server's recording format, with the
+/// policies' chunks and the camera's geometry, for review's predicted path and compare.
+pub fn trial_recordings(dir: &Path) -> anyhow::Result<PathBuf> {
+    let out = dir.join("trials");
+    for policy in ["moe-act-small", "act-small"] {
+        let checkpoint = repo_root().join("models/pretrained").join(policy);
+        // At the lowest priority: the servers of the tests beside it run in real time.
+        let output = std::process::Command::new("nice")
+            .args(["-n", "19"])
+            .arg(surgmoe_binary()?)
+            .args(["eval", "record", "--trials", "0", "--policy"])
+            .arg(&checkpoint)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .context("cannot run surgmoe")?;
+        ensure!(
+            output.status.success(),
+            "surgmoe eval record {policy}: {}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+    }
+    Ok(out)
+}
+
 /// An operator console outside the browser: holds the control lease with released heartbeats
 /// every 50 ms (a lease holder silent for a second loses it) until the task is aborted.
 pub async fn hold_control_lease(
@@ -428,6 +456,24 @@ pub fn audit_rows(users: &TestUsers) -> anyhow::Result<Vec<serde_json::Value>> {
         .lines()
         .map(|line| Ok(serde_json::from_str(line)?))
         .collect()
+}
+
+/// Waits (10 s at most) until a row of the audit log satisfies `wanted`: the log is written
+/// behind the requests, and a server killed before it wrote a row loses it.
+pub async fn wait_for_audit(
+    users: &TestUsers,
+    what: &str,
+    wanted: impl Fn(&serde_json::Value) -> bool,
+) -> anyhow::Result<()> {
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while !audit_rows(users)?.iter().any(&wanted) {
+        ensure!(
+            std::time::Instant::now() < deadline,
+            "{what} is not in the audit log"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    Ok(())
 }
 
 /// The audit log's (kind, code) rows.

@@ -204,6 +204,17 @@ mod live {
     }
 
     async fn screenshots(browser: &Client, page: &str) -> anyhow::Result<()> {
+        shoot(browser, page, false).await
+    }
+
+    /// [`screenshots`], and each compared with its stored reference (pictures hidden;
+    /// `surgmoe_e2e::screens`): a layout regression fails the test. For pages whose state the
+    /// test holds still.
+    async fn screenshots_checked(browser: &Client, page: &str) -> anyhow::Result<()> {
+        shoot(browser, page, true).await
+    }
+
+    async fn shoot(browser: &Client, page: &str, checked: bool) -> anyhow::Result<()> {
         let dir = repo_root().join("target/e2e-screenshots");
         std::fs::create_dir_all(&dir)?;
         for (w, h) in [(1920, 1080), (1280, 800)] {
@@ -213,6 +224,31 @@ mod live {
                 dir.join(format!("{page}-{w}x{h}.png")),
                 browser.screenshot().await?,
             )?;
+            // A transient (a notice that comes and goes on a loaded machine) settles within
+            // a few seconds; a layout regression does not.
+            let mut tries = 0;
+            while checked && tries < 3 {
+                browser
+                    .execute(
+                        "const s = document.createElement('style'); s.id = 'hide-pictures';
+                         s.textContent = arguments[0]; document.head.appendChild(s);",
+                        vec![serde_json::json!(surgmoe_e2e::screens::HIDE_PICTURES)],
+                    )
+                    .await?;
+                let shot = browser.screenshot().await;
+                browser
+                    .execute(
+                        "document.getElementById('hide-pictures')?.remove();",
+                        vec![],
+                    )
+                    .await?;
+                match surgmoe_e2e::screens::check(&format!("{page}-{w}x{h}"), &shot?) {
+                    Ok(()) => break,
+                    Err(e) if tries == 2 => return Err(e),
+                    Err(_) => tries += 1,
+                }
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
         }
         browser.set_window_size(1280, 800).await?;
         Ok(())
@@ -663,7 +699,7 @@ mod live {
                 .text()
                 .await?;
             ensure!(banner.contains("CONTROL LOST"), "{banner}");
-            screenshots(&browser, "console-control-lost").await?;
+            screenshots_checked(&browser, "console-control-lost").await?;
 
             // Restarted where it was, the server is found again without a reload: both sockets
             // reconnect (backing off to at most 15 s), the banner goes, the lease is taken anew.
@@ -804,11 +840,36 @@ mod live {
                 .await?;
             tokio::time::sleep(Duration::from_millis(300)).await;
             at_frame(30.min(frames - 1)).await?;
+            // The plots' time axis starts right of their value axis (64 of 1200 canvas pixels)
+            // and ends 12 short of the right edge: its middle is 26 canvas pixels right of the
+            // canvas's.
+            let scale = browser
+                .execute("return document.getElementById('phase-band').clientWidth / 1200;", vec![])
+                .await?
+                .as_f64()
+                .context("the band's width")?;
+            let mid = 26.0 * scale;
+            // Hovering reads the values out where the pointer is, without moving the cursor.
+            let tip_plot = browser.find(Locator::Css("#tip-plot")).await?;
+            browser
+                .perform_actions(
+                    MouseActions::new("mouse".into())
+                        .then(PointerAction::MoveToElement { element: tip_plot, duration: None, x: mid, y: 0.0 }),
+                )
+                .await?;
+            wait_text(&browser, "#plot-readout", "the hover readout", |t| {
+                t.and_then(|t| t.split("(frame ").nth(1)).and_then(|f| f.split(')').next()).and_then(|f| f.parse::<usize>().ok())
+                    .is_some_and(|f| f.abs_diff(frames / 2) <= 1 + frames / 600)
+            })
+            .await?;
+            let readout = text_of(&browser, "#plot-readout").await?.unwrap_or_default();
+            ensure!(readout.contains(" mm · step ") && readout.contains(" · gripper "), "{readout}");
+            at_frame(30.min(frames - 1)).await?;
             let band = browser.find(Locator::Css("#phase-band")).await?;
             browser
                 .perform_actions(
                     MouseActions::new("mouse".into())
-                        .then(PointerAction::MoveToElement { element: band, duration: None, x: 0.0, y: 0.0 })
+                        .then(PointerAction::MoveToElement { element: band, duration: None, x: mid, y: 0.0 })
                         .then(PointerAction::Down { button: MOUSE_BUTTON_LEFT })
                         .then(PointerAction::Up { button: MOUSE_BUTTON_LEFT }),
                 )
@@ -964,7 +1025,194 @@ mod live {
             browser
                 .execute("document.getElementById('saliency').scrollIntoView();", vec![])
                 .await?;
-            screenshots(&browser, "review").await?;
+            screenshots_checked(&browser, "review").await?;
+            anyhow::Ok(())
+        }
+        .await;
+        browser.close().await?;
+        outcome
+    }
+
+    /// Review of two recorded trials: the chunk the policy predicted drawn over the left image at
+    /// the shown frame; frames fetched ahead so that 4× playback keeps the picture and the text
+    /// on the same frame; loop; a second episode compared on the same time axis (deep-linked);
+    /// a flag with a note set, shown in the list, audited and cleared.
+    #[tokio::test]
+    async fn review_draws_the_predicted_path_plays_in_step_at_4x_loops_compares_and_flags()
+    -> anyhow::Result<()> {
+        let users = TestUsers::create()?;
+        let trials = surgmoe_e2e::trial_recordings(&users.data_dir().with_file_name("fixtures"))?;
+        let static_dir = repo_root().join("static").to_string_lossy().into_owned();
+        let (config, data, dataset) = (
+            users.config.to_string_lossy().into_owned(),
+            users.data_dir().to_string_lossy().into_owned(),
+            trials.to_string_lossy().into_owned(),
+        );
+        let server = SurgmoeServer::start_with(&[
+            "--static-dir",
+            &static_dir,
+            "--config",
+            &config,
+            "--data-dir",
+            &data,
+            "--dataset",
+            &dataset,
+        ])
+        .await?;
+        let driver = ChromeDriver::start().await?;
+        let profile = tempfile::tempdir()?;
+        let browser = driver.browser(profile.path()).await?;
+        let outcome = async {
+            browser.goto(&server.at("review?episode=trials/0&t=30")).await?;
+            let input = browser.wait().at_most(UI_TIMEOUT).for_element(Locator::Css("#token-input")).await?;
+            input.send_keys(&users.operator).await?;
+            browser.find(Locator::Css("#token-submit")).await?.click().await?;
+            // The deep link's frame, its images and the chunk over them.
+            let attr = |css: &'static str, name: &'static str| {
+                let browser = browser.clone();
+                async move {
+                    Ok::<_, anyhow::Error>(match browser.find(Locator::Css(css)).await {
+                        Ok(e) => e.attr(name).await?,
+                        Err(e) if e.is_no_such_element() => None,
+                        Err(e) => return Err(e.into()),
+                    })
+                }
+            };
+            let deadline = Instant::now() + UI_TIMEOUT;
+            loop {
+                let frame = attr("#review-left", "data-frame").await?;
+                let points: usize = attr("#review-path", "data-points").await?.and_then(|p| p.parse().ok()).unwrap_or(0);
+                if frame.as_deref() == Some("30") && points > 1 {
+                    break;
+                }
+                ensure!(Instant::now() < deadline, "frame 30 with its path: frame {frame:?}, {points} points");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            wait_text(&browser, "#review-frames-status", "the path's caption", |t| {
+                t.is_some_and(|t| t.contains("The chunk the policy predicted at frame 30") && t.contains("steps over the left image"))
+            }).await?;
+            // Frames ahead of the cursor are fetched before they are asked for.
+            let deadline = Instant::now() + UI_TIMEOUT;
+            loop {
+                let held: usize = attr("#review-frames-status", "data-held").await?.and_then(|h| h.parse().ok()).unwrap_or(0);
+                if held >= 10 {
+                    break;
+                }
+                ensure!(Instant::now() < deadline, "{held} frames in hand at the cursor");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            // A recording plots the gate and the gripper probability, and reads them out.
+            wait_text(&browser, "#gate-plot + p", "the gate plot's legend", |t| {
+                t.is_some_and(|t| t.starts_with("the gate's phase probabilities"))
+            })
+            .await?;
+            let gate_plot = browser.find(Locator::Css("#gate-plot")).await?;
+            browser
+                .perform_actions(MouseActions::new("mouse".into()).then(PointerAction::MoveToElement {
+                    element: gate_plot, duration: None, x: 0.0, y: 0.0,
+                }))
+                .await?;
+            wait_text(&browser, "#plot-readout", "the gate's readout", |t| {
+                t.is_some_and(|t| t.contains(" · grip p ") && t.contains(" · gate: Idle "))
+            })
+            .await?;
+            screenshots(&browser, "review-path").await?;
+            // The path can be hidden, and comes back.
+            browser.find(Locator::Css("#show-path")).await?.click().await?;
+            wait_text(&browser, "#review-frames-status", "the hidden path", |t| t == Some("The predicted path is hidden.")).await?;
+            ensure!(attr("#review-path", "data-points").await?.as_deref() == Some("0"), "nothing is drawn while hidden");
+            browser.find(Locator::Css("#show-path")).await?.click().await?;
+
+            // 4×: the picture and the text name the same frame at every sample.
+            let len: usize = browser
+                .execute("return document.getElementById('cursor').max;", vec![]).await?
+                .as_str().and_then(|m| m.parse().ok()).map(|m: usize| m + 1).context("the slider's max")?;
+            ensure!(len > 120, "trial 0 has {len} frames");
+            browser.execute(
+                "const s = document.getElementById('speed'); s.value = '4'; s.dispatchEvent(new Event('change'));",
+                vec![],
+            ).await?;
+            browser.execute("window.dispatchEvent(new KeyboardEvent('keydown', {key: 'Home'}));", vec![]).await?;
+            wait_text(&browser, "#cursor-info", "frame 0", |t| t.is_some_and(|t| t.starts_with("frame 0 "))).await?;
+            let deadline = Instant::now() + UI_TIMEOUT;
+            while attr("#review-left", "data-frame").await?.as_deref() != Some("0") {
+                ensure!(Instant::now() < deadline, "frame 0's picture");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            browser.find(Locator::Css("#play")).await?.click().await?;
+            let sample = "const img = document.getElementById('review-left');
+                          const info = document.getElementById('cursor-info').textContent;
+                          return [img.dataset.frame || null, info.split(' ')[1]];";
+            let mut last = 0usize;
+            for _ in 0..30 {
+                let pair = browser.execute(sample, vec![]).await?;
+                let shown = pair[0].as_str().map(str::to_owned);
+                let text = pair[1].as_str().map(str::to_owned);
+                ensure!(shown == text, "the picture shows frame {shown:?}, the text says {text:?}");
+                last = text.and_then(|t| t.parse().ok()).unwrap_or(last);
+                tokio::time::sleep(Duration::from_millis(40)).await;
+            }
+            ensure!(last >= 30, "at 4× the cursor reached only frame {last} in 1.2 s");
+            browser.find(Locator::Css("#play")).await?.click().await?;
+
+            // Loop: from the end, playback goes round to the start and keeps playing.
+            browser.find(Locator::Css("#loop")).await?.click().await?;
+            browser.execute("window.dispatchEvent(new KeyboardEvent('keydown', {key: 'End'}));", vec![]).await?;
+            wait_text(&browser, "#cursor-info", "the last frame", |t| t.is_some_and(|t| t.starts_with(&format!("frame {} ", len - 1)))).await?;
+            browser.find(Locator::Css("#play")).await?.click().await?;
+            wait_text(&browser, "#cursor-info", "playback round to the start", |t| {
+                t.and_then(|t| t.split(' ').nth(1)).and_then(|f| f.parse::<usize>().ok()).is_some_and(|f| f > 0 && f < len / 2)
+            }).await?;
+            ensure!(browser.find(Locator::Css("#play")).await?.text().await?.starts_with("Pause"), "still playing after the loop");
+            browser.find(Locator::Css("#play")).await?.click().await?;
+
+            // Compare with the same trial under ACT: its frame at the same time, its own path,
+            // and the address that opens both again.
+            browser.execute(
+                "const s = document.getElementById('compare'); s.value = 'trials/1'; s.dispatchEvent(new Event('change'));",
+                vec![],
+            ).await?;
+            browser.execute("window.dispatchEvent(new KeyboardEvent('keydown', {key: 'Home'}));", vec![]).await?;
+            browser.execute("for (let i = 0; i < 2; i++) window.dispatchEvent(new KeyboardEvent('keydown', {key: 'ArrowRight', shiftKey: true}));", vec![]).await?;
+            wait_text(&browser, "#compare-info", "the compared frame", |t| t.is_some_and(|t| t.starts_with("trials/1: frame 60 · 2.00 s"))).await?;
+            let deadline = Instant::now() + UI_TIMEOUT;
+            while attr("#compare-left", "data-frame").await?.as_deref() != Some("60") {
+                ensure!(Instant::now() < deadline, "the compared picture: {:?}", attr("#compare-left", "data-frame").await?);
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            let url = browser.current_url().await?;
+            ensure!(url.as_str().ends_with("episode=trials/0&t=60&compare=trials/1"), "{url}");
+            // The top of the page: both pictures and the player, as the reviewer sees them.
+            browser.execute("window.scrollTo(0, 0);", vec![]).await?;
+            screenshots(&browser, "review-compare").await?;
+            accessible(&browser, "review (compare)").await?;
+            browser.refresh().await?;
+            wait_text(&browser, "#compare-info", "the compared frame after a reload", |t| t.is_some_and(|t| t.starts_with("trials/1: frame 60 "))).await?;
+
+            // Flag the episode with a note: shown on the page and in the list, audited, cleared.
+            wait_text(&browser, "#flag-text", "the flag", |t| t == Some("Not flagged.")).await?;
+            browser.execute(
+                "const s = document.getElementById('flag-reason'); s.value = 'exclude'; s.dispatchEvent(new Event('change'));",
+                vec![],
+            ).await?;
+            browser.find(Locator::Css("#flag-submit")).await?.click().await?;
+            wait_text(&browser, "#flag-error", "the empty note refused", |t| t == Some("a flag needs a note saying why")).await?;
+            browser.find(Locator::Css("#flag-note")).await?.send_keys("the grasp slipped twice").await?;
+            browser.find(Locator::Css("#flag-submit")).await?.click().await?;
+            wait_text(&browser, "#flag-text", "the flag", |t| {
+                t.is_some_and(|t| t.starts_with("Flagged by olivia on ") && t.ends_with("to leave it out of training: the grasp slipped twice"))
+            }).await?;
+            ensure!(text_of(&browser, "#flag-error").await?.is_none(), "the refusal's notice went with the flag");
+            wait_text(&browser, "#episodes tbody tr:first-child .flag-cell", "the list's flag", |t| t == Some("⚑ exclude")).await?;
+            surgmoe_e2e::wait_for_audit(&users, "the flag", |r| {
+                r["code"] == "episode_flagged" && r["user"] == "olivia"
+                    && r["detail"].as_str().is_some_and(|d| d.starts_with("trials/0 flagged to leave it out of training: the grasp slipped twice"))
+            })
+            .await?;
+            screenshots(&browser, "review-flagged").await?;
+            browser.find(Locator::Css("#flag-clear")).await?.click().await?;
+            wait_text(&browser, "#flag-text", "the flag cleared", |t| t == Some("Not flagged.")).await?;
+            wait_text(&browser, "#episodes tbody tr:first-child .flag-cell", "the list's flag cleared", |t| t == Some("")).await?;
             anyhow::Ok(())
         }
         .await;
@@ -1312,8 +1560,9 @@ mod live {
             shows_state(&operator, "held").await?;
             tokio::time::sleep(Duration::from_millis(300)).await;
             press_to_run(&operator).await?;
-            // Held down until the grasp faults it (a late heartbeat's hold is pressed afresh).
-            let deadline = Instant::now() + UI_TIMEOUT * 2;
+            // Held down until the grasp faults it (a late heartbeat's hold is pressed afresh;
+            // on a loaded machine the approach can take a minute).
+            let deadline = Instant::now() + UI_TIMEOUT * 4;
             loop {
                 let shown = shown_state(&operator).await?;
                 if shown.eq_ignore_ascii_case("faulted") {
@@ -1480,7 +1729,12 @@ mod live {
     async fn a_picture_that_stops_while_telemetry_flows_is_flagged_frozen_not_redrawn_and_clears_when_it_moves()
     -> anyhow::Result<()> {
         let users = TestUsers::create()?;
-        let server = SurgmoeServer::start_sim(&users, &[]).await?;
+        // The stall limits relaxed as in the other roll-out tests (2 busy cores).
+        let server = SurgmoeServer::start_sim(
+            &users,
+            &["--camera-stall-ms", "1000", "--inference-stall-ms", "2000"],
+        )
+        .await?;
         // The console talks to the server through a proxy that can stop the frames alone.
         let proxy = surgmoe_e2e::FreezingProxy::start(&server).await?;
         let driver = ChromeDriver::start().await?;
@@ -1662,7 +1916,7 @@ mod live {
             .await;
             tokio::time::sleep(Duration::from_millis(200)).await;
             let veiled = draws().await;
-            screenshots(&browser, "console-stale").await?;
+            screenshots_checked(&browser, "console-stale").await?;
             signal("-CONT")?;
             stale?;
             let (before_veil, veiled) = (before_veil?, veiled?);
@@ -1743,7 +1997,7 @@ mod live {
                 ensure!(Instant::now() < deadline, "the stereo canvas is {width}");
                 tokio::time::sleep(Duration::from_millis(100)).await;
             }
-            screenshots(&browser, "supervise").await?;
+            screenshots_checked(&browser, "supervise").await?;
             accessible(&browser, "supervise").await?;
             // Abort is fixed and the largest control here too.
             abort_is_fixed_and_largest(&browser, (1920, 1080)).await?;

@@ -175,3 +175,234 @@ async fn schemathesis_finds_nothing_against_the_openapi_document() -> anyhow::Re
     assert!(stdout.contains("passed"), "{stdout}");
     Ok(())
 }
+
+/// A reviewer's flag over the real API: kept in the data directory across a restart, shown in the
+/// list and the episode, replaced and cleared, audited; refused to a viewer, for a bad note or
+/// reason, for an episode that does not exist, and on a server that keeps no data directory.
+#[tokio::test]
+async fn episode_flags_are_kept_listed_audited_and_refused_where_they_must_be() -> anyhow::Result<()>
+{
+    use serde_json::json;
+    use surgmoe_e2e::{TestUsers, audit_rows, repo_root, surgmoe_binary};
+    use surgmoe_shared::rest::{EpisodeDetail, EpisodeFlag, EpisodeList, FlagReason};
+
+    let users = TestUsers::create()?;
+    let dataset = users.data_dir().with_file_name("synth");
+    let output = std::process::Command::new(surgmoe_binary()?)
+        .args(["dataset", "synth", "--episodes", "2", "--out"])
+        .arg(&dataset)
+        .output()?;
+    anyhow::ensure!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let static_dir = repo_root().join("static").to_string_lossy().into_owned();
+    let (config, data, dataset_arg) = (
+        users.config.to_string_lossy().into_owned(),
+        users.data_dir().to_string_lossy().into_owned(),
+        dataset.to_string_lossy().into_owned(),
+    );
+    let args = [
+        "--static-dir",
+        &static_dir,
+        "--config",
+        &config,
+        "--data-dir",
+        &data,
+        "--dataset",
+        &dataset_arg,
+    ];
+    let server = SurgmoeServer::start_with(&args).await?;
+    let client = reqwest::Client::new();
+    let put = |token: &str, episode: &str, body: serde_json::Value| {
+        client
+            .put(server.at(&format!("api/episodes/{episode}/flag")))
+            .bearer_auth(token)
+            .json(&body)
+            .send()
+    };
+    let flag = put(
+        &users.supervisor,
+        "synth/1",
+        json!({"reason": "relabel", "note": "  the grasp is labelled late  "}),
+    )
+    .await?;
+    assert_eq!(flag.status(), 200);
+    let flag: EpisodeFlag = flag.json().await?;
+    assert_eq!(flag.reason, FlagReason::Relabel);
+    assert_eq!(flag.note, "the grasp is labelled late", "trimmed");
+    assert_eq!(flag.by, "sam");
+
+    // Refusals: a viewer, an empty or overlong note, an unknown reason or field, no such
+    // episode; none of them changes the flag.
+    for (token, episode, body, status) in [
+        (
+            users.viewer.as_str(),
+            "synth/1",
+            json!({"reason": "exclude", "note": "x"}),
+            403,
+        ),
+        (
+            users.operator.as_str(),
+            "synth/1",
+            json!({"reason": "exclude", "note": "  "}),
+            400,
+        ),
+        (
+            users.operator.as_str(),
+            "synth/1",
+            json!({"reason": "exclude", "note": "x".repeat(501)}),
+            400,
+        ),
+        (
+            users.operator.as_str(),
+            "synth/1",
+            json!({"reason": "delete", "note": "x"}),
+            400,
+        ),
+        (
+            users.operator.as_str(),
+            "synth/1",
+            json!({"reason": "exclude", "note": "x", "by": "eve"}),
+            400,
+        ),
+        (
+            users.operator.as_str(),
+            "synth/9",
+            json!({"reason": "exclude", "note": "x"}),
+            404,
+        ),
+        (
+            users.operator.as_str(),
+            "nope/0",
+            json!({"reason": "exclude", "note": "x"}),
+            404,
+        ),
+        (
+            "not-a-token",
+            "synth/1",
+            json!({"reason": "exclude", "note": "x"}),
+            401,
+        ),
+    ] {
+        let response = put(token, episode, body.clone()).await?;
+        assert_eq!(response.status(), status, "{episode} {body}");
+        let error: ApiError = response.json().await?;
+        assert!(!error.message.is_empty());
+    }
+    let list: EpisodeList = client
+        .get(server.at("api/episodes"))
+        .bearer_auth(&users.viewer)
+        .send()
+        .await?
+        .json()
+        .await?;
+    let flags: Vec<_> = list.episodes.iter().map(|e| e.flag.clone()).collect();
+    assert_eq!(
+        flags,
+        vec![None, Some(flag.clone())],
+        "a viewer sees the flag"
+    );
+
+    // It outlives the server; an operator replaces it, then clears it.
+    surgmoe_e2e::wait_for_audit(&users, "episode_flagged", |r| {
+        r["code"] == "episode_flagged"
+    })
+    .await?;
+    server.kill().await?;
+    let server = SurgmoeServer::start_with(&args).await?;
+    let detail: EpisodeDetail = client
+        .get(server.at("api/episodes/synth/1"))
+        .bearer_auth(&users.viewer)
+        .send()
+        .await?
+        .json()
+        .await?;
+    assert_eq!(detail.summary.flag, Some(flag));
+    let replaced = client
+        .put(server.at("api/episodes/synth/1/flag"))
+        .bearer_auth(&users.operator)
+        .json(&json!({"reason": "exclude", "note": "the grasp slipped twice"}))
+        .send()
+        .await?;
+    assert_eq!(replaced.status(), 200);
+    let delete = |token: &str| {
+        client
+            .delete(server.at("api/episodes/synth/1/flag"))
+            .bearer_auth(token)
+            .send()
+    };
+    assert_eq!(delete(&users.viewer).await?.status(), 403);
+    let cleared = delete(&users.operator).await?;
+    assert_eq!(cleared.status(), 200);
+    let cleared: EpisodeFlag = cleared.json().await?;
+    assert_eq!(
+        (cleared.reason, cleared.by.as_str()),
+        (FlagReason::Exclude, "olivia")
+    );
+    assert_eq!(
+        delete(&users.operator).await?.status(),
+        404,
+        "nothing left to clear"
+    );
+    surgmoe_e2e::wait_for_audit(&users, "episode_unflagged", |r| {
+        r["code"] == "episode_unflagged"
+    })
+    .await?;
+    server.kill().await?;
+
+    let rows = audit_rows(&users)?;
+    let detail_of = |code: &str| -> Vec<String> {
+        rows.iter()
+            .filter(|r| r["code"] == code)
+            .map(|r| {
+                format!(
+                    "{} {}",
+                    r["user"].as_str().unwrap_or(""),
+                    r["detail"].as_str().unwrap_or("")
+                )
+            })
+            .collect()
+    };
+    let flagged = detail_of("episode_flagged");
+    assert_eq!(flagged.len(), 2, "{flagged:?}");
+    assert!(
+        flagged[0]
+            .starts_with("sam synth/1 flagged to re-label its phases: the grasp is labelled late"),
+        "{flagged:?}"
+    );
+    assert!(
+        flagged[1].contains("olivia synth/1 flagged to leave it out of training: the grasp slipped twice (replacing sam's flag"),
+        "{flagged:?}"
+    );
+    assert_eq!(detail_of("episode_unflagged").len(), 1);
+    assert!(
+        rows.iter().any(|r| r["code"] == "forbidden"
+            && r["detail"]
+                .as_str()
+                .is_some_and(|d| d.contains("flag an episode"))),
+        "the viewer's refusal is audited"
+    );
+
+    // Without a data directory there is nowhere to keep a flag: said, not lost.
+    let bare = SurgmoeServer::start_with(&[
+        "--static-dir",
+        &static_dir,
+        "--config",
+        &config,
+        "--dataset",
+        &dataset_arg,
+    ])
+    .await?;
+    let refused = client
+        .put(bare.at("api/episodes/synth/0/flag"))
+        .bearer_auth(&users.operator)
+        .json(&json!({"reason": "exclude", "note": "x"}))
+        .send()
+        .await?;
+    assert_eq!(refused.status(), 503);
+    let error: ApiError = refused.json().await?;
+    assert!(error.message.contains("--data-dir"), "{}", error.message);
+    Ok(())
+}

@@ -408,8 +408,13 @@ async fn approval_and_a_held_deadman_move_the_arm_release_holds_and_abort_ends_i
         assert!(codes.contains(&code), "{code} missing from {codes:?}");
     }
 
-    // The audit log has every step.
+    // The audit log has every step (written behind the requests: the last rows are waited
+    // for before the server is killed, which would lose what it had not written yet).
     drop(operator);
+    surgmoe_e2e::wait_for_audit(&users, "the abort", |r| {
+        r["kind"] == "action" && r["code"] == "abort"
+    })
+    .await?;
     server.kill().await?;
     let audit = audit_codes(&users)?;
     for (kind, code) in [
