@@ -312,13 +312,15 @@ impl Socket {
         })
     }
 
-    /// Closed or closing: a socket still in its handshake is not (a slow server is given its
+    /// Where the socket is: one still in its handshake is alive (a slow server is given its
     /// time, not replaced every tick).
-    pub fn is_closed(&self) -> bool {
-        matches!(
-            self.ws.ready_state(),
-            web_sys::WebSocket::CLOSED | web_sys::WebSocket::CLOSING
-        )
+    pub fn phase(&self) -> crate::reconnect::SocketPhase {
+        use crate::reconnect::SocketPhase;
+        match self.ws.ready_state() {
+            web_sys::WebSocket::CONNECTING => SocketPhase::Handshaking,
+            web_sys::WebSocket::OPEN => SocketPhase::Open,
+            _ => SocketPhase::Closed,
+        }
     }
 
     /// Sends a text message; false when the socket is not open.

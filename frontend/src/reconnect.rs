@@ -46,6 +46,64 @@ impl Backoff {
     }
 }
 
+/// Where a socket is, as the reconnect tick sees it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SocketPhase {
+    /// None was opened yet (or it was dropped).
+    Absent,
+    /// Opened, the handshake not answered yet: alive, however long the server takes.
+    Handshaking,
+    Open,
+    /// Closed or closing.
+    Closed,
+}
+
+impl SocketPhase {
+    fn dead(self) -> bool {
+        matches!(self, SocketPhase::Absent | SocketPhase::Closed)
+    }
+}
+
+impl Backoff {
+    /// Whether the tick opens the socket now, and if so records the try. Only a socket that is
+    /// wanted and dead (neither open nor in its handshake) is opened again: a handshake slower
+    /// than the tick is never replaced by a new one.
+    pub fn reopen_now(&mut self, phase: SocketPhase, wanted: bool, now_ms: f64) -> bool {
+        let due = wanted && phase.dead() && self.due(now_ms);
+        if due {
+            self.tried(now_ms);
+        }
+        due
+    }
+}
+
+/// A fixed retry period: a console refused the lease while another holds it asks again every
+/// period, so it takes the lease as soon as it frees (the server answers such a refusal at once,
+/// so there is nothing to back off from).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Every {
+    pub period_ms: f64,
+    last_at_ms: f64,
+}
+
+impl Every {
+    pub fn new(period_ms: f64) -> Every {
+        Every {
+            period_ms,
+            last_at_ms: f64::NEG_INFINITY,
+        }
+    }
+
+    /// As [`Backoff::reopen_now`], on the fixed period.
+    pub fn reopen_now(&mut self, phase: SocketPhase, wanted: bool, now_ms: f64) -> bool {
+        let due = wanted && phase.dead() && now_ms - self.last_at_ms >= self.period_ms;
+        if due {
+            self.last_at_ms = now_ms;
+        }
+        due
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -70,5 +128,38 @@ mod tests {
         backoff.connected();
         assert!(backoff.due(now));
         assert_eq!(backoff.delay_ms(), FIRST_MS);
+    }
+
+    #[test]
+    fn a_handshake_slower_than_the_tick_is_left_alone_and_only_a_dead_socket_is_reopened() {
+        let mut retry = Backoff::default();
+        // A tick every 250 ms for 20 s while the server takes its time to answer the handshake.
+        let mut now = 0.0;
+        assert!(retry.reopen_now(SocketPhase::Absent, true, now));
+        while now < 20_000.0 {
+            now += 250.0;
+            assert!(
+                !retry.reopen_now(SocketPhase::Handshaking, true, now),
+                "a handshake was replaced at {now} ms"
+            );
+            assert!(!retry.reopen_now(SocketPhase::Open, true, now));
+        }
+        // It fails: the next try waits out the back-off from the last try, not from now.
+        assert!(retry.reopen_now(SocketPhase::Closed, true, now));
+        assert!(!retry.reopen_now(SocketPhase::Closed, true, now + 250.0));
+        assert!(retry.reopen_now(SocketPhase::Closed, true, now + 2000.0));
+        // Not wanted (a hidden page gave the lease up): never reopened.
+        assert!(!retry.reopen_now(SocketPhase::Closed, false, now + 60_000.0));
+    }
+
+    #[test]
+    fn a_console_refused_the_lease_asks_again_every_period_while_its_socket_is_dead() {
+        let mut retry = Every::new(1000.0);
+        let opened: Vec<f64> = (0..=12)
+            .map(|tick| f64::from(tick) * 250.0)
+            .filter(|&now| retry.reopen_now(SocketPhase::Closed, true, now))
+            .collect();
+        assert_eq!(opened, [0.0, 1000.0, 2000.0, 3000.0]);
+        assert!(!retry.reopen_now(SocketPhase::Handshaking, true, 10_000.0));
     }
 }

@@ -166,6 +166,54 @@ pub fn disagreements_heading(segments: usize) -> String {
     )
 }
 
+/// The corner cells of the analysis tables.
+pub const CONFUSION_CORNER: &str = "label \\ PhaseNet";
+pub const UTILISATION_CORNER: &str = "label \\ expert";
+/// Whose distribution the utilisation table shows: the policy's gate where the recording has
+/// it, PhaseNet's otherwise.
+pub const OF_THE_GATE: &str = "the policy's gate";
+pub const OF_PHASENET: &str = "PhaseNet";
+
+pub fn disagreement(first: usize, last: usize, label: &str, guess: &str) -> String {
+    format!("frames {first}–{last}: label {label}, PhaseNet {guess}")
+}
+
+// The worker.
+
+pub fn worker_cannot_start(why: &str) -> String {
+    format!("cannot start the worker: {why}")
+}
+
+/// A worker's error event: a script that fails to load carries no message.
+pub fn worker_stopped(message: &str) -> String {
+    if message.is_empty() {
+        "the worker could not load or stopped".to_owned()
+    } else {
+        format!("the worker stopped: {message}")
+    }
+}
+
+// Saliency.
+
+pub const SALIENCY_ALT: &str = "saliency overlay";
+
+pub fn saliency_failed(why: &str) -> String {
+    format!("saliency: {why}")
+}
+
+pub fn saliency_frame(frame: u64, label_phase: &str, gate_phase: Option<&str>) -> String {
+    match gate_phase {
+        Some(gate) => format!("frame {frame} · {label_phase} (gate: {gate})"),
+        None => format!("frame {frame} · {label_phase}"),
+    }
+}
+
+pub fn saliency_legend(checkpoint: &str) -> String {
+    format!(
+        "where the policy's predicted motion depends on the image, both eyes (blue: not at all, red: most) · {checkpoint}"
+    )
+}
+
 // The flag's sentences.
 
 pub fn flagged(by: &str, when: &str, reason: FlagReason, note: &str) -> String {
@@ -269,5 +317,23 @@ mod tests {
         let datasets = empty_text(&list(false, &["demos", "ex-vivo"]));
         assert!(datasets.contains("demos, ex-vivo"), "{datasets}");
         assert!(!datasets.contains("--record-dir"), "{datasets}");
+    }
+
+    #[test]
+    fn a_worker_that_never_loaded_says_so_and_one_that_stopped_says_why() {
+        assert_eq!(worker_stopped(""), "the worker could not load or stopped");
+        assert_eq!(
+            worker_stopped("out of memory"),
+            "the worker stopped: out of memory"
+        );
+    }
+
+    #[test]
+    fn a_saliency_button_names_the_gates_phase_only_where_there_is_one() {
+        assert_eq!(
+            saliency_frame(12, "grasp", Some("approach")),
+            "frame 12 · grasp (gate: approach)"
+        );
+        assert_eq!(saliency_frame(3, "reach", None), "frame 3 · reach");
     }
 }

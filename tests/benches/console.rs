@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, ensure};
 use fantoccini::{Client, Locator};
+use surgmoe_e2e::operator::sign_in;
 use surgmoe_e2e::{ChromeDriver, SurgmoeServer, TestUsers};
 
 const UI_TIMEOUT: Duration = Duration::from_secs(60);
@@ -97,22 +98,6 @@ async fn metric(server: &SurgmoeServer, token: &str, name: &str) -> anyhow::Resu
     text.lines()
         .find_map(|l| l.strip_prefix(&format!("{name} "))?.parse().ok())
         .with_context(|| format!("no {name}"))
-}
-
-async fn sign_in(browser: &Client, url: &str, token: &str) -> anyhow::Result<()> {
-    browser.goto(url).await?;
-    let input = browser
-        .wait()
-        .at_most(UI_TIMEOUT)
-        .for_element(Locator::Css("#token-input"))
-        .await?;
-    input.send_keys(token).await?;
-    browser
-        .find(Locator::Css("#token-submit"))
-        .await?
-        .click()
-        .await?;
-    Ok(())
 }
 
 async fn run() -> anyhow::Result<serde_json::Value> {

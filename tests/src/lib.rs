@@ -1,5 +1,6 @@
 //! Harness of the end-to-end tests: the real `surgmoe` binary and a real headless Chromium.
 
+pub mod operator;
 pub mod screens;
 
 use std::net::TcpListener;
@@ -304,6 +305,10 @@ impl SurgmoeServer {
             "--view-size".to_owned(),
             "128x96".to_owned(),
         ];
+        // A display view for people, kept small for the same reason (twice the policy's side).
+        if !extra.contains(&"--display-size") {
+            args.extend(["--display-size".to_owned(), "256x192".to_owned()]);
+        }
         args.extend(extra.iter().map(|a| (*a).to_owned()));
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         Self::start_bound(bind, &args).await

@@ -1,14 +1,11 @@
 //! The console in a real browser against the real server.
 
-use std::time::Duration;
-
 use fantoccini::Locator;
 use surgmoe_e2e::{ChromeDriver, SurgmoeServer, repo_root};
 use surgmoe_shared::PROTOCOL_VERSION;
 use surgmoe_shared::rest::HealthResponse;
 
-/// Long enough for a cold Chromium to fetch and compile the wasm bundle on 2 busy cores.
-const UI_TIMEOUT: Duration = Duration::from_secs(30);
+use surgmoe_e2e::operator::UI_TIMEOUT;
 
 #[tokio::test]
 async fn console_shows_the_server_version_loses_the_connection_when_the_server_stops_and_reconnects_when_it_is_back()
@@ -91,6 +88,9 @@ mod live {
     use tokio_tungstenite::tungstenite::http::HeaderValue;
 
     use super::UI_TIMEOUT;
+    use surgmoe_e2e::operator::{
+        hold_approve, press, press_to_run, release, shown_state, shows_state, sign_in,
+    };
 
     /// The newest telemetry, read on a fresh `/ws/stream` connection.
     async fn telemetry(server: &SurgmoeServer, token: &str) -> anyhow::Result<Value> {
@@ -118,89 +118,6 @@ mod live {
                 .as_f64()
                 .unwrap_or(0.0)
         })
-    }
-
-    async fn sign_in(browser: &Client, url: &str, token: &str) -> anyhow::Result<()> {
-        browser.goto(url).await?;
-        let input = browser
-            .wait()
-            .at_most(UI_TIMEOUT)
-            .for_element(Locator::Css("#token-input"))
-            .await?;
-        input.send_keys(token).await?;
-        browser
-            .find(Locator::Css("#token-submit"))
-            .await?
-            .click()
-            .await?;
-        browser
-            .wait()
-            .at_most(UI_TIMEOUT)
-            .for_element(Locator::Css("#rollout-state"))
-            .await?;
-        Ok(())
-    }
-
-    /// The roll-out state the page shows.
-    async fn shown_state(browser: &Client) -> anyhow::Result<String> {
-        Ok(browser
-            .find(Locator::Css("#rollout-state"))
-            .await?
-            .text()
-            .await?)
-    }
-
-    /// The status bar's safety field: it names a fault's cause, for whoever reads a failure.
-    async fn shown_safety(browser: &Client) -> String {
-        match browser.find(Locator::Css("#status-safety")).await {
-            Ok(safety) => safety.text().await.unwrap_or_default(),
-            Err(_) => String::new(),
-        }
-    }
-
-    /// Waits until the roll-out state the page shows is `text`.
-    async fn shows_state(browser: &Client, text: &str) -> anyhow::Result<()> {
-        let deadline = Instant::now() + UI_TIMEOUT;
-        loop {
-            let shown = shown_state(browser).await?;
-            if shown.eq_ignore_ascii_case(text) {
-                return Ok(());
-            }
-            if Instant::now() >= deadline {
-                let safety = shown_safety(browser).await;
-                anyhow::bail!("the page shows {shown:?}, not {text:?} ({safety})");
-            }
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
-    }
-
-    /// Presses the deadman until the roll-out runs. A starved browser's heartbeat can reach the
-    /// server late; the supervisor then holds until the deadman is pressed afresh (the deadman
-    /// rule), so the test, like the operator, releases and presses again. Anything but held or
-    /// running is an error.
-    async fn press_to_run(browser: &Client) -> anyhow::Result<()> {
-        let deadline = Instant::now() + UI_TIMEOUT;
-        loop {
-            press(browser).await?;
-            let pressed = Instant::now();
-            let shown = loop {
-                let shown = shown_state(browser).await?;
-                if shown.eq_ignore_ascii_case("running") {
-                    return Ok(());
-                }
-                if !shown.eq_ignore_ascii_case("held") || pressed.elapsed() > Duration::from_secs(2)
-                {
-                    break shown;
-                }
-                tokio::time::sleep(Duration::from_millis(100)).await;
-            };
-            if !shown.eq_ignore_ascii_case("held") || Instant::now() >= deadline {
-                let safety = shown_safety(browser).await;
-                anyhow::bail!("the page shows {shown:?}, not \"running\" ({safety})");
-            }
-            release(browser).await?;
-            tokio::time::sleep(Duration::from_millis(300)).await;
-        }
     }
 
     async fn screenshots(browser: &Client, page: &str) -> anyhow::Result<()> {
@@ -254,22 +171,6 @@ mod live {
         Ok(())
     }
 
-    async fn press(browser: &Client) -> anyhow::Result<()> {
-        let deadman = browser.find(Locator::Css("#deadman")).await?;
-        let actions = MouseActions::new("mouse".into())
-            .then(PointerAction::MoveToElement {
-                element: deadman,
-                duration: None,
-                x: 0.0,
-                y: 0.0,
-            })
-            .then(PointerAction::Down {
-                button: MOUSE_BUTTON_LEFT,
-            });
-        browser.perform_actions(actions).await?;
-        Ok(())
-    }
-
     /// A synthetic Space key event on the window, as the page's listeners receive it.
     async fn key(browser: &Client, kind: &str, repeat: bool) -> anyhow::Result<()> {
         browser
@@ -280,31 +181,6 @@ mod live {
                 vec![],
             )
             .await?;
-        Ok(())
-    }
-
-    /// Holds Approve with the mouse for `hold`, then lets go.
-    async fn hold_approve(browser: &Client, hold: Duration) -> anyhow::Result<()> {
-        let approve = browser
-            .wait()
-            .at_most(UI_TIMEOUT)
-            .for_element(Locator::Css("#approve:not([disabled])"))
-            .await?;
-        let actions = MouseActions::new("mouse".into())
-            .then(PointerAction::MoveToElement {
-                element: approve,
-                duration: None,
-                x: 0.0,
-                y: 0.0,
-            })
-            .then(PointerAction::Down {
-                button: MOUSE_BUTTON_LEFT,
-            })
-            .then(PointerAction::Pause { duration: hold })
-            .then(PointerAction::Up {
-                button: MOUSE_BUTTON_LEFT,
-            });
-        browser.perform_actions(actions).await?;
         Ok(())
     }
 
@@ -372,14 +248,6 @@ mod live {
         );
         browser.execute("window.scrollTo(0, 0);", vec![]).await?;
         Ok(abort)
-    }
-
-    async fn release(browser: &Client) -> anyhow::Result<()> {
-        let actions = MouseActions::new("mouse".into()).then(PointerAction::Up {
-            button: MOUSE_BUTTON_LEFT,
-        });
-        browser.perform_actions(actions).await?;
-        Ok(())
     }
 
     #[tokio::test]
@@ -1726,6 +1594,135 @@ mod live {
     }
 
     #[tokio::test]
+    async fn a_protective_stop_of_the_arm_is_a_stop_banner_on_every_console_until_acknowledged()
+    -> anyhow::Result<()> {
+        let users = TestUsers::create()?;
+        // The phantom arm's safety force limit at 0.1 N trips its protective stop as soon as the
+        // expert's grasp pulls, well below the supervisor's 3 N tissue limit: the arm, not the
+        // supervisor, stops first, as a UR5e's safety system would.
+        let server = SurgmoeServer::start_sim(
+            &users,
+            &[
+                "--sim-safety-force-n",
+                "0.1",
+                "--camera-stall-ms",
+                "1000",
+                "--inference-stall-ms",
+                "2000",
+            ],
+        )
+        .await?;
+        let driver = ChromeDriver::start().await?;
+        let (operator_profile, supervisor_profile) = (tempfile::tempdir()?, tempfile::tempdir()?);
+        let operator = driver.browser(operator_profile.path()).await?;
+        let supervisor = driver.browser(supervisor_profile.path()).await?;
+        let outcome = async {
+            sign_in(&operator, &server.url, &users.operator).await?;
+            sign_in(&supervisor, &server.at("supervise"), &users.supervisor).await?;
+            shows_state(&operator, "no roll-out").await?;
+            operator
+                .find(Locator::Css("#create-rollout"))
+                .await?
+                .click()
+                .await?;
+            shows_state(&operator, "awaiting approval").await?;
+            hold_approve(&operator, Duration::from_millis(1300)).await?;
+            shows_state(&operator, "held").await?;
+            tokio::time::sleep(Duration::from_millis(300)).await;
+            press_to_run(&operator).await?;
+            let deadline = Instant::now() + UI_TIMEOUT * 4;
+            loop {
+                let shown = shown_state(&operator).await?;
+                if shown.eq_ignore_ascii_case("faulted") {
+                    break;
+                }
+                ensure!(Instant::now() < deadline, "the arm never stopped: {shown}");
+                if shown.eq_ignore_ascii_case("held") {
+                    release(&operator).await?;
+                    tokio::time::sleep(Duration::from_millis(300)).await;
+                    press(&operator).await?;
+                }
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+            release(&operator).await?;
+            // Every console: the stop's banner (the gravest first: the arm's stop before the
+            // roll-out's fault), in capitals, with what to do.
+            for browser in [&operator, &supervisor] {
+                wait_text(browser, "#banner", "the protective stop's banner", |t| {
+                    t.is_some_and(|t| t.contains("PROTECTIVE STOP"))
+                })
+                .await?;
+                let banner = text_of(browser, "#banner").await?.unwrap_or_default();
+                ensure!(
+                    banner.contains("acknowledge"),
+                    "the banner says what to do: {banner}"
+                );
+                let kind = browser
+                    .find(Locator::Css("#banner"))
+                    .await?
+                    .attr("data-kind")
+                    .await?;
+                ensure!(kind.as_deref() == Some("stop"), "{kind:?}");
+            }
+            screenshots(&operator, "console-protective-stop").await?;
+            accessible(&operator, "operator, a protective stop's banner").await?;
+            let telemetry = telemetry(&server, &users.operator).await?;
+            ensure!(
+                telemetry.to_string().contains("protective"),
+                "the server reports the stop: {telemetry}"
+            );
+            let refused = reqwest::Client::new()
+                .post(server.at("api/rollouts"))
+                .bearer_auth(&users.operator)
+                .json(&serde_json::json!({"source":"sim"}))
+                .send()
+                .await?;
+            ensure!(refused.status() == 409, "{}", refused.status());
+
+            // Acknowledged with a reason: the stop is unlocked, the banner goes on both consoles,
+            // and a new roll-out may start.
+            let reason = "safety force limit set low for this test";
+            operator
+                .find(Locator::Css("#acknowledge-reason"))
+                .await?
+                .send_keys(reason)
+                .await?;
+            operator
+                .find(Locator::Css("#acknowledge-fault"))
+                .await?
+                .click()
+                .await?;
+            for browser in [&operator, &supervisor] {
+                wait_text(
+                    browser,
+                    "#banner",
+                    "the banner after the acknowledge",
+                    |t| t.is_none(),
+                )
+                .await?;
+            }
+            surgmoe_e2e::wait_for_audit(&users, "the acknowledge and its reason", |row| {
+                row["code"] == "fault_acknowledged"
+                    && row["detail"].as_str().is_some_and(|d| d.contains(reason))
+            })
+            .await?;
+            let created = reqwest::Client::new()
+                .post(server.at("api/rollouts"))
+                .bearer_auth(&users.operator)
+                .json(&serde_json::json!({"source":"sim"}))
+                .send()
+                .await?;
+            ensure!(created.status() == 201, "{}", created.status());
+            anyhow::Ok(())
+        }
+        .await
+        .context("protective stop banner and acknowledge");
+        operator.close().await?;
+        supervisor.close().await?;
+        outcome
+    }
+
+    #[tokio::test]
     async fn a_picture_that_stops_while_telemetry_flows_is_flagged_frozen_not_redrawn_and_clears_when_it_moves()
     -> anyhow::Result<()> {
         let users = TestUsers::create()?;
@@ -1755,7 +1752,7 @@ mod live {
                 let width = browser
                     .execute("return document.getElementById('stereo').width;", vec![])
                     .await?;
-                if width.as_u64() == Some(256) {
+                if width.as_u64() == Some(512) {
                     break;
                 }
                 ensure!(Instant::now() < deadline, "the stereo canvas is {width}");
@@ -1867,7 +1864,8 @@ mod live {
                     Ok(_) => anyhow::bail!("a viewer has {absent}"),
                 }
             }
-            // Anaglyph: one eye's width on the canvas (both eyes merged).
+            // Anaglyph: one eye's width on the canvas (both eyes merged); the eyes are the
+            // display view's 256x192.
             let width = async || -> anyhow::Result<u64> {
                 browser
                     .execute("return document.getElementById('stereo').width;", vec![])
@@ -1876,7 +1874,7 @@ mod live {
                     .context("the canvas width")
             };
             let deadline = Instant::now() + UI_TIMEOUT;
-            while width().await? != 256 {
+            while width().await? != 512 {
                 ensure!(
                     Instant::now() < deadline,
                     "side by side: {}",
@@ -1890,7 +1888,7 @@ mod live {
                 .click()
                 .await?;
             let deadline = Instant::now() + UI_TIMEOUT;
-            while width().await? != 128 {
+            while width().await? != 256 {
                 ensure!(Instant::now() < deadline, "anaglyph: {}", width().await?);
                 tokio::time::sleep(Duration::from_millis(100)).await;
             }
@@ -1991,7 +1989,7 @@ mod live {
                 let width = browser
                     .execute("return document.getElementById('stereo').width;", vec![])
                     .await?;
-                if width.as_u64() == Some(256) {
+                if width.as_u64() == Some(512) {
                     break;
                 }
                 ensure!(Instant::now() < deadline, "the stereo canvas is {width}");

@@ -118,6 +118,24 @@ impl Watcher {
         }
     }
 
+    /// The size of the next stereo frame on the stream, per eye.
+    async fn next_frame_size(&mut self) -> anyhow::Result<(u16, u16)> {
+        let started = Instant::now();
+        loop {
+            ensure!(started.elapsed() < WAIT, "no stereo frame on the stream");
+            let message = tokio::time::timeout(WAIT, self.ws.next())
+                .await
+                .context("no message in time")?
+                .context("the socket closed")??;
+            if let Message::Binary(bytes) = message {
+                let frame =
+                    StereoFrame::decode(&bytes).map_err(|e| anyhow::anyhow!("bad frame: {e}"))?;
+                self.frames += 1;
+                return Ok((frame.width, frame.height));
+            }
+        }
+    }
+
     /// Every telemetry message for `span`.
     async fn telemetry_for(&mut self, span: Duration) -> anyhow::Result<Vec<Value>> {
         let started = Instant::now();
@@ -1485,6 +1503,62 @@ async fn an_audit_log_that_cannot_be_written_holds_the_arm_and_refuses_starts_un
 }
 
 #[tokio::test]
+async fn a_roll_out_nobody_watches_is_recorded_all_the_same() -> anyhow::Result<()> {
+    // No `/ws/stream` viewer: the server encodes frames for the recorder alone (an idle server
+    // encodes nothing, but an approved roll-out is recorded whether anyone watches or not).
+    let users = TestUsers::create()?;
+    let record = users.data_dir().join("recordings");
+    let record_arg = record.to_string_lossy().into_owned();
+    let server = SurgmoeServer::start_sim(&users, &["--record-dir", record_arg.as_str()]).await?;
+    let mut operator = Operator::open(&server, &users.operator).await?;
+    let rollout = create(&server, &users.operator).await?;
+    operator.set(Some(false));
+    let ack = operator
+        .request(json!({"v":1,"type":"approve","rollout_id":rollout.id,"approval_id":1}))
+        .await?;
+    ensure!(ack["type"] == "ack", "{ack}");
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    operator.set(Some(true));
+    let started = Instant::now();
+    loop {
+        let list = get_json(&server, &users.viewer, "api/episodes").await?;
+        if list["recording"]["frames"].as_u64().unwrap_or(0) >= 30 {
+            break;
+        }
+        ensure!(
+            started.elapsed() < WAIT * 2,
+            "nothing recorded without a viewer: {list}"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    operator.set(Some(false));
+    let stop = reqwest::Client::new()
+        .post(server.at(&format!("api/rollouts/{}/stop", rollout.id)))
+        .bearer_auth(&users.operator)
+        .json(&json!({"reason":"enough for the test"}))
+        .send()
+        .await?;
+    ensure!(stop.status() == 200, "stop: {}", stop.status());
+    let started = Instant::now();
+    loop {
+        let list = get_json(&server, &users.viewer, "api/episodes").await?;
+        if list["episodes"].as_array().map(Vec::len) == Some(1) {
+            ensure!(
+                list["episodes"][0]["rollout_id"] == rollout.id.as_str(),
+                "{list}"
+            );
+            break;
+        }
+        ensure!(
+            started.elapsed() < WAIT,
+            "the episode was never committed: {list}"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    Ok(())
+}
+
+#[tokio::test]
 async fn roll_outs_are_recorded_and_a_killed_server_loses_at_most_the_last_batch()
 -> anyhow::Result<()> {
     use surgmoe_models::dataset::Dataset;
@@ -1533,7 +1607,9 @@ async fn roll_outs_are_recorded_and_a_killed_server_loses_at_most_the_last_batch
     .await?;
     assert_eq!(status["episode_index"], 0, "{status}");
 
-    // The episode's routes.
+    // The episode's routes. The viewer watched the phantom's display view (256×192 per eye in
+    // the tests' servers) while the recording kept what the policy saw (its 128×96 input).
+    assert_eq!(watch.next_frame_size().await?, (256, 192));
     let detail = get_json(&server, &users.viewer, "api/episodes/recordings/0").await?;
     assert_eq!(detail["image_format"], "jpeg", "{detail}");
     assert_eq!(

@@ -3,7 +3,9 @@
 //! The user gives the source part of a pipeline (`v4l2src device=/dev/video0 ! …`, a capture
 //! card, `videotestsrc` in CI); we append the conversion to RGB at the policy's size and an
 //! `appsink` that keeps only the newest buffer (`max-buffers=1 drop=true`), so a slow consumer
-//! never queues frames. Two layouts:
+//! never queues frames. With a display view, the converted capture is teed: one branch scaled to
+//! the policy's size, one at the capture's own resolution for people (one capture, one
+//! conversion, two branches). Two layouts:
 //! - **side by side**: one source delivering left | right in one image, split here;
 //! - **two sources**: one pipeline per eye; a frame is a pair of the newest buffers.
 //!
@@ -11,6 +13,7 @@
 //! error; the live loop then stops getting frames and the supervisor's camera-stall rule faults
 //! the roll-out.
 
+use std::sync::Arc;
 use std::time::Duration;
 
 use gstreamer as gst;
@@ -19,7 +22,7 @@ use gstreamer_app::AppSink;
 use image::RgbImage;
 
 use crate::clock::Stamp;
-use crate::frame::Frame;
+use crate::frame::{Eyes, Frame};
 use crate::rig::{Camera, RigError};
 
 /// How the two eyes arrive.
@@ -49,6 +52,8 @@ impl StereoLayout {
 struct Eye {
     pipeline: gst::Pipeline,
     sink: AppSink,
+    /// The full-resolution branch for people, where the camera has one.
+    display: Option<AppSink>,
     width: u32,
     height: u32,
 }
@@ -57,31 +62,55 @@ fn camera_error(what: impl std::fmt::Display) -> RigError {
     RigError::Camera(what.to_string())
 }
 
+/// An appsink that keeps only the newest buffer, so a slow consumer never queues frames.
+const NEWEST_ONLY: &str = "max-buffers=1 drop=true sync=false";
+
 impl Eye {
-    fn open(source: &str, width: u32, height: u32) -> Result<Eye, RigError> {
+    /// One capture, converted to RGB once; with `display`, a tee splits it into the policy's
+    /// branch (scaled to its input size) and the display branch (the capture's own resolution).
+    /// Each branch has a one-buffer leaky queue, so the slower one never holds up the other.
+    fn open(source: &str, width: u32, height: u32, display: bool) -> Result<Eye, RigError> {
         if source.contains("appsink") {
             return Err(camera_error(
                 "give only the source part of the pipeline; surgmoe appends the conversion and the appsink",
             ));
         }
-        let description = format!(
-            "{source} ! videoconvert ! videoscale ! video/x-raw,format=RGB,width={width},height={height} ! appsink name=surgmoe_sink max-buffers=1 drop=true sync=false"
+        let policy_branch = format!(
+            "videoscale ! video/x-raw,format=RGB,width={width},height={height} ! appsink name=surgmoe_sink {NEWEST_ONLY}"
         );
+        let description = if display {
+            format!(
+                "{source} ! videoconvert ! video/x-raw,format=RGB ! tee name=surgmoe_tee \
+                 surgmoe_tee. ! queue leaky=downstream max-size-buffers=1 ! {policy_branch} \
+                 surgmoe_tee. ! queue leaky=downstream max-size-buffers=1 ! appsink name=surgmoe_display {NEWEST_ONLY}"
+            )
+        } else {
+            format!("{source} ! videoconvert ! {policy_branch}")
+        };
         let element = gst::parse::launch(&description)
             .map_err(|e| camera_error(format!("the pipeline {source:?} does not parse: {e}")))?;
         let pipeline = element
             .downcast::<gst::Pipeline>()
             .map_err(|_| camera_error("the description is not a pipeline"))?;
-        let sink = pipeline
-            .by_name("surgmoe_sink")
-            .and_then(|e| e.downcast::<AppSink>().ok())
-            .ok_or_else(|| camera_error("the appsink is missing"))?;
+        let sink_named = |name: &str| {
+            pipeline
+                .by_name(name)
+                .and_then(|e| e.downcast::<AppSink>().ok())
+                .ok_or_else(|| camera_error(format!("the appsink {name} is missing")))
+        };
+        let sink = sink_named("surgmoe_sink")?;
+        let display = if display {
+            Some(sink_named("surgmoe_display")?)
+        } else {
+            None
+        };
         pipeline
             .set_state(gst::State::Playing)
             .map_err(|e| camera_error(format!("the pipeline {source:?} does not start: {e}")))?;
         Ok(Eye {
             pipeline,
             sink,
+            display,
             width,
             height,
         })
@@ -102,43 +131,69 @@ impl Eye {
         None
     }
 
-    /// The newest image, waiting up to `timeout`.
+    /// The newest image at the policy's size, waiting up to `timeout`.
     fn pull(&self, timeout: Duration) -> Result<Option<RgbImage>, RigError> {
         if let Some(error) = self.bus_error() {
             return Err(error);
         }
-        let nanos = u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX);
-        let Some(sample) = self
-            .sink
-            .try_pull_sample(gst::ClockTime::from_nseconds(nanos))
-        else {
-            if self.sink.is_eos() {
-                return Err(camera_error("the capture reached its end of stream"));
-            }
-            return Ok(None);
-        };
-        let buffer = sample
-            .buffer()
-            .ok_or_else(|| camera_error("a sample without a buffer"))?;
-        let map = buffer
-            .map_readable()
-            .map_err(|_| camera_error("cannot read a captured buffer"))?;
-        let (w, h) = (self.width as usize, self.height as usize);
-        let row = w * 3;
-        // RGB rows may be padded to 4 bytes; the stride is what the buffer holds per row.
-        let stride = map.len() / h.max(1);
-        if stride < row {
-            return Err(camera_error(format!(
-                "a captured buffer of {} bytes is too small for {w}x{h} RGB",
-                map.len()
-            )));
-        }
-        let mut pixels = Vec::with_capacity(row * h);
-        for y in 0..h {
-            pixels.extend_from_slice(&map[y * stride..y * stride + row]);
-        }
-        Ok(RgbImage::from_raw(self.width, self.height, pixels))
+        pull_rgb(&self.sink, timeout, Some((self.width, self.height)))
     }
+
+    /// The newest image of the display branch at the capture's resolution, waiting up to
+    /// `timeout`; `None` without a display branch or when none came in time.
+    fn pull_display(&self, timeout: Duration) -> Result<Option<RgbImage>, RigError> {
+        match &self.display {
+            Some(sink) => pull_rgb(sink, timeout, None),
+            None => Ok(None),
+        }
+    }
+}
+
+/// The newest RGB sample of `sink` as an image: of `size`, or of the size its caps say.
+fn pull_rgb(
+    sink: &AppSink,
+    timeout: Duration,
+    size: Option<(u32, u32)>,
+) -> Result<Option<RgbImage>, RigError> {
+    let nanos = u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX);
+    let Some(sample) = sink.try_pull_sample(gst::ClockTime::from_nseconds(nanos)) else {
+        if sink.is_eos() {
+            return Err(camera_error("the capture reached its end of stream"));
+        }
+        return Ok(None);
+    };
+    let (width, height) = match size {
+        Some(size) => size,
+        None => sample
+            .caps()
+            .and_then(|caps| caps.structure(0))
+            .and_then(|s| {
+                let side = |name: &str| u32::try_from(s.get::<i32>(name).ok()?).ok();
+                Some((side("width")?, side("height")?))
+            })
+            .ok_or_else(|| camera_error("a display sample without a width and height"))?,
+    };
+    let buffer = sample
+        .buffer()
+        .ok_or_else(|| camera_error("a sample without a buffer"))?;
+    let map = buffer
+        .map_readable()
+        .map_err(|_| camera_error("cannot read a captured buffer"))?;
+    let (w, h) = (width as usize, height as usize);
+    let row = w * 3;
+    // RGB rows may be padded to 4 bytes; the stride is what the buffer holds per row.
+    let stride = map.len() / h.max(1);
+    if stride < row || h == 0 {
+        return Err(camera_error(format!(
+            "a captured buffer of {} bytes is too small for {w}x{h} RGB",
+            map.len()
+        )));
+    }
+    let mut pixels = Vec::with_capacity(row * h);
+    for y in 0..h {
+        pixels.extend_from_slice(&map[y * stride..y * stride + row]);
+    }
+    Ok(RgbImage::from_raw(width, height, pixels))
 }
 
 impl Drop for Eye {
@@ -152,6 +207,9 @@ impl Drop for Eye {
 pub struct GstCamera {
     layout: Layout,
     next: u64,
+    /// The newest display pair: a frame whose display buffer has not arrived yet shows this one
+    /// (the stream keeps its size), and the policy's frame never waits for it.
+    last_display: Option<Arc<Eyes>>,
 }
 
 #[derive(Debug)]
@@ -161,19 +219,30 @@ enum Layout {
 }
 
 impl GstCamera {
-    /// Starts the pipelines; frames come at `width` x `height` per eye.
-    pub fn open(layout: &StereoLayout, width: u32, height: u32) -> Result<GstCamera, RigError> {
+    /// Starts the pipelines; frames come at `width` x `height` per eye for the policy and, with
+    /// `display`, at the capture's own resolution for people as well (one capture, two
+    /// branches).
+    pub fn open(
+        layout: &StereoLayout,
+        width: u32,
+        height: u32,
+        display: bool,
+    ) -> Result<GstCamera, RigError> {
         gst::init().map_err(|e| camera_error(format!("GStreamer does not initialise: {e}")))?;
         let layout = match layout {
             StereoLayout::SideBySide(source) => {
-                Layout::SideBySide(Eye::open(source, 2 * width, height)?)
+                Layout::SideBySide(Eye::open(source, 2 * width, height, display)?)
             }
             StereoLayout::TwoSources { left, right } => Layout::Two {
-                left: Eye::open(left, width, height)?,
-                right: Eye::open(right, width, height)?,
+                left: Eye::open(left, width, height, display)?,
+                right: Eye::open(right, width, height, display)?,
             },
         };
-        Ok(GstCamera { layout, next: 0 })
+        Ok(GstCamera {
+            layout,
+            next: 0,
+            last_display: None,
+        })
     }
 }
 
@@ -200,7 +269,26 @@ impl Camera for GstCamera {
         let Some((left, right)) = pair else {
             return Ok(None);
         };
-        let frame = Frame::stereo(self.next, now(), left, right);
+        let at = now();
+        // The display branch carries the same buffers; it is taken as it is now, without
+        // waiting, so the policy's frame is never held up by it.
+        let display = match &self.layout {
+            Layout::SideBySide(eye) => eye.pull_display(Duration::ZERO)?.map(|image| split(&image)),
+            Layout::Two { left, right } => match left.pull_display(Duration::ZERO)? {
+                Some(l) => right.pull_display(Duration::ZERO)?.map(|r| (l, r)),
+                None => None,
+            },
+        };
+        if let Some((left, right)) = display {
+            self.last_display = Some(Arc::new(Eyes {
+                index: self.next,
+                at,
+                left,
+                right,
+            }));
+        }
+        let mut frame = Frame::stereo(self.next, at, left, right);
+        frame.display = self.last_display.clone();
         self.next += 1;
         Ok(Some(frame))
     }

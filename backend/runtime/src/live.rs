@@ -789,8 +789,9 @@ impl LiveRuntime {
                     // The phantom's camera is part of its cycle: render the world it just stepped,
                     // when the policy or a viewer wants to see it (an idle server rests).
                     let index = frame_index.map_or(0, |i| i + 1);
-                    let wanted = thread.policy_active.load(Ordering::Acquire)
-                        || thread.frames_wanted.load(Ordering::Acquire);
+                    let watched = thread.frames_wanted.load(Ordering::Acquire);
+                    let wanted = thread.policy_active.load(Ordering::Acquire) || watched;
+                    thread.rig.want_display(watched);
                     if wanted && let Ok(Some(frame)) = thread.rig.capture(index, clock.now()) {
                         frame_at = Some(frame.at);
                         frame_index = Some(frame.index);

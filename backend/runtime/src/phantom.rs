@@ -8,6 +8,7 @@
 //! Headless, nothing here reads a clock, so an episode is a function of its spec and the policy
 //! (the tests run one twice and compare). Live mode paces the same cycle by the wall clock.
 
+use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 
 use nalgebra::{UnitQuaternion, Vector3};
@@ -17,7 +18,7 @@ use surgmoe_sim::scene::{Condition, EpisodeSpec, FPS};
 use surgmoe_sim::world::{Action, Refusal, World};
 
 use crate::clock::Stamp;
-use crate::frame::Frame;
+use crate::frame::{Eyes, Frame};
 use crate::rig::{LeftEye, Rig, RigError, RigRefusal, RigStatus, ServoOrder, ServoReport};
 
 /// The phantom's frame period, which is also its servo period.
@@ -60,6 +61,13 @@ pub struct PhantomRig {
     share_world: bool,
     /// Where a live session's next episodes come from (`None`: the world stays as it is).
     episodes: Option<LiveEpisodes>,
+    /// The arm's safety force limit, N, kept across episodes (see
+    /// [`surgmoe_sim::world::RobotInstrument::safety_force_limit_n`]).
+    safety_force_limit_n: Option<f64>,
+    /// The display view for people, rendered at its own size (larger than the policy's input)
+    /// on its own thread while `display_wanted`.
+    display: Option<DisplayThread>,
+    display_wanted: bool,
 }
 
 /// The episodes of a live phantom session: roll-out n plays evaluation trial n − 1 of the
@@ -83,6 +91,9 @@ impl PhantomRig {
             renderer,
             share_world,
             episodes: None,
+            safety_force_limit_n: None,
+            display: None,
+            display_wanted: false,
         })
     }
 
@@ -100,6 +111,35 @@ impl PhantomRig {
         )?;
         rig.episodes = Some(episodes);
         Ok(rig)
+    }
+
+    /// Gives the arm a safety force limit, N (`None`: off): a pull over it during a move trips
+    /// the arm's protective stop, in this episode and every later one.
+    #[must_use]
+    pub fn with_safety_force_limit(mut self, limit_n: Option<f64>) -> PhantomRig {
+        self.safety_force_limit_n = limit_n;
+        self.world.robot.safety_force_limit_n = limit_n;
+        self
+    }
+
+    /// Gives the rig a display view for people, rendered by `display` (at its own size, the
+    /// aspect of the policy's input) on a thread of its own while someone watches
+    /// ([`Rig::want_display`]); frames carry the newest it has rendered. The policy's input stays
+    /// the policy renderer's own render in the cycle, so what the policy sees is what it was
+    /// trained on, and the display never lengthens the cycle. Create `display` at normal
+    /// priority (its rasteriser threads inherit its creator's): where the machine is short of
+    /// time, it is the display that drops frames.
+    pub fn with_display(mut self, display: Renderer) -> Result<PhantomRig, RigError> {
+        if let Some(policy) = &self.renderer {
+            let ((w, h), (dw, dh)) = (policy.size(), display.size());
+            if u64::from(w) * u64::from(dh) != u64::from(h) * u64::from(dw) {
+                return Err(RigError::Camera(format!(
+                    "the display view {dw}x{dh} must have the aspect of the policy's input {w}x{h}"
+                )));
+            }
+        }
+        self.display = Some(DisplayThread::start(display)?);
+        Ok(self)
     }
 
     /// Gives the renderer back for the next episode (creating one costs a device).
@@ -166,6 +206,14 @@ impl Rig for PhantomRig {
         self.world.robot.arm.stop();
     }
 
+    fn want_display(&mut self, wanted: bool) {
+        if !wanted && let Some(thread) = &self.display {
+            // A viewer who comes back later sees a fresh picture, not the one from before.
+            thread.clear();
+        }
+        self.display_wanted = wanted;
+    }
+
     fn capture(&mut self, index: u64, at: Stamp) -> Result<Option<Frame>, RigError> {
         let (left, right) = match &mut self.renderer {
             Some(renderer) => {
@@ -174,11 +222,19 @@ impl Rig for PhantomRig {
             }
             None => (None, None),
         };
+        let display = match (&self.display, self.display_wanted) {
+            (Some(thread), true) => {
+                thread.offer(index, at, &self.world);
+                thread.latest()
+            }
+            _ => None,
+        };
         Ok(Some(Frame {
             index,
             at,
             left,
             right,
+            display,
             world: self.share_world.then(|| Box::new(self.world.clone())),
         }))
     }
@@ -205,11 +261,89 @@ impl Rig for PhantomRig {
                 trial,
                 episodes.seed,
             ))?;
+            self.world.robot.safety_force_limit_n = self.safety_force_limit_n;
         }
         Ok(())
     }
 
     fn shutdown(&mut self) {
         self.world.robot.arm.stop();
+    }
+}
+
+/// The phantom's display view, rendered on a thread of its own: people's picture never lengthens
+/// the servo cycle. The queue holds one world: one handed while another already waits is
+/// dropped, so where rendering is slower than the loop the display shows fewer frames, each at
+/// most a frame behind the one it was handed.
+#[derive(Debug)]
+struct DisplayThread {
+    jobs: Option<std::sync::mpsc::SyncSender<(u64, Stamp, Box<World>)>>,
+    latest: Arc<Mutex<Option<Arc<Eyes>>>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl DisplayThread {
+    fn start(mut renderer: Renderer) -> Result<DisplayThread, RigError> {
+        let (jobs, queue) = std::sync::mpsc::sync_channel::<(u64, Stamp, Box<World>)>(1);
+        let latest = Arc::new(Mutex::new(None));
+        let shown = Arc::clone(&latest);
+        let thread = std::thread::Builder::new()
+            .name("surgmoe-display".into())
+            .spawn(move || {
+                while let Ok((index, at, world)) = queue.recv() {
+                    match renderer.render(&world) {
+                        Ok(frame) => {
+                            *shown.lock().unwrap_or_else(PoisonError::into_inner) =
+                                Some(Arc::new(Eyes {
+                                    index,
+                                    at,
+                                    left: frame.left,
+                                    right: frame.right,
+                                }));
+                        }
+                        // The display is for people: a failed render costs the stream a frame,
+                        // never the policy its input.
+                        Err(error) => {
+                            tracing::warn!(%error, "the phantom's display view did not render");
+                        }
+                    }
+                }
+            })
+            .map_err(|e| RigError::Thread(e.to_string()))?;
+        Ok(DisplayThread {
+            jobs: Some(jobs),
+            latest,
+            thread: Some(thread),
+        })
+    }
+
+    /// Hands the world of frame `index` (taken `at`) to the thread, unless it already has one
+    /// waiting.
+    fn offer(&self, index: u64, at: Stamp, world: &World) {
+        if let Some(jobs) = &self.jobs {
+            let _ = jobs.try_send((index, at, Box::new(world.clone())));
+        }
+    }
+
+    /// The newest display view rendered.
+    fn latest(&self) -> Option<Arc<Eyes>> {
+        self.latest
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .clone()
+    }
+
+    fn clear(&self) {
+        *self.latest.lock().unwrap_or_else(PoisonError::into_inner) = None;
+    }
+}
+
+impl Drop for DisplayThread {
+    fn drop(&mut self) {
+        // Closing the queue ends the thread's loop.
+        self.jobs = None;
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
     }
 }

@@ -137,6 +137,11 @@ pub trait Rig: Send {
     /// The frame of this cycle when the camera is part of the loop (the phantom renders the
     /// world it just stepped); `None` when frames come from a [`Camera`] thread.
     fn capture(&mut self, index: u64, at: Stamp) -> Result<Option<Frame>, RigError>;
+    /// Whether people want the display view (a stream viewer): a rig that makes one (the
+    /// phantom's display renderer) renders it into its frames only while they do.
+    fn want_display(&mut self, wanted: bool) {
+        let _ = wanted;
+    }
     /// The rig's own camera, taken out to run on its own thread (live mode).
     fn take_camera(&mut self) -> Option<Box<dyn Camera>> {
         None

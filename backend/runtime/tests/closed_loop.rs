@@ -224,3 +224,61 @@ fn an_act_checkpoint_drives_the_same_loop_with_the_labellers_phase() {
     assert_eq!(output.phase, Some(surgmoe_shared::Phase::ApproachGrasp));
     assert!((tip(&h) - before).x > 0.004, "moved {:?}", tip(&h) - before);
 }
+
+#[test]
+fn the_display_view_is_rendered_for_people_only_while_watched_and_the_policy_keeps_its_own_render()
+{
+    use surgmoe_runtime::clock::Stamp;
+    use surgmoe_sim::render::Renderer;
+
+    let mut plain = phantom();
+    let mut shown = phantom()
+        .with_display(Renderer::new(192, 192).unwrap())
+        .unwrap();
+    for rig in [&mut plain, &mut shown] {
+        for _ in 0..5 {
+            rig.servo(ServoOrder::Hold);
+        }
+    }
+    // Nobody watches: no display render, the frame is what it was without one.
+    let unwatched = shown.capture(0, Stamp::ZERO).unwrap().unwrap();
+    assert!(unwatched.display.is_none());
+    // Watched: the display thread renders the world it is handed; the frames carry the newest.
+    shown.want_display(true);
+    let reference = plain.capture(1, Stamp::ZERO).unwrap().unwrap();
+    let started = std::time::Instant::now();
+    let watched = loop {
+        let frame = shown.capture(1, Stamp::ZERO).unwrap().unwrap();
+        if frame.display.is_some() {
+            break frame;
+        }
+        assert!(started.elapsed().as_secs() < 10, "no display view rendered");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    };
+    let display = watched.display.as_ref().unwrap();
+    assert_eq!(display.index, 1);
+    assert_eq!(display.left.dimensions(), (192, 192));
+    assert_eq!(display.right.dimensions(), (192, 192));
+    // The policy's input is its own render at its own size, pixel for pixel what a rig without
+    // a display view gives it (what it was trained on), not a copy scaled from the display.
+    assert_eq!(watched.left, reference.left);
+    assert_eq!(watched.right, reference.right);
+    assert_eq!(watched.left.as_ref().unwrap().dimensions(), (64, 64));
+    let (left, _) = watched.shown_eyes().unwrap();
+    assert_eq!(left.dimensions(), (192, 192), "people see the display view");
+    // The viewer leaves: no display, and none left over for the next one.
+    shown.want_display(false);
+    assert!(
+        shown
+            .capture(2, Stamp::ZERO)
+            .unwrap()
+            .unwrap()
+            .display
+            .is_none()
+    );
+    // A display of another aspect than the policy's input is refused.
+    let error = phantom()
+        .with_display(Renderer::new(256, 192).unwrap())
+        .unwrap_err();
+    assert!(error.to_string().contains("aspect"), "{error}");
+}

@@ -535,14 +535,66 @@ fn outputs_older_than_the_inference_bound_fault() {
 }
 
 #[test]
+fn the_camera_tees_one_capture_into_the_policys_input_and_its_own_resolution_for_people() {
+    use surgmoe_runtime::clock::Stamp;
+    use surgmoe_runtime::rig::Camera as _;
+
+    // A side-by-side capture of 640x240: each eye is 320x240 for people and 64x48 for the
+    // policy, both from the same buffers.
+    let source = "videotestsrc pattern=smpte is-live=true ! video/x-raw,width=640,height=240";
+    let mut teed = GstCamera::open(&StereoLayout::SideBySide(source.into()), 64, 48, true).unwrap();
+    let mut plain =
+        GstCamera::open(&StereoLayout::SideBySide(source.into()), 64, 48, false).unwrap();
+    let now = || Stamp::ZERO;
+    // The display pair of a frame is the newest the display branch had (the first frames may
+    // come before it has one).
+    let frame = (0..50)
+        .filter_map(|_| teed.next_frame(WAIT, &now).unwrap())
+        .find(|f| f.display.is_some())
+        .expect("a teed frame with its display view");
+    let display = frame.display.as_ref().expect("the display branch");
+    assert_eq!(display.left.dimensions(), (320, 240));
+    assert_eq!(display.right.dimensions(), (320, 240));
+    let left = frame.left.as_ref().unwrap();
+    assert_eq!(left.dimensions(), (64, 48));
+    // The same picture: the display view scaled down is the policy's input, within scaling's
+    // rounding (SMPTE bars: the mean colour of each eye agrees).
+    let mean = |image: &image::RgbImage| {
+        let n = f64::from(image.width() * image.height());
+        let mut sum = [0.0; 3];
+        for p in image.pixels() {
+            for c in 0..3 {
+                sum[c] += f64::from(p[c]);
+            }
+        }
+        sum.map(|v| v / n)
+    };
+    let (shown, policy) = (mean(&display.left), mean(left));
+    for c in 0..3 {
+        assert!(
+            (shown[c] - policy[c]).abs() < 12.0,
+            "{shown:?} vs {policy:?}"
+        );
+    }
+    // Without the display branch, frames carry the policy's input only.
+    let frame = (0..50)
+        .find_map(|_| plain.next_frame(WAIT, &now).unwrap())
+        .expect("a frame");
+    assert!(frame.display.is_none());
+    assert_eq!(frame.left.as_ref().unwrap().dimensions(), (64, 48));
+}
+
+#[test]
 fn the_rtde_rig_completes_a_short_rollout_against_the_emulator_with_a_videotestsrc_camera() {
     let rt = tokio::runtime::Runtime::new().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let (sim, calibration) = emulator_and_calibration(&rt, dir.path());
+    // Teed as `serve --robot` runs it: the policy's 64x64 and the capture's own resolution.
     let camera = GstCamera::open(
         &StereoLayout::SideBySide("videotestsrc pattern=ball is-live=true".into()),
         64,
         64,
+        true,
     )
     .unwrap();
     let rig = rtde_rig(&rt, &sim, &calibration, Box::new(camera));

@@ -262,7 +262,11 @@ pub struct Hub {
     create_lock: tokio::sync::Mutex<()>,
     lease: Mutex<Option<Lease>>,
     next_session: AtomicU64,
+    /// The stream's frames: what people see (the display view where the rig makes one).
     frames: watch::Sender<Option<EncodedFrame>>,
+    /// The policy's input, encoded for the recorder: what the policy saw is what is recorded
+    /// (the same frames as `frames` where the rig makes no display view).
+    policy_frames: watch::Sender<Option<EncodedFrame>>,
     telemetry: watch::Sender<Option<Utf8Bytes>>,
     predictions: watch::Sender<Option<Utf8Bytes>>,
     notices: broadcast::Sender<Utf8Bytes>,
@@ -338,6 +342,7 @@ impl Hub {
             lease: Mutex::new(None),
             next_session: AtomicU64::new(1),
             frames: watch::channel(None).0,
+            policy_frames: watch::channel(None).0,
             telemetry: watch::channel(None).0,
             predictions: watch::channel(None).0,
             notices: broadcast::channel(NOTICE_QUEUE).0,
@@ -409,14 +414,14 @@ impl Hub {
         }
     }
 
-    /// Hands every encoded frame of an approved roll-out to the recorder, from its first
-    /// approval (running or held) until it ends.
+    /// Hands every encoded frame of the policy's input of an approved roll-out to the recorder,
+    /// from its first approval (running or held) until it ends.
     async fn record_frames(
         self: Arc<Self>,
         recorder: Arc<Recorder>,
         outputs: watch::Receiver<Option<PolicyOutput>>,
     ) {
-        let mut frames = self.frames.subscribe();
+        let mut frames = self.policy_frames.subscribe();
         let mut recording: Option<u64> = None;
         let mut events_seen = 0u64;
         while frames.changed().await.is_ok() {
@@ -1246,11 +1251,14 @@ impl Hub {
         let mut stereo = self.stereo.clone();
         let mut seq = 0u64;
         let mut last_index: Option<u64> = None;
+        // The display view a frame carries may be one already sent (rendered on its own thread,
+        // it can lag the loop): it is sent once.
+        let mut last_display: Option<u64> = None;
         while stereo.changed().await.is_ok() {
             let Some(frame) = stereo.borrow_and_update().clone() else {
                 continue;
             };
-            if frame.left.is_none() {
+            if frame.shown_eyes().is_none() {
                 continue;
             }
             self.label_frame();
@@ -1268,15 +1276,58 @@ impl Hub {
                     .fetch_add(frame.index - last - 1, Ordering::Relaxed);
             }
             last_index = Some(frame.index);
-            let timestamp_us = (self.epoch_ms * 1e3 + frame.at.as_secs_f64() * 1e6).max(0.0) as u64;
-            let encoded =
-                tokio::task::spawn_blocking(move || encode_stereo(&frame, timestamp_us)).await;
+            let epoch_ms = self.epoch_ms;
+            let wall_us =
+                move |at: Stamp| (epoch_ms * 1e3 + at.as_secs_f64() * 1e6).max(0.0) as u64;
+            let timestamp_us = wall_us(frame.at);
+            // The stream shows the display view where the frame has one, and the recorder keeps
+            // the policy's input: each is encoded only when it has a use (the policy's first, so
+            // the recorder never waits on the larger display). Without a display view one
+            // encoding serves both.
+            let (watched, recording) = (self.watched(), self.recording());
+            let new_display = frame
+                .display
+                .as_ref()
+                .is_some_and(|d| Some(d.index) != last_display);
+            if let Some(display) = &frame.display {
+                last_display = Some(display.index);
+            }
+            let encoded = tokio::task::spawn_blocking(move || {
+                let encode = |(left, right): (&image::RgbImage, &image::RgbImage)| {
+                    encode_stereo(frame.index, left, right, timestamp_us)
+                };
+                let policy = match frame.policy_eyes() {
+                    Some(eyes) if recording || frame.display.is_none() => Some(encode(eyes)?),
+                    _ => None,
+                };
+                let shown = match &frame.display {
+                    Some(display) if watched && new_display => Some(encode_stereo(
+                        display.index,
+                        &display.left,
+                        &display.right,
+                        wall_us(display.at),
+                    )?),
+                    Some(_) => None,
+                    None => policy.clone(),
+                };
+                Some((shown, policy))
+            })
+            .await;
             match encoded {
-                Ok(Some(mut encoded)) => {
-                    seq += 1;
-                    encoded.seq = seq;
-                    self.metrics.frames_encoded.fetch_add(1, Ordering::Relaxed);
-                    self.frames.send_replace(Some(encoded));
+                Ok(Some((shown, policy))) => {
+                    // `seq` counts the stream's frames (a viewer's gaps in it are its skips).
+                    if shown.is_some() {
+                        seq += 1;
+                    }
+                    if let Some(mut policy) = policy {
+                        policy.seq = seq;
+                        self.policy_frames.send_replace(Some(policy));
+                    }
+                    if let Some(mut shown) = shown {
+                        shown.seq = seq;
+                        self.metrics.frames_encoded.fetch_add(1, Ordering::Relaxed);
+                        self.frames.send_replace(Some(shown));
+                    }
                 }
                 _ => {
                     self.metrics
@@ -1291,9 +1342,25 @@ impl Hub {
 impl Hub {
     /// Whether an encoded frame has a use: a `/ws/stream` viewer, or an episode being recorded.
     fn frame_wanted(&self) -> bool {
-        let watched = !lock(&self.metrics.stream_clients).is_empty();
-        let recording = self.recorder.as_ref().is_some_and(|r| r.status().active);
-        watched || recording
+        self.watched() || self.recording()
+    }
+
+    /// A `/ws/stream` viewer is connected.
+    fn watched(&self) -> bool {
+        !lock(&self.metrics.stream_clients).is_empty()
+    }
+
+    /// An episode is being recorded, or is about to be: the recorder begins an episode on the
+    /// first frame of an approved roll-out, so such a roll-out's frames are wanted before the
+    /// recorder is active (without a viewer, nothing else would encode the frame it begins on).
+    fn recording(&self) -> bool {
+        self.recorder.as_ref().is_some_and(|r| {
+            r.status().active
+                || matches!(
+                    self.snapshot().rollout,
+                    RolloutState::Running | RolloutState::Held
+                )
+        })
     }
 
     /// Feeds the live labeller the frame's tip and gripper (a new roll-out starts it afresh).
@@ -1315,10 +1382,13 @@ impl Hub {
     }
 }
 
-/// Both eyes as JPEG in one protocol frame; `None` when the frame has no images or the encoder
-/// refuses them.
-pub fn encode_stereo(frame: &Frame, timestamp_us: u64) -> Option<EncodedFrame> {
-    let (left, right) = (frame.left.as_ref()?, frame.right.as_ref()?);
+/// Both eyes as JPEG in one protocol frame; `None` when the encoder refuses them.
+pub fn encode_stereo(
+    index: u64,
+    left: &image::RgbImage,
+    right: &image::RgbImage,
+    timestamp_us: u64,
+) -> Option<EncodedFrame> {
     let jpeg = |image: &image::RgbImage| -> Option<Vec<u8>> {
         let mut out = Vec::with_capacity(16 * 1024);
         image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, STREAM_JPEG_QUALITY)
@@ -1328,7 +1398,7 @@ pub fn encode_stereo(frame: &Frame, timestamp_us: u64) -> Option<EncodedFrame> {
     };
     let (left_jpeg, right_jpeg) = (jpeg(left)?, jpeg(right)?);
     let bytes = StereoFrame {
-        frame_index: frame.index,
+        frame_index: index,
         timestamp_us,
         width: u16::try_from(left.width()).ok()?,
         height: u16::try_from(left.height()).ok()?,
@@ -1338,7 +1408,7 @@ pub fn encode_stereo(frame: &Frame, timestamp_us: u64) -> Option<EncodedFrame> {
     .encode()
     .ok()?;
     Some(EncodedFrame {
-        index: frame.index,
+        index,
         seq: 0,
         bytes: Bytes::from(bytes),
     })

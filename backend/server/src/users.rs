@@ -127,6 +127,9 @@ pub struct ServeSettings {
     pub seed: Option<u64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub view_size: Option<String>,
+    /// The phantom's display view for people, per eye, or `off`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub display_size: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub robot: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -147,6 +150,9 @@ pub struct ServeSettings {
     pub max_tool_force_n: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tool_force_above_ceiling: Option<bool>,
+    /// The phantom arm's safety force limit, N (the phantom only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sim_safety_force_n: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub deadman: Option<surgmoe_shared::rest::DeadmanKind>,
     #[serde(default, skip_serializing_if = "Option::is_none")]

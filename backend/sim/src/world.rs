@@ -67,6 +67,11 @@ pub struct RobotInstrument {
     pub closure: f64,
     pub close_command: bool,
     pub grasper: Grasper,
+    /// The arm's safety force limit, N (`None`: off): a pull at the jaws over it during a
+    /// commanded move trips the arm's protective stop, as a force limit in a UR5e's safety
+    /// configuration does. Checked on moves only, so tissue an acknowledged, halted arm still
+    /// holds does not trip it again before the arm is next commanded.
+    pub safety_force_limit_n: Option<f64>,
 }
 
 impl RobotInstrument {
@@ -240,6 +245,7 @@ impl World {
                 closure: 0.0,
                 close_command: false,
                 grasper: Grasper::new(grasp, ROBOT_GRASP_TAG),
+                safety_force_limit_n: None,
             },
             surgeon: SurgeonInstrument {
                 tip: surgeon_start,
@@ -353,7 +359,7 @@ impl World {
                 Err(error) => Some(Refusal::Controller(error)),
             };
         self.robot.close_command = action.close;
-        self.advance(refused)
+        self.advance(refused, true)
     }
 
     /// Advances one control frame with the robot holding still: the arm stops where it is
@@ -361,10 +367,10 @@ impl World {
     /// held tissue stays held. The surgeon, the bowel and its drift go on.
     pub fn step_holding(&mut self) -> StepReport {
         self.robot.arm.stop();
-        self.advance(None)
+        self.advance(None, false)
     }
 
-    fn advance(&mut self, refused: Option<Refusal>) -> StepReport {
+    fn advance(&mut self, refused: Option<Refusal>, commanded: bool) -> StepReport {
         let dt = self.dt();
         let end_time = self.time_s + dt;
         while self.robot.arm.state().time_s < end_time - 1e-9 {
@@ -396,6 +402,13 @@ impl World {
         let physics_ok = self.chain.step(dt);
         let robot_slip = self.robot.grasper.check_slip(&mut self.chain);
         let surgeon_slip = self.surgeon.grasper.check_slip(&mut self.chain);
+        if commanded
+            && refused.is_none()
+            && let Some(limit_n) = self.robot.safety_force_limit_n
+            && self.robot.grasper.force_n(&self.chain) > limit_n
+        {
+            self.robot.arm.inject_protective_stop();
+        }
         self.time_s = end_time;
         self.frame += 1;
         StepReport {
@@ -483,6 +496,7 @@ impl World {
 mod tests {
     use super::*;
     use crate::scene::{Condition, EpisodeSpec};
+    use surgmoe_shared::message::RobotMode;
 
     fn world() -> World {
         World::new(EpisodeSpec::evaluation(Condition::Id, 0, 1)).expect("reachable start")
@@ -563,5 +577,65 @@ mod tests {
             "hovering over the target: {over:?}"
         );
         assert!(w.surgeon.grasper.attached.is_none());
+    }
+
+    /// Runs the noiseless expert until the arm leaves normal modes or the episode ends; returns
+    /// the arm's mode and the largest pull at the robot's jaws seen on the way.
+    fn expert_run(world: &mut World, frames: usize) -> (RobotMode, f64) {
+        let mut expert = crate::expert::Expert::new(crate::expert::ExpertParams::noiseless(), 1);
+        let mut peak_n: f64 = 0.0;
+        for _ in 0..frames {
+            let step = expert.act(world);
+            world.step(&step.executed);
+            peak_n = peak_n.max(world.robot.grasper.force_n(&world.chain));
+            if world.robot.arm.state().mode == RobotMode::ProtectiveStop || expert.done() {
+                break;
+            }
+        }
+        (world.robot.arm.state().mode, peak_n)
+    }
+
+    #[test]
+    fn a_pull_over_the_arms_safety_force_limit_trips_its_protective_stop_and_holding_does_not() {
+        // Without a limit the expert's retraction pulls and the arm never stops.
+        let (mode, peak_n) = expert_run(&mut world(), 2_000);
+        assert_ne!(mode, RobotMode::ProtectiveStop);
+        assert!(peak_n > 0.2, "the retraction pulls: {peak_n} N");
+
+        let mut limited = world();
+        limited.robot.safety_force_limit_n = Some(0.1);
+        let (mode, _) = expert_run(&mut limited, 2_000);
+        assert_eq!(mode, RobotMode::ProtectiveStop, "tripped by the pull");
+        let stopped_at = limited.robot.joints();
+        assert!(
+            limited.robot.grasper.force_n(&limited.chain) > 0.1,
+            "still pulling when it stopped"
+        );
+        // A stopped arm refuses moves; acknowledged and held, the tissue it holds does not trip
+        // it again; the next commanded move with the pull still over the limit does.
+        let report = limited.step(&Action {
+            delta_camera: Vector3::new(0.0, 0.0, -0.001),
+            close: true,
+        });
+        assert!(
+            matches!(report.refused, Some(Refusal::Arm(_))),
+            "{report:?}"
+        );
+        assert_eq!(limited.robot.joints(), stopped_at);
+        limited.robot.arm.reset_protective_stop();
+        for _ in 0..10 {
+            limited.step_holding();
+        }
+        assert_ne!(limited.robot.arm.state().mode, RobotMode::ProtectiveStop);
+        // The next commanded move with the pull over the limit trips it again (the limit is set
+        // under the pull the held tissue has settled to).
+        let held_n = limited.robot.grasper.force_n(&limited.chain);
+        assert!(held_n > 0.0, "the jaws still hold the tissue");
+        limited.robot.safety_force_limit_n = Some(0.5 * held_n);
+        limited.step(&Action {
+            delta_camera: Vector3::zeros(),
+            close: true,
+        });
+        assert_eq!(limited.robot.arm.state().mode, RobotMode::ProtectiveStop);
     }
 }

@@ -338,6 +338,7 @@ pub fn bench_deadman(rig_name: &str, trials: usize) -> anyhow::Result<()> {
                 &StereoLayout::SideBySide("videotestsrc pattern=ball is-live=true".into()),
                 64,
                 64,
+                false,
             )?;
             let rig = Ur5eRig::new(
                 arm,
@@ -486,7 +487,7 @@ pub fn rig_check(args: &RigCheckArgs) -> anyhow::Result<()> {
     let tokio = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     let (arm, rtde) = start_arm(&args.robot, args.secondary_port, &tokio)?;
     let layout = StereoLayout::from_args(&args.camera, args.camera_right.as_deref());
-    let mut camera = GstCamera::open(&layout, width, height)?;
+    let mut camera = GstCamera::open(&layout, width, height, false)?;
     let started = Instant::now();
     let mut frames = 0;
     let mut first = None;

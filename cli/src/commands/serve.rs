@@ -63,6 +63,14 @@ pub(crate) struct ServeArgs {
     /// [default: 256x192].
     #[arg(long)]
     pub(crate) view_size: Option<String>,
+    /// What the console shows, for people, apart from the policy's input (`off`: the console
+    /// shows the policy's input). --sim: the per-eye size of the phantom's display view,
+    /// rendered only while someone watches, in the aspect of the policy's input (the policy
+    /// keeps its own render at its input size). --robot: any size turns on the camera's
+    /// full-resolution branch (the capture's own size; the policy's branch is scaled from the
+    /// same buffers) [default: 640x480].
+    #[arg(long)]
+    pub(crate) display_size: Option<String>,
     /// Run the live loop on a UR5e: its controller, HOST or HOST:PORT (RTDE, default 30004).
     #[arg(long)]
     pub(crate) robot: Option<String>,
@@ -95,6 +103,13 @@ pub(crate) struct ServeArgs {
     /// Accept a --max-tool-force-n above the robot's 5 N ceiling (a warning in the log).
     #[arg(long)]
     pub(crate) tool_force_above_ceiling: bool,
+    /// The phantom arm's safety force limit, N [default: off]: a pull at the jaws over it while
+    /// the arm moves trips the arm's protective stop, as a force limit in a UR5e's safety
+    /// configuration does (the roll-out faults; acknowledging unlocks the stop). Below
+    /// --max-tool-force-n it is the arm, not the supervisor, that stops first: the way to see
+    /// and rehearse a protective stop without a robot. --sim only.
+    #[arg(long)]
+    pub(crate) sim_safety_force_n: Option<f64>,
     /// Serve --robot on a non-loopback address without TLS (tokens and patient video in the
     /// clear): only on an isolated network, and only said explicitly.
     #[arg(long)]
@@ -119,6 +134,17 @@ pub(crate) struct ServeArgs {
     /// higher (up to 2000) only with --sim.
     #[arg(long)]
     pub(crate) inference_stall_ms: Option<u64>,
+}
+
+/// The phantom's display view, per eye: the paper's 320×240 doubled, for a 1080p console
+/// (docs/performance.md has the cost per frame).
+pub(crate) const DEFAULT_DISPLAY_SIZE: &str = "640x480";
+
+/// `size`'s height with the width of `aspect` (rounded to an even number of pixels).
+pub(crate) fn in_aspect_of(size: (u32, u32), aspect: (u32, u32)) -> (u32, u32) {
+    let width = (u64::from(size.1) * u64::from(aspect.0)).div_ceil(u64::from(aspect.1.max(1)));
+    let even = u32::try_from(width.div_ceil(2) * 2).unwrap_or(size.0);
+    (even, size.1)
 }
 
 /// The largest tissue-tension limit `--robot` takes without `--tool-force-above-ceiling`, N:
@@ -201,6 +227,10 @@ pub(crate) struct ServeSettingsResolved {
     pub(crate) condition: String,
     pub(crate) seed: u64,
     pub(crate) view_size: String,
+    pub(crate) display_size: Option<(u32, u32)>,
+    /// The display size was given (a flag or the config), not the default: then it is taken
+    /// as it is, and the default takes the policy's aspect.
+    pub(crate) display_size_given: bool,
     pub(crate) robot: Option<String>,
     pub(crate) secondary_port: u16,
     pub(crate) camera: Option<String>,
@@ -210,6 +240,7 @@ pub(crate) struct ServeSettingsResolved {
     pub(crate) record_file_mb: u64,
     pub(crate) max_tool_force_n: f64,
     pub(crate) tool_force_above_ceiling: bool,
+    pub(crate) sim_safety_force_n: Option<f64>,
     pub(crate) plain_http: bool,
     pub(crate) realtime: bool,
     pub(crate) deadman: DeadmanKind,
@@ -263,6 +294,19 @@ pub(crate) fn resolve_settings(
             .clone()
             .or_else(|| file.view_size.clone())
             .unwrap_or_else(|| "256x192".to_owned()),
+        display_size: match args
+            .display_size
+            .as_deref()
+            .or(file.display_size.as_deref())
+            .unwrap_or(DEFAULT_DISPLAY_SIZE)
+        {
+            "off" => None,
+            size => Some(
+                crate::commands::models::parse_resolution(size)
+                    .with_context(|| format!("--display-size {size}: WIDTHxHEIGHT or off"))?,
+            ),
+        },
+        display_size_given: args.display_size.is_some() || file.display_size.is_some(),
         robot: args.robot.clone().or_else(|| file.robot.clone()),
         secondary_port: args.secondary_port.or(file.secondary_port).unwrap_or(30002),
         camera: args.camera.clone().or_else(|| file.camera.clone()),
@@ -282,6 +326,7 @@ pub(crate) fn resolve_settings(
             .unwrap_or(SupervisorConfig::default().max_tool_force_n),
         tool_force_above_ceiling: args.tool_force_above_ceiling
             || file.tool_force_above_ceiling.unwrap_or(false),
+        sim_safety_force_n: args.sim_safety_force_n.or(file.sim_safety_force_n),
         plain_http: args.plain_http || file.plain_http.unwrap_or(false),
         realtime: args
             .realtime
@@ -313,6 +358,16 @@ pub(crate) fn resolve_settings(
         resolved.max_tool_force_n.is_finite() && resolved.max_tool_force_n > 0.0,
         "--max-tool-force-n must be a positive number of newtons"
     );
+    if let Some(limit_n) = resolved.sim_safety_force_n {
+        anyhow::ensure!(
+            resolved.sim,
+            "--sim-safety-force-n needs --sim (a UR5e's force limit is set in its own safety configuration)"
+        );
+        anyhow::ensure!(
+            limit_n.is_finite() && limit_n > 0.0,
+            "--sim-safety-force-n must be a positive number of newtons"
+        );
+    }
     CAMERA_STALL.check(resolved.camera_stall_ms, resolved.sim)?;
     INFERENCE_STALL.check(resolved.inference_stall_ms, resolved.sim)?;
     anyhow::ensure!(
@@ -427,7 +482,30 @@ fn phantom_live(args: &ServeSettingsResolved) -> anyhow::Result<Live> {
         },
         Some(renderer),
         stage.kind() == "expert",
-    )?;
+    )?
+    .with_safety_force_limit(args.sim_safety_force_n);
+    // A display view only where it shows more than the policy's input; the default one in the
+    // policy's aspect.
+    let display_size = args.display_size.map(|size| {
+        if args.display_size_given {
+            size
+        } else {
+            in_aspect_of(size, (width, height))
+        }
+    });
+    let rig = match display_size {
+        Some((w, h)) if u64::from(w) * u64::from(h) > u64::from(width) * u64::from(height) => {
+            let display = if args.realtime {
+                realtime_renderer(w, h)
+                    .context("cannot start the phantom's display renderer")?
+                    .0
+            } else {
+                Renderer::new(w, h).context("cannot start the phantom's display renderer")?
+            };
+            rig.with_display(display).context("--display-size")?
+        }
+        _ => rig,
+    };
     let left_eye = rig.left_eye();
     let (policy, policy_kind, policy_path) = describe(&stage, &args.policy);
     let runtime = LiveRuntime::start(Box::new(rig), stage, &live_options(args))?;
@@ -464,7 +542,7 @@ fn robot_live(
         .context("--robot needs --camera PIPELINE")?;
     let (arm, _) = start_arm(robot, args.secondary_port, tokio)?;
     let layout = StereoLayout::from_args(camera, args.camera_right.as_deref());
-    let camera = GstCamera::open(&layout, width, height)?;
+    let camera = GstCamera::open(&layout, width, height, args.display_size.is_some())?;
     let mut rig = Ur5eRig::new(arm, tokio.handle().clone(), &calibration, Box::new(camera))?;
     if args.deadman == DeadmanKind::EnablingDevice {
         rig = rig.with_enabling_device();
@@ -722,6 +800,73 @@ mod tests {
             )
             .is_ok()
         );
+    }
+
+    #[test]
+    fn the_default_display_view_takes_the_policys_aspect() {
+        assert_eq!(in_aspect_of((640, 480), (128, 96)), (640, 480));
+        assert_eq!(in_aspect_of((640, 480), (96, 64)), (720, 480));
+        assert_eq!(in_aspect_of((640, 480), (64, 64)), (480, 480));
+        let given = resolve_settings(
+            &args(&["--sim", "--display-size", "640x480"]),
+            &ServeSettings::default(),
+        )
+        .unwrap();
+        assert!(given.display_size_given);
+        let default = resolve_settings(&args(&["--sim"]), &ServeSettings::default()).unwrap();
+        assert!(!default.display_size_given);
+    }
+
+    #[test]
+    fn the_display_view_is_640x480_unless_sized_or_off() {
+        let default = resolve_settings(&args(&["--sim"]), &ServeSettings::default()).unwrap();
+        assert_eq!(default.display_size, Some((640, 480)));
+        let off = resolve_settings(
+            &args(&["--sim", "--display-size", "off"]),
+            &ServeSettings::default(),
+        )
+        .unwrap();
+        assert_eq!(off.display_size, None);
+        let sized = resolve_settings(
+            &args(&["--sim", "--display-size", "320x240"]),
+            &ServeSettings::default(),
+        )
+        .unwrap();
+        assert_eq!(sized.display_size, Some((320, 240)));
+        let error = resolve_settings(
+            &args(&["--sim", "--display-size", "big"]),
+            &ServeSettings::default(),
+        )
+        .unwrap_err();
+        assert!(
+            format!("{error:#}").contains("WIDTHxHEIGHT or off"),
+            "{error:#}"
+        );
+    }
+
+    #[test]
+    fn the_phantom_arms_safety_force_limit_is_for_the_phantom_and_positive() {
+        let resolved = resolve_settings(
+            &args(&["--sim", "--sim-safety-force-n", "0.5"]),
+            &ServeSettings::default(),
+        )
+        .unwrap();
+        assert_eq!(resolved.sim_safety_force_n, Some(0.5));
+        let off = resolve_settings(&args(&["--sim"]), &ServeSettings::default()).unwrap();
+        assert_eq!(off.sim_safety_force_n, None);
+        let error = resolve_settings(
+            &args(&["--sim-safety-force-n", "0.5"]),
+            &ServeSettings::default(),
+        )
+        .unwrap_err();
+        assert!(error.to_string().contains("needs --sim"), "{error}");
+        for bad in ["0", "-1", "NaN", "inf"] {
+            let flag = format!("--sim-safety-force-n={bad}");
+            let error =
+                resolve_settings(&args(&["--sim", flag.as_str()]), &ServeSettings::default())
+                    .unwrap_err();
+            assert!(error.to_string().contains("positive"), "{bad}: {error}");
+        }
     }
 
     #[test]

@@ -4,6 +4,7 @@
 //! refused, asked over REST; and what the server runs, asked until it answers.
 
 use super::*;
+use crate::reconnect::{Every, SocketPhase};
 
 /// What the server runs (its picture's source and its deadman), asked until it answers (a first
 /// request lost in a blip must not leave the page saying "this server runs no rig" for good).
@@ -125,7 +126,7 @@ pub(super) fn control_opener(
                 let mut s = handler_store.borrow_mut();
                 if !matches!(s.control, ControlState::LeaseHeld(_)) {
                     s.control = ControlState::Lost(if reason.is_empty() {
-                        "the control connection closed".to_owned()
+                        words::CONTROL_CLOSED.to_owned()
                     } else {
                         reason
                     });
@@ -149,81 +150,61 @@ pub(super) fn control_opener(
 }
 
 /// Which closed sockets the tick opens again now: a lost connection backs off (1, 2, 4 … 15 s);
-/// a console refused the lease asks every second (`last_retry`), so it takes the lease as soon
-/// as it frees; a socket still in its handshake is left alone.
+/// a console refused the lease asks every second (`lease_retry`), so it takes the lease as soon
+/// as it frees; a socket still in its handshake is left alone (`reconnect.rs`).
 pub(super) fn reconnect_due(
     store: &Shared,
     sockets: &Sockets,
-    last_retry: &std::cell::Cell<f64>,
+    lease_retry: &RefCell<Every>,
 ) -> (bool, bool) {
     let now = now_ms();
-    // A socket in its handshake is alive: a slow server gets its time.
-    let (stream_dead, control_dead, lease_held) = {
+    let (stream_phase, control_phase) = {
         let s = sockets.borrow();
-        let control_state = store.borrow().control.clone();
-        (
-            s.0.as_ref().is_none_or(Socket::is_closed) && !store.borrow().stream_open,
-            // Lost, or refused while another console held the lease: ask again,
-            // but never from a hidden page (it gave the lease up).
-            matches!(
-                control_state,
-                ControlState::Lost(_) | ControlState::LeaseHeld(_)
-            ) && s.1.as_ref().is_none_or(Socket::is_closed)
-                && !page_hidden(),
-            matches!(control_state, ControlState::LeaseHeld(_)),
-        )
+        (phase(s.0.as_ref()), phase(s.1.as_ref()))
     };
-    // Lost connections back off (1, 2, 4 … 15 s); a console refused the lease asks
-    // every second, so it takes the lease as soon as it frees.
-    let stream_due = stream_dead && {
-        let mut s = store.borrow_mut();
-        let due = s.stream_backoff.due(now);
-        if due {
-            s.stream_backoff.tried(now);
-        }
-        due
+    let mut s = store.borrow_mut();
+    // A stream the store still counts as open is alive, whatever its socket says.
+    let stream_phase = if s.stream_open {
+        SocketPhase::Open
+    } else {
+        stream_phase
     };
-    let control_due = control_dead && {
-        let mut s = store.borrow_mut();
-        if lease_held {
-            let due = now - last_retry.get() >= 1000.0;
-            if due {
-                last_retry.set(now);
-            }
-            due
-        } else {
-            let due = s.control_backoff.due(now);
-            if due {
-                s.control_backoff.tried(now);
-            }
-            due
-        }
+    let stream_due = s.stream_backoff.reopen_now(stream_phase, true, now);
+    // Lost, or refused while another console held the lease: ask again, but never from a
+    // hidden page (it gave the lease up).
+    let wanted = matches!(
+        s.control,
+        ControlState::Lost(_) | ControlState::LeaseHeld(_)
+    ) && !page_hidden();
+    let control_due = if matches!(s.control, ControlState::LeaseHeld(_)) {
+        lease_retry
+            .borrow_mut()
+            .reopen_now(control_phase, wanted, now)
+    } else {
+        s.control_backoff.reopen_now(control_phase, wanted, now)
     };
     (stream_due, control_due)
+}
+
+fn phase(socket: Option<&Socket>) -> SocketPhase {
+    socket.map_or(SocketPhase::Absent, Socket::phase)
 }
 
 /// Why the server refused a socket, asked over REST (the browser reports a refused upgrade as
 /// a bare close): the token, the protocol, or the server itself.
 pub(super) async fn refusal_reason(token: &str) -> String {
-    match api::health().await {
-        Err(reason) => return format!("the server cannot be reached ({reason}); retrying"),
+    let found = match api::health().await {
+        Err(reason) => words::Refusal::Unreachable(reason),
         Ok(health) if health.protocol_version != surgmoe_shared::PROTOCOL_VERSION => {
-            return format!(
-                "the server speaks protocol v{}, this console v{}: reload the page",
-                health.protocol_version,
-                surgmoe_shared::PROTOCOL_VERSION
-            );
+            words::Refusal::Protocol {
+                server: health.protocol_version,
+            }
         }
-        Ok(_) => {}
-    }
-    match api::whoami(token).await {
-        Err(api::WhoAmIError::Refused(reason)) => {
-            format!("the server refused this console's token: {reason}")
-        }
-        Err(api::WhoAmIError::Unreachable(reason)) => {
-            format!("the server did not answer ({reason}); retrying")
-        }
-        Ok(_) => "the server refused the connection (it may be at its connection limit); retrying"
-            .to_owned(),
-    }
+        Ok(_) => match api::whoami(token).await {
+            Err(api::WhoAmIError::Refused(reason)) => words::Refusal::Token(reason),
+            Err(api::WhoAmIError::Unreachable(reason)) => words::Refusal::NoAnswer(reason),
+            Ok(_) => words::Refusal::AtLimit,
+        },
+    };
+    words::refusal(&found)
 }

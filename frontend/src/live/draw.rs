@@ -18,22 +18,21 @@ pub(super) async fn bitmap(jpeg: &[u8]) -> Result<web_sys::ImageBitmap, String> 
         .map_err(failed)?;
     wasm_bindgen_futures::JsFuture::from(promise)
         .await
-        .map_err(|_| "its JPEG image does not decode".to_owned())?
+        .map_err(|_| words::JPEG_DOES_NOT_DECODE.to_owned())?
         .dyn_into()
-        .map_err(|_| "the browser gave no image".to_owned())
+        .map_err(|_| words::NO_IMAGE.to_owned())
 }
 
 pub(super) async fn decode_pair(
     bytes: &[u8],
 ) -> Result<(web_sys::ImageBitmap, web_sys::ImageBitmap), String> {
-    let frame = StereoFrame::decode(bytes)
-        .map_err(|e| format!("a video frame from the server is not a stereo frame: {e}"))?;
+    let frame = StereoFrame::decode(bytes).map_err(|e| words::not_a_stereo_frame(&e))?;
     let left = bitmap(frame.left_jpeg)
         .await
-        .map_err(|e| format!("a video frame's left image: {e}"))?;
+        .map_err(|e| words::eye_image("left", &e))?;
     let right = bitmap(frame.right_jpeg)
         .await
-        .map_err(|e| format!("a video frame's right image: {e}"))?;
+        .map_err(|e| words::eye_image("right", &e))?;
     Ok((left, right))
 }
 
@@ -50,7 +49,7 @@ pub(super) fn draw_stereo(canvas: &web_sys::HtmlCanvasElement, store: &Store, mo
         );
         ctx.set_fill_style_str("#8b98a5");
         ctx.set_font("20px system-ui");
-        let _ = ctx.fill_text("waiting for the stereo stream", 20.0, 40.0);
+        let _ = ctx.fill_text(words::WAITING_FOR_STREAM, 20.0, 40.0);
         return;
     };
     let (w, h) = (left.width(), left.height());
@@ -96,7 +95,7 @@ pub(super) fn draw_stereo(canvas: &web_sys::HtmlCanvasElement, store: &Store, mo
         ctx.fill_rect(0.0, 0.0, wf * f64::from(eyes), hf);
         ctx.set_fill_style_str("#f0b429");
         let unit = (hf / 96.0).max(1.0);
-        let text = "STALE: no telemetry for over 0.5 s";
+        let text = words::STALE_VEIL;
         // Sized to the picture's height, and shrunk to fit its width (one eye is half as wide).
         let mut size = 9.0 * unit;
         ctx.set_font(&format!("bold {size:.0}px system-ui"));
@@ -198,11 +197,7 @@ pub(super) fn draw_trajectory(
         let _ = ctx.arc(x, y, 2.5 * unit, 0.0, std::f64::consts::TAU);
         ctx.fill();
         ctx.set_font(&format!("bold {:.0}px system-ui", 7.0 * unit));
-        let _ = ctx.fill_text(
-            &format!("grip {:.0}%", p * 100.0),
-            x + 4.0 * unit,
-            y - 3.0 * unit,
-        );
+        let _ = ctx.fill_text(&words::grip(*p), x + 4.0 * unit, y - 3.0 * unit);
     }
 }
 
@@ -295,6 +290,6 @@ pub(super) fn draw_timeline(canvas: &web_sys::HtmlCanvasElement, store: &Store) 
     }
     ctx.set_fill_style_str("#8b98a5");
     ctx.set_font("12px system-ui");
-    let _ = ctx.fill_text(&format!("−{TIMELINE_S:.0} s"), 4.0, h - 4.0);
-    let _ = ctx.fill_text("now", w - 30.0, h - 4.0);
+    let _ = ctx.fill_text(&words::timeline_start(TIMELINE_S), 4.0, h - 4.0);
+    let _ = ctx.fill_text(words::TIMELINE_NOW, w - 30.0, h - 4.0);
 }

@@ -426,7 +426,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         let sockets = sockets.get_value();
         let open_stream = Rc::clone(&open_stream);
         let open_control = Rc::clone(&open_control);
-        let last_retry = Rc::new(std::cell::Cell::new(0.0f64));
+        let lease_retry = Rc::new(RefCell::new(crate::reconnect::Every::new(1000.0)));
         set_interval_with_handle(
             move || {
                 {
@@ -492,7 +492,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                     summary.set(next);
                 }
                 let (stream_due, control_due) =
-                    connection::reconnect_due(&store, &sockets, &last_retry);
+                    connection::reconnect_due(&store, &sockets, &lease_retry);
                 if stream_due {
                     open_stream();
                 }

@@ -361,3 +361,62 @@ pub(super) fn fault_acknowledged(by: &str, reason: &str) -> String {
 pub(super) fn muted(left_s: u64) -> String {
     format!("MUTED {}:{:02}", left_s / 60, left_s % 60)
 }
+
+// The stereo canvas and the timeline.
+
+pub(super) const WAITING_FOR_STREAM: &str = "waiting for the stereo stream";
+pub(super) const STALE_VEIL: &str = "STALE: no telemetry for over 0.5 s";
+pub(super) const TIMELINE_NOW: &str = "now";
+
+pub(super) fn timeline_start(span_s: f64) -> String {
+    format!("−{span_s:.0} s")
+}
+
+/// The label beside the predicted trajectory's last point.
+pub(super) fn grip(probability: f32) -> String {
+    format!("grip {:.0}%", probability * 100.0)
+}
+
+// Frames that do not decode.
+
+pub(super) const JPEG_DOES_NOT_DECODE: &str = "its JPEG image does not decode";
+pub(super) const NO_IMAGE: &str = "the browser gave no image";
+
+pub(super) fn not_a_stereo_frame(error: &dyn std::fmt::Display) -> String {
+    format!("a video frame from the server is not a stereo frame: {error}")
+}
+
+pub(super) fn eye_image(eye: &str, error: &str) -> String {
+    format!("a video frame's {eye} image: {error}")
+}
+
+// Why a socket closed or was refused.
+
+pub(super) const CONTROL_CLOSED: &str = "the control connection closed";
+
+/// What the console found when it asked the server why a socket was refused.
+pub(super) enum Refusal {
+    Unreachable(String),
+    Protocol { server: u32 },
+    Token(String),
+    NoAnswer(String),
+    AtLimit,
+}
+
+pub(super) fn refusal(found: &Refusal) -> String {
+    match found {
+        Refusal::Unreachable(reason) => {
+            format!("the server cannot be reached ({reason}); retrying")
+        }
+        Refusal::Protocol { server } => format!(
+            "the server speaks protocol v{server}, this console v{}: reload the page",
+            surgmoe_shared::PROTOCOL_VERSION
+        ),
+        Refusal::Token(reason) => format!("the server refused this console's token: {reason}"),
+        Refusal::NoAnswer(reason) => format!("the server did not answer ({reason}); retrying"),
+        Refusal::AtLimit => {
+            "the server refused the connection (it may be at its connection limit); retrying"
+                .to_owned()
+        }
+    }
+}

@@ -913,7 +913,7 @@ fn start_worker(
     let options = web_sys::WorkerOptions::new();
     options.set_type(web_sys::WorkerType::Module);
     let worker = web_sys::Worker::new_with_options("/review-worker.js", &options)
-        .map_err(|e| format!("cannot start the worker: {e:?}"))?;
+        .map_err(|e| words::worker_cannot_start(&format!("{e:?}")))?;
     let (token, episode) = (token.to_owned(), episode.to_owned());
     // Sends chunk k; the worker's "done" for it asks for the next.
     let send_chunk: Rc<dyn Fn(usize)> = {
@@ -1025,11 +1025,7 @@ fn start_worker(
                 .dyn_ref::<web_sys::ErrorEvent>()
                 .map(web_sys::ErrorEvent::message)
                 .unwrap_or_default();
-            let message = if message.is_empty() {
-                "the worker could not load or stopped".to_owned()
-            } else {
-                format!("the worker stopped: {message}")
-            };
+            let message = words::worker_stopped(&message);
             update(&|r| r.status = RunStatus::Failed(message.clone()));
         },
     );
@@ -1088,10 +1084,10 @@ fn analyse(series: &EpisodeSeries, phasenet: &[Option<[f32; 5]>]) -> EpisodeAnal
     let right: u32 = (0..5).map(|i| confusion[i][i]).sum();
     let (rows, utilisation_of): (Vec<[f32; 5]>, &'static str) = match &series.predicted_phase_probs
     {
-        Some(gate) => (gate.clone(), "the policy's gate"),
+        Some(gate) => (gate.clone(), words::OF_THE_GATE),
         None => (
             phasenet.iter().map(|p| p.unwrap_or([0.0; 5])).collect(),
-            "PhaseNet",
+            words::OF_PHASENET,
         ),
     };
     let mut utilisation = [[0f32; 5]; 5];
@@ -1146,7 +1142,7 @@ fn Analysis(analysis: EpisodeAnalysis, cursor: RwSignal<usize>) -> impl IntoView
             <div>
                 <h3>{words::confusion_heading(analysis.accuracy)}</h3>
                 <table id="confusion" class="matrix">
-                    <thead><tr><th>"label \\ PhaseNet"</th>{names.iter().map(|n| view! { <th>{*n}</th> }).collect_view()}</tr></thead>
+                    <thead><tr><th>{words::CONFUSION_CORNER}</th>{names.iter().map(|n| view! { <th>{*n}</th> }).collect_view()}</tr></thead>
                     <tbody>{analysis.confusion.iter().enumerate().map(|(l, row)| view! {
                         <tr><th>{names[l]}</th>{row.iter().enumerate().map(|(p, n)| view! { <td class:diag=l == p>{*n}</td> }).collect_view()}</tr>
                     }).collect_view()}</tbody>
@@ -1155,7 +1151,7 @@ fn Analysis(analysis: EpisodeAnalysis, cursor: RwSignal<usize>) -> impl IntoView
             <div>
                 <h3>{words::utilisation_heading(analysis.utilisation_of)}</h3>
                 <table id="utilisation" class="matrix">
-                    <thead><tr><th>"label \\ expert"</th>{names.iter().map(|n| view! { <th>{*n}</th> }).collect_view()}</tr></thead>
+                    <thead><tr><th>{words::UTILISATION_CORNER}</th>{names.iter().map(|n| view! { <th>{*n}</th> }).collect_view()}</tr></thead>
                     <tbody>{analysis.utilisation.iter().enumerate().map(|(l, row)| view! {
                         <tr><th>{names[l]}</th>{row.iter().map(|v| view! {
                             <td style=format!("background: rgba(88, 166, 255, {:.2})", v)>{format!("{:.2}", v)}</td>
@@ -1168,7 +1164,7 @@ fn Analysis(analysis: EpisodeAnalysis, cursor: RwSignal<usize>) -> impl IntoView
                 <ul id="disagreements" class="disagreements">
                     {analysis.disagreements.iter().map(|&(a, b, label, guess)| view! {
                         <li><button class="link" on:click=move |_| cursor.set(a)>
-                            {format!("frames {a}–{b}: label {}, PhaseNet {}", names[usize::from(label).min(4)], names[usize::from(guess).min(4)])}
+                            {words::disagreement(a, b, names[usize::from(label).min(4)], names[usize::from(guess).min(4)])}
                         </button></li>
                     }).collect_view()}
                 </ul>
@@ -1333,7 +1329,7 @@ fn Saliency(id: String, token: String, cursor: RwSignal<usize>) -> impl IntoView
     move || match list.get() {
         None => ().into_any(),
         Some(Err(e)) => {
-            view! { <p class="notice" role="alert">{format!("saliency: {e}")}</p> }.into_any()
+            view! { <p class="notice" role="alert">{words::saliency_failed(&e)}</p> }.into_any()
         }
         Some(Ok(l)) if l.frames.is_empty() => ().into_any(),
         Some(Ok(l)) => {
@@ -1343,14 +1339,8 @@ fn Saliency(id: String, token: String, cursor: RwSignal<usize>) -> impl IntoView
                 .map(|f| {
                     let frame = f.frame;
                     let show = show.clone();
-                    let label = format!(
-                        "frame {frame} · {}{}",
-                        f.label_phase,
-                        f.gate_phase
-                            .as_ref()
-                            .map(|g| format!(" (gate: {g})"))
-                            .unwrap_or_default()
-                    );
+                    let label =
+                        words::saliency_frame(frame, &f.label_phase, f.gate_phase.as_deref());
                     view! {
                         <button class:current=move || shown.get().is_some_and(|(at, _)| at == frame)
                             on:click=move |_| {
@@ -1363,12 +1353,9 @@ fn Saliency(id: String, token: String, cursor: RwSignal<usize>) -> impl IntoView
             view! {
                 <section id="saliency" class="saliency">
                     <h3>{words::SALIENCY}</h3>
-                    <p class="legend-text">{format!(
-                        "where the policy's predicted motion depends on the image, both eyes (blue: not at all, red: most) · {}",
-                        l.checkpoint.clone().unwrap_or_default()
-                    )}</p>
+                    <p class="legend-text">{words::saliency_legend(l.checkpoint.as_deref().unwrap_or_default())}</p>
                     <div class="saliency-frames">{buttons}</div>
-                    <img id="saliency-image" alt="saliency overlay"
+                    <img id="saliency-image" alt=words::SALIENCY_ALT
                         src=move || shown.get().map(|(_, url)| url).unwrap_or_default()/>
                 </section>
             }
