@@ -5,7 +5,10 @@
 //! roll-out, holds Approve, holds the deadman with the mouse and starts the next roll-out when one
 //! ends, as a person at the console would. From one `/ws/stream` socket it reads the loop's own
 //! counters (servo cycles, missed deadlines, lateness) and the policy's rate and latency, and from
-//! `/proc` the server's CPU time. Prints one JSON object; asserts nothing.
+//! `/proc` the server's CPU time, and it keeps a screenshot of the page at 1920x1080 in
+//! `target/e2e-screenshots/`. `SURGMOE_BENCH_DISPLAY` (default `320x240`, serve's) and
+//! `SURGMOE_BENCH_REALTIME` (default `off`, serve's with `--sim`) vary the server. Prints one JSON
+//! object; asserts nothing.
 
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -122,11 +125,17 @@ async fn operate(browser: &Client, pressed: &mut bool) -> anyhow::Result<&'stati
     Ok(match shown.as_str() {
         "running" => "watched",
         "awaiting approval" => {
+            // The start, or a gated phase (Retract) mid-roll-out: the mouse leaves the deadman
+            // for Approve, as a hand would.
+            if *pressed {
+                release(browser).await?;
+                *pressed = false;
+            }
             hold_approve(browser, Duration::from_millis(1300)).await?;
             "approved"
         }
         "held" => {
-            // Held: released by a late heartbeat or just approved; press afresh.
+            // Held: just approved, or held by the supervisor (a late heartbeat); press afresh.
             if *pressed {
                 release(browser).await?;
                 tokio::time::sleep(Duration::from_millis(300)).await;
@@ -184,7 +193,9 @@ async fn run() -> anyhow::Result<Value> {
     });
     let users = TestUsers::create()?;
     // The demo's display view (serve's default) unless said otherwise.
-    let display = std::env::var("SURGMOE_BENCH_DISPLAY").unwrap_or_else(|_| "640x480".to_owned());
+    let display = std::env::var("SURGMOE_BENCH_DISPLAY").unwrap_or_else(|_| "320x240".to_owned());
+    // `serve --sim`'s default unless said otherwise (`SURGMOE_BENCH_REALTIME=on`).
+    let realtime = std::env::var("SURGMOE_BENCH_REALTIME").unwrap_or_else(|_| "off".to_owned());
     let recordings = users.data_dir().join("recordings");
     let server = SurgmoeServer::start_sim(
         &users,
@@ -195,6 +206,8 @@ async fn run() -> anyhow::Result<Value> {
             &recordings.to_string_lossy(),
             "--display-size",
             &display,
+            "--realtime",
+            &realtime,
         ],
     )
     .await?;
@@ -219,6 +232,13 @@ async fn run() -> anyhow::Result<Value> {
         }
         let wall = t0.elapsed().as_secs_f64();
         let cpu = cpu_s(pid)? - cpu0;
+        // What the operator saw at the end, at 1920x1080 (the picture is the display view).
+        let shots = surgmoe_e2e::repo_root().join("target/e2e-screenshots");
+        std::fs::create_dir_all(&shots)?;
+        browser.set_window_size(1920, 1080).await?;
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        let shot = shots.join(format!("demo-{display}-1920x1080.png"));
+        std::fs::write(&shot, browser.screenshot().await?)?;
         if pressed {
             release(&browser).await?;
         }
@@ -237,6 +257,7 @@ async fn run() -> anyhow::Result<Value> {
             "policy": policy,
             "build": "debug (the dev profile scripts/demo builds)",
             "display_per_eye": display,
+            "realtime": realtime,
             "seconds": wall,
             "servo_cycles": last[0] - first[0],
             "servo_cycles_per_s": (last[0] - first[0]) as f64 / wall,
@@ -259,6 +280,7 @@ async fn run() -> anyhow::Result<Value> {
             "server_cpu_cores": cpu / wall,
             "page_frames_per_s": fps,
             "operator_actions": actions,
+            "screenshot": shot.to_string_lossy(),
         }))
     }
     .await;

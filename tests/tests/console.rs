@@ -1641,6 +1641,12 @@ mod live {
                     release(&operator).await?;
                     tokio::time::sleep(Duration::from_millis(300)).await;
                     press(&operator).await?;
+                } else if shown.eq_ignore_ascii_case("awaiting approval") {
+                    // Retract is a gated phase: the operator approves it as they would.
+                    release(&operator).await?;
+                    hold_approve(&operator, Duration::from_millis(1300)).await?;
+                    tokio::time::sleep(Duration::from_millis(300)).await;
+                    press(&operator).await?;
                 }
                 tokio::time::sleep(Duration::from_millis(200)).await;
             }

@@ -475,6 +475,36 @@ pub struct RealtimeThreads {
     pub policy: AtomicBool,
 }
 
+/// Lowers the calling thread to nice 10 (`SCHED_OTHER`), and with it the threads it creates
+/// (they inherit it): work for people, such as the phantom's display view, then runs on the
+/// time the loop, the policy and the server leave, and is what slows down when the machine is
+/// short of time. Raising one's own nice value needs no privilege; where it fails anyway the
+/// thread stays at normal priority (a warning). Returns whether it was lowered.
+pub fn make_background(thread: &str) -> bool {
+    use thread_priority::{
+        NormalThreadSchedulePolicy, ThreadPriority, ThreadPriorityValue, ThreadSchedulePolicy,
+        set_thread_priority_and_policy, thread_native_id,
+    };
+    // The crate maps 0..=99 onto nice 19..=-20: 22 is nice 10.
+    let result = ThreadPriorityValue::try_from(22u8)
+        .map_err(|e| e.to_owned())
+        .and_then(|value| {
+            set_thread_priority_and_policy(
+                thread_native_id(),
+                ThreadPriority::Crossplatform(value),
+                ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Other),
+            )
+            .map_err(|e| format!("{e:?}"))
+        });
+    match result {
+        Ok(()) => true,
+        Err(why) => {
+            tracing::warn!(thread, %why, "cannot lower the thread's priority; running at normal priority");
+            false
+        }
+    }
+}
+
 /// Moves the calling thread to `SCHED_FIFO` at `priority`; false (with a logged warning) where
 /// the OS refuses (no `CAP_SYS_NICE`, no `RLIMIT_RTPRIO`, a container that forbids it).
 pub fn make_realtime(thread: &str, priority: u8) -> bool {

@@ -122,23 +122,22 @@ impl PhantomRig {
         self
     }
 
-    /// Gives the rig a display view for people, rendered by `display` (at its own size, the
-    /// aspect of the policy's input) on a thread of its own while someone watches
+    /// Gives the rig a display view for people, `width` x `height` per eye (the aspect of the
+    /// policy's input), rendered on a thread of its own at nice 10 while someone watches
     /// ([`Rig::want_display`]); frames carry the newest it has rendered. The policy's input stays
     /// the policy renderer's own render in the cycle, so what the policy sees is what it was
-    /// trained on, and the display never lengthens the cycle. Create `display` at normal
-    /// priority (its rasteriser threads inherit its creator's): where the machine is short of
-    /// time, it is the display that drops frames.
-    pub fn with_display(mut self, display: Renderer) -> Result<PhantomRig, RigError> {
+    /// trained on, and the display never lengthens the cycle; where the machine is short of time
+    /// it is the display that drops frames.
+    pub fn with_display(mut self, width: u32, height: u32) -> Result<PhantomRig, RigError> {
         if let Some(policy) = &self.renderer {
-            let ((w, h), (dw, dh)) = (policy.size(), display.size());
-            if u64::from(w) * u64::from(dh) != u64::from(h) * u64::from(dw) {
+            let (w, h) = policy.size();
+            if u64::from(w) * u64::from(height) != u64::from(h) * u64::from(width) {
                 return Err(RigError::Camera(format!(
-                    "the display view {dw}x{dh} must have the aspect of the policy's input {w}x{h}"
+                    "the display view {width}x{height} must have the aspect of the policy's input {w}x{h}"
                 )));
             }
         }
-        self.display = Some(DisplayThread::start(display)?);
+        self.display = Some(DisplayThread::start(width, height)?);
         Ok(self)
     }
 
@@ -283,13 +282,27 @@ struct DisplayThread {
 }
 
 impl DisplayThread {
-    fn start(mut renderer: Renderer) -> Result<DisplayThread, RigError> {
+    fn start(width: u32, height: u32) -> Result<DisplayThread, RigError> {
         let (jobs, queue) = std::sync::mpsc::sync_channel::<(u64, Stamp, Box<World>)>(1);
+        let (started_tx, started) = std::sync::mpsc::channel();
         let latest = Arc::new(Mutex::new(None));
         let shown = Arc::clone(&latest);
         let thread = std::thread::Builder::new()
             .name("surgmoe-display".into())
             .spawn(move || {
+                // Lowered before the renderer exists: lavapipe's rasteriser threads, started
+                // with the device, inherit it.
+                crate::live::make_background("display");
+                let mut renderer = match Renderer::new(width, height) {
+                    Ok(renderer) => {
+                        let _ = started_tx.send(Ok(()));
+                        renderer
+                    }
+                    Err(error) => {
+                        let _ = started_tx.send(Err(error));
+                        return;
+                    }
+                };
                 while let Ok((index, at, world)) = queue.recv() {
                     match renderer.render(&world) {
                         Ok(frame) => {
@@ -310,6 +323,11 @@ impl DisplayThread {
                 }
             })
             .map_err(|e| RigError::Thread(e.to_string()))?;
+        match started.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(error)) => return Err(error.into()),
+            Err(_) => return Err(RigError::Thread("the display thread ended".into())),
+        }
         Ok(DisplayThread {
             jobs: Some(jobs),
             latest,

@@ -229,12 +229,9 @@ fn an_act_checkpoint_drives_the_same_loop_with_the_labellers_phase() {
 fn the_display_view_is_rendered_for_people_only_while_watched_and_the_policy_keeps_its_own_render()
 {
     use surgmoe_runtime::clock::Stamp;
-    use surgmoe_sim::render::Renderer;
 
     let mut plain = phantom();
-    let mut shown = phantom()
-        .with_display(Renderer::new(192, 192).unwrap())
-        .unwrap();
+    let mut shown = phantom().with_display(192, 192).unwrap();
     for rig in [&mut plain, &mut shown] {
         for _ in 0..5 {
             rig.servo(ServoOrder::Hold);
@@ -277,8 +274,6 @@ fn the_display_view_is_rendered_for_people_only_while_watched_and_the_policy_kee
             .is_none()
     );
     // A display of another aspect than the policy's input is refused.
-    let error = phantom()
-        .with_display(Renderer::new(256, 192).unwrap())
-        .unwrap_err();
+    let error = phantom().with_display(256, 192).unwrap_err();
     assert!(error.to_string().contains("aspect"), "{error}");
 }

@@ -68,7 +68,7 @@ pub(crate) struct ServeArgs {
     /// rendered only while someone watches, in the aspect of the policy's input (the policy
     /// keeps its own render at its input size). --robot: any size turns on the camera's
     /// full-resolution branch (the capture's own size; the policy's branch is scaled from the
-    /// same buffers) [default: 640x480].
+    /// same buffers) [default: 320x240].
     #[arg(long)]
     pub(crate) display_size: Option<String>,
     /// Run the live loop on a UR5e: its controller, HOST or HOST:PORT (RTDE, default 30004).
@@ -136,9 +136,10 @@ pub(crate) struct ServeArgs {
     pub(crate) inference_stall_ms: Option<u64>,
 }
 
-/// The phantom's display view, per eye: the paper's 320×240 doubled, for a 1080p console
-/// (docs/performance.md has the cost per frame).
-pub(crate) const DEFAULT_DISPLAY_SIZE: &str = "640x480";
+/// The phantom's display view, per eye: the paper's 320×240. On a 2-core machine with the
+/// console open, 640×480 left the page 6 frames/s against 13 at 320×240 (docs/performance.md,
+/// "The demo"); a larger view is for a machine with cores or a GPU to spare.
+pub(crate) const DEFAULT_DISPLAY_SIZE: &str = "320x240";
 
 /// `size`'s height with the width of `aspect` (rounded to an even number of pixels).
 pub(crate) fn in_aspect_of(size: (u32, u32), aspect: (u32, u32)) -> (u32, u32) {
@@ -494,16 +495,9 @@ fn phantom_live(args: &ServeSettingsResolved) -> anyhow::Result<Live> {
         }
     });
     let rig = match display_size {
-        Some((w, h)) if u64::from(w) * u64::from(h) > u64::from(width) * u64::from(height) => {
-            let display = if args.realtime {
-                realtime_renderer(w, h)
-                    .context("cannot start the phantom's display renderer")?
-                    .0
-            } else {
-                Renderer::new(w, h).context("cannot start the phantom's display renderer")?
-            };
-            rig.with_display(display).context("--display-size")?
-        }
+        Some((w, h)) if u64::from(w) * u64::from(h) > u64::from(width) * u64::from(height) => rig
+            .with_display(w, h)
+            .context("cannot start the phantom's display view (--display-size)")?,
         _ => rig,
     };
     let left_eye = rig.left_eye();
@@ -804,9 +798,9 @@ mod tests {
 
     #[test]
     fn the_default_display_view_takes_the_policys_aspect() {
-        assert_eq!(in_aspect_of((640, 480), (128, 96)), (640, 480));
-        assert_eq!(in_aspect_of((640, 480), (96, 64)), (720, 480));
-        assert_eq!(in_aspect_of((640, 480), (64, 64)), (480, 480));
+        assert_eq!(in_aspect_of((320, 240), (128, 96)), (320, 240));
+        assert_eq!(in_aspect_of((320, 240), (96, 64)), (360, 240));
+        assert_eq!(in_aspect_of((320, 240), (64, 64)), (240, 240));
         let given = resolve_settings(
             &args(&["--sim", "--display-size", "640x480"]),
             &ServeSettings::default(),
@@ -818,9 +812,9 @@ mod tests {
     }
 
     #[test]
-    fn the_display_view_is_640x480_unless_sized_or_off() {
+    fn the_display_view_is_320x240_unless_sized_or_off() {
         let default = resolve_settings(&args(&["--sim"]), &ServeSettings::default()).unwrap();
-        assert_eq!(default.display_size, Some((640, 480)));
+        assert_eq!(default.display_size, Some((320, 240)));
         let off = resolve_settings(
             &args(&["--sim", "--display-size", "off"]),
             &ServeSettings::default(),
@@ -828,11 +822,11 @@ mod tests {
         .unwrap();
         assert_eq!(off.display_size, None);
         let sized = resolve_settings(
-            &args(&["--sim", "--display-size", "320x240"]),
+            &args(&["--sim", "--display-size", "640x480"]),
             &ServeSettings::default(),
         )
         .unwrap();
-        assert_eq!(sized.display_size, Some((320, 240)));
+        assert_eq!(sized.display_size, Some((640, 480)));
         let error = resolve_settings(
             &args(&["--sim", "--display-size", "big"]),
             &ServeSettings::default(),
