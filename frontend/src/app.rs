@@ -11,6 +11,7 @@ use surgmoe_shared::PROTOCOL_VERSION;
 use surgmoe_shared::rest::{HealthResponse, WhoAmIResponse};
 
 use crate::api;
+use crate::app_words as words;
 use crate::live::{LiveView, Page};
 
 /// How often the console asks the server whether it is alive.
@@ -54,9 +55,8 @@ pub fn App() -> impl IntoView {
         let now = monotonic_ms();
         if let Some(started) = in_flight_since.get() {
             if now - started > HEALTH_TIMEOUT_MS {
-                set_connection.set(Connection::Disconnected(format!(
-                    "no answer from the server for {:.0} s",
-                    (now - started) / 1000.0
+                set_connection.set(Connection::Disconnected(words::no_answer(
+                    (now - started) / 1000.0,
                 )));
             }
             return;
@@ -80,10 +80,7 @@ pub fn App() -> impl IntoView {
 
     let protocol_warning = move || match connection.get() {
         Connection::Connected(health) if health.protocol_version != PROTOCOL_VERSION => {
-            Some(format!(
-                "server speaks protocol v{}, this console v{PROTOCOL_VERSION}: reload the page",
-                health.protocol_version
-            ))
+            Some(words::protocol_mismatch(health.protocol_version))
         }
         _ => None,
     };
@@ -110,9 +107,7 @@ pub fn App() -> impl IntoView {
                     set_sign_in_error.set(Some(reason));
                 }
                 Err(api::WhoAmIError::Unreachable(reason)) => {
-                    set_sign_in_error.set(Some(format!(
-                        "cannot check the sign-in ({reason}); trying again"
-                    )));
+                    set_sign_in_error.set(Some(words::cannot_check_sign_in(&reason)));
                     let retry = move || check(token, set_session, set_sign_in_error);
                     set_timeout(retry, HEALTH_POLL);
                 }
@@ -147,14 +142,14 @@ pub fn App() -> impl IntoView {
         <header class="topbar">
             <h1>"surgmoe"</h1>
             <nav class="pages">
-                <a href="/" class:current=page == "console">"Console"</a>
-                <a href="/supervise" class:current=page == "supervise">"Supervise"</a>
-                <a href="/review" class:current=page == "review">"Review"</a>
+                <a href="/" class:current=page == "console">{words::CONSOLE}</a>
+                <a href="/supervise" class:current=page == "supervise">{words::SUPERVISE}</a>
+                <a href="/review" class:current=page == "review">{words::REVIEW}</a>
             </nav>
             <span id="user" class="user">
                 {move || session.get().map(|(_, me)| view! {
-                    <span>{format!("{} · {:?}", me.user, me.role).to_lowercase()}</span>
-                    <button class="link" on:click=sign_out>"sign out"</button>
+                    <span>{words::signed_in(&me.user, &format!("{:?}", me.role))}</span>
+                    <button class="link" on:click=sign_out>{words::SIGN_OUT}</button>
                 })}
             </span>
             <span
@@ -162,14 +157,14 @@ pub fn App() -> impl IntoView {
                 class=move || format!("indicator {}", connection.get().label())
                 title=move || match connection.get() {
                     Connection::Disconnected(reason) => reason,
-                    Connection::Connected(health) => format!("up {:.0} s", health.uptime_s),
-                    Connection::Connecting => "waiting for the server".to_owned(),
+                    Connection::Connected(health) => words::up_for(health.uptime_s),
+                    Connection::Connecting => words::WAITING_FOR_SERVER.to_owned(),
                 }
             >
                 {move || connection.get().label()}
             </span>
             <span class="version">
-                "server "
+                {words::SERVER}
                 <span id="server-version">
                     {move || server_version.get().unwrap_or_else(|| "—".to_owned())}
                 </span>
@@ -180,10 +175,10 @@ pub fn App() -> impl IntoView {
             {move || match session.get() {
                 None => view! {
                     <form id="sign-in" class="sign-in" on:submit=submit>
-                        <label for="token-input">"Access token"</label>
+                        <label for="token-input">{words::ACCESS_TOKEN}</label>
                         <input id="token-input" type="password" autocomplete="off" node_ref=token_input
-                            placeholder="smt_… (surgmoe users add prints it)"/>
-                        <button id="token-submit" class="big" type="submit">"Sign in"</button>
+                            placeholder=words::TOKEN_PLACEHOLDER/>
+                        <button id="token-submit" class="big" type="submit">{words::SIGN_IN}</button>
                         {move || sign_in_error.get().map(|e| view! { <p class="notice" role="alert">{e}</p> })}
                     </form>
                 }.into_any(),

@@ -5,6 +5,7 @@
 //! builds everywhere so its tests run natively.
 
 pub mod alerts;
+pub mod app_words;
 pub mod approval;
 pub mod axes;
 pub mod deadman;

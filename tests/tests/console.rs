@@ -435,10 +435,33 @@ mod live {
             );
             screenshots(&browser, "console-phase-gate").await?;
             release(&browser).await?;
+            // The policy's current chunk is drawn over the left eye while the roll-out is live.
+            let overlay_points = async || -> anyhow::Result<u64> {
+                let points = browser
+                    .execute(
+                        "return document.getElementById('stereo').getAttribute('data-overlay-points');",
+                        vec![],
+                    )
+                    .await?;
+                Ok(points.as_str().and_then(|p| p.parse().ok()).unwrap_or(0))
+            };
+            let deadline = Instant::now() + UI_TIMEOUT;
+            while overlay_points().await? == 0 {
+                ensure!(Instant::now() < deadline, "no trajectory drawn over the picture");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
 
-            // Abort is one press (Escape works too).
+            // Abort is one press (Escape works too); the ended roll-out's trajectory is cleared.
             browser.find(Locator::Css("#abort")).await?.click().await?;
             shows_state(&browser, "aborted").await?;
+            let deadline = Instant::now() + UI_TIMEOUT;
+            while overlay_points().await? != 0 {
+                ensure!(
+                    Instant::now() < deadline,
+                    "the ended roll-out's trajectory is still drawn"
+                );
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
             anyhow::Ok(())
         }
         .await;

@@ -36,9 +36,14 @@ pub(super) async fn decode_pair(
     Ok((left, right))
 }
 
-/// Draws the stereo pair, the predicted trajectory and the stale veil.
-pub(super) fn draw_stereo(canvas: &web_sys::HtmlCanvasElement, store: &Store, mode: EyeMode) {
-    let Some(ctx) = context(canvas) else { return };
+/// Draws the stereo pair, the predicted trajectory and the stale veil; returns how many of the
+/// trajectory's points it drew (0: no overlay).
+pub(super) fn draw_stereo(
+    canvas: &web_sys::HtmlCanvasElement,
+    store: &Store,
+    mode: EyeMode,
+) -> usize {
+    let Some(ctx) = context(canvas) else { return 0 };
     let (Some(left), Some(right)) = (&store.left, &store.right) else {
         ctx.set_fill_style_str("#0b0f14");
         ctx.fill_rect(
@@ -50,7 +55,7 @@ pub(super) fn draw_stereo(canvas: &web_sys::HtmlCanvasElement, store: &Store, mo
         ctx.set_fill_style_str("#8b98a5");
         ctx.set_font("20px system-ui");
         let _ = ctx.fill_text(words::WAITING_FOR_STREAM, 20.0, 40.0);
-        return;
+        return 0;
     };
     let (w, h) = (left.width(), left.height());
     let eyes = if mode == EyeMode::SideBySide { 2 } else { 1 };
@@ -87,9 +92,7 @@ pub(super) fn draw_stereo(canvas: &web_sys::HtmlCanvasElement, store: &Store, mo
             }
         }
     }
-    if let Some(prediction) = overlay(store) {
-        draw_trajectory(&ctx, prediction, wf, hf);
-    }
+    let points = overlay(store).map_or(0, |prediction| draw_trajectory(&ctx, prediction, wf, hf));
     if veiled(store) {
         ctx.set_fill_style_str("rgba(40, 44, 52, 0.75)");
         ctx.fill_rect(0.0, 0.0, wf * f64::from(eyes), hf);
@@ -108,6 +111,7 @@ pub(super) fn draw_stereo(canvas: &web_sys::HtmlCanvasElement, store: &Store, mo
         }
         let _ = ctx.fill_text(text, 6.0 * unit, hf / 2.0);
     }
+    points
 }
 
 /// The predicted trajectory, while it is the policy's current word: fresh, for a roll-out that
@@ -165,9 +169,9 @@ pub(super) fn draw_trajectory(
     prediction: &Prediction,
     w: f64,
     h: f64,
-) {
+) -> usize {
     let Some(pixels) = &prediction.pixels_left else {
-        return;
+        return 0;
     };
     // Sizes in canvas pixels, which the page scales: relative to the image.
     let unit = (h / 96.0).max(1.0);
@@ -199,6 +203,7 @@ pub(super) fn draw_trajectory(
         ctx.set_font(&format!("bold {:.0}px system-ui", 7.0 * unit));
         let _ = ctx.fill_text(&words::grip(*p), x + 4.0 * unit, y - 3.0 * unit);
     }
+    pixels.iter().flatten().count()
 }
 
 pub(super) fn draw_timeline(canvas: &web_sys::HtmlCanvasElement, store: &Store) {

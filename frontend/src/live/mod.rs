@@ -577,9 +577,11 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                 if let Some(canvas) = stereo.get_untracked() {
                     let mode = mode.get_untracked();
                     if redraw.stereo_due(stereo_key(&s, mode, &canvas)) {
-                        draw_stereo(&canvas, &s, mode);
+                        let points = draw_stereo(&canvas, &s, mode);
                         let _ =
                             canvas.set_attribute("data-draws", &redraw.stereo_draws.to_string());
+                        // What is drawn over the picture, for whoever checks it (the tests).
+                        let _ = canvas.set_attribute("data-overlay-points", &points.to_string());
                     }
                 }
                 if let Some(canvas) = timeline.get_untracked() {
