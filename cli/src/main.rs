@@ -72,6 +72,10 @@ enum Command {
         /// Address of the dashboard server.
         #[arg(long, default_value = "127.0.0.1:29999")]
         dashboard_bind: SocketAddr,
+        /// Write the calibration directory that matches the emulated arm's start pose here
+        /// (trocar.json, hand_eye.json, setup.json), for `rig check` and `serve --robot`.
+        #[arg(long)]
+        calibration_out: Option<PathBuf>,
     },
     /// Calibrate the set-up from recordings (JSON in, JSON report on stdout).
     Calibrate {
@@ -513,12 +517,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             bind,
             secondary_bind,
             dashboard_bind,
-        } => runtime.block_on(commands::robot::ursim(UrSimConfig {
-            rtde_bind: bind,
-            secondary_bind,
-            dashboard_bind,
-            ..UrSimConfig::default()
-        })),
+            calibration_out,
+        } => runtime.block_on(commands::robot::ursim(
+            UrSimConfig {
+                rtde_bind: bind,
+                secondary_bind,
+                dashboard_bind,
+                ..UrSimConfig::default()
+            },
+            calibration_out.as_deref(),
+        )),
         Command::Calibrate { target } => commands::robot::calibrate(&target),
         Command::Models { command } => match command {
             ModelsCommand::Info { preset, act } => commands::models::info(&preset, act),

@@ -33,6 +33,10 @@ impl Drop for Emulator {
 }
 
 fn emulator() -> Emulator {
+    emulator_with(&[])
+}
+
+fn emulator_with(extra: &[&str]) -> Emulator {
     let mut child = Command::new(env!("CARGO_BIN_EXE_surgmoe"))
         .args([
             "ursim",
@@ -42,6 +46,7 @@ fn emulator() -> Emulator {
             "127.0.0.1:0",
         ])
         .args(["--dashboard-bind", "127.0.0.1:0"])
+        .args(extra)
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
         .spawn()
@@ -143,6 +148,30 @@ fn rig_check_passes_on_a_matching_set_up_and_moves_nothing() {
     assert!(moved < 1e-9, "the pre-flight moved the arm by {moved} rad");
     let image = image::open(&pair).unwrap();
     assert_eq!((image.width(), image.height()), (128, 48));
+}
+
+#[test]
+fn the_emulator_writes_the_calibration_of_its_start_pose_and_rig_check_passes_on_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let calibration = dir.path().join("calibration");
+    let sim = emulator_with(&["--calibration-out", calibration.to_str().unwrap()]);
+    for file in ["trocar.json", "hand_eye.json", "setup.json"] {
+        assert!(calibration.join(file).is_file(), "{file} written");
+    }
+    let text = stdout(&check(
+        &sim,
+        &calibration,
+        "videotestsrc pattern=smpte is-live=true",
+        &[],
+    ));
+    let report: serde_json::Value = serde_json::from_str(text.trim()).unwrap();
+    assert_eq!(report["ready"], true, "{report}");
+    assert!(report["rcm_error_mm"].as_f64().unwrap() < 1e-3, "{report}");
+    let tip_z = report["tip_camera_m"][2].as_f64().unwrap();
+    assert!(
+        (tip_z - 0.13).abs() < 1e-6,
+        "the tip 13 cm in front of the camera: {report}"
+    );
 }
 
 #[test]

@@ -271,6 +271,44 @@ pub struct HandEyeReport {
     pub pairs: usize,
 }
 
+/// How far up the shaft from the tip the trocar of [`exact_for_pose`] is, metres.
+pub const EXACT_TROCAR_DEPTH_M: f64 = 0.08;
+/// How far behind the tip, along the shaft, the endoscope of [`exact_for_pose`] is, metres.
+pub const EXACT_CAMERA_BACK_M: f64 = 0.13;
+
+/// The calibration of a set-up whose geometry is known exactly instead of measured (the UR
+/// controller emulator's): for an arm at `joints` with a straight tool of `tool_length_m`, the
+/// trocar [`EXACT_TROCAR_DEPTH_M`] up the shaft from the tip and the endoscope
+/// [`EXACT_CAMERA_BACK_M`] behind the tip looking along the shaft (its z axis the tool's), as
+/// `surgmoe calibrate` reports them, with zero residuals (nothing was measured).
+pub fn exact_for_pose(
+    arm: &DhParameters,
+    joints: &Joints,
+    tool_length_m: f64,
+) -> (TrocarFit, HandEyeReport) {
+    let tip = GrasperTool::straight(tool_length_m).tip_pose(&arm.forward(joints));
+    let along = tip.rotation * Vector3::z();
+    let trocar = tip.translation.vector - EXACT_TROCAR_DEPTH_M * along;
+    let camera = tip.translation.vector - EXACT_CAMERA_BACK_M * along;
+    let q = tip.rotation;
+    (
+        TrocarFit {
+            point: [trocar.x, trocar.y, trocar.z],
+            rms_m: 0.0,
+            max_m: 0.0,
+            samples: 0,
+        },
+        HandEyeReport {
+            translation: [camera.x, camera.y, camera.z],
+            rotation_xyzw: [q.i, q.j, q.k, q.w],
+            fre_rms_m: 0.0,
+            tre_rms_m: 0.0,
+            tre_max_m: 0.0,
+            pairs: 0,
+        },
+    )
+}
+
 impl TrocarInput {
     pub fn solve(&self, arm: &DhParameters) -> Result<TrocarFit, CalibrationError> {
         let tool = check_tool_length(self.tool_length_m)?;
