@@ -194,6 +194,8 @@ async fn run() -> anyhow::Result<Value> {
     let users = TestUsers::create()?;
     // The demo's display view (serve's default) unless said otherwise.
     let display = std::env::var("SURGMOE_BENCH_DISPLAY").unwrap_or_else(|_| "320x240".to_owned());
+    let display_fps =
+        std::env::var("SURGMOE_BENCH_DISPLAY_FPS").unwrap_or_else(|_| "15".to_owned());
     // `serve --sim`'s default unless said otherwise (`SURGMOE_BENCH_REALTIME=on`).
     let realtime = std::env::var("SURGMOE_BENCH_REALTIME").unwrap_or_else(|_| "off".to_owned());
     let recordings = users.data_dir().join("recordings");
@@ -206,6 +208,8 @@ async fn run() -> anyhow::Result<Value> {
             &recordings.to_string_lossy(),
             "--display-size",
             &display,
+            "--display-fps",
+            &display_fps,
             "--realtime",
             &realtime,
         ],
@@ -257,6 +261,7 @@ async fn run() -> anyhow::Result<Value> {
             "policy": policy,
             "build": "debug (the dev profile scripts/demo builds)",
             "display_per_eye": display,
+            "display_fps": display_fps,
             "realtime": realtime,
             "seconds": wall,
             "servo_cycles": last[0] - first[0],

@@ -68,6 +68,8 @@ pub struct PhantomRig {
     /// on its own thread while `display_wanted`.
     display: Option<DisplayThread>,
     display_wanted: bool,
+    /// The display view is rendered for every this-many frames (1: every frame).
+    display_every: u64,
 }
 
 /// The episodes of a live phantom session: roll-out n plays evaluation trial n − 1 of the
@@ -94,6 +96,7 @@ impl PhantomRig {
             safety_force_limit_n: None,
             display: None,
             display_wanted: false,
+            display_every: 1,
         })
     }
 
@@ -139,6 +142,14 @@ impl PhantomRig {
         }
         self.display = Some(DisplayThread::start(width, height)?);
         Ok(self)
+    }
+
+    /// Renders the display view for one frame in `every` (at least 1): at half the loop's rate
+    /// it costs half as much, where the machine has no time to spare for people's picture.
+    #[must_use]
+    pub fn with_display_every(mut self, every: u64) -> PhantomRig {
+        self.display_every = every.max(1);
+        self
     }
 
     /// Gives the renderer back for the next episode (creating one costs a device).
@@ -223,7 +234,9 @@ impl Rig for PhantomRig {
         };
         let display = match (&self.display, self.display_wanted) {
             (Some(thread), true) => {
-                thread.offer(index, at, &self.world);
+                if index.is_multiple_of(self.display_every) {
+                    thread.offer(index, at, &self.world);
+                }
                 thread.latest()
             }
             _ => None,

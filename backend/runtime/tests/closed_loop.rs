@@ -273,6 +273,24 @@ fn the_display_view_is_rendered_for_people_only_while_watched_and_the_policy_kee
             .display
             .is_none()
     );
+    // At half the loop's rate it is rendered only for every other frame.
+    let mut halved = phantom()
+        .with_display(192, 192)
+        .unwrap()
+        .with_display_every(2);
+    halved.want_display(true);
+    let mut shown_indices = std::collections::BTreeSet::new();
+    for index in 0..60 {
+        if let Some(display) = halved.capture(index, Stamp::ZERO).unwrap().unwrap().display {
+            shown_indices.insert(display.index);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    assert!(!shown_indices.is_empty(), "no display view at half rate");
+    assert!(
+        shown_indices.iter().all(|i| i % 2 == 0),
+        "rendered for odd frames: {shown_indices:?}"
+    );
     // A display of another aspect than the policy's input is refused.
     let error = phantom().with_display(256, 192).unwrap_err();
     assert!(error.to_string().contains("aspect"), "{error}");

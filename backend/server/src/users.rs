@@ -130,6 +130,9 @@ pub struct ServeSettings {
     /// The phantom's display view for people, per eye, or `off`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub display_size: Option<String>,
+    /// The phantom's display view's frames per second.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub display_fps: Option<u32>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub robot: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]

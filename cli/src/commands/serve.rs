@@ -71,6 +71,10 @@ pub(crate) struct ServeArgs {
     /// same buffers) [default: 320x240].
     #[arg(long)]
     pub(crate) display_size: Option<String>,
+    /// Frames per second of the phantom's display view, at most the loop's 30 (the display is
+    /// rendered for every (30 / N)-th frame) [default: 15].
+    #[arg(long)]
+    pub(crate) display_fps: Option<u32>,
     /// Run the live loop on a UR5e: its controller, HOST or HOST:PORT (RTDE, default 30004).
     #[arg(long)]
     pub(crate) robot: Option<String>,
@@ -140,6 +144,10 @@ pub(crate) struct ServeArgs {
 /// console open, 640×480 left the page 6 frames/s against 13 at 320×240 (docs/performance.md,
 /// "The demo"); a larger view is for a machine with cores or a GPU to spare.
 pub(crate) const DEFAULT_DISPLAY_SIZE: &str = "320x240";
+
+/// The display view's rate: half the loop's, so that the policy keeps the frame rate on 2 cores
+/// with the console open (docs/performance.md, "The demo").
+pub(crate) const DEFAULT_DISPLAY_FPS: u32 = 15;
 
 /// `size`'s height with the width of `aspect` (rounded to an even number of pixels).
 pub(crate) fn in_aspect_of(size: (u32, u32), aspect: (u32, u32)) -> (u32, u32) {
@@ -232,6 +240,7 @@ pub(crate) struct ServeSettingsResolved {
     /// The display size was given (a flag or the config), not the default: then it is taken
     /// as it is, and the default takes the policy's aspect.
     pub(crate) display_size_given: bool,
+    pub(crate) display_fps: u32,
     pub(crate) robot: Option<String>,
     pub(crate) secondary_port: u16,
     pub(crate) camera: Option<String>,
@@ -308,6 +317,10 @@ pub(crate) fn resolve_settings(
             ),
         },
         display_size_given: args.display_size.is_some() || file.display_size.is_some(),
+        display_fps: args
+            .display_fps
+            .or(file.display_fps)
+            .unwrap_or(DEFAULT_DISPLAY_FPS),
         robot: args.robot.clone().or_else(|| file.robot.clone()),
         secondary_port: args.secondary_port.or(file.secondary_port).unwrap_or(30002),
         camera: args.camera.clone().or_else(|| file.camera.clone()),
@@ -369,6 +382,10 @@ pub(crate) fn resolve_settings(
             "--sim-safety-force-n must be a positive number of newtons"
         );
     }
+    anyhow::ensure!(
+        (1..=30).contains(&resolved.display_fps),
+        "--display-fps must be 1 to 30 (the phantom's loop runs at 30 frames per second)"
+    );
     CAMERA_STALL.check(resolved.camera_stall_ms, resolved.sim)?;
     INFERENCE_STALL.check(resolved.inference_stall_ms, resolved.sim)?;
     anyhow::ensure!(
@@ -497,7 +514,8 @@ fn phantom_live(args: &ServeSettingsResolved) -> anyhow::Result<Live> {
     let rig = match display_size {
         Some((w, h)) if u64::from(w) * u64::from(h) > u64::from(width) * u64::from(height) => rig
             .with_display(w, h)
-            .context("cannot start the phantom's display view (--display-size)")?,
+            .context("cannot start the phantom's display view (--display-size)")?
+            .with_display_every(u64::from(30u32.div_ceil(args.display_fps))),
         _ => rig,
     };
     let left_eye = rig.left_eye();
@@ -794,6 +812,26 @@ mod tests {
             )
             .is_ok()
         );
+    }
+
+    #[test]
+    fn the_display_view_runs_at_15_fps_unless_set_within_the_loops_30() {
+        let default = resolve_settings(&args(&["--sim"]), &ServeSettings::default()).unwrap();
+        assert_eq!(default.display_fps, 15);
+        let full = resolve_settings(
+            &args(&["--sim", "--display-fps", "30"]),
+            &ServeSettings::default(),
+        )
+        .unwrap();
+        assert_eq!(full.display_fps, 30);
+        for bad in ["0", "31"] {
+            let error = resolve_settings(
+                &args(&["--sim", "--display-fps", bad]),
+                &ServeSettings::default(),
+            )
+            .unwrap_err();
+            assert!(error.to_string().contains("1 to 30"), "{bad}: {error}");
+        }
     }
 
     #[test]
