@@ -724,13 +724,18 @@ impl Hub {
         }
         self.audit_writable()?;
         let _one_at_a_time = self.create_lock.lock().await;
-        if let Some(current) = lock(&self.registry).current()
-            && !current.status.state.is_terminal()
-        {
-            return Err(HubError::InvalidState(format!(
-                "roll-out {} is {:?}; stop or abort it first",
-                current.status.id, current.status.state
-            )));
+        // The loop's word on the current roll-out, not the registry's: the registry learns of an
+        // end from the event a moment later, and an abort that the loop has confirmed (and
+        // answered as aborted) must not make the next create a conflict.
+        let current = lock(&self.registry).current().cloned();
+        if let Some(current) = current {
+            let state = self.live_status(&current).state;
+            if !state.is_terminal() {
+                return Err(HubError::InvalidState(format!(
+                    "roll-out {} is {state:?}; stop or abort it first",
+                    current.status.id
+                )));
+            }
         }
         let number = self.new_rollout_number().await?;
         let status = lock(&self.registry).create(NewRollout {
