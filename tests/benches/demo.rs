@@ -67,7 +67,9 @@ async fn watch(server_ws: String, token: String, seen: Arc<Mutex<Seen>>) -> anyh
         if value["type"] != "telemetry" {
             continue;
         }
-        let mut s = seen.lock().expect("not poisoned");
+        let mut s = seen
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
         s.messages += 1;
         if let Some(t) = timing(&value) {
             s.first_timing.get_or_insert(t);
@@ -252,7 +254,7 @@ async fn run() -> anyhow::Result<Value> {
                 vec![],
             )
             .await?;
-        let s = seen.lock().expect("not poisoned");
+        let s = seen.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         let (first, last) = (
             s.first_timing.context("no loop timing in the telemetry")?,
             s.timing.context("no loop timing")?,

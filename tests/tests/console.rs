@@ -1412,6 +1412,36 @@ mod live {
         }
     }
 
+    /// Presses the deadman and holds it, as the operator would, until the roll-out faults, then
+    /// lets go: a late heartbeat's hold is pressed afresh, and Retract (a gated phase) is
+    /// approved when the supervisor asks. On a loaded machine the approach can take a minute.
+    async fn hold_until_faulted(operator: &Client) -> anyhow::Result<()> {
+        press_to_run(operator).await?;
+        let deadline = Instant::now() + UI_TIMEOUT * 4;
+        loop {
+            let shown = shown_state(operator).await?;
+            if shown.eq_ignore_ascii_case("faulted") {
+                break;
+            }
+            ensure!(
+                Instant::now() < deadline,
+                "the roll-out never faulted: {shown}"
+            );
+            if shown.eq_ignore_ascii_case("held") {
+                release(operator).await?;
+                tokio::time::sleep(Duration::from_millis(300)).await;
+                press(operator).await?;
+            } else if shown.eq_ignore_ascii_case("awaiting approval") {
+                release(operator).await?;
+                hold_approve(operator, Duration::from_millis(1300)).await?;
+                tokio::time::sleep(Duration::from_millis(300)).await;
+                press(operator).await?;
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+        release(operator).await
+    }
+
     #[tokio::test]
     async fn a_fault_is_a_banner_until_acknowledged_with_a_reason_which_every_console_sees()
     -> anyhow::Result<()> {
@@ -1450,24 +1480,7 @@ mod live {
             hold_approve(&operator, Duration::from_millis(1300)).await?;
             shows_state(&operator, "held").await?;
             tokio::time::sleep(Duration::from_millis(300)).await;
-            press_to_run(&operator).await?;
-            // Held down until the grasp faults it (a late heartbeat's hold is pressed afresh;
-            // on a loaded machine the approach can take a minute).
-            let deadline = Instant::now() + UI_TIMEOUT * 4;
-            loop {
-                let shown = shown_state(&operator).await?;
-                if shown.eq_ignore_ascii_case("faulted") {
-                    break;
-                }
-                ensure!(Instant::now() < deadline, "the grasp never faulted: {shown}");
-                if shown.eq_ignore_ascii_case("held") {
-                    release(&operator).await?;
-                    tokio::time::sleep(Duration::from_millis(300)).await;
-                    press(&operator).await?;
-                }
-                tokio::time::sleep(Duration::from_millis(200)).await;
-            }
-            release(&operator).await?;
+            hold_until_faulted(&operator).await?;
             for browser in [&operator, &supervisor] {
                 wait_text(browser, "#banner", "the fault's banner", |t| {
                     t.is_some_and(|t| t.contains("FAULT") && t.contains("tension"))
@@ -1652,28 +1665,7 @@ mod live {
             hold_approve(&operator, Duration::from_millis(1300)).await?;
             shows_state(&operator, "held").await?;
             tokio::time::sleep(Duration::from_millis(300)).await;
-            press_to_run(&operator).await?;
-            let deadline = Instant::now() + UI_TIMEOUT * 4;
-            loop {
-                let shown = shown_state(&operator).await?;
-                if shown.eq_ignore_ascii_case("faulted") {
-                    break;
-                }
-                ensure!(Instant::now() < deadline, "the arm never stopped: {shown}");
-                if shown.eq_ignore_ascii_case("held") {
-                    release(&operator).await?;
-                    tokio::time::sleep(Duration::from_millis(300)).await;
-                    press(&operator).await?;
-                } else if shown.eq_ignore_ascii_case("awaiting approval") {
-                    // Retract is a gated phase: the operator approves it as they would.
-                    release(&operator).await?;
-                    hold_approve(&operator, Duration::from_millis(1300)).await?;
-                    tokio::time::sleep(Duration::from_millis(300)).await;
-                    press(&operator).await?;
-                }
-                tokio::time::sleep(Duration::from_millis(200)).await;
-            }
-            release(&operator).await?;
+            hold_until_faulted(&operator).await?;
             // Every console: the stop's banner (the gravest first: the arm's stop before the
             // roll-out's fault), in capitals, with what to do.
             for browser in [&operator, &supervisor] {
