@@ -4,6 +4,7 @@
 //! * [`message`]: protocol v1 JSON messages on the WebSockets, tagged by `"type"` and versioned by `"v"`.
 //! * [`rest`]: request and response bodies of the REST API under `/api`.
 //! * [`frame`]: the binary stereo-JPEG frame sent on `/ws/stream`.
+//! * [`video`]: the H.264 stream a viewer may ask for instead, and the query that asks for it.
 //! * [`rng`]: the seeded random stream every reproducible run draws from.
 //!
 //! Decoders never panic on bad input: they return [`ProtocolError`] or [`FrameError`].
@@ -13,10 +14,12 @@ pub mod message;
 pub mod phase;
 pub mod rest;
 pub mod rng;
+pub mod video;
 
 pub use frame::{FrameError, StereoFrame};
 pub use message::{ClientMessage, ProtocolError, ServerMessage};
 pub use phase::{NUM_PHASES, Phase};
+pub use video::{StereoVideoFrame, VideoFrameError};
 
 /// Version of the JSON message protocol and the binary frame format described in `docs/protocol.md`.
 /// A peer that sends another version is refused with [`ProtocolError::UnsupportedVersion`].

@@ -258,6 +258,9 @@ pub struct Hello {
     pub role: Role,
     /// Id of this connection, used for the control lease and the audit log.
     pub session: String,
+    /// On `/ws/stream`: the picture this connection carries, as the server settled the query.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub video: Option<crate::video::StreamVideo>,
 }
 
 /// A roll-out changed state.
@@ -864,6 +867,7 @@ mod tests {
                 protocol_version: 1,
                 role: Role::Supervisor,
                 session: "s-1".to_owned(),
+                video: Some(crate::video::StreamVideo::H264 { kbps: 500 }),
             }),
             ServerMessage::Telemetry(Box::new(telemetry())),
             ServerMessage::Prediction(prediction()),

@@ -23,6 +23,14 @@ pub struct HealthResponse {
     /// What enables motion on its live loop; absent when it runs no rig.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub deadman: Option<DeadmanKind>,
+    /// The pictures `/ws/stream` can carry here (`jpeg` always; `h264` where the server has an
+    /// H.264 encoder).
+    #[serde(default = "jpeg_only")]
+    pub video_codecs: Vec<crate::video::VideoCodec>,
+}
+
+fn jpeg_only() -> Vec<crate::video::VideoCodec> {
+    vec![crate::video::VideoCodec::Jpeg]
 }
 
 /// What enables motion: the console's control (pointer, deadman key or foot switch) or a
@@ -530,6 +538,10 @@ mod tests {
             uptime_s: 3.25,
             source: Some(StereoSourceKind::Sim),
             deadman: Some(DeadmanKind::EnablingDevice),
+            video_codecs: vec![
+                crate::video::VideoCodec::Jpeg,
+                crate::video::VideoCodec::H264,
+            ],
         });
         round_trip(&StartRolloutRequest {
             source: StereoSourceKind::Sim,

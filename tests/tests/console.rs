@@ -1980,6 +1980,162 @@ mod live {
         outcome
     }
 
+    /// The stereo canvas's mean colour and spread of grey (a decoded picture, not a blank or a
+    /// garbled one).
+    async fn canvas_picture(browser: &Client) -> anyhow::Result<([f64; 3], f64)> {
+        let value = browser
+            .execute(
+                "const c = document.getElementById('stereo');
+                 const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+                 let sum = [0, 0, 0], sq = 0, n = 0;
+                 for (let i = 0; i < d.length; i += 16) {
+                     sum[0] += d[i]; sum[1] += d[i + 1]; sum[2] += d[i + 2];
+                     const g = (d[i] + d[i + 1] + d[i + 2]) / 3; sq += g * g; n++;
+                 }
+                 const mean = sum.map(v => v / n);
+                 const grey = (mean[0] + mean[1] + mean[2]) / 3;
+                 return [mean, Math.sqrt(Math.max(sq / n - grey * grey, 0))];",
+                vec![],
+            )
+            .await?;
+        let (mean, spread): ([f64; 3], f64) = serde_json::from_value(value)?;
+        Ok((mean, spread))
+    }
+
+    async fn picture_attr(browser: &Client, name: &str) -> anyhow::Result<String> {
+        Ok(browser
+            .find(Locator::Css("#status-picture"))
+            .await?
+            .attr(name)
+            .await?
+            .unwrap_or_default())
+    }
+
+    /// Waits until the page shows `video` pictures at a few frames a second, on a 512-wide
+    /// canvas (the 256x192 display view side by side).
+    async fn shows_picture(browser: &Client, video: &str) -> anyhow::Result<()> {
+        let deadline = Instant::now() + UI_TIMEOUT;
+        loop {
+            let shown = picture_attr(browser, "data-video").await?;
+            let fps = browser
+                .find(Locator::Css("#status-client"))
+                .await?
+                .attr("data-fps")
+                .await?
+                .and_then(|f| f.parse::<u64>().ok())
+                .unwrap_or(0);
+            let width = browser
+                .execute("return document.getElementById('stereo').width;", vec![])
+                .await?;
+            if shown == video && fps >= 3 && width.as_u64() == Some(512) {
+                return Ok(());
+            }
+            ensure!(
+                Instant::now() < deadline,
+                "the page shows {shown:?} at {fps} fps on a {width}-wide canvas, not {video}"
+            );
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+    }
+
+    #[tokio::test]
+    async fn a_console_chooses_h264_under_a_cap_decodes_it_in_the_browser_and_remembers_it()
+    -> anyhow::Result<()> {
+        let users = TestUsers::create()?;
+        let server = SurgmoeServer::start_sim(&users, &[]).await?;
+        let health: Value = reqwest::get(server.at("api/health")).await?.json().await?;
+        if !health["video_codecs"].to_string().contains("h264") {
+            ensure!(
+                std::env::var_os("SURGMOE_REQUIRE_H264").is_none(),
+                "SURGMOE_REQUIRE_H264 is set but the server offers {health}"
+            );
+            eprintln!("skipped: the server has no H.264 encoder here");
+            return Ok(());
+        }
+        let driver = ChromeDriver::start().await?;
+        let profile = tempfile::tempdir()?;
+        let browser = driver.browser(profile.path()).await?;
+        let outcome = async {
+            sign_in(&browser, &server.at("supervise"), &users.supervisor).await?;
+            // JPEG first: every picture whole.
+            shows_picture(&browser, "jpeg").await?;
+            let (jpeg_mean, jpeg_spread) = canvas_picture(&browser).await?;
+            ensure!(jpeg_spread > 5.0, "a flat JPEG picture ({jpeg_spread:.1})");
+
+            // The thin-link choice, as a person picks it from the menu.
+            browser
+                .wait()
+                .at_most(UI_TIMEOUT)
+                .for_element(Locator::Css(
+                    "#video-choice option[value='3']:not([disabled])",
+                ))
+                .await?
+                .click()
+                .await?;
+            shows_picture(&browser, "h264").await?;
+            let text = browser
+                .find(Locator::Css("#status-picture"))
+                .await?
+                .text()
+                .await?;
+            ensure!(text.contains("H.264 ≤ 250 kbit/s"), "{text}");
+            // The decoded picture is the scene: the same colours as its JPEG, not a blank.
+            let (mean, spread) = canvas_picture(&browser).await?;
+            ensure!(spread > 5.0, "a flat H.264 picture ({spread:.1})");
+            for c in 0..3 {
+                ensure!(
+                    (mean[c] - jpeg_mean[c]).abs() < 25.0,
+                    "channel {c}: H.264 mean {:.0} against JPEG {:.0}",
+                    mean[c],
+                    jpeg_mean[c]
+                );
+            }
+            // What it costs the link, as the page measures it, stays near the cap.
+            tokio::time::sleep(Duration::from_secs(3)).await;
+            let kbps: f64 = picture_attr(&browser, "data-kbps").await?.parse()?;
+            ensure!(
+                kbps > 0.0 && kbps < 250.0 * 1.5,
+                "{kbps} kbit/s on a 250 kbit/s stream"
+            );
+            let decode_ms = picture_attr(&browser, "data-decode-ms").await?;
+            ensure!(
+                decode_ms.parse::<f64>().is_ok_and(|ms| ms >= 0.0),
+                "decode time {decode_ms:?}"
+            );
+            let dir = repo_root().join("target/e2e-screenshots");
+            std::fs::create_dir_all(&dir)?;
+            browser.set_window_size(1920, 1080).await?;
+            tokio::time::sleep(Duration::from_millis(400)).await;
+            std::fs::write(
+                dir.join("supervise-h264-1920x1080.png"),
+                browser.screenshot().await?,
+            )?;
+
+            // The browser remembers the choice: a reload asks for H.264 again.
+            browser.refresh().await?;
+            shows_picture(&browser, "h264").await?;
+            let value = browser
+                .execute(
+                    "return document.getElementById('video-choice').value;",
+                    vec![],
+                )
+                .await?;
+            ensure!(value == "3", "the menu shows choice {value}");
+            // And back to JPEG.
+            browser
+                .find(Locator::Css("#video-choice option[value='0']"))
+                .await?
+                .click()
+                .await?;
+            shows_picture(&browser, "jpeg").await?;
+            anyhow::Ok(())
+        }
+        .await
+        .context("H.264 in the console");
+        browser.close().await?;
+        outcome
+    }
+
     #[tokio::test]
     async fn supervise_has_no_approve_or_deadman_and_its_abort_ends_the_roll_out()
     -> anyhow::Result<()> {

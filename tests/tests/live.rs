@@ -1894,3 +1894,136 @@ async fn a_stalled_viewer_drops_frames_and_slows_neither_the_loop_nor_other_view
     drop(stalled);
     Ok(())
 }
+
+/// Whether this machine's server can encode H.264; where `scripts/test` installed the encoder
+/// (`SURGMOE_REQUIRE_H264`), a missing one fails instead of skipping.
+async fn server_encodes_h264(server: &SurgmoeServer) -> anyhow::Result<bool> {
+    let health: Value = reqwest::get(server.at("api/health")).await?.json().await?;
+    let h264 = health["video_codecs"]
+        .as_array()
+        .is_some_and(|codecs| codecs.iter().any(|c| c == "h264"));
+    ensure!(
+        h264 || std::env::var_os("SURGMOE_REQUIRE_H264").is_none(),
+        "SURGMOE_REQUIRE_H264 is set but the server offers {health}"
+    );
+    if !h264 {
+        eprintln!("skipped: the server has no H.264 encoder here (gstreamer1.0-plugins-ugly)");
+    }
+    Ok(h264)
+}
+
+#[tokio::test]
+async fn a_viewer_may_ask_for_h264_under_a_cap_and_starts_on_a_key_frame_beside_jpeg_viewers()
+-> anyhow::Result<()> {
+    use surgmoe_shared::video::StereoVideoFrame;
+    let users = TestUsers::create()?;
+    let server = SurgmoeServer::start_sim(&users, &[]).await?;
+    if !server_encodes_h264(&server).await? {
+        return Ok(());
+    }
+    // Queries the server cannot serve are refused before the upgrade, with the reason.
+    for (query, says) in [
+        ("video=h265", "video"),
+        ("video=jpeg&max_kbps=500", "max_kbps"),
+        ("video=h264&max_kbps=100", "lowest"),
+        ("video=h264&colour=blue", "colour"),
+    ] {
+        match connect(
+            &server,
+            &format!("ws/stream?{query}"),
+            Auth::Header(&users.viewer),
+        )
+        .await
+        {
+            Err(tungstenite::Error::Http(response)) => {
+                assert_eq!(response.status(), 400, "{query}");
+                let body = String::from_utf8_lossy(response.body().as_deref().unwrap_or_default())
+                    .into_owned();
+                assert!(body.contains(says), "{query}: {body}");
+            }
+            other => bail!("{query}: {:?}", other.map(|_| "accepted")),
+        }
+    }
+
+    let mut jpeg = Watcher::open(&server, &users.viewer).await?;
+    // 999 kbit/s asked: the largest rung under it is 500.
+    let mut h264 = connect(
+        &server,
+        "ws/stream?video=h264&max_kbps=999",
+        Auth::Subprotocol(&users.supervisor),
+    )
+    .await?;
+    let mut ignored = 0;
+    let hello = next_json(&mut h264, &mut ignored).await?;
+    assert_eq!(hello["type"], "hello", "{hello}");
+    assert_eq!(
+        hello["video"],
+        json!({"video": "h264", "kbps": 500}),
+        "{hello}"
+    );
+
+    let started = Instant::now();
+    let (mut units, mut keys, mut bytes) = (Vec::new(), 0usize, 0usize);
+    let mut sizes = Vec::new();
+    while started.elapsed() < Duration::from_secs(5) {
+        let message = tokio::time::timeout(WAIT, h264.next())
+            .await
+            .context("no message in time")?
+            .context("the socket closed")??;
+        let Message::Binary(payload) = message else {
+            continue;
+        };
+        let frame = StereoVideoFrame::decode(&payload)
+            .map_err(|e| anyhow::anyhow!("not a video frame: {e}"))?;
+        if sizes.is_empty() {
+            assert!(frame.key, "the first access unit starts a decoder");
+        }
+        // The display view starts a moment after its first viewer (until then the stream shows
+        // the policy's input): a new size is a new stream, so it starts on a key frame.
+        let size = (frame.width, frame.height);
+        if sizes.last() != Some(&size) {
+            assert!(frame.key, "a change of size to {size:?} on a delta frame");
+            sizes.push(size);
+            // The display view counts its own frames.
+            units.clear();
+        }
+        assert_eq!(frame.max_kbps, 500);
+        keys += usize::from(frame.key);
+        bytes += frame.access_unit.len();
+        units.push(frame.frame_index);
+    }
+    assert_eq!(
+        sizes.last(),
+        Some(&(256, 192)),
+        "the display view: {sizes:?}"
+    );
+    // 15 display frames a second; a key frame every two seconds.
+    assert!(
+        units.len() >= 30,
+        "{} display access units in 5 s",
+        units.len()
+    );
+    assert!(units.windows(2).all(|w| w[0] < w[1]), "{units:?}");
+    assert!(keys >= 2, "{keys} key frames in 5 s");
+    let kbps = bytes as f64 * 8.0 / started.elapsed().as_secs_f64() / 1000.0;
+    assert!(
+        kbps < 500.0 * 1.5,
+        "{kbps:.0} kbit/s on a 500 kbit/s stream"
+    );
+    // The JPEG viewer beside it gets JPEG frames of the same view (past what its socket
+    // buffered while this test read the other).
+    let mut jpeg_sizes = Vec::new();
+    while jpeg_sizes.last() != Some(&(256, 192)) {
+        ensure!(jpeg_sizes.len() < 200, "JPEG frames {jpeg_sizes:?}");
+        jpeg_sizes.push(jpeg.next_frame_size().await?);
+    }
+    // The audit log says who watches what.
+    surgmoe_e2e::wait_for_audit(&users, "the H.264 viewer's connection", |row| {
+        row["code"] == "stream_connect"
+            && row["detail"]
+                .as_str()
+                .is_some_and(|d| d.contains("H.264 at 500 kbit/s"))
+    })
+    .await?;
+    Ok(())
+}

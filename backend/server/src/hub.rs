@@ -43,12 +43,14 @@ use surgmoe_shared::rest::{
     FaultAcknowledgement, PendingApproval, RolloutState, RolloutStatus, StartRolloutRequest,
     StereoSourceKind,
 };
+use surgmoe_shared::video::StreamVideo;
 use tokio::sync::{broadcast, oneshot, watch};
 
 use crate::audit::{AuditKind, AuditTrail};
 use crate::auth::Caller;
 use crate::recording::{EpisodeNotes, RecordedFrame, Recorder};
 use crate::rollouts::{NewRollout, Registry, RolloutRecord};
+use crate::video::VideoStreams;
 use surgmoe_sim::labels::{LabellerParams, LiveLabeller};
 
 /// Telemetry rate: the frame rate of the phantom and of the paper's policy.
@@ -81,6 +83,9 @@ pub struct LiveSetup {
     pub left_eye: Option<LeftEye>,
     /// What enables motion (the console's control, or the arm's enabling device).
     pub deadman: surgmoe_shared::rest::DeadmanKind,
+    /// How many pictures a second the stream shows (the display view's rate): the H.264
+    /// encoders' frame rate, which their bitrate control spends the cap over.
+    pub stream_fps: u32,
 }
 
 /// One stereo frame as it goes on the wire.
@@ -162,6 +167,8 @@ pub struct Metrics {
 #[derive(Debug)]
 pub struct ClientCounters {
     pub role: Role,
+    /// The picture this client's stream carries.
+    pub video: StreamVideo,
     pub frames_sent: AtomicU64,
     pub frames_dropped: AtomicU64,
     /// The encoder sequence number of the last frame handed to this client's socket.
@@ -264,6 +271,8 @@ pub struct Hub {
     next_session: AtomicU64,
     /// The stream's frames: what people see (the display view where the rig makes one).
     frames: watch::Sender<Option<EncodedFrame>>,
+    /// The H.264 streams viewers asked for (one encoder per bitrate rung).
+    pub video: VideoStreams,
     /// The policy's input, encoded for the recorder: what the policy saw is what is recorded
     /// (the same frames as `frames` where the rig makes no display view).
     policy_frames: watch::Sender<Option<EncodedFrame>>,
@@ -326,7 +335,9 @@ impl Hub {
         let epoch_ms = now_unix_ms - clock.now().as_secs_f64() * 1e3;
         let events = runtime.events();
         let outputs = runtime.outputs();
+        let video = VideoStreams::new(setup.stream_fps);
         let hub = Arc::new(Hub {
+            video,
             setup,
             requests: runtime.requests(),
             abort_switch: runtime.abort_switch(),
@@ -1289,7 +1300,7 @@ impl Hub {
             // the policy's input: each is encoded only when it has a use (the policy's first, so
             // the recorder never waits on the larger display). Without a display view one
             // encoding serves both.
-            let (watched, recording) = (self.watched(), self.recording());
+            let recording = self.recording();
             let new_display = frame
                 .display
                 .as_ref()
@@ -1297,16 +1308,21 @@ impl Hub {
             if let Some(display) = &frame.display {
                 last_display = Some(display.index);
             }
+            let (jpeg_watched, video_watched) = (self.jpeg_watched(), self.video.watched());
+            let hub = Arc::clone(&self);
             let encoded = tokio::task::spawn_blocking(move || {
                 let encode = |(left, right): (&image::RgbImage, &image::RgbImage)| {
                     encode_stereo(frame.index, left, right, timestamp_us)
                 };
+                let wanted_jpeg = jpeg_watched && (frame.display.is_none() || new_display);
                 let policy = match frame.policy_eyes() {
-                    Some(eyes) if recording || frame.display.is_none() => Some(encode(eyes)?),
+                    Some(eyes) if recording || (frame.display.is_none() && jpeg_watched) => {
+                        Some(encode(eyes)?)
+                    }
                     _ => None,
                 };
                 let shown = match &frame.display {
-                    Some(display) if watched && new_display => Some(encode_stereo(
+                    Some(display) if wanted_jpeg => Some(encode_stereo(
                         display.index,
                         &display.left,
                         &display.right,
@@ -1315,11 +1331,30 @@ impl Hub {
                     Some(_) => None,
                     None => policy.clone(),
                 };
-                Some((shown, policy))
+                // The H.264 viewers see the same picture, once per new one.
+                let video_failures = match (frame.shown_eyes(), &frame.display) {
+                    (Some((left, right)), display)
+                        if video_watched && (display.is_none() || new_display) =>
+                    {
+                        let (index, at) = display
+                            .as_ref()
+                            .map_or((frame.index, frame.at), |d| (d.index, d.at));
+                        let (_, errors) = hub.video.encode(index, wall_us(at), left, right);
+                        for error in &errors {
+                            tracing::warn!(%error, "an H.264 stream lost a picture");
+                        }
+                        errors.len() as u64
+                    }
+                    _ => 0,
+                };
+                Some((shown, policy, video_failures))
             })
             .await;
             match encoded {
-                Ok(Some((shown, policy))) => {
+                Ok(Some((shown, policy, video_failures))) => {
+                    self.metrics
+                        .frame_encode_failures
+                        .fetch_add(video_failures, Ordering::Relaxed);
                     // `seq` counts the stream's frames (a viewer's gaps in it are its skips).
                     if shown.is_some() {
                         seq += 1;
@@ -1353,6 +1388,13 @@ impl Hub {
     /// A `/ws/stream` viewer is connected.
     fn watched(&self) -> bool {
         !lock(&self.metrics.stream_clients).is_empty()
+    }
+
+    /// A `/ws/stream` viewer of the JPEG frames is connected.
+    fn jpeg_watched(&self) -> bool {
+        lock(&self.metrics.stream_clients)
+            .values()
+            .any(|client| client.video == StreamVideo::Jpeg)
     }
 
     /// An episode is being recorded, or is about to be: the recorder begins an episode on the
@@ -1432,6 +1474,7 @@ mod tests {
     #[test]
     fn a_client_is_behind_by_the_frames_encoded_since_its_last() {
         let client = ClientCounters {
+            video: StreamVideo::Jpeg,
             role: Role::Viewer,
             frames_sent: AtomicU64::new(0),
             frames_dropped: AtomicU64::new(0),

@@ -4,7 +4,8 @@
 //!
 //! * leaves: [`users`] (the config file: users, token hashes, `[serve]` settings), [`auth`]
 //!   (tokens, roles, the [`auth::Caller`]), [`rollouts`] (the roll-out registry), [`recording`]
-//!   (every roll-out as a LeRobot v3.0 episode, crash-safe), [`connection`] (socket options);
+//!   (every roll-out as a LeRobot v3.0 episode, crash-safe), [`connection`] (socket options),
+//!   [`video`] (the H.264 encoder of the stream);
 //! * [`audit`] (the append-only SQLite log) and [`hub::Hub`], the server's side of the live loop
 //!   (encoding once, fanning out, following the supervisor's events into the registry, the
 //!   recorder and the audit log);
@@ -34,6 +35,7 @@ pub mod serve;
 pub mod state;
 pub mod tls;
 pub mod users;
+pub mod video;
 pub mod ws;
 
 pub use app::router;

@@ -501,6 +501,7 @@ mod tls_tests {
                 policy_path: None,
                 left_eye: None,
                 deadman: surgmoe_shared::rest::DeadmanKind::Software,
+                stream_fps: 30,
             },
         };
         let server = Server::bind(

@@ -511,12 +511,15 @@ fn phantom_live(args: &ServeSettingsResolved) -> anyhow::Result<Live> {
             in_aspect_of(size, (width, height))
         }
     });
-    let rig = match display_size {
-        Some((w, h)) if u64::from(w) * u64::from(h) > u64::from(width) * u64::from(height) => rig
-            .with_display(w, h)
-            .context("cannot start the phantom's display view (--display-size)")?
-            .with_display_every(u64::from(30u32.div_ceil(args.display_fps))),
-        _ => rig,
+    let display_every = 30u32.div_ceil(args.display_fps);
+    let (rig, stream_fps) = match display_size {
+        Some((w, h)) if u64::from(w) * u64::from(h) > u64::from(width) * u64::from(height) => (
+            rig.with_display(w, h)
+                .context("cannot start the phantom's display view (--display-size)")?
+                .with_display_every(u64::from(display_every)),
+            30 / display_every,
+        ),
+        _ => (rig, 30),
     };
     let left_eye = rig.left_eye();
     let (policy, policy_kind, policy_path) = describe(&stage, &args.policy);
@@ -530,6 +533,7 @@ fn phantom_live(args: &ServeSettingsResolved) -> anyhow::Result<Live> {
             policy_path,
             left_eye,
             deadman: DeadmanKind::Software,
+            stream_fps,
         },
     })
 }
@@ -577,6 +581,8 @@ fn robot_live(
             policy_path,
             left_eye: None,
             deadman: args.deadman,
+            // The capture's rate is the camera's; 30 is what the rigs we know deliver.
+            stream_fps: 30,
         },
     })
 }

@@ -12,6 +12,7 @@ pub(super) fn ask_what_the_server_runs(
     alive: Rc<std::cell::Cell<bool>>,
     source: RwSignal<Option<StereoSourceKind>>,
     deadman_kind: RwSignal<Option<DeadmanKind>>,
+    h264_offered: RwSignal<Option<bool>>,
 ) {
     spawn_local(async move {
         while alive.get() {
@@ -19,6 +20,11 @@ pub(super) fn ask_what_the_server_runs(
                 // `try_`: the page may have gone while the request was out.
                 let _ = source.try_set(health.source);
                 let _ = deadman_kind.try_set(health.deadman);
+                let served = health
+                    .video_codecs
+                    .contains(&surgmoe_shared::video::VideoCodec::H264);
+                let offered = served && super::video::browser_decodes_h264().await;
+                let _ = h264_offered.try_set(Some(offered));
                 return;
             }
             api::sleep_ms(1000).await;
@@ -39,11 +45,17 @@ pub(super) fn stream_opener(
         }
         let handler_store = Rc::clone(&store);
         let probe_token = token.clone();
-        match Socket::open("/ws/stream", &token, move |incoming| {
+        let query = super::video::CHOICES
+            .get(store.borrow().video_choice)
+            .map_or_else(String::new, |choice| choice.query.to_query());
+        match Socket::open(&format!("/ws/stream?{query}"), &token, move |incoming| {
             if let Incoming::Text(text) = &incoming
-                && let Ok(ServerMessage::Hello(_)) = ServerMessage::decode(text)
+                && let Ok(ServerMessage::Hello(hello)) = ServerMessage::decode(text)
             {
                 let mut s = handler_store.borrow_mut();
+                s.video = hello.video;
+                // A new socket's stream starts on a key frame, with a decoder of its own.
+                s.h264 = None;
                 s.stream_open = true;
                 s.stream_since_ms = Some(now_ms());
                 s.stream_refused = None;

@@ -28,7 +28,8 @@ use surgmoe_shared::message::{
 use surgmoe_shared::rest::{
     DeadmanKind, RolloutState, RolloutStatus, StartRolloutRequest, StereoSourceKind,
 };
-use surgmoe_shared::{NUM_PHASES, Phase, StereoFrame};
+use surgmoe_shared::video::{StreamVideo, VIDEO_MAGIC};
+use surgmoe_shared::{NUM_PHASES, Phase, StereoFrame, StereoVideoFrame};
 use wasm_bindgen::JsCast as _;
 
 use crate::alerts::{Alert, Alerts, Conditions};
@@ -45,6 +46,7 @@ mod controls;
 mod draw;
 mod sound;
 mod status;
+mod video;
 mod view;
 mod words;
 
@@ -118,6 +120,18 @@ struct Store {
     /// The newest frame's (index, capture stamp) and when a frame with a new stamp last came.
     last_frame: Option<(u64, u64)>,
     frame_changed_at_ms: Option<f64>,
+    /// The picture this console asks for (an index into `video::CHOICES`) and what the server
+    /// settled on for the open socket.
+    video_choice: usize,
+    video: Option<StreamVideo>,
+    /// The open socket's H.264 decoder, where it carries H.264.
+    h264: Option<video::H264Picture>,
+    /// How long the last pictures took from their bytes to bitmaps, ms.
+    decode_ms: video::DecodeTimes,
+    /// Bytes of pictures received, and (time, bytes) a second ago with the rate since, kbit/s.
+    bytes_received: u64,
+    bytes_mark: Option<(f64, u64)>,
+    received_kbps: Option<u64>,
 }
 
 /// The operator's control connection.
@@ -159,6 +173,11 @@ struct Summary {
     client_fps: Option<u64>,
     frames_received: u64,
     frames_skipped: u64,
+    /// The picture the stream carries, what it costs the link (kbit/s) and this screen (ms a
+    /// picture to decode).
+    video: Option<StreamVideo>,
+    received_kbps: Option<u64>,
+    decode_ms: Option<f64>,
     notices: Vec<Notice>,
     gate_message: Option<String>,
 }
@@ -216,6 +235,9 @@ fn summarize(store: &Store) -> Summary {
         client_fps: store.shown_per_s,
         frames_received: store.frames_received,
         frames_skipped: store.frames_skipped,
+        video: store.video.filter(|_| store.stream_open),
+        received_kbps: store.received_kbps,
+        decode_ms: store.decode_ms.mean().map(|ms| (ms * 10.0).round() / 10.0),
         notices: store.notices.items().to_vec(),
         gate_message: store.gate_message.clone(),
     }
@@ -294,17 +316,18 @@ fn on_stream_message(store: &Shared, incoming: Incoming) {
 }
 
 fn on_frame(store: &Shared, bytes: Vec<u8>) {
+    if bytes.starts_with(&VIDEO_MAGIC) {
+        on_video(store, &bytes);
+        return;
+    }
     {
         let mut s = store.borrow_mut();
         s.frames_received += 1;
+        s.bytes_received += bytes.len() as u64;
         // A frame counts as new when its capture stamp moves (a server re-sending the same
         // capture is a frozen picture too).
         if let Ok(frame) = StereoFrame::decode(&bytes) {
-            let id = (frame.frame_index, frame.timestamp_us);
-            if s.last_frame.is_none_or(|(_, stamp)| stamp != id.1) {
-                s.frame_changed_at_ms = Some(now_ms());
-            }
-            s.last_frame = Some(id);
+            note_capture(&mut s, frame.frame_index, frame.timestamp_us);
         }
         if s.decoding {
             s.frames_skipped += 1;
@@ -314,9 +337,13 @@ fn on_frame(store: &Shared, bytes: Vec<u8>) {
     }
     let store = Rc::clone(store);
     spawn_local(async move {
+        let started = now_ms();
         let decoded = decode_pair(&bytes).await;
         let mut s = store.borrow_mut();
         s.decoding = false;
+        if decoded.is_ok() {
+            s.decode_ms.push(now_ms() - started);
+        }
         match decoded {
             Ok((left, right)) => {
                 // A replaced bitmap's memory is given back now, not when the collector runs.
@@ -334,6 +361,38 @@ fn on_frame(store: &Shared, bytes: Vec<u8>) {
             Err(error) => s.notices.show(Source::Frames, error),
         }
     });
+}
+
+/// The capture stamp of a frame that came: the picture is live while it moves.
+fn note_capture(s: &mut Store, index: u64, stamp: u64) {
+    if s.last_frame.is_none_or(|(_, last)| last != stamp) {
+        s.frame_changed_at_ms = Some(now_ms());
+    }
+    s.last_frame = Some((index, stamp));
+}
+
+/// An H.264 access unit: checked, then decoded (every one: a skipped access unit would break
+/// the pictures after it).
+fn on_video(store: &Shared, bytes: &[u8]) {
+    let mut s = store.borrow_mut();
+    s.frames_received += 1;
+    s.bytes_received += bytes.len() as u64;
+    let frame = match StereoVideoFrame::decode(bytes) {
+        Ok(frame) => frame,
+        Err(error) => {
+            s.notices
+                .show(Source::Frames, words::not_a_video_frame(&error));
+            return;
+        }
+    };
+    note_capture(&mut s, frame.frame_index, frame.timestamp_us);
+    if s.h264.is_none() {
+        s.h264 = Some(video::H264Picture::new(store));
+    }
+    let fed = s.h264.as_mut().map(|picture| picture.feed(&frame));
+    if let Some(Err(error)) = fed {
+        s.notices.show(Source::Frames, error);
+    }
 }
 
 /// The roll-out state's CSS class (not words).
@@ -358,9 +417,16 @@ fn arm_stopped(mode: Option<RobotMode>) -> bool {
 /// The live view; `role` is the signed-in user's.
 #[component]
 pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
-    let store: Shared = Rc::new(RefCell::new(Store::default()));
+    let store: Shared = Rc::new(RefCell::new(Store {
+        video_choice: video::remembered_choice(),
+        ..Store::default()
+    }));
     let summary = RwSignal::new(Summary::default());
     let eye_mode = RwSignal::new(EyeMode::SideBySide);
+    // The picture: this browser's choice, and whether H.264 is offered (the server encodes it
+    // and this browser decodes it).
+    let video_choice = RwSignal::new(store.borrow().video_choice);
+    let h264_offered = RwSignal::new(None::<bool>);
     let operator = page == Page::Operator && role == Role::Operator;
     let can_abort = matches!(role, Role::Operator | Role::Supervisor);
     let store_sv = StoredValue::new_local(Rc::clone(&store));
@@ -380,7 +446,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
     // The faulted roll-out this console acknowledged: its alarm stops.
     let acknowledged = RwSignal::new(None::<String>);
     let deadman_kind = RwSignal::new(None::<DeadmanKind>);
-    connection::ask_what_the_server_runs(alive.get_value(), source, deadman_kind);
+    connection::ask_what_the_server_runs(alive.get_value(), source, deadman_kind, h264_offered);
 
     // The stream socket, reopened a second after it closes.
     let open_stream = connection::stream_opener(
@@ -390,6 +456,37 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         alive.get_value(),
     );
     open_stream();
+    // A new choice of picture is a new stream socket, opened now.
+    let choose_video = {
+        let store = Rc::clone(&store);
+        let sockets = sockets.get_value();
+        let open_stream = Rc::clone(&open_stream);
+        move |index: usize| {
+            if index >= video::CHOICES.len() || index == store.borrow().video_choice {
+                return;
+            }
+            video::remember_choice(index);
+            video_choice.set(index);
+            {
+                let mut s = store.borrow_mut();
+                s.video_choice = index;
+                s.stream_open = false;
+                s.video = None;
+                s.h264 = None;
+            }
+            sockets.borrow_mut().0 = None;
+            open_stream();
+        }
+    };
+    // A remembered H.264 choice the server or this browser cannot serve falls back to JPEG.
+    Effect::new({
+        let choose_video = choose_video.clone();
+        move |_| {
+            if h264_offered.get() == Some(false) && video_choice.get_untracked() != 0 {
+                choose_video(0);
+            }
+        }
+    });
 
     // The control socket (operator page only), likewise reopened.
     let open_control = connection::control_opener(
@@ -441,6 +538,17 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                             s.rate_mark = Some((now, s.frames_shown));
                         }
                         None => s.rate_mark = Some((now, s.frames_shown)),
+                        _ => {}
+                    }
+                    match s.bytes_mark {
+                        Some((at, bytes)) if now - at >= 1000.0 => {
+                            s.received_kbps = Some(
+                                ((s.bytes_received - bytes) as f64 * 8.0 / (now - at)).round()
+                                    as u64,
+                            );
+                            s.bytes_mark = Some((now, s.bytes_received));
+                        }
+                        None => s.bytes_mark = Some((now, s.bytes_received)),
                         _ => {}
                     }
                 }
@@ -863,7 +971,8 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
                         {title}<small>{detail}</small>
                     </p>
                 })}
-                <view::StereoView eye_mode=eye_mode stereo_ref=stereo_ref summary=summary/>
+                <view::StereoView eye_mode=eye_mode stereo_ref=stereo_ref summary=summary
+                    video_choice=video_choice h264_offered=h264_offered choose_video=choose_video/>
                 <view::TimelineView timeline_ref=timeline_ref/>
                 <div class="below-view">
                 // For reading and set-up, not operation: beside the picture, so the controls

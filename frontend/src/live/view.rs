@@ -9,7 +9,19 @@ pub(super) fn StereoView(
     eye_mode: RwSignal<EyeMode>,
     stereo_ref: NodeRef<leptos::html::Canvas>,
     summary: RwSignal<Summary>,
+    video_choice: RwSignal<usize>,
+    h264_offered: RwSignal<Option<bool>>,
+    choose_video: impl Fn(usize) + Clone + 'static,
 ) -> impl IntoView {
+    let on_video = move |event: leptos::ev::Event| {
+        let index = event
+            .target()
+            .and_then(|t| t.dyn_into::<web_sys::HtmlSelectElement>().ok())
+            .and_then(|select| select.value().parse::<usize>().ok());
+        if let Some(index) = index {
+            choose_video(index);
+        }
+    };
     view! {
         <div class="eye-modes" role="group" aria-label=words::STEREO_GROUP>
             <button class:active=move || eye_mode.get() == EyeMode::SideBySide
@@ -21,6 +33,23 @@ pub(super) fn StereoView(
             <button class:active=move || eye_mode.get() == EyeMode::Anaglyph
                 aria-pressed=move || (eye_mode.get() == EyeMode::Anaglyph).to_string()
                 on:click=move |_| eye_mode.set(EyeMode::Anaglyph)>{words::ANAGLYPH}</button>
+            <span id="status-picture" class="picture-cost" data-video=move || video_code(summary.get().video)
+                data-kbps=move || summary.get().received_kbps.unwrap_or(0)
+                data-decode-ms=move || { summary.get().decode_ms.map_or(String::new(), |ms| format!("{ms:.1}")) }>
+                {move || words::picture(&summary.get())}
+            </span>
+            <label class="video-choice" title=move || if h264_offered.get() == Some(false) { words::VIDEO_NO_H264 } else { words::VIDEO_TITLE }>
+                {words::VIDEO_LABEL}
+                <select id="video-choice" on:change=on_video
+                    prop:value=move || video_choice.get().to_string()>
+                    {video::CHOICES.iter().enumerate().map(|(i, choice)| view! {
+                        <option value=i.to_string() selected=move || video_choice.get() == i
+                            disabled=move || { i > 0 && h264_offered.get() != Some(true) }>
+                            {choice.label}
+                        </option>
+                    }).collect_view()}
+                </select>
+            </label>
         </div>
         <canvas id="stereo" node_ref=stereo_ref width="512" height="192"
             role="img" aria-label=words::STEREO_LABEL></canvas>
@@ -34,6 +63,15 @@ pub(super) fn StereoView(
                 {words::NOT_LIVE}
             </p>
         </Show>
+    }
+}
+
+/// The picture's kind as the page's data attribute says it (for whoever checks it: the tests).
+fn video_code(video: Option<StreamVideo>) -> &'static str {
+    match video {
+        Some(StreamVideo::Jpeg) => "jpeg",
+        Some(StreamVideo::H264 { .. }) => "h264",
+        None => "",
     }
 }
 

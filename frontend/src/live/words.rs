@@ -301,6 +301,14 @@ pub(super) const STEREO_GROUP: &str = "stereo display";
 pub(super) const SIDE_BY_SIDE: &str = "Side by side";
 pub(super) const LEFT_EYE: &str = "Left eye";
 pub(super) const ANAGLYPH: &str = "Anaglyph";
+pub(super) const VIDEO_LABEL: &str = "Picture";
+pub(super) const VIDEO_TITLE: &str = "What the stream sends this screen: JPEG keeps each picture whole; H.264 costs the link far less (for remote supervision over a thin link) and shows a picture a little softer";
+pub(super) const VIDEO_JPEG: &str = "JPEG · every picture whole";
+pub(super) const VIDEO_H264_4000: &str = "H.264 · up to 4 Mbit/s";
+pub(super) const VIDEO_H264_1000: &str = "H.264 · up to 1 Mbit/s";
+pub(super) const VIDEO_H264_250: &str = "H.264 · up to 250 kbit/s (thin link)";
+pub(super) const VIDEO_NO_H264: &str =
+    "H.264 is not offered: the server has no encoder or this browser no decoder";
 pub(super) const STEREO_LABEL: &str =
     "the endoscope's stereo picture with the predicted trajectory";
 pub(super) const NOT_LIVE: &str =
@@ -381,6 +389,30 @@ pub(super) fn grip(probability: f32) -> String {
 
 pub(super) const JPEG_DOES_NOT_DECODE: &str = "its JPEG image does not decode";
 pub(super) const NO_IMAGE: &str = "the browser gave no image";
+
+pub(super) fn not_a_video_frame(error: &dyn std::fmt::Display) -> String {
+    format!("an H.264 frame from the server is not a stereo video frame: {error}")
+}
+
+pub(super) fn h264_does_not_decode(error: &str) -> String {
+    format!("the H.264 picture does not decode ({error}); waiting for the next key frame")
+}
+
+/// The picture the stream carries, what it costs the link and this screen.
+pub(super) fn picture(s: &Summary) -> String {
+    let kind = match s.video {
+        Some(StreamVideo::H264 { kbps }) => format!("H.264 ≤ {kbps} kbit/s"),
+        Some(StreamVideo::Jpeg) => "JPEG".to_owned(),
+        None => return String::new(),
+    };
+    let link = s
+        .received_kbps
+        .map_or(String::new(), |k| format!(" · {k} kbit/s"));
+    let decode = s
+        .decode_ms
+        .map_or(String::new(), |ms| format!(" · decode {ms:.1} ms"));
+    format!("{kind}{link}{decode}")
+}
 
 pub(super) fn not_a_stereo_frame(error: &dyn std::fmt::Display) -> String {
     format!("a video frame from the server is not a stereo frame: {error}")

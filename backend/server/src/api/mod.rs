@@ -11,6 +11,7 @@ use axum::Json;
 use axum::extract::State;
 use surgmoe_shared::PROTOCOL_VERSION;
 use surgmoe_shared::rest::{ApiError, HealthResponse, WhoAmIResponse};
+use surgmoe_shared::video::VideoCodec;
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 use utoipa_axum::router::OpenApiRouter;
@@ -93,6 +94,10 @@ async fn health(State(state): State<Arc<AppState>>) -> Json<HealthResponse> {
         uptime_s: state.uptime_s(),
         source: state.hub().map(|hub| hub.setup().source),
         deadman: state.hub().map(|hub| hub.setup().deadman),
+        video_codecs: match state.hub() {
+            Some(hub) if hub.video.available() => vec![VideoCodec::Jpeg, VideoCodec::H264],
+            _ => vec![VideoCodec::Jpeg],
+        },
     })
 }
 

@@ -239,6 +239,7 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
         protocol_version: surgmoe_shared::PROTOCOL_VERSION,
         role: caller.role,
         session: session.clone(),
+        video: None,
     });
     let mut last_heard = Instant::now();
     let mut last_message = Instant::now();

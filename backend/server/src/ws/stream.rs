@@ -6,12 +6,18 @@
 //! it is ready and skips the rest (the frame-index gap is its drop count); notices come from a
 //! bounded broadcast, and a client that falls behind by more than its length loses the oldest
 //! (counted) and carries on. Nothing a client does can slow the loop.
+//!
+//! A viewer that asks for H.264 (`?video=h264&max_kbps=N`) gets the access units of its rung
+//! instead of the JPEG frames, from a bounded broadcast: a viewer that falls behind by more than
+//! its length loses frames, and since a lost access unit breaks the pictures after it, it then
+//! skips to the next key frame (and asks the encoder for one).
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use axum::extract::State;
+use axum::extract::rejection::QueryRejection;
 use axum::extract::ws::{Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
+use axum::extract::{Query, State};
 use axum::http::HeaderMap;
 use axum::response::Response;
 use futures_util::{SinkExt as _, StreamExt as _};
@@ -20,34 +26,92 @@ use tokio::sync::broadcast::error::RecvError;
 
 use crate::audit::AuditKind;
 use crate::auth::{Caller, WS_PROTOCOL};
+use crate::error::ApiFailure;
 use crate::hub::{Channel, ClientCounters, Hub, role_index};
 use crate::state::AppState;
+use crate::video::{VideoMessage, VideoSubscription};
+use axum::http::StatusCode;
+use axum::response::IntoResponse as _;
+use surgmoe_shared::video::{StreamQuery, StreamVideo};
 
 /// `GET /ws/stream`: authenticate, then upgrade.
 pub(crate) async fn upgrade(
     State(state): State<Arc<AppState>>,
     headers: HeaderMap,
     axum::Extension(peer): axum::Extension<crate::auth::Peer>,
+    query: Result<Query<StreamQuery>, QueryRejection>,
     ws: WebSocketUpgrade,
 ) -> Response {
+    let video = match query
+        .map_err(|e| e.body_text())
+        .and_then(|Query(q)| q.settle().map_err(|e| e.to_string()))
+    {
+        Ok(video) => video,
+        Err(message) => {
+            return ApiFailure::new(
+                StatusCode::BAD_REQUEST,
+                ErrorCode::InvalidRequest,
+                &format!("/ws/stream: {message}"),
+            )
+            .into_response();
+        }
+    };
     match super::admit(&state, &headers, "/ws/stream", peer).await {
-        Ok((caller, hub, slot)) => ws
-            .protocols([WS_PROTOCOL])
-            .max_message_size(super::MAX_CLIENT_MESSAGE_BYTES)
-            .max_frame_size(super::MAX_CLIENT_MESSAGE_BYTES)
-            .on_upgrade(move |socket| async move {
-                let _slot = slot;
-                run(socket, state, hub, caller).await;
-            }),
+        Ok((caller, hub, slot)) => {
+            // Refused before the upgrade, so the client hears why (a browser's WebSocket does
+            // not show the body; the console asks the health route what the server encodes).
+            let subscription = match video {
+                StreamVideo::Jpeg => None,
+                StreamVideo::H264 { kbps } => match hub.video.join(kbps) {
+                    Ok(subscription) => Some(subscription),
+                    Err(error) => {
+                        return ApiFailure::new(
+                            StatusCode::NOT_IMPLEMENTED,
+                            ErrorCode::InvalidRequest,
+                            &error.to_string(),
+                        )
+                        .into_response();
+                    }
+                },
+            };
+            ws.protocols([WS_PROTOCOL])
+                .max_message_size(super::MAX_CLIENT_MESSAGE_BYTES)
+                .max_frame_size(super::MAX_CLIENT_MESSAGE_BYTES)
+                .on_upgrade(move |socket| async move {
+                    let _slot = slot;
+                    let _rung = subscription
+                        .as_ref()
+                        .map(|s| Rung(Arc::clone(&hub), s.kbps));
+                    run(socket, state, hub, caller, video, subscription).await;
+                })
+        }
         Err(refused) => refused,
     }
 }
 
-async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Caller) {
+/// A viewer's place on an H.264 rung, given back however the session ends (an upgrade that
+/// never completes included: the closure that owns it is dropped).
+struct Rung(Arc<Hub>, u32);
+
+impl Drop for Rung {
+    fn drop(&mut self) {
+        self.0.video.leave(self.1);
+    }
+}
+
+async fn run(
+    socket: WebSocket,
+    state: Arc<AppState>,
+    hub: Arc<Hub>,
+    caller: Caller,
+    video: StreamVideo,
+    mut subscription: Option<VideoSubscription>,
+) {
     let (mut sink, mut stream) = socket.split();
     let session = hub.new_session_id();
     let counters = Arc::new(ClientCounters {
         role: caller.role,
+        video,
         frames_sent: AtomicU64::new(0),
         frames_dropped: AtomicU64::new(0),
         last_seq: AtomicU64::new(0),
@@ -66,7 +130,7 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
         None,
         Some(&caller.user),
         Some(caller.role),
-        &format!("session {session}"),
+        &format!("session {session}, {}", describe(video)),
     );
 
     let mut frames = hub.frames();
@@ -78,11 +142,16 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
     telemetry.mark_changed();
     predictions.mark_changed();
     let mut last_frame: Option<u64> = None;
+    // H.264: the last access unit handed on, and whether the viewer waits for a key frame (at
+    // the start, and after it lost frames).
+    let mut last_unit: Option<u64> = None;
+    let mut awaiting_key = true;
     let hello = ServerMessage::Hello(Hello {
         server_version: crate::VERSION.to_owned(),
         protocol_version: surgmoe_shared::PROTOCOL_VERSION,
         role: caller.role,
         session: session.clone(),
+        video: Some(video),
     });
     let text = |m: &ServerMessage| Message::Text(Utf8Bytes::from(m.encode()));
     'session: {
@@ -124,7 +193,35 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
                         None => continue,
                     }
                 },
-                changed = frames.changed() => {
+                unit = next_unit(&mut subscription) => match unit {
+                    Ok(unit) => {
+                        let lost = last_unit.map_or(0, |last| unit.seq.saturating_sub(last + 1));
+                        last_unit = Some(unit.seq);
+                        if lost > 0 {
+                            awaiting_key = true;
+                        }
+                        if awaiting_key && !unit.key {
+                            counters.frames_dropped.fetch_add(1, Ordering::Relaxed);
+                            hub.metrics.frames_dropped.fetch_add(1, Ordering::Relaxed);
+                            continue;
+                        }
+                        awaiting_key = false;
+                        counters.frames_sent.fetch_add(1, Ordering::Relaxed);
+                        hub.metrics.frames_sent.fetch_add(1, Ordering::Relaxed);
+                        Message::Binary(unit.bytes)
+                    }
+                    Err(RecvError::Lagged(lost)) => {
+                        counters.frames_dropped.fetch_add(lost, Ordering::Relaxed);
+                        hub.metrics.frames_dropped.fetch_add(lost, Ordering::Relaxed);
+                        awaiting_key = true;
+                        if let Some(s) = &subscription {
+                            hub.video.want_key_frame(s.kbps);
+                        }
+                        continue;
+                    }
+                    Err(RecvError::Closed) => break 'session,
+                },
+                changed = frames.changed(), if subscription.is_none() => {
                     if changed.is_err() { break 'session; }
                     let Some(frame) = frames.borrow_and_update().clone() else { continue };
                     if let Some(last) = last_frame
@@ -146,6 +243,7 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
             }
         }
     }
+    drop(subscription);
     gauge.fetch_sub(1, Ordering::Relaxed);
     hub.metrics
         .stream_clients
@@ -165,4 +263,21 @@ async fn run(socket: WebSocket, state: Arc<AppState>, hub: Arc<Hub>, caller: Cal
             counters.frames_dropped.load(Ordering::Relaxed)
         ),
     );
+}
+
+/// The next access unit of an H.264 viewer; never ready for a JPEG viewer.
+async fn next_unit(
+    subscription: &mut Option<VideoSubscription>,
+) -> Result<VideoMessage, RecvError> {
+    match subscription {
+        Some(subscription) => subscription.units.recv().await,
+        None => std::future::pending().await,
+    }
+}
+
+fn describe(video: StreamVideo) -> String {
+    match video {
+        StreamVideo::Jpeg => "JPEG".to_owned(),
+        StreamVideo::H264 { kbps } => format!("H.264 at {kbps} kbit/s"),
+    }
 }
