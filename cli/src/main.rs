@@ -419,6 +419,15 @@ enum BenchCommand {
         /// over loopback, for the whole run.
         #[arg(long, default_value_t = 0)]
         auth_flood: usize,
+        /// The picture every viewer asks for: `jpeg` (per-eye JPEG) or `h264`.
+        #[arg(long, default_value = "jpeg")]
+        video: String,
+        /// The H.264 viewers' bitrate cap, kbit/s (the largest rung under it is used).
+        #[arg(long)]
+        max_kbps: Option<u32>,
+        /// The phantom's display view (`serve --display-size`); the server's default when absent.
+        #[arg(long)]
+        display_size: Option<String>,
     },
     /// What the durable audit log costs: entries per second back to back and the latency of
     /// single entries, with `synchronous = FULL` (the server's) and `NORMAL`. Prints JSON.
@@ -609,13 +618,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 policy,
                 static_dir,
                 auth_flood,
-            } => commands::bench_stream::bench_stream(
+                video,
+                max_kbps,
+                display_size,
+            } => commands::bench_stream::bench_stream(&commands::bench_stream::StreamBench {
                 viewers,
                 duration_s,
-                &policy,
-                &static_dir,
+                policy,
+                static_dir,
                 auth_flood,
-            ),
+                video,
+                max_kbps,
+                display_size,
+            }),
         },
         Command::Generate {
             episodes,

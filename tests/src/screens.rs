@@ -23,9 +23,10 @@ pub const PIXEL_DELTA: u8 = 40;
 pub const TOLERANCE: f64 = 0.0025;
 
 /// The CSS that hides the pages' pictures for a compared screenshot (layout unchanged): the
-/// canvases and images, and the gate's phase bars, whose lengths are live values.
+/// canvases and images, the gate's phase bars, whose lengths are live values, and what the
+/// picture costs (a rate and a decode time that change with every second).
 pub const HIDE_PICTURES: &str =
-    "canvas, img, .phase-bars .bar i { visibility: hidden !important; }";
+    "canvas, img, .phase-bars .bar i, .picture-cost { visibility: hidden !important; }";
 
 /// Where the references are kept.
 pub fn reference_dir() -> PathBuf {

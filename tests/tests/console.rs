@@ -2004,7 +2004,9 @@ mod live {
 
     async fn picture_attr(browser: &Client, name: &str) -> anyhow::Result<String> {
         Ok(browser
-            .find(Locator::Css("#status-picture"))
+            .wait()
+            .at_most(UI_TIMEOUT)
+            .for_element(Locator::Css("#status-picture"))
             .await?
             .attr(name)
             .await?

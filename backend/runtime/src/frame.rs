@@ -65,3 +65,14 @@ impl Frame {
         Some((self.left.as_ref()?, self.right.as_ref()?))
     }
 }
+
+/// One image as JPEG at `quality` (1-100).
+///
+/// Here rather than at the callers: the encoder is generic, so it is compiled where it is
+/// instantiated, and this crate is optimised in the dev profile the demo and the tests run
+/// (instantiated in the server, unoptimised, a 320x240 pair took 35 ms instead of a few).
+pub fn encode_jpeg(image: &RgbImage, quality: u8) -> Result<Vec<u8>, image::ImageError> {
+    let mut out = Vec::with_capacity(16 * 1024);
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality).encode_image(image)?;
+    Ok(out)
+}

@@ -141,6 +141,12 @@ pub enum HubError {
 #[derive(Debug, Default)]
 pub struct Metrics {
     pub frames_encoded: AtomicU64,
+    /// H.264 access units encoded, all rungs.
+    pub video_units_encoded: AtomicU64,
+    /// Time spent encoding the display view for the stream: both eyes as JPEG, and one picture
+    /// for every H.264 rung.
+    pub jpeg_encode: Durations,
+    pub h264_encode: Durations,
     /// Rendered or captured frames the encoder skipped because a newer one had arrived.
     pub frames_not_encoded: AtomicU64,
     pub frame_encode_failures: AtomicU64,
@@ -163,6 +169,23 @@ pub struct Metrics {
     pub inference: Mutex<LatencyHistogram>,
 }
 
+/// A count of timed operations and their total time.
+#[derive(Debug, Default)]
+pub struct Durations {
+    pub count: AtomicU64,
+    pub total_ns: AtomicU64,
+}
+
+impl Durations {
+    pub fn add(&self, took: Duration) {
+        self.count.fetch_add(1, Ordering::Relaxed);
+        self.total_ns.fetch_add(
+            u64::try_from(took.as_nanos()).unwrap_or(u64::MAX),
+            Ordering::Relaxed,
+        );
+    }
+}
+
 /// One stream client's counters.
 #[derive(Debug)]
 pub struct ClientCounters {
@@ -173,12 +196,17 @@ pub struct ClientCounters {
     pub frames_dropped: AtomicU64,
     /// The encoder sequence number of the last frame handed to this client's socket.
     pub last_seq: AtomicU64,
+    /// An H.264 client's access units waiting in its queue.
+    pub video_queued: AtomicU64,
 }
 
 impl ClientCounters {
     /// Encoded frames this client has not been given yet: 0 or 1 for a client that keeps up;
     /// growing while its socket is stalled (its skip count is only known once it drains).
     pub fn behind(&self, encoded: u64) -> u64 {
+        if self.video != StreamVideo::Jpeg {
+            return self.video_queued.load(Ordering::Relaxed);
+        }
         encoded.saturating_sub(self.last_seq.load(Ordering::Relaxed))
     }
 }
@@ -1321,6 +1349,7 @@ impl Hub {
                     }
                     _ => None,
                 };
+                let started = std::time::Instant::now();
                 let shown = match &frame.display {
                     Some(display) if wanted_jpeg => Some(encode_stereo(
                         display.index,
@@ -1331,6 +1360,9 @@ impl Hub {
                     Some(_) => None,
                     None => policy.clone(),
                 };
+                if frame.display.is_some() && shown.is_some() {
+                    hub.metrics.jpeg_encode.add(started.elapsed());
+                }
                 // The H.264 viewers see the same picture, once per new one.
                 let video_failures = match (frame.shown_eyes(), &frame.display) {
                     (Some((left, right)), display)
@@ -1339,7 +1371,14 @@ impl Hub {
                         let (index, at) = display
                             .as_ref()
                             .map_or((frame.index, frame.at), |d| (d.index, d.at));
-                        let (_, errors) = hub.video.encode(index, wall_us(at), left, right);
+                        let started = std::time::Instant::now();
+                        let (encoded, errors) = hub.video.encode(index, wall_us(at), left, right);
+                        if encoded > 0 {
+                            hub.metrics.h264_encode.add(started.elapsed());
+                        }
+                        hub.metrics
+                            .video_units_encoded
+                            .fetch_add(encoded as u64, Ordering::Relaxed);
                         for error in &errors {
                             tracing::warn!(%error, "an H.264 stream lost a picture");
                         }
@@ -1436,12 +1475,8 @@ pub fn encode_stereo(
     right: &image::RgbImage,
     timestamp_us: u64,
 ) -> Option<EncodedFrame> {
-    let jpeg = |image: &image::RgbImage| -> Option<Vec<u8>> {
-        let mut out = Vec::with_capacity(16 * 1024);
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, STREAM_JPEG_QUALITY)
-            .encode_image(image)
-            .ok()?;
-        Some(out)
+    let jpeg = |image: &image::RgbImage| {
+        surgmoe_runtime::frame::encode_jpeg(image, STREAM_JPEG_QUALITY).ok()
     };
     let (left_jpeg, right_jpeg) = (jpeg(left)?, jpeg(right)?);
     let bytes = StereoFrame {
@@ -1475,6 +1510,7 @@ mod tests {
     fn a_client_is_behind_by_the_frames_encoded_since_its_last() {
         let client = ClientCounters {
             video: StreamVideo::Jpeg,
+            video_queued: AtomicU64::new(0),
             role: Role::Viewer,
             frames_sent: AtomicU64::new(0),
             frames_dropped: AtomicU64::new(0),

@@ -10,10 +10,15 @@
 //! requests with bad tokens (the viewer's name, a wrong secret: each one a candidate for an argon2
 //! verification) back to back for the whole run, and the bench reports what they were answered
 //! beside the loop's figures. The server runs with its audit log (`--data-dir`), as on the robot.
+//!
+//! `--video h264 --max-kbps N` has every viewer ask for H.264 instead of JPEG. Each viewer also
+//! times each picture from its capture (the stamp in its header, the server's wall clock on this
+//! machine) to its arrival: what encoding and the socket add, without the client's decoding.
 
-use std::path::Path;
+use std::path::PathBuf;
 use std::process::Stdio;
 use std::sync::Arc;
+use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
@@ -32,6 +37,45 @@ struct ViewerCounts {
     frames: AtomicU64,
     bytes: AtomicU64,
     telemetry: AtomicU64,
+    /// Capture-to-arrival of each picture in the measured window, ms.
+    latency_ms: Mutex<Vec<f64>>,
+    measuring: AtomicBool,
+}
+
+/// What `surgmoe bench stream` runs.
+#[derive(Debug, Clone)]
+pub(crate) struct StreamBench {
+    pub(crate) viewers: usize,
+    pub(crate) duration_s: f64,
+    pub(crate) policy: String,
+    pub(crate) static_dir: PathBuf,
+    pub(crate) auth_flood: usize,
+    pub(crate) video: String,
+    pub(crate) max_kbps: Option<u32>,
+    pub(crate) display_size: Option<String>,
+}
+
+/// The capture stamp of a stream message (JPEG or H.264: both headers keep it at byte 16).
+fn capture_stamp_us(bytes: &[u8]) -> Option<u64> {
+    if let Ok(frame) = surgmoe_shared::StereoFrame::decode(bytes) {
+        return Some(frame.timestamp_us);
+    }
+    surgmoe_shared::StereoVideoFrame::decode(bytes)
+        .ok()
+        .map(|frame| frame.timestamp_us)
+}
+
+fn unix_us() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros() as u64)
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
 fn clock_ticks_per_s() -> f64 {
@@ -70,15 +114,9 @@ async fn ws(
     Ok(tokio_tungstenite::connect_async(request).await?.0)
 }
 
-pub(crate) fn bench_stream(
-    viewers: usize,
-    duration_s: f64,
-    policy: &str,
-    static_dir: &Path,
-    auth_flood: usize,
-) -> anyhow::Result<()> {
+pub(crate) fn bench_stream(bench: &StreamBench) -> anyhow::Result<()> {
     let tokio = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
-    tokio.block_on(run(viewers, duration_s, policy, static_dir, auth_flood))
+    tokio.block_on(run(bench))
 }
 
 /// What the flood's requests were answered, by status.
@@ -117,13 +155,22 @@ async fn flood(base: String, counts: Arc<FloodCounts>, stop: Arc<AtomicBool>, cl
     }
 }
 
-async fn run(
-    viewers: usize,
-    duration_s: f64,
-    policy: &str,
-    static_dir: &Path,
-    auth_flood: usize,
-) -> anyhow::Result<()> {
+async fn run(bench: &StreamBench) -> anyhow::Result<()> {
+    let (viewers, duration_s, policy, auth_flood) = (
+        bench.viewers,
+        bench.duration_s,
+        bench.policy.as_str(),
+        bench.auth_flood,
+    );
+    let query = surgmoe_shared::video::StreamQuery {
+        video: match bench.video.as_str() {
+            "jpeg" => surgmoe_shared::video::VideoCodec::Jpeg,
+            "h264" => surgmoe_shared::video::VideoCodec::H264,
+            other => bail!("--video {other}: jpeg or h264"),
+        },
+        max_kbps: bench.max_kbps,
+    };
+    let settled = query.settle()?;
     let dir = tempfile::tempdir()?;
     let config_path = dir.path().join("surgmoe.toml");
     let mut config = ServerConfig::default();
@@ -145,7 +192,15 @@ async fn run(
         .arg("--config")
         .arg(&config_path)
         .arg("--static-dir")
-        .arg(static_dir)
+        .arg(&bench.static_dir)
+        .args(
+            bench
+                .display_size
+                .as_ref()
+                .map(|size| ["--display-size", size.as_str()])
+                .into_iter()
+                .flatten(),
+        )
         // Recorded and audited, as every roll-out on the robot is.
         .arg("--record-dir")
         .arg(dir.path().join("recordings"))
@@ -250,7 +305,7 @@ async fn run(
         .collect();
     let mut viewer_tasks = Vec::new();
     for count in &counts {
-        let mut socket = ws(&format!("{ws_base}ws/stream"), &viewer).await?;
+        let mut socket = ws(&format!("{ws_base}ws/stream?{}", query.to_query()), &viewer).await?;
         let (count, stop) = (Arc::clone(count), Arc::clone(&stop));
         viewer_tasks.push(tokio::spawn(async move {
             while !stop.load(Ordering::Relaxed) {
@@ -258,6 +313,16 @@ async fn run(
                     Ok(Some(Ok(Message::Binary(bytes)))) => {
                         count.frames.fetch_add(1, Ordering::Relaxed);
                         count.bytes.fetch_add(bytes.len() as u64, Ordering::Relaxed);
+                        if count.measuring.load(Ordering::Relaxed)
+                            && let Some(stamp) = capture_stamp_us(&bytes)
+                        {
+                            let ms = unix_us().saturating_sub(stamp) as f64 / 1e3;
+                            count
+                                .latency_ms
+                                .lock()
+                                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                                .push(ms);
+                        }
                     }
                     Ok(Some(Ok(Message::Text(text)))) => {
                         if text.as_str().contains("\"type\":\"telemetry\"") {
@@ -294,6 +359,9 @@ async fn run(
             )
         })
         .collect();
+    for count in &counts {
+        count.measuring.store(true, Ordering::Relaxed);
+    }
     let metrics_before = scrape(&http, &base, &viewer).await?;
     let cpu_before = cpu_seconds(pid)?;
     let started = Instant::now();
@@ -323,6 +391,18 @@ async fn run(
     let fps: Vec<f64> = per_viewer.iter().map(|v| v.0).collect();
     let delta = |name: &str| metric(&metrics_after, name) - metric(&metrics_before, name);
     let encoded_fps = delta("surgmoe_stream_frames_encoded_total") / wall;
+    let units_fps = delta("surgmoe_stream_video_units_encoded_total") / wall;
+    let mut latencies: Vec<f64> = counts
+        .iter()
+        .flat_map(|c| {
+            c.latency_ms
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .clone()
+        })
+        .collect();
+    latencies.sort_by(f64::total_cmp);
+    let kbps: Vec<f64> = per_viewer.iter().map(|v| v.1 * 8.0 / 1000.0).collect();
     let cores = std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get);
     println!(
         "{}",
@@ -331,7 +411,27 @@ async fn run(
             "policy": policy,
             "duration_s": wall,
             "rollouts_started": rollouts.load(Ordering::Relaxed),
+            "video": settled,
             "frames_encoded_per_s": encoded_fps,
+            "h264_units_encoded_per_s": units_fps,
+            "encode_ms_mean": {
+                "jpeg_both_eyes": delta("surgmoe_stream_encode_seconds_sum{codec=\"jpeg\"}") * 1e3
+                    / delta("surgmoe_stream_encode_seconds_count{codec=\"jpeg\"}"),
+                "h264_all_rungs": delta("surgmoe_stream_encode_seconds_sum{codec=\"h264\"}") * 1e3
+                    / delta("surgmoe_stream_encode_seconds_count{codec=\"h264\"}"),
+            },
+            "viewer_kbit_per_s": {
+                "min": kbps.iter().copied().fold(f64::INFINITY, f64::min),
+                "mean": kbps.iter().sum::<f64>() / kbps.len().max(1) as f64,
+                "max": kbps.iter().copied().fold(0.0, f64::max),
+            },
+            "capture_to_arrival_ms": {
+                "p50": percentile(&latencies, 0.5),
+                "p90": percentile(&latencies, 0.9),
+                "p99": percentile(&latencies, 0.99),
+                "max": latencies.last().copied().unwrap_or(f64::NAN),
+                "pictures": latencies.len(),
+            },
             "viewer_frames_per_s": {
                 "min": fps.iter().copied().fold(f64::INFINITY, f64::min),
                 "mean": fps.iter().sum::<f64>() / fps.len().max(1) as f64,

@@ -288,9 +288,7 @@ fn run(args: &EvalRunArgs) -> anyhow::Result<()> {
 }
 
 fn jpeg(image: &image::RgbImage) -> anyhow::Result<Vec<u8>> {
-    let mut bytes = Vec::new();
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 90).encode_image(image)?;
-    Ok(bytes)
+    Ok(surgmoe_runtime::frame::encode_jpeg(image, 90)?)
 }
 
 fn record(

@@ -302,11 +302,11 @@ pub(super) const SIDE_BY_SIDE: &str = "Side by side";
 pub(super) const LEFT_EYE: &str = "Left eye";
 pub(super) const ANAGLYPH: &str = "Anaglyph";
 pub(super) const VIDEO_LABEL: &str = "Picture";
-pub(super) const VIDEO_TITLE: &str = "What the stream sends this screen: JPEG keeps each picture whole; H.264 costs the link far less (for remote supervision over a thin link) and shows a picture a little softer";
-pub(super) const VIDEO_JPEG: &str = "JPEG · every picture whole";
-pub(super) const VIDEO_H264_4000: &str = "H.264 · up to 4 Mbit/s";
-pub(super) const VIDEO_H264_1000: &str = "H.264 · up to 1 Mbit/s";
-pub(super) const VIDEO_H264_250: &str = "H.264 · up to 250 kbit/s (thin link)";
+pub(super) const VIDEO_TITLE: &str = "What the stream sends this screen: JPEG keeps each picture whole; H.264 costs the link far less (for remote supervision over a thin link) under the cap chosen, and shows a picture a little softer";
+pub(super) const VIDEO_JPEG: &str = "JPEG";
+pub(super) const VIDEO_H264_4000: &str = "H.264 · 4 Mbit/s";
+pub(super) const VIDEO_H264_1000: &str = "H.264 · 1 Mbit/s";
+pub(super) const VIDEO_H264_250: &str = "H.264 · 250 kbit/s";
 pub(super) const VIDEO_NO_H264: &str =
     "H.264 is not offered: the server has no encoder or this browser no decoder";
 pub(super) const STEREO_LABEL: &str =

@@ -287,11 +287,36 @@ fn render_clients(out: &mut String, metrics: &Metrics) {
             client.behind(encoded)
         );
     }
+    let _ = writeln!(
+        out,
+        "# HELP surgmoe_stream_encode_seconds time spent encoding the stream's display view (jpeg: both eyes; h264: one picture for every bitrate rung)"
+    );
+    let _ = writeln!(out, "# TYPE surgmoe_stream_encode_seconds summary");
+    for (codec, durations) in [
+        ("jpeg", &metrics.jpeg_encode),
+        ("h264", &metrics.h264_encode),
+    ] {
+        let _ = writeln!(
+            out,
+            "surgmoe_stream_encode_seconds_sum{{codec=\"{codec}\"}} {}",
+            durations.total_ns.load(Ordering::Relaxed) as f64 / 1e9
+        );
+        let _ = writeln!(
+            out,
+            "surgmoe_stream_encode_seconds_count{{codec=\"{codec}\"}} {}",
+            durations.count.load(Ordering::Relaxed)
+        );
+    }
     for (name, help, value) in [
         (
             "surgmoe_stream_frames_encoded_total",
             "stereo frames encoded for the stream",
             &metrics.frames_encoded,
+        ),
+        (
+            "surgmoe_stream_video_units_encoded_total",
+            "H.264 access units encoded for the stream, all bitrate rungs",
+            &metrics.video_units_encoded,
         ),
         (
             "surgmoe_stream_frames_sent_total",

@@ -115,6 +115,7 @@ async fn run(
         frames_sent: AtomicU64::new(0),
         frames_dropped: AtomicU64::new(0),
         last_seq: AtomicU64::new(0),
+        video_queued: AtomicU64::new(0),
     });
     hub.metrics
         .stream_clients
@@ -195,6 +196,9 @@ async fn run(
                 },
                 unit = next_unit(&mut subscription) => match unit {
                     Ok(unit) => {
+                        if let Some(s) = &subscription {
+                            counters.video_queued.store(s.units.len() as u64, Ordering::Relaxed);
+                        }
                         let lost = last_unit.map_or(0, |last| unit.seq.saturating_sub(last + 1));
                         last_unit = Some(unit.seq);
                         if lost > 0 {
