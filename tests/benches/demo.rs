@@ -7,8 +7,9 @@
 //! counters (servo cycles, missed deadlines, lateness) and the policy's rate and latency, and from
 //! `/proc` the server's CPU time, and it keeps a screenshot of the page at 1920x1080 in
 //! `target/e2e-screenshots/`. `SURGMOE_BENCH_DISPLAY` (default `320x240`, serve's) and
-//! `SURGMOE_BENCH_REALTIME` (default `off`, serve's with `--sim`) vary the server. Prints one JSON
-//! object; asserts nothing.
+//! `SURGMOE_BENCH_REALTIME` (default `off`, serve's with `--sim`) vary the server;
+//! `SURGMOE_BENCH_VIDEO` (`jpeg`, the default, or `h264-4000`, `h264-1000`, `h264-250`) is the
+//! picture the page picks from its menu. Prints one JSON object; asserts nothing.
 
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -227,8 +228,30 @@ async fn run() -> anyhow::Result<Value> {
         users.viewer.clone(),
         seen.clone(),
     ));
+    let video = std::env::var("SURGMOE_BENCH_VIDEO").unwrap_or_else(|_| "jpeg".to_owned());
+    let choice = match video.as_str() {
+        "jpeg" => 0,
+        "h264-4000" => 1,
+        "h264-1000" => 2,
+        "h264-250" => 3,
+        other => {
+            anyhow::bail!("SURGMOE_BENCH_VIDEO={other}: jpeg, h264-4000, h264-1000 or h264-250")
+        }
+    };
     let outcome = async {
         sign_in(&browser, &server.url, &users.operator).await?;
+        if choice > 0 {
+            browser
+                .wait()
+                .at_most(surgmoe_e2e::operator::UI_TIMEOUT)
+                .for_element(Locator::Css(&format!(
+                    "#video-choice option[value='{choice}']:not([disabled])"
+                )))
+                .await
+                .context("the page offers no H.264")?
+                .click()
+                .await?;
+        }
         let (cpu0, t0) = (cpu_s(pid)?, Instant::now());
         let mut pressed = false;
         let mut actions: std::collections::BTreeMap<&str, u64> = Default::default();
@@ -243,7 +266,7 @@ async fn run() -> anyhow::Result<Value> {
         std::fs::create_dir_all(&shots)?;
         browser.set_window_size(1920, 1080).await?;
         tokio::time::sleep(Duration::from_secs(1)).await;
-        let shot = shots.join(format!("demo-{display}-1920x1080.png"));
+        let shot = shots.join(format!("demo-{display}-{video}-1920x1080.png"));
         std::fs::write(&shot, browser.screenshot().await?)?;
         if pressed {
             release(&browser).await?;
@@ -251,6 +274,13 @@ async fn run() -> anyhow::Result<Value> {
         let fps = browser
             .execute(
                 "const e = document.getElementById('status-client'); return e ? e.getAttribute('data-fps') : null;",
+                vec![],
+            )
+            .await?;
+        let picture = browser
+            .execute(
+                "const e = document.getElementById('status-picture');
+                 return e ? [e.textContent, e.getAttribute('data-kbps'), e.getAttribute('data-decode-ms')] : null;",
                 vec![],
             )
             .await?;
@@ -286,6 +316,7 @@ async fn run() -> anyhow::Result<Value> {
             "recorder_frames_dropped": s.frames_dropped_by_recorder,
             "server_cpu_cores": cpu / wall,
             "page_frames_per_s": fps,
+            "page_picture_kbit_per_s_decode_ms": picture,
             "operator_actions": actions,
             "screenshot": shot.to_string_lossy(),
         }))

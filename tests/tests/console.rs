@@ -2139,6 +2139,79 @@ mod live {
     }
 
     #[tokio::test]
+    async fn a_remembered_h264_choice_falls_back_to_jpeg_on_a_server_that_streams_only_jpeg()
+    -> anyhow::Result<()> {
+        let users = TestUsers::create()?;
+        let server = SurgmoeServer::start_sim(&users, &["--stream-h264", "off"]).await?;
+        let health: Value = reqwest::get(server.at("api/health")).await?.json().await?;
+        ensure!(
+            health["video_codecs"] == serde_json::json!(["jpeg"]),
+            "{health}"
+        );
+        // The server refuses H.264 before the upgrade, and says why.
+        let mut request = server
+            .ws_url("ws/stream?video=h264&max_kbps=1000")
+            .into_client_request()?;
+        request.headers_mut().insert(
+            "authorization",
+            HeaderValue::from_str(&format!("Bearer {}", users.viewer))?,
+        );
+        match tokio_tungstenite::connect_async(request).await {
+            Err(tokio_tungstenite::tungstenite::Error::Http(response)) => {
+                ensure!(response.status() == 501, "{}", response.status());
+                let body = String::from_utf8_lossy(response.body().as_deref().unwrap_or_default())
+                    .into_owned();
+                ensure!(body.contains("--stream-h264 off"), "{body}");
+            }
+            other => anyhow::bail!(
+                "H.264 on a JPEG-only server: {:?}",
+                other.map(|_| "accepted")
+            ),
+        }
+        let driver = ChromeDriver::start().await?;
+        let profile = tempfile::tempdir()?;
+        let browser = driver.browser(profile.path()).await?;
+        let outcome = async {
+            // This browser chose H.264 on another server.
+            browser.goto(&server.url).await?;
+            browser
+                .execute(
+                    "localStorage.setItem('surgmoe.video', 'video=h264&max_kbps=1000');",
+                    vec![],
+                )
+                .await?;
+            sign_in(&browser, &server.at("supervise"), &users.supervisor).await?;
+            shows_picture(&browser, "jpeg").await?;
+            let menu = browser
+                .execute(
+                    "const s = document.getElementById('video-choice');
+                     return [s.value, [...s.options].filter(o => o.disabled).length,
+                             s.parentElement.title];",
+                    vec![],
+                )
+                .await?;
+            ensure!(menu[0] == "0", "the menu shows {menu}");
+            ensure!(
+                menu[1] == 3,
+                "the H.264 choices are not all disabled: {menu}"
+            );
+            ensure!(
+                menu[2].as_str().is_some_and(|t| t.contains("not offered")),
+                "the menu does not say why: {menu}"
+            );
+            let stored = browser
+                .execute("return localStorage.getItem('surgmoe.video');", vec![])
+                .await?;
+            ensure!(stored == "video=jpeg", "remembered {stored}");
+            anyhow::Ok(())
+        }
+        .await
+        .context("H.264 refused");
+        browser.close().await?;
+        outcome
+    }
+
+    #[tokio::test]
     async fn supervise_has_no_approve_or_deadman_and_its_abort_ends_the_roll_out()
     -> anyhow::Result<()> {
         let users = TestUsers::create()?;

@@ -86,6 +86,8 @@ pub struct LiveSetup {
     /// How many pictures a second the stream shows (the display view's rate): the H.264
     /// encoders' frame rate, which their bitrate control spends the cap over.
     pub stream_fps: u32,
+    /// Whether viewers may ask for H.264 (`serve --stream-h264`; it also needs an encoder).
+    pub stream_h264: bool,
 }
 
 /// One stereo frame as it goes on the wire.
@@ -363,7 +365,7 @@ impl Hub {
         let epoch_ms = now_unix_ms - clock.now().as_secs_f64() * 1e3;
         let events = runtime.events();
         let outputs = runtime.outputs();
-        let video = VideoStreams::new(setup.stream_fps);
+        let video = VideoStreams::new(setup.stream_fps, setup.stream_h264);
         let hub = Arc::new(Hub {
             video,
             setup,

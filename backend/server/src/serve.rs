@@ -502,6 +502,7 @@ mod tls_tests {
                 left_eye: None,
                 deadman: surgmoe_shared::rest::DeadmanKind::Software,
                 stream_fps: 30,
+                stream_h264: true,
             },
         };
         let server = Server::bind(

@@ -133,6 +133,9 @@ pub struct ServeSettings {
     /// The phantom's display view's frames per second.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub display_fps: Option<u32>,
+    /// Offer `/ws/stream` viewers H.264 beside JPEG (default: on, where an encoder is installed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stream_h264: Option<bool>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub robot: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]

@@ -25,6 +25,8 @@ pub enum VideoError {
         "this server has no H.264 encoder: GStreamer's x264enc is missing (Debian: gstreamer1.0-plugins-ugly)"
     )]
     NoEncoder,
+    #[error("this server streams JPEG only (serve --stream-h264 off)")]
+    Disabled,
     #[error("GStreamer does not initialise: {0}")]
     Init(String),
     #[error("the H.264 pipeline does not start: {0}")]
@@ -268,24 +270,33 @@ struct Rung {
 /// started by the first viewer and stopped with the last.
 #[derive(Debug)]
 pub struct VideoStreams {
-    available: bool,
+    /// Why viewers cannot have H.264 here, if they cannot.
+    unavailable: Option<VideoError>,
     fps: u32,
     rungs: Mutex<BTreeMap<u32, Rung>>,
 }
 
 impl VideoStreams {
-    /// The streams of a server whose display frames come `fps` times a second.
-    pub fn new(fps: u32) -> VideoStreams {
+    /// The streams of a server whose display frames come `fps` times a second; `enabled`:
+    /// whether it offers H.264 at all.
+    pub fn new(fps: u32, enabled: bool) -> VideoStreams {
+        let unavailable = if !enabled {
+            Some(VideoError::Disabled)
+        } else if !h264_available() {
+            Some(VideoError::NoEncoder)
+        } else {
+            None
+        };
         VideoStreams {
-            available: h264_available(),
+            unavailable,
             fps,
             rungs: Mutex::new(BTreeMap::new()),
         }
     }
 
-    /// Whether this server can encode H.264 at all.
+    /// Whether viewers may have H.264 here.
     pub fn available(&self) -> bool {
-        self.available
+        self.unavailable.is_none()
     }
 
     fn rungs(&self) -> std::sync::MutexGuard<'_, BTreeMap<u32, Rung>> {
@@ -296,8 +307,10 @@ impl VideoStreams {
 
     /// A new viewer of the `kbps` rung; its first access unit is a key frame.
     pub fn join(&self, kbps: u32) -> Result<VideoSubscription, VideoError> {
-        if !self.available {
-            return Err(VideoError::NoEncoder);
+        match &self.unavailable {
+            Some(VideoError::Disabled) => return Err(VideoError::Disabled),
+            Some(_) => return Err(VideoError::NoEncoder),
+            None => {}
         }
         let mut rungs = self.rungs();
         let rung = rungs.entry(kbps).or_insert_with(|| Rung {
@@ -501,7 +514,7 @@ mod tests {
         if !h264_here() {
             return;
         }
-        let streams = VideoStreams::new(15);
+        let streams = VideoStreams::new(15, true);
         assert!(!streams.watched());
         let mut first = streams.join(500).unwrap();
         let (l, r) = eyes(0, 160, 120);
@@ -531,6 +544,9 @@ mod tests {
         streams.leave(500);
         streams.leave(250);
         assert!(!streams.watched(), "the last viewer stops the encoders");
+        let off = VideoStreams::new(15, false);
+        assert!(!off.available());
+        assert!(matches!(off.join(500), Err(VideoError::Disabled)));
     }
 
     #[test]

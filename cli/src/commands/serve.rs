@@ -75,6 +75,10 @@ pub(crate) struct ServeArgs {
     /// rendered for every (30 / N)-th frame) [default: 15].
     #[arg(long)]
     pub(crate) display_fps: Option<u32>,
+    /// Offer `/ws/stream` viewers H.264 (GStreamer's x264enc, where installed) beside per-eye
+    /// JPEG: `on` or `off` (a site whose rules allow only the JPEG stream) [default: on].
+    #[arg(long, value_parser = parse_on_off)]
+    pub(crate) stream_h264: Option<bool>,
     /// Run the live loop on a UR5e: its controller, HOST or HOST:PORT (RTDE, default 30004).
     #[arg(long)]
     pub(crate) robot: Option<String>,
@@ -241,6 +245,7 @@ pub(crate) struct ServeSettingsResolved {
     /// as it is, and the default takes the policy's aspect.
     pub(crate) display_size_given: bool,
     pub(crate) display_fps: u32,
+    pub(crate) stream_h264: bool,
     pub(crate) robot: Option<String>,
     pub(crate) secondary_port: u16,
     pub(crate) camera: Option<String>,
@@ -321,6 +326,7 @@ pub(crate) fn resolve_settings(
             .display_fps
             .or(file.display_fps)
             .unwrap_or(DEFAULT_DISPLAY_FPS),
+        stream_h264: args.stream_h264.or(file.stream_h264).unwrap_or(true),
         robot: args.robot.clone().or_else(|| file.robot.clone()),
         secondary_port: args.secondary_port.or(file.secondary_port).unwrap_or(30002),
         camera: args.camera.clone().or_else(|| file.camera.clone()),
@@ -534,6 +540,7 @@ fn phantom_live(args: &ServeSettingsResolved) -> anyhow::Result<Live> {
             left_eye,
             deadman: DeadmanKind::Software,
             stream_fps,
+            stream_h264: args.stream_h264,
         },
     })
 }
@@ -583,6 +590,7 @@ fn robot_live(
             deadman: args.deadman,
             // The capture's rate is the camera's; 30 is what the rigs we know deliver.
             stream_fps: 30,
+            stream_h264: args.stream_h264,
         },
     })
 }
@@ -818,6 +826,21 @@ mod tests {
             )
             .is_ok()
         );
+    }
+
+    #[test]
+    fn h264_is_offered_unless_the_flag_or_the_config_turns_it_off() {
+        let resolved = |flags: &[&str], file: &ServeSettings| {
+            resolve_settings(&args(flags), file).unwrap().stream_h264
+        };
+        assert!(resolved(&["--sim"], &ServeSettings::default()));
+        assert!(!resolved(&["--sim", "--stream-h264", "off"], &ServeSettings::default()));
+        let off = ServeSettings {
+            stream_h264: Some(false),
+            ..ServeSettings::default()
+        };
+        assert!(!resolved(&["--sim"], &off));
+        assert!(resolved(&["--sim", "--stream-h264", "on"], &off), "the flag wins");
     }
 
     #[test]

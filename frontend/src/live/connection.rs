@@ -45,9 +45,18 @@ pub(super) fn stream_opener(
         }
         let handler_store = Rc::clone(&store);
         let probe_token = token.clone();
-        let query = super::video::CHOICES
-            .get(store.borrow().video_choice)
-            .map_or_else(String::new, |choice| choice.query.to_query());
+        // H.264 only once it is known to be served here (a refused upgrade would say nothing).
+        let query = {
+            let s = store.borrow();
+            let choice = if s.h264_offered == Some(true) {
+                s.video_choice
+            } else {
+                0
+            };
+            super::video::CHOICES
+                .get(choice)
+                .map_or_else(String::new, |choice| choice.query.to_query())
+        };
         match Socket::open(&format!("/ws/stream?{query}"), &token, move |incoming| {
             if let Incoming::Text(text) = &incoming
                 && let Ok(ServerMessage::Hello(hello)) = ServerMessage::decode(text)

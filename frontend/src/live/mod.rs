@@ -123,6 +123,9 @@ struct Store {
     /// The picture this console asks for (an index into `video::CHOICES`) and what the server
     /// settled on for the open socket.
     video_choice: usize,
+    /// Whether H.264 is offered (the server encodes it, this browser decodes it); `None` until
+    /// both are known.
+    h264_offered: Option<bool>,
     video: Option<StreamVideo>,
     /// The open socket's H.264 decoder, where it carries H.264.
     h264: Option<video::H264Picture>,
@@ -478,12 +481,31 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
             open_stream();
         }
     };
-    // A remembered H.264 choice the server or this browser cannot serve falls back to JPEG.
+    // Until the server and this browser are known to serve H.264, the stream opens with JPEG;
+    // then a remembered H.264 choice is opened as chosen, or falls back to JPEG (and says so in
+    // the menu) where either cannot serve it.
     Effect::new({
         let choose_video = choose_video.clone();
+        let store = Rc::clone(&store);
+        let sockets = sockets.get_value();
+        let open_stream = Rc::clone(&open_stream);
         move |_| {
-            if h264_offered.get() == Some(false) && video_choice.get_untracked() != 0 {
-                choose_video(0);
+            let offered = h264_offered.get();
+            store.borrow_mut().h264_offered = offered;
+            match offered {
+                Some(false) if video_choice.get_untracked() != 0 => choose_video(0),
+                Some(true) if video_choice.get_untracked() != 0 => {
+                    // The socket opened before this was known carries JPEG: open it again.
+                    {
+                        let mut s = store.borrow_mut();
+                        s.stream_open = false;
+                        s.video = None;
+                        s.h264 = None;
+                    }
+                    sockets.borrow_mut().0 = None;
+                    open_stream();
+                }
+                _ => {}
             }
         }
     });
