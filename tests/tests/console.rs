@@ -2029,7 +2029,13 @@ mod live {
             let width = browser
                 .execute("return document.getElementById('stereo').width;", vec![])
                 .await?;
-            if shown == video && fps >= 3 && width.as_u64() == Some(512) {
+            // H.264 pictures decoded and drawn on this socket, not bytes arriving.
+            let decoded = video != "h264"
+                || picture_attr(browser, "data-shown")
+                    .await?
+                    .parse::<u64>()
+                    .is_ok_and(|n| n >= 10);
+            if shown == video && fps >= 3 && width.as_u64() == Some(512) && decoded {
                 return Ok(());
             }
             ensure!(
@@ -2199,10 +2205,11 @@ mod live {
                 menu[2].as_str().is_some_and(|t| t.contains("not offered")),
                 "the menu does not say why: {menu}"
             );
+            // Still remembered, for the servers that serve it.
             let stored = browser
                 .execute("return localStorage.getItem('surgmoe.video');", vec![])
                 .await?;
-            ensure!(stored == "video=jpeg", "remembered {stored}");
+            ensure!(stored == "video=h264&max_kbps=1000", "remembered {stored}");
             anyhow::Ok(())
         }
         .await

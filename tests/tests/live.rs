@@ -2027,3 +2027,144 @@ async fn a_viewer_may_ask_for_h264_under_a_cap_and_starts_on_a_key_frame_beside_
     .await?;
     Ok(())
 }
+
+/// (frame index, key frame, size per eye) of every H.264 access unit `ws` brings within `span`,
+/// each checked by the shared decoder; stops early once `enough` of them came.
+async fn read_units<S>(
+    ws: &mut WebSocketStream<S>,
+    span: Duration,
+    enough: usize,
+) -> anyhow::Result<Vec<(u64, bool, (u16, u16))>>
+where
+    S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin,
+{
+    use surgmoe_shared::video::StereoVideoFrame;
+    let started = Instant::now();
+    let mut units = Vec::new();
+    while started.elapsed() < span && units.len() < enough {
+        let Ok(message) = tokio::time::timeout(Duration::from_millis(200), ws.next()).await else {
+            continue;
+        };
+        if let Message::Binary(payload) = message.context("the socket closed")?? {
+            let frame = StereoVideoFrame::decode(&payload)
+                .map_err(|e| anyhow::anyhow!("not a video frame: {e}"))?;
+            units.push((frame.frame_index, frame.key, (frame.width, frame.height)));
+        }
+    }
+    Ok(units)
+}
+
+#[tokio::test]
+async fn a_viewer_joining_an_h264_stream_gets_a_key_frame_at_once_not_at_the_next_periodic_one()
+-> anyhow::Result<()> {
+    let users = TestUsers::create()?;
+    let server = SurgmoeServer::start_sim(&users, &[]).await?;
+    if !server_encodes_h264(&server).await? {
+        return Ok(());
+    }
+    let path = "ws/stream?video=h264&max_kbps=500";
+    let mut first = connect(&server, path, Auth::Header(&users.viewer)).await?;
+    // Into the display view's stream (it starts a moment after the first viewer).
+    let mut seen = Vec::new();
+    while seen
+        .iter()
+        .filter(|(_, _, size)| *size == (256, 192))
+        .count()
+        < 5
+    {
+        ensure!(seen.len() < 200, "no display view in {seen:?}");
+        seen.extend(read_units(&mut first, WAIT, 1).await?);
+    }
+    let mut second = connect(&server, path, Auth::Header(&users.supervisor)).await?;
+    let joined = read_units(&mut second, WAIT, 1).await?;
+    let &[(joined_at, key, _)] = &joined[..] else {
+        bail!("the second viewer got {joined:?}");
+    };
+    assert!(key, "the second viewer starts on a key frame");
+    seen.extend(read_units(&mut first, Duration::from_secs(3), usize::MAX).await?);
+    // In the first viewer's stream (the same encoder), that key frame comes after fewer
+    // pictures since the one before than the stream's own key interval (30 pictures): it was
+    // made for the joiner.
+    let at = seen
+        .iter()
+        .position(|(index, _, _)| *index == joined_at)
+        .with_context(|| format!("the joiner's first picture {joined_at} is not in {seen:?}"))?;
+    assert!(seen[at].1, "the first viewer got it as a key frame too");
+    let previous_key = seen[..at]
+        .iter()
+        .rposition(|(_, key, _)| *key)
+        .context("no key frame before")?;
+    let since = at - previous_key;
+    assert!(
+        since < 28,
+        "the joiner's key frame came {since} pictures after the previous one: {seen:?}"
+    );
+    Ok(())
+}
+
+#[tokio::test]
+async fn a_lagging_h264_viewer_skips_to_a_key_frame_and_never_gets_a_broken_stream()
+-> anyhow::Result<()> {
+    let users = TestUsers::create()?;
+    let server = SurgmoeServer::start_sim(&users, &[]).await?;
+    if !server_encodes_h264(&server).await? {
+        return Ok(());
+    }
+    // The largest pictures, behind a 4 KiB receive window, not read for 4 s: the server's queue
+    // for it overflows and frames are lost.
+    let addr: std::net::SocketAddr = server
+        .url
+        .trim_start_matches("http://")
+        .trim_end_matches('/')
+        .parse()?;
+    let socket = tokio::net::TcpSocket::new_v4()?;
+    socket.set_recv_buffer_size(4096)?;
+    let stream = socket.connect(addr).await?;
+    let mut request = server
+        .ws_url("ws/stream?video=h264&max_kbps=8000")
+        .into_client_request()?;
+    request.headers_mut().insert(
+        "authorization",
+        HeaderValue::from_str(&format!("Bearer {}", users.viewer))?,
+    );
+    let (mut slow, _) = tokio_tungstenite::client_async(request, stream).await?;
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    let units = read_units(&mut slow, Duration::from_secs(4), usize::MAX).await?;
+    ensure!(units.len() > 10, "{units:?}");
+    assert!(units[0].1, "the stream starts on a key frame");
+    // Consecutive pictures of one stream are a step apart; the lost ones leave a gap, and the
+    // picture after a gap must be a key frame (a delta frame after a lost one cannot decode).
+    let steps: Vec<u64> = units
+        .windows(2)
+        .map(|w| w[1].0.saturating_sub(w[0].0))
+        .collect();
+    let step = steps.iter().copied().filter(|s| *s > 0).min().unwrap_or(1);
+    let gaps: Vec<usize> = (1..units.len())
+        .filter(|&i| units[i].0 > units[i - 1].0 + 2 * step && units[i].2 == units[i - 1].2)
+        .collect();
+    ensure!(
+        !gaps.is_empty(),
+        "no frames were lost, nothing to check: {units:?}"
+    );
+    for i in gaps {
+        assert!(
+            units[i].1,
+            "picture {} after a gap is a delta frame: {units:?}",
+            units[i].0
+        );
+    }
+    let metrics = reqwest::Client::new()
+        .get(server.at("metrics"))
+        .bearer_auth(&users.viewer)
+        .send()
+        .await?
+        .text()
+        .await?;
+    let dropped: u64 = metrics
+        .lines()
+        .filter(|l| l.starts_with("surgmoe_stream_client_frames_dropped_total"))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<u64>().ok())
+        .sum();
+    assert!(dropped > 0, "{metrics}");
+    Ok(())
+}

@@ -143,8 +143,11 @@ pub enum HubError {
 #[derive(Debug, Default)]
 pub struct Metrics {
     pub frames_encoded: AtomicU64,
-    /// H.264 access units encoded, all rungs.
+    /// H.264 access units encoded, all rungs, and pictures a rung failed to encode.
     pub video_units_encoded: AtomicU64,
+    pub video_encode_failures: AtomicU64,
+    /// Pictures the H.264 encoders skipped because the previous was still being encoded.
+    pub video_pictures_skipped: AtomicU64,
     /// Time spent encoding the display view for the stream: both eyes as JPEG, and one picture
     /// for every H.264 rung.
     pub jpeg_encode: Durations,
@@ -198,17 +201,13 @@ pub struct ClientCounters {
     pub frames_dropped: AtomicU64,
     /// The encoder sequence number of the last frame handed to this client's socket.
     pub last_seq: AtomicU64,
-    /// An H.264 client's access units waiting in its queue.
-    pub video_queued: AtomicU64,
 }
 
 impl ClientCounters {
     /// Encoded frames this client has not been given yet: 0 or 1 for a client that keeps up;
     /// growing while its socket is stalled (its skip count is only known once it drains).
+    /// `encoded`: the JPEG frames encoded, or for an H.264 client its rung's access units.
     pub fn behind(&self, encoded: u64) -> u64 {
-        if self.video != StreamVideo::Jpeg {
-            return self.video_queued.load(Ordering::Relaxed);
-        }
         encoded.saturating_sub(self.last_seq.load(Ordering::Relaxed))
     }
 }
@@ -1300,6 +1299,8 @@ impl Hub {
         // The display view a frame carries may be one already sent (rendered on its own thread,
         // it can lag the loop): it is sent once.
         let mut last_display: Option<u64> = None;
+        let mut last_video_at: Option<Stamp> = None;
+        let video_busy = Arc::new(std::sync::atomic::AtomicBool::new(false));
         while stereo.changed().await.is_ok() {
             let Some(frame) = stereo.borrow_and_update().clone() else {
                 continue;
@@ -1338,7 +1339,52 @@ impl Hub {
             if let Some(display) = &frame.display {
                 last_display = Some(display.index);
             }
-            let (jpeg_watched, video_watched) = (self.jpeg_watched(), self.video.watched());
+            let jpeg_watched = self.jpeg_watched();
+            // The H.264 viewers see the same picture, once per new one, at most at the
+            // encoders' frame rate (their caps are spent over it), on a task of its own: the
+            // recorder and the JPEG viewers never wait for it, and a picture that comes while
+            // the previous is still being encoded is skipped (counted).
+            let picture_at = frame.display.as_ref().map_or(frame.at, |d| d.at);
+            let picture_new = frame.display.is_none() || new_display;
+            let spacing = Duration::from_secs_f64(0.8 / f64::from(self.video.fps().max(1)));
+            if self.video.watched()
+                && picture_new
+                && last_video_at.is_none_or(|last: Stamp| picture_at.since(last) >= spacing)
+            {
+                if video_busy.swap(true, Ordering::AcqRel) {
+                    self.metrics
+                        .video_pictures_skipped
+                        .fetch_add(1, Ordering::Relaxed);
+                } else {
+                    last_video_at = Some(picture_at);
+                    let (hub, frame, busy) = (
+                        Arc::clone(&self),
+                        Arc::clone(&frame),
+                        Arc::clone(&video_busy),
+                    );
+                    tokio::task::spawn_blocking(move || {
+                        if let Some((left, right)) = frame.shown_eyes() {
+                            let index = frame.display.as_ref().map_or(frame.index, |d| d.index);
+                            let started = std::time::Instant::now();
+                            let (encoded, errors) =
+                                hub.video.encode(index, wall_us(picture_at), left, right);
+                            if encoded > 0 {
+                                hub.metrics.h264_encode.add(started.elapsed());
+                            }
+                            hub.metrics
+                                .video_units_encoded
+                                .fetch_add(encoded as u64, Ordering::Relaxed);
+                            hub.metrics
+                                .video_encode_failures
+                                .fetch_add(errors.len() as u64, Ordering::Relaxed);
+                            for error in &errors {
+                                tracing::warn!(%error, "an H.264 stream lost a picture");
+                            }
+                        }
+                        busy.store(false, Ordering::Release);
+                    });
+                }
+            }
             let hub = Arc::clone(&self);
             let encoded = tokio::task::spawn_blocking(move || {
                 let encode = |(left, right): (&image::RgbImage, &image::RgbImage)| {
@@ -1365,37 +1411,11 @@ impl Hub {
                 if frame.display.is_some() && shown.is_some() {
                     hub.metrics.jpeg_encode.add(started.elapsed());
                 }
-                // The H.264 viewers see the same picture, once per new one.
-                let video_failures = match (frame.shown_eyes(), &frame.display) {
-                    (Some((left, right)), display)
-                        if video_watched && (display.is_none() || new_display) =>
-                    {
-                        let (index, at) = display
-                            .as_ref()
-                            .map_or((frame.index, frame.at), |d| (d.index, d.at));
-                        let started = std::time::Instant::now();
-                        let (encoded, errors) = hub.video.encode(index, wall_us(at), left, right);
-                        if encoded > 0 {
-                            hub.metrics.h264_encode.add(started.elapsed());
-                        }
-                        hub.metrics
-                            .video_units_encoded
-                            .fetch_add(encoded as u64, Ordering::Relaxed);
-                        for error in &errors {
-                            tracing::warn!(%error, "an H.264 stream lost a picture");
-                        }
-                        errors.len() as u64
-                    }
-                    _ => 0,
-                };
-                Some((shown, policy, video_failures))
+                Some((shown, policy))
             })
             .await;
             match encoded {
-                Ok(Some((shown, policy, video_failures))) => {
-                    self.metrics
-                        .frame_encode_failures
-                        .fetch_add(video_failures, Ordering::Relaxed);
+                Ok(Some((shown, policy))) => {
                     // `seq` counts the stream's frames (a viewer's gaps in it are its skips).
                     if shown.is_some() {
                         seq += 1;
@@ -1512,7 +1532,6 @@ mod tests {
     fn a_client_is_behind_by_the_frames_encoded_since_its_last() {
         let client = ClientCounters {
             video: StreamVideo::Jpeg,
-            video_queued: AtomicU64::new(0),
             role: Role::Viewer,
             frames_sent: AtomicU64::new(0),
             frames_dropped: AtomicU64::new(0),

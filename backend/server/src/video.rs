@@ -5,7 +5,8 @@
 //! beside the JPEG encoding, never on the loop's threads.
 
 use std::collections::BTreeMap;
-use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 
 use bytes::Bytes;
 use gstreamer as gst;
@@ -27,6 +28,8 @@ pub enum VideoError {
     NoEncoder,
     #[error("this server streams JPEG only (serve --stream-h264 off)")]
     Disabled,
+    #[error("{0}")]
+    Unavailable(String),
     #[error("GStreamer does not initialise: {0}")]
     Init(String),
     #[error("the H.264 pipeline does not start: {0}")]
@@ -256,24 +259,39 @@ pub struct VideoSubscription {
     pub units: broadcast::Receiver<VideoMessage>,
 }
 
+/// A lagging viewer asks for a key frame at most this often per rung: one chronically slow
+/// viewer must not turn everybody's stream into key frames.
+pub const KEY_REQUEST_INTERVAL: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// One bitrate rung: its encoder (locked only while it encodes) and its viewers' queue.
 #[derive(Debug)]
 struct Rung {
+    kbps: u32,
     units: broadcast::Sender<VideoMessage>,
-    viewers: usize,
     /// A viewer joined or lost frames: the next picture is a key frame.
-    key_wanted: bool,
-    encoder: Option<H264Encoder>,
-    seq: u64,
+    key_wanted: AtomicBool,
+    /// When a lagging viewer last asked for one.
+    key_asked_at: Mutex<Option<std::time::Instant>>,
+    encoder: Mutex<Option<H264Encoder>>,
+    /// Access units handed to the viewers so far.
+    seq: AtomicU64,
+}
+
+#[derive(Debug, Default)]
+struct Rungs {
+    by_kbps: BTreeMap<u32, (Arc<Rung>, usize)>,
 }
 
 /// The H.264 streams somebody watches: one encoder per bitrate rung, shared by its viewers,
-/// started by the first viewer and stopped with the last.
+/// started by the first viewer and stopped with the last. The map's lock is held only to join,
+/// leave or list the rungs, never while a picture is encoded.
 #[derive(Debug)]
 pub struct VideoStreams {
-    /// Why viewers cannot have H.264 here, if they cannot.
-    unavailable: Option<VideoError>,
+    /// Why viewers cannot have H.264 here, if they cannot (set at start, or when the picture
+    /// turns out too large for the level the console decodes).
+    unavailable: Mutex<Option<String>>,
     fps: u32,
-    rungs: Mutex<BTreeMap<u32, Rung>>,
+    rungs: Mutex<Rungs>,
 }
 
 impl VideoStreams {
@@ -281,79 +299,101 @@ impl VideoStreams {
     /// whether it offers H.264 at all.
     pub fn new(fps: u32, enabled: bool) -> VideoStreams {
         let unavailable = if !enabled {
-            Some(VideoError::Disabled)
+            Some(VideoError::Disabled.to_string())
         } else if !h264_available() {
-            Some(VideoError::NoEncoder)
+            Some(VideoError::NoEncoder.to_string())
         } else {
             None
         };
         VideoStreams {
-            unavailable,
+            unavailable: Mutex::new(unavailable),
             fps,
-            rungs: Mutex::new(BTreeMap::new()),
+            rungs: Mutex::new(Rungs::default()),
         }
+    }
+
+    /// The frame rate the encoders spend their caps over.
+    pub fn fps(&self) -> u32 {
+        self.fps
     }
 
     /// Whether viewers may have H.264 here.
     pub fn available(&self) -> bool {
-        self.unavailable.is_none()
-    }
-
-    fn rungs(&self) -> std::sync::MutexGuard<'_, BTreeMap<u32, Rung>> {
-        self.rungs
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
+        lock(&self.unavailable).is_none()
     }
 
     /// A new viewer of the `kbps` rung; its first access unit is a key frame.
     pub fn join(&self, kbps: u32) -> Result<VideoSubscription, VideoError> {
-        match &self.unavailable {
-            Some(VideoError::Disabled) => return Err(VideoError::Disabled),
-            Some(_) => return Err(VideoError::NoEncoder),
-            None => {}
+        if let Some(why) = lock(&self.unavailable).clone() {
+            return Err(VideoError::Unavailable(why));
         }
-        let mut rungs = self.rungs();
-        let rung = rungs.entry(kbps).or_insert_with(|| Rung {
-            units: broadcast::channel(VIDEO_QUEUE).0,
-            viewers: 0,
-            key_wanted: true,
-            encoder: None,
-            seq: 0,
+        let mut rungs = lock(&self.rungs);
+        let (rung, viewers) = rungs.by_kbps.entry(kbps).or_insert_with(|| {
+            (
+                Arc::new(Rung {
+                    kbps,
+                    units: broadcast::channel(VIDEO_QUEUE).0,
+                    key_wanted: AtomicBool::new(true),
+                    key_asked_at: Mutex::new(None),
+                    encoder: Mutex::new(None),
+                    seq: AtomicU64::new(0),
+                }),
+                0,
+            )
         });
-        rung.viewers += 1;
-        rung.key_wanted = true;
+        *viewers += 1;
+        rung.key_wanted.store(true, Ordering::Release);
         Ok(VideoSubscription {
             kbps,
             units: rung.units.subscribe(),
         })
     }
 
-    /// A viewer of the `kbps` rung left; the last one stops its encoder.
+    /// A viewer of the `kbps` rung left; the last one stops its encoder (when the picture
+    /// being encoded, if any, is done).
     pub fn leave(&self, kbps: u32) {
-        let mut rungs = self.rungs();
-        if let Some(rung) = rungs.get_mut(&kbps) {
-            rung.viewers = rung.viewers.saturating_sub(1);
-            if rung.viewers == 0 {
-                rungs.remove(&kbps);
+        let mut rungs = lock(&self.rungs);
+        if let Some((_, viewers)) = rungs.by_kbps.get_mut(&kbps) {
+            *viewers = viewers.saturating_sub(1);
+            if *viewers == 0 {
+                rungs.by_kbps.remove(&kbps);
             }
         }
     }
 
-    /// A viewer of the `kbps` rung lost frames: the next picture is a key frame.
+    /// A viewer of the `kbps` rung lost frames: a key frame soon (at most one asked for per
+    /// [`KEY_REQUEST_INTERVAL`]; until then it waits for the stream's own).
     pub fn want_key_frame(&self, kbps: u32) {
-        if let Some(rung) = self.rungs().get_mut(&kbps) {
-            rung.key_wanted = true;
+        let Some(rung) = self.rung(kbps) else { return };
+        let mut asked = lock(&rung.key_asked_at);
+        let now = std::time::Instant::now();
+        if asked.is_none_or(|at| now.duration_since(at) >= KEY_REQUEST_INTERVAL) {
+            *asked = Some(now);
+            rung.key_wanted.store(true, Ordering::Release);
         }
+    }
+
+    /// Access units the `kbps` rung has handed out (a viewer's lag is this less its last).
+    pub fn seq(&self, kbps: u32) -> u64 {
+        self.rung(kbps).map_or(0, |r| r.seq.load(Ordering::Relaxed))
+    }
+
+    fn rung(&self, kbps: u32) -> Option<Arc<Rung>> {
+        lock(&self.rungs)
+            .by_kbps
+            .get(&kbps)
+            .map(|(r, _)| Arc::clone(r))
     }
 
     /// Whether anybody watches an H.264 stream.
     pub fn watched(&self) -> bool {
-        !self.rungs().is_empty()
+        !lock(&self.rungs).by_kbps.is_empty()
     }
 
     /// Encodes one stereo pair for every rung somebody watches and hands it to its viewers;
     /// returns the rungs encoded and the errors of those that failed (a failed rung starts afresh
-    /// on the next pair, with a key frame).
+    /// on the next pair, with a key frame). A picture too large for the console's level turns
+    /// H.264 off for good on this server: its viewers' streams end, and it is no longer offered.
     pub fn encode(
         &self,
         index: u64,
@@ -361,13 +401,25 @@ impl VideoStreams {
         left: &RgbImage,
         right: &RgbImage,
     ) -> (usize, Vec<VideoError>) {
+        let rungs: Vec<Arc<Rung>> = lock(&self.rungs)
+            .by_kbps
+            .values()
+            .map(|(r, _)| Arc::clone(r))
+            .collect();
         let (mut encoded, mut errors) = (0, Vec::new());
-        for (&kbps, rung) in self.rungs().iter_mut() {
-            match self.encode_rung(kbps, rung, index, timestamp_us, left, right) {
+        for rung in rungs {
+            match self.encode_rung(&rung, index, timestamp_us, left, right) {
                 Ok(()) => encoded += 1,
+                Err(error @ VideoError::TooLarge { .. }) => {
+                    *lock(&self.unavailable) = Some(error.to_string());
+                    // Dropping the rungs closes their queues: the viewers' sessions end.
+                    lock(&self.rungs).by_kbps.clear();
+                    errors.push(error);
+                    break;
+                }
                 Err(error) => {
-                    rung.encoder = None;
-                    rung.key_wanted = true;
+                    *lock(&rung.encoder) = None;
+                    rung.key_wanted.store(true, Ordering::Release);
                     errors.push(error);
                 }
             }
@@ -377,29 +429,28 @@ impl VideoStreams {
 
     fn encode_rung(
         &self,
-        kbps: u32,
-        rung: &mut Rung,
+        rung: &Rung,
         index: u64,
         timestamp_us: u64,
         left: &RgbImage,
         right: &RgbImage,
     ) -> Result<(), VideoError> {
-        if !rung
-            .encoder
+        let mut slot = lock(&rung.encoder);
+        if !slot
             .as_ref()
             .is_some_and(|e| e.takes(left.width(), left.height()))
         {
-            rung.encoder = Some(H264Encoder::new(
+            *slot = Some(H264Encoder::new(
                 left.width(),
                 left.height(),
                 self.fps,
-                kbps,
+                rung.kbps,
             )?);
         }
-        let Some(encoder) = rung.encoder.as_mut() else {
+        let Some(encoder) = slot.as_mut() else {
             return Err(VideoError::NoEncoder);
         };
-        if std::mem::take(&mut rung.key_wanted) {
+        if rung.key_wanted.swap(false, Ordering::AcqRel) {
             encoder.force_key_frame();
         }
         let unit = encoder.encode(left, right)?;
@@ -415,20 +466,26 @@ impl VideoStreams {
             width: size(unit.width)?,
             height: size(unit.height)?,
             key: unit.key,
-            max_kbps: kbps,
+            max_kbps: rung.kbps,
             access_unit: &unit.bytes,
         }
         .encode()
         .map_err(|e| VideoError::Encode(e.to_string()))?;
-        rung.seq += 1;
+        let seq = rung.seq.fetch_add(1, Ordering::AcqRel) + 1;
         // No receiver left (the last viewer is leaving) is not an error.
         let _ = rung.units.send(VideoMessage {
-            seq: rung.seq,
+            seq,
             key: unit.key,
             bytes: Bytes::from(bytes),
         });
         Ok(())
     }
+}
+
+fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    mutex
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
 #[cfg(test)]
@@ -546,7 +603,55 @@ mod tests {
         assert!(!streams.watched(), "the last viewer stops the encoders");
         let off = VideoStreams::new(15, false);
         assert!(!off.available());
-        assert!(matches!(off.join(500), Err(VideoError::Disabled)));
+        let refused = off.join(500).unwrap_err().to_string();
+        assert!(refused.contains("--stream-h264 off"), "{refused}");
+    }
+
+    #[test]
+    fn a_lagging_viewer_asks_for_a_key_frame_at_most_once_a_second() {
+        if !h264_here() {
+            return;
+        }
+        let streams = VideoStreams::new(15, true);
+        let mut viewer = streams.join(500).unwrap();
+        let (l, r) = eyes(0, 160, 120);
+        let mut keys = Vec::new();
+        for t in 0..8 {
+            // Asked for twice in a row, then again: only the first is forced.
+            if t == 3 || t == 4 || t == 6 {
+                streams.want_key_frame(500);
+            }
+            streams.encode(t, t, &l, &r);
+            keys.push(viewer.units.try_recv().unwrap().key);
+        }
+        assert_eq!(
+            keys,
+            vec![true, false, false, true, false, false, false, false]
+        );
+        assert_eq!(streams.seq(500), 8);
+    }
+
+    #[test]
+    fn a_picture_too_large_for_the_consoles_level_ends_h264_on_this_server() {
+        if !h264_here() {
+            return;
+        }
+        let streams = VideoStreams::new(15, true);
+        let mut viewer = streams.join(500).unwrap();
+        let (l, r) = eyes(0, 1920, 1080);
+        let (encoded, errors) = streams.encode(0, 0, &l, &r);
+        assert_eq!(encoded, 0);
+        assert!(
+            matches!(errors[..], [VideoError::TooLarge { .. }]),
+            "{errors:?}"
+        );
+        assert!(!streams.available());
+        assert!(matches!(
+            viewer.units.try_recv(),
+            Err(broadcast::error::TryRecvError::Closed)
+        ));
+        let refused = streams.join(500).unwrap_err().to_string();
+        assert!(refused.contains("too large"), "{refused}");
     }
 
     #[test]

@@ -834,13 +834,19 @@ mod tests {
             resolve_settings(&args(flags), file).unwrap().stream_h264
         };
         assert!(resolved(&["--sim"], &ServeSettings::default()));
-        assert!(!resolved(&["--sim", "--stream-h264", "off"], &ServeSettings::default()));
+        assert!(!resolved(
+            &["--sim", "--stream-h264", "off"],
+            &ServeSettings::default()
+        ));
         let off = ServeSettings {
             stream_h264: Some(false),
             ..ServeSettings::default()
         };
         assert!(!resolved(&["--sim"], &off));
-        assert!(resolved(&["--sim", "--stream-h264", "on"], &off), "the flag wins");
+        assert!(
+            resolved(&["--sim", "--stream-h264", "on"], &off),
+            "the flag wins"
+        );
     }
 
     #[test]

@@ -38,6 +38,7 @@ pub(super) fn stream_opener(
     token: String,
     sockets: Sockets,
     alive: Rc<std::cell::Cell<bool>>,
+    h264_offered: RwSignal<Option<bool>>,
 ) -> Rc<dyn Fn()> {
     Rc::new(move || {
         if !alive.get() {
@@ -57,7 +58,8 @@ pub(super) fn stream_opener(
                 .get(choice)
                 .map_or_else(String::new, |choice| choice.query.to_query())
         };
-        match Socket::open(&format!("/ws/stream?{query}"), &token, move |incoming| {
+        let path = format!("/ws/stream?{query}");
+        match Socket::open(&path, &token, move |incoming| {
             if let Incoming::Text(text) = &incoming
                 && let Ok(ServerMessage::Hello(hello)) = ServerMessage::decode(text)
             {
@@ -76,7 +78,19 @@ pub(super) fn stream_opener(
             {
                 // Refused before it opened: the browser does not say why; the server does.
                 let (store, token) = (Rc::clone(&handler_store), probe_token.clone());
+                let asked_h264 = query.starts_with("video=h264");
                 spawn_local(async move {
+                    // H.264 refused: the server may no longer offer it (its picture outgrew
+                    // the level the console decodes); then the page falls back to JPEG.
+                    if asked_h264
+                        && let Ok(health) = api::health().await
+                        && !health
+                            .video_codecs
+                            .contains(&surgmoe_shared::video::VideoCodec::H264)
+                    {
+                        let _ = h264_offered.try_set(Some(false));
+                        return;
+                    }
                     let why = refusal_reason(&token).await;
                     store.borrow_mut().stream_refused = Some(why);
                 });

@@ -131,6 +131,8 @@ struct Store {
     h264: Option<video::H264Picture>,
     /// How long the last pictures took from their bytes to bitmaps, ms.
     decode_ms: video::DecodeTimes,
+    /// H.264 pictures shown since the stream socket opened.
+    h264_shown: u64,
     /// Bytes of pictures received, and (time, bytes) a second ago with the rate since, kbit/s.
     bytes_received: u64,
     bytes_mark: Option<(f64, u64)>,
@@ -181,6 +183,7 @@ struct Summary {
     video: Option<StreamVideo>,
     received_kbps: Option<u64>,
     decode_ms: Option<f64>,
+    h264_shown: u64,
     notices: Vec<Notice>,
     gate_message: Option<String>,
 }
@@ -241,6 +244,7 @@ fn summarize(store: &Store) -> Summary {
         video: store.video.filter(|_| store.stream_open),
         received_kbps: store.received_kbps,
         decode_ms: store.decode_ms.mean().map(|ms| (ms * 10.0).round() / 10.0),
+        h264_shown: store.h264_shown,
         notices: store.notices.items().to_vec(),
         gate_message: store.gate_message.clone(),
     }
@@ -366,6 +370,28 @@ fn on_frame(store: &Shared, bytes: Vec<u8>) {
     });
 }
 
+/// Closes the stream socket and opens a new one (a new choice of picture): what the old one
+/// showed and measured is forgotten, so nothing of it passes for the new picture.
+fn reopen_stream(store: &Shared, sockets: &Sockets, open_stream: &Rc<dyn Fn()>) {
+    {
+        let mut s = store.borrow_mut();
+        s.stream_open = false;
+        s.video = None;
+        s.h264 = None;
+        s.h264_shown = 0;
+        s.decode_ms = video::DecodeTimes::default();
+        s.bytes_mark = None;
+        s.received_kbps = None;
+        s.rate_mark = None;
+        s.shown_per_s = None;
+        for old in [s.left.take(), s.right.take()].into_iter().flatten() {
+            old.close();
+        }
+    }
+    sockets.borrow_mut().0 = None;
+    open_stream();
+}
+
 /// The capture stamp of a frame that came: the picture is live while it moves.
 fn note_capture(s: &mut Store, index: u64, stamp: u64) {
     if s.last_frame.is_none_or(|(_, last)| last != stamp) {
@@ -388,13 +414,13 @@ fn on_video(store: &Shared, bytes: &[u8]) {
             return;
         }
     };
-    note_capture(&mut s, frame.frame_index, frame.timestamp_us);
     if s.h264.is_none() {
         s.h264 = Some(video::H264Picture::new(store));
     }
-    let fed = s.h264.as_mut().map(|picture| picture.feed(&frame));
-    if let Some(Err(error)) = fed {
-        s.notices.show(Source::Frames, error);
+    match s.h264.as_mut().map(|picture| picture.feed(&frame)) {
+        Some(Ok(true)) => {}
+        Some(Ok(false)) | None => s.frames_skipped += 1,
+        Some(Err(error)) => s.notices.show(Source::Frames, error),
     }
 }
 
@@ -457,6 +483,7 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         token.clone(),
         sockets.get_value(),
         alive.get_value(),
+        h264_offered,
     );
     open_stream();
     // A new choice of picture is a new stream socket, opened now.
@@ -464,21 +491,16 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
         let store = Rc::clone(&store);
         let sockets = sockets.get_value();
         let open_stream = Rc::clone(&open_stream);
-        move |index: usize| {
+        move |index: usize, remember: bool| {
             if index >= video::CHOICES.len() || index == store.borrow().video_choice {
                 return;
             }
-            video::remember_choice(index);
-            video_choice.set(index);
-            {
-                let mut s = store.borrow_mut();
-                s.video_choice = index;
-                s.stream_open = false;
-                s.video = None;
-                s.h264 = None;
+            if remember {
+                video::remember_choice(index);
             }
-            sockets.borrow_mut().0 = None;
-            open_stream();
+            video_choice.set(index);
+            store.borrow_mut().video_choice = index;
+            reopen_stream(&store, &sockets, &open_stream);
         }
     };
     // Until the server and this browser are known to serve H.264, the stream opens with JPEG;
@@ -493,17 +515,11 @@ pub fn LiveView(page: Page, role: Role, token: String) -> impl IntoView {
             let offered = h264_offered.get();
             store.borrow_mut().h264_offered = offered;
             match offered {
-                Some(false) if video_choice.get_untracked() != 0 => choose_video(0),
+                // Shown as JPEG here, still remembered for a server that serves it.
+                Some(false) if video_choice.get_untracked() != 0 => choose_video(0, false),
                 Some(true) if video_choice.get_untracked() != 0 => {
                     // The socket opened before this was known carries JPEG: open it again.
-                    {
-                        let mut s = store.borrow_mut();
-                        s.stream_open = false;
-                        s.video = None;
-                        s.h264 = None;
-                    }
-                    sockets.borrow_mut().0 = None;
-                    open_stream();
+                    reopen_stream(&store, &sockets, &open_stream);
                 }
                 _ => {}
             }

@@ -61,9 +61,10 @@ extern "C" {
 
 /// localStorage key of this browser's choice of picture.
 const CHOICE_KEY: &str = "surgmoe.video";
-/// Access units waiting in the decoder beyond which it is behind (counted, never skipped: a
-/// skipped access unit would break the pictures after it).
-const QUEUE_BEHIND: u32 = 4;
+/// Access units waiting in the decoder beyond which it is behind: the decoder is replaced and
+/// the picture waits for the next key frame (a skipped access unit would break the pictures
+/// after it, so catching up means starting afresh), instead of showing an ever older picture.
+const QUEUE_BEHIND: u32 = 8;
 
 /// A choice of picture the console offers: its query and its words.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -158,8 +159,9 @@ pub(super) async fn browser_decodes_h264() -> bool {
 pub(super) struct H264Picture {
     store: Weak<RefCell<Store>>,
     decoder: Option<Decoder>,
-    /// Fed access units waiting for their picture: (capture stamp µs, when it was fed, ms).
-    pending: Rc<RefCell<VecDeque<(u64, f64)>>>,
+    /// Fed access units waiting for their picture: (capture stamp µs, frame index, when it was
+    /// fed, ms).
+    pending: Rc<RefCell<VecDeque<(u64, u64, f64)>>>,
 }
 
 struct Decoder {
@@ -186,23 +188,30 @@ impl H264Picture {
     }
 
     /// Decodes one access unit (its header already checked): starts a decoder on a key frame,
-    /// skips what comes before one. Returns why it could not, for the store to show.
+    /// skips what comes before one (returns `Ok(false)` for a skipped one). Returns why it could
+    /// not, for the store to show. Never touches the store (its caller holds it).
     pub(super) fn feed(
         &mut self,
         frame: &surgmoe_shared::StereoVideoFrame<'_>,
-    ) -> Result<(), String> {
+    ) -> Result<bool, String> {
         if self.decoder.as_ref().is_some_and(|d| d.broken.get()) {
             self.decoder = None;
         }
         if self.decoder.is_none() {
             if !frame.key {
-                return Ok(());
+                return Ok(false);
             }
+            self.pending.borrow_mut().clear();
             self.decoder = Some(self.start()?);
         }
         let Some(decoder) = &self.decoder else {
-            return Ok(());
+            return Ok(false);
         };
+        if decoder.decoder.decode_queue_size() > QUEUE_BEHIND {
+            // Behind: start afresh on the next key frame.
+            self.decoder = None;
+            return Ok(false);
+        }
         let init = js_sys::Object::new();
         let set = |key: &str, value: &JsValue| {
             let _ = js_sys::Reflect::set(&init, &JsValue::from_str(key), value);
@@ -213,10 +222,13 @@ impl H264Picture {
         );
         set("timestamp", &JsValue::from_f64(frame.timestamp_us as f64));
         set("data", &js_sys::Uint8Array::from(frame.access_unit).into());
-        let chunk = EncodedVideoChunk::new(&init).map_err(|e| js_error(&e))?;
+        let chunk = EncodedVideoChunk::new(&init).map_err(|e| {
+            decoder.broken.set(true);
+            words::h264_does_not_decode(&js_error(&e))
+        })?;
         {
             let mut pending = self.pending.borrow_mut();
-            pending.push_back((frame.timestamp_us, now_ms()));
+            pending.push_back((frame.timestamp_us, frame.frame_index, now_ms()));
             while pending.len() > 64 {
                 pending.pop_front();
             }
@@ -225,12 +237,7 @@ impl H264Picture {
             decoder.broken.set(true);
             words::h264_does_not_decode(&js_error(&e))
         })?;
-        if decoder.decoder.decode_queue_size() > QUEUE_BEHIND
-            && let Some(store) = self.store.upgrade()
-        {
-            store.borrow_mut().frames_skipped += 1;
-        }
-        Ok(())
+        Ok(true)
     }
 
     fn start(&self) -> Result<Decoder, String> {
@@ -272,7 +279,7 @@ impl H264Picture {
 /// Cuts a decoded picture into the two eyes and puts them in the store.
 fn show(
     store: Weak<RefCell<Store>>,
-    pending: Rc<RefCell<VecDeque<(u64, f64)>>>,
+    pending: Rc<RefCell<VecDeque<(u64, u64, f64)>>>,
     frame: VideoFrame,
 ) {
     spawn_local(async move {
@@ -304,11 +311,15 @@ fn show(
                     old.close();
                 }
                 s.frames_shown += 1;
+                s.h264_shown += 1;
                 let mut pending = pending.borrow_mut();
-                while let Some(&(at, fed_ms)) = pending.front() {
+                while let Some(&(at, index, fed_ms)) = pending.front() {
                     pending.pop_front();
                     if at == stamp {
                         s.decode_ms.push(now_ms() - fed_ms);
+                        // The picture is live when a new capture is shown, not when its bytes
+                        // came: a decoder that stalls or waits for a key frame shows as frozen.
+                        note_capture(&mut s, index, stamp);
                         break;
                     }
                 }

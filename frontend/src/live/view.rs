@@ -11,7 +11,7 @@ pub(super) fn StereoView(
     summary: RwSignal<Summary>,
     video_choice: RwSignal<usize>,
     h264_offered: RwSignal<Option<bool>>,
-    choose_video: impl Fn(usize) + Clone + 'static,
+    choose_video: impl Fn(usize, bool) + Clone + 'static,
 ) -> impl IntoView {
     let on_video = move |event: leptos::ev::Event| {
         let index = event
@@ -19,7 +19,8 @@ pub(super) fn StereoView(
             .and_then(|t| t.dyn_into::<web_sys::HtmlSelectElement>().ok())
             .and_then(|select| select.value().parse::<usize>().ok());
         if let Some(index) = index {
-            choose_video(index);
+            // A person's choice: remembered in this browser.
+            choose_video(index, true);
         }
     };
     view! {
@@ -35,6 +36,7 @@ pub(super) fn StereoView(
                 on:click=move |_| eye_mode.set(EyeMode::Anaglyph)>{words::ANAGLYPH}</button>
             <span id="status-picture" class="picture-cost" data-video=move || video_code(summary.get().video)
                 data-kbps=move || summary.get().received_kbps.unwrap_or(0)
+                data-shown=move || summary.get().h264_shown
                 data-decode-ms=move || { summary.get().decode_ms.map_or(String::new(), |ms| format!("{ms:.1}")) }>
                 {move || words::picture(&summary.get())}
             </span>

@@ -218,10 +218,10 @@ fn render_live(out: &mut String, hub: &crate::hub::Hub) {
             &[(String::new(), f64::from(u8::from(status.error.is_some())))],
         );
     }
-    render_clients(out, &hub.metrics);
+    render_clients(out, &hub.metrics, &hub.video);
 }
 
-fn render_clients(out: &mut String, metrics: &Metrics) {
+fn render_clients(out: &mut String, metrics: &Metrics, video: &crate::video::VideoStreams) {
     let _ = writeln!(
         out,
         "# HELP surgmoe_clients connected WebSocket clients by channel and role"
@@ -284,7 +284,10 @@ fn render_clients(out: &mut String, metrics: &Metrics) {
             out,
             "surgmoe_stream_client_frames_behind{{session=\"{session}\",role=\"{}\"}} {}",
             crate::auth::role_name(client.role),
-            client.behind(encoded)
+            client.behind(match client.video {
+                surgmoe_shared::video::StreamVideo::Jpeg => encoded,
+                surgmoe_shared::video::StreamVideo::H264 { kbps } => video.seq(kbps),
+            })
         );
     }
     let _ = writeln!(
@@ -317,6 +320,16 @@ fn render_clients(out: &mut String, metrics: &Metrics) {
             "surgmoe_stream_video_units_encoded_total",
             "H.264 access units encoded for the stream, all bitrate rungs",
             &metrics.video_units_encoded,
+        ),
+        (
+            "surgmoe_stream_video_encode_failures_total",
+            "H.264 pictures a rung could not encode",
+            &metrics.video_encode_failures,
+        ),
+        (
+            "surgmoe_stream_video_pictures_skipped_total",
+            "pictures the H.264 encoders skipped (the previous still being encoded)",
+            &metrics.video_pictures_skipped,
         ),
         (
             "surgmoe_stream_frames_sent_total",

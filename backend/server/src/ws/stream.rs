@@ -34,7 +34,7 @@ use axum::http::StatusCode;
 use axum::response::IntoResponse as _;
 use surgmoe_shared::video::{StreamQuery, StreamVideo};
 
-/// `GET /ws/stream`: authenticate, then upgrade.
+/// `GET /ws/stream`: authenticate, read the query, then upgrade.
 pub(crate) async fn upgrade(
     State(state): State<Arc<AppState>>,
     headers: HeaderMap,
@@ -42,6 +42,11 @@ pub(crate) async fn upgrade(
     query: Result<Query<StreamQuery>, QueryRejection>,
     ws: WebSocketUpgrade,
 ) -> Response {
+    // The token first: an unauthenticated caller learns nothing about the query.
+    let (caller, hub, slot) = match super::admit(&state, &headers, "/ws/stream", peer).await {
+        Ok(admitted) => admitted,
+        Err(refused) => return refused,
+    };
     let video = match query
         .map_err(|e| e.body_text())
         .and_then(|Query(q)| q.settle().map_err(|e| e.to_string()))
@@ -56,41 +61,35 @@ pub(crate) async fn upgrade(
             .into_response();
         }
     };
-    match super::admit(&state, &headers, "/ws/stream", peer).await {
-        Ok((caller, hub, slot)) => {
-            // Refused before the upgrade, so the client hears why (a browser's WebSocket does
-            // not show the body; the console asks the health route what the server encodes).
-            let subscription = match video {
-                StreamVideo::Jpeg => None,
-                StreamVideo::H264 { kbps } => match hub.video.join(kbps) {
-                    Ok(subscription) => Some(subscription),
-                    Err(error) => {
-                        return ApiFailure::new(
-                            StatusCode::NOT_IMPLEMENTED,
-                            ErrorCode::InvalidRequest,
-                            &error.to_string(),
-                        )
-                        .into_response();
-                    }
-                },
-            };
-            ws.protocols([WS_PROTOCOL])
-                .max_message_size(super::MAX_CLIENT_MESSAGE_BYTES)
-                .max_frame_size(super::MAX_CLIENT_MESSAGE_BYTES)
-                .on_upgrade(move |socket| async move {
-                    let _slot = slot;
-                    let _rung = subscription
-                        .as_ref()
-                        .map(|s| Rung(Arc::clone(&hub), s.kbps));
-                    run(socket, state, hub, caller, video, subscription).await;
-                })
-        }
-        Err(refused) => refused,
-    }
+    // Refused before the upgrade, so the client hears why (a browser's WebSocket does not show
+    // the body; the console asks the health route what the server encodes).
+    let (subscription, rung) = match video {
+        StreamVideo::Jpeg => (None, None),
+        StreamVideo::H264 { kbps } => match hub.video.join(kbps) {
+            // The place is given back when the guard goes: with the session, or with the
+            // callback of an upgrade that never completes.
+            Ok(subscription) => (Some(subscription), Some(Rung(Arc::clone(&hub), kbps))),
+            Err(error) => {
+                return ApiFailure::new(
+                    StatusCode::NOT_IMPLEMENTED,
+                    ErrorCode::InvalidRequest,
+                    &error.to_string(),
+                )
+                .into_response();
+            }
+        },
+    };
+    ws.protocols([WS_PROTOCOL])
+        .max_message_size(super::MAX_CLIENT_MESSAGE_BYTES)
+        .max_frame_size(super::MAX_CLIENT_MESSAGE_BYTES)
+        .on_upgrade(move |socket| async move {
+            let _slot = slot;
+            let _rung = rung;
+            run(socket, state, hub, caller, video, subscription).await;
+        })
 }
 
-/// A viewer's place on an H.264 rung, given back however the session ends (an upgrade that
-/// never completes included: the closure that owns it is dropped).
+/// A viewer's place on an H.264 rung, given back however the session ends.
 struct Rung(Arc<Hub>, u32);
 
 impl Drop for Rung {
@@ -115,7 +114,6 @@ async fn run(
         frames_sent: AtomicU64::new(0),
         frames_dropped: AtomicU64::new(0),
         last_seq: AtomicU64::new(0),
-        video_queued: AtomicU64::new(0),
     });
     hub.metrics
         .stream_clients
@@ -196,9 +194,6 @@ async fn run(
                 },
                 unit = next_unit(&mut subscription) => match unit {
                     Ok(unit) => {
-                        if let Some(s) = &subscription {
-                            counters.video_queued.store(s.units.len() as u64, Ordering::Relaxed);
-                        }
                         let lost = last_unit.map_or(0, |last| unit.seq.saturating_sub(last + 1));
                         last_unit = Some(unit.seq);
                         if lost > 0 {
@@ -210,6 +205,7 @@ async fn run(
                             continue;
                         }
                         awaiting_key = false;
+                        counters.last_seq.store(unit.seq, Ordering::Relaxed);
                         counters.frames_sent.fetch_add(1, Ordering::Relaxed);
                         hub.metrics.frames_sent.fetch_add(1, Ordering::Relaxed);
                         Message::Binary(unit.bytes)
