@@ -2168,3 +2168,92 @@ async fn a_lagging_h264_viewer_skips_to_a_key_frame_and_never_gets_a_broken_stre
     assert!(dropped > 0, "{metrics}");
     Ok(())
 }
+
+#[tokio::test]
+async fn a_recording_keeps_the_display_view_beside_the_policys_input_when_asked()
+-> anyhow::Result<()> {
+    use surgmoe_models::dataset::Dataset;
+    // No viewer: the display view a recording keeps is rendered for the roll-out all the same.
+    let users = TestUsers::create()?;
+    let record = users.data_dir().join("recordings");
+    let record_arg = record.to_string_lossy().into_owned();
+    let server = SurgmoeServer::start_sim(
+        &users,
+        &["--record-dir", record_arg.as_str(), "--record-display"],
+    )
+    .await?;
+    let mut operator = Operator::open(&server, &users.operator).await?;
+    let rollout = create(&server, &users.operator).await?;
+    operator.set(Some(false));
+    let ack = operator
+        .request(json!({"v":1,"type":"approve","rollout_id":rollout.id,"approval_id":1}))
+        .await?;
+    ensure!(ack["type"] == "ack", "{ack}");
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    operator.set(Some(true));
+    let started = Instant::now();
+    loop {
+        let list = get_json(&server, &users.viewer, "api/episodes").await?;
+        if list["recording"]["frames"].as_u64().unwrap_or(0) >= 45 {
+            break;
+        }
+        ensure!(started.elapsed() < WAIT * 2, "nothing recorded: {list}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    operator.set(Some(false));
+    let stop = reqwest::Client::new()
+        .post(server.at(&format!("api/rollouts/{}/stop", rollout.id)))
+        .bearer_auth(&users.operator)
+        .json(&json!({"reason":"enough for the test"}))
+        .send()
+        .await?;
+    ensure!(stop.status() == 200, "stop: {}", stop.status());
+    let started = Instant::now();
+    let list = loop {
+        let list = get_json(&server, &users.viewer, "api/episodes").await?;
+        if list["episodes"].as_array().map(Vec::len) == Some(1) {
+            break list;
+        }
+        ensure!(
+            started.elapsed() < WAIT,
+            "the episode was never committed: {list}"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    // Every frame kept (none dropped for want of a display view).
+    ensure!(list["episodes"][0]["frames"].as_u64() >= Some(45), "{list}");
+    let dataset = Dataset::open(&record)?;
+    let info = &dataset.info.features;
+    // The policy's input as always, and the display view at its own size.
+    assert_eq!(
+        info["observation.images.left"]["shape"],
+        json!([96, 128, 3])
+    );
+    for eye in ["display_left", "display_right"] {
+        let name = format!("observation.images.{eye}");
+        assert_eq!(info[&name]["dtype"], "image", "{info:?}");
+        assert_eq!(info[&name]["shape"], json!([192, 256, 3]), "{name}");
+        assert_eq!(dataset.stats[&name].mean.len(), 3, "{name}'s statistics");
+        for frame in [0, dataset.len() - 1] {
+            let bytes = dataset
+                .extra_image_bytes(frame, &name)?
+                .with_context(|| format!("no {name}"))?;
+            let image = image::load_from_memory(&bytes)?;
+            assert_eq!(
+                (image.width(), image.height()),
+                (256, 192),
+                "{name} {frame}"
+            );
+        }
+    }
+    let (left, _) = dataset.images(0)?;
+    assert_eq!(
+        left.dimensions(),
+        (128, 96),
+        "the policy's input is what it saw"
+    );
+    if let Some(text) = lerobot_loads(&record)? {
+        eprintln!("LeRobot: {text}");
+    }
+    Ok(())
+}

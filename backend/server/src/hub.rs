@@ -508,13 +508,19 @@ impl Hub {
                 .by_number(number)
                 .map_or(events_seen, |r| r.events.len() as u64 + r.events_dropped);
             let output = *outputs.borrow();
-            recorder.frame(RecordedFrame::of_cycle(
+            let mut frame = RecordedFrame::of_cycle(
                 encoded.bytes.clone(),
                 &snapshot.status,
                 output.as_ref(),
                 snapshot.rollout as u8,
                 u32::try_from(events_now.saturating_sub(events_seen)).unwrap_or(u32::MAX),
-            ));
+            );
+            if recorder.records_display() {
+                // The newest display view the stream showed (rendered at its own rate: a
+                // picture repeats over the policy's frames in between).
+                frame.display = self.frames.borrow().as_ref().map(|f| f.bytes.clone());
+            }
+            recorder.frame(frame);
             events_seen = events_now;
         }
     }
@@ -618,11 +624,17 @@ impl Hub {
 
     /// A `/ws/stream` viewer came or went: the loop renders for viewers while there are any.
     pub fn viewers_changed(&self) {
+        // A recording that keeps the display view wants it rendered while a roll-out is live,
+        // watched or not (from its creation: by its approval the view is there).
+        let recorded = self.recorder.as_ref().is_some_and(|r| r.records_display()) && {
+            let snapshot = self.snapshot();
+            snapshot.rollout_number > 0 && !snapshot.rollout.is_terminal()
+        };
         // Read and stored under the lock, so a viewer arriving as another leaves cannot leave
         // the flag at the older answer.
         let clients = lock(&self.metrics.stream_clients);
         self.frames_wanted
-            .store(!clients.is_empty(), Ordering::Release);
+            .store(!clients.is_empty() || recorded, Ordering::Release);
     }
 
     /// The newest roll-out's id.
@@ -1108,6 +1120,11 @@ impl Hub {
             seq += 1;
             let snapshot = self.snapshot();
             self.enforce_time_limit(&snapshot);
+            if self.recorder.as_ref().is_some_and(|r| r.records_display()) {
+                // Whether a roll-out is live changes with the loop's snapshot: the display view
+                // a recording keeps is wanted from the creation on.
+                self.viewers_changed();
+            }
             let telemetry = self.telemetry_of(&snapshot, seq);
             let message = ServerMessage::Telemetry(Box::new(telemetry));
             if message.validate().is_err() {
@@ -1339,7 +1356,9 @@ impl Hub {
             if let Some(display) = &frame.display {
                 last_display = Some(display.index);
             }
-            let jpeg_watched = self.jpeg_watched();
+            // A recording that keeps the display view needs it as JPEG, watched or not.
+            let jpeg_watched = self.jpeg_watched()
+                || (recording && self.recorder.as_ref().is_some_and(|r| r.records_display()));
             // The H.264 viewers see the same picture, once per new one, at most at the
             // encoders' frame rate (their caps are spent over it), on a task of its own: the
             // recorder and the JPEG viewers never wait for it, and a picture that comes while

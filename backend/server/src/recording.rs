@@ -71,6 +71,9 @@ pub fn extra_features() -> Vec<ExtraFeature> {
 pub struct RecordedFrame {
     /// The stream's binary stereo frame (both JPEGs).
     pub stereo: Bytes,
+    /// The display view as the stream showed it last (a stereo frame), for a recording that
+    /// keeps it.
+    pub display: Option<Bytes>,
     pub tip_camera_m: [f64; 3],
     pub gripper_closed: bool,
     /// The policy's ensembled action for now and its gripper command.
@@ -100,6 +103,7 @@ impl RecordedFrame {
         let output = output.filter(|o| o.ok);
         RecordedFrame {
             stereo,
+            display: None,
             tip_camera_m: status.tip_camera_m,
             gripper_closed: status.gripper_closed,
             policy_action: output.map_or([0.0; 4], |o| {
@@ -187,6 +191,7 @@ pub enum RecordError {
 #[derive(Debug)]
 pub struct Recorder {
     dir: PathBuf,
+    record_display: bool,
     queue: SyncSender<Message>,
     status: Arc<Mutex<RecordingTelemetry>>,
     thread: Mutex<Option<JoinHandle<()>>>,
@@ -198,8 +203,15 @@ fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
         .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
-fn writer_options(data_file_mb: u64) -> WriterOptions {
+/// The display view's image features, in a recording that keeps it.
+pub const DISPLAY_LEFT: &str = "observation.images.display_left";
+pub const DISPLAY_RIGHT: &str = "observation.images.display_right";
+
+fn writer_options(data_file_mb: u64, record_display: bool) -> WriterOptions {
     let mut options = WriterOptions::new(30, TASK);
+    if record_display {
+        options.extra_images = vec![DISPLAY_LEFT.to_owned(), DISPLAY_RIGHT.to_owned()];
+    }
     options.batch_frames = BATCH_FRAMES;
     options.data_file_bytes = data_file_mb.max(1) * 1024 * 1024;
     // The JPEGs are decoded for statistics one frame in ten (LeRobot samples too).
@@ -243,9 +255,10 @@ impl Recorder {
     pub fn open(
         dir: &Path,
         data_file_mb: u64,
+        record_display: bool,
         runtime: SyncSender<Request>,
     ) -> Result<(Recorder, Vec<RecoveredEpisode>), RecordError> {
-        let options = writer_options(data_file_mb);
+        let options = writer_options(data_file_mb, record_display);
         let (writer, recovered) =
             open_writer(dir, &options).map_err(|source| RecordError::Dataset {
                 dir: dir.to_owned(),
@@ -269,6 +282,7 @@ impl Recorder {
         Ok((
             Recorder {
                 dir: dir.to_owned(),
+                record_display,
                 queue,
                 status,
                 thread: Mutex::new(Some(thread)),
@@ -279,6 +293,11 @@ impl Recorder {
 
     pub fn dir(&self) -> &Path {
         &self.dir
+    }
+
+    /// Whether the recording keeps the display view as well as the policy's input.
+    pub fn records_display(&self) -> bool {
+        self.record_display
     }
 
     pub fn status(&self) -> RecordingTelemetry {
@@ -514,7 +533,7 @@ fn write_loop(
                 let Some(episode) = open.as_mut().filter(|o| o.write_error.is_none()) else {
                     continue;
                 };
-                let Some(current) = dataset_frame(&frame) else {
+                let Some(current) = dataset_frame(&frame, !options.extra_images.is_empty()) else {
                     lock(status).frames_dropped += 1;
                     continue;
                 };
@@ -563,8 +582,20 @@ pub fn executed(from: &[f32; 4], to: &[f32; 4]) -> [f32; 4] {
     [to[0] - from[0], to[1] - from[1], to[2] - from[2], to[3]]
 }
 
-fn dataset_frame(frame: &RecordedFrame) -> Option<DatasetFrame> {
+/// The writer's frame; `None` (the frame is dropped, counted) for one it cannot take: a bad
+/// stereo frame, a non-finite state, or no display view where the recording keeps it.
+fn dataset_frame(frame: &RecordedFrame, with_display: bool) -> Option<DatasetFrame> {
     let stereo = StereoFrame::decode(&frame.stereo).ok()?;
+    let extra_images = if with_display {
+        let display = StereoFrame::decode(frame.display.as_ref()?).ok()?;
+        let size = (u32::from(display.width), u32::from(display.height));
+        vec![
+            (display.left_jpeg.to_vec(), size),
+            (display.right_jpeg.to_vec(), size),
+        ]
+    } else {
+        Vec::new()
+    };
     let tip = frame.tip_camera_m.map(|v| v as f32);
     let state = [
         tip[0],
@@ -583,6 +614,7 @@ fn dataset_frame(frame: &RecordedFrame) -> Option<DatasetFrame> {
         state,
         phase: 0,
         extras: frame.extras(),
+        extra_images,
     })
 }
 
@@ -716,6 +748,7 @@ mod tests {
     fn extras_match_the_declared_features() {
         let frame = RecordedFrame {
             stereo: Bytes::new(),
+            display: None,
             tip_camera_m: [0.0; 3],
             gripper_closed: false,
             policy_action: [0.001, 0.0, 0.0, 1.0],

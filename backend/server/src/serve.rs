@@ -68,6 +68,8 @@ pub struct ServeOptions {
     pub record_dir: Option<PathBuf>,
     /// Size at which the recording's data files are split, MB.
     pub record_file_mb: u64,
+    /// The recording keeps the display view as well as the policy's input.
+    pub record_display: bool,
     /// Further datasets the episodes API serves.
     pub datasets: Vec<PathBuf>,
 }
@@ -186,6 +188,7 @@ impl Server {
                 let (recorder, recovered) = crate::recording::Recorder::open(
                     dir,
                     options.record_file_mb,
+                    options.record_display,
                     live.runtime.requests(),
                 )?;
                 for episode in recovered {
@@ -375,6 +378,7 @@ mod tests {
                 tls: None,
                 record_dir: None,
                 record_file_mb: 100,
+                record_display: false,
                 datasets: Vec::new(),
             },
             None,
@@ -392,6 +396,7 @@ mod tests {
                 tls: None,
                 record_dir: None,
                 record_file_mb: 100,
+                record_display: false,
                 datasets: Vec::new(),
             },
             None,
@@ -411,6 +416,7 @@ mod tests {
                 tls: None,
                 record_dir: None,
                 record_file_mb: 100,
+                record_display: false,
                 datasets: Vec::new(),
             },
             None,
@@ -515,6 +521,7 @@ mod tls_tests {
                 tls: Some(files.clone()),
                 record_dir: None,
                 record_file_mb: 100,
+                record_display: false,
                 datasets: Vec::new(),
             },
             Some(live),

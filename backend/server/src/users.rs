@@ -150,6 +150,9 @@ pub struct ServeSettings {
     pub record_dir: Option<PathBuf>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub record_file_mb: Option<u64>,
+    /// Record the display view beside the policy's input.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub record_display: Option<bool>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub datasets: Option<Vec<PathBuf>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]

@@ -371,6 +371,7 @@ fn record(
                 state,
                 phase: 0,
                 extras: recorded.extras(),
+                extra_images: Vec::new(),
             };
             if let Some(mut previous) = held.take() {
                 previous.action = executed(&previous.state, &current.state);

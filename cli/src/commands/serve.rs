@@ -100,6 +100,11 @@ pub(crate) struct ServeArgs {
     /// Size at which the recording's data files are split, MB [default: 100, as LeRobot].
     #[arg(long)]
     pub(crate) record_file_mb: Option<u64>,
+    /// Record the display view as well as the policy's input (two more image features,
+    /// `observation.images.display_left` / `_right`, at the display's size; the display view is
+    /// rendered while a roll-out is live, watched or not). Needs --record-dir and a display view.
+    #[arg(long)]
+    pub(crate) record_display: bool,
     /// A dataset the review API serves besides the recording (repeatable).
     #[arg(long = "dataset")]
     pub(crate) datasets: Vec<PathBuf>,
@@ -253,6 +258,7 @@ pub(crate) struct ServeSettingsResolved {
     pub(crate) calibration: Option<PathBuf>,
     pub(crate) record_dir: Option<PathBuf>,
     pub(crate) record_file_mb: u64,
+    pub(crate) record_display: bool,
     pub(crate) max_tool_force_n: f64,
     pub(crate) tool_force_above_ceiling: bool,
     pub(crate) sim_safety_force_n: Option<f64>,
@@ -340,6 +346,7 @@ pub(crate) fn resolve_settings(
             .or_else(|| file.calibration.clone()),
         record_dir: args.record_dir.clone().or_else(|| file.record_dir.clone()),
         record_file_mb: args.record_file_mb.or(file.record_file_mb).unwrap_or(100),
+        record_display: args.record_display || file.record_display.unwrap_or(false),
         max_tool_force_n: args
             .max_tool_force_n
             .or(file.max_tool_force_n)
@@ -373,6 +380,11 @@ pub(crate) fn resolve_settings(
     anyhow::ensure!(
         resolved.record_file_mb >= 1,
         "--record-file-mb must be at least 1"
+    );
+    anyhow::ensure!(
+        !resolved.record_display
+            || (resolved.record_dir.is_some() && resolved.display_size.is_some()),
+        "--record-display records the display view beside the policy's input: it needs --record-dir and a display view (--display-size, not off)"
     );
     anyhow::ensure!(
         resolved.max_tool_force_n.is_finite() && resolved.max_tool_force_n > 0.0,
@@ -454,6 +466,7 @@ pub(crate) fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         tls: settings.tls.clone(),
         record_dir: settings.record_dir.clone(),
         record_file_mb: settings.record_file_mb,
+        record_display: settings.record_display,
         datasets: settings.datasets.clone(),
     };
     tokio.block_on(async move {
@@ -825,6 +838,35 @@ mod tests {
                 &ServeSettings::default()
             )
             .is_ok()
+        );
+    }
+
+    #[test]
+    fn recording_the_display_view_needs_a_recording_and_a_display_view() {
+        let resolve = |flags: &[&str]| resolve_settings(&args(flags), &ServeSettings::default());
+        assert!(
+            resolve(&["--sim", "--record-dir", "r", "--record-display"])
+                .unwrap()
+                .record_display
+        );
+        for flags in [
+            &["--sim", "--record-display"][..],
+            &[
+                "--sim",
+                "--record-dir",
+                "r",
+                "--record-display",
+                "--display-size",
+                "off",
+            ],
+        ] {
+            let error = resolve(flags).unwrap_err().to_string();
+            assert!(error.contains("--record-display"), "{flags:?}: {error}");
+        }
+        assert!(
+            !resolve(&["--sim", "--record-dir", "r"])
+                .unwrap()
+                .record_display
         );
     }
 

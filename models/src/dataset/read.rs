@@ -589,6 +589,33 @@ impl Dataset {
             .ok_or_else(|| bad(&file.path, format!("row {row} is missing")))
     }
 
+    /// Frame `i`'s image of another image feature (a recording's display view), as stored;
+    /// `None` when the dataset has no such feature. Read from its row group, uncached.
+    pub fn extra_image_bytes(&self, i: usize, name: &str) -> Result<Option<Vec<u8>>> {
+        if self
+            .info
+            .features
+            .get(name)
+            .is_none_or(|f| f["dtype"] != "image")
+        {
+            return Ok(None);
+        }
+        let &(f, row) = self.location.get(i).ok_or_else(|| {
+            ModelError::InvalidInput(format!("frame {i} is not in the dataset ({})", self.len()))
+        })?;
+        let file = &self.files[f as usize];
+        let (group, offset) = file.group_of(row as usize);
+        let mut stored = Vec::new();
+        for b in read_groups(&file.path, Some(vec![group]), &[name])? {
+            stored.extend(images(column(&b, name, &file.path)?, name, &file.path)?);
+        }
+        stored
+            .into_iter()
+            .nth(offset)
+            .map(Some)
+            .ok_or_else(|| bad(&file.path, format!("row {row} is missing")))
+    }
+
     /// Decodes frame `i`'s stereo pair.
     pub fn images(&self, i: usize) -> Result<(RgbImage, RgbImage)> {
         let (left, right) = self.image_bytes(i)?;

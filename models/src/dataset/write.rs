@@ -67,6 +67,9 @@ pub struct WriterOptions {
     /// Image statistics from every n-th frame (LeRobot samples images for its statistics too).
     pub image_stats_every: usize,
     pub extras: Vec<ExtraFeature>,
+    /// Extra image features (e.g. a recording's display view), each of its own size, after the
+    /// two eyes: every frame carries one image for each.
+    pub extra_images: Vec<String>,
 }
 
 impl WriterOptions {
@@ -78,6 +81,7 @@ impl WriterOptions {
             batch_frames: 30,
             image_stats_every: 1,
             extras: Vec::new(),
+            extra_images: Vec::new(),
         }
     }
 }
@@ -94,6 +98,8 @@ pub struct EncodedFrame {
     pub phase: u8,
     /// The extra features' values, concatenated in the order the options declare them.
     pub extras: Vec<f32>,
+    /// One encoded image and its (width, height) for each of the options' `extra_images`.
+    pub extra_images: Vec<(Vec<u8>, (u32, u32))>,
 }
 
 /// An episode that [`DatasetWriter::open`] found staged and committed.
@@ -161,7 +167,7 @@ fn vector_field(name: &str, width: usize) -> Field {
 }
 
 /// The data files' schema: the same for every batch, staged or committed.
-fn data_schema(extras: &[ExtraFeature]) -> SchemaRef {
+fn data_schema(extras: &[ExtraFeature], extra_images: &[String]) -> SchemaRef {
     let mut fields = vec![
         image_field(super::LEFT),
         image_field(super::RIGHT),
@@ -175,6 +181,7 @@ fn data_schema(extras: &[ExtraFeature]) -> SchemaRef {
         Field::new("task_index", DataType::Int64, true),
     ];
     fields.extend(extras.iter().map(|e| vector_field(&e.name, e.width())));
+    fields.extend(extra_images.iter().map(|name| image_field(name)));
     Arc::new(Schema::new(fields))
 }
 
@@ -259,6 +266,8 @@ struct Pending {
     states: Vec<f32>,
     phases: Vec<i64>,
     extras: Vec<f32>,
+    /// Per extra image feature, its images.
+    extra_images: Vec<Vec<Vec<u8>>>,
 }
 
 #[derive(Debug)]
@@ -288,6 +297,8 @@ pub struct DatasetWriter {
     options: WriterOptions,
     schema: SchemaRef,
     size: Option<(u32, u32)>,
+    /// The size of each extra image feature, once known.
+    extra_sizes: Vec<Option<(u32, u32)>>,
     episodes: Vec<EpisodeMeta>,
     stats: BTreeMap<String, Accumulator>,
     open: Option<OpenEpisode>,
@@ -313,7 +324,8 @@ impl DatasetWriter {
         fs::create_dir_all(root).map_err(io_err(root))?;
         Ok(Self {
             root: root.to_owned(),
-            schema: data_schema(&options.extras),
+            schema: data_schema(&options.extras, &options.extra_images),
+            extra_sizes: vec![None; options.extra_images.len()],
             options,
             size: None,
             episodes: Vec::new(),
@@ -368,7 +380,8 @@ impl DatasetWriter {
             fs::create_dir_all(root).map_err(io_err(root))?;
             Self {
                 root: root.to_owned(),
-                schema: data_schema(&options.extras),
+                schema: data_schema(&options.extras, &options.extra_images),
+                extra_sizes: vec![None; options.extra_images.len()],
                 options,
                 size: None,
                 episodes: Vec::new(),
@@ -414,7 +427,7 @@ impl DatasetWriter {
     fn reopen(root: &Path, options: WriterOptions) -> Result<Self> {
         let info = read_info(root)?;
         let info_path = root.join(INFO_FILE);
-        let schema = data_schema(&options.extras);
+        let schema = data_schema(&options.extras, &options.extra_images);
         for field in schema.fields() {
             if !info.features.contains_key(field.name()) {
                 return Err(bad(
@@ -439,11 +452,33 @@ impl DatasetWriter {
                 ));
             }
         }
-        let shape = &info.features[LEFT]["shape"];
-        let size = match (shape[1].as_u64(), shape[0].as_u64()) {
-            (Some(w), Some(h)) => Some((w as u32, h as u32)),
-            _ => None,
+        let size_of = |name: &str| {
+            let shape = &info.features[name]["shape"];
+            match (shape[1].as_u64(), shape[0].as_u64()) {
+                (Some(w), Some(h)) if w > 0 && h > 0 => Some((w as u32, h as u32)),
+                _ => None,
+            }
         };
+        let size = size_of(LEFT);
+        let extra_sizes = options.extra_images.iter().map(|n| size_of(n)).collect();
+        // The dataset's image features beyond the eyes must be this writer's.
+        let images_here: Vec<&String> = info
+            .features
+            .iter()
+            .filter(|(name, f)| {
+                f["dtype"] == "image" && name.as_str() != LEFT && name.as_str() != RIGHT
+            })
+            .map(|(name, _)| name)
+            .collect();
+        if images_here.len() != options.extra_images.len() {
+            return Err(bad(
+                &info_path,
+                format!(
+                    "has the image features {images_here:?} beside the eyes; this writer writes {:?}",
+                    options.extra_images
+                ),
+            ));
+        }
         let episodes = read_episodes(root)?;
         let frames: usize = episodes.iter().map(|e| e.length).sum();
         if episodes.len() != info.total_episodes || frames != info.total_frames {
@@ -466,6 +501,7 @@ impl DatasetWriter {
             options,
             schema,
             size,
+            extra_sizes,
             episodes,
             stats,
             open: None,
@@ -564,6 +600,7 @@ impl DatasetWriter {
             state: frame.state,
             phase: frame.phase,
             extras: Vec::new(),
+            extra_images: Vec::new(),
         };
         if frame.right.dimensions() != encoded.size {
             return Err(ModelError::InvalidInput(
@@ -592,6 +629,26 @@ impl DatasetWriter {
                 frame.extras.len()
             )));
         }
+        if frame.extra_images.len() != self.options.extra_images.len() {
+            return Err(ModelError::InvalidInput(format!(
+                "frame {n}: {} extra images, the features declare {}",
+                frame.extra_images.len(),
+                self.options.extra_images.len()
+            )));
+        }
+        for ((name, (_, size)), known) in self
+            .options
+            .extra_images
+            .iter()
+            .zip(&frame.extra_images)
+            .zip(self.extra_sizes.iter_mut())
+        {
+            if *known.get_or_insert(*size) != *size {
+                return Err(ModelError::InvalidInput(format!(
+                    "frame {n}: {name} is {size:?}, this dataset's is {known:?}"
+                )));
+            }
+        }
         if frame
             .action
             .iter()
@@ -610,6 +667,11 @@ impl DatasetWriter {
         p.states.extend(frame.state);
         p.phases.push(i64::from(frame.phase));
         p.extras.extend(frame.extras);
+        p.extra_images
+            .resize_with(self.options.extra_images.len(), Vec::new);
+        for (images, (bytes, _)) in p.extra_images.iter_mut().zip(frame.extra_images) {
+            images.push(bytes);
+        }
         open.frames += 1;
         if p.phases.len() >= self.options.batch_frames {
             self.stage_pending()?;
@@ -660,6 +722,11 @@ impl DatasetWriter {
                 .collect();
             columns.push(fixed_list(values, w)?);
             offset += w;
+        }
+        for i in 0..self.options.extra_images.len() {
+            columns.push(image_struct(
+                p.extra_images.get(i).map_or(&[][..], Vec::as_slice),
+            )?);
         }
         let batch = RecordBatch::try_new(self.schema.clone(), columns)
             .map_err(|e| ModelError::InvalidInput(e.to_string()))?;
@@ -923,7 +990,10 @@ impl DatasetWriter {
                     .add(&row.iter().map(|v| f64::from(*v)).collect::<Vec<_>>());
             }
         }
-        for eye in [LEFT, RIGHT] {
+        let eyes = [LEFT, RIGHT]
+            .into_iter()
+            .chain(self.options.extra_images.iter().map(String::as_str));
+        for eye in eyes {
             let images = super::read::images(column(batch, eye, path)?, eye, path)?;
             for (i, bytes) in images.iter().enumerate() {
                 if !(first_frame + i).is_multiple_of(self.options.image_stats_every) {
@@ -984,7 +1054,10 @@ impl DatasetWriter {
             .map(|(k, acc)| {
                 (
                     k.clone(),
-                    stats_json(&acc.finish(), k == LEFT || k == RIGHT),
+                    stats_json(
+                        &acc.finish(),
+                        k == LEFT || k == RIGHT || self.options.extra_images.contains(k),
+                    ),
                 )
             })
             .collect();
@@ -1014,6 +1087,10 @@ impl DatasetWriter {
         for extra in &self.options.extras {
             features[&extra.name] =
                 json!({"dtype": "float32", "shape": [extra.width()], "names": extra.names});
+        }
+        for (name, size) in self.options.extra_images.iter().zip(&self.extra_sizes) {
+            let (w, h) = size.unwrap_or((0, 0));
+            features[name] = json!({"dtype": "image", "shape": [h, w, 3], "names": ["height", "width", "channels"]});
         }
         let info = json!({
             "codebase_version": CODEBASE_VERSION,
@@ -1350,6 +1427,7 @@ mod tests {
                     state: f.state,
                     phase: f.phase,
                     extras: vec![0.1, 0.2, 0.3, 0.2, 0.2, t as f32 / 4.0],
+                    extra_images: Vec::new(),
                 })
                 .unwrap();
         }
@@ -1363,6 +1441,7 @@ mod tests {
                     state: [0.0; 4],
                     phase: 0,
                     extras: vec![1.0],
+                    extra_images: Vec::new(),
                 })
                 .is_err(),
             "the wrong number of extras"
@@ -1377,5 +1456,84 @@ mod tests {
         );
         assert!(ds.extra(0, "nothing").unwrap().is_none());
         assert_eq!(ds.stats["policy.gripper"].count, 4);
+    }
+
+    #[test]
+    fn extra_images_are_written_at_their_own_size_and_a_writer_without_them_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("ds");
+        let display = "observation.images.display_left".to_owned();
+        let mut options = WriterOptions::new(30, "t");
+        options.extra_images = vec![display.clone()];
+        let big = |t: u8| {
+            encode_png(&RgbImage::from_fn(16, 12, |x, y| {
+                image::Rgb([t, (x * 9) as u8, (y * 20) as u8])
+            }))
+            .unwrap()
+        };
+        let mut writer = DatasetWriter::create_with(&root, options.clone()).unwrap();
+        writer.begin_episode().unwrap();
+        let mut pushed = Vec::new();
+        for (t, f) in frames(0, 4).into_iter().enumerate() {
+            let image = big(t as u8 * 40);
+            pushed.push(image.clone());
+            writer
+                .push_encoded(EncodedFrame {
+                    left: encode_png(&f.left).unwrap(),
+                    right: encode_png(&f.right).unwrap(),
+                    size: (8, 6),
+                    action: f.action,
+                    state: f.state,
+                    phase: f.phase,
+                    extras: Vec::new(),
+                    extra_images: vec![(image, (16, 12))],
+                })
+                .unwrap();
+        }
+        let frame = |extra_images| EncodedFrame {
+            left: vec![],
+            right: vec![],
+            size: (8, 6),
+            action: [0.0; 4],
+            state: [0.0; 4],
+            phase: 0,
+            extras: Vec::new(),
+            extra_images,
+        };
+        let missing = writer.push_encoded(frame(Vec::new())).unwrap_err();
+        assert!(missing.to_string().contains("extra images"), "{missing}");
+        let resized = writer
+            .push_encoded(frame(vec![(big(0), (8, 6))]))
+            .unwrap_err();
+        assert!(resized.to_string().contains(&display), "{resized}");
+        writer.end_episode(None).unwrap();
+
+        let info: Value = serde_json::from_slice(&fs::read(root.join(INFO_FILE)).unwrap()).unwrap();
+        assert_eq!(info["features"][&display]["dtype"], "image");
+        assert_eq!(info["features"][&display]["shape"], json!([12, 16, 3]));
+        assert_eq!(info["features"][LEFT]["shape"], json!([6, 8, 3]));
+        let ds = Dataset::open(&root).unwrap();
+        assert_eq!(
+            ds.stats[&display].mean.len(),
+            3,
+            "image statistics per channel"
+        );
+        let data = root.join(data_file(0, 0));
+        let stored: Vec<Vec<u8>> = batches_of(&data, 100)
+            .unwrap()
+            .flat_map(|b| {
+                let b = b.unwrap();
+                super::super::read::images(b.column_by_name(&display).unwrap(), &display, &data)
+                    .unwrap()
+            })
+            .collect();
+        assert_eq!(stored, pushed, "the images are kept byte for byte");
+
+        // The same options append; a writer that does not write the display view is refused.
+        DatasetWriter::open(&root, options, &mut no_relabel).unwrap();
+        let err = DatasetWriter::open(&root, WriterOptions::new(30, "t"), &mut no_relabel)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(&display), "{err}");
     }
 }
