@@ -163,6 +163,16 @@ impl SimArm {
         self.time_s += dt;
     }
 
+    /// Puts the arm where another controller measured it (the UR5e path's emulator), at rest
+    /// there: the phantom's world then follows that arm instead of this one's own servo.
+    /// Refuses joints that are not finite or outside the limits, and leaves the arm as it was.
+    pub fn follow(&mut self, joints: &Joints) -> Result<(), DriverError> {
+        check_joint_target(joints)?;
+        self.joints = *joints;
+        self.halt();
+        Ok(())
+    }
+
     /// Trips a protective stop, as the controller's safety system would: the arm halts where it
     /// is and refuses motion until [`SimArm::reset_protective_stop`].
     pub fn inject_protective_stop(&mut self) {

@@ -362,6 +362,27 @@ impl World {
         self.advance(refused, true)
     }
 
+    /// Advances one control frame with the robot's arm where another controller measured it at
+    /// the frame's end (the UR5e path: the emulator's joints, read by the camera) and its jaws
+    /// commanded `close`: the tissue, the grasp and the surgeon respond as they do to the
+    /// phantom's own arm. Joints the arm cannot have are refused and the world does not advance.
+    /// (The arm's safety force limit is that controller's to enforce, not checked here.)
+    pub fn step_following(
+        &mut self,
+        joints: &Joints,
+        close: bool,
+    ) -> Result<StepReport, surgmoe_robot::driver::DriverError> {
+        let end_time = self.time_s + self.dt();
+        self.robot.arm.follow(joints)?;
+        // The arm's clock to the frame's start: `advance` ticks it (at rest) to the frame's end.
+        while self.robot.arm.state().time_s < self.time_s - 1e-9 {
+            self.robot.arm.tick();
+        }
+        debug_assert!(self.robot.arm.state().time_s < end_time);
+        self.robot.close_command = close;
+        Ok(self.advance(None, false))
+    }
+
     /// Advances one control frame with the robot holding still: the arm stops where it is
     /// (a controlled stop, as the supervisor orders) and the jaws keep their last command, so
     /// held tissue stays held. The surgeon, the bowel and its drift go on.
@@ -593,6 +614,54 @@ mod tests {
             }
         }
         (world.robot.arm.state().mode, peak_n)
+    }
+
+    #[test]
+    fn a_world_following_measured_joints_is_the_world_its_own_arm_made() {
+        // The expert drives one world with its own arm; a second world of the same episode is
+        // given only that arm's joints after each frame and its jaw command, as the UR5e path's
+        // camera gives the phantom the emulator's: the same tissue, grasp and surgeon follow.
+        let mut driven = world();
+        let mut following = world();
+        let mut expert = crate::expert::Expert::new(crate::expert::ExpertParams::noiseless(), 1);
+        let mut grasped_at = None;
+        for frame in 0..900 {
+            let step = expert.act(&driven);
+            let own = driven.step(&step.executed);
+            let followed = following
+                .step_following(&driven.robot.joints(), driven.robot.close_command)
+                .unwrap();
+            assert_eq!(own.robot_event, followed.robot_event, "frame {frame}");
+            assert_eq!(own.surgeon_event, followed.surgeon_event, "frame {frame}");
+            assert_eq!(driven.robot.tip(), following.robot.tip(), "frame {frame}");
+            assert_eq!(
+                driven.robot.closure, following.robot.closure,
+                "frame {frame}"
+            );
+            let apart = driven
+                .chain
+                .positions
+                .iter()
+                .zip(&following.chain.positions)
+                .map(|(a, b)| (a - b).norm())
+                .fold(0.0, f64::max);
+            assert!(
+                apart < 1e-9,
+                "frame {frame}: the bowels are {apart} m apart"
+            );
+            if grasped_at.is_none() && driven.robot.grasper.attached.is_some() {
+                grasped_at = Some(frame);
+            }
+            if expert.done() {
+                break;
+            }
+        }
+        assert!(grasped_at.is_some(), "the run reaches the grasp");
+        assert!(expert.done(), "and the end of the episode");
+        // Joints no arm can have are refused, and the world stays where it was.
+        let (time, tip) = (following.time_s, following.robot.tip());
+        assert!(following.step_following(&[f64::NAN; 6], false).is_err());
+        assert_eq!((following.time_s, following.robot.tip()), (time, tip));
     }
 
     #[test]
