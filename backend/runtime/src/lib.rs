@@ -9,7 +9,8 @@
 //!   operator of evaluation.
 //! * [`rig`]: what the loop commands; [`phantom`] is the simulated rig, [`ur5e`] the real one
 //!   (RTDE, RCM, calibration); [`capture`] is its GStreamer stereo camera, [`replay`] plays a
-//!   recorded episode as the camera.
+//!   recorded episode as the camera, [`phantom_camera`] makes the phantom the camera of the
+//!   UR5e path (its world following the arm the controller reports).
 //! * [`live`]: the same stages on named threads, paced by the monotonic clock.
 //! * [`eval`] and [`stats`]: the paper's evaluation protocol, resumable and shardable.
 //! * [`generate`]: the phantom's expert demonstrations written as LeRobot v3.0 datasets.
@@ -22,6 +23,7 @@ pub mod frame;
 pub mod generate;
 pub mod live;
 pub mod phantom;
+pub mod phantom_camera;
 pub mod policy;
 pub mod replay;
 pub mod rig;

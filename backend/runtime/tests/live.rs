@@ -1069,3 +1069,145 @@ fn the_ur5e_refuses_to_start_a_rollout_with_the_gripper_closed() {
     assert!(refused.contains("gripper is closed"), "{refused}");
     drop(sim);
 }
+
+/// The emulator started where `world`'s arm starts, and the rig's calibration the phantom's
+/// set-up: the UR5e path with the phantom as its world and camera.
+fn emulator_for_world(
+    rt: &tokio::runtime::Runtime,
+    world: &surgmoe_sim::world::World,
+) -> (
+    std::sync::Arc<surgmoe_robot::ursim::UrSim>,
+    surgmoe_runtime::ur5e::Calibration,
+) {
+    use std::net::SocketAddr;
+    use surgmoe_robot::ursim::{UrSim, UrSimConfig};
+    let sim = rt
+        .block_on(UrSim::start(UrSimConfig {
+            rtde_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            secondary_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            dashboard_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            initial_joints: world.robot.joints(),
+            ..UrSimConfig::default()
+        }))
+        .unwrap();
+    let calibration =
+        surgmoe_runtime::phantom_camera::phantom_calibration(world.robot.controller.setup());
+    (std::sync::Arc::new(sim), calibration)
+}
+
+#[test]
+fn a_policy_closes_the_loop_through_the_emulated_ur5e_with_the_phantom_as_its_camera() {
+    use surgmoe_runtime::phantom_camera::{EmulatorReadout, PhantomCamera};
+    use surgmoe_sim::scene::{Condition, EpisodeSpec};
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let world =
+        surgmoe_sim::world::World::new(EpisodeSpec::evaluation(Condition::Id, 0, 0)).unwrap();
+    let setup = *world.robot.controller.setup();
+    let start_tip = world.robot.tip();
+    let (sim, calibration) = emulator_for_world(&rt, &world);
+    let camera = PhantomCamera::new(
+        world,
+        surgmoe_sim::render::Renderer::new(64, 64).unwrap(),
+        Box::new(EmulatorReadout(std::sync::Arc::clone(&sim))),
+        true,
+    );
+    let rig = rtde_rig(&rt, &sim, &calibration, Box::new(camera));
+    // 0.3 mm per 1/30 s along camera x: 9 mm/s at the tip.
+    let stage =
+        PolicyStage::from_policy(tiny_policy([0.0003, 0.0, 0.0], [0.0; 3]), "tiny").unwrap();
+    let runtime =
+        LiveRuntime::start(Box::new(rig), stage, &options(SupervisorConfig::default())).unwrap();
+    let frames = runtime.frames();
+    wait_for(&runtime, "camera frames", |s| s.frame_index.is_some());
+    let operator = Operator::start(&runtime);
+    start_and_approve(&runtime, &operator);
+    let moving = wait_for(&runtime, "motion", |s| s.gate == Gate::Move);
+    let x0 = moving.status.tip_camera_m[0];
+    wait_for(&runtime, "5 mm of travel at the tip", |s| {
+        s.status.tip_camera_m[0] - x0 > 0.005
+    });
+    // The tip the phantom renders is where the joints the emulator reports put it: the world's
+    // arm, in the newest frame, against the emulator's joints now (the arm moves ~0.3 mm a
+    // frame, so a frame apart they agree to a few tenths of a millimetre).
+    let frame = frames.borrow().clone().expect("a frame");
+    let phantom_tip = frame.world.as_ref().expect("the frame's world").robot.tip();
+    let emulator_tip = setup.tip_base(&sim.snapshot().joints).coords;
+    let apart = (phantom_tip - emulator_tip).norm();
+    assert!(
+        apart < 0.002,
+        "the phantom's tip is {apart} m from the emulator's ({phantom_tip:?} against {emulator_tip:?})"
+    );
+    // And it moved with the arm.
+    let moved = (phantom_tip - start_tip).norm();
+    assert!(moved > 0.004, "the phantom's tip moved {moved} m");
+    runtime
+        .command_blocking(Command::Stop {
+            reason: "done".into(),
+        })
+        .unwrap();
+    wait_for(&runtime, "completion", |s| {
+        s.rollout == RolloutState::Completed
+    });
+    runtime.shutdown();
+}
+
+#[test]
+fn the_scripted_expert_grasps_the_bowel_through_the_emulated_ur5e_and_the_phantom_camera() {
+    use surgmoe_runtime::phantom_camera::{EmulatorReadout, PhantomCamera};
+    use surgmoe_sim::expert::ExpertParams;
+    use surgmoe_sim::scene::{Condition, EpisodeSpec};
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let world =
+        surgmoe_sim::world::World::new(EpisodeSpec::evaluation(Condition::Id, 0, 0)).unwrap();
+    let setup = *world.robot.controller.setup();
+    let (sim, calibration) = emulator_for_world(&rt, &world);
+    // The expert reads the phantom's state from the frames (its privileged view); what it
+    // commands goes the UR5e way: the RCM controller, RTDE at 500 Hz, our servo program.
+    let camera = PhantomCamera::new(
+        world,
+        surgmoe_sim::render::Renderer::new(64, 64).unwrap(),
+        Box::new(EmulatorReadout(std::sync::Arc::clone(&sim))),
+        true,
+    );
+    let rig = rtde_rig(&rt, &sim, &calibration, Box::new(camera));
+    let stage = PolicyStage::expert(ExpertParams::noiseless(), 1);
+    let runtime =
+        LiveRuntime::start(Box::new(rig), stage, &options(SupervisorConfig::default())).unwrap();
+    let frames = runtime.frames();
+    wait_for(&runtime, "camera frames", |s| s.frame_index.is_some());
+    let operator = Operator::start(&runtime);
+    start_and_approve(&runtime, &operator);
+    let started = Instant::now();
+    let grasped = loop {
+        let frame = frames.borrow().clone();
+        if let Some(world) = frame.as_ref().and_then(|f| f.world.as_ref())
+            && world.robot.grasper.attached.is_some()
+        {
+            break world.clone();
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(40),
+            "no grasp through the UR5e path: {:?}",
+            *runtime.snapshots().borrow()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    // The jaws closed on the controller (the command went over RTDE) and the phantom's tip is
+    // where the controller's joints put it.
+    assert!(
+        sim.snapshot().gripper_closed,
+        "the emulator's gripper output"
+    );
+    let apart = (grasped.robot.tip() - setup.tip_base(&sim.snapshot().joints).coords).norm();
+    assert!(
+        apart < 0.003,
+        "the phantom's tip is {apart} m from the emulator's"
+    );
+    runtime
+        .command_blocking(Command::Abort {
+            by: Role::Operator,
+            reason: "done".into(),
+        })
+        .unwrap();
+    runtime.shutdown();
+}

@@ -1,0 +1,147 @@
+//! The phantom as the camera of a real arm's rig: the UR5e path (`Ur5eRig` over RTDE, our
+//! servo program in the controller, the calibration) closed through the phantom instead of a
+//! patient. On the camera's own thread, as a capture would be, every frame it reads the joints
+//! and the gripper the controller reports ([`ArmReadout`]), steps the phantom's world with its
+//! arm there (`World::step_following`: the tissue, the grasp and the surgeon respond as to the
+//! phantom's own arm), hands the controller the pull at the jaws to report as its TCP force, and
+//! renders the stereo pair.
+//!
+//! The rig's calibration must be the phantom's set-up ([`phantom_calibration`]) and the
+//! controller must start at the world's start joints: then the policy's camera-frame deltas mean
+//! the same to the UR5e path's RCM controller as to the phantom's own.
+
+use std::fmt::Debug;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use surgmoe_robot::kinematics::Joints;
+use surgmoe_robot::rcm::RcmSetup;
+use surgmoe_robot::ursim::UrSim;
+use surgmoe_sim::render::Renderer;
+use surgmoe_sim::world::World;
+
+use crate::clock::Stamp;
+use crate::frame::Frame;
+use crate::rig::{Camera, RigError};
+use crate::ur5e::Calibration;
+
+/// What the phantom camera reads of the arm it films, and tells it back.
+pub trait ArmReadout: Send + Debug {
+    /// The joints the controller measures now, and whether its gripper output is closed.
+    fn read(&mut self) -> Result<(Joints, bool), RigError>;
+    /// The pull at the jaws the phantom computed, N, for the controller to report as its TCP
+    /// force (a real arm's force sensor would measure it).
+    fn report_force(&mut self, force_n: f64);
+}
+
+/// The in-process controller emulator (`surgmoe ursim`'s), read directly: the same state its
+/// RTDE outputs carry.
+#[derive(Debug, Clone)]
+pub struct EmulatorReadout(pub Arc<UrSim>);
+
+impl ArmReadout for EmulatorReadout {
+    fn read(&mut self) -> Result<(Joints, bool), RigError> {
+        let controller = self.0.snapshot();
+        Ok((controller.joints, controller.gripper_closed))
+    }
+
+    fn report_force(&mut self, force_n: f64) {
+        // Along the base's x axis: the rig reads the force's magnitude.
+        let force = if force_n.is_finite() { force_n } else { 0.0 };
+        self.0.set_tcp_force([force, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    }
+}
+
+/// The calibration of the phantom's set-up (its trocar, its endoscope, its tool and limits),
+/// for the rig whose camera the phantom is.
+pub fn phantom_calibration(setup: &RcmSetup) -> Calibration {
+    Calibration {
+        trocar_base: setup.trocar_base,
+        base_from_camera: setup.camera.base_from_camera,
+        // The phantom's grasper is straight: its length is the flange-to-tip distance.
+        tool_length_m: setup.tool.flange_to_tip.translation.vector.norm(),
+        port_axis: Some(setup.limits.port_axis),
+        workspace_camera: setup.limits.workspace_camera,
+    }
+}
+
+/// The phantom's stereo renderer as a camera, its world following a measured arm.
+#[derive(Debug)]
+pub struct PhantomCamera {
+    world: World,
+    renderer: Renderer,
+    readout: Box<dyn ArmReadout>,
+    period: Duration,
+    next_due: Option<Instant>,
+    next: u64,
+    /// Frames carry the world's state (for the scripted expert and the tests).
+    share_world: bool,
+}
+
+impl PhantomCamera {
+    /// A camera on `world` (its arm is moved only by the readout), rendered by `renderer`, at
+    /// the world's frame rate.
+    pub fn new(
+        world: World,
+        renderer: Renderer,
+        readout: Box<dyn ArmReadout>,
+        share_world: bool,
+    ) -> PhantomCamera {
+        let period = Duration::from_secs_f64(world.dt());
+        PhantomCamera {
+            world,
+            renderer,
+            readout,
+            period,
+            next_due: None,
+            next: 0,
+            share_world,
+        }
+    }
+
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+}
+
+impl Camera for PhantomCamera {
+    fn next_frame(
+        &mut self,
+        timeout: Duration,
+        now: &dyn Fn() -> Stamp,
+    ) -> Result<Option<Frame>, RigError> {
+        // A camera's frames come at its rate, whoever asks.
+        if let Some(due) = self.next_due {
+            let wait = due.saturating_duration_since(Instant::now());
+            if wait > timeout {
+                std::thread::sleep(timeout);
+                return Ok(None);
+            }
+            std::thread::sleep(wait);
+        }
+        let started = Instant::now();
+        self.next_due = Some(
+            self.next_due.map_or(started, |due| due + self.period).max(
+                // After a stall, the next frame a period from now, not a burst to catch up.
+                started - self.period,
+            ) + self.period,
+        );
+        let (joints, close) = self.readout.read()?;
+        self.world
+            .step_following(&joints, close)
+            .map_err(|e| RigError::Camera(format!("the arm's reported joints: {e}")))?;
+        self.readout
+            .report_force(self.world.robot.grasper.force_n(&self.world.chain));
+        let rendered = self.renderer.render(&self.world)?;
+        let frame = Frame {
+            index: self.next,
+            at: now(),
+            left: Some(rendered.left),
+            right: Some(rendered.right),
+            display: None,
+            world: self.share_world.then(|| Box::new(self.world.clone())),
+        };
+        self.next += 1;
+        Ok(Some(frame))
+    }
+}
