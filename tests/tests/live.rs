@@ -2257,3 +2257,53 @@ async fn a_recording_keeps_the_display_view_beside_the_policys_input_when_asked(
     }
     Ok(())
 }
+
+#[tokio::test]
+async fn serve_drives_the_emulated_ur5e_with_the_phantom_as_its_camera_and_a_release_holds()
+-> anyhow::Result<()> {
+    // `serve --sim --sim-rig ur5e`: the console's roll-out goes the UR5e way (an emulated
+    // controller in the server's process, our servo program over RTDE at 500 Hz), filmed by the
+    // phantom that follows the emulator's joints.
+    let users = TestUsers::create()?;
+    let server = SurgmoeServer::start_sim(&users, &["--sim-rig", "ur5e"]).await?;
+    let mut watch = Watcher::open(&server, &users.viewer).await?;
+    let idle = watch
+        .telemetry_until("the first telemetry", |_| true)
+        .await?;
+    assert_eq!(idle["safety"]["motion_permitted"], false);
+    let rollout = create(&server, &users.operator).await?;
+    let mut operator = Operator::open(&server, &users.operator).await?;
+    let ack = operator
+        .request(json!({"v":1,"type":"approve","rollout_id":rollout.id,"approval_id":1}))
+        .await?;
+    assert_eq!(ack["type"], "ack", "{ack}");
+    let approved = watch
+        .telemetry_until("the approved roll-out holding", |t| state(t) == "held")
+        .await?;
+    let start = tip(&approved);
+    operator.set(Some(true));
+    let moving = watch
+        .telemetry_until("the tip moving", |t| distance(tip(t), start) > 0.002)
+        .await?;
+    assert_eq!(state(&moving), "running");
+    // The loop runs at the controller's 500 Hz, not the phantom's 30.
+    let before = moving["timing"]["cycles"].as_u64().unwrap_or(0);
+    let later = watch.telemetry_for(Duration::from_secs(1)).await?;
+    let cycles = later.last().context("telemetry")?["timing"]["cycles"]
+        .as_u64()
+        .unwrap_or(0)
+        - before;
+    assert!(cycles > 200, "{cycles} servo cycles in a second");
+    assert!(watch.frames > 0, "the phantom's pictures on the stream");
+    // A release holds the emulated arm where it is.
+    operator.set(Some(false));
+    watch
+        .telemetry_until("the hold", |t| state(t) == "held")
+        .await?;
+    let settled = watch.telemetry_for(Duration::from_millis(300)).await?;
+    let at_rest = tip(settled.last().context("telemetry stopped")?);
+    for t in watch.telemetry_for(Duration::from_millis(500)).await? {
+        assert!(distance(tip(&t), at_rest) < 2e-4, "moved while held: {t}");
+    }
+    Ok(())
+}

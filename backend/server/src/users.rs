@@ -159,6 +159,9 @@ pub struct ServeSettings {
     pub max_tool_force_n: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tool_force_above_ceiling: Option<bool>,
+    /// With `sim`: `phantom` or `ur5e` (the phantom filmed through the emulated UR5e path).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sim_rig: Option<String>,
     /// The phantom arm's safety force limit, N (the phantom only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sim_safety_force_n: Option<f64>,

@@ -48,6 +48,12 @@ pub(crate) struct ServeArgs {
     /// Run the live loop on the simulated phantom.
     #[arg(long)]
     pub(crate) sim: bool,
+    /// With --sim, the arm the phantom is filmed with: `phantom` (its own simulated arm, in the
+    /// cycle) or `ur5e` (the UR5e path: an emulated controller started in this process running
+    /// our servo program over RTDE at 500 Hz, the RCM controller and the phantom's calibration,
+    /// the phantom as its camera on the camera thread) [default: phantom].
+    #[arg(long)]
+    pub(crate) sim_rig: Option<String>,
     /// The policy: a checkpoint directory (`…/pretrained_model`), `expert` (the phantom's
     /// scripted expert; --sim only) or `preset:NAME` (random weights, for timing) [default: expert].
     #[arg(long)]
@@ -241,6 +247,8 @@ pub(crate) struct ServeSettingsResolved {
     pub(crate) models_dir: PathBuf,
     pub(crate) tls: Option<surgmoe_server::tls::TlsFiles>,
     pub(crate) sim: bool,
+    /// `--sim-rig ur5e`: the phantom filmed through the emulated UR5e path.
+    pub(crate) sim_ur5e: bool,
     pub(crate) policy: String,
     pub(crate) condition: String,
     pub(crate) seed: u64,
@@ -299,6 +307,11 @@ pub(crate) fn resolve_settings(
             _ => anyhow::bail!("--tls-cert and --tls-key go together"),
         },
         sim: args.sim || file.sim.unwrap_or(false),
+        sim_ur5e: match args.sim_rig.as_deref().or(file.sim_rig.as_deref()) {
+            None | Some("phantom") => false,
+            Some("ur5e") => true,
+            Some(other) => anyhow::bail!("--sim-rig {other}: phantom or ur5e"),
+        },
         policy: args
             .policy
             .clone()
@@ -382,6 +395,10 @@ pub(crate) fn resolve_settings(
         "--record-file-mb must be at least 1"
     );
     anyhow::ensure!(
+        !(resolved.sim_ur5e && resolved.sim_safety_force_n.is_some()),
+        "--sim-safety-force-n is the phantom's own arm's limit; the emulated UR5e (--sim-rig ur5e) has none (its tissue-tension limit is --max-tool-force-n)"
+    );
+    anyhow::ensure!(
         !resolved.record_display
             || (resolved.record_dir.is_some() && resolved.display_size.is_some()),
         "--record-display records the display view beside the policy's input: it needs --record-dir and a display view (--display-size, not off)"
@@ -450,7 +467,9 @@ pub(crate) fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     };
     let settings = resolve_settings(args, &file)?;
     let tokio = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
-    let live = if settings.sim {
+    let live = if settings.sim && settings.sim_ur5e {
+        Some(phantom_ur5e_live(&settings, &tokio)?)
+    } else if settings.sim {
         Some(phantom_live(&settings)?)
     } else if let Some(robot) = &settings.robot {
         Some(robot_live(&settings, robot, &tokio)?)
@@ -553,6 +572,74 @@ fn phantom_live(args: &ServeSettingsResolved) -> anyhow::Result<Live> {
             left_eye,
             deadman: DeadmanKind::Software,
             stream_fps,
+            stream_h264: args.stream_h264,
+        },
+    })
+}
+
+/// `--sim --sim-rig ur5e`: the UR5e path closed through the phantom. The emulator starts at the
+/// first trial's start pose, the rig takes the phantom's set-up as its calibration, and the
+/// phantom is the camera (its world following the joints the emulator reports). The world is
+/// the session's: a new roll-out goes on from where the last one left the arm and the tissue.
+fn phantom_ur5e_live(
+    args: &ServeSettingsResolved,
+    tokio: &tokio::runtime::Runtime,
+) -> anyhow::Result<Live> {
+    use surgmoe_robot::ursim::{UrSim, UrSimConfig};
+    use surgmoe_runtime::phantom_camera::{EmulatorReadout, PhantomCamera, phantom_calibration};
+    let stage = policy_for(&args.policy)?;
+    let condition: Condition = args.condition.parse()?;
+    let (width, height) = match stage.image_size() {
+        Some(size) => size,
+        None => crate::commands::models::parse_resolution(&args.view_size)?,
+    };
+    let world = surgmoe_sim::world::World::new(surgmoe_sim::scene::EpisodeSpec::evaluation(
+        condition, 0, args.seed,
+    ))?;
+    let loopback = SocketAddr::from(([127, 0, 0, 1], 0));
+    let sim = tokio
+        .block_on(UrSim::start(UrSimConfig {
+            rtde_bind: loopback,
+            secondary_bind: loopback,
+            dashboard_bind: loopback,
+            initial_joints: world.robot.joints(),
+            ..UrSimConfig::default()
+        }))
+        .context("cannot start the emulated UR5e controller")?;
+    let robot = sim.rtde_addr.to_string();
+    let secondary_port = sim.secondary_addr.port();
+    let sim = std::sync::Arc::new(sim);
+    let (arm, _) = start_arm(&robot, secondary_port, tokio)?;
+    let calibration = phantom_calibration(world.robot.controller.setup());
+    let camera_spec = world.spec.camera;
+    let renderer = Renderer::new(width, height).context("cannot start the phantom's renderer")?;
+    let camera = PhantomCamera::new(
+        world,
+        renderer,
+        Box::new(EmulatorReadout(std::sync::Arc::clone(&sim))),
+        stage.kind() == "expert",
+    );
+    let rig = Ur5eRig::new(arm, tokio.handle().clone(), &calibration, Box::new(camera))?;
+    tracing::info!(
+        rtde = %sim.rtde_addr,
+        "the UR5e path with the phantom as its camera: an emulated controller in this process"
+    );
+    let (policy, policy_kind, policy_path) = describe(&stage, &args.policy);
+    let runtime = LiveRuntime::start(Box::new(rig), stage, &live_options(args))?;
+    Ok(Live {
+        runtime,
+        setup: LiveSetup {
+            source: StereoSourceKind::Sim,
+            policy,
+            policy_kind,
+            policy_path,
+            left_eye: Some(surgmoe_runtime::rig::LeftEye {
+                hfov_rad: camera_spec.hfov_rad,
+                baseline_m: camera_spec.baseline_m,
+                aspect: f64::from(width) / f64::from(height),
+            }),
+            deadman: DeadmanKind::Software,
+            stream_fps: 30,
             stream_h264: args.stream_h264,
         },
     })
@@ -839,6 +926,26 @@ mod tests {
             )
             .is_ok()
         );
+    }
+
+    #[test]
+    fn the_phantom_is_filmed_with_its_own_arm_unless_the_ur5e_path_is_asked_for() {
+        let resolve = |flags: &[&str]| resolve_settings(&args(flags), &ServeSettings::default());
+        assert!(!resolve(&["--sim"]).unwrap().sim_ur5e);
+        assert!(
+            !resolve(&["--sim", "--sim-rig", "phantom"])
+                .unwrap()
+                .sim_ur5e
+        );
+        assert!(resolve(&["--sim", "--sim-rig", "ur5e"]).unwrap().sim_ur5e);
+        let error = resolve(&["--sim", "--sim-rig", "kuka"])
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("phantom or ur5e"), "{error}");
+        let error = resolve(&["--sim", "--sim-rig", "ur5e", "--sim-safety-force-n", "2"])
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("--sim-safety-force-n"), "{error}");
     }
 
     #[test]
