@@ -401,6 +401,10 @@ enum BenchCommand {
         policy: String,
         #[arg(long, default_value_t = 60.0)]
         duration_s: f64,
+        /// `phantom` (its own arm, 30 Hz) or `ur5e-phantom` (the UR5e path through an emulated
+        /// controller at 500 Hz, the phantom as its camera).
+        #[arg(long, default_value = "phantom")]
+        rig: String,
     },
     /// Many /ws/stream viewers on a live `serve --sim` (a child process): frames per second per
     /// viewer, missed servo deadlines, the server's CPU share.
@@ -601,9 +605,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 checkpoint,
                 iterations,
             } => commands::models::bench_infer(&preset, act, checkpoint, iterations),
-            BenchCommand::Loop { policy, duration_s } => {
-                commands::rig::bench_loop(&policy, duration_s)
-            }
+            BenchCommand::Loop {
+                policy,
+                duration_s,
+                rig,
+            } => commands::rig::bench_loop(&policy, duration_s, &rig),
             BenchCommand::Deadman { rig, trials } => commands::rig::bench_deadman(&rig, trials),
             BenchCommand::Rtde { seconds } => commands::rig::bench_rtde(seconds),
             BenchCommand::Audit {

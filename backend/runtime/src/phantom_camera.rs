@@ -65,6 +65,16 @@ pub fn phantom_calibration(setup: &RcmSetup) -> Calibration {
     }
 }
 
+/// When the frame after one begun at `started` is due: a period after this one was due (the
+/// camera keeps its rate), or, after a stall of more than a period, a period from now (no burst
+/// of frames to catch up).
+fn next_due(due: Option<Instant>, started: Instant, period: Duration) -> Instant {
+    match due {
+        Some(due) if due + period >= started => due + period,
+        _ => started + period,
+    }
+}
+
 /// The phantom's stereo renderer as a camera, its world following a measured arm.
 #[derive(Debug)]
 pub struct PhantomCamera {
@@ -119,13 +129,7 @@ impl Camera for PhantomCamera {
             }
             std::thread::sleep(wait);
         }
-        let started = Instant::now();
-        self.next_due = Some(
-            self.next_due.map_or(started, |due| due + self.period).max(
-                // After a stall, the next frame a period from now, not a burst to catch up.
-                started - self.period,
-            ) + self.period,
-        );
+        self.next_due = Some(next_due(self.next_due, Instant::now(), self.period));
         let (joints, close) = self.readout.read()?;
         self.world
             .step_following(&joints, close)
@@ -143,5 +147,28 @@ impl Camera for PhantomCamera {
         };
         self.next += 1;
         Ok(Some(frame))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_keep_the_cameras_rate_and_a_stall_is_not_caught_up_in_a_burst() {
+        let period = Duration::from_millis(33);
+        let t0 = Instant::now();
+        // The first frame: the next one a period later.
+        assert_eq!(next_due(None, t0, period), t0 + period);
+        // On time, or a little late: a period after the last was due (30 a second, not 15).
+        let due = t0 + period;
+        assert_eq!(next_due(Some(due), due, period), due + period);
+        assert_eq!(
+            next_due(Some(due), due + Duration::from_millis(5), period),
+            due + period
+        );
+        // After a stall of more than a period: one period from now.
+        let late = due + Duration::from_millis(100);
+        assert_eq!(next_due(Some(due), late, period), late + period);
     }
 }

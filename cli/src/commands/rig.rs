@@ -58,6 +58,53 @@ fn phantom_rig(stage: &PolicyStage) -> anyhow::Result<PhantomRig> {
     )?)
 }
 
+/// The UR5e path closed through the phantom: a controller emulator started in this process at
+/// `spec`'s start pose (RTDE at 500 Hz, our servo program), the UR5e rig on it with the
+/// phantom's set-up as its calibration, and the phantom (rendering `width` x `height`) as its
+/// camera, its world following the joints the emulator reports. Returns the rig, the emulator
+/// (it runs while this handle or the camera's lives) and the left eye's pinhole.
+pub(crate) fn ur5e_phantom_rig(
+    stage: &PolicyStage,
+    spec: EpisodeSpec,
+    (width, height): (u32, u32),
+    tokio: &tokio::runtime::Runtime,
+) -> anyhow::Result<(
+    Ur5eRig,
+    std::sync::Arc<UrSim>,
+    surgmoe_runtime::rig::LeftEye,
+)> {
+    use surgmoe_runtime::phantom_camera::{EmulatorReadout, PhantomCamera, phantom_calibration};
+    let world = surgmoe_sim::world::World::new(spec)?;
+    let loopback = SocketAddr::from(([127, 0, 0, 1], 0));
+    let sim = tokio
+        .block_on(UrSim::start(UrSimConfig {
+            rtde_bind: loopback,
+            secondary_bind: loopback,
+            dashboard_bind: loopback,
+            initial_joints: world.robot.joints(),
+            ..UrSimConfig::default()
+        }))
+        .context("cannot start the emulated UR5e controller")?;
+    let (robot, secondary_port) = (sim.rtde_addr.to_string(), sim.secondary_addr.port());
+    let sim = std::sync::Arc::new(sim);
+    let (arm, _) = start_arm(&robot, secondary_port, tokio)?;
+    let calibration = phantom_calibration(world.robot.controller.setup());
+    let left_eye = surgmoe_runtime::rig::LeftEye {
+        hfov_rad: world.spec.camera.hfov_rad,
+        baseline_m: world.spec.camera.baseline_m,
+        aspect: f64::from(width) / f64::from(height),
+    };
+    let renderer = Renderer::new(width, height).context("cannot start the phantom's renderer")?;
+    let camera = PhantomCamera::new(
+        world,
+        renderer,
+        Box::new(EmulatorReadout(std::sync::Arc::clone(&sim))),
+        stage.kind() == "expert",
+    );
+    let rig = Ur5eRig::new(arm, tokio.handle().clone(), &calibration, Box::new(camera))?;
+    Ok((rig, sim, left_eye))
+}
+
 /// Heartbeats and approvals on behalf of an operator, from the bench's own loop.
 struct BenchOperator {
     seq: u64,
@@ -153,12 +200,27 @@ fn print_distribution(what: &str, unit: &str, values: &mut [f64]) {
 }
 
 /// `surgmoe bench loop`: the live phantom loop for `duration`.
-pub fn bench_loop(policy: &str, duration_s: f64) -> anyhow::Result<()> {
+pub fn bench_loop(policy: &str, duration_s: f64, rig_name: &str) -> anyhow::Result<()> {
     let stage = policy_for(policy)?;
     let kind = stage.kind();
-    let rig = phantom_rig(&stage)?;
+    let tokio = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
+    let (rig, emulator): (Box<dyn Rig>, _) = match rig_name {
+        "phantom" => (Box::new(phantom_rig(&stage)?), None),
+        "ur5e-phantom" => {
+            let size = stage.image_size().unwrap_or((256, 192));
+            let (rig, sim, _) = ur5e_phantom_rig(
+                &stage,
+                EpisodeSpec::evaluation(Condition::Id, 0, 7),
+                size,
+                &tokio,
+            )?;
+            (Box::new(rig), Some(sim))
+        }
+        other => anyhow::bail!("--rig {other}: phantom or ur5e-phantom"),
+    };
     let period = rig.servo_period();
-    let runtime = LiveRuntime::start(Box::new(rig), stage, &LiveOptions::default())?;
+    let controller_start = emulator.as_ref().map(|sim| sim.snapshot().time_s);
+    let runtime = LiveRuntime::start(rig, stage, &LiveOptions::default())?;
     let mut snapshots = runtime.snapshots();
     let mut outputs = runtime.outputs();
     let mut events = runtime.events();
@@ -208,9 +270,18 @@ pub fn bench_loop(policy: &str, duration_s: f64) -> anyhow::Result<()> {
     let last = *runtime.snapshots().borrow();
     runtime.shutdown();
     println!(
-        "live loop, phantom rig, policy {policy} ({kind}), {wall:.0} s, servo period {:.2} ms",
+        "live loop, {rig_name} rig, policy {policy} ({kind}), {wall:.0} s, servo period {:.2} ms",
         period.as_secs_f64() * 1e3
     );
+    if let (Some(sim), Some(start)) = (&emulator, controller_start) {
+        // The emulated controller's own clock against the wall: its 2 ms cycles kept.
+        let controller = sim.snapshot();
+        println!(
+            "emulated controller: {:.1} s of controller time in {wall:.1} s ({:.1} % of its 500 Hz cycles)",
+            controller.time_s - start,
+            100.0 * (controller.time_s - start) / wall
+        );
+    }
     println!(
         "policy: {output_frames} outputs = {:.1} Hz (temporal ensembling on)",
         output_frames as f64 / wall

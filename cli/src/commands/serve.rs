@@ -585,41 +585,14 @@ fn phantom_ur5e_live(
     args: &ServeSettingsResolved,
     tokio: &tokio::runtime::Runtime,
 ) -> anyhow::Result<Live> {
-    use surgmoe_robot::ursim::{UrSim, UrSimConfig};
-    use surgmoe_runtime::phantom_camera::{EmulatorReadout, PhantomCamera, phantom_calibration};
     let stage = policy_for(&args.policy)?;
     let condition: Condition = args.condition.parse()?;
-    let (width, height) = match stage.image_size() {
+    let size = match stage.image_size() {
         Some(size) => size,
         None => crate::commands::models::parse_resolution(&args.view_size)?,
     };
-    let world = surgmoe_sim::world::World::new(surgmoe_sim::scene::EpisodeSpec::evaluation(
-        condition, 0, args.seed,
-    ))?;
-    let loopback = SocketAddr::from(([127, 0, 0, 1], 0));
-    let sim = tokio
-        .block_on(UrSim::start(UrSimConfig {
-            rtde_bind: loopback,
-            secondary_bind: loopback,
-            dashboard_bind: loopback,
-            initial_joints: world.robot.joints(),
-            ..UrSimConfig::default()
-        }))
-        .context("cannot start the emulated UR5e controller")?;
-    let robot = sim.rtde_addr.to_string();
-    let secondary_port = sim.secondary_addr.port();
-    let sim = std::sync::Arc::new(sim);
-    let (arm, _) = start_arm(&robot, secondary_port, tokio)?;
-    let calibration = phantom_calibration(world.robot.controller.setup());
-    let camera_spec = world.spec.camera;
-    let renderer = Renderer::new(width, height).context("cannot start the phantom's renderer")?;
-    let camera = PhantomCamera::new(
-        world,
-        renderer,
-        Box::new(EmulatorReadout(std::sync::Arc::clone(&sim))),
-        stage.kind() == "expert",
-    );
-    let rig = Ur5eRig::new(arm, tokio.handle().clone(), &calibration, Box::new(camera))?;
+    let spec = surgmoe_sim::scene::EpisodeSpec::evaluation(condition, 0, args.seed);
+    let (rig, sim, left_eye) = crate::commands::rig::ur5e_phantom_rig(&stage, spec, size, tokio)?;
     tracing::info!(
         rtde = %sim.rtde_addr,
         "the UR5e path with the phantom as its camera: an emulated controller in this process"
@@ -633,11 +606,7 @@ fn phantom_ur5e_live(
             policy,
             policy_kind,
             policy_path,
-            left_eye: Some(surgmoe_runtime::rig::LeftEye {
-                hfov_rad: camera_spec.hfov_rad,
-                baseline_m: camera_spec.baseline_m,
-                aspect: f64::from(width) / f64::from(height),
-            }),
+            left_eye: Some(left_eye),
             deadman: DeadmanKind::Software,
             stream_fps: 30,
             stream_h264: args.stream_h264,
