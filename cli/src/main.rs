@@ -405,6 +405,9 @@ enum BenchCommand {
         /// controller at 500 Hz, the phantom as its camera).
         #[arg(long, default_value = "phantom")]
         rig: String,
+        /// The servo and policy threads at real-time priority (`serve --realtime`).
+        #[arg(long)]
+        realtime: bool,
     },
     /// Many /ws/stream viewers on a live `serve --sim` (a child process): frames per second per
     /// viewer, missed servo deadlines, the server's CPU share.
@@ -609,7 +612,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 policy,
                 duration_s,
                 rig,
-            } => commands::rig::bench_loop(&policy, duration_s, &rig),
+                realtime,
+            } => commands::rig::bench_loop(&policy, duration_s, &rig, realtime),
             BenchCommand::Deadman { rig, trials } => commands::rig::bench_deadman(&rig, trials),
             BenchCommand::Rtde { seconds } => commands::rig::bench_rtde(seconds),
             BenchCommand::Audit {

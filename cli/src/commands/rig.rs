@@ -200,7 +200,12 @@ fn print_distribution(what: &str, unit: &str, values: &mut [f64]) {
 }
 
 /// `surgmoe bench loop`: the live phantom loop for `duration`.
-pub fn bench_loop(policy: &str, duration_s: f64, rig_name: &str) -> anyhow::Result<()> {
+pub fn bench_loop(
+    policy: &str,
+    duration_s: f64,
+    rig_name: &str,
+    realtime: bool,
+) -> anyhow::Result<()> {
     let stage = policy_for(policy)?;
     let kind = stage.kind();
     let tokio = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
@@ -220,7 +225,12 @@ pub fn bench_loop(policy: &str, duration_s: f64, rig_name: &str) -> anyhow::Resu
     };
     let period = rig.servo_period();
     let controller_start = emulator.as_ref().map(|sim| sim.snapshot().time_s);
-    let runtime = LiveRuntime::start(rig, stage, &LiveOptions::default())?;
+    let options = LiveOptions {
+        realtime,
+        ..LiveOptions::default()
+    };
+    let runtime = LiveRuntime::start(rig, stage, &options)?;
+    let threads = runtime.realtime();
     let mut snapshots = runtime.snapshots();
     let mut outputs = runtime.outputs();
     let mut events = runtime.events();
@@ -270,8 +280,10 @@ pub fn bench_loop(policy: &str, duration_s: f64, rig_name: &str) -> anyhow::Resu
     let last = *runtime.snapshots().borrow();
     runtime.shutdown();
     println!(
-        "live loop, {rig_name} rig, policy {policy} ({kind}), {wall:.0} s, servo period {:.2} ms",
-        period.as_secs_f64() * 1e3
+        "live loop, {rig_name} rig, policy {policy} ({kind}), {wall:.0} s, servo period {:.2} ms, real-time priority asked: {realtime} (got it: servo {}, policy {})",
+        period.as_secs_f64() * 1e3,
+        threads.servo.load(std::sync::atomic::Ordering::Relaxed),
+        threads.policy.load(std::sync::atomic::Ordering::Relaxed)
     );
     if let (Some(sim), Some(start)) = (&emulator, controller_start) {
         // The emulated controller's own clock against the wall: its 2 ms cycles kept.
