@@ -2265,7 +2265,10 @@ async fn serve_drives_the_emulated_ur5e_with_the_phantom_as_its_camera_and_a_rel
     // controller in the server's process, our servo program over RTDE at 500 Hz), filmed by the
     // phantom that follows the emulator's joints.
     let users = TestUsers::create()?;
-    let server = SurgmoeServer::start_sim(&users, &["--sim-rig", "ur5e"]).await?;
+    // The expert sees 256x192 (its default view); people get a larger display view.
+    let server =
+        SurgmoeServer::start_sim(&users, &["--sim-rig", "ur5e", "--display-size", "320x240"])
+            .await?;
     let mut watch = Watcher::open(&server, &users.viewer).await?;
     let idle = watch
         .telemetry_until("the first telemetry", |_| true)
@@ -2295,6 +2298,13 @@ async fn serve_drives_the_emulated_ur5e_with_the_phantom_as_its_camera_and_a_rel
         - before;
     assert!(cycles > 200, "{cycles} servo cycles in a second");
     assert!(watch.frames > 0, "the phantom's pictures on the stream");
+    // The stream shows the display view, rendered on the camera thread while someone watches;
+    // the policy keeps its own input.
+    let mut sizes = Vec::new();
+    while sizes.last() != Some(&(320, 240)) {
+        ensure!(sizes.len() < 200, "stream frames {sizes:?}");
+        sizes.push(watch.next_frame_size().await?);
+    }
     // A release holds the emulated arm where it is.
     operator.set(Some(false));
     watch

@@ -12,6 +12,7 @@
 
 use std::fmt::Debug;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use surgmoe_robot::kinematics::Joints;
@@ -21,7 +22,7 @@ use surgmoe_sim::render::Renderer;
 use surgmoe_sim::world::World;
 
 use crate::clock::Stamp;
-use crate::frame::Frame;
+use crate::frame::{Eyes, Frame};
 use crate::rig::{Camera, RigError};
 use crate::ur5e::Calibration;
 
@@ -86,6 +87,11 @@ pub struct PhantomCamera {
     next: u64,
     /// Frames carry the world's state (for the scripted expert and the tests).
     share_world: bool,
+    /// The display view for people: its renderer and every how many frames it is rendered,
+    /// while the rig says someone wants it; the newest one rendered.
+    display: Option<(Renderer, u64)>,
+    display_wanted: Arc<AtomicBool>,
+    last_display: Option<Arc<Eyes>>,
 }
 
 impl PhantomCamera {
@@ -106,7 +112,24 @@ impl PhantomCamera {
             next_due: None,
             next: 0,
             share_world,
+            display: None,
+            display_wanted: Arc::new(AtomicBool::new(false)),
+            last_display: None,
         }
+    }
+
+    /// Renders a display view for people with `renderer` (its own size) every `every` frames
+    /// while the returned flag is set (the rig sets it from [`crate::rig::Rig::want_display`]).
+    /// On the camera thread, after the policy's picture: the loop never waits for it.
+    #[must_use]
+    pub fn with_display(
+        mut self,
+        renderer: Renderer,
+        every: u64,
+    ) -> (PhantomCamera, Arc<AtomicBool>) {
+        self.display = Some((renderer, every.max(1)));
+        let flag = Arc::clone(&self.display_wanted);
+        (self, flag)
     }
 
     pub fn world(&self) -> &World {
@@ -137,12 +160,28 @@ impl Camera for PhantomCamera {
         self.readout
             .report_force(self.world.robot.grasper.force_n(&self.world.chain));
         let rendered = self.renderer.render(&self.world)?;
+        let at = now();
+        match &mut self.display {
+            Some((renderer, every)) if self.display_wanted.load(Ordering::Acquire) => {
+                if self.next.is_multiple_of(*every) {
+                    let view = renderer.render(&self.world)?;
+                    self.last_display = Some(Arc::new(Eyes {
+                        index: self.next,
+                        at,
+                        left: view.left,
+                        right: view.right,
+                    }));
+                }
+            }
+            // Nobody watches: a viewer who comes later sees a fresh picture.
+            _ => self.last_display = None,
+        }
         let frame = Frame {
             index: self.next,
-            at: now(),
+            at,
             left: Some(rendered.left),
             right: Some(rendered.right),
-            display: None,
+            display: self.last_display.clone(),
             world: self.share_world.then(|| Box::new(self.world.clone())),
         };
         self.next += 1;

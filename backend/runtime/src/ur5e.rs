@@ -11,6 +11,8 @@
 //! sets the tool length, the port axis and the camera-frame workspace.
 
 use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, Unit, UnitQuaternion, Vector3};
@@ -194,6 +196,8 @@ pub struct Ur5eRig {
     /// The force the controller reported at the roll-out's start (the instrument's weight, the
     /// sensor's offset), taken off every reading of the roll-out, N.
     force_tare_n: [f64; 3],
+    /// Tells a camera that makes a display view whether people want it.
+    display_wanted: Option<Arc<AtomicBool>>,
 }
 
 /// The largest force a tare at the roll-out's start may take off, N: more than this before
@@ -221,7 +225,16 @@ impl Ur5eRig {
             camera: Some(camera),
             enabling_device: false,
             force_tare_n: [0.0; 3],
+            display_wanted: None,
         })
+    }
+
+    /// The camera makes a display view for people while `flag` is set: the rig sets it from
+    /// [`Rig::want_display`].
+    #[must_use]
+    pub fn with_display_flag(mut self, flag: Arc<AtomicBool>) -> Ur5eRig {
+        self.display_wanted = Some(flag);
+        self
     }
 
     /// The cell has a three-position enabling device on the controller's safety inputs: it is
@@ -320,6 +333,12 @@ impl Rig for Ur5eRig {
 
     fn hold_now(&mut self) {
         self.arm.stop();
+    }
+
+    fn want_display(&mut self, wanted: bool) {
+        if let Some(flag) = &self.display_wanted {
+            flag.store(wanted, Ordering::Release);
+        }
     }
 
     fn has_enabling_device(&self) -> bool {

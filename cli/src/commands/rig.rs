@@ -62,11 +62,13 @@ fn phantom_rig(stage: &PolicyStage) -> anyhow::Result<PhantomRig> {
 /// `spec`'s start pose (RTDE at 500 Hz, our servo program), the UR5e rig on it with the
 /// phantom's set-up as its calibration, and the phantom (rendering `width` x `height`) as its
 /// camera, its world following the joints the emulator reports. Returns the rig, the emulator
-/// (it runs while this handle or the camera's lives) and the left eye's pinhole.
+/// (it runs while this handle or the camera's lives) and the left eye's pinhole. `display`: a
+/// display view for people at (width, height), rendered every n-th frame while someone watches.
 pub(crate) fn ur5e_phantom_rig(
     stage: &PolicyStage,
     spec: EpisodeSpec,
     (width, height): (u32, u32),
+    display: Option<(u32, u32, u64)>,
     tokio: &tokio::runtime::Runtime,
 ) -> anyhow::Result<(
     Ur5eRig,
@@ -101,7 +103,19 @@ pub(crate) fn ur5e_phantom_rig(
         Box::new(EmulatorReadout(std::sync::Arc::clone(&sim))),
         stage.kind() == "expert",
     );
-    let rig = Ur5eRig::new(arm, tokio.handle().clone(), &calibration, Box::new(camera))?;
+    let (camera, display_flag) = match display {
+        Some((w, h, every)) => {
+            let renderer =
+                Renderer::new(w, h).context("cannot start the phantom's display renderer")?;
+            let (camera, flag) = camera.with_display(renderer, every);
+            (camera, Some(flag))
+        }
+        None => (camera, None),
+    };
+    let mut rig = Ur5eRig::new(arm, tokio.handle().clone(), &calibration, Box::new(camera))?;
+    if let Some(flag) = display_flag {
+        rig = rig.with_display_flag(flag);
+    }
     Ok((rig, sim, left_eye))
 }
 
@@ -217,6 +231,7 @@ pub fn bench_loop(
                 &stage,
                 EpisodeSpec::evaluation(Condition::Id, 0, 7),
                 size,
+                None,
                 &tokio,
             )?;
             (Box::new(rig), Some(sim))

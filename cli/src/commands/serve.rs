@@ -592,7 +592,27 @@ fn phantom_ur5e_live(
         None => crate::commands::models::parse_resolution(&args.view_size)?,
     };
     let spec = surgmoe_sim::scene::EpisodeSpec::evaluation(condition, 0, args.seed);
-    let (rig, sim, left_eye) = crate::commands::rig::ur5e_phantom_rig(&stage, spec, size, tokio)?;
+    // The display view as on the phantom's own rig: larger than the policy's input, in its
+    // aspect unless given, at --display-fps.
+    let display_every = u64::from(30u32.div_ceil(args.display_fps));
+    let display = args
+        .display_size
+        .map(|given| {
+            if args.display_size_given {
+                given
+            } else {
+                in_aspect_of(given, size)
+            }
+        })
+        .filter(|(w, h)| u64::from(*w) * u64::from(*h) > u64::from(size.0) * u64::from(size.1))
+        .map(|(w, h)| (w, h, display_every));
+    let stream_fps = if display.is_some() {
+        (30 / display_every) as u32
+    } else {
+        30
+    };
+    let (rig, sim, left_eye) =
+        crate::commands::rig::ur5e_phantom_rig(&stage, spec, size, display, tokio)?;
     tracing::info!(
         rtde = %sim.rtde_addr,
         "the UR5e path with the phantom as its camera: an emulated controller in this process"
@@ -608,7 +628,7 @@ fn phantom_ur5e_live(
             policy_path,
             left_eye: Some(left_eye),
             deadman: DeadmanKind::Software,
-            stream_fps: 30,
+            stream_fps,
             stream_h264: args.stream_h264,
         },
     })
