@@ -9,7 +9,8 @@
 //! `target/e2e-screenshots/`. `SURGMOE_BENCH_DISPLAY` (default `320x240`, serve's) and
 //! `SURGMOE_BENCH_REALTIME` (default `off`, serve's with `--sim`) vary the server;
 //! `SURGMOE_BENCH_VIDEO` (`jpeg`, the default, or `h264-4000`, `h264-1000`, `h264-250`) is the
-//! picture the page picks from its menu. Prints one JSON object; asserts nothing.
+//! picture the page picks from its menu; `SURGMOE_BENCH_RIG=ur5e` films the phantom through the
+//! UR5e path (`serve --sim-rig ur5e`: the emulated controller, RTDE at 500 Hz). Prints one JSON object; asserts nothing.
 
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -202,9 +203,12 @@ async fn run() -> anyhow::Result<Value> {
     // `serve --sim`'s default unless said otherwise (`SURGMOE_BENCH_REALTIME=on`).
     let realtime = std::env::var("SURGMOE_BENCH_REALTIME").unwrap_or_else(|_| "off".to_owned());
     let recordings = users.data_dir().join("recordings");
+    let rig = std::env::var("SURGMOE_BENCH_RIG").unwrap_or_else(|_| "phantom".to_owned());
     let server = SurgmoeServer::start_sim(
         &users,
         &[
+            "--sim-rig",
+            &rig,
             "--policy",
             &policy,
             "--record-dir",
@@ -266,7 +270,7 @@ async fn run() -> anyhow::Result<Value> {
         std::fs::create_dir_all(&shots)?;
         browser.set_window_size(1920, 1080).await?;
         tokio::time::sleep(Duration::from_secs(1)).await;
-        let shot = shots.join(format!("demo-{display}-{video}-1920x1080.png"));
+        let shot = shots.join(format!("demo-{rig}-{display}-{video}-1920x1080.png"));
         std::fs::write(&shot, browser.screenshot().await?)?;
         if pressed {
             release(&browser).await?;
@@ -292,6 +296,7 @@ async fn run() -> anyhow::Result<Value> {
         anyhow::Ok(serde_json::json!({
             "policy": policy,
             "build": "debug (the dev profile scripts/demo builds)",
+            "rig": rig,
             "display_per_eye": display,
             "display_fps": display_fps,
             "realtime": realtime,
