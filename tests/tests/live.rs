@@ -1502,16 +1502,32 @@ async fn an_audit_log_that_cannot_be_written_holds_the_arm_and_refuses_starts_un
     Ok(())
 }
 
-#[tokio::test]
-async fn a_roll_out_nobody_watches_is_recorded_all_the_same() -> anyhow::Result<()> {
-    // No `/ws/stream` viewer: the server encodes frames for the recorder alone (an idle server
-    // encodes nothing, but an approved roll-out is recorded whether anyone watches or not).
-    let users = TestUsers::create()?;
-    let record = users.data_dir().join("recordings");
-    let record_arg = record.to_string_lossy().into_owned();
-    let server = SurgmoeServer::start_sim(&users, &["--record-dir", record_arg.as_str()]).await?;
-    let mut operator = Operator::open(&server, &users.operator).await?;
-    let rollout = create(&server, &users.operator).await?;
+/// `--record-dir DIR` and `more`, with the phantom's stall limits relaxed (`--sim` allows it):
+/// with the suite's other servers and browsers on 2 cores a render can come later than the
+/// rig's 250 ms, which faults the roll-out as it should (the supervisor's tests check that);
+/// these tests are about recording.
+fn recording_flags<'a>(record_dir: &'a str, more: &[&'a str]) -> Vec<&'a str> {
+    let mut flags = vec![
+        "--record-dir",
+        record_dir,
+        "--camera-stall-ms",
+        "1000",
+        "--inference-stall-ms",
+        "2000",
+    ];
+    flags.extend_from_slice(more);
+    flags
+}
+
+/// Records one roll-out nobody watches: created, approved, pressed until the recording holds
+/// `frames` frames, stopped; returns its id and the episodes list once its episode is committed.
+async fn record_unwatched(
+    server: &SurgmoeServer,
+    users: &TestUsers,
+    frames: u64,
+) -> anyhow::Result<(String, Value)> {
+    let mut operator = Operator::open(server, &users.operator).await?;
+    let rollout = create(server, &users.operator).await?;
     operator.set(Some(false));
     let ack = operator
         .request(json!({"v":1,"type":"approve","rollout_id":rollout.id,"approval_id":1}))
@@ -1521,14 +1537,19 @@ async fn a_roll_out_nobody_watches_is_recorded_all_the_same() -> anyhow::Result<
     operator.set(Some(true));
     let started = Instant::now();
     loop {
-        let list = get_json(&server, &users.viewer, "api/episodes").await?;
-        if list["recording"]["frames"].as_u64().unwrap_or(0) >= 30 {
+        let list = get_json(server, &users.viewer, "api/episodes").await?;
+        if list["recording"]["frames"].as_u64().unwrap_or(0) >= frames {
             break;
         }
-        ensure!(
-            started.elapsed() < WAIT * 2,
-            "nothing recorded without a viewer: {list}"
-        );
+        if started.elapsed() >= WAIT * 2 {
+            let status = get_json(
+                server,
+                &users.viewer,
+                &format!("api/rollouts/{}", rollout.id),
+            )
+            .await?;
+            bail!("nothing recorded without a viewer: {list}; the roll-out: {status}");
+        }
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
     operator.set(Some(false));
@@ -1541,13 +1562,9 @@ async fn a_roll_out_nobody_watches_is_recorded_all_the_same() -> anyhow::Result<
     ensure!(stop.status() == 200, "stop: {}", stop.status());
     let started = Instant::now();
     loop {
-        let list = get_json(&server, &users.viewer, "api/episodes").await?;
+        let list = get_json(server, &users.viewer, "api/episodes").await?;
         if list["episodes"].as_array().map(Vec::len) == Some(1) {
-            ensure!(
-                list["episodes"][0]["rollout_id"] == rollout.id.as_str(),
-                "{list}"
-            );
-            break;
+            return Ok((rollout.id, list));
         }
         ensure!(
             started.elapsed() < WAIT,
@@ -1555,6 +1572,21 @@ async fn a_roll_out_nobody_watches_is_recorded_all_the_same() -> anyhow::Result<
         );
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
+}
+
+#[tokio::test]
+async fn a_roll_out_nobody_watches_is_recorded_all_the_same() -> anyhow::Result<()> {
+    // No `/ws/stream` viewer: the server encodes frames for the recorder alone (an idle server
+    // encodes nothing, but an approved roll-out is recorded whether anyone watches or not).
+    let users = TestUsers::create()?;
+    let record = users.data_dir().join("recordings");
+    let record_arg = record.to_string_lossy().into_owned();
+    let server = SurgmoeServer::start_sim(&users, &recording_flags(&record_arg, &[])).await?;
+    let (rollout, list) = record_unwatched(&server, &users, 30).await?;
+    ensure!(
+        list["episodes"][0]["rollout_id"] == rollout.as_str(),
+        "{list}"
+    );
     Ok(())
 }
 
@@ -2177,49 +2209,10 @@ async fn a_recording_keeps_the_display_view_beside_the_policys_input_when_asked(
     let users = TestUsers::create()?;
     let record = users.data_dir().join("recordings");
     let record_arg = record.to_string_lossy().into_owned();
-    let server = SurgmoeServer::start_sim(
-        &users,
-        &["--record-dir", record_arg.as_str(), "--record-display"],
-    )
-    .await?;
-    let mut operator = Operator::open(&server, &users.operator).await?;
-    let rollout = create(&server, &users.operator).await?;
-    operator.set(Some(false));
-    let ack = operator
-        .request(json!({"v":1,"type":"approve","rollout_id":rollout.id,"approval_id":1}))
-        .await?;
-    ensure!(ack["type"] == "ack", "{ack}");
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    operator.set(Some(true));
-    let started = Instant::now();
-    loop {
-        let list = get_json(&server, &users.viewer, "api/episodes").await?;
-        if list["recording"]["frames"].as_u64().unwrap_or(0) >= 45 {
-            break;
-        }
-        ensure!(started.elapsed() < WAIT * 2, "nothing recorded: {list}");
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    }
-    operator.set(Some(false));
-    let stop = reqwest::Client::new()
-        .post(server.at(&format!("api/rollouts/{}/stop", rollout.id)))
-        .bearer_auth(&users.operator)
-        .json(&json!({"reason":"enough for the test"}))
-        .send()
-        .await?;
-    ensure!(stop.status() == 200, "stop: {}", stop.status());
-    let started = Instant::now();
-    let list = loop {
-        let list = get_json(&server, &users.viewer, "api/episodes").await?;
-        if list["episodes"].as_array().map(Vec::len) == Some(1) {
-            break list;
-        }
-        ensure!(
-            started.elapsed() < WAIT,
-            "the episode was never committed: {list}"
-        );
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    };
+    let server =
+        SurgmoeServer::start_sim(&users, &recording_flags(&record_arg, &["--record-display"]))
+            .await?;
+    let (_, list) = record_unwatched(&server, &users, 45).await?;
     // Every frame kept (none dropped for want of a display view).
     ensure!(list["episodes"][0]["frames"].as_u64() >= Some(45), "{list}");
     let dataset = Dataset::open(&record)?;

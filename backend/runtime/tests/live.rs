@@ -1070,17 +1070,25 @@ fn the_ur5e_refuses_to_start_a_rollout_with_the_gripper_closed() {
     drop(sim);
 }
 
-/// The emulator started where `world`'s arm starts, and the rig's calibration the phantom's
-/// set-up: the UR5e path with the phantom as its world and camera.
-fn emulator_for_world(
+/// The UR5e path with the phantom as its world and camera: the emulator started where the first
+/// trial's arm starts, the rig's calibration the phantom's set-up, the phantom (64x64, sharing
+/// its world in the frames) as the camera. Returns the rig, the emulator, the phantom's set-up
+/// and its tip at the start.
+fn ur5e_through_phantom(
     rt: &tokio::runtime::Runtime,
-    world: &surgmoe_sim::world::World,
 ) -> (
+    surgmoe_runtime::ur5e::Ur5eRig,
     std::sync::Arc<surgmoe_robot::ursim::UrSim>,
-    surgmoe_runtime::ur5e::Calibration,
+    surgmoe_robot::rcm::RcmSetup,
+    nalgebra::Vector3<f64>,
 ) {
     use std::net::SocketAddr;
     use surgmoe_robot::ursim::{UrSim, UrSimConfig};
+    use surgmoe_runtime::phantom_camera::{EmulatorReadout, PhantomCamera, phantom_calibration};
+    use surgmoe_sim::scene::{Condition, EpisodeSpec};
+    let world =
+        surgmoe_sim::world::World::new(EpisodeSpec::evaluation(Condition::Id, 0, 0)).unwrap();
+    let (setup, start_tip) = (*world.robot.controller.setup(), world.robot.tip());
     let sim = rt
         .block_on(UrSim::start(UrSimConfig {
             rtde_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
@@ -1090,28 +1098,22 @@ fn emulator_for_world(
             ..UrSimConfig::default()
         }))
         .unwrap();
-    let calibration =
-        surgmoe_runtime::phantom_camera::phantom_calibration(world.robot.controller.setup());
-    (std::sync::Arc::new(sim), calibration)
-}
-
-#[test]
-fn a_policy_closes_the_loop_through_the_emulated_ur5e_with_the_phantom_as_its_camera() {
-    use surgmoe_runtime::phantom_camera::{EmulatorReadout, PhantomCamera};
-    use surgmoe_sim::scene::{Condition, EpisodeSpec};
-    let rt = tokio::runtime::Runtime::new().unwrap();
-    let world =
-        surgmoe_sim::world::World::new(EpisodeSpec::evaluation(Condition::Id, 0, 0)).unwrap();
-    let setup = *world.robot.controller.setup();
-    let start_tip = world.robot.tip();
-    let (sim, calibration) = emulator_for_world(&rt, &world);
+    let sim = std::sync::Arc::new(sim);
+    let calibration = phantom_calibration(&setup);
     let camera = PhantomCamera::new(
         world,
         surgmoe_sim::render::Renderer::new(64, 64).unwrap(),
         Box::new(EmulatorReadout(std::sync::Arc::clone(&sim))),
         true,
     );
-    let rig = rtde_rig(&rt, &sim, &calibration, Box::new(camera));
+    let rig = rtde_rig(rt, &sim, &calibration, Box::new(camera));
+    (rig, sim, setup, start_tip)
+}
+
+#[test]
+fn a_policy_closes_the_loop_through_the_emulated_ur5e_with_the_phantom_as_its_camera() {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (rig, sim, setup, start_tip) = ur5e_through_phantom(&rt);
     // 0.3 mm per 1/30 s along camera x: 9 mm/s at the tip.
     let stage =
         PolicyStage::from_policy(tiny_policy([0.0003, 0.0, 0.0], [0.0; 3]), "tiny").unwrap();
@@ -1153,23 +1155,11 @@ fn a_policy_closes_the_loop_through_the_emulated_ur5e_with_the_phantom_as_its_ca
 
 #[test]
 fn the_scripted_expert_grasps_the_bowel_through_the_emulated_ur5e_and_the_phantom_camera() {
-    use surgmoe_runtime::phantom_camera::{EmulatorReadout, PhantomCamera};
     use surgmoe_sim::expert::ExpertParams;
-    use surgmoe_sim::scene::{Condition, EpisodeSpec};
     let rt = tokio::runtime::Runtime::new().unwrap();
-    let world =
-        surgmoe_sim::world::World::new(EpisodeSpec::evaluation(Condition::Id, 0, 0)).unwrap();
-    let setup = *world.robot.controller.setup();
-    let (sim, calibration) = emulator_for_world(&rt, &world);
     // The expert reads the phantom's state from the frames (its privileged view); what it
     // commands goes the UR5e way: the RCM controller, RTDE at 500 Hz, our servo program.
-    let camera = PhantomCamera::new(
-        world,
-        surgmoe_sim::render::Renderer::new(64, 64).unwrap(),
-        Box::new(EmulatorReadout(std::sync::Arc::clone(&sim))),
-        true,
-    );
-    let rig = rtde_rig(&rt, &sim, &calibration, Box::new(camera));
+    let (rig, sim, setup, _) = ur5e_through_phantom(&rt);
     let stage = PolicyStage::expert(ExpertParams::noiseless(), 1);
     let runtime =
         LiveRuntime::start(Box::new(rig), stage, &options(SupervisorConfig::default())).unwrap();
